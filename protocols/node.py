@@ -1,0 +1,307 @@
+"""A process's Zenoh presence: one session, stamped publishers, validating
+subscribers and queryables, liveliness tokens, and the bad-input ledger.
+
+Every service in every room uses a :class:`Node`, so that the rules of
+DESIGN.md hold everywhere: every message carries a per-publisher sequence
+number and a send stamp; a malformed payload is logged once per key and
+reason, counted, and dropped, and the process keeps running.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import zenoh
+
+from .codec import Header, decode, encode
+from .errors import ProtocolError
+from .keys import Keys
+from .session import Settings, zenoh_config_json
+
+log = logging.getLogger("apprentice.node")
+
+M = TypeVar("M")
+R = TypeVar("R")
+
+
+class BadInputLedger:
+    """Counts malformed payloads per (key, reason); logs the first of each."""
+
+    def __init__(self, logger: logging.Logger) -> None:
+        self._log = logger
+        self._lock = threading.Lock()
+        self.counts: Counter[tuple[str, str]] = Counter()
+
+    def record(self, err: ProtocolError) -> None:
+        k = (err.key, err.category)
+        with self._lock:
+            self.counts[k] += 1
+            first = self.counts[k] == 1
+        if first:
+            self._log.warning("dropped malformed payload: %s", err)
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self.counts.values())
+
+    def summary(self) -> dict[str, int]:
+        with self._lock:
+            return {f"{k} | {r}": n for (k, r), n in self.counts.items()}
+
+
+class Pub:
+    """A publisher that stamps each message with its sequence number and send time."""
+
+    def __init__(self, node: Node, key: str, *, express: bool = False, reliable: bool = True) -> None:
+        self.key = key
+        self._node = node
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._pub = node.session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP,
+            express=express,
+        )
+
+    @property
+    def seq(self) -> int:
+        """Sequence number the next message will carry."""
+        return self._seq
+
+    def put(self, msg: Any) -> int:
+        """Encode and publish; returns the sequence number used."""
+        with self._lock:
+            seq = self._seq
+            self._seq += 1
+            payload = encode(msg, seq=seq, stamp_ns=time.time_ns(), src=self._node.src)
+            self._pub.put(payload)
+        return seq
+
+    def put_raw(self, payload: bytes) -> None:
+        """Publish bytes as they are (replay)."""
+        self._pub.put(payload)
+
+    def close(self) -> None:
+        try:
+            self._pub.undeclare()
+        except Exception:  # session already closed
+            pass
+
+
+class Node:
+    """One Zenoh session for one process, with the project's conventions."""
+
+    def __init__(self, name: str, settings: Settings, *, logger: logging.Logger | None = None) -> None:
+        self.name = name
+        self.settings = settings
+        self.keys = Keys(settings.namespace)
+        self.log = logger or logging.getLogger(f"apprentice.{name}")
+        self.src = f"{name}:{os.getpid()}:{time.time_ns() & 0xFFFFFF:06x}"
+        self.bad = BadInputLedger(self.log)
+        conf = zenoh.Config.from_json5(zenoh_config_json(settings))
+        self.session = zenoh.open(conf)
+        self._handles: list[Any] = []
+        self._tokens: dict[str, Any] = {}
+        self._closed = False
+
+    # ------------------------------------------------------------ publish
+
+    def publisher(self, key: str, *, express: bool = False, reliable: bool = True) -> Pub:
+        p = Pub(self, key, express=express, reliable=reliable)
+        self._handles.append(p)
+        return p
+
+    # ------------------------------------------------------------ subscribe
+
+    def subscribe(
+        self,
+        key: str,
+        cls: type[M] | None,
+        callback: Callable[[str, Header, M], None],
+    ) -> Any:
+        """Validated subscription: ``callback(key, header, msg)`` for good payloads only.
+
+        With ``cls`` given, payloads of any other type are refused as malformed.
+        Exceptions raised by ``callback`` are logged and do not end the process.
+        """
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            k = str(sample.key_expr)
+            try:
+                header, msg = decode(sample.payload.to_bytes(), cls, key=k)
+            except ProtocolError as e:
+                self.bad.record(e)
+                return
+            try:
+                callback(k, header, msg)
+            except Exception:
+                self.log.exception("handler for %s failed", k)
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._handles.append(sub)
+        return sub
+
+    def subscribe_raw(self, key: str, callback: Callable[[zenoh.Sample], None]) -> Any:
+        """Subscription to raw samples (recorder): no decoding here."""
+        sub = self.session.declare_subscriber(key, callback)
+        self._handles.append(sub)
+        return sub
+
+    # ------------------------------------------------------------ query
+
+    def queryable(
+        self,
+        key: str,
+        req_cls: type[M] | None,
+        handler: Callable[[str, M | None], Any],
+        *,
+        complete: bool = True,
+    ) -> Any:
+        """``handler(key, request)`` returns a message to reply with (or raises).
+
+        A malformed request payload is refused with a reply error naming the
+        field; a handler exception becomes a reply error too. The queryable
+        keeps serving.
+        """
+
+        def on_query(query: zenoh.Query) -> None:
+            k = str(query.key_expr)
+            req: Any = None
+            try:
+                if req_cls is not None:
+                    payload = query.payload.to_bytes() if query.payload is not None else b""
+                    _, req = decode(payload, req_cls, key=k)
+            except ProtocolError as e:
+                self.bad.record(e)
+                query.reply_err(str(e).encode())
+                return
+            try:
+                reply = handler(k, req)
+            except Exception as e:
+                self.log.exception("query handler for %s failed", k)
+                query.reply_err(f"{k}: {type(e).__name__}: {e}".encode())
+                return
+            if reply is not None:
+                query.reply(k, encode(reply, stamp_ns=time.time_ns(), src=self.src))
+
+        q = self.session.declare_queryable(key, on_query, complete=complete)
+        self._handles.append(q)
+        return q
+
+    def query(
+        self,
+        key: str,
+        request: Any | None,
+        reply_cls: type[R],
+        *,
+        timeout: float = 10.0,
+    ) -> list[R]:
+        """All valid replies to a query on ``key``; errors in replies raise QueryFailed."""
+        payload = encode(request, stamp_ns=time.time_ns(), src=self.src) if request is not None else None
+        replies = self.session.get(key, payload=payload, timeout=timeout)
+        out: list[R] = []
+        errors: list[str] = []
+        for r in replies:
+            if r.ok is not None:
+                k = str(r.ok.key_expr)
+                try:
+                    _, msg = decode(r.ok.payload.to_bytes(), reply_cls, key=k)
+                except ProtocolError as e:
+                    self.bad.record(e)
+                    errors.append(str(e))
+                    continue
+                out.append(msg)
+            elif r.err is not None:
+                errors.append(r.err.payload.to_string())
+        if not out and errors:
+            raise QueryFailed(key, errors)
+        return out
+
+    def query_one(self, key: str, request: Any | None, reply_cls: type[R], *, timeout: float = 10.0) -> R:
+        out = self.query(key, request, reply_cls, timeout=timeout)
+        if not out:
+            raise QueryFailed(key, [f"no reply within {timeout:g} s (is the service running?)"])
+        return out[0]
+
+    # ------------------------------------------------------------ liveliness
+
+    def declare_token(self, key: str) -> None:
+        if key not in self._tokens:
+            self._tokens[key] = self.session.liveliness().declare_token(key)
+
+    def undeclare_token(self, key: str) -> None:
+        tok = self._tokens.pop(key, None)
+        if tok is not None:
+            tok.undeclare()
+
+    def ready(self) -> None:
+        """Say this service is ready (launcher readiness)."""
+        self.declare_token(self.keys.alive_service(self.name))
+
+    def watch_liveliness(self, key: str, on_change: Callable[[str, bool], None]) -> Any:
+        """``on_change(key, alive)`` for tokens matching ``key``, present ones included."""
+
+        def cb(sample: zenoh.Sample) -> None:
+            on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(key, cb, history=True)
+        self._handles.append(sub)
+        return sub
+
+    def alive(self, key: str, *, timeout: float = 2.0) -> list[str]:
+        """Keys of the liveliness tokens present now that match ``key``."""
+        return [
+            str(r.ok.key_expr)
+            for r in self.session.liveliness().get(key, timeout=timeout)
+            if r.ok is not None
+        ]
+
+    # ------------------------------------------------------------ end
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for tok in list(self._tokens.values()):
+            try:
+                tok.undeclare()
+            except Exception:
+                pass
+        self._tokens.clear()
+        for h in reversed(self._handles):
+            try:
+                if isinstance(h, Pub):
+                    h.close()
+                else:
+                    h.undeclare()
+            except Exception:
+                pass
+        self._handles.clear()
+        try:
+            self.session.close()
+        except Exception:
+            pass
+
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class QueryFailed(RuntimeError):
+    """A query got no valid reply; the message names the key and the errors."""
+
+    def __init__(self, key: str, errors: list[str]) -> None:
+        self.key = key
+        self.errors = errors
+        super().__init__(f"query {key} failed: {'; '.join(errors[:3])}")

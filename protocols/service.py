@@ -1,0 +1,97 @@
+"""The shape of every process's ``main``: argparse, logging, signals, exit codes.
+
+::
+
+    def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
+        ...  # wire things up, node.ready(), then stop.wait()
+
+    if __name__ == "__main__":
+        sys.exit(run_service("recorder", build_parser(), main))
+
+Exit codes: 0 done, 1 failed at run time, 2 bad input (arguments, config,
+files). SIGINT and SIGTERM set ``stop``; the process then ends cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+
+from .node import Node
+from .session import ConfigError, add_arguments, settings_from_args
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """Bad input from the user (argument, file, config): one line, exit code 2."""
+
+
+def setup_logging(name: str, level: str | None = None) -> logging.Logger:
+    lvl = (level or os.environ.get("APPRENTICE_LOG", "INFO")).upper()
+    logging.basicConfig(
+        level=getattr(logging, lvl, logging.INFO),
+        format=f"%(asctime)s {name}[%(process)d] %(levelname)s %(message)s",
+        datefmt="%H:%M:%S",
+        stream=sys.stderr,
+    )
+    return logging.getLogger(f"apprentice.{name}")
+
+
+def service_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    add_arguments(p)
+    p.add_argument("--name", help="service name (liveliness token, log prefix)")
+    p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default $APPRENTICE_LOG or INFO)")
+    return p
+
+
+def run_service(
+    default_name: str,
+    parser: argparse.ArgumentParser,
+    main: Callable[[argparse.Namespace, Node, threading.Event], int],
+    argv: Sequence[str] | None = None,
+) -> int:
+    """Parse, open the node, run ``main`` until it returns or a signal arrives."""
+    args = parser.parse_args(argv)  # exits 2 with argparse's one-line message
+    name = getattr(args, "name", None) or default_name
+    log = setup_logging(name, getattr(args, "log_level", None))
+    try:
+        settings = settings_from_args(args)
+    except ConfigError as e:
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("received %s, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        node = Node(name, settings, logger=log)
+    except Exception as e:
+        print(f"{parser.prog}: error: cannot open zenoh session ({e})", file=sys.stderr)
+        return EXIT_FAILED
+    try:
+        return main(args, node, stop)
+    except UsageError as e:
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return EXIT_OK
+    except Exception:
+        log.exception("%s failed", name)
+        return EXIT_FAILED
+    finally:
+        if node.bad.total:
+            log.warning("dropped %d malformed payload(s): %s", node.bad.total, node.bad.summary())
+        node.close()

@@ -1,0 +1,229 @@
+"""Zenoh session settings from a deploy TOML, plus command-line overrides.
+
+A deploy file looks like this (``deploy/local.toml`` is the embedded default)::
+
+    namespace = "apprentice"
+
+    [zenoh]
+    mode = "peer"                        # peer | client | router
+    connect = ["tcp/127.0.0.1:7447"]
+    listen = ["tcp/127.0.0.1:0"]
+    multicast_scouting = false
+
+    # Any other table under [zenoh] is one of zenoh's own configuration
+    # sections and is passed through unchanged, e.g.
+    [zenoh.transport.auth.usrpwd]
+    user = "robot"
+    password = "secret"
+    [zenoh.access_control]
+    enabled = true
+    ...
+
+:func:`zenoh_config_json` turns settings into zenoh's JSON configuration
+tree; opening the session (``zenoh.Config.from_json5``) is done by
+:mod:`protocols.node`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from .keys import DEFAULT_NS, check_namespace
+
+MODES = ("peer", "client", "router")
+DEFAULT_HUB = "tcp/127.0.0.1:7447"
+ENV_CONFIG = "APPRENTICE_DEPLOY"
+"""Environment variable naming a deploy TOML (the launcher sets it for its children)."""
+ENV_CONNECT = "APPRENTICE_CONNECT"
+ENV_NAMESPACE = "APPRENTICE_NS"
+
+
+class ConfigError(ValueError):
+    """A deploy file or an override that cannot be used; the message says which and where."""
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything needed to open a session and build keys."""
+
+    namespace: str = DEFAULT_NS
+    mode: str = "peer"
+    connect: tuple[str, ...] = (DEFAULT_HUB,)
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:0",)
+    multicast_scouting: bool = False
+    passthrough: dict[str, Any] = field(default_factory=dict)
+    source: str = "<embedded default>"
+
+    def with_overrides(
+        self,
+        *,
+        connect: list[str] | None = None,
+        listen: list[str] | None = None,
+        mode: str | None = None,
+        namespace: str | None = None,
+        cfg: list[str] | None = None,
+    ) -> Settings:
+        s = self
+        if mode is not None:
+            if mode not in MODES:
+                raise ConfigError(f"--mode {mode!r}: expected one of {', '.join(MODES)}")
+            s = replace(s, mode=mode)
+        if connect:
+            s = replace(s, connect=tuple(connect))
+        if listen:
+            s = replace(s, listen=tuple(listen))
+        if namespace is not None:
+            try:
+                check_namespace(namespace)
+            except ValueError as e:
+                raise ConfigError(f"--namespace: {e}") from None
+            s = replace(s, namespace=namespace)
+        if cfg:
+            extra = dict(s.passthrough)
+            for item in cfg:
+                if ":" not in item:
+                    raise ConfigError(f"--cfg {item!r}: expected KEY:VALUE with VALUE in JSON5")
+                k, v = item.split(":", 1)
+                try:
+                    extra[k.strip()] = json.loads(v)
+                except json.JSONDecodeError:
+                    extra[k.strip()] = v
+            s = replace(s, passthrough=extra)
+        return s
+
+
+def load_settings(path: str | os.PathLike[str] | None = None) -> Settings:
+    """Settings from ``path``, else from $APPRENTICE_DEPLOY, else the embedded default.
+
+    $APPRENTICE_CONNECT (comma separated) and $APPRENTICE_NS override the file,
+    so that a launcher can point its children at its own hub.
+    """
+    s = Settings()
+    if path is None:
+        path = os.environ.get(ENV_CONFIG) or None
+    if path is not None:
+        s = _from_file(Path(path))
+    env_connect = os.environ.get(ENV_CONNECT)
+    if env_connect:
+        s = replace(s, connect=tuple(e for e in env_connect.split(",") if e))
+    env_ns = os.environ.get(ENV_NAMESPACE)
+    if env_ns:
+        s = s.with_overrides(namespace=env_ns)
+    return s
+
+
+def _from_file(path: Path) -> Settings:
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: deploy file not found") from None
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read deploy file ({e.strerror})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    return settings_from_dict(raw, source=str(path))
+
+
+def settings_from_dict(raw: dict[str, Any], *, source: str = "<dict>") -> Settings:
+    unknown = set(raw) - {"namespace", "zenoh"}
+    if unknown:
+        raise ConfigError(
+            f"{source}: unknown top-level key(s) {sorted(unknown)}; expected namespace, [zenoh]"
+        )
+    ns = raw.get("namespace", DEFAULT_NS)
+    if not isinstance(ns, str):
+        raise ConfigError(f"{source}: namespace must be a string")
+    try:
+        check_namespace(ns)
+    except ValueError as e:
+        raise ConfigError(f"{source}: namespace: {e}") from None
+    z = raw.get("zenoh", {})
+    if not isinstance(z, dict):
+        raise ConfigError(f"{source}: [zenoh] must be a table")
+    z = dict(z)
+    mode = z.pop("mode", "peer")
+    if mode not in MODES:
+        raise ConfigError(f"{source}: zenoh.mode {mode!r}: expected one of {', '.join(MODES)}")
+    out: dict[str, Any] = {}
+    for name, default in (("connect", (DEFAULT_HUB,)), ("listen", ("tcp/127.0.0.1:0",))):
+        val = z.pop(name, list(default))
+        if not isinstance(val, list) or not all(isinstance(e, str) for e in val):
+            raise ConfigError(f"{source}: zenoh.{name} must be a list of endpoint strings")
+        out[name] = tuple(val)
+    ms = z.pop("multicast_scouting", False)
+    if not isinstance(ms, bool):
+        raise ConfigError(f"{source}: zenoh.multicast_scouting must be true or false")
+    return Settings(
+        namespace=ns,
+        mode=mode,
+        connect=out["connect"],
+        listen=out["listen"],
+        multicast_scouting=ms,
+        passthrough=z,
+        source=source,
+    )
+
+
+def zenoh_config_json(s: Settings) -> str:
+    """zenoh's JSON configuration for these settings (passthrough sections merged last)."""
+    tree: dict[str, Any] = {
+        "mode": s.mode,
+        "connect": {"endpoints": list(s.connect)},
+        "listen": {"endpoints": list(s.listen)},
+        "scouting": {"multicast": {"enabled": s.multicast_scouting}},
+    }
+    for k, v in s.passthrough.items():
+        _merge(tree, k.split("/"), v)
+    return json.dumps(tree)
+
+
+def _merge(tree: dict[str, Any], path: list[str], value: Any) -> None:
+    node = tree
+    for p in path[:-1]:
+        nxt = node.get(p)
+        if not isinstance(nxt, dict):
+            nxt = {}
+            node[p] = nxt
+        node = nxt
+    last = path[-1]
+    if isinstance(value, dict) and isinstance(node.get(last), dict):
+        for k, v in value.items():
+            _merge(node[last], [k], v)
+    else:
+        node[last] = value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The zenoh-examples style options every process takes."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument(
+        "--config", metavar="FILE", help="deploy TOML (default: $APPRENTICE_DEPLOY or the embedded default)"
+    )
+    g.add_argument("--mode", choices=MODES, help="zenoh session mode")
+    g.add_argument(
+        "--connect", "-e", action="append", metavar="ENDPOINT", help="endpoint to connect to (repeatable)"
+    )
+    g.add_argument(
+        "--listen", "-l", action="append", metavar="ENDPOINT", help="endpoint to listen on (repeatable)"
+    )
+    g.add_argument("--namespace", "--ns", metavar="NS", help=f"key namespace (default {DEFAULT_NS})")
+    g.add_argument(
+        "--cfg", action="append", metavar="KEY:VALUE", help="raw zenoh config entry, VALUE in JSON5"
+    )
+
+
+def settings_from_args(args: argparse.Namespace) -> Settings:
+    s = load_settings(getattr(args, "config", None))
+    return s.with_overrides(
+        connect=getattr(args, "connect", None),
+        listen=getattr(args, "listen", None),
+        mode=getattr(args, "mode", None),
+        namespace=getattr(args, "namespace", None),
+        cfg=getattr(args, "cfg", None),
+    )

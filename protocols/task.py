@@ -1,0 +1,355 @@
+"""The task vocabulary: the debris-sorting MDP's variables, actions, features,
+state indexing, the designer transition model, and the grid that maps MDP
+cells to metres.
+
+Everything here is pure Python (no numpy) so that every process - the
+expert's controller, the observer, the planner, the simulator - discretises
+and indexes states the same way. Every number is a parameter with
+DESIGN.md's default.
+
+Single-robot state ``(x, y, hand, arm, empty)``:
+
+* ``x`` lane 1..3, ``y`` row 1..6;
+* ``hand`` index into :data:`HAND` (none, red, green);
+* ``arm`` index into :data:`ARM` (closed, extended);
+* ``empty`` index into :data:`EMPTY` (no, yes) - whether the table is empty.
+
+:func:`state_index` is row-major in that order, so
+``index = ((((x-1)*6 + (y-1))*3 + hand)*2 + arm)*2 + empty``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+
+LANES = 3
+ROWS = 6
+HAND = ("none", "red", "green")
+ARM = ("closed", "extended")
+EMPTY = ("no", "yes")
+ACTIONS = ("goto_pickup", "goto_red", "goto_green", "extend", "close", "pickup", "drop", "noop")
+FEATURES = ("red_in_red", "green_in_green", "red_in_green", "green_in_red", "action_penalty")
+INTERACTION_ACTIONS = ("extend", "close", "pickup", "drop", "noop")
+COLOURS = ("red", "green")
+
+A = {name: i for i, name in enumerate(ACTIONS)}
+"""Action name -> index."""
+GOTO_PICKUP, GOTO_RED, GOTO_GREEN, EXTEND, CLOSE, PICKUP, DROP, NOOP = range(8)
+H_NONE, H_RED, H_GREEN = range(3)
+ARM_CLOSED, ARM_EXTENDED = range(2)
+NOT_EMPTY, IS_EMPTY = range(2)
+
+N_STATES = LANES * ROWS * len(HAND) * len(ARM) * len(EMPTY)  # 216
+N_ACTIONS = len(ACTIONS)
+N_FEATURES = len(FEATURES)
+N_ROBOT_PART = LANES * ROWS * len(HAND) * len(ARM)  # 108: a robot's part of the joint state
+N_JOINT_STATES = N_ROBOT_PART * N_ROBOT_PART * len(EMPTY)  # 23,328
+
+TRUE_WEIGHTS = (10.0, 10.0, -10.0, -10.0, -0.5)
+GAMMA = 0.99
+
+State = tuple[int, int, int, int, int]
+JointState = tuple[int, int, int, int, int, int, int, int, int]
+
+
+@dataclass(frozen=True, slots=True)
+class TaskParams:
+    """The designer model's numbers (DESIGN.md defaults)."""
+
+    p_move: float = 0.9
+    p_pick: float = 0.9
+    p_red: float = 0.5
+    n_debris: int = 12
+    pickup_row: int = 5
+    green_row: int = 3
+    red_row: int = 1
+    gamma: float = GAMMA
+    true_weights: tuple[float, ...] = TRUE_WEIGHTS
+    start_row: int = 6
+    expert_lane: int = 3
+    learner_lane: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("p_move", "p_pick", "p_red"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name}={v} is not a probability")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"gamma={self.gamma} is not in [0, 1]")
+        if self.n_debris < 1:
+            raise ValueError(f"n_debris={self.n_debris} must be >= 1")
+        for name in ("pickup_row", "green_row", "red_row", "start_row"):
+            v = getattr(self, name)
+            if not 1 <= v <= ROWS:
+                raise ValueError(f"{name}={v} is not a row in 1..{ROWS}")
+        for name in ("expert_lane", "learner_lane"):
+            v = getattr(self, name)
+            if not 1 <= v <= LANES:
+                raise ValueError(f"{name}={v} is not a lane in 1..{LANES}")
+        if len(self.true_weights) != N_FEATURES:
+            raise ValueError(f"true_weights needs {N_FEATURES} entries, got {len(self.true_weights)}")
+
+    def station_row(self, action: int) -> int:
+        """The row a goto action heads for."""
+        if action == GOTO_PICKUP:
+            return self.pickup_row
+        if action == GOTO_RED:
+            return self.red_row
+        if action == GOTO_GREEN:
+            return self.green_row
+        raise ValueError(f"{ACTIONS[action]} is not a goto")
+
+
+DEFAULT_PARAMS = TaskParams()
+
+
+# ---------------------------------------------------------------- indexing
+
+
+def check_state(s: Sequence[int]) -> State:
+    """``s`` as a validated state tuple, or ValueError naming the variable."""
+    if len(s) != 5:
+        raise ValueError(f"state needs 5 variables (x, y, hand, arm, empty), got {len(s)}")
+    x, y, hand, arm, empty = (int(v) for v in s)
+    for name, v, lo, hi in (
+        ("x", x, 1, LANES),
+        ("y", y, 1, ROWS),
+        ("hand", hand, 0, len(HAND) - 1),
+        ("arm", arm, 0, len(ARM) - 1),
+        ("empty", empty, 0, len(EMPTY) - 1),
+    ):
+        if not lo <= v <= hi:
+            raise ValueError(f"state variable {name}={v} is out of range {lo}..{hi}")
+    return (x, y, hand, arm, empty)
+
+
+def state_index(s: Sequence[int]) -> int:
+    x, y, hand, arm, empty = check_state(s)
+    return ((((x - 1) * ROWS + (y - 1)) * len(HAND) + hand) * len(ARM) + arm) * len(EMPTY) + empty
+
+
+def state_of(index: int) -> State:
+    if not 0 <= index < N_STATES:
+        raise ValueError(f"state index {index} is out of range 0..{N_STATES - 1}")
+    index, empty = divmod(index, len(EMPTY))
+    index, arm = divmod(index, len(ARM))
+    index, hand = divmod(index, len(HAND))
+    x0, y0 = divmod(index, ROWS)
+    return (x0 + 1, y0 + 1, hand, arm, empty)
+
+
+def all_states() -> Iterator[State]:
+    for i in range(N_STATES):
+        yield state_of(i)
+
+
+def robot_part_index(x: int, y: int, hand: int, arm: int) -> int:
+    """Index 0..107 of one robot's (x, y, hand, arm)."""
+    return state_index((x, y, hand, arm, 0)) // len(EMPTY)
+
+
+def robot_part_of(index: int) -> tuple[int, int, int, int]:
+    x, y, hand, arm, _ = state_of(index * len(EMPTY))
+    return (x, y, hand, arm)
+
+
+def joint_index(j: Sequence[int]) -> int:
+    """Index 0..23,327 of (xE, yE, handE, armE, xL, yL, handL, armL, empty):
+    ``(expert_part * 108 + learner_part) * 2 + empty``."""
+    if len(j) != 9:
+        raise ValueError(f"joint state needs 9 variables, got {len(j)}")
+    e = robot_part_index(j[0], j[1], j[2], j[3])
+    lr = robot_part_index(j[4], j[5], j[6], j[7])
+    empty = int(j[8])
+    if empty not in (0, 1):
+        raise ValueError(f"joint state variable empty={empty} is out of range 0..1")
+    return (e * N_ROBOT_PART + lr) * len(EMPTY) + empty
+
+
+def joint_of(index: int) -> JointState:
+    if not 0 <= index < N_JOINT_STATES:
+        raise ValueError(f"joint state index {index} is out of range 0..{N_JOINT_STATES - 1}")
+    rest, empty = divmod(index, len(EMPTY))
+    e, lr = divmod(rest, N_ROBOT_PART)
+    return (*robot_part_of(e), *robot_part_of(lr), empty)  # type: ignore[return-value]
+
+
+def split_joint(j: Sequence[int]) -> tuple[State, State]:
+    """The expert's and the learner's single-robot states of a joint state."""
+    return (
+        (int(j[0]), int(j[1]), int(j[2]), int(j[3]), int(j[8])),
+        (int(j[4]), int(j[5]), int(j[6]), int(j[7]), int(j[8])),
+    )
+
+
+def is_interaction(j: Sequence[int], params: TaskParams = DEFAULT_PARAMS) -> bool:
+    """S_I: both robots at the pickup row."""
+    return int(j[1]) == params.pickup_row and int(j[5]) == params.pickup_row
+
+
+def action_index(name: str) -> int:
+    try:
+        return A[name]
+    except KeyError:
+        raise ValueError(f"unknown action {name!r}; expected one of {list(ACTIONS)}") from None
+
+
+# ---------------------------------------------------------------- designer model
+
+
+def transitions(s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS) -> list[tuple[float, State]]:
+    """The designer model T(s, a, .) as (probability, next state) pairs.
+
+    A goto moves one row toward its station with ``p_move``, else stays, and
+    does nothing with the arm extended; extend / close set the arm; pickup at
+    the pickup row with the arm extended, an empty hand and a non-empty table
+    yields red (``p_red``) or green with ``p_pick`` and then sets the table
+    empty with probability ``1 / n_debris``; drop with the arm extended empties
+    the hand; noop changes nothing. Outcomes with the same next state are merged.
+    """
+    x, y, hand, arm, empty = check_state(s)
+    out: dict[State, float] = {}
+
+    def add(p: float, ns: State) -> None:
+        if p > 0.0:
+            out[ns] = out.get(ns, 0.0) + p
+
+    same: State = (x, y, hand, arm, empty)
+    if a in (GOTO_PICKUP, GOTO_RED, GOTO_GREEN):
+        row = params.station_row(a)
+        if arm == ARM_EXTENDED or y == row:
+            add(1.0, same)
+        else:
+            step = 1 if row > y else -1
+            add(params.p_move, (x, y + step, hand, arm, empty))
+            add(1.0 - params.p_move, same)
+    elif a == EXTEND:
+        add(1.0, (x, y, hand, ARM_EXTENDED, empty))
+    elif a == CLOSE:
+        add(1.0, (x, y, hand, ARM_CLOSED, empty))
+    elif a == PICKUP:
+        if y == params.pickup_row and arm == ARM_EXTENDED and hand == H_NONE and empty == NOT_EMPTY:
+            p_last = 1.0 / params.n_debris
+            for colour, pc in ((H_RED, params.p_red), (H_GREEN, 1.0 - params.p_red)):
+                add(params.p_pick * pc * (1.0 - p_last), (x, y, colour, arm, NOT_EMPTY))
+                add(params.p_pick * pc * p_last, (x, y, colour, arm, IS_EMPTY))
+            add(1.0 - params.p_pick, same)
+        else:
+            add(1.0, same)
+    elif a == DROP:
+        if arm == ARM_EXTENDED and hand != H_NONE:
+            add(1.0, (x, y, H_NONE, arm, empty))
+        else:
+            add(1.0, same)
+    elif a == NOOP:
+        add(1.0, same)
+    else:
+        raise ValueError(f"action index {a} is out of range 0..{N_ACTIONS - 1}")
+    return [(p, ns) for ns, p in out.items()]
+
+
+def features(s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS) -> tuple[float, ...]:
+    """φ(s, a): binary (red_in_red, green_in_green, red_in_green, green_in_red, action_penalty)."""
+    _, y, hand, arm, _ = check_state(s)
+    rr = gg = rg = gr = 0.0
+    if a == DROP and arm == ARM_EXTENDED and hand != H_NONE:
+        if y == params.red_row:
+            rr, gr = (1.0, 0.0) if hand == H_RED else (0.0, 1.0)
+        elif y == params.green_row:
+            gg, rg = (1.0, 0.0) if hand == H_GREEN else (0.0, 1.0)
+    penalty = 0.0 if a == NOOP else 1.0
+    return (rr, gg, rg, gr, penalty)
+
+
+def start_state(lane: int, params: TaskParams = DEFAULT_PARAMS) -> State:
+    """A robot's start: its lane, ``start_row``, empty hand, arm closed, table full."""
+    return (lane, params.start_row, H_NONE, ARM_CLOSED, NOT_EMPTY)
+
+
+# ---------------------------------------------------------------- metric grid
+
+
+@dataclass(frozen=True, slots=True)
+class Grid:
+    """MDP cells in metres (world frame, z up).
+
+    Lane ``x`` runs along +Y at X = ``lane_x[x-1]``; row ``y`` is centred at
+    Y = ``row_y0 + (y-1) * row_spacing``. Stations (pickup table, green bin,
+    red bin) are islands centred between the two working lanes at their rows,
+    so a robot in either working lane reaches them from its side.
+    """
+
+    lane_x: tuple[float, ...] = (0.0, 0.9, 1.8)
+    row_y0: float = 0.0
+    row_spacing: float = 0.8
+    station_x: float = 1.35
+
+    def center(self, lane: int, row: int) -> tuple[float, float]:
+        if not 1 <= lane <= len(self.lane_x):
+            raise ValueError(f"lane {lane} is out of range 1..{len(self.lane_x)}")
+        if not 1 <= row <= ROWS:
+            raise ValueError(f"row {row} is out of range 1..{ROWS}")
+        return (self.lane_x[lane - 1], self.row_y0 + (row - 1) * self.row_spacing)
+
+    def lane_of(self, x: float) -> int:
+        best = min(range(len(self.lane_x)), key=lambda i: abs(self.lane_x[i] - x))
+        return best + 1
+
+    def row_of(self, y: float) -> int:
+        r = math.floor((y - self.row_y0) / self.row_spacing + 0.5) + 1
+        return min(max(r, 1), ROWS)
+
+    def cell_of(self, x: float, y: float) -> tuple[int, int]:
+        return (self.lane_of(x), self.row_of(y))
+
+    def facing_station(self, lane: int) -> float:
+        """Yaw (rad) a robot in ``lane`` turns to face the station islands."""
+        return math.pi if self.lane_x[lane - 1] > self.station_x else 0.0
+
+
+DEFAULT_GRID = Grid()
+
+
+# ---------------------------------------------------------------- arm vocabulary
+
+ARM_JOINTS = ("arm_shoulder_pan", "arm_shoulder_lift", "arm_elbow_flex", "arm_wrist_flex")
+"""The 4 arm joints, in the order every message lists them."""
+ARM_EXTENDED_LIFT = 0.35
+"""The arm counts as extended when the shoulder lift leans forward past this (rad)."""
+
+
+def arm_state(joints: Sequence[float]) -> int:
+    """ARM_EXTENDED or ARM_CLOSED from the arm's joint positions (a camera can see this)."""
+    if len(joints) < 2:
+        raise ValueError("arm_state needs at least the pan and lift joints")
+    return ARM_EXTENDED if joints[1] >= ARM_EXTENDED_LIFT else ARM_CLOSED
+
+
+@dataclass(frozen=True, slots=True)
+class DebrisView:
+    """What discretisation needs of one debris: its colour and where it is."""
+
+    colour: str
+    where: str
+    holder: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Discretiser:
+    """Continuous robot state + world -> MDP state, the same for every process."""
+
+    grid: Grid = field(default_factory=Grid)
+
+    def discretise(
+        self,
+        x: float,
+        y: float,
+        joints: Sequence[float],
+        held_colour: str | None,
+        table_empty: bool,
+    ) -> State:
+        lane, row = self.grid.cell_of(x, y)
+        hand = H_NONE if not held_colour else (H_RED if held_colour == "red" else H_GREEN)
+        return (lane, row, hand, arm_state(joints), IS_EMPTY if table_empty else NOT_EMPTY)

@@ -1,0 +1,41 @@
+"""``apprentice bench NAME [--json] ...``: one module per benchmark under services.bench.
+
+A benchmark module defines ``add_arguments(parser)`` and ``run(args) -> int``;
+only the chosen one is imported.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+from protocols.service import EXIT_OK
+
+BENCHES = {
+    "wire": ("services.bench.wire", "protocols vs raw zenoh throughput/latency; recorder lossless rate"),
+    "sim": ("services.bench.sim", "expert success over seeds; multi-process RTF vs bare PyBullet"),
+    "irl": ("services.bench.irl", "our MaxEnt IRL vs PyPI irl-maxent on the exported problem"),
+    "bayes": (
+        "services.bench.bayes",
+        "Bayes-adaptive sampling: L∞ every 100 episodes; episodes/s, 1 vs 2 workers",
+    ),
+}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    lines = "\n".join(f"  {k:<6} {v[1]}" for k, v in BENCHES.items())
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = f"benchmarks:\n{lines}\n\nRun 'apprentice bench NAME --help' for a benchmark's options."
+    p.add_argument("bench", choices=sorted(BENCHES), metavar="NAME", help="which benchmark")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+
+def run(args: argparse.Namespace) -> int:
+    module, help_text = BENCHES[args.bench]
+    mod = importlib.import_module(module)
+    sp = argparse.ArgumentParser(prog=f"apprentice bench {args.bench}", description=help_text)
+    sp.add_argument("--json", action="store_true", help="print one JSON object (figures, machine, versions)")
+    mod.add_arguments(sp)
+    bargs = sp.parse_args(args.rest)
+    rc: int | None = mod.run(bargs)
+    return rc if rc is not None else EXIT_OK

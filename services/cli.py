@@ -1,0 +1,90 @@
+"""``apprentice``: one console script, one module per subcommand.
+
+Each subcommand module defines ``add_arguments(parser)`` and
+``run(args) -> int``; modules are imported only when their command runs, so
+``apprentice --help`` is fast and a broken optional part cannot break the rest.
+Exit codes: 0 ok, 1 failed, 2 bad input (arguments, files, config).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+from collections.abc import Sequence
+
+from protocols.service import EXIT_FAILED, EXIT_USAGE, UsageError
+from protocols.session import ConfigError
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": (
+        "services.orchestrator.cli",
+        "run the whole pipeline: expert, IRL, sampling, best response, team",
+    ),
+    "launch": ("services.launcher.cli", "launch the services of a manifest as separate processes"),
+    "router": ("services.router", "run a zenoh router in this process"),
+    "record": ("services.recorder.cli", "record every message under the namespace to MCAP"),
+    "replay": ("services.replay", "republish a recording byte-for-byte with its timing"),
+    "info": ("services.mcapinfo", "channels, schemas, counts, rates, duration and truncation of a recording"),
+    "irl": ("services.planner.offline", "learn the expert's reward from a recording (MaxEnt IRL)"),
+    "export-mdp": ("services.planner.export", "write the debris MDP and trajectories to .npz"),
+    "bench": ("services.bench.cli", "benchmarks: wire, sim, irl, bayes"),
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def build_parser(argv: Sequence[str]) -> tuple[_Parser, str | None]:
+    parser = _Parser(
+        prog="apprentice",
+        description=(
+            "A learner robot watches an expert sort debris, learns its reward by MaxEnt IRL and the "
+            "unseen interactions by Bayes-adaptive counts, and joins it as an ad-hoc teammate."
+        ),
+        epilog="Run 'apprentice COMMAND --help' for a command's options.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == chosen:
+            mod = importlib.import_module(module)
+            mod.add_arguments(p)
+            p.set_defaults(_run=mod.run)
+    return parser, chosen
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser, _ = build_parser(argv)
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        rc: int = args._run(args)
+        return rc
+    except (UsageError, ConfigError) as e:
+        print(f"apprentice {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"apprentice {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:
+        if os.environ.get("APPRENTICE_DEBUG"):
+            raise
+        print(
+            f"apprentice {args.command}: failed: {type(e).__name__}: {e} "
+            "(APPRENTICE_DEBUG=1 for a traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
+
+
+if __name__ == "__main__":
+    sys.exit(main())
