@@ -21,7 +21,7 @@ import math
 import typing
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, TypeVar, dataclass_transform
 
 import msgpack
 
@@ -48,8 +48,8 @@ class _Bad(Exception):
 
 
 def F(
-    default: Any = dataclasses.MISSING,
     *,
+    default: Any = dataclasses.MISSING,
     lo: float | None = None,
     hi: float | None = None,
     max_len: int | None = None,
@@ -101,6 +101,7 @@ REGISTRY: dict[str, dict[int, Spec]] = {}
 _SPECS: dict[type, Spec] = {}
 
 
+@dataclass_transform(frozen_default=True, field_specifiers=(dataclasses.field, F))
 def message(schema: str, version: int = 1) -> Callable[[type[T]], type[T]]:
     """Class decorator: a frozen, slotted dataclass registered under ``schema``/``version``."""
 

@@ -37,8 +37,8 @@ class Clock:
     tick: int = F(lo=0)
     sim_time: float = F(lo=0.0, doc="simulated seconds at this tick")
     dt: float = F(lo=0.0, doc="control period (sim s) until the next tick")
-    rtf: float = F(0.0, lo=0.0, doc="measured real-time factor so far")
-    episode: int = F(0, lo=0, doc="increments at every reset")
+    rtf: float = F(default=0.0, lo=0.0, doc="measured real-time factor so far")
+    episode: int = F(default=0, lo=0, doc="increments at every reset")
 
 
 @message("apprentice.DebrisInfo", 1)
@@ -51,7 +51,7 @@ class DebrisInfo:
     y: float
     z: float
     where: str = F(choices=WHERE)
-    holder: str = F("", max_len=ROBOT_NAME, doc="robot holding it, if held")
+    holder: str = F(default="", max_len=ROBOT_NAME, doc="robot holding it, if held")
 
 
 @message("apprentice.World", 1)
@@ -61,8 +61,8 @@ class World:
     tick: int = F(lo=0)
     sim_time: float = F(lo=0.0)
     debris: tuple[DebrisInfo, ...] = F(max_len=256)
-    seed: int = F(0)
-    episode: int = F(0, lo=0)
+    seed: int = F(default=0)
+    episode: int = F(default=0, lo=0)
 
 
 @message("apprentice.Event", 1)
@@ -70,11 +70,11 @@ class Event:
     """A physical event."""
 
     kind: str = F(choices=EVENT_KINDS)
-    robots: tuple[str, ...] = F((), max_len=8)
-    debris: int = F(-1, lo=-1, hi=1023)
-    bin: str = F("", choices=("", "red", "green"))
+    robots: tuple[str, ...] = F(default=(), max_len=8)
+    debris: int = F(default=-1, lo=-1, hi=1023)
+    bin: str = F(default="", choices=("", "red", "green"))
     correct: bool = False
-    detail: str = F("", max_len=512)
+    detail: str = F(default="", max_len=512)
 
 
 @message("apprentice.Events", 1)
@@ -84,7 +84,7 @@ class Events:
     tick: int = F(lo=0)
     sim_time: float = F(lo=0.0)
     events: tuple[Event, ...] = F(max_len=256)
-    episode: int = F(0, lo=0)
+    episode: int = F(default=0, lo=0)
 
 
 @message("apprentice.RobotState", 1)
@@ -97,14 +97,14 @@ class RobotState:
     x: float
     y: float
     yaw: float
-    v: float = F(0.0, doc="forward speed, m/s")
-    w: float = F(0.0, doc="yaw rate, rad/s")
-    joints: tuple[float, ...] = F((), max_len=16, doc="arm joints, order of protocols.task.ARM_JOINTS")
-    gripper: float = F(0.0, lo=0.0, hi=1.0, doc="gripper opening, 0 closed .. 1 open")
-    held: int = F(-1, lo=-1, hi=1023, doc="id of the held debris, -1 for none")
-    fault: str = F("", choices=("", "jammed", "locked"))
-    fault_until: float = F(0.0, lo=0.0)
-    episode: int = F(0, lo=0)
+    v: float = F(default=0.0, doc="forward speed, m/s")
+    w: float = F(default=0.0, doc="yaw rate, rad/s")
+    joints: tuple[float, ...] = F(default=(), max_len=16, doc="arm joints, order of protocols.task.ARM_JOINTS")
+    gripper: float = F(default=0.0, lo=0.0, hi=1.0, doc="gripper opening, 0 closed .. 1 open")
+    held: int = F(default=-1, lo=-1, hi=1023, doc="id of the held debris, -1 for none")
+    fault: str = F(default="", choices=("", "jammed", "locked"))
+    fault_until: float = F(default=0.0, lo=0.0)
+    episode: int = F(default=0, lo=0)
 
 
 @message("apprentice.RobotCmd", 1)
@@ -113,11 +113,11 @@ class RobotCmd:
 
     tick: int = F(lo=0, doc="the clock tick this answers")
     name: str = F(max_len=ROBOT_NAME)
-    v: float = F(0.0, lo=-2.0, hi=2.0)
-    w: float = F(0.0, lo=-10.0, hi=10.0)
-    arm: tuple[float, ...] = F((), max_len=16, doc="arm joint targets (rad); empty keeps the last")
-    gripper: float = F(-1.0, lo=-1.0, hi=1.0, doc="gripper opening target, -1 keeps the last")
-    hold: bool = F(False, doc="hold the robot still (base stopped, arm where it is)")
+    v: float = F(default=0.0, lo=-2.0, hi=2.0)
+    w: float = F(default=0.0, lo=-10.0, hi=10.0)
+    arm: tuple[float, ...] = F(default=(), max_len=16, doc="arm joint targets (rad); empty keeps the last")
+    gripper: float = F(default=-1.0, lo=-1.0, hi=1.0, doc="gripper opening target, -1 keeps the last")
+    hold: bool = F(default=False, doc="hold the robot still (base stopped, arm where it is)")
 
 
 @message("apprentice.Skill", 1)
@@ -131,10 +131,10 @@ class Skill:
     action: str = F(choices=(*ACTIONS, ""))
     status: str = F(choices=SKILL_STATUS)
     state: tuple[int, ...] = F(max_len=5, doc="the controller's own MDP state when the action started")
-    duration_s: float = F(0.0, lo=0.0)
-    detail: str = F("", max_len=512)
-    replans: int = F(0, lo=0)
-    episode: int = F(0, lo=0)
+    duration_s: float = F(default=0.0, lo=0.0)
+    detail: str = F(default="", max_len=512)
+    replans: int = F(default=0, lo=0)
+    episode: int = F(default=0, lo=0)
 
 
 @message("apprentice.Box", 1)
@@ -174,9 +174,9 @@ class WorldInfo:
     robots: tuple[RobotInfo, ...] = F(max_len=8)
     control_dt: float = F(lo=0.0)
     physics_dt: float = F(lo=0.0)
-    table_z: float = F(0.0)
-    bin_rim_z: float = F(0.0)
-    bounds: tuple[float, ...] = F((), max_len=4, doc="xmin, xmax, ymin, ymax of the floor")
+    table_z: float = F(default=0.0)
+    bin_rim_z: float = F(default=0.0)
+    bounds: tuple[float, ...] = F(default=(), max_len=4, doc="xmin, xmax, ymin, ymax of the floor")
 
 
 @message("apprentice.RobotStart", 1)
@@ -194,8 +194,8 @@ class ResetRequest:
     """Payload of a sim/reset query."""
 
     seed: int = F(lo=0)
-    n_debris: int = F(12, lo=0, hi=64)
-    robots: tuple[RobotStart, ...] = F((), max_len=8)
+    n_debris: int = F(default=12, lo=0, hi=64)
+    robots: tuple[RobotStart, ...] = F(default=(), max_len=8)
 
 
 @message("apprentice.Reply", 1)
@@ -203,9 +203,9 @@ class Reply:
     """Generic reply of a queryable."""
 
     ok: bool
-    detail: str = F("", max_len=4096)
-    tick: int = F(0, lo=0)
-    episode: int = F(0, lo=0)
+    detail: str = F(default="", max_len=4096)
+    tick: int = F(default=0, lo=0)
+    episode: int = F(default=0, lo=0)
 
 
 @message("apprentice.ControlRequest", 1)
@@ -227,7 +227,7 @@ class SandboxRequest:
     start: tuple[int, ...] = F(max_len=9)
     expert_policy: bytes = F(max_len=N_STATES)
     learner_actions: tuple[str, ...] = F(max_len=32)
-    seed: int = F(0, lo=0)
+    seed: int = F(default=0, lo=0)
 
 
 @message("apprentice.SandboxStep", 1)
@@ -242,8 +242,8 @@ class SandboxStep:
 @message("apprentice.SandboxReply", 1)
 class SandboxReply:
     steps: tuple[SandboxStep, ...] = F(max_len=32)
-    worker: str = F("", max_len=64)
-    wall_s: float = F(0.0, lo=0.0)
+    worker: str = F(default="", max_len=64)
+    wall_s: float = F(default=0.0, lo=0.0)
 
 
 # ---------------------------------------------------------------- observer
@@ -258,7 +258,7 @@ class MdpState:
     target: str = F(max_len=ROBOT_NAME)
     state: tuple[int, ...] = F(max_len=5)
     index: int = F(lo=0, hi=N_STATES - 1)
-    episode: int = F(0, lo=0)
+    episode: int = F(default=0, lo=0)
 
 
 @message("apprentice.TrajectoryStep", 1)
@@ -267,8 +267,8 @@ class TrajectoryStep:
 
     state: tuple[int, ...] = F(max_len=5)
     action: str = F(choices=ACTIONS)
-    tick: int = F(0, lo=0)
-    sim_time: float = F(0.0, lo=0.0)
+    tick: int = F(default=0, lo=0)
+    sim_time: float = F(default=0.0, lo=0.0)
 
 
 @message("apprentice.Trajectory", 1)
@@ -278,7 +278,7 @@ class Trajectory:
     target: str = F(max_len=ROBOT_NAME)
     steps: tuple[TrajectoryStep, ...] = F(max_len=100_000)
     complete: bool = False
-    episode: int = F(0, lo=0)
+    episode: int = F(default=0, lo=0)
 
 
 # ---------------------------------------------------------------- planner
@@ -290,15 +290,15 @@ class RewardEstimate:
 
     weights: tuple[float, ...] = F(max_len=64)
     features: tuple[str, ...] = F(max_len=64)
-    ile: float = F(float("nan"), nan=True)
-    policy_divergence_pct: float = F(float("nan"), nan=True)
-    policy_divergence_visited_pct: float = F(float("nan"), nan=True)
-    strict_divergence_pct: float = F(float("nan"), nan=True)
-    iterations: int = F(0, lo=0)
-    n_steps: int = F(0, lo=0)
-    wall_s: float = F(0.0, lo=0.0)
-    policy: bytes = F(b"", max_len=N_STATES, doc="greedy learned policy, one action index per state")
-    episode: int = F(0, lo=0)
+    ile: float = F(default=float("nan"), nan=True)
+    policy_divergence_pct: float = F(default=float("nan"), nan=True)
+    policy_divergence_visited_pct: float = F(default=float("nan"), nan=True)
+    strict_divergence_pct: float = F(default=float("nan"), nan=True)
+    iterations: int = F(default=0, lo=0)
+    n_steps: int = F(default=0, lo=0)
+    wall_s: float = F(default=0.0, lo=0.0)
+    policy: bytes = F(default=b"", max_len=N_STATES, doc="greedy learned policy, one action index per state")
+    episode: int = F(default=0, lo=0)
 
 
 @message("apprentice.TransitionCounts", 1)
@@ -308,9 +308,9 @@ class TransitionCounts:
     sampler: str = F(max_len=32)
     episodes: tuple[int, ...] = F(max_len=10_000)
     linf: tuple[float, ...] = F(max_len=10_000)
-    collision_mean: tuple[float, ...] = F((), max_len=100_000, doc="posterior mean P(collision) per cell")
-    wall_s: float = F(0.0, lo=0.0)
-    episode: int = F(0, lo=0)
+    collision_mean: tuple[float, ...] = F(default=(), max_len=100_000, doc="posterior mean P(collision) per cell")
+    wall_s: float = F(default=0.0, lo=0.0)
+    episode: int = F(default=0, lo=0)
 
 
 @message("apprentice.BestResponse", 1)
@@ -318,9 +318,9 @@ class BestResponse:
     """π_L over the joint state space: one learner action index per joint state."""
 
     actions: bytes = F(max_len=N_JOINT_STATES)
-    iterations: int = F(0, lo=0)
-    wall_s: float = F(0.0, lo=0.0)
-    episode: int = F(0, lo=0)
+    iterations: int = F(default=0, lo=0)
+    wall_s: float = F(default=0.0, lo=0.0)
+    episode: int = F(default=0, lo=0)
 
 
 @message("apprentice.PlannerRequest", 1)
@@ -328,8 +328,8 @@ class PlannerRequest:
     """Payload of a planner/request query."""
 
     command: str = F(choices=("irl", "sample", "best_response", "status"))
-    seed: int = F(0, lo=0)
-    max_debris: int = F(0, lo=0, doc="cut the trajectory to the first N debris (0: all)")
+    seed: int = F(default=0, lo=0)
+    max_debris: int = F(default=0, lo=0, doc="cut the trajectory to the first N debris (0: all)")
 
 
 # ---------------------------------------------------------------- orchestrator
@@ -340,7 +340,7 @@ class RunPhase:
     trial: int = F(lo=0)
     phase: str = F(choices=PHASES)
     status: str = F(choices=PHASE_STATUS)
-    detail: str = F("", max_len=4096)
+    detail: str = F(default="", max_len=4096)
 
 
 @message("apprentice.TrialResult", 1)
@@ -365,7 +365,7 @@ class Telemetry:
     qy: float
     qz: float
     qw: float
-    label: str = F("", max_len=64)
+    label: str = F(default="", max_len=64)
 
 
 ALL_TYPES: tuple[type, ...] = (

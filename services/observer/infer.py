@@ -131,8 +131,8 @@ class ActionInferrer:
         return [*out, step]
 
     def _transition(self, prev: State, new: State, tick: int, sim_time: float) -> list[Step]:
-        px, py, ph, pa, pe = prev
-        nx, ny, nh, na, ne = new
+        px, py, _, pa, _ = prev
+        nx, ny, nh, _, ne = new
         out: list[Step] = []
         if ny == py:
             return self._non_move(prev, new, tick, sim_time)
