@@ -1,0 +1,238 @@
+"""Every dimension of the simulated world, in one place (metres, kg, radians).
+
+Pure Python: the URDF generator (:mod:`sim_host.urdfgen`), the world builder
+(:mod:`sim_host.world`), the renderer and the ``sim/info`` reply all read
+these numbers, so the picture, the physics and what the controllers are told
+always agree.
+
+Frames: world z up, yaw counter-clockwise from +X. The grid (lanes, rows,
+station X) is :class:`protocols.task.Grid`.
+
+Where the numbers come from
+---------------------------
+* **TurtleBot 2 base** (Kobuki + plates): footprint diameter 354 mm
+  (radius 0.177 m), height with the standard plate stack about 0.40 m,
+  mass about 6.3 kg, top speed 0.7 m/s (we command at most what the
+  controller asks, limited by :class:`protocols.messages.RobotCmd`). The
+  base is one collision cylinder resting on the floor with no friction; it is
+  driven by setting its velocity every physics step (a velocity-controlled
+  differential drive), not by wheel friction - the wheels are visual only.
+* **PhantomX Pincher-like arm**: the Pincher's joint structure (shoulder pan,
+  shoulder lift, elbow flex, wrist flex, a two-finger gripper), its joint
+  speed (AX-12: about 1.5 rad/s loaded) and its proportions
+  (upper arm = forearm, gripper about 0.6 of a link), but links scaled 1.6x
+  (Pincher: 0.105 m upper arm and forearm): the MDP's grid puts the station
+  islands 0.45 m from the lane centres, beyond a real Pincher's 0.3 m reach.
+  The fingers are prismatic, 0..30 mm each (opening 0..60 mm; the Pincher's
+  is 0..35 mm), closing on 40 mm balls.
+* **Stations** (sized for this layout): a pickup table 0.20 x 0.40 m, top at
+  0.34 m; bins 0.24 x 0.32 m, rim at 0.22 m. Islands are 0.20-0.24 m wide in X,
+  so a robot in lane 2 or 3 passes beside them with 0.15 m of clearance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from protocols.task import DEFAULT_GRID, DEFAULT_PARAMS, Grid, TaskParams
+
+# ---------------------------------------------------------------- robot base (TurtleBot 2)
+
+BASE_RADIUS = 0.177
+"""Footprint radius of the base (Kobuki: 354 mm diameter)."""
+BASE_HEIGHT = 0.41
+"""Top of the top plate above the floor."""
+BASE_MASS = 6.3
+BASE_COM_Z = 0.12
+"""Centre of mass height (the heavy Kobuki is at the bottom)."""
+PLATE_Z = (0.15, 0.27, BASE_HEIGHT - 0.005)
+"""Heights of the three plates' centres (visual only)."""
+WHEEL_RADIUS = 0.035
+WHEEL_SEPARATION = 0.23
+
+# ---------------------------------------------------------------- arm (PhantomX Pincher-like)
+
+ARM_MOUNT = (0.12, 0.0, BASE_HEIGHT)
+"""Arm base (the pan joint's origin) in the robot frame."""
+PAN_HEIGHT = 0.05
+"""Pan joint to shoulder-lift axis."""
+UPPER_ARM = 0.17
+"""Shoulder-lift axis to elbow axis."""
+FOREARM = 0.17
+"""Elbow axis to wrist axis."""
+GRIPPER_LENGTH = 0.10
+"""Wrist axis to the grasp point (link ``gripper_center``)."""
+PALM_LENGTH = 0.05
+"""Wrist axis to the finger roots."""
+FINGER_LENGTH = 0.06
+FINGER_TRAVEL = 0.03
+"""Travel of each prismatic finger (0 closed .. 0.03 open)."""
+LINK_WIDTH = 0.03
+ARM_LINK_MASS = 0.08
+FINGER_MASS = 0.02
+
+PAN_LIMITS = (-2.6, 2.6)
+LIFT_LIMITS = (-1.0, 2.0)
+ELBOW_LIMITS = (-0.5, 2.6)
+WRIST_LIMITS = (-1.9, 1.9)
+ARM_LIMITS = (PAN_LIMITS, LIFT_LIMITS, ELBOW_LIMITS, WRIST_LIMITS)
+"""Joint limits in the order of protocols.task.ARM_JOINTS. Zero is the arm
+pointing straight up; positive lift, elbow and wrist bend forward and down."""
+ARM_MAX_VELOCITY = 1.5
+"""rad/s, position-controlled."""
+ARM_MAX_FORCE = (6.0, 8.0, 6.0, 3.0)
+"""N m per joint (pan, lift, elbow, wrist)."""
+FINGER_MAX_VELOCITY = 0.1
+FINGER_MAX_FORCE = 10.0
+
+REST_POSE = (0.0, -0.3, 2.5, 1.2)
+"""The 'closed' arm: folded over the base, shoulder lift below ARM_EXTENDED_LIFT."""
+
+FINGER_JOINTS = ("gripper_finger_left", "gripper_finger_right")
+GRIPPER_CENTER = "gripper_center"
+BASE_LINK = "base_link"
+ARM_LINKS = (
+    "arm_shoulder_pan_link",
+    "arm_shoulder_lift_link",
+    "arm_elbow_flex_link",
+    "arm_wrist_flex_link",
+    "gripper_finger_left_link",
+    "gripper_finger_right_link",
+    GRIPPER_CENTER,
+)
+"""Links that count as 'arm' for the fault model (everything but the base)."""
+GRIPPER_LINKS = ("arm_wrist_flex_link", "gripper_finger_left_link", "gripper_finger_right_link")
+"""Links that never collide with debris (a grasp is a constraint, not friction)."""
+
+# ---------------------------------------------------------------- debris
+
+BALL_RADIUS = 0.02
+BALL_MASS = 0.03
+MAX_DEBRIS = 12
+"""Table capacity: two columns of six slots."""
+BALL_COLUMN_OFFSET = 0.04
+"""Each column's distance from the table's centre line (X)."""
+BALL_SPACING = 0.05
+"""Slot spacing along a column (Y)."""
+
+# ---------------------------------------------------------------- stations
+
+TABLE_HALF = (0.10, 0.20)
+TABLE_TOP = 0.34
+TABLE_THICKNESS = 0.03
+BIN_HALF = (0.12, 0.16)
+BIN_RIM = 0.22
+BIN_WALL = 0.01
+
+# ---------------------------------------------------------------- arena
+
+WALL_X = (-0.50, 2.30)
+WALL_Y = (-0.50, 4.50)
+WALL_HEIGHT = 0.30
+WALL_THICKNESS = 0.05
+FLOOR_HALF = 6.0
+"""The floor is larger than the walled arena: inactive robots park outside it."""
+PARK_X = -1.5
+PARK_ROW_Y0 = 4.0
+PARK_SPACING = 1.0
+
+COLOURS_RGBA = {
+    "red": (0.85, 0.12, 0.1, 1.0),
+    "green": (0.1, 0.65, 0.15, 1.0),
+}
+ROBOT_RGBA = {
+    "expert": (0.15, 0.3, 0.75, 1.0),
+    "learner": (0.9, 0.55, 0.1, 1.0),
+}
+DEFAULT_ROBOT_RGBA = (0.4, 0.4, 0.4, 1.0)
+
+
+@dataclass(frozen=True, slots=True)
+class BoxSpec:
+    """A static box: centre, half extents, yaw (for OMPL and for the world)."""
+
+    name: str
+    x: float
+    y: float
+    z: float
+    hx: float
+    hy: float
+    hz: float
+    yaw: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Layout:
+    """The world's layout on a grid: stations, debris slots, walls."""
+
+    grid: Grid = DEFAULT_GRID
+    params: TaskParams = DEFAULT_PARAMS
+
+    def station_xy(self, row: int) -> tuple[float, float]:
+        return (self.grid.station_x, self.grid.row_y0 + (row - 1) * self.grid.row_spacing)
+
+    @property
+    def table_xy(self) -> tuple[float, float]:
+        return self.station_xy(self.params.pickup_row)
+
+    def bin_xy(self, colour: str) -> tuple[float, float]:
+        if colour == "red":
+            return self.station_xy(self.params.red_row)
+        if colour == "green":
+            return self.station_xy(self.params.green_row)
+        raise ValueError(f"unknown bin colour {colour!r}")
+
+    def debris_slots(self) -> list[tuple[float, float, float]]:
+        """Ball centres on the table: two columns either side of its centre line."""
+        tx, ty = self.table_xy
+        n_per = MAX_DEBRIS // 2
+        out = []
+        for side in (-1.0, 1.0):
+            for i in range(n_per):
+                y = ty + (i - (n_per - 1) / 2) * BALL_SPACING
+                out.append((tx + side * BALL_COLUMN_OFFSET, y, TABLE_TOP + BALL_RADIUS))
+        return out
+
+    def station_pose(self, lane: int, row: int) -> tuple[float, float, float]:
+        """(x, y, yaw) of a robot at its station: the lane centre, facing the islands."""
+        x, y = self.grid.center(lane, row)
+        return (x, y, self.grid.facing_station(lane))
+
+    def start_pose(self, lane: int, row: int) -> tuple[float, float, float]:
+        """(x, y, yaw) of a robot's start cell: facing +Y."""
+        x, y = self.grid.center(lane, row)
+        return (x, y, math.pi / 2)
+
+    def park_pose(self, index: int) -> tuple[float, float, float]:
+        """Where inactive robot number ``index`` waits, outside the walls."""
+        return (PARK_X, PARK_ROW_Y0 - index * PARK_SPACING, math.pi / 2)
+
+    def obstacles(self) -> list[BoxSpec]:
+        """Walls, table and bins as boxes (z = box centre)."""
+        tx, ty = self.table_xy
+        out = [BoxSpec("table", tx, ty, TABLE_TOP / 2, TABLE_HALF[0], TABLE_HALF[1], TABLE_TOP / 2)]
+        for colour in ("green", "red"):
+            bx, by = self.bin_xy(colour)
+            out.append(BoxSpec(f"{colour}_bin", bx, by, BIN_RIM / 2, BIN_HALF[0], BIN_HALF[1], BIN_RIM / 2))
+        x0, x1 = WALL_X
+        y0, y1 = WALL_Y
+        t = WALL_THICKNESS / 2
+        h = WALL_HEIGHT / 2
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        hx, hy = (x1 - x0) / 2 + 2 * t, (y1 - y0) / 2
+        out += [
+            BoxSpec("wall_south", cx, y0 - t, h, hx, t, h),
+            BoxSpec("wall_north", cx, y1 + t, h, hx, t, h),
+            BoxSpec("wall_west", x0 - t, cy, h, t, hy, h),
+            BoxSpec("wall_east", x1 + t, cy, h, t, hy, h),
+        ]
+        return out
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """xmin, xmax, ymin, ymax inside the walls."""
+        return (WALL_X[0], WALL_X[1], WALL_Y[0], WALL_Y[1])
+
+
+DEFAULT_LAYOUT = Layout()
