@@ -1,0 +1,255 @@
+"""``apprentice replay FILE``: republish a recording byte-for-byte with its timing.
+
+Every recorded payload goes out unchanged (a raw put, no re-encoding) on the
+key it was recorded on, at its recorded receive time (log_time) relative to
+the first replayed message, scaled by ``--rate`` (2 = twice as fast; 0 = as
+fast as the subscribers take it). Payloads that were recorded as malformed
+are replayed too: a replay reproduces the traffic, bad input included.
+
+Options: ``--keys`` / ``--exclude`` (zenoh key expressions) pick channels;
+``--start-offset S`` skips the first S seconds of the recording and
+``--duration S`` stops S seconds after that; ``--loop`` starts again at the
+end until interrupted; ``--wait S`` waits up to S seconds for subscribers to
+match before the first message (so that a short file is not sent into the
+void while the mesh forms).
+
+``--clock`` publishes ``<ns>/sim/clock`` (``<ns>`` = the namespace the file
+was recorded in, from its ``apprentice.recording`` metadata, else the session
+namespace): if the recording holds Clock messages on that key they are
+re-emitted as recorded, whatever ``--keys`` / ``--exclude`` say; if it holds
+none, Clock messages are synthesized at ``--clock-hz`` (default 10, the
+control period) over the replayed span, with ``tick`` counting from 0 and
+``sim_time`` = recording time since the first replayed message, stamped and
+numbered by this process's own publisher.
+
+A truncated recording (``kill -9`` of the recorder) is replayed up to its last
+complete record, with a warning that says so. A file that cannot be read is
+one error line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import zenoh
+from tqdm import tqdm
+
+from protocols.keys import Keys
+from protocols.messages import Clock
+from protocols.node import Node
+from protocols.service import EXIT_OK, UsageError, setup_logging
+from protocols.session import add_arguments as add_session_arguments
+from protocols.session import settings_from_args
+
+from .recorder.filters import KeyFilter
+from .recorder.reader import Channel, FileInfo, iter_messages, scan
+
+CLOCK_SCHEMA = "apprentice.Clock"
+
+
+def _number(lo: float, what: str, *, strict: bool = False) -> Any:
+    def conv(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be a number, not {text!r}") from None
+        if v < lo or (strict and v == lo) or v != v:
+            raise argparse.ArgumentTypeError(f"{what} must be {'>' if strict else '>='} {lo:g}, not {text}")
+        return v
+
+    return conv
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("file", metavar="FILE", help="MCAP recording")
+    p.add_argument(
+        "--rate", type=_number(0, "--rate"), default=1.0, help="time scale (default 1; 0: as fast as possible)"
+    )
+    p.add_argument("--loop", action="store_true", help="start again at the end, until interrupted")
+    p.add_argument("--keys", action="append", default=[], metavar="EXPR", help="replay only these keys")
+    p.add_argument("--exclude", action="append", default=[], metavar="EXPR", help="leave these keys out")
+    p.add_argument("--start-offset", type=_number(0, "--start-offset"), default=0.0, metavar="S", help="skip S seconds")
+    p.add_argument("--duration", type=_number(0, "--duration", strict=True), metavar="S", help="replay S seconds")
+    p.add_argument("--clock", action="store_true", help="publish <ns>/sim/clock from the recording")
+    p.add_argument(
+        "--clock-hz",
+        type=_number(0, "--clock-hz", strict=True),
+        default=10.0,
+        metavar="HZ",
+        help="rate of synthesized Clock messages when none were recorded (default 10)",
+    )
+    p.add_argument(
+        "--wait", type=_number(0, "--wait"), default=1.0, metavar="S", help="wait for subscribers (default 1 s)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_session_arguments(p)
+    p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default $APPRENTICE_LOG or INFO)")
+
+
+def recorded_namespace(info: FileInfo) -> str | None:
+    ns = info.metadata.get("apprentice.recording", {}).get("namespace")
+    try:
+        return Keys(ns).ns if ns else None
+    except ValueError:
+        return None
+
+
+class Plan:
+    """Which channels go out, in which window of recording time, and the clock."""
+
+    def __init__(self, info: FileInfo, args: argparse.Namespace, session_ns: str) -> None:
+        self.info = info
+        filt = KeyFilter(args.keys, args.exclude)
+        ns = recorded_namespace(info) or session_ns
+        self.clock_key = Keys(ns).clock
+        self.selected: dict[int, Channel] = {cid: ch for cid, ch in info.channels.items() if filt(ch.topic)}
+        self.clock_channels = {
+            cid for cid, ch in info.channels.items() if ch.topic == self.clock_key and ch.schema_name == CLOCK_SCHEMA
+        }
+        self.synth_clock = False
+        if args.clock:
+            if self.clock_channels:
+                for cid in self.clock_channels:
+                    self.selected[cid] = info.channels[cid]
+            else:
+                self.synth_clock = True
+        self.t0 = info.start_ns + int(args.start_offset * 1e9)
+        self.t1 = self.t0 + int(args.duration * 1e9) if args.duration is not None else None
+        self.clock_period_ns = int(1e9 / args.clock_hz)
+
+    def in_window(self, t: int) -> bool:
+        return t >= self.t0 and (self.t1 is None or t < self.t1)
+
+
+def _events(path: str, plan: Plan) -> Iterator[tuple[int, int, bytes]]:
+    """(log_time, channel id, payload) of the selected messages, in file order; cid -1 = synthetic tick."""
+    next_tick: int | None = None
+    for m in iter_messages(path):
+        if m.channel.id not in plan.selected or not plan.in_window(m.log_time):
+            continue
+        if plan.synth_clock:
+            if next_tick is None:
+                next_tick = m.log_time
+            while next_tick <= m.log_time:
+                yield next_tick, -1, b""
+                next_tick += plan.clock_period_ns
+        yield m.log_time, m.channel.id, m.data
+
+
+def run(args: argparse.Namespace) -> int:
+    log = setup_logging("replay", getattr(args, "log_level", None))
+    info = scan(args.file)  # McapFileError: one line, exit 2
+    if info.truncated:
+        log.warning(
+            "%s is truncated (%s): replaying the %d messages it holds",
+            args.file,
+            info.truncation,
+            info.message_count,
+        )
+    settings = settings_from_args(args)
+    plan = Plan(info, args, settings.namespace)
+    total = sum(1 for _t, cid, _p in _events(args.file, plan) if cid >= 0)
+    if total == 0:
+        raise UsageError(
+            f"{args.file}: no messages to replay ({info.message_count} recorded; none match "
+            "--keys/--exclude and the --start-offset/--duration window)"
+        )
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    node = Node("replay", settings, logger=log)
+    try:
+        return _replay(args, node, plan, total, stop)
+    finally:
+        node.close()
+
+
+def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: threading.Event) -> int:
+    pubs: dict[int, Any] = {}
+    by_topic: dict[str, Any] = {}
+    for cid, ch in plan.selected.items():
+        if ch.topic not in by_topic:
+            by_topic[ch.topic] = node.session.declare_publisher(
+                ch.topic, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+        pubs[cid] = by_topic[ch.topic]
+    clock_pub = node.publisher(plan.clock_key) if plan.synth_clock else None
+    deadline = time.monotonic() + args.wait
+    while time.monotonic() < deadline and not stop.is_set():
+        if all(p.matching_status for p in by_topic.values()) and (clock_pub is None or clock_pub.matching):
+            break
+        time.sleep(0.01)
+    rate = args.rate
+    sent = 0
+    passes = 0
+    tick = 0
+    began = time.monotonic()
+    bar = tqdm(
+        total=total,
+        unit="msg",
+        file=sys.stderr,
+        disable=args.no_progress,
+        mininterval=0.5,
+        desc="replay",
+        dynamic_ncols=True,
+    )
+    try:
+        while not stop.is_set():
+            passes += 1
+            bar.reset(total=total)
+            wall0 = -1.0
+            log0 = 0
+            tick = 0
+            for log_time, cid, payload in _events(args.file, plan):
+                if stop.is_set():
+                    break
+                if wall0 < 0:
+                    wall0 = time.monotonic()
+                    log0 = log_time
+                if rate > 0:
+                    wait = wall0 + (log_time - log0) / 1e9 / rate - time.monotonic()
+                    if wait > 0.02:
+                        if stop.wait(wait - 0.005):
+                            break
+                        wait = wall0 + (log_time - log0) / 1e9 / rate - time.monotonic()
+                    if wait > 0:
+                        time.sleep(wait)
+                if cid < 0:
+                    assert clock_pub is not None
+                    clock_pub.put(
+                        Clock(
+                            tick=tick,
+                            sim_time=(log_time - log0) / 1e9,
+                            dt=plan.clock_period_ns / 1e9,
+                            rtf=rate,
+                        )
+                    )
+                    tick += 1
+                    continue
+                pubs[cid].put(payload)
+                sent += 1
+                bar.update(1)
+            if not args.loop:
+                break
+    finally:
+        bar.close()
+    stop.wait(0.2)  # let the last batch leave before the session closes
+    wall = time.monotonic() - began
+    print(
+        f"replayed {sent} messages on {len(by_topic)} keys in {wall:.2f} s"
+        + (f" ({passes} passes)" if passes > 1 else "")
+        + (f", {tick} synthesized clock ticks" if plan.synth_clock else "")
+        + (" from a truncated file" if plan.info.truncated else ""),
+        flush=True,
+    )
+    return EXIT_OK
