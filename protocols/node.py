@@ -84,6 +84,11 @@ class Pub:
             self._pub.put(payload)
         return seq
 
+    @property
+    def matching(self) -> bool:
+        """Whether a subscriber matching this key is known now (wait on it before a finite burst)."""
+        return bool(self._pub.matching_status)
+
     def put_raw(self, payload: bytes) -> None:
         """Publish bytes as they are (replay)."""
         self._pub.put(payload)
