@@ -341,6 +341,7 @@ class RunPhase:
     phase: str = F(choices=PHASES)
     status: str = F(choices=PHASE_STATUS)
     detail: str = F(default="", max_len=4096)
+    episode: int = F(default=0, lo=0, doc="sim episode the phase runs in (expert and team phases)")
 
 
 @message("apprentice.TrialResult", 1)
