@@ -87,7 +87,8 @@ class Pub:
     @property
     def matching(self) -> bool:
         """Whether a subscriber matching this key is known now (wait on it before a finite burst)."""
-        return bool(self._pub.matching_status)
+        status = self._pub.matching_status  # a MatchingStatus (the stub says bool); it is always truthy
+        return bool(getattr(status, "matching", status))
 
     def put_raw(self, payload: bytes) -> None:
         """Publish bytes as they are (replay)."""

@@ -1,0 +1,450 @@
+"""The controller process of one robot.
+
+::
+
+    python -m robots.controller --robot expert --role expert [--noise-xy 0.01] [--seed 1]
+    python -m robots.controller --robot learner --role learner --expert expert
+    python -m robots.controller --robot learner --role idle
+
+It asks ``<ns>/sim/info`` for the static world (retrying until sim_host
+answers), builds its own kinematic copy of the robot and its OMPL planner,
+subscribes, declares ``<ns>/alive/controller/<robot>`` and answers every
+clock tick with exactly one ``RobotCmd`` once that tick's ``RobotState`` has
+arrived (docs/interfaces.md, lockstep). With no tick for ``--clock-timeout``
+wall seconds it publishes ``Skill(status="stalled")`` and holds the robot
+(its next command has ``hold=True``). A new ``episode`` restarts the state
+machine.
+
+Subscriptions by role (:func:`subscription_keys`): every role takes the
+clock, its own ``state`` and ``sim/world``; only the learner adds the
+observer's ``mdp_state`` of the expert and the planner's policy. The expert
+hears nothing of the learner.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from protocols import task
+from protocols.codec import Header
+from protocols.keys import Keys, check_chunk
+from protocols.messages import BestResponse, Clock, MdpState, RobotCmd, RobotState, Skill, World, WorldInfo
+from protocols.node import Node, QueryFailed
+from protocols.service import EXIT_OK, UsageError, run_service, service_parser
+
+from .arm import ArmModel, ArmModelError
+from .base_planner import MapPlanner, PlannerConfig, quiet_ompl, seed_ompl
+from .brain import Behaviour, Brain, ExpertBehaviour, IdleBehaviour, LearnerBehaviour, Report
+from .geometry import static_map
+from .mdp import expert_policy
+from .pursuit import Localiser, NoiseConfig
+from .skills import HOLD, Cmd, RobotContext, SkillConfig
+
+ROLES = ("expert", "learner", "idle")
+
+
+def subscription_keys(keys: Keys, robot: str, role: str, expert: str = "expert") -> list[str]:
+    """Every key a controller of ``role`` subscribes to (the expert's list names no learner key)."""
+    out = [keys.clock, keys.robot_state(robot), keys.world]
+    if role == "learner":
+        out += [keys.mdp_state(expert), keys.planner_policy]
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = service_parser("python -m robots.controller", "The controller process of one robot.")
+    p.add_argument("--robot", required=True, help="robot name (as in WorldInfo.robots)")
+    p.add_argument("--role", choices=ROLES, required=True, help="expert | learner | idle")
+    p.add_argument("--expert", default="expert", help="the expert's robot name (learner role: whose mdp_state to read)")
+    p.add_argument(
+        "--noise-xy", type=float, default=0.01, metavar="M", help="localisation noise sigma, m (default 0.01)"
+    )
+    p.add_argument(
+        "--noise-yaw", type=float, default=0.5, metavar="DEG", help="localisation noise sigma, deg (default 0.5)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the localisation noise and of OMPL (default 0)")
+    p.add_argument(
+        "--plan-time", type=float, default=0.1, metavar="S", help="OMPL time budget per plan, s (default 0.1)"
+    )
+    p.add_argument(
+        "--clock-timeout",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="wall seconds without a tick before 'stalled' (default 2)",
+    )
+    p.add_argument(
+        "--state-wait",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="wall seconds to wait for a tick's state before holding (default 0.5)",
+    )
+    p.add_argument(
+        "--info-timeout",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="give up waiting for sim/info after S s (default 0: wait until stopped)",
+    )
+    p.add_argument(
+        "--print-subscriptions", action="store_true", help="print the keys this role subscribes to (JSON) and exit"
+    )
+    return p
+
+
+def check_args(args: argparse.Namespace) -> None:
+    try:
+        check_chunk(args.robot, "--robot")
+        check_chunk(args.expert, "--expert")
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    for name in ("noise_xy", "noise_yaw", "clock_timeout", "state_wait", "info_timeout"):
+        v = getattr(args, name)
+        if not math.isfinite(v) or v < 0:
+            raise UsageError(f"--{name.replace('_', '-')} {v}: must be a finite number >= 0")
+    if not (math.isfinite(args.plan_time) and 0 < args.plan_time <= 10):
+        raise UsageError(f"--plan-time {args.plan_time}: must be in (0, 10] seconds")
+    if args.clock_timeout <= 0:
+        raise UsageError("--clock-timeout must be > 0")
+    if args.seed < 0:
+        raise UsageError(f"--seed {args.seed}: must be >= 0")
+
+
+class Controller:
+    """Lockstep answering around a :class:`~robots.brain.Brain` (see the module docstring)."""
+
+    def __init__(
+        self,
+        node: Node,
+        robot: str,
+        role: str,
+        brain: Brain,
+        *,
+        expert: str = "expert",
+        clock_timeout: float = 2.0,
+        state_wait: float = 0.5,
+    ) -> None:
+        self.node = node
+        self.robot = robot
+        self.role = role
+        self.brain = brain
+        self.keys = node.keys
+        self.expert = expert
+        self.clock_timeout = clock_timeout
+        self.state_wait = state_wait
+        self.subscriptions: list[str] = []
+        """Every key this controller subscribed to, in order (a test checks the expert's)."""
+        self._cv = threading.Condition()
+        self._inputs = threading.Lock()
+        """Guards the learner's policy and expert state against the brain's tick."""
+        self._clock: Clock | None = None
+        self._state: RobotState | None = None
+        self._world: World | None = None
+        self._last_answer: tuple[int, int] | None = None
+        self._last_tick_wall: float | None = None
+        self._stalled = False
+        self._hold_next = False
+        self._cmd_pub = node.publisher(self.keys.robot_cmd(robot))
+        self._skill_pub = node.publisher(self.keys.robot_skill(robot))
+        self.answered = 0
+        self._waiting = ""
+        self.missing_state = 0
+
+    # ------------------------------------------------------------ wiring
+
+    def start(self) -> None:
+        handlers: dict[str, tuple[type, Any]] = {
+            self.keys.clock: (Clock, self._on_clock),
+            self.keys.robot_state(self.robot): (RobotState, self._on_state),
+            self.keys.world: (World, self._on_world),
+            self.keys.mdp_state(self.expert): (MdpState, self._on_expert_state),
+            self.keys.planner_policy: (BestResponse, self._on_policy),
+        }
+        for key in subscription_keys(self.keys, self.robot, self.role, self.expert):
+            cls, cb = handlers[key]
+            self.node.subscribe(key, cls, cb)
+            self.subscriptions.append(key)
+        self.node.log.info("subscriptions: %s", json.dumps(self.subscriptions))
+        self.node.declare_token(self.keys.alive_controller(self.robot))
+        self.node.ready()
+
+    def _on_clock(self, _key: str, _h: Header, msg: Clock) -> None:
+        with self._cv:
+            self._clock = msg
+            self._last_tick_wall = time.monotonic()
+            self._cv.notify_all()
+
+    def _on_state(self, _key: str, _h: Header, msg: RobotState) -> None:
+        if msg.name != self.robot:
+            return
+        with self._cv:
+            self._state = msg
+            self._cv.notify_all()
+
+    def _on_world(self, _key: str, _h: Header, msg: World) -> None:
+        with self._cv:
+            self._world = msg
+            self._cv.notify_all()
+
+    def _on_expert_state(self, _key: str, _h: Header, msg: MdpState) -> None:
+        beh = self.brain.behaviour
+        if isinstance(beh, LearnerBehaviour):
+            with self._inputs:
+                try:
+                    beh.set_expert(msg.state)
+                except ValueError as e:
+                    self.node.log.warning("ignored expert mdp_state: %s", e)
+
+    def _on_policy(self, _key: str, _h: Header, msg: BestResponse) -> None:
+        beh = self.brain.behaviour
+        if isinstance(beh, LearnerBehaviour):
+            with self._inputs:
+                try:
+                    beh.set_policy(msg.actions)
+                except ValueError as e:
+                    self.node.log.warning("ignored %s: %s", self.keys.planner_policy, e)
+                    return
+            self.node.log.info("best-response policy received (%d joint states)", len(msg.actions))
+
+    # ------------------------------------------------------------ loop
+
+    def run(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            with self._cv:
+                self._cv.wait_for(lambda: self._pending() or stop.is_set(), timeout=0.1)
+                clock = self._clock if self._pending() else None
+            if clock is None:
+                self._check_stall()
+                continue
+            self._answer(clock, stop)
+
+    def _pending(self) -> bool:
+        c = self._clock
+        return c is not None and (c.episode, c.tick) != self._last_answer
+
+    def _check_stall(self) -> None:
+        last = self._last_tick_wall
+        if last is None or self._stalled or time.monotonic() - last < self.clock_timeout:
+            return
+        self._stalled = True
+        self._hold_next = True
+        c = self._clock
+        assert c is not None
+        self.node.log.warning("no clock tick for %.1f s: holding still", self.clock_timeout)
+        self._publish_skill(
+            c,
+            Report(
+                self.brain.step_no,
+                self._current_action(),
+                "stalled",
+                self.brain.own or (),
+                detail=f"no tick for {self.clock_timeout:g} s",
+            ),
+        )
+
+    def _current_action(self) -> str:
+        sk = self.brain.skill
+        return sk.action if sk is not None else ""
+
+    def _answer(self, clock: Clock, stop: threading.Event) -> None:
+        deadline = time.monotonic() + self.state_wait
+        with self._cv:
+            self._cv.wait_for(
+                lambda: self._state_for(clock) or stop.is_set() or time.monotonic() >= deadline,
+                timeout=self.state_wait,
+            )
+            state = self._state if self._state_is(clock) else None
+            world = self._world
+            newest = self._clock
+        if newest is not None and (newest.episode, newest.tick) != (clock.episode, clock.tick):
+            clock = newest  # a newer tick came while waiting: answer that one
+            with self._cv:
+                state = self._state if self._state_is(clock) else None
+                world = self._world
+        if self._stalled:
+            self._stalled = False
+            self.node.log.info("clock back at tick %d", clock.tick)
+        reports: list[Report] = []
+        if state is None:
+            self.missing_state += 1
+            cmd = HOLD
+        else:
+            with self._inputs:  # the learner's inputs change under the zenoh threads
+                cmd, reports = self.brain.tick(state, world, clock.dt or 0.1)
+            if self.brain.waiting and self.brain.waiting != self._waiting:
+                self.node.log.debug("tick %d: holding, %s", clock.tick, self.brain.waiting)
+            self._waiting = self.brain.waiting
+        if self._hold_next:
+            self._hold_next = False
+            cmd = HOLD
+        self._publish_cmd(clock, cmd)
+        self._last_answer = (clock.episode, clock.tick)
+        self.answered += 1
+        for r in reports:
+            self._publish_skill(clock, r)
+
+    def _state_for(self, clock: Clock) -> bool:
+        """The tick's own RobotState is here, and a World of its episode.
+
+        Each subscription has its own callback thread, so samples of different
+        keys may arrive in any order even though sim_host sends them in order.
+        """
+        s = self._state
+        w = self._world
+        return (
+            s is not None
+            and s.tick == clock.tick
+            and s.episode == clock.episode
+            and w is not None
+            and w.episode == clock.episode
+        )
+
+    def _state_is(self, clock: Clock) -> bool:
+        s = self._state
+        return s is not None and s.tick == clock.tick and s.episode == clock.episode
+
+    def _publish_cmd(self, clock: Clock, cmd: Cmd) -> None:
+        self._cmd_pub.put(
+            RobotCmd(
+                tick=clock.tick,
+                name=self.robot,
+                v=float(np.clip(cmd.v, -2.0, 2.0)),
+                w=float(np.clip(cmd.w, -10.0, 10.0)),
+                arm=tuple(float(q) for q in cmd.arm),
+                gripper=float(np.clip(cmd.gripper, -1.0, 1.0)),
+                hold=cmd.hold,
+            )
+        )
+
+    def _publish_skill(self, clock: Clock, r: Report) -> None:
+        self._skill_pub.put(
+            Skill(
+                tick=clock.tick,
+                sim_time=clock.sim_time,
+                name=self.robot,
+                step=r.step,
+                action=r.action,
+                status=r.status,
+                state=tuple(r.state),
+                duration_s=r.duration_s,
+                detail=r.detail[:512],
+                replans=r.replans,
+                episode=clock.episode,
+            )
+        )
+        if r.status in ("failed", "stalled", "idle"):
+            self.node.log.info("skill %s %s %s", r.action or "-", r.status, r.detail)
+
+
+# ---------------------------------------------------------------- building
+
+
+def fetch_info(node: Node, stop: threading.Event, timeout: float) -> WorldInfo | None:
+    """Ask sim/info until sim_host answers (or ``timeout`` s pass, 0 = forever, or stop)."""
+    t0 = time.monotonic()
+    warned = False
+    while not stop.is_set():
+        try:
+            return node.query_one(node.keys.info, None, WorldInfo, timeout=1.0)
+        except QueryFailed as e:
+            if not warned:
+                node.log.info("waiting for %s (%s)", node.keys.info, e)
+                warned = True
+        if timeout and time.monotonic() - t0 > timeout:
+            return None
+        stop.wait(0.2)
+    return None
+
+
+def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace) -> Brain:
+    rinfo = next((r for r in info.robots if r.name == robot), None)
+    if rinfo is None:
+        names = [r.name for r in info.robots]
+        raise UsageError(f"--robot {robot!r}: sim/info knows robots {names}")
+    if len(info.lane_x) != task.LANES or len(info.bounds) != 4:
+        raise UsageError(f"sim/info has {len(info.lane_x)} lanes and {len(info.bounds)} bounds; need 3 and 4")
+    grid = task.Grid(tuple(info.lane_x), info.row_y0, info.row_spacing, info.station_x)
+    quiet_ompl()
+    seed_ompl(args.seed + 1)
+    smap = static_map(info.obstacles, info.bounds)
+    planner = MapPlanner(
+        smap.checker(rinfo.radius + 0.02),
+        smap.checker(rinfo.radius * 0.8),
+        smap.bounds,
+        PlannerConfig(time_budget=args.plan_time),
+    )
+    try:
+        arm = ArmModel(rinfo.urdf)
+    except ArmModelError as e:
+        raise UsageError(f"sim/info robot {robot!r}: {e}") from None
+    params = task.TaskParams()
+    ctx = RobotContext(robot, rinfo.lane, info, grid, params, arm, planner, SkillConfig())
+    behaviour: Behaviour
+    if role == "expert":
+        behaviour = ExpertBehaviour(expert_policy(params).policy)
+    elif role == "learner":
+        behaviour = LearnerBehaviour()
+    else:
+        behaviour = IdleBehaviour()
+    noise = NoiseConfig(sigma_xy=args.noise_xy, sigma_yaw=math.radians(args.noise_yaw))
+    return Brain(ctx, behaviour, Localiser(noise, np.random.default_rng(args.seed)))
+
+
+def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
+    check_args(args)
+    if args.print_subscriptions:
+        print(json.dumps(subscription_keys(node.keys, args.robot, args.role, args.expert)))
+        return EXIT_OK
+    node.log.info("controller %s (%s) waiting for %s", args.robot, args.role, node.keys.info)
+    info = fetch_info(node, stop, args.info_timeout)
+    if info is None:
+        if stop.is_set():
+            return EXIT_OK
+        node.log.error("no reply from %s within %g s", node.keys.info, args.info_timeout)
+        return 1
+    brain = build_brain(info, args.robot, args.role, args)
+    ctl = Controller(
+        node,
+        args.robot,
+        args.role,
+        brain,
+        expert=args.expert,
+        clock_timeout=args.clock_timeout,
+        state_wait=args.state_wait,
+    )
+    ctl.start()
+    node.log.info("controller %s ready (lane %d, role %s)", args.robot, brain.ctx.lane, args.role)
+    try:
+        ctl.run(stop)
+    finally:
+        stats = brain.ctx.planner.stats if isinstance(brain.ctx.planner, MapPlanner) else {}
+        node.log.info(
+            "answered %d ticks (%d without state); skills %s; planner %s",
+            ctl.answered,
+            ctl.missing_state,
+            brain.counts,
+            stats,
+        )
+        brain.ctx.arm.close()
+    return EXIT_OK
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    pre, _ = parser.parse_known_args(argv)
+    name = getattr(pre, "name", None) or f"controller_{pre.robot}"
+    return run_service(name, parser, main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
