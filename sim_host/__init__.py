@@ -1,0 +1,1 @@
+"""The simulated world and the simulator process (see sim_host/README.md)."""

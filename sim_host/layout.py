@@ -12,11 +12,11 @@ Where the numbers come from
 ---------------------------
 * **TurtleBot 2 base** (Kobuki + plates): footprint diameter 354 mm
   (radius 0.177 m), height with the standard plate stack about 0.40 m,
-  mass about 6.3 kg, top speed 0.7 m/s (we command at most what the
-  controller asks, limited by :class:`protocols.messages.RobotCmd`). The
-  base is one collision cylinder resting on the floor with no friction; it is
-  driven by setting its velocity every physics step (a velocity-controlled
-  differential drive), not by wheel friction - the wheels are visual only.
+  mass about 6.3 kg, top speed 0.7 m/s. The base is one collision cylinder
+  (1 cm ground clearance). In the simulator it rides on a planar joint chain
+  (``robot_planar.urdf``: prismatic X, prismatic Y, yaw) whose velocity motors
+  realise the differential drive's commanded forward speed and yaw rate - a
+  velocity-driven base, not wheel friction; the wheels are visual only.
 * **PhantomX Pincher-like arm**: the Pincher's joint structure (shoulder pan,
   shoulder lift, elbow flex, wrist flex, a two-finger gripper), its joint
   speed (AX-12: about 1.5 rad/s loaded) and its proportions
@@ -43,11 +43,18 @@ BASE_RADIUS = 0.177
 """Footprint radius of the base (Kobuki: 354 mm diameter)."""
 BASE_HEIGHT = 0.41
 """Top of the top plate above the floor."""
+GROUND_CLEARANCE = 0.01
+"""The base's collision cylinder starts this far above the floor (it never touches it)."""
 BASE_MASS = 6.3
 BASE_COM_Z = 0.12
 """Centre of mass height (the heavy Kobuki is at the bottom)."""
 PLATE_Z = (0.15, 0.27, BASE_HEIGHT - 0.005)
 """Heights of the three plates' centres (visual only)."""
+BASE_MAX_FORCE = 150.0
+"""N, the planar drive's X/Y velocity motors (a robot pushes another with at most this)."""
+BASE_MAX_TORQUE = 30.0
+"""N m, the yaw velocity motor."""
+PLANAR_JOINTS = ("base_x", "base_y", "base_yaw")
 WHEEL_RADIUS = 0.035
 WHEEL_SEPARATION = 0.23
 
@@ -74,7 +81,7 @@ FINGER_MASS = 0.02
 
 PAN_LIMITS = (-2.6, 2.6)
 LIFT_LIMITS = (-1.0, 2.0)
-ELBOW_LIMITS = (-0.5, 2.6)
+ELBOW_LIMITS = (-0.5, 2.7)
 WRIST_LIMITS = (-1.9, 1.9)
 ARM_LIMITS = (PAN_LIMITS, LIFT_LIMITS, ELBOW_LIMITS, WRIST_LIMITS)
 """Joint limits in the order of protocols.task.ARM_JOINTS. Zero is the arm
@@ -86,8 +93,9 @@ ARM_MAX_FORCE = (6.0, 8.0, 6.0, 3.0)
 FINGER_MAX_VELOCITY = 0.1
 FINGER_MAX_FORCE = 10.0
 
-REST_POSE = (0.0, -0.3, 2.5, 1.2)
-"""The 'closed' arm: folded over the base, shoulder lift below ARM_EXTENDED_LIFT."""
+REST_POSE = (0.0, -0.8, 2.6, 1.3)
+"""The 'closed' arm of a reset: folded over the base (the gripper stays inside the
+footprint, 3 cm above the top plate), shoulder lift below ARM_EXTENDED_LIFT."""
 
 FINGER_JOINTS = ("gripper_finger_left", "gripper_finger_right")
 GRIPPER_CENTER = "gripper_center"

@@ -65,8 +65,8 @@
       <material name="servo"/>
     </visual>
     <collision>
-      <origin xyz="0 0 0.205" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.177" length="0.41"/></geometry>
+      <origin xyz="0 0 0.21" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.177" length="0.4"/></geometry>
     </collision>
   </link>
   <joint name="arm_shoulder_pan" type="revolute">
@@ -132,7 +132,7 @@
     <child link="arm_elbow_flex_link"/>
     <origin xyz="0 0 0.17" rpy="0 0 0"/>
     <axis xyz="0 1 0"/>
-    <limit lower="-0.5" upper="2.6" effort="6" velocity="1.5"/>
+    <limit lower="-0.5" upper="2.7" effort="6" velocity="1.5"/>
     <dynamics damping="0.05" friction="0"/>
   </joint>
   <link name="arm_elbow_flex_link">

@@ -1,0 +1,411 @@
+"""The simulator process's loop: the lockstep clock over Zenoh around a :class:`SimWorld`.
+
+Per tick ``k`` (docs/interfaces.md, "Time: the lockstep clock"):
+
+1. publish ``RobotState(tick=k)`` of every robot, ``World`` when it changed
+   (and at least every ``world_every`` ticks), ``Events`` when there are
+   some, and last ``Clock(tick=k)``;
+2. wait until every live controller (liveliness ``alive/controller/<robot>``)
+   has answered with ``RobotCmd(tick=k)``, or ``tick_timeout`` wall seconds;
+3. apply the answers - a robot without one is held still (base stopped, arm
+   frozen) and a live controller that missed the tick gets one
+   ``controller_timeout`` event per outage (while in an outage it is not
+   waited for; its next answer ends the outage) - step the physics one
+   control period and ``k += 1``.
+
+With ``realtime`` the loop is paced to the wall clock instead: it waits at most
+until the end of the period; a controller that missed a tick keeps its last
+command until it has been silent for ``tick_timeout`` wall seconds, then its
+robot is held and reported.
+
+All PyBullet calls happen on the loop's thread. Query handlers (Zenoh threads)
+hand resets to the loop and wait for the answer; ``info`` is built once at
+start-up; ``control`` only flips flags. A malformed or inconsistent command
+(wrong robot name, wrong number of arm joints) is dropped and counted in the
+node's bad-input ledger, and the loop keeps running.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+from protocols.codec import Header
+from protocols.errors import ProtocolError
+from protocols.messages import (
+    Box,
+    Clock,
+    ControlRequest,
+    Event,
+    Events,
+    Reply,
+    ResetRequest,
+    RobotCmd,
+    RobotInfo,
+    World,
+    WorldInfo,
+)
+from protocols.node import Node
+
+from . import layout as L
+from .urdfgen import robot_urdf
+from .world import SimWorld, Start, WorldError
+
+log = logging.getLogger("apprentice.sim_host")
+
+
+@dataclass(frozen=True, slots=True)
+class HostOptions:
+    tick_timeout: float = 2.0
+    realtime: bool = False
+    world_every: int = 10
+    wait_for: tuple[str, ...] = ()
+    autostart: bool = False
+    n_debris: int = L.MAX_DEBRIS
+
+
+def world_info(world: SimWorld) -> WorldInfo:
+    """The static world as the ``sim/info`` queryable describes it."""
+    lay = world.layout
+    urdf = robot_urdf()
+    return WorldInfo(
+        lane_x=tuple(lay.grid.lane_x),
+        row_y0=lay.grid.row_y0,
+        row_spacing=lay.grid.row_spacing,
+        station_x=lay.grid.station_x,
+        obstacles=tuple(
+            Box(name=b.name, x=b.x, y=b.y, z=b.z, hx=b.hx, hy=b.hy, hz=b.hz, yaw=b.yaw) for b in lay.obstacles()
+        ),
+        robots=tuple(
+            RobotInfo(name=s.name, lane=s.lane, radius=L.BASE_RADIUS, urdf=urdf, arm_mount=L.ARM_MOUNT)
+            for s in world.specs
+        ),
+        control_dt=world.control_dt,
+        physics_dt=world.physics_dt,
+        table_z=L.TABLE_TOP,
+        bin_rim_z=L.BIN_RIM,
+        bounds=lay.bounds,
+    )
+
+
+class _Pending:
+    """A request handed from a Zenoh thread to the loop."""
+
+    def __init__(self, request: ResetRequest) -> None:
+        self.request = request
+        self.done = threading.Event()
+        self.reply: Reply | None = None
+
+
+class SimHost:
+    """Lockstep clock, publications and queryables around one world (module docstring)."""
+
+    def __init__(self, node: Node, world: SimWorld, options: HostOptions) -> None:
+        self.node = node
+        self.world = world
+        self.opts = options
+        keys = node.keys
+        self.keys = keys
+        self.names = tuple(s.name for s in world.specs)
+        self.tick = 0
+        self.episode = 0
+        self.running = False
+        self.ticks_run = 0
+        self.timeouts = 0
+        self.late_cmds = 0
+        self._lock = threading.Lock()
+        self._answered: dict[str, RobotCmd] = {}
+        self._expected: frozenset[str] = frozenset()
+        self._all_in = threading.Event()
+        self._wake = threading.Event()
+        self._live: set[str] = set()
+        self._outage: set[str] = set()
+        self._last_cmd: dict[str, RobotCmd] = {}
+        self._last_answer_wall: dict[str, float] = {}
+        self._pending: list[_Pending] = []
+        self._events: list[Event] = []
+        self._world_sig: object = None
+        self._world_age = 0
+        self._run_wall = 0.0
+        self._run_sim = 0.0
+        self.rtf = 0.0
+        self._stop: threading.Event | None = None
+        self._autostarted = False
+        self._live_since: dict[str, float] = {}
+        self.phase_s = {"publish": 0.0, "wait": 0.0, "apply": 0.0, "step": 0.0}
+        """Wall seconds spent per phase of a tick since start-up (status reports ms per tick)."""
+        self._pace_wall, self._pace_sim = time.perf_counter(), 0.0
+
+        self.pub_state = {n: node.publisher(keys.robot_state(n), express=True) for n in self.names}
+        self.pub_world = node.publisher(keys.world, express=True)
+        self.pub_events = node.publisher(keys.events, express=True)
+        self.pub_clock = node.publisher(keys.clock, express=True)
+        self._info = world_info(world)
+
+    # ------------------------------------------------------------ wiring
+
+    def declare(self) -> None:
+        k = self.keys
+        self.node.subscribe(k.robot_cmd_all, RobotCmd, self._on_cmd)
+        self.node.watch_liveliness(k.alive_controller_all, self._on_live)
+        self.node.queryable(k.info, None, lambda _k, _r: self._info)
+        self.node.queryable(k.reset, ResetRequest, self._on_reset)
+        self.node.queryable(k.control, ControlRequest, self._on_control)
+        self.node.ready()
+
+    def _bad(self, key: str, fieldname: str, reason: str) -> None:
+        self.node.bad.record(ProtocolError(reason, key=key, schema=RobotCmd.SCHEMA, field=fieldname))  # type: ignore[attr-defined]
+
+    def _on_cmd(self, key: str, _header: Header, cmd: RobotCmd) -> None:
+        robot = self.keys.robot_of(key)
+        if robot not in self.names:
+            self._bad(key, "", f"no robot named {robot!r} in this world")
+            return
+        if cmd.name != robot:
+            self._bad(key, "name", f"command names robot {cmd.name!r} on the key of {robot!r}")
+            return
+        if cmd.arm and len(cmd.arm) != 4:
+            self._bad(key, "arm", f"{len(cmd.arm)} arm targets, expected 0 or 4")
+            return
+        with self._lock:
+            if cmd.tick != self.tick:
+                self.late_cmds += 1
+                return
+            self._answered[robot] = cmd
+            if self._expected and self._expected.issubset(self._answered):
+                self._all_in.set()
+
+    def _on_live(self, key: str, alive: bool) -> None:
+        robot = self.keys.last_chunk(key)
+        with self._lock:
+            if alive:
+                self._live.add(robot)
+                self._live_since[robot] = time.perf_counter()
+            else:
+                self._live.discard(robot)
+                self._outage.discard(robot)
+                # a vanished controller must not hold up the tick
+                if self._expected and self._expected - {robot} <= set(self._answered):
+                    self._all_in.set()
+        log.info("controller %s %s", robot, "alive" if alive else "gone")
+        self._wake.set()
+
+    def _on_reset(self, _key: str, req: ResetRequest | None) -> Reply:
+        assert req is not None
+        pending = _Pending(req)
+        with self._lock:
+            self._pending.append(pending)
+        self._wake.set()
+        self._all_in.set()
+        if not pending.done.wait(30.0):
+            return Reply(ok=False, detail="reset timed out in the simulator loop", tick=self.tick, episode=self.episode)
+        assert pending.reply is not None
+        return pending.reply
+
+    def _on_control(self, _key: str, req: ControlRequest | None) -> Reply:
+        assert req is not None
+        cmd = req.command
+        if cmd == "start":
+            self._start_running()
+        elif cmd == "pause":
+            self.running = False
+        elif cmd == "shutdown":
+            if self._stop is not None:
+                self._stop.set()
+            self._all_in.set()
+        self._wake.set()
+        return Reply(ok=True, detail=json.dumps(self.status()), tick=self.tick, episode=self.episode)
+
+    def _start_running(self) -> None:
+        if not self.running:
+            self._pace_wall, self._pace_sim = time.perf_counter(), self.world.sim_time
+            self.running = True
+
+    def status(self) -> dict[str, object]:
+        with self._lock:
+            live = sorted(self._live)
+        return {
+            "running": self.running,
+            "tick": self.tick,
+            "sim_time": round(self.world.sim_time, 6),
+            "episode": self.episode,
+            "rtf": round(self.rtf, 3),
+            "live_controllers": live,
+            "controller_timeouts": self.timeouts,
+            "late_cmds": self.late_cmds,
+            "bad_input": self.node.bad.total,
+            "seed": self.world.seed,
+            "ticks_run": self.ticks_run,
+            "ms_per_tick": {k: round(1000.0 * v / max(1, self.ticks_run), 4) for k, v in self.phase_s.items()},
+        }
+
+    # ------------------------------------------------------------ loop
+
+    def run(self, stop: threading.Event) -> None:
+        self._stop = stop
+        self.declare()
+        log.info(
+            "sim_host ready: robots %s, control_dt %g s, physics_dt %g s, %s, faults: %s",
+            ",".join(self.names),
+            self.world.control_dt,
+            self.world.physics_dt,
+            "realtime" if self.opts.realtime else "lockstep",
+            self.world.faults.describe(),
+        )
+        self._publish_static_snapshot()
+        while not stop.is_set():
+            self._serve_pending()
+            self._maybe_autostart()
+            if not self.running:
+                self._wake.wait(0.1)
+                self._wake.clear()
+                continue
+            self._one_tick(stop)
+        self._serve_pending(shutting_down=True)
+
+    def _maybe_autostart(self) -> None:
+        if not self.opts.autostart or self._autostarted:
+            return
+        with self._lock:
+            ready = all(r in self._live for r in self.opts.wait_for)
+        if ready:
+            self._autostarted = True
+            log.info("autostart: controllers %s are live", ",".join(self.opts.wait_for) or "(none awaited)")
+            self._start_running()
+
+    def _serve_pending(self, *, shutting_down: bool = False) -> None:
+        with self._lock:
+            pending, self._pending = self._pending, []
+        for pnd in pending:
+            if shutting_down:
+                pnd.reply = Reply(ok=False, detail="simulator is shutting down", tick=self.tick, episode=self.episode)
+            else:
+                pnd.reply = self._do_reset(pnd.request)
+            pnd.done.set()
+
+    def _do_reset(self, req: ResetRequest) -> Reply:
+        starts = [Start(s.name, s.lane, s.row, s.active) for s in req.robots]
+        try:
+            self.world.reset(req.seed, req.n_debris, starts)
+        except WorldError as e:
+            return Reply(ok=False, detail=f"reset refused: {e}", tick=self.tick, episode=self.episode)
+        with self._lock:
+            self.tick = 0
+            self.episode += 1
+            self._answered = {}
+            self._outage = set()
+            self._last_cmd = {}
+            self._last_answer_wall = {}
+        self._events = [Event(kind="reset", detail=f"seed {req.seed}")]
+        self._world_sig = None
+        self._run_wall = self._run_sim = 0.0
+        self._pace_wall, self._pace_sim = time.perf_counter(), 0.0
+        self.rtf = 0.0
+        active = [n for n in self.names if self.world.robots[n].active]
+        log.info("reset: seed %d, %d debris, active %s, episode %d", req.seed, req.n_debris, active, self.episode)
+        if not self.running:
+            self._publish_static_snapshot()
+        return Reply(ok=True, detail=f"seed {req.seed}; active {','.join(active)}", tick=0, episode=self.episode)
+
+    def _publish_static_snapshot(self) -> None:
+        """States and World without a Clock (paused: lets subscribers see the new episode)."""
+        for n in self.names:
+            self.pub_state[n].put(self.world.robot_state(n, self.tick, self.episode))
+        self.pub_world.put(self._world_msg())
+
+    def _world_msg(self) -> World:
+        w = self.world
+        return World(tick=self.tick, sim_time=w.sim_time, debris=w.debris_infos(), seed=w.seed, episode=self.episode)
+
+    def _publish_tick(self) -> None:
+        w = self.world
+        tick, ep = self.tick, self.episode
+        for n in self.names:
+            self.pub_state[n].put(w.robot_state(n, tick, ep))
+        sig = w.debris_signature()
+        self._world_age += 1
+        if sig != self._world_sig or self._world_age >= self.opts.world_every:
+            self.pub_world.put(self._world_msg())
+            self._world_sig = sig
+            self._world_age = 0
+        if self._events:
+            self.pub_events.put(Events(tick=tick, sim_time=w.sim_time, events=tuple(self._events), episode=ep))
+            self._events = []
+        self.pub_clock.put(Clock(tick=tick, sim_time=w.sim_time, dt=w.control_dt, rtf=self.rtf, episode=ep))
+
+    def _one_tick(self, stop: threading.Event) -> None:
+        w = self.world
+        realtime = self.opts.realtime
+        t_start = time.perf_counter()
+        with self._lock:
+            self._expected = frozenset(r for r in self._live if r in self.names and r not in self._outage)
+            self._all_in.clear()
+            done = self._expected.issubset(self._answered)
+        self._publish_tick()
+        t_pub = time.perf_counter()
+        if not done:
+            if realtime:
+                until = self._pace_wall + (w.sim_time - self._pace_sim) + w.control_dt
+            else:
+                until = t_start + self.opts.tick_timeout
+            while not stop.is_set():
+                left = until - time.perf_counter()
+                if left <= 0 or self._all_in.wait(min(left, 0.1)):
+                    break
+        t_wait = time.perf_counter()
+        with self._lock:
+            if self._pending or stop.is_set():
+                return  # a reset (or the end) arrived: serve it before stepping
+            answered, self._answered = self._answered, {}
+            expected = self._expected
+            now = time.perf_counter()
+            for r in answered:
+                self._outage.discard(r)
+                self._last_answer_wall[r] = now
+            self.tick += 1
+        for n in self.names:
+            cmd = answered.get(n)
+            if cmd is None and n in expected:
+                silent = now - self._last_answer_wall.get(n, self._live_since.get(n, now))
+                if realtime and silent < self.opts.tick_timeout:
+                    cmd = self._last_cmd.get(n)  # late in real time: keep its last command for now
+                else:
+                    with self._lock:
+                        self._outage.add(n)
+                    self.timeouts += 1
+                    self._events.append(
+                        Event(kind="controller_timeout", robots=(n,), detail=f"no cmd for tick {self.tick - 1}")
+                    )
+                    log.warning("controller of %s missed tick %d: robot held still", n, self.tick - 1)
+            if cmd is None:
+                w.hold(n)
+            else:
+                self._last_cmd[n] = cmd
+                w.command(n, cmd.v, cmd.w, cmd.arm, cmd.gripper, cmd.hold)
+        t_apply = time.perf_counter()
+        self._events.extend(w.step())
+        t_step = time.perf_counter()
+        ph = self.phase_s
+        ph["publish"] += t_pub - t_start
+        ph["wait"] += t_wait - t_pub
+        ph["apply"] += t_apply - t_wait
+        ph["step"] += t_step - t_apply
+        self.ticks_run += 1
+        if realtime:
+            ahead = self._pace_wall + (w.sim_time - self._pace_sim) - time.perf_counter()
+            if ahead > 0:
+                stop.wait(ahead)
+            elif ahead < -w.control_dt:  # fell behind: do not burst to catch up
+                self._pace_wall, self._pace_sim = time.perf_counter(), w.sim_time
+        self._run_wall += time.perf_counter() - t_start
+        self._run_sim += w.control_dt
+        self.rtf = self._run_sim / self._run_wall if self._run_wall > 0 else 0.0
+
+
+def serve(node: Node, world: SimWorld, options: HostOptions, stop: threading.Event) -> SimHost:
+    host = SimHost(node, world, options)
+    host.run(stop)
+    return host
