@@ -12,6 +12,7 @@ the first plan for a reproducible sequence of plans.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -182,7 +183,7 @@ def resample(way: np.ndarray, step: float) -> np.ndarray:
     last keeps the goal's yaw.
     """
     out = [way[0]]
-    for a, b in zip(way[:-1], way[1:], strict=True):
+    for a, b in itertools.pairwise(way):
         d = math.hypot(b[0] - a[0], b[1] - a[1])
         n = max(1, math.ceil(d / step))
         heading = math.atan2(b[1] - a[1], b[0] - a[0]) if d > 1e-9 else a[2]

@@ -47,6 +47,9 @@ class Behaviour:
         """Whether this robot stops (``idle``) once the table and its hand are empty."""
         return False
 
+    def new_episode(self, episode: int) -> None:
+        """The world was reset (the brain calls this before the episode's first tick)."""
+
 
 class IdleBehaviour(Behaviour):
     """Answers ticks and holds still (the parked learner during the expert phase)."""
@@ -86,6 +89,11 @@ class LearnerBehaviour(Behaviour):
     def __init__(self) -> None:
         self.actions: bytes | None = None
         self.expert: tuple[int, ...] | None = None
+        self.expert_episode: int | None = None
+        self.episode: int | None = None
+
+    def new_episode(self, episode: int) -> None:
+        self.episode = episode
 
     def set_policy(self, actions: bytes) -> None:
         if len(actions) != task.N_JOINT_STATES:
@@ -94,11 +102,16 @@ class LearnerBehaviour(Behaviour):
             raise ValueError("best response holds an action index out of range")
         self.actions = bytes(actions)
 
-    def set_expert(self, state: Sequence[int]) -> None:
+    def set_expert(self, state: Sequence[int], episode: int | None = None) -> None:
+        """The observer's MdpState of the expert; with ``episode`` given it counts only
+        in that episode (a state left over from before a reset is not used)."""
         self.expert = tuple(task.check_state(state))
+        self.expert_episode = episode
 
     def joint_state(self, own: task.State) -> tuple[int, ...] | None:
         if self.expert is None:
+            return None
+        if self.expert_episode is not None and self.episode is not None and self.expert_episode != self.episode:
             return None
         e = self.expert
         return (e[0], e[1], e[2], e[3], own[0], own[1], own[2], own[3], own[4])
@@ -151,6 +164,7 @@ class Brain:
         self.own = None
         self.localiser.reset()
         self.ctx.chosen_ball = -1
+        self.behaviour.new_episode(episode)
 
     def tick(self, state: RobotState | None, world: World | None, dt: float) -> tuple[Cmd, list[Report]]:
         """The command for this tick and the skill reports it produced."""

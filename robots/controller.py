@@ -201,7 +201,7 @@ class Controller:
         if isinstance(beh, LearnerBehaviour):
             with self._inputs:
                 try:
-                    beh.set_expert(msg.state)
+                    beh.set_expert(msg.state, msg.episode)
                 except ValueError as e:
                     self.node.log.warning("ignored expert mdp_state: %s", e)
 
@@ -423,15 +423,17 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         state_wait=args.state_wait,
     )
     ctl.start()
+    cpu0 = time.process_time()
     node.log.info("controller %s ready (lane %d, role %s)", args.robot, brain.ctx.lane, args.role)
     try:
         ctl.run(stop)
     finally:
         stats = brain.ctx.planner.stats if isinstance(brain.ctx.planner, MapPlanner) else {}
         node.log.info(
-            "answered %d ticks (%d without state); skills %s; planner %s",
+            "answered %d ticks (%d without state, %.2f ms CPU per tick); skills %s; planner %s",
             ctl.answered,
             ctl.missing_state,
+            1000.0 * (time.process_time() - cpu0) / max(ctl.answered, 1),
             brain.counts,
             stats,
         )

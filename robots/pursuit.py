@@ -133,7 +133,7 @@ class AlignConfig:
     position_tolerance: float = 0.015
     k_yaw: float = 2.0
     k_creep: float = 1.5
-    w_max: float = 1.0
+    w_max: float = 1.5
     w_min: float = 0.08
     v_creep: float = 0.08
     v_min: float = 0.015

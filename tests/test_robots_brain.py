@@ -84,6 +84,8 @@ class FakeWorld:
     sorted: list[tuple[int, str, bool]] = field(default_factory=list)
     v: float = 0.0
     w: float = 0.0
+    blocked_until: int = -1
+    """Until this tick the base does not move whatever it is told (an obstacle)."""
 
     def grasp_point(self) -> np.ndarray:
         local = self.arm.fk(self.joints)
@@ -115,7 +117,7 @@ class FakeWorld:
 
     def apply(self, cmd: Cmd) -> None:
         dt = self.info.control_dt
-        self.v, self.w = (0.0, 0.0) if cmd.hold else (cmd.v, cmd.w)
+        self.v, self.w = (0.0, 0.0) if cmd.hold or self.tick < self.blocked_until else (cmd.v, cmd.w)
         x, y, yaw = self.pose
         mid = yaw + 0.5 * self.w * dt
         self.pose = [x + self.v * dt * math.cos(mid), y + self.v * dt * math.sin(mid), yaw + self.w * dt]
@@ -227,7 +229,7 @@ def test_learner_holds_until_policy_and_expert_state_arrive(info: WorldInfo) -> 
         cmd, reps = brain.tick(fw.state(), fw.world(), 0.1)
         assert cmd.hold and not reps
         fw.apply(cmd)
-    beh.set_expert((3, 6, 0, 0, 0))
+    beh.set_expert((3, 6, 0, 0, 0), episode=0)
     cmd, reps = brain.tick(fw.state(), fw.world(), 0.1)
     assert cmd.hold and not reps  # still no policy
     # a policy that says goto_pickup exactly in the joint state the learner is in now
@@ -235,6 +237,10 @@ def test_learner_holds_until_policy_and_expert_state_arrive(info: WorldInfo) -> 
     j = (3, 6, 0, 0, 2, 6, 0, 0, 0)
     actions[task.joint_index(j)] = task.GOTO_PICKUP
     beh.set_policy(bytes(actions))
+    beh.set_expert((3, 6, 0, 0, 0), episode=4)  # left over from another episode: not used
+    cmd, reps = brain.tick(fw.state(), fw.world(), 0.1)
+    assert cmd.hold and not reps
+    beh.set_expert((3, 6, 0, 0, 0), episode=0)
     cmd, reps = brain.tick(fw.state(), fw.world(), 0.1)
     assert [r.action for r in reps] == ["goto_pickup"] and reps[0].state == (2, 6, 0, 0, 0)
     # the expert moved on: a joint state whose action is noop
@@ -270,5 +276,55 @@ def test_ik_reaches_table_and_bin_targets(info: WorldInfo) -> None:
         # beyond the arm's reach: a clear failure, not a wrong answer
         far = arm.ik((1.0, 0.0, 0.4))
         assert not far.ok and far.error > 0.3
+    finally:
+        arm.close()
+
+
+def goto_run(info: WorldInfo, fw: FakeWorld, brain: Brain, action: int, disturb, max_ticks: int = 600):
+    """Run one goto skill in the fake world; ``disturb(fw, tick)`` may push or block the base."""
+    from robots.skills import Goto, Obs
+
+    def obs() -> Obs:
+        st = fw.state()
+        pose = brain.localiser.update(brain.localiser.measure(st.x, st.y, st.yaw), st.v, st.w, 0.1)
+        return Obs(st.tick, st.sim_time, pose, st.joints, st.gripper, st.held, "", ())
+
+    sk = Goto(brain.ctx, obs(), action)
+    for k in range(max_ticks):
+        disturb(fw, k)
+        cmd, status = sk.step(obs())
+        if status != "running":
+            return sk, status
+        fw.apply(cmd)
+    return sk, "running"
+
+
+def test_goto_replans_when_pushed_off_its_path_or_blocked(info: WorldInfo) -> None:
+    brain, arm = make_brain(info, "expert", ExpertBehaviour(expert_policy().policy))
+    x, y3 = info.lane_x[2], info.row_y0 + 2 * info.row_spacing
+    try:
+        # pushed 0.25 m sideways halfway between rows 3 and 4
+        fw = FakeWorld(info, "expert", [x, y3, math.pi / 2], [], ArmModel(URDF.read_text()))
+
+        def push(fw: FakeWorld, k: int) -> None:
+            if abs(fw.pose[1] - (y3 + 0.4)) < 0.03 and fw.pose[0] > x - 0.1:
+                fw.pose[0] -= 0.25
+
+        sk, status = goto_run(info, fw, brain, task.GOTO_PICKUP, push)
+        assert status == "succeeded" and sk.replans >= 1 and "cross-track" in sk.detail, (status, sk.detail)
+        assert abs(fw.pose[1] - (y3 + info.row_spacing)) < 0.05 and abs(fw.pose[0] - x) < 0.05
+        fw.arm.close()
+        # blocked for 5 s: no progress makes it replan, and it gets there once free
+        fw = FakeWorld(info, "expert", [x, y3, math.pi / 2], [], ArmModel(URDF.read_text()))
+        fw.blocked_until = 50
+        sk, status = goto_run(info, fw, brain, task.GOTO_PICKUP, lambda fw, k: None)
+        assert status == "succeeded" and sk.replans >= 1, (status, sk.detail)
+        fw.arm.close()
+        # blocked for good: a clear failure within the skill's limits
+        fw = FakeWorld(info, "expert", [x, y3, math.pi / 2], [], ArmModel(URDF.read_text()))
+        fw.blocked_until = 10**6
+        sk, status = goto_run(info, fw, brain, task.GOTO_PICKUP, lambda fw, k: None)
+        assert status == "failed" and ("replans" in sk.detail or "time limit" in sk.detail), sk.detail
+        fw.arm.close()
     finally:
         arm.close()

@@ -16,8 +16,9 @@ from collections.abc import Callable
 
 import pytest
 
+from protocols import task
 from protocols.codec import Header
-from protocols.messages import Clock, DebrisInfo, RobotCmd, RobotState, Skill, World
+from protocols.messages import BestResponse, Clock, DebrisInfo, MdpState, RobotCmd, RobotState, Skill, World
 from protocols.node import Node
 from protocols.session import Settings
 from services import procs
@@ -33,7 +34,7 @@ pytestmark = [
 class ScriptedSim:
     """Plays sim_host's part of the lockstep protocol for one robot that never moves."""
 
-    def __init__(self, settings: Settings, robot: str = "expert") -> None:
+    def __init__(self, settings: Settings, robot: str = "expert", lane: int = 3) -> None:
         self.node = Node("scripted_sim", settings)
         self.keys = self.node.keys
         self.robot = robot
@@ -48,7 +49,7 @@ class ScriptedSim:
         self.world_pub = self.node.publisher(self.keys.world)
         self.clock_pub = self.node.publisher(self.keys.clock)
         g = self.info
-        self.x, self.y = g.lane_x[2], g.row_y0 + 5 * g.row_spacing  # lane 3, row 6
+        self.x, self.y = g.lane_x[lane - 1], g.row_y0 + 5 * g.row_spacing  # row 6
         z = g.table_z + 0.02
         ty = g.row_y0 + 4 * g.row_spacing
         self.debris = (
@@ -221,5 +222,49 @@ def test_expert_subscribes_to_nothing_of_the_learner(
         spawn(learner, env=child_env(hub), log="learner.log")
         for key in (k.mdp_state("expert"), k.planner_policy, k.robot_state("learner")):
             assert wait_for(lambda key=key: pubs[key].matching, 30), f"learner does not hear {key}"
+    finally:
+        sim.close()
+
+
+def test_learner_acts_by_the_published_best_response(
+    hub: Settings, spawn: Callable[..., subprocess.Popen[bytes]], tmp_path
+) -> None:
+    """The learner holds still until pi_L and the expert's mdp_state arrive, then
+    starts exactly the action pi_L gives for the joint state (expert's + its own)."""
+    sim = ScriptedSim(hub, robot="learner", lane=2)
+    k = sim.keys
+    try:
+        argv = procs.python_module("robots.controller", "--robot", "learner", "--role", "learner")
+        spawn(argv, env=child_env(hub), log="learner.log")
+        assert wait_for(lambda: bool(sim.node.alive(k.alive_controller("learner"), timeout=0.5)), 30), (
+            tmp_path / "learner.log"
+        ).read_text()[-2000:]
+        policy_pub = sim.node.publisher(k.planner_policy)
+        expert_pub = sim.node.publisher(k.mdp_state("expert"))
+        assert wait_for(lambda: policy_pub.matching and expert_pub.matching, 10)
+        for tick in range(3):
+            assert sim.step(tick).hold is True
+        # pi_L: noop everywhere but goto_pickup when the expert is at the green bin
+        actions = bytearray([task.NOOP]) * task.N_JOINT_STATES
+        actions[task.joint_index((3, 3, 0, 1, 2, 6, 0, 0, 0))] = task.GOTO_PICKUP
+        policy_pub.put(BestResponse(actions=bytes(actions)))
+        expert_pub.put(MdpState(tick=0, sim_time=0.0, target="expert", state=(3, 1, 0, 1, 0), index=0))
+        time.sleep(0.3)
+        sim.step(3)
+        assert wait_for(lambda: bool(sim.skill_list()), 5)
+        assert [(s.action, s.status) for s in sim.skill_list()][:1] == [("noop", "started")]
+        expert_pub.put(MdpState(tick=4, sim_time=0.4, target="expert", state=(3, 3, 0, 1, 0), index=0))
+        time.sleep(0.3)
+
+        def started_goto() -> bool:
+            return any(s.action == "goto_pickup" and s.status == "started" for s in sim.skill_list())
+
+        tick = 4
+        while not started_goto() and tick < 40:
+            sim.step(tick)
+            tick += 1
+        assert started_goto(), [(s.action, s.status) for s in sim.skill_list()]
+        goto = next(s for s in sim.skill_list() if s.action == "goto_pickup")
+        assert tuple(goto.state) == (2, 6, 0, 0, 0)
     finally:
         sim.close()
