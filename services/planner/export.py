@@ -1,0 +1,195 @@
+"""``apprentice export-mdp --out FILE.npz``: the debris MDP and demonstrations, so
+that other IRL libraries can be run on exactly our problem.
+
+Usage::
+
+    apprentice export-mdp --out mdp.npz                          # 1 synthetic trajectory, seed 0
+    apprentice export-mdp --out mdp.npz --synthetic 20 --seed 7  # 20 synthetic expert episodes
+    apprentice export-mdp --out mdp.npz --trajectories demos.npz # demonstrations from a file
+    apprentice export-mdp --out mdp.npz --max-debris 5           # each cut to its first 5 sorts
+
+The ``.npz`` (numpy ``savez_compressed``) holds, with S = 216 states, A = 8
+actions, K = 5 features:
+
+==================  ===================  ==============================================
+key                 shape, dtype         meaning
+==================  ===================  ==============================================
+``T``               (S, A, S) float32    ``T[s, a, s']`` designer transition model
+``T_data``,         CSR parts (float64,  the same as CSR of shape (S*A, S), row
+``T_indices``,      int64)               ``s*A + a`` (exact float64 probabilities)
+``T_indptr``
+``phi``             (S, A, K) float64    ``phi[s, a, k]`` binary features
+``p0``              (S,) float64         start distribution (the expert's start state)
+``gamma``           () float64           discount
+``true_weights``    (K,) float64         the designer's reward weights
+``feature_names``   (K,) str             ``protocols.task.FEATURES``
+``action_names``    (A,) str             ``protocols.task.ACTIONS``
+``state_variables`` (5,) str             ``x, y, hand, arm, empty``
+``states``          (S, 5) int64         ``states[s]`` = (x 1..3, y 1..6, hand 0..2
+                                         none/red/green, arm 0..1 closed/extended,
+                                         empty 0..1 no/yes)
+``traj_states``     (N,) int64           all demonstrations' state indices, concatenated
+``traj_actions``    (N,) int64           their action indices
+``traj_offsets``    (n+1,) int64         trajectory i = ``[offsets[i], offsets[i+1])``
+``params_json``     () str               the TaskParams used, as JSON
+==================  ===================  ==============================================
+
+``--trajectories FILE`` reads an ``.npz`` with the same three ``traj_*`` arrays
+(the ragged layout above; the offline tool writes it from recordings). Synthetic
+demonstrations are the optimal expert (true weights) played under the designer
+model from its start state until the table (exactly ``n_debris`` debris) and its
+hand are empty (:func:`services.planner.mdp.expert_episode`), seeded.
+Bad arguments or files give one error line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import zipfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from protocols import task
+from protocols.service import EXIT_OK, UsageError
+
+from . import irl, measures
+from . import mdp as mdp_mod
+
+TRAJ_KEYS = ("traj_states", "traj_actions", "traj_offsets")
+
+
+def synthetic_trajectories(
+    m: mdp_mod.MDP,
+    n: int,
+    seed: int,
+    params: task.TaskParams = task.DEFAULT_PARAMS,
+    *,
+    max_debris: int = 0,
+) -> list[list[tuple[int, int]]]:
+    """``n`` expert episodes (one seeded generator for all), each cut to ``max_debris`` sorts (0: all)."""
+    policy = measures.truth(m).policy
+    rng = np.random.default_rng(seed)
+    out = [mdp_mod.expert_episode(policy, rng, params) for _ in range(n)]
+    return [mdp_mod.cut_to_debris(m, t, max_debris) for t in out] if max_debris > 0 else out
+
+
+def problem_arrays(
+    m: mdp_mod.MDP,
+    trajectories: Sequence[Sequence[tuple[int, int]]],
+    params: task.TaskParams = task.DEFAULT_PARAMS,
+) -> dict[str, np.ndarray]:
+    """Everything :func:`write` stores, as arrays (module docstring)."""
+    T = m.T.tocsr()
+    return {
+        "T": m.dense_T().astype(np.float32),
+        "T_data": T.data.astype(np.float64),
+        "T_indices": T.indices.astype(np.int64),
+        "T_indptr": T.indptr.astype(np.int64),
+        "phi": m.phi.astype(np.float64),
+        "p0": m.p0.astype(np.float64),
+        "gamma": np.float64(m.gamma),  # type: ignore[dict-item]
+        "true_weights": np.asarray(m.true_weights, dtype=np.float64),
+        "feature_names": np.array(m.feature_names, dtype=str),
+        "action_names": np.array(m.action_names, dtype=str),
+        "state_variables": np.array(("x", "y", "hand", "arm", "empty"), dtype=str),
+        "states": np.asarray(m.states, dtype=np.int64),
+        **mdp_mod.pack_trajectories(trajectories),
+        "params_json": np.array(json.dumps(dataclasses.asdict(params), sort_keys=True)),
+    }
+
+
+def write(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    try:
+        with path.open("wb") as f:
+            np.savez_compressed(f, **arrays)  # type: ignore[arg-type]
+    except OSError as e:
+        raise UsageError(f"--out {path}: cannot write ({e.strerror or e})") from None
+
+
+def read_trajectories(path: Path, m: mdp_mod.MDP) -> list[list[tuple[int, int]]]:
+    """The ragged trajectories of an ``.npz``, validated against ``m``; UsageError naming the file."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in TRAJ_KEYS if k not in z.files]
+            if missing:
+                raise UsageError(f"--trajectories {path}: missing array(s) {', '.join(missing)}")
+            arrays = [z[k] for k in TRAJ_KEYS]
+    except FileNotFoundError:
+        raise UsageError(f"--trajectories {path}: no such file") from None
+    except IsADirectoryError:
+        raise UsageError(f"--trajectories {path}: is a directory") from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise UsageError(f"--trajectories {path}: not a readable .npz ({e})") from None
+    try:
+        trajs = mdp_mod.unpack_trajectories(*arrays)
+        irl.validate_trajectories(m, trajs)
+    except ValueError as e:
+        raise UsageError(f"--trajectories {path}: {e}") from None
+    return trajs
+
+
+def load(path: str | Path) -> tuple[mdp_mod.MDP, list[list[tuple[int, int]]]]:
+    """Read an exported problem back: the MDP (from the CSR parts) and the trajectories."""
+    import scipy.sparse as sp
+
+    with np.load(path, allow_pickle=False) as z:
+        S, A, _ = z["phi"].shape
+        T = sp.csr_matrix((z["T_data"], z["T_indices"], z["T_indptr"]), shape=(S * A, S))
+        m = mdp_mod.MDP(
+            T=T,
+            phi=z["phi"],
+            p0=z["p0"],
+            gamma=float(z["gamma"]),
+            action_names=tuple(str(x) for x in z["action_names"]),
+            feature_names=tuple(str(x) for x in z["feature_names"]),
+            true_weights=z["true_weights"],
+            states=z["states"],
+        )
+        trajs = mdp_mod.unpack_trajectories(*(z[k] for k in TRAJ_KEYS))
+    return m, trajs
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, type=Path, help="output .npz file")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--trajectories", type=Path, metavar="FILE", help=".npz with traj_states/actions/offsets")
+    src.add_argument("--synthetic", type=int, metavar="N", help="N synthetic expert episodes (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic episodes (default 0)")
+    p.add_argument("--max-debris", type=int, default=0, metavar="K", help="cut each trajectory to K sorts (0: all)")
+    p.add_argument("--uniform-start", action="store_true", help="uniform p0 instead of the expert's start state")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.synthetic is not None and args.synthetic < 1:
+        raise UsageError(f"--synthetic {args.synthetic}: need at least 1 episode")
+    if args.seed < 0:
+        raise UsageError(f"--seed {args.seed}: must be >= 0")
+    if args.max_debris < 0:
+        raise UsageError(f"--max-debris {args.max_debris}: must be >= 0")
+    out: Path = args.out
+    if out.is_dir():
+        raise UsageError(f"--out {out}: is a directory")
+    if not out.parent.exists():
+        raise UsageError(f"--out {out}: directory {out.parent} does not exist")
+    params = task.DEFAULT_PARAMS
+    m = mdp_mod.debris_mdp(params, start="uniform" if args.uniform_start else "robot")
+    if args.trajectories is not None:
+        trajs = read_trajectories(args.trajectories, m)
+        if args.max_debris > 0:
+            trajs = [mdp_mod.cut_to_debris(m, t, args.max_debris) for t in trajs]
+        source = str(args.trajectories)
+    else:
+        n = 1 if args.synthetic is None else args.synthetic
+        trajs = synthetic_trajectories(m, n, args.seed, params, max_debris=args.max_debris)
+        source = f"{n} synthetic (seed {args.seed})"
+    write(out, problem_arrays(m, trajs, params))
+    steps = sum(len(t) for t in trajs)
+    print(
+        f"wrote {out}: {m.n_states} states, {m.n_actions} actions, {m.n_features} features, "
+        f"{len(trajs)} trajectories ({steps} steps) from {source}"
+    )
+    return EXIT_OK

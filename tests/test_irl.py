@@ -1,0 +1,168 @@
+"""MaxEnt IRL: the exact gradient, recovery on small MDPs, the debris targets, bad
+demonstrations; ILE and policy divergence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from protocols import task
+from services.planner import irl, measures, solve
+from services.planner import mdp as M
+
+
+def chain(gamma: float) -> M.MDP:
+    """Four states in a line and a 'done' state 4; actions left / right / stay; features:
+    delivered (stay in state 3, which ends the task) and moving (left or right). Like the
+    debris task, the finished state is absorbing and staying there has no features.
+
+    (s, left):  0.8 -> max(s-1, 0), 0.2 -> s        for s in 0..3
+    (s, right): 0.8 -> min(s+1, 3), 0.2 -> s        for s in 0..3
+    (s, stay):  1.0 -> s for s in 0..2;  (3, stay): 1.0 -> 4 (delivered)
+    (4, any):   1.0 -> 4
+    """
+    S, A = 5, 3
+    T = np.zeros((S, A, S))
+    for s in range(4):
+        T[s, 0, max(s - 1, 0)] += 0.8
+        T[s, 0, s] += 0.2
+        T[s, 1, min(s + 1, 3)] += 0.8
+        T[s, 1, s] += 0.2
+        T[s, 2, s] = 1.0
+    T[3, 2] = 0.0
+    T[3, 2, 4] = 1.0
+    T[4, :, 4] = 1.0
+    phi = np.zeros((S, A, 2))
+    phi[3, 2, 0] = 1.0
+    phi[:, :2, 1] = 1.0
+    return M.from_dense(T, phi, gamma, p0=np.eye(S)[0], true_weights=np.array([1.0, -0.1]))
+
+
+def rollouts(m: M.MDP, policy: np.ndarray, starts: list[int], rng: np.random.Generator) -> list:
+    """Play ``policy`` from each start until the done state 4."""
+    Td = m.dense_T()
+    out = []
+    for s0 in starts:
+        s, traj = s0, []
+        while s != 4:
+            a = int(policy[s])
+            traj.append((s, a))
+            s = int(rng.choice(m.n_states, p=Td[s, a]))
+        out.append(traj)
+    return out
+
+
+@pytest.mark.parametrize("gamma", [0.0, 0.5, 0.9])
+def test_gradient_matches_finite_differences(gamma: float, rng: np.random.Generator) -> None:
+    S, A, K = 4, 3, 3
+    T = rng.dirichlet(np.ones(S), size=(S, A))
+    phi = rng.normal(size=(S, A, K))
+    m = M.from_dense(T, phi, gamma)
+    trajs = [[(int(rng.integers(S)), int(rng.integers(A))) for _ in range(6)] for _ in range(3)]
+    f_emp, p0 = irl.empirical_statistics(m, irl.validate_trajectories(m, trajs))
+    obj = irl.Objective(m, f_emp, p0, l2=0.05, tol=1e-13)
+    theta = rng.normal(size=K)
+    _, grad = obj(theta)
+    h = 1e-5
+    fd = np.array([(obj(theta + h * e)[0] - obj(theta - h * e)[0]) / (2 * h) for e in np.eye(K)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7)
+
+
+def test_empirical_counts_are_discounted_per_trajectory() -> None:
+    m = chain(0.5)
+    # trajectory 0: (2, right), (3, stay) -> moving 1, delivered 0.5; trajectory 1: (0, left) twice -> moving 1.5
+    f, p0 = irl.empirical_statistics(m, irl.validate_trajectories(m, [[(2, 1), (3, 2)], [(0, 0), (0, 0)]]))
+    np.testing.assert_allclose(f, [0.5 / 2, 2.5 / 2])
+    np.testing.assert_allclose(p0, [0.5, 0.0, 0.5, 0.0, 0.0])
+
+
+def test_recovers_the_expert_policy_on_a_small_mdp(rng: np.random.Generator) -> None:
+    m = chain(0.9)
+    tr = measures.truth(m)
+    assert tr.policy[:4].tolist() == [1, 1, 1, 2]  # go right, deliver
+    trajs = rollouts(m, tr.policy, [0, 1, 2, 0], rng)
+    res = irl.maxent_irl(m, trajs)
+    assert res.converged
+    div = measures.policy_divergence(tr, res.greedy_policy)
+    assert div.pct == 0.0 and div.strict_pct == 0.0
+    assert res.weights[0] > 0 > res.weights[1]
+    total, per_state = measures.ile(m, tr, res.greedy_policy)
+    assert total == pytest.approx(0.0, abs=1e-9) and per_state.shape == (5,)
+    np.testing.assert_allclose(res.soft_policy.sum(axis=1), 1.0)
+
+
+def test_debris_irl_meets_the_issue_targets(rng: np.random.Generator) -> None:
+    """One 12-debris demonstration (targets: <= 0.5 % divergence), and cut to 5 debris (<= 1.7 %)."""
+    m = M.debris_mdp()
+    tr = measures.truth(m)
+    demo = M.expert_episode(tr.policy, rng)
+    full = irl.maxent_irl(m, [demo])
+    assert full.converged
+    div = measures.policy_divergence(tr, full.greedy_policy, measures.visited_states([demo]))
+    assert div.pct <= 0.5 and div.visited_pct <= 0.5
+    assert div.n_visited < 216
+    assert measures.ile(m, tr, full.greedy_policy)[0] < 1.0
+    w = full.weights
+    assert w[0] > 0 and w[1] > 0 and w[4] < 0  # correct sorting rewarded, actions penalised
+    five = M.cut_to_debris(m, demo, 5)
+    res5 = irl.maxent_irl(m, [five])
+    assert measures.policy_divergence(tr, res5.greedy_policy).pct <= 1.7
+
+
+def test_divergence_counts_ties_as_agreement() -> None:
+    """A learned action that ties with the expert's argmax is not a divergence; the strict
+    figure counts it."""
+    m = M.debris_mdp()
+    tr = measures.truth(m)
+    tied = np.flatnonzero(tr.optimal.sum(axis=1) > 1)
+    assert tied.size > 0.2 * 216  # DESIGN: many states have tied optimal actions
+    other = tr.policy.copy()
+    for s in tied:
+        other[s] = next(a for a in np.flatnonzero(tr.optimal[s]) if a != tr.policy[s])
+    d = measures.policy_divergence(tr, other)
+    assert d.pct == 0.0 and d.strict_pct == pytest.approx(100 * tied.size / 216)
+    assert measures.ile(m, tr, other)[0] == pytest.approx(0.0, abs=1e-6)
+    s0 = int(np.argmax(m.p0))
+    noop = tr.policy.copy()
+    noop[s0] = task.NOOP  # never leaving the start loses the whole task's value there
+    d = measures.policy_divergence(tr, noop, visited=[s0])
+    assert d.pct == pytest.approx(100 / 216) and d.visited_pct == 100.0
+    total, per_state = measures.ile(m, tr, noop)
+    assert per_state[s0] == pytest.approx(tr.V[s0]) and total >= per_state[s0]
+
+
+@pytest.mark.parametrize(
+    ("trajs", "message"),
+    [
+        ([[(0, 1)], [(1, 2), (5, 8)]], "trajectory 1 step 1: unknown action 8"),
+        ([[(0, 1), (3, "fly")]], "trajectory 0 step 1: unknown action 'fly'"),
+        ([[(216, 0)]], "trajectory 0 step 0: state 216 is out of range 0..215"),
+        ([[(0, 0)], [(-1, 0)]], "trajectory 1 step 0: state -1 is out of range"),
+        ([[(0, 0)], []], "trajectory 1: is empty"),
+        ([], "no trajectories"),
+        ([[(0, 0), (1.5, 0)]], "trajectory 0 step 1: state 1.5 is not an integer"),
+    ],
+)
+def test_bad_trajectories_get_a_clear_error(trajs: list, message: str) -> None:
+    m = M.debris_mdp()
+    with pytest.raises(irl.TrajectoryError, match=message.replace("(", r"\(").replace(".", r"\.")) as e:
+        irl.maxent_irl(m, trajs)
+    assert isinstance(e.value, ValueError)
+
+
+def test_action_names_are_accepted() -> None:
+    m = M.debris_mdp()
+    s = task.state_index((3, 6, 0, 0, 0))
+    arr = irl.validate_trajectories(m, [[(s, "goto_pickup"), (s, "noop")]])
+    assert arr[0].tolist() == [[s, task.GOTO_PICKUP], [s, task.NOOP]]
+
+
+def test_soft_policy_is_near_greedy_after_learning() -> None:
+    """The learned MaxEnt policy puts most mass on the greedy action along the demonstration."""
+    m = M.debris_mdp()
+    tr = measures.truth(m)
+    demo = M.expert_episode(tr.policy, np.random.default_rng(3))
+    res = irl.maxent_irl(m, [demo])
+    on_path = np.array([res.soft_policy[s, a] for s, a in demo])
+    assert np.median(on_path) > 0.9
+    assert solve.greedy_policy(res.Q).tolist() == res.greedy_policy.tolist()
