@@ -1,0 +1,179 @@
+"""``apprentice bench bayes``: Bayes-adaptive sampling, thesis table 4.2 style.
+
+Mean (over seeds) L∞ every 100 episodes for random and active sampling and
+for every tying option of the count model (``services.planner.bayes``), with the
+abstract sampler (collision with p = 0.95, the thesis's true model), plus the
+abstract sampler's episodes/s. The expert acts by the optimal policy of the
+true reward.
+
+The physics columns plug in through :func:`sampler_columns`: give it a
+``factory(seed) -> Sampler`` (e.g. a sandbox client) and that sampler's true
+collision probabilities per cell (estimated once from a large sample), and it
+returns the same columns as the abstract ones below.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from protocols import task
+from protocols.service import UsageError
+from services.bench.common import emit
+from services.planner import bayes, measures
+from services.planner import mdp as mdp_mod
+
+THESIS_LINF_MEAN = [0.112499, 0.070754, 0.046153, 0.035436, 0.031640, 0.025816, 0.024438, 0.024876, 0.019078, 0.017786]
+"""Thesis table 4.2, column "Mean" (100..1000 episodes, 5 trials)."""
+HEADLINE_TIE: bayes.Tie = "all"
+"""The tie reported as ``linf_mean`` / ``linf_active_mean``: the abstract true model has one
+collision probability for all of S_I x A_I (the other ties are reported beside it)."""
+
+
+def sampler_columns(
+    name: str,
+    factory: bayes.SamplerFactory,
+    true_collision: np.ndarray | float,
+    *,
+    expert_policy: np.ndarray,
+    space: bayes.InteractionSpace | None = None,
+    seeds: Sequence[int] = (0, 1, 2, 3, 4),
+    episodes: int = 1000,
+    every: int = 100,
+    depth: int = 3,
+    ties: Sequence[bayes.Tie] = bayes.TIES,
+) -> dict[str, Any]:
+    """``{tie: {"linf_mean", "linf_active_mean", "linf_next_state_mean", "linf_active_next_state_mean",
+    "linf_final_per_seed", "linf_active_final_per_seed", "transitions_mean", "wall_s"}}`` for one sampler."""
+    space = bayes.InteractionSpace() if space is None else space
+    factor = bayes.no_collision_factor(space, expert_policy)
+    out: dict[str, Any] = {}
+    for tie in ties:
+        cols = {
+            active: bayes.linf_table(
+                f"{name}/{tie}/{'active' if active else 'random'}",
+                factory,
+                space,
+                expert_policy,
+                true_collision,
+                seeds=seeds,
+                episodes=episodes,
+                every=every,
+                depth=depth,
+                tie=tie,
+                active=active,
+                factor=factor,
+            )
+            for active in (False, True)
+        }
+        out[tie] = {
+            "episodes": cols[False].episodes,
+            "linf_mean": cols[False].linf_mean,
+            "linf_active_mean": cols[True].linf_mean,
+            "linf_next_state_mean": cols[False].linf_next_state_mean,
+            "linf_active_next_state_mean": cols[True].linf_next_state_mean,
+            "linf_final_per_seed": [row[-1] for row in cols[False].per_seed],
+            "linf_active_final_per_seed": [row[-1] for row in cols[True].per_seed],
+            "transitions_mean": cols[False].transitions_mean,
+            "wall_s": cols[False].wall_s + cols[True].wall_s,
+        }
+    return out
+
+
+def episodes_per_second(
+    sampler: bayes.Sampler, expert_policy: np.ndarray, space: bayes.InteractionSpace, n: int, seed: int = 0
+) -> float:
+    """Episodes/s of ``sampler`` alone (uniform S_I starts, 3 uniform A_I actions)."""
+    rng = np.random.default_rng(seed)
+    acts = list(space.actions)
+    starts = [tuple(int(v) for v in task.joint_of(int(j))) for j in rng.choice(space.states, size=n)]
+    learner = rng.choice(acts, size=(n, 3)).tolist()
+    t0 = time.perf_counter()
+    for s, a in zip(starts, learner, strict=True):
+        sampler.sample_episode(s, expert_policy, a, rng)
+    return n / (time.perf_counter() - t0)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seeds", type=int, default=5, help="seeds per column (default 5)")
+    p.add_argument("--episodes", type=int, default=1000, help="episodes per run (default 1000)")
+    p.add_argument("--every", type=int, default=100, help="measure L∞ every N episodes (default 100)")
+    p.add_argument("--depth", type=int, default=3, help="look-ahead depth d (default 3)")
+    p.add_argument("--p-collision", type=float, default=0.95, help="abstract sampler's P(collision) (0.95)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.seeds < 1:
+        raise UsageError(f"--seeds {args.seeds}: need at least 1")
+    if args.every < 1 or args.episodes < args.every:
+        raise UsageError(f"--episodes {args.episodes} / --every {args.every}: need episodes >= every >= 1")
+    if args.depth < 1:
+        raise UsageError(f"--depth {args.depth}: need at least 1")
+    if not 0.0 <= args.p_collision <= 1.0:
+        raise UsageError(f"--p-collision {args.p_collision}: not a probability")
+    t0 = time.perf_counter()
+    expert_policy = measures.truth(mdp_mod.debris_mdp()).policy
+    space = bayes.InteractionSpace()
+    sampler = bayes.AbstractSampler(p_collision=args.p_collision)
+    cols = sampler_columns(
+        "abstract",
+        lambda _seed: sampler,
+        sampler.true_collision(space),
+        expert_policy=expert_policy,
+        space=space,
+        seeds=range(args.seeds),
+        episodes=args.episodes,
+        every=args.every,
+        depth=args.depth,
+    )
+    eps = episodes_per_second(sampler, expert_policy, space, 5000)
+    head = cols[HEADLINE_TIE]
+    figures: dict[str, Any] = {
+        "sampler": "abstract",
+        "p_collision": args.p_collision,
+        "seeds": args.seeds,
+        "episodes": head["episodes"],
+        "tie": HEADLINE_TIE,
+        "linf_mean": head["linf_mean"],
+        "linf_active_mean": head["linf_active_mean"],
+        "linf_mean_at_end": head["linf_mean"][-1],
+        "linf_active_mean_at_end": head["linf_active_mean"][-1],
+        "ties": cols,
+        "thesis_linf_mean": THESIS_LINF_MEAN,
+        "abstract_episodes_per_s": eps,
+        "transitions_per_episode": head["transitions_mean"] / args.episodes,
+        "wall_s": time.perf_counter() - t0,
+    }
+    if args.json:
+        emit(figures, as_json=True, title="")
+        return 0
+    print(
+        f"Bayes-adaptive sampling, abstract sampler (P(collision) = {args.p_collision}), "
+        f"mean L∞ over {args.seeds} seeds; random / active sampling per tie"
+    )
+    names = [f"{t}/{m}" for t in cols for m in ("rnd", "act")]
+    print("episodes " + " ".join(f"{n:>18}" for n in names) + f" {'thesis':>10}")
+    for i, ep in enumerate(head["episodes"]):
+        row = []
+        for t in cols:
+            row += [cols[t]["linf_mean"][i], cols[t]["linf_active_mean"][i]]
+        k = ep // 100 - 1
+        thesis = THESIS_LINF_MEAN[k] if ep % 100 == 0 and 0 <= k < len(THESIS_LINF_MEAN) else float("nan")
+        print(f"{ep:>8} " + " ".join(f"{v:>18.4f}" for v in row) + f" {thesis:>10.4f}")
+    emit(
+        {
+            "tie (headline)": HEADLINE_TIE,
+            "linf_mean_at_end": head["linf_mean"][-1],
+            "linf_active_mean_at_end": head["linf_active_mean"][-1],
+            "abstract_episodes_per_s": eps,
+            "transitions_per_episode": figures["transitions_per_episode"],
+            "wall_s": figures["wall_s"],
+        },
+        as_json=False,
+        title="summary",
+    )
+    return 0
