@@ -18,7 +18,7 @@ from protocols import task
 from protocols.messages import DebrisInfo, RobotState, World
 
 from .pursuit import Localiser
-from .skills import FAILED, HOLD, RUNNING, Cmd, Obs, RobotContext, Skill, make_skill
+from .skills import FAILED, HOLD, RUNNING, STOP, Cmd, Obs, RobotContext, Skill, make_skill
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,6 +151,7 @@ class Brain:
         self.idle_sent = False
         self.own: task.State | None = None
         self.counts = {"succeeded": 0, "failed": 0, "replans": 0}
+        self._rest_until = -1.0
         self.waiting = ""
         """Why the last tick held still for want of input ('' when it did not)."""
 
@@ -164,6 +165,7 @@ class Brain:
         self.own = None
         self.localiser.reset()
         self.ctx.chosen_ball = -1
+        self._rest_until = -1.0
         self.behaviour.new_episode(episode)
 
     def tick(self, state: RobotState | None, world: World | None, dt: float) -> tuple[Cmd, list[Report]]:
@@ -206,6 +208,8 @@ class Brain:
             if status != RUNNING:
                 reports.append(self._end(obs, status, self.skill.detail))
             return (cmd, reports)
+        if obs.t < self._rest_until:
+            return (STOP, reports)
 
         idle_why = ""
         if self.behaviour.role == "idle":
@@ -243,6 +247,10 @@ class Brain:
             detail=detail,
             replans=sk.replans,
         )
+        if status == FAILED and obs.t - sk.t0 < self.ctx.config.noop_s:
+            # failed at once (a precondition): the MDP state did not change and the
+            # policy would ask again next tick - wait a little instead of spinning
+            self._rest_until = obs.t + self.ctx.config.retry_s
         self.skill = None
         self.skill_state = None
         return rep

@@ -86,6 +86,8 @@ class SkillConfig:
     release_wait: float = 2.0
     drop_settle: float = 0.3
     noop_s: float = 0.5
+    retry_s: float = 1.0
+    """Wait before deciding again after an action failed at once (a precondition)."""
     max_replans: int = 4
     max_cross_track: float = 0.15
     stall_s: float = 3.0

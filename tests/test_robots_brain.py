@@ -212,10 +212,12 @@ def test_goto_with_arm_extended_fails_without_moving(info: WorldInfo) -> None:
     fw = FakeWorld(info, "expert", [x, y, math.pi], two_balls(info), ArmModel(URDF.read_text()))
     fw.joints = np.array([0.0, 0.9, 1.1, 1.1])  # extended
     start = list(fw.pose)
-    reports = run_episode(brain, fw, 5)
+    reports = run_episode(brain, fw, 13)
     assert [r.status for r in reports[:2]] == ["started", "failed"]
     assert "arm extended" in reports[1].detail
     assert np.allclose(fw.pose[:2], start[:2])
+    # the policy asks again, but only after a 1 s back-off, not every tick
+    assert [r.status for r in reports] == ["started", "failed", "started", "failed"]
     arm.close()
     fw.arm.close()
 
