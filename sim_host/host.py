@@ -10,7 +10,7 @@ Per tick ``k`` (docs/interfaces.md, "Time: the lockstep clock"):
 3. apply the answers - a robot without one is held still (base stopped, arm
    frozen) and a live controller that missed the tick gets one
    ``controller_timeout`` event per outage (while in an outage it is not
-   waited for; its next answer ends the outage) - step the physics one
+   waited for; any answer, even to an old tick, ends it) - step the physics one
    control period and ``k += 1``.
 
 With ``realtime`` the loop is paced to the wall clock instead: it waits at most
@@ -173,6 +173,10 @@ class SimHost:
         with self._lock:
             if cmd.tick != self.tick:
                 self.late_cmds += 1
+                if robot in self._outage and cmd.tick < self.tick:
+                    # a sign of life: wait for it again from the next tick on
+                    self._outage.discard(robot)
+                    log.info("controller of %s is back (answered tick %d late)", robot, cmd.tick)
                 return
             self._answered[robot] = cmd
             if self._expected and self._expected.issubset(self._answered):
@@ -227,6 +231,7 @@ class SimHost:
     def status(self) -> dict[str, object]:
         with self._lock:
             live = sorted(self._live)
+            outage = sorted(self._outage)
         return {
             "running": self.running,
             "tick": self.tick,
@@ -235,6 +240,7 @@ class SimHost:
             "rtf": round(self.rtf, 3),
             "live_controllers": live,
             "controller_timeouts": self.timeouts,
+            "outage": outage,
             "late_cmds": self.late_cmds,
             "bad_input": self.node.bad.total,
             "seed": self.world.seed,
