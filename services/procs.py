@@ -37,6 +37,7 @@ def spawn(
     argv: Sequence[str],
     *,
     env: Mapping[str, str] | None = None,
+    stdin: IO[Any] | int | None = None,
     stdout: IO[Any] | int | None = None,
     stderr: IO[Any] | int | None = None,
     cwd: str | None = None,
@@ -49,6 +50,7 @@ def spawn(
     return subprocess.Popen(
         list(argv),
         env=full_env,
+        stdin=stdin,
         stdout=stdout,
         stderr=stderr,
         cwd=cwd,
