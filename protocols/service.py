@@ -20,6 +20,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 
 from .node import Node
@@ -28,6 +29,25 @@ from .session import ConfigError, add_arguments, settings_from_args
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_USAGE = 2
+
+
+class StopEvent(threading.Event):
+    """The ``stop`` event handed to ``main``: ``wait()`` wakes at least every quarter second.
+
+    A signal may be delivered to one of zenoh's threads instead of the main
+    thread; Python then runs its handler only when the main thread next runs
+    bytecode, so a main thread parked in a plain ``Event.wait()`` could miss
+    SIGINT until some other signal arrived.
+    """
+
+    def wait(self, timeout: float | None = None) -> bool:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = 0.25 if deadline is None else min(0.25, deadline - time.monotonic())
+            if left <= 0:
+                return self.is_set()
+            if super().wait(left):
+                return True
 
 
 class UsageError(Exception):
@@ -68,7 +88,7 @@ def run_service(
     except ConfigError as e:
         print(f"{parser.prog}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    stop = threading.Event()
+    stop = StopEvent()
 
     def on_signal(signum: int, _frame: object) -> None:
         log.info("received %s, stopping", signal.Signals(signum).name)
