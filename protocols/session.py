@@ -127,7 +127,22 @@ def _from_file(path: Path) -> Settings:
         raise ConfigError(f"{path}: cannot read deploy file ({e.strerror})") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML ({e})") from None
+    if isinstance(raw.get("zenoh"), dict) and isinstance(raw["zenoh"].get("transport"), dict):
+        _anchor_paths(raw["zenoh"]["transport"], path.resolve().parent)
     return settings_from_dict(raw, source=str(path))
+
+
+_PATH_SUFFIXES = ("_file", "_certificate", "_private_key")
+
+
+def _anchor_paths(table: dict[str, Any], base: Path) -> None:
+    """File options under [zenoh.transport] (``dictionary_file``, TLS certificates and keys)
+    given as relative paths are relative to the deploy file, not to the working directory."""
+    for k, v in table.items():
+        if isinstance(v, dict):
+            _anchor_paths(v, base)
+        elif isinstance(v, str) and v and k.endswith(_PATH_SUFFIXES) and not Path(v).expanduser().is_absolute():
+            table[k] = str(base / v)
 
 
 def settings_from_dict(raw: dict[str, Any], *, source: str = "<dict>") -> Settings:
