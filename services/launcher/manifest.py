@@ -1,0 +1,360 @@
+"""Launch manifests: parsing and validation, with no I/O beyond reading the file.
+
+A manifest is a TOML file (or a dict, for the orchestrator) of services::
+
+    [defaults]                      # optional: any service field but module/command/args/after
+    respawn_delay = 0.5
+
+    [services.recorder]
+    module = "services.recorder"    # runs `python -m services.recorder ARGS --name recorder`
+    args = ["-o", "${log_dir}/toys.mcap"]
+    required = true                 # its failure fails the launch (exit code 1)
+
+    [services.toyA]
+    module = "services.toy"
+    args = ["--rate", "50", "--count", "100"]
+    after = ["recorder"]            # start once the recorder is ready
+    respawn = true
+    respawn_delay = 0.5             # doubles after each respawn, capped at respawn_delay_max
+    respawn_max_retries = 3         # -1: unlimited
+
+    [services.tool]
+    command = ["/usr/bin/env", "true"]   # any argv instead of a module
+    readiness = "none"              # ready once started (default "token")
+
+Service fields (defaults in :class:`ServiceSpec`): ``module`` or ``command``,
+``args``, ``env``, ``namespace``, ``host``, ``required``, ``respawn``,
+``respawn_delay``, ``respawn_delay_max``, ``respawn_max_retries``,
+``readiness`` (``"token"``: the service declares the liveliness token
+``<ns>/alive/service/<name>``, see ``protocols.node.Node.ready``; ``"none"``),
+``ready_timeout``, ``after``, ``name_arg`` (append ``--name NAME`` to the
+argv; default true for a module, false for a command), ``stop_sigint_timeout``
+and ``stop_sigterm_timeout`` (seconds before escalating to SIGTERM, then
+SIGKILL, at shutdown).
+
+``args``, ``command`` and ``env`` values may use ``${log_dir}``, ``${name}``,
+``${namespace}`` and ``${manifest_dir}``; the launcher fills them in.
+
+Every error is one :class:`ManifestError` whose message says the file, the
+service and the field, e.g. ``deploy/x.toml: services.toyA.respawn_delay:
+expected a number >= 0, got 'soon'``.
+"""
+
+from __future__ import annotations
+
+import math
+import shlex
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from protocols.keys import check_chunk, check_namespace
+from protocols.service import UsageError
+
+LOCAL_HOSTS = frozenset({"localhost", "local", "127.0.0.1", "::1"})
+"""``host`` values that this launcher starts; any other host is remote."""
+
+READINESS = ("token", "none")
+
+
+class ManifestError(UsageError):
+    """A manifest that cannot be used; the message names the file, service and field."""
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    """One service of a manifest: what to run and how to supervise it."""
+
+    name: str
+    module: str | None = None
+    command: tuple[str, ...] = ()
+    args: tuple[str, ...] = ()
+    env: Mapping[str, str] = field(default_factory=dict)
+    namespace: str | None = None
+    """Key namespace of this service (``None``: the launcher's)."""
+    host: str = "localhost"
+    required: bool = True
+    respawn: bool = False
+    respawn_delay: float = 1.0
+    """Seconds before the first respawn; doubled after each one."""
+    respawn_delay_max: float = 30.0
+    respawn_max_retries: int = 3
+    """Respawns allowed over the launch (-1: unlimited)."""
+    readiness: str = "token"
+    ready_timeout: float = 30.0
+    """Seconds from start until the readiness token must be there."""
+    after: tuple[str, ...] = ()
+    name_arg: bool | None = None
+    """Append ``--name NAME`` (None: only for ``module`` services)."""
+    stop_sigint_timeout: float = 5.0
+    stop_sigterm_timeout: float = 3.0
+
+    @property
+    def is_local(self) -> bool:
+        return self.host in LOCAL_HOSTS
+
+    @property
+    def passes_name(self) -> bool:
+        return self.module is not None if self.name_arg is None else self.name_arg
+
+    def argv(self, python: str) -> list[str]:
+        """The argv to run, before ``${...}`` substitution (``python``: the interpreter)."""
+        base = [python, "-m", self.module] if self.module is not None else list(self.command)
+        argv = [*base, *self.args]
+        if self.passes_name and "--name" not in self.args:
+            argv += ["--name", self.name]
+        return argv
+
+    def respawn_wait(self, respawns_done: int) -> float:
+        """Seconds to wait before respawn number ``respawns_done + 1`` (doubling, capped)."""
+        return min(self.respawn_delay * (2.0**respawns_done), max(self.respawn_delay_max, self.respawn_delay))
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """Services in manifest order (start order, subject to ``after``)."""
+
+    services: tuple[ServiceSpec, ...]
+    source: str = "<dict>"
+    """Where it came from: the file path or ``<dict>``."""
+    base_dir: Path = field(default_factory=Path.cwd)
+    """``${manifest_dir}``: the manifest file's directory."""
+
+    def __post_init__(self) -> None:
+        names = [s.name for s in self.services]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ManifestError(f"{self.source}: services: duplicate name(s) {dup}")
+
+    def get(self, name: str) -> ServiceSpec:
+        for s in self.services:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+    @property
+    def names(self) -> list[str]:
+        return [s.name for s in self.services]
+
+    def local(self) -> list[ServiceSpec]:
+        return [s for s in self.services if s.is_local]
+
+    def remote(self) -> list[ServiceSpec]:
+        return [s for s in self.services if not s.is_local]
+
+    def with_service(self, spec: ServiceSpec) -> Manifest:
+        """A copy with ``spec`` replacing the service of the same name (or appended)."""
+        out = [spec if s.name == spec.name else s for s in self.services]
+        if spec.name not in self.names:
+            out.append(spec)
+        return replace(self, services=tuple(out))
+
+
+# ------------------------------------------------------------------ parsing
+
+_SPEC_FIELDS = {f.name for f in fields(ServiceSpec)} - {"name"}
+_NOT_DEFAULTS = {"module", "command", "args", "after"}
+
+
+def load_manifest(path: str | Path) -> Manifest:
+    """Read and validate a manifest file; raises :class:`ManifestError`."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise ManifestError(f"{p}: manifest not found") from None
+    except IsADirectoryError:
+        raise ManifestError(f"{p}: is a directory, not a manifest file") from None
+    except OSError as e:
+        raise ManifestError(f"{p}: cannot read manifest ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise ManifestError(f"{p}: not a text file") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ManifestError(f"{p}: not valid TOML ({e})") from None
+    return manifest_from_dict(raw, source=str(p), base_dir=p.resolve().parent)
+
+
+def manifest_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", base_dir: Path | None = None) -> Manifest:
+    """Validate a manifest given as a dict (the TOML layout); raises :class:`ManifestError`.
+
+    ``{"services": {"sim": {"module": "sim_host", "args": [...]}, ...}, "defaults": {...}}``
+    """
+    if not isinstance(raw, Mapping):
+        raise ManifestError(f"{source}: a manifest must be a table")
+    unknown = set(raw) - {"services", "defaults"}
+    if unknown:
+        raise ManifestError(
+            f"{source}: unknown top-level key(s) {sorted(unknown)}; expected [services.NAME], [defaults]"
+        )
+    defaults = raw.get("defaults", {})
+    if not isinstance(defaults, Mapping):
+        raise ManifestError(f"{source}: defaults: must be a table")
+    bad_defaults = set(defaults) - (_SPEC_FIELDS - _NOT_DEFAULTS)
+    if bad_defaults:
+        raise ManifestError(
+            f"{source}: defaults.{sorted(bad_defaults)[0]}: not allowed in [defaults] "
+            f"(allowed: {', '.join(sorted(_SPEC_FIELDS - _NOT_DEFAULTS))})"
+        )
+    services = raw.get("services")
+    if services is None:
+        raise ManifestError(f"{source}: services: missing; add at least one [services.NAME] table")
+    if not isinstance(services, Mapping):
+        raise ManifestError(f"{source}: services: must be a table of [services.NAME] tables")
+    if not services:
+        raise ManifestError(f"{source}: services: empty; add at least one [services.NAME] table")
+    specs = []
+    for name, body in services.items():
+        where = f"{source}: services.{name}"
+        try:
+            check_chunk(str(name), "service name")
+        except ValueError as e:
+            raise ManifestError(f"{where}: {e}") from None
+        if not isinstance(body, Mapping):
+            raise ManifestError(f"{where}: must be a table")
+        merged: dict[str, Any] = {k: v for k, v in defaults.items()}
+        for k, v in body.items():
+            if k == "env" and isinstance(v, Mapping) and isinstance(merged.get("env"), Mapping):
+                merged["env"] = {**merged["env"], **v}
+            else:
+                merged[k] = v
+        specs.append(_service(str(name), merged, where))
+    m = Manifest(services=tuple(specs), source=source, base_dir=base_dir or Path.cwd())
+    _check_after(m)
+    return m
+
+
+def _service(name: str, d: Mapping[str, Any], where: str) -> ServiceSpec:
+    unknown = set(d) - _SPEC_FIELDS
+    if unknown:
+        k = sorted(unknown)[0]
+        raise ManifestError(f"{where}.{k}: unknown field (known: {', '.join(sorted(_SPEC_FIELDS))})")
+    module = d.get("module")
+    command = d.get("command")
+    if module is None and command is None:
+        raise ManifestError(f'{where}: needs module = "pkg.mod" or command = ["prog", ...]')
+    if module is not None and command is not None:
+        raise ManifestError(f"{where}: give module or command, not both")
+    kw: dict[str, Any] = {"name": name}
+    if module is not None:
+        if not isinstance(module, str) or not all(p.isidentifier() for p in module.split(".")):
+            raise ManifestError(f"{where}.module: expected a dotted module name, got {module!r}")
+        kw["module"] = module
+    else:
+        if isinstance(command, str):
+            try:
+                command = shlex.split(command)
+            except ValueError as e:
+                raise ManifestError(f"{where}.command: {e}") from None
+        kw["command"] = _strings(command, f"{where}.command")
+        if not kw["command"]:
+            raise ManifestError(f"{where}.command: must not be empty")
+    if "args" in d:
+        kw["args"] = _strings(d["args"], f"{where}.args")
+    if "env" in d:
+        env = d["env"]
+        if not isinstance(env, Mapping):
+            raise ManifestError(f'{where}.env: expected a table of NAME = "value"')
+        out = {}
+        for k, v in env.items():
+            if not isinstance(v, str | int | float) or isinstance(v, bool):
+                raise ManifestError(f"{where}.env.{k}: expected a string or number, got {type(v).__name__}")
+            out[str(k)] = str(v)
+        kw["env"] = out
+    if "namespace" in d:
+        ns = d["namespace"]
+        if not isinstance(ns, str):
+            raise ManifestError(f"{where}.namespace: expected a string")
+        try:
+            check_namespace(ns)
+        except ValueError as e:
+            raise ManifestError(f"{where}.namespace: {e}") from None
+        kw["namespace"] = ns
+    if "host" in d:
+        if not isinstance(d["host"], str) or not d["host"]:
+            raise ManifestError(f'{where}.host: expected a host name such as "localhost"')
+        kw["host"] = d["host"]
+    for b in ("required", "respawn"):
+        if b in d:
+            kw[b] = _bool(d[b], f"{where}.{b}")
+    if "name_arg" in d:
+        kw["name_arg"] = _bool(d["name_arg"], f"{where}.name_arg")
+    for f in ("respawn_delay", "respawn_delay_max", "stop_sigint_timeout", "stop_sigterm_timeout"):
+        if f in d:
+            kw[f] = _number(d[f], f"{where}.{f}", minimum=0.0)
+    if "ready_timeout" in d:
+        kw["ready_timeout"] = _number(d["ready_timeout"], f"{where}.ready_timeout", minimum=0.0, strict=True)
+    if "respawn_max_retries" in d:
+        v = d["respawn_max_retries"]
+        if not isinstance(v, int) or isinstance(v, bool) or v < -1:
+            raise ManifestError(f"{where}.respawn_max_retries: expected an integer >= 0 (or -1: unlimited), got {v!r}")
+        kw["respawn_max_retries"] = v
+    if "readiness" in d:
+        r = d["readiness"]
+        if r not in READINESS:
+            raise ManifestError(f"{where}.readiness: expected one of {', '.join(map(repr, READINESS))}, got {r!r}")
+        kw["readiness"] = r
+    if "after" in d:
+        after = d["after"]
+        if isinstance(after, str):
+            after = [after]
+        kw["after"] = _strings(after, f"{where}.after", numbers=False)
+    return ServiceSpec(**kw)
+
+
+def _check_after(m: Manifest) -> None:
+    names = set(m.names)
+    for s in m.services:
+        for dep in s.after:
+            if dep not in names:
+                raise ManifestError(f"{m.source}: services.{s.name}.after: unknown service {dep!r}")
+            if dep == s.name:
+                raise ManifestError(f"{m.source}: services.{s.name}.after: a service cannot wait for itself")
+    # cycles: depth-first search over `after`
+    state: dict[str, int] = {}
+    deps = {s.name: s.after for s in m.services}
+
+    def visit(n: str, path: list[str]) -> None:
+        state[n] = 1
+        for d in deps[n]:
+            if state.get(d) == 1:
+                cycle = [*path[path.index(d) :], d] if d in path else [n, d]
+                raise ManifestError(f"{m.source}: services.{n}.after: cycle {' -> '.join(cycle)}")
+            if d not in state:
+                visit(d, [*path, d])
+        state[n] = 2
+
+    for s in m.services:
+        if s.name not in state:
+            visit(s.name, [s.name])
+
+
+def _strings(v: Any, where: str, *, numbers: bool = True) -> tuple[str, ...]:
+    if not isinstance(v, list | tuple):
+        raise ManifestError(f"{where}: expected a list of strings, got {type(v).__name__}")
+    out = []
+    for i, x in enumerate(v):
+        if isinstance(x, str):
+            out.append(x)
+        elif numbers and isinstance(x, int | float) and not isinstance(x, bool):
+            out.append(str(x))
+        else:
+            raise ManifestError(f"{where}[{i}]: expected a string, got {type(x).__name__} {x!r}")
+    return tuple(out)
+
+
+def _bool(v: Any, where: str) -> bool:
+    if not isinstance(v, bool):
+        raise ManifestError(f"{where}: expected true or false, got {v!r}")
+    return v
+
+
+def _number(v: Any, where: str, *, minimum: float, strict: bool = False) -> float:
+    ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    if ok and (v > minimum if strict else v >= minimum):
+        return float(v)
+    rel = ">" if strict else ">="
+    raise ManifestError(f"{where}: expected a number {rel} {minimum:g}, got {v!r}")
