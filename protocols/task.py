@@ -263,6 +263,21 @@ def features(s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS) -> t
     return (rr, gg, rg, gr, penalty)
 
 
+def preference(s: Sequence[int]) -> tuple[int, ...]:
+    """Action indices in the order an agent prefers them among equally good ones.
+
+    The designer model makes gotos interchangeable on the rows they share (from
+    the table, goto_red and goto_green both move one row down), so a tie-break
+    decides which one an optimal agent names. This one heads for where it will
+    stop: the bin of the held colour, or the table with an empty hand - the
+    choice an observer can recover from where the motion ends. Other actions
+    follow in index order.
+    """
+    hand = int(s[2])
+    first = GOTO_RED if hand == H_RED else GOTO_GREEN if hand == H_GREEN else GOTO_PICKUP
+    return (first, *(a for a in range(N_ACTIONS) if a != first))
+
+
 def start_state(lane: int, params: TaskParams = DEFAULT_PARAMS) -> State:
     """A robot's start: its lane, ``start_row``, empty hand, arm closed, table full."""
     return (lane, params.start_row, H_NONE, ARM_CLOSED, NOT_EMPTY)

@@ -61,7 +61,9 @@ def value_iteration(
     ``tol * (1 - gamma) / gamma`` (so V is within ``tol`` of V*), or
     ``max_iter`` sweeps (for gamma = 1 on a model without proper termination).
     The greedy policy takes, among the actions within ``tie_tol`` of the best
-    Q, the lowest index - a deterministic tie-break.
+    Q, the first in :func:`protocols.task.preference` order (head for the
+    station where the motion will stop) when Q is over the debris MDP's
+    states, else the lowest index - a deterministic tie-break.
     """
     if T.ndim != 3 or T.shape[0] != T.shape[2] or T.shape[:2] != R.shape:
         raise ValueError(f"T {T.shape} and R {R.shape} do not fit T[s, a, s'], R[s, a]")
@@ -81,7 +83,13 @@ def value_iteration(
         if delta <= stop:
             break
     best = Q.max(axis=1, keepdims=True)
-    policy = np.argmax(Q >= best - tie_tol, axis=1).astype(np.int64)
+    ties = Q >= best - tie_tol
+    if (n_s, n_a) == (task.N_STATES, task.N_ACTIONS):
+        order = np.array([task.preference(task.state_of(i)) for i in range(n_s)])
+        first = np.argmax(np.take_along_axis(ties, order, axis=1), axis=1)
+        policy = order[np.arange(n_s), first].astype(np.int64)
+    else:
+        policy = np.argmax(ties, axis=1).astype(np.int64)
     return Solution(V, Q, policy, it)
 
 
