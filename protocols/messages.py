@@ -315,7 +315,8 @@ class TransitionCounts:
 
 @message("apprentice.BestResponse", 1)
 class BestResponse:
-    """π_L over the joint state space: one learner action index per joint state."""
+    """π_L over the joint state space: one learner action index per joint state;
+    with ``episode`` > 0 the learner uses it in that sim episode only."""
 
     actions: bytes = F(max_len=N_JOINT_STATES)
     iterations: int = F(default=0, lo=0)
@@ -330,6 +331,7 @@ class PlannerRequest:
     command: str = F(choices=("irl", "sample", "best_response", "status"))
     seed: int = F(default=0, lo=0)
     max_debris: int = F(default=0, lo=0, doc="cut the trajectory to the first N debris (0: all)")
+    episode: int = F(default=0, lo=0, doc="best_response: the sim episode the policy is for (0: any)")
 
 
 # ---------------------------------------------------------------- orchestrator

@@ -81,13 +81,16 @@ class LearnerBehaviour(Behaviour):
     ``actions[joint_index(j)]`` is the learner's action index for joint state
     ``j = (xE, yE, handE, armE, xL, yL, handL, armL, empty)``; ``empty`` is the
     learner's own view of the table. Holds still until both a policy and the
-    expert's state have arrived.
+    expert's state have arrived. A policy published for a sim episode (its
+    ``episode`` field) is used in that episode only, so a parked learner never
+    acts on the previous trial's policy while the expert works alone.
     """
 
     role = "learner"
 
     def __init__(self) -> None:
         self.actions: bytes | None = None
+        self.policy_episode: int | None = None
         self.expert: tuple[int, ...] | None = None
         self.expert_episode: int | None = None
         self.episode: int | None = None
@@ -95,12 +98,14 @@ class LearnerBehaviour(Behaviour):
     def new_episode(self, episode: int) -> None:
         self.episode = episode
 
-    def set_policy(self, actions: bytes) -> None:
+    def set_policy(self, actions: bytes, episode: int | None = None) -> None:
+        """π_L; with ``episode`` it applies in that sim episode only."""
         if len(actions) != task.N_JOINT_STATES:
             raise ValueError(f"best response needs {task.N_JOINT_STATES} actions, got {len(actions)}")
         if max(actions) >= task.N_ACTIONS:
             raise ValueError("best response holds an action index out of range")
         self.actions = bytes(actions)
+        self.policy_episode = episode
 
     def set_expert(self, state: Sequence[int], episode: int | None = None) -> None:
         """The observer's MdpState of the expert; with ``episode`` given it counts only
@@ -119,6 +124,8 @@ class LearnerBehaviour(Behaviour):
     def choose(self, own: task.State) -> int | None:
         j = self.joint_state(own)
         if self.actions is None or j is None:
+            return None
+        if self.policy_episode is not None and self.episode is not None and self.policy_episode != self.episode:
             return None
         return int(self.actions[task.joint_index(j)])
 

@@ -210,7 +210,7 @@ class Controller:
         if isinstance(beh, LearnerBehaviour):
             with self._inputs:
                 try:
-                    beh.set_policy(msg.actions)
+                    beh.set_policy(msg.actions, msg.episode if msg.episode > 0 else None)
                 except ValueError as e:
                     self.node.log.warning("ignored %s: %s", self.keys.planner_policy, e)
                     return

@@ -112,8 +112,7 @@ def figure_team_histogram(metrics: dict[str, Any], out: Path) -> Path:
     ax.set_xticks(range(0, n + 1))
     pct = 100.0 * np.mean([c > 10 for c in sorted_correct]) if sorted_correct else float("nan")
     ax.set_title(
-        f"Team accuracy: > 10 sorted in {_fmt(pct, 0)} % of trials "
-        f"(thesis fig. 4.7: {THESIS['team_gt10_pct']:.0f} %)"
+        f"Team accuracy: > 10 sorted in {_fmt(pct, 0)} % of trials (thesis fig. 4.7: {THESIS['team_gt10_pct']:.0f} %)"
     )
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
@@ -166,6 +165,7 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
     dis_pct = 100.0 * disasters / len(team_sorted) if team_sorted else float("nan")
     exp_t = _mean(exp.get("sim_time_s", []))
     team_t = _mean([t for t, c in zip(team.get("sim_time_s", []), team_sorted, strict=False) if c >= n])
+
     def irl_mean(name: str, digits: int = 2) -> str:
         return _fmt(_mean(irl.get(name, [])), digits)
 

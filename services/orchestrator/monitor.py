@@ -1,0 +1,158 @@
+"""What the orchestrator watches during a phase: clock, world, events, skills.
+
+A :class:`PhaseMonitor` subscribes once and keeps per-episode tallies: debris
+sorted (correct or not) with the sim time of each, robot-robot contacts,
+faults and hard locks, failed skills and replans per robot, the clock's sim
+time and RTF. The orchestrator resets it when it starts a phase and reads a
+:class:`PhaseResult` when the phase ends.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+from protocols import messages as m
+from protocols.codec import Header
+from protocols.node import Node
+
+
+@dataclass
+class PhaseResult:
+    """The outcome of one phase (one sim episode)."""
+
+    episode: int
+    sorted_correct: int = 0
+    sorted_wrong: int = 0
+    on_floor: int = 0
+    sim_time_s: float = 0.0
+    sim_time_at_sort_s: list[float] = field(default_factory=list)
+    """Sim time of each correct sort, in order."""
+    contacts: int = 0
+    faults: int = 0
+    hard_lock: bool = False
+    failed_skills: dict[str, int] = field(default_factory=dict)
+    skills: dict[str, int] = field(default_factory=dict)
+    replans: dict[str, int] = field(default_factory=dict)
+    idle: set[str] = field(default_factory=set)
+    rtf: float = 0.0
+    wall_s: float = 0.0
+    ticks: int = 0
+    on_table: int = -1
+    held: int = 0
+    timed_out: bool = False
+
+    @property
+    def table_clear(self) -> bool:
+        """No debris left on the table or in a gripper."""
+        return self.on_table == 0 and self.held == 0
+
+
+class PhaseMonitor:
+    """Subscriptions of the orchestrator, tallied per episode."""
+
+    def __init__(self, node: Node, robots: tuple[str, ...]) -> None:
+        self.node = node
+        self.robots = robots
+        self._lock = threading.Lock()
+        self._changed = threading.Condition(self._lock)
+        self._episode = -1
+        self._result = PhaseResult(-1)
+        self._wall0 = time.monotonic()
+        self._t_first: float | None = None
+        k = node.keys
+        node.subscribe(k.clock, m.Clock, self._on_clock)
+        node.subscribe(k.world, m.World, self._on_world)
+        node.subscribe(k.events, m.Events, self._on_events)
+        for r in robots:
+            node.subscribe(k.robot_skill(r), m.Skill, self._on_skill)
+
+    def begin(self, episode: int) -> None:
+        """Start tallying ``episode`` (messages of other episodes are ignored)."""
+        with self._lock:
+            self._episode = episode
+            self._result = PhaseResult(episode)
+            self._wall0 = time.monotonic()
+            self._t_first = None
+
+    def snapshot(self) -> PhaseResult:
+        with self._lock:
+            r = self._result
+            r.wall_s = time.monotonic() - self._wall0
+            return r
+
+    def wait(self, predicate: object, timeout: float) -> bool:
+        """Wait until ``predicate(result)`` holds (re-checked on every message) or ``timeout`` wall s."""
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while True:
+                if predicate(self._result):  # type: ignore[operator]
+                    return True
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._changed.wait(min(left, 0.5))
+
+    # ------------------------------------------------------------ callbacks
+
+    def _on_clock(self, _k: str, _h: Header, c: m.Clock) -> None:
+        with self._changed:
+            if c.episode != self._episode:
+                return
+            r = self._result
+            r.sim_time_s = c.sim_time
+            r.ticks = c.tick
+            if self._t_first is None:
+                self._t_first = time.monotonic()
+            elif c.sim_time > 0:
+                wall = time.monotonic() - self._t_first
+                r.rtf = c.sim_time / wall if wall > 0 else 0.0
+            self._changed.notify_all()
+
+    def _on_world(self, _k: str, _h: Header, w: m.World) -> None:
+        with self._changed:
+            if w.episode != self._episode:
+                return
+            r = self._result
+            r.on_table = sum(1 for d in w.debris if d.where == "table")
+            r.held = sum(1 for d in w.debris if d.where == "held")
+            self._changed.notify_all()
+
+    def _on_events(self, _k: str, _h: Header, ev: m.Events) -> None:
+        with self._changed:
+            if ev.episode != self._episode:
+                return
+            r = self._result
+            for e in ev.events:
+                if e.kind == "sorted":
+                    if e.correct:
+                        r.sorted_correct += 1
+                        r.sim_time_at_sort_s.append(ev.sim_time)
+                    else:
+                        r.sorted_wrong += 1
+                elif e.kind == "floor":
+                    r.on_floor += 1
+                elif e.kind == "contact":
+                    r.contacts += 1
+                elif e.kind == "fault":
+                    r.faults += 1
+                elif e.kind == "trial_end":
+                    r.hard_lock = True
+            self._changed.notify_all()
+
+    def _on_skill(self, _k: str, _h: Header, s: m.Skill) -> None:
+        with self._changed:
+            if s.episode != self._episode:
+                return
+            r = self._result
+            if s.status in ("succeeded", "failed"):
+                r.skills[s.name] = r.skills.get(s.name, 0) + 1
+                r.replans[s.name] = r.replans.get(s.name, 0) + s.replans
+            if s.status == "failed":
+                r.failed_skills[s.name] = r.failed_skills.get(s.name, 0) + 1
+            if s.status == "idle":
+                r.idle.add(s.name)
+            elif s.status == "started":
+                r.idle.discard(s.name)
+            self._changed.notify_all()

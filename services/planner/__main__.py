@@ -1,0 +1,318 @@
+"""The learner's planner process: IRL, Bayes-adaptive sampling, best response.
+
+``python -m services.planner [--target expert] [--sampler abstract|physics] [--episodes N] ...``
+
+* Subscribes to the observer's trajectory of ``--target``. When a trajectory
+  arrives complete (the expert finished), it runs MaxEnt IRL and publishes a
+  ``RewardEstimate`` on ``<ns>/planner/reward`` - with ILE and policy
+  divergence when the true weights are configured for evaluation (default:
+  DESIGN.md's; ``--no-evaluate`` to learn blind).
+* Serves ``<ns>/planner/request`` (``PlannerRequest``): ``irl`` (on the latest
+  complete trajectory; ``max_debris`` cuts it), ``sample`` (Bayes-adaptive
+  counts with the expert on its IRL-derived policy; publishes
+  ``TransitionCounts`` on ``<ns>/planner/counts``), ``best_response``
+  (publishes ``BestResponse`` on ``<ns>/planner/policy``), ``status``. Each
+  reply's ``detail`` is a JSON object of the step's figures.
+
+The algorithms are the pure functions of :mod:`services.planner.pipeline`;
+this module only wires them to Zenoh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from protocols import messages as m
+from protocols.codec import Header
+from protocols.node import Node
+from protocols.service import EXIT_OK, EXIT_USAGE, run_service, service_parser
+from protocols.task import FEATURES, N_FEATURES, TaskParams, action_index, state_index
+
+from . import bayes, pipeline
+from .best_response import InteractionConfig
+from .irl import TrajectoryError
+from .mdp import MDP, debris_mdp
+
+
+def _clean(x: Any) -> Any:
+    """JSON-safe figures (NaN -> None)."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    return x
+
+
+@dataclass
+class PlannerState:
+    """What the planner has learned so far (guarded by ``lock``)."""
+
+    trajectories: dict[int, list[tuple[int, int]]] = field(default_factory=dict)
+    latest_episode: int = -1
+    reward: pipeline.RewardReport | None = None
+    reward_episode: int = -1
+    sampling: bayes.SamplingResult | None = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class Planner:
+    """Wires :mod:`services.planner.pipeline` to the planner's keys."""
+
+    def __init__(self, node: Node, args: argparse.Namespace) -> None:
+        self.node = node
+        self.args = args
+        self.params = TaskParams()
+        self.mdp: MDP = debris_mdp(self.params, lane=self.params.expert_lane)
+        self.true_weights = None if args.no_evaluate else np.asarray(self.params.true_weights, dtype=float)
+        self.state = PlannerState()
+        self.work = threading.Lock()  # one planning step at a time
+        k = node.keys
+        self.pub_reward = node.publisher(k.planner_reward)
+        self.pub_counts = node.publisher(k.planner_counts)
+        self.pub_policy = node.publisher(k.planner_policy)
+        self._sampler: bayes.Sampler | None = None
+
+    def start(self) -> None:
+        k = self.node.keys
+        self.node.subscribe(k.trajectory(self.args.target), m.Trajectory, self.on_trajectory)
+        self.node.queryable(k.planner_request, m.PlannerRequest, self.on_request)
+
+    # ------------------------------------------------------------ inputs
+
+    def on_trajectory(self, _key: str, _h: Header, t: m.Trajectory) -> None:
+        if not t.complete:
+            return
+        try:
+            steps = [(state_index(st.state), action_index(st.action)) for st in t.steps]
+        except ValueError as e:
+            self.node.log.warning("trajectory of episode %d refused: %s", t.episode, e)
+            return
+        with self.state.lock:
+            self.state.trajectories[t.episode] = steps
+            self.state.latest_episode = max(self.state.latest_episode, t.episode)
+        if self.args.auto:
+            threading.Thread(target=self._auto_irl, args=(t.episode,), daemon=True).start()
+
+    def _auto_irl(self, episode: int) -> None:
+        try:
+            self.irl(episode, 0)
+        except TrajectoryError as e:
+            self.node.log.warning("IRL on episode %d failed: %s", episode, e)
+
+    def on_request(self, _key: str, req: m.PlannerRequest | None) -> m.Reply:
+        assert req is not None
+        try:
+            if req.command == "status":
+                return self._reply(True, self.status())
+            if req.command == "irl":
+                with self.state.lock:
+                    ep = self.state.latest_episode
+                if ep < 0:
+                    return self._reply(False, {"error": "no complete trajectory yet"})
+                rep = self.irl(ep, req.max_debris)
+                return self._reply(True, {"episode": ep, **rep.figures()})
+            if req.command == "sample":
+                res = self.sample(req.seed)
+                return self._reply(
+                    True,
+                    {"episodes": res.episodes, "linf": res.linf, "transitions": res.transitions, "wall_s": res.wall_s},
+                )
+            if req.command == "best_response":
+                br = self.best_response(req.episode)
+                return self._reply(
+                    True,
+                    {
+                        "iterations": br.iterations,
+                        "build_s": br.build_s,
+                        "solve_s": br.solve_s,
+                        "converged": br.converged,
+                    },
+                )
+        except (TrajectoryError, RuntimeError, ValueError) as e:
+            return self._reply(False, {"error": f"{type(e).__name__}: {e}"})
+        return self._reply(False, {"error": f"unknown command {req.command}"})
+
+    @staticmethod
+    def _reply(ok: bool, detail: dict[str, Any]) -> m.Reply:
+        return m.Reply(ok=ok, detail=json.dumps(_clean(detail)))
+
+    # ------------------------------------------------------------ steps
+
+    def status(self) -> dict[str, Any]:
+        with self.state.lock:
+            return {
+                "trajectories": sorted(self.state.trajectories),
+                "reward_episode": self.state.reward_episode,
+                "has_counts": self.state.sampling is not None,
+            }
+
+    def irl(self, episode: int, max_debris: int) -> pipeline.RewardReport:
+        with self.state.lock:
+            traj = self.state.trajectories.get(episode)
+        if traj is None:
+            raise RuntimeError(f"no complete trajectory for episode {episode}")
+        with self.work:
+            rep = pipeline.learn_reward(self.mdp, [traj], max_debris=max_debris, true_weights=self.true_weights)
+        if max_debris == 0:
+            with self.state.lock:
+                self.state.reward = rep
+                self.state.reward_episode = episode
+            self.pub_reward.put(
+                m.RewardEstimate(
+                    weights=tuple(float(w) for w in rep.weights),
+                    features=FEATURES[:N_FEATURES],
+                    ile=rep.ile,
+                    policy_divergence_pct=rep.divergence_pct,
+                    policy_divergence_visited_pct=rep.divergence_visited_pct,
+                    strict_divergence_pct=rep.strict_divergence_pct,
+                    iterations=rep.iterations,
+                    n_steps=rep.n_steps,
+                    wall_s=rep.wall_s,
+                    policy=bytes(rep.policy.astype(np.uint8)),
+                    episode=episode,
+                )
+            )
+            self.node.log.info(
+                "IRL on episode %d: weights %s, divergence %.2f %%, ILE %.3f (%.3f s)",
+                episode,
+                np.round(rep.weights, 3).tolist(),
+                rep.divergence_pct,
+                rep.ile,
+                rep.wall_s,
+            )
+        return rep
+
+    def _reward(self) -> pipeline.RewardReport:
+        with self.state.lock:
+            rep = self.state.reward
+        if rep is None:
+            raise RuntimeError("no reward estimate yet: run 'irl' first")
+        return rep
+
+    def sampler(self) -> bayes.Sampler:
+        if self._sampler is None:
+            if self.args.sampler == "physics":
+                from .sandbox_client import PhysicsSampler
+
+                self._sampler = PhysicsSampler(self.node, wait_workers=self.args.worker_timeout)
+            else:
+                self._sampler = bayes.AbstractSampler(self.params, p_collision=self.args.p_collision)
+        return self._sampler
+
+    def true_collision(self) -> np.ndarray | float:
+        s = self.sampler()
+        if isinstance(s, bayes.AbstractSampler):
+            return s.true_collision(bayes.InteractionSpace(self.params))
+        return float("nan")  # the physics model's truth is estimated by the benchmark, not per trial
+
+    def sample(self, seed: int) -> bayes.SamplingResult:
+        rep = self._reward()
+        with self.work:
+            res = pipeline.learn_interactions(
+                self.sampler(),
+                rep.policy,
+                seed=seed,
+                true_collision=self.true_collision(),
+                params=self.params,
+                episodes=self.args.episodes,
+                depth=self.args.depth,
+                tie=self.args.tie,
+                active=self.args.active,
+            )
+        with self.state.lock:
+            self.state.sampling = res
+        self.pub_counts.put(
+            m.TransitionCounts(
+                sampler=self.args.sampler,
+                episodes=tuple(res.episodes),
+                linf=tuple(float(x) if math.isfinite(x) else -1.0 for x in res.linf),
+                collision_mean=tuple(float(x) for x in res.counts.collision_mean()),
+                wall_s=res.wall_s,
+            )
+        )
+        return res
+
+    def best_response(self, episode: int = 0) -> Any:
+        rep = self._reward()
+        with self.state.lock:
+            sampling = self.state.sampling
+        if sampling is None:
+            raise RuntimeError("no transition counts yet: run 'sample' first")
+        cfg = InteractionConfig(pickup_penalty=self.args.pickup_penalty, collision_penalty=self.args.collision_penalty)
+        with self.work:
+            br = pipeline.respond(self.mdp, rep.policy, rep.weights, sampling.counts, config=cfg, params=self.params)
+        self.pub_policy.put(
+            m.BestResponse(
+                actions=bytes(br.policy.astype(np.uint8)),
+                iterations=br.iterations,
+                wall_s=br.build_s + br.solve_s,
+                episode=episode,
+            )
+        )
+        self.node.log.info("best response: %d iterations, %.2f s", br.iterations, br.build_s + br.solve_s)
+        return br
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = service_parser("planner", "The learner's planner: IRL, Bayes-adaptive sampling, best response.")
+    p.add_argument("--target", default="expert", help="whose trajectory to learn from (default expert)")
+    p.add_argument(
+        "--sampler",
+        choices=("abstract", "physics"),
+        default="abstract",
+        help="abstract: the thesis's true model; physics: sim_host sandbox workers",
+    )
+    p.add_argument("--episodes", type=int, default=1000, help="sampled episodes per 'sample' (default 1000)")
+    p.add_argument("--depth", type=int, default=3, help="look-ahead d of an episode (default 3)")
+    p.add_argument(
+        "--tie",
+        choices=bayes.TIES,
+        default="action",
+        help="which cells share a Dirichlet (default action; see services/planner/bayes.py)",
+    )
+    p.add_argument("--active", action="store_true", help="active sampling (largest posterior variance first)")
+    p.add_argument("--p-collision", type=float, default=0.95, help="the abstract sampler's collision probability")
+    p.add_argument(
+        "--pickup-penalty",
+        type=float,
+        default=InteractionConfig().pickup_penalty,
+        help="designer reward of a learner pickup in S_I",
+    )
+    p.add_argument(
+        "--collision-penalty",
+        type=float,
+        default=InteractionConfig().collision_penalty,
+        help="designer reward of a collision, weighted by its learned probability",
+    )
+    p.add_argument("--no-evaluate", action="store_true", help="do not measure ILE/divergence against true weights")
+    p.add_argument("--no-auto", dest="auto", action="store_false", help="run IRL only on request")
+    p.add_argument("--worker-timeout", type=float, default=30.0, help="wait this long for sandbox workers (s)")
+    return p
+
+
+def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
+    if args.episodes < 1 or args.depth < 1:
+        print("planner: error: --episodes and --depth must be >= 1", file=sys.stderr)
+        return EXIT_USAGE
+    if not 0.0 <= args.p_collision <= 1.0:
+        print("planner: error: --p-collision must be a probability", file=sys.stderr)
+        return EXIT_USAGE
+    planner = Planner(node, args)
+    planner.start()
+    node.ready()
+    stop.wait()
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(run_service("planner", build_parser(), main))

@@ -1,0 +1,144 @@
+"""The learner's three planning steps composed (pure; no I/O).
+
+1. :func:`learn_reward` - MaxEnt IRL on the observed trajectories, measured
+   (ILE, policy divergence) against the true weights when they are known;
+2. :func:`learn_interactions` - Bayes-adaptive sampling of the interaction
+   space with the expert on its IRL-derived policy;
+3. :func:`respond` - the best response on the joint space.
+
+The planner process (:mod:`services.planner.__main__`), offline IRL
+(:mod:`services.planner.offline`) and the benchmarks call these, so every
+path measures the same thing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocols import task
+
+from . import bayes, best_response, measures
+from .irl import maxent_irl
+from .mdp import MDP, cut_to_debris
+
+
+@dataclass(frozen=True)
+class RewardReport:
+    """Learned ``weights[k]``, greedy ``policy[s]``, and - with true weights - ILE and divergence."""
+
+    weights: np.ndarray
+    policy: np.ndarray
+    iterations: int
+    converged: bool
+    wall_s: float
+    n_steps: int
+    ile: float = float("nan")
+    ile_per_state: np.ndarray | None = None
+    divergence_pct: float = float("nan")
+    divergence_visited_pct: float = float("nan")
+    strict_divergence_pct: float = float("nan")
+
+    def figures(self) -> dict[str, float | list[float]]:
+        return {
+            "weights": [float(w) for w in self.weights],
+            "ile": self.ile,
+            "policy_divergence_pct": self.divergence_pct,
+            "policy_divergence_visited_pct": self.divergence_visited_pct,
+            "strict_divergence_pct": self.strict_divergence_pct,
+            "ile_per_state_mean": float(np.mean(self.ile_per_state))
+            if self.ile_per_state is not None
+            else float("nan"),
+            "wall_s": self.wall_s,
+            "iterations": float(self.iterations),
+            "n_steps": float(self.n_steps),
+        }
+
+
+def learn_reward(
+    mdp: MDP,
+    trajectories: Sequence[Sequence[tuple[int, int]]],
+    *,
+    max_debris: int = 0,
+    true_weights: Sequence[float] | np.ndarray | None = None,
+    l2: float = 1e-3,
+) -> RewardReport:
+    """MaxEnt IRL on ``trajectories`` (each cut to its first ``max_debris`` sorts if > 0).
+
+    With ``true_weights`` (or ``mdp.true_weights``) the result is measured:
+    ILE over all states and tie-aware policy divergence over all and over
+    visited states. Raises :class:`services.planner.irl.TrajectoryError` on a
+    bad trajectory.
+    """
+    trajs = (
+        [cut_to_debris(mdp, t, max_debris) for t in trajectories] if max_debris > 0 else [list(t) for t in trajectories]
+    )
+    res = maxent_irl(mdp, trajs, l2=l2)
+    n_steps = sum(len(t) for t in trajs)
+    w = true_weights if true_weights is not None else mdp.true_weights
+    if w is None:
+        return RewardReport(res.weights, res.greedy_policy, res.iterations, res.converged, res.wall_s, n_steps)
+    tr = measures.truth(mdp, w)
+    ile, per_state = measures.ile(mdp, tr, res.greedy_policy)
+    div = measures.policy_divergence(tr, res.greedy_policy, measures.visited_states(trajs))
+    return RewardReport(
+        res.weights,
+        res.greedy_policy,
+        res.iterations,
+        res.converged,
+        res.wall_s,
+        n_steps,
+        ile=ile,
+        ile_per_state=per_state,
+        divergence_pct=div.pct,
+        divergence_visited_pct=div.visited_pct,
+        strict_divergence_pct=div.strict_pct,
+    )
+
+
+def learn_interactions(
+    sampler: bayes.Sampler,
+    expert_policy: np.ndarray,
+    *,
+    seed: int,
+    true_collision: np.ndarray | float,
+    params: task.TaskParams = task.DEFAULT_PARAMS,
+    episodes: int = 1000,
+    depth: int = 3,
+    tie: bayes.Tie = "action",
+    active: bool = False,
+    prior: Sequence[float] = (1.0, 1.0),
+) -> bayes.SamplingResult:
+    """Bayes-adaptive counts over S_I x A_I from ``episodes`` sampled episodes (seeded)."""
+    space = bayes.InteractionSpace(params)
+    return bayes.run_sampling(
+        space,
+        sampler,
+        expert_policy,
+        np.random.default_rng(seed),
+        true_collision=true_collision,
+        episodes=episodes,
+        depth=depth,
+        tie=tie,
+        active=active,
+        prior=prior,
+    )
+
+
+def respond(
+    mdp: MDP,
+    expert_policy: np.ndarray,
+    weights: np.ndarray,
+    counts: bayes.DirichletCounts,
+    *,
+    config: best_response.InteractionConfig | None = None,
+    params: task.TaskParams = task.DEFAULT_PARAMS,
+) -> best_response.BestResponse:
+    """π_L on the joint space: expert on ``expert_policy``, learned reward, learned collisions."""
+    cp = bayes.collision_table(counts, params)
+    jm = best_response.debris_joint_mdp(
+        mdp, expert_policy, weights, cp, config=config or best_response.InteractionConfig(), params=params
+    )
+    return best_response.best_response(jm)
