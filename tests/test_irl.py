@@ -166,3 +166,43 @@ def test_soft_policy_is_near_greedy_after_learning() -> None:
     on_path = np.array([res.soft_policy[s, a] for s, a in demo])
     assert np.median(on_path) > 0.9
     assert solve.greedy_policy(res.Q).tolist() == res.greedy_policy.tolist()
+
+
+# ---------------------------------------------------------------- apprentice bench irl
+
+
+def test_post_decision_mdp_for_state_only_learners() -> None:
+    from services.bench import irl as bench_irl
+
+    m = M.debris_mdp()
+    s0 = int(np.argmax(m.p0))
+    xs, P, F, terminal = bench_irl.post_decision(m, s0)
+    assert len(xs) == 496 and P.shape == (496, 496, 8) and F.shape == (496, 5)
+    np.testing.assert_allclose(P.sum(axis=1), 1.0)  # every (x, a') has a full successor distribution
+    for i in range(0, 496, 37):
+        s, a = xs[i]
+        np.testing.assert_array_equal(F[i], m.phi[s, a])
+        for j in np.flatnonzero(P[i, :, 2]):  # choosing label 2 lands in (s', 2)
+            assert xs[j][1] == 2 and P[i, j, 2] == pytest.approx(m.dense_T()[s, a, xs[j][0]])
+    for i in terminal:  # everything after a terminal state is "table and hand empty"
+        s, a = xs[i]
+        for s2 in np.flatnonzero(m.dense_T()[s, a]):
+            assert m.states[s2][4] == task.IS_EMPTY and m.states[s2][2] == task.H_NONE
+
+
+def test_bench_irl_json_with_a_tiny_budget(capsys: pytest.CaptureFixture[str]) -> None:
+    """With a 3 s budget irl-maxent's causal variant cannot finish one gradient step (it is
+    stopped, not waited for); its plain variant overflows to NaN on its first step."""
+    import json
+
+    from services import cli
+
+    assert cli.main(["bench", "irl", "--json", "--trials", "1", "--irl-maxent-budget", "3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["divergence_pct"] <= 0.5 and out["converged"]
+    assert out["irl_maxent_plain_finite"] is False
+    assert out["irl_maxent_converged"] is False and out["speedup_is_lower_bound"] is True
+    assert out["irl_maxent_wall_s"] <= 3.0 + 5.0  # the budget is enforced on the child
+    assert out["speedup_vs_irl_maxent"] == pytest.approx(out["irl_maxent_wall_s"] / out["wall_s"])
+    for key in ("irl_maxent_divergence_pct", "machine", "versions"):
+        assert key in out
