@@ -140,3 +140,20 @@ def test_bad_collision_tables_are_rejected() -> None:
         BR.debris_joint_mdp(m, pol, m.true_weights, cp)
     with pytest.raises(ValueError, match="expert_policy"):
         joint.factored_joint(m.T, np.full(216, 9), m.T)
+
+
+def test_learned_weight_scale_does_not_change_the_best_response(
+    real: tuple[M.MDP, measures.Truth, BR.BestResponse],
+) -> None:
+    """MaxEnt weights come at an arbitrary scale (hundreds); they are rescaled to the designer's
+    units before the interaction penalties apply, so x50 weights give the same answer."""
+    m, tr, br = real
+    cfg = BR.InteractionConfig()
+    np.testing.assert_allclose(cfg.scaled(50 * m.true_weights), m.true_weights)
+    assert BR.InteractionConfig(weight_scale=None).scaled(50 * m.true_weights)[0] == 500
+    space = B.InteractionSpace()
+    res = B.run_sampling(
+        space, B.AbstractSampler(), tr.policy, np.random.default_rng(0), true_collision=0.95, tie="all"
+    )
+    big = BR.best_response(BR.debris_joint_mdp(m, tr.policy, 50 * m.true_weights, B.collision_table(res.counts)))
+    assert (big.policy == br.policy).all()

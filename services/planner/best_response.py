@@ -7,7 +7,7 @@
   with the posterior-mean probability ``P_hat[j, a_L]`` (to the unchanged joint
   state), else factorised.
 * Reward: ``R_E(s_E, pi_E(s_E)) + R_L(s_L, a_L)``, each ``theta . phi`` with the
-  learned weights, everywhere; inside S_I plus the designer's interaction
+  learned weights (rescaled, :class:`InteractionConfig`), everywhere; inside S_I plus the designer's interaction
   penalties (:class:`InteractionConfig`): ``pickup_penalty`` for a learner
   pickup (the thesis's "very high negative reward" for picking in an
   interaction state) and ``collision_penalty * P_hat[j, a_L]`` (the expected
@@ -34,10 +34,26 @@ from .mdp import MDP
 
 @dataclass(frozen=True)
 class InteractionConfig:
-    """Designer rewards inside S_I (added to the learned reward)."""
+    """Designer rewards inside S_I (added to the learned reward), and the scale they are stated in.
+
+    MaxEnt IRL identifies the reward's direction, not its scale (the scale is the
+    inverse temperature of the soft policy: learned sort weights run into the
+    hundreds), and the greedy policy does not depend on it. So the learned weights
+    are rescaled to ``max_k |w_k| = weight_scale`` (DESIGN's correct-sort reward, 10)
+    before the penalties are added; ``weight_scale=None`` uses them as given.
+    """
 
     pickup_penalty: float = -50.0
     collision_penalty: float = -20.0
+    weight_scale: float | None = 10.0
+
+    def scaled(self, weights: np.ndarray) -> np.ndarray:
+        w = np.asarray(weights, dtype=float)
+        top = float(np.max(np.abs(w))) if w.size else 0.0
+        if self.weight_scale is None or top == 0.0:
+            return w
+        out: np.ndarray = w * (self.weight_scale / top)
+        return out
 
 
 @dataclass(frozen=True)
@@ -74,8 +90,8 @@ def debris_joint_mdp(
     if np.any(cp[~mask] != 0.0):
         raise ValueError("collision_prob must be 0 outside S_I")
     T = joint.factored_joint(mdp.T, expert_policy, mdp.T, collision_prob=cp)
-    R_e = mdp.reward(weights)
-    R_l = R_e if learner_weights is None else mdp.reward(learner_weights)
+    R_e = mdp.reward(config.scaled(weights))
+    R_l = R_e if learner_weights is None else mdp.reward(config.scaled(learner_weights))
     R = joint.joint_reward(R_e, expert_policy, R_l, n_expert_parts=task.N_ROBOT_PART, n_learner_parts=task.N_ROBOT_PART)
     R[mask, task.PICKUP] += config.pickup_penalty
     R[mask] += config.collision_penalty * cp[mask]
