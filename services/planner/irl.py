@@ -18,7 +18,7 @@ Objective (minimised with scipy's L-BFGS-B, value and gradient together)::
 is convex in ``theta`` and its gradient is exactly "expected minus empirical
 feature counts". For deterministic dynamics it equals minus the discounted
 log-likelihood ``sum_t gamma^t log pi_theta(a_t | s_t)`` of the demonstrations
-(a telescoping sum). A demonstration is taken to continue after its last step
+up to the tail term ``gamma^T V(s_T)`` (the sum telescopes). A demonstration is taken to continue after its last step
 with zero features - for the debris task, the expert idles (``noop``, whose
 features are all 0) once the table and its hand are empty.
 """
