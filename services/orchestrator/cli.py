@@ -1,0 +1,117 @@
+"""``apprentice run``: the whole pipeline, trial after trial, on the embedded default.
+
+Launches sim_host, the expert's and the learner's controllers, the observer,
+the planner and the recorder as separate processes (plus sandbox workers for
+``--sampler physics``), runs ``--trials`` trials and writes ``metrics.json``,
+``report.md``, PNG figures and ``recording.mcap`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from protocols.service import UsageError
+from protocols.session import add_arguments as add_zenoh_arguments
+from protocols.session import settings_from_args
+
+from .experiment import ExperimentError, RunConfig, run_experiment
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+    p.epilog = (
+        "Each trial: (1) the expert sorts alone while the observer watches, (2) MaxEnt IRL, "
+        "(3) Bayes-adaptive sampling, (4) best response, (5) expert and learner together, (6) metrics. "
+        "'--phase expert' runs only (1), for recordings that 'apprentice irl --from' learns from."
+    )
+    p.add_argument("--trials", type=int, default=3, help="number of trials")
+    p.add_argument("--seed", type=int, default=0, help="seed of trial 0 (trial t uses seed + t)")
+    p.add_argument("--out", type=Path, default=Path("runs/latest"), help="output directory")
+    p.add_argument("--phase", choices=("all", "expert"), default="all", help="the whole pipeline or the expert only")
+    p.add_argument(
+        "--sampler",
+        choices=("abstract", "physics"),
+        default="abstract",
+        help="Bayes-adaptive sampler: the thesis's abstract model or PyBullet sandbox workers",
+    )
+    p.add_argument("--workers", type=int, default=2, help="sandbox workers for --sampler physics")
+    p.add_argument("--episodes", type=int, default=1000, help="sampled episodes per trial")
+    p.add_argument(
+        "--tie",
+        choices=("none", "expert_action", "action", "all"),
+        default="action",
+        help="which interaction cells share a Dirichlet (services/planner/bayes.py)",
+    )
+    p.add_argument("--active", action="store_true", help="active sampling for the learner's counts")
+    p.add_argument("--n-debris", type=int, default=12, help="debris on the table")
+    p.add_argument("--no-record", dest="record", action="store_false", help="do not write recording.mcap")
+    p.add_argument("--expert-limit", type=float, default=1200.0, help="sim-s limit of an expert phase")
+    p.add_argument("--team-limit", type=float, default=900.0, help="sim-s limit of a team phase")
+    p.add_argument("--wall-limit", type=float, default=600.0, help="wall-s limit of any phase")
+    p.add_argument("--hub", default="tcp/127.0.0.1:7447", help="endpoint the run's services meet at")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
+    p.add_argument("--json", action="store_true", help="print metrics.json to stdout at the end")
+    add_zenoh_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.trials < 1:
+        raise UsageError("--trials must be >= 1")
+    if not 1 <= args.n_debris <= 64:
+        raise UsageError("--n-debris must be in 1..64")
+    if args.episodes < 100:
+        raise UsageError("--episodes must be >= 100 (L∞ is measured every 100 episodes)")
+    if args.workers < 1:
+        raise UsageError("--workers must be >= 1")
+    if args.out.exists() and not args.out.is_dir():
+        raise UsageError(f"--out {args.out}: exists and is not a directory")
+    cfg = RunConfig(
+        out=args.out,
+        trials=args.trials,
+        seed=args.seed,
+        phase=args.phase,
+        sampler=args.sampler,
+        n_debris=args.n_debris,
+        episodes=args.episodes,
+        tie=args.tie,
+        active=args.active,
+        workers=args.workers,
+        record=args.record,
+        expert_limit_s=args.expert_limit,
+        team_limit_s=args.team_limit,
+        wall_limit_s=args.wall_limit,
+        hub=args.hub,
+        settings=settings_from_args(args),
+        progress=args.progress,
+    )
+    try:
+        metrics = run_experiment(cfg)
+    except ExperimentError as e:
+        print(f"apprentice run: failed: {e}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(metrics))
+    else:
+        summarise(metrics, args.out)
+    return 0
+
+
+def summarise(metrics: dict, out: Path) -> None:  # type: ignore[type-arg]
+    exp = metrics["expert"]
+    n = metrics["n_debris"]
+    print(f"{metrics['trials']} trial(s) in {metrics['wall_s']:.1f} s wall; outputs in {out}/")
+    print(
+        f"  expert alone: sorted {exp['sorted_correct']} of {n}; sim time {[round(t) for t in exp['sim_time_s']]} s;"
+        f" RTF {[round(r, 1) for r in exp['rtf']]}"
+    )
+    if "team" in metrics:
+        team, irl = metrics["team"], metrics["irl"]
+        print(f"  IRL: divergence {irl['policy_divergence_pct']} %, ILE {irl['ile']}")
+        print(
+            f"  team: sorted {team['sorted_correct']} of {n}; sim time {[round(t) for t in team['sim_time_s']]} s;"
+            f" collisions {team['collisions']}; disasters {team['disasters']}"
+        )
+    print(f"  report: {out / 'report.md'}")

@@ -1,0 +1,448 @@
+"""The experiment: per trial, the expert alone, IRL, sampling, best response, the team.
+
+:func:`run_experiment` launches the services of the run (sim_host, the two
+controllers, the observer, the planner, the recorder, and sandbox workers
+for the physics sampler) once, as separate processes under the launcher, and
+drives every trial over Zenoh only:
+
+1. reset (seed + trial) with the expert active and the learner parked; the
+   expert sorts while the observer watches; the phase ends when every debris
+   is accounted for (bin or floor), at a hard lock, or at the sim-time limit;
+2. IRL on the observer's trajectory (and again cut to 5 debris, for table 4.1);
+3. Bayes-adaptive sampling with the expert on its IRL-derived policy;
+4. reset with both robots; the best response, published for that episode;
+5. expert (unchanged, unaware) and learner together, ended as in 1;
+6. metrics.
+
+It writes ``metrics.json`` (DESIGN.md's fields and more), ``report.md`` with
+the figures, and ``recording.mcap`` in the output directory.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from protocols import messages as m
+from protocols.node import Node, QueryFailed
+from protocols.session import Settings
+from protocols.task import TaskParams
+
+from ..launcher import Launcher, LaunchFailed, manifest_from_dict
+from .monitor import PhaseMonitor, PhaseResult
+
+log = logging.getLogger("apprentice.run")
+
+EXPERT, LEARNER = "expert", "learner"
+
+
+class ExperimentError(RuntimeError):
+    """The run cannot go on (a service failed, a query got no answer); the message says which."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What ``apprentice run`` was asked to do."""
+
+    out: Path
+    trials: int = 3
+    seed: int = 0
+    phase: str = "all"  # "all" | "expert"
+    sampler: str = "abstract"
+    n_debris: int = 12
+    episodes: int = 1000
+    tie: str = "action"
+    active: bool = False
+    workers: int = 2
+    record: bool = True
+    expert_limit_s: float = 1200.0
+    team_limit_s: float = 900.0
+    wall_limit_s: float = 600.0
+    table42_seeds: int = 5
+    hub: str = "tcp/127.0.0.1:7447"
+    settings: Settings = field(default_factory=Settings)
+    progress: bool = True
+    extra_sim_args: tuple[str, ...] = ()
+
+    @property
+    def team(self) -> bool:
+        return self.phase == "all"
+
+
+def build_manifest(cfg: RunConfig) -> dict[str, Any]:
+    """The services of a run, as a launcher manifest dict."""
+    p = TaskParams()
+    services: dict[str, Any] = {}
+    if cfg.record:
+        services["recorder"] = {
+            "module": "services.recorder",
+            "args": ["-o", str(cfg.out / "recording.mcap")],
+            "stop_sigint_timeout": 20.0,
+        }
+    after = ["recorder"] if cfg.record else []
+    services["sim"] = {
+        "module": "sim_host",
+        "args": [
+            "--robots",
+            f"{EXPERT}:{p.expert_lane},{LEARNER}:{p.learner_lane}",
+            "--seed",
+            str(cfg.seed),
+            "--n-debris",
+            str(cfg.n_debris),
+            *cfg.extra_sim_args,
+        ],
+        "after": after,
+    }
+    services["expert"] = {
+        "module": "robots.controller",
+        "args": ["--robot", EXPERT, "--role", "expert", "--seed", str(cfg.seed)],
+        "after": ["sim"],
+    }
+    services["learner"] = {
+        "module": "robots.controller",
+        "args": ["--robot", LEARNER, "--role", "learner" if cfg.team else "idle", "--seed", str(cfg.seed + 1)],
+        "after": ["sim"],
+    }
+    services["observer"] = {"module": "services.observer", "args": ["--target", EXPERT], "after": ["sim"]}
+    if cfg.team:
+        planner_args = ["--sampler", cfg.sampler, "--episodes", str(cfg.episodes), "--tie", cfg.tie, "--no-auto"]
+        if cfg.active:
+            planner_args.append("--active")
+        services["planner"] = {"module": "services.planner", "args": planner_args}
+        if cfg.sampler == "physics":
+            for i in range(cfg.workers):
+                services[f"sandbox{i + 1}"] = {"module": "sim_host.sandbox", "args": ["--worker", f"w{i + 1}"]}
+    return {
+        "defaults": {"required": True, "ready_timeout": 120.0, "stop_sigint_timeout": 5.0},
+        "services": services,
+    }
+
+
+@dataclass
+class TrialRecord:
+    """Everything measured in one trial."""
+
+    trial: int
+    seed: int
+    expert: PhaseResult
+    irl: dict[str, Any] = field(default_factory=dict)
+    irl5: dict[str, Any] = field(default_factory=dict)
+    sampling: dict[str, Any] = field(default_factory=dict)
+    best_response: dict[str, Any] = field(default_factory=dict)
+    team: PhaseResult | None = None
+    wall_s: float = 0.0
+
+
+class Experiment:
+    """Drives the trials of a run through a launched stack."""
+
+    def __init__(self, cfg: RunConfig, node: Node) -> None:
+        self.cfg = cfg
+        self.node = node
+        self.keys = node.keys
+        self.monitor = PhaseMonitor(node, (EXPERT, LEARNER))
+        self.pub_phase = node.publisher(self.keys.run_phase)
+        self.pub_result = node.publisher(self.keys.run_result)
+        self.params = TaskParams()
+
+    # ------------------------------------------------------------ zenoh helpers
+
+    def _query(self, key: str, req: Any, reply_cls: type, *, timeout: float = 60.0) -> Any:
+        try:
+            return self.node.query_one(key, req, reply_cls, timeout=timeout)
+        except QueryFailed as e:
+            raise ExperimentError(str(e)) from None
+
+    def control(self, command: str) -> m.Reply:
+        rep: m.Reply = self._query(self.keys.control, m.ControlRequest(command=command), m.Reply, timeout=10.0)
+        return rep
+
+    def reset(self, seed: int, *, learner_active: bool) -> int:
+        p = self.params
+        robots = (
+            m.RobotStart(name=EXPERT, lane=p.expert_lane, row=p.start_row, active=True),
+            m.RobotStart(name=LEARNER, lane=p.learner_lane, row=p.start_row, active=learner_active),
+        )
+        rep: m.Reply = self._query(
+            self.keys.reset, m.ResetRequest(seed=seed, n_debris=self.cfg.n_debris, robots=robots), m.Reply, timeout=30.0
+        )
+        if not rep.ok:
+            raise ExperimentError(f"{self.keys.reset}: {rep.detail}")
+        return rep.episode
+
+    def planner(self, command: str, **kw: int) -> dict[str, Any]:
+        rep: m.Reply = self._query(
+            self.keys.planner_request, m.PlannerRequest(command=command, **kw), m.Reply, timeout=600.0
+        )
+        detail: dict[str, Any] = json.loads(rep.detail) if rep.detail else {}
+        if not rep.ok:
+            raise ExperimentError(f"planner {command}: {detail.get('error', rep.detail)}")
+        return detail
+
+    def phase(self, trial: int, phase: str, status: str, episode: int = 0, detail: str = "") -> None:
+        self.pub_phase.put(m.RunPhase(trial=trial, phase=phase, status=status, episode=episode, detail=detail))
+
+    # ------------------------------------------------------------ phases
+
+    def run_phase(self, trial: int, name: str, episode: int, limit_s: float) -> PhaseResult:
+        """Run the clock until every debris is accounted for, a hard lock, or the limits."""
+        n = self.cfg.n_debris
+        self.monitor.begin(episode)
+        self.phase(trial, name, "started", episode)
+        bar = tqdm(
+            total=n,
+            desc=f"  trial {trial} {name}",
+            unit="debris",
+            leave=False,
+            disable=not self.cfg.progress,
+            file=sys.stderr,
+        )
+        self.control("start")
+        deadline = time.monotonic() + self.cfg.wall_limit_s
+        last = 0
+
+        def done(r: PhaseResult) -> bool:
+            return (
+                r.hard_lock
+                or (r.sorted_correct + r.sorted_wrong + r.on_floor >= n and r.table_clear)
+                or r.sim_time_s >= limit_s
+            )
+
+        while True:
+            finished = self.monitor.wait(done, timeout=0.5)
+            r = self.monitor.snapshot()
+            accounted = r.sorted_correct + r.sorted_wrong + r.on_floor
+            if accounted > last:
+                bar.update(accounted - last)
+                last = accounted
+            bar.set_postfix(sim_s=f"{r.sim_time_s:.0f}", rtf=f"{r.rtf:.1f}", refresh=False)
+            if finished:
+                break
+            if time.monotonic() > deadline:
+                r.timed_out = True
+                log.warning("trial %d %s: wall-time limit %.0f s reached", trial, name, self.cfg.wall_limit_s)
+                break
+        self.control("pause")
+        bar.close()
+        r = self.monitor.snapshot()
+        if r.sim_time_s >= limit_s:
+            r.timed_out = True
+        self.phase(trial, name, "done", episode)
+        return r
+
+    def wait_trajectory(self, timeout: float = 30.0) -> None:
+        deadline = time.monotonic() + timeout
+        while True:
+            st = self.planner("status")
+            if st.get("trajectories"):
+                return
+            if time.monotonic() > deadline:
+                raise ExperimentError(f"no complete trajectory reached the planner within {timeout:g} s")
+            time.sleep(0.1)
+
+    def trial(self, trial: int) -> TrialRecord:
+        t0 = time.monotonic()
+        seed = self.cfg.seed + trial
+        ep = self.reset(seed, learner_active=False)
+        expert = self.run_phase(trial, "expert", ep, self.cfg.expert_limit_s)
+        rec = TrialRecord(trial, seed, expert)
+        if self.cfg.team:
+            self.phase(trial, "irl", "started")
+            self.wait_trajectory()
+            rec.irl = self.planner("irl")
+            rec.irl5 = self.planner("irl", max_debris=5)
+            rec.irl = self.planner("irl")  # the full-trajectory estimate is the one the learner uses
+            self.phase(trial, "irl", "done")
+            self.phase(trial, "sampling", "started")
+            rec.sampling = self.planner("sample", seed=seed)
+            self.phase(trial, "sampling", "done")
+            ep_team = self.reset(seed, learner_active=True)
+            self.phase(trial, "best_response", "started", ep_team)
+            rec.best_response = self.planner("best_response", episode=ep_team)
+            self.phase(trial, "best_response", "done", ep_team)
+            rec.team = self.run_phase(trial, "team", ep_team, self.cfg.team_limit_s)
+        rec.wall_s = time.monotonic() - t0
+        self.pub_result.put(m.TrialResult(trial=trial, metrics=trial_summary(rec)))
+        return rec
+
+
+def trial_summary(rec: TrialRecord) -> dict[str, float]:
+    out = {
+        "expert_sorted_correct": float(rec.expert.sorted_correct),
+        "expert_sim_time_s": rec.expert.sim_time_s,
+        "expert_rtf": rec.expert.rtf,
+        "wall_s": rec.wall_s,
+    }
+    for k in ("policy_divergence_pct", "ile", "wall_s"):
+        v = rec.irl.get(k)
+        if isinstance(v, (int, float)):
+            out[f"irl_{k}"] = float(v)
+    if rec.team is not None:
+        out.update(
+            team_sorted_correct=float(rec.team.sorted_correct),
+            team_sim_time_s=rec.team.sim_time_s,
+            team_collisions=float(rec.team.contacts),
+            team_rtf=rec.team.rtf,
+        )
+    return {k: v for k, v in out.items() if math.isfinite(v)}
+
+
+def _phase_json(results: list[PhaseResult]) -> dict[str, Any]:
+    return {
+        "sorted_correct": [r.sorted_correct for r in results],
+        "sorted_wrong": [r.sorted_wrong for r in results],
+        "on_floor": [r.on_floor for r in results],
+        "sim_time_s": [r.sim_time_s for r in results],
+        "sim_time_at_sort_s": [r.sim_time_at_sort_s for r in results],
+        "rtf": [r.rtf for r in results],
+        "wall_s": [r.wall_s for r in results],
+        "failed_skills": [sum(r.failed_skills.values()) for r in results],
+        "skills": [sum(r.skills.values()) for r in results],
+        "replans": [sum(r.replans.values()) for r in results],
+        "contacts": [r.contacts for r in results],
+        "timed_out": [r.timed_out for r in results],
+    }
+
+
+def metrics_of(cfg: RunConfig, records: list[TrialRecord], wall_s: float, table42: dict[str, Any]) -> dict[str, Any]:
+    """DESIGN.md's 'Machine-readable outputs', plus what else helps."""
+
+    def irl_list(name: str, src: str = "irl") -> list[Any]:
+        return [getattr(r, src).get(name) for r in records]
+
+    out: dict[str, Any] = {
+        "trials": len(records),
+        "seed": cfg.seed,
+        "wall_s": wall_s,
+        "n_debris": cfg.n_debris,
+        "phase": cfg.phase,
+        "seeds": [r.seed for r in records],
+        "trial_wall_s": [r.wall_s for r in records],
+        "expert": _phase_json([r.expert for r in records]),
+    }
+    if cfg.team:
+        teams = [r.team for r in records if r.team is not None]
+        out["irl"] = {
+            "policy_divergence_pct": irl_list("policy_divergence_pct"),
+            "policy_divergence_5_debris_pct": irl_list("policy_divergence_pct", "irl5"),
+            "policy_divergence_visited_pct": irl_list("policy_divergence_visited_pct"),
+            "strict_divergence_pct": irl_list("strict_divergence_pct"),
+            "ile": irl_list("ile"),
+            "ile_5_debris": irl_list("ile", "irl5"),
+            "ile_per_state": irl_list("ile_per_state_mean"),
+            "weights": irl_list("weights"),
+            "wall_s": irl_list("wall_s"),
+            "n_steps": irl_list("n_steps"),
+        }
+        out["bayes_adaptive"] = {
+            "sampler": cfg.sampler,
+            "tie": cfg.tie,
+            "per_trial_linf_final": [r.sampling.get("linf", [None])[-1] for r in records],
+            "per_trial_wall_s": [r.sampling.get("wall_s") for r in records],
+            **table42,
+        }
+        team = _phase_json(teams)
+        team["collisions"] = team.pop("contacts")
+        team["disasters"] = sum(1 for t in teams if t.hard_lock)
+        team["best_response_s"] = [
+            (r.best_response.get("build_s") or 0.0) + (r.best_response.get("solve_s") or 0.0) for r in records
+        ]
+        out["team"] = team
+    return out
+
+
+def table_4_2(cfg: RunConfig) -> dict[str, Any]:
+    """Mean L∞ every 100 episodes over seeds, random vs active, with the abstract sampler.
+
+    Runs in this process (pure functions): it measures the sampling procedure
+    itself, with the expert on its optimal policy.
+    """
+    from ..planner import bayes
+    from ..planner.mdp import debris_mdp
+    from ..planner.measures import truth
+
+    p = TaskParams()
+    space = bayes.InteractionSpace(p)
+    pol = truth(debris_mdp(p, lane=p.expert_lane)).policy
+    sampler = bayes.AbstractSampler(p)
+    true = sampler.true_collision(space)
+    seeds = tuple(range(cfg.table42_seeds))
+    cols = {
+        active: bayes.linf_table(
+            "active" if active else "random",
+            lambda _s: sampler,
+            space,
+            pol,
+            true,
+            seeds=seeds,
+            episodes=max(cfg.episodes, 100),
+            tie=cfg.tie,  # type: ignore[arg-type]
+            active=active,
+        )
+        for active in (False, True)
+    }
+    return {
+        "episodes": cols[False].episodes,
+        "linf_mean": cols[False].linf_mean,
+        "linf_active_mean": cols[True].linf_mean,
+        "table42_seeds": list(seeds),
+        "table42_sampler": "abstract",
+        "note": f"Counts tied by `{cfg.tie}` (see services/planner/bayes.py); L∞ over every (s, a) cell of "
+        f"S_I × A_I; mean over {len(seeds)} seeds.",
+    }
+
+
+def run_experiment(cfg: RunConfig) -> dict[str, Any]:
+    """Launch, run every trial, write metrics.json and report.md; returns the metrics."""
+    from .report import render
+
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    manifest = manifest_from_dict(build_manifest(cfg), source="apprentice run")
+    launcher = Launcher(manifest, cfg.settings, log_dir=cfg.out / "logs", hub=cfg.hub)
+    records: list[TrialRecord] = []
+    try:
+        launcher.start()
+        try:
+            launcher.wait_ready(timeout=180.0)
+        except (LaunchFailed, TimeoutError) as e:
+            raise ExperimentError(f"the services did not start: {e} (logs in {cfg.out / 'logs'})") from None
+        exp = Experiment(cfg, launcher.node)
+        bar = tqdm(range(cfg.trials), desc="trials", unit="trial", disable=not cfg.progress, file=sys.stderr)
+        for t in bar:
+            rec = exp.trial(t)
+            records.append(rec)
+            post = {"expert": f"{rec.expert.sorted_correct}/{cfg.n_debris}"}
+            if rec.team is not None:
+                post["team"] = f"{rec.team.sorted_correct}/{cfg.n_debris}"
+            bar.set_postfix(post)
+            if launcher.failure:
+                raise ExperimentError(f"a service failed: {launcher.failure} (logs in {cfg.out / 'logs'})")
+        table42 = table_4_2(cfg) if cfg.team and records else {}
+        try:
+            exp.control("shutdown")
+        except ExperimentError:
+            pass
+    finally:
+        launcher.stop(timeout=60.0)
+    metrics = metrics_of(cfg, records, time.monotonic() - t0, table42)
+    (cfg.out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default))
+    render(metrics, cfg.out)
+    return metrics
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (set, frozenset)):
+        return sorted(o)
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"cannot write {type(o).__name__} to JSON")
