@@ -17,6 +17,7 @@ from protocols.service import UsageError
 from protocols.session import add_arguments as add_zenoh_arguments
 from protocols.session import settings_from_args
 
+from ..planner.pipeline import default_tie
 from .experiment import ExperimentError, RunConfig, run_experiment
 
 
@@ -42,8 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--tie",
         choices=("none", "expert_action", "action", "all"),
-        default="action",
-        help="which interaction cells share a Dirichlet (services/planner/bayes.py)",
+        default=None,
+        help="which interaction cells share a Dirichlet (services/planner/bayes.py); default 'all' with the "
+        "abstract sampler, 'expert_action' with physics",
     )
     p.add_argument("--active", action="store_true", help="active sampling for the learner's counts")
     p.add_argument("--n-debris", type=int, default=12, help="debris on the table")
@@ -76,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         sampler=args.sampler,
         n_debris=args.n_debris,
         episodes=args.episodes,
-        tie=args.tie,
+        tie=args.tie or default_tie(args.sampler),
         active=args.active,
         workers=args.workers,
         record=args.record,

@@ -37,6 +37,7 @@ from protocols.service import EXIT_OK, EXIT_USAGE, run_service, service_parser
 from protocols.task import FEATURES, N_FEATURES, TaskParams, action_index, state_index
 
 from . import bayes, pipeline
+from .pipeline import default_tie
 from .best_response import InteractionConfig
 from .irl import TrajectoryError
 from .mdp import MDP, debris_mdp
@@ -277,8 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--tie",
         choices=bayes.TIES,
-        default="action",
-        help="which cells share a Dirichlet (default action; see services/planner/bayes.py)",
+        default=None,
+        help="which cells share a Dirichlet (services/planner/bayes.py); default: 'all' for the abstract sampler "
+        "(its true model has one collision probability), 'expert_action' for physics",
     )
     p.add_argument("--active", action="store_true", help="active sampling (largest posterior variance first)")
     p.add_argument("--p-collision", type=float, default=0.95, help="the abstract sampler's collision probability")
@@ -307,6 +309,8 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     if not 0.0 <= args.p_collision <= 1.0:
         print("planner: error: --p-collision must be a probability", file=sys.stderr)
         return EXIT_USAGE
+    if args.tie is None:
+        args.tie = default_tie(args.sampler)
     planner = Planner(node, args)
     planner.start()
     node.ready()

@@ -98,6 +98,12 @@ def learn_reward(
     )
 
 
+def default_tie(sampler: str) -> bayes.Tie:
+    """The thesis's abstract model has one P(collision) for all of S_I x A_I, so its cells are
+    exchangeable; in physics a collision depends on what both arms do."""
+    return "all" if sampler == "abstract" else "expert_action"
+
+
 def learn_interactions(
     sampler: bayes.Sampler,
     expert_policy: np.ndarray,
