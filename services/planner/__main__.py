@@ -37,10 +37,10 @@ from protocols.service import EXIT_OK, EXIT_USAGE, run_service, service_parser
 from protocols.task import FEATURES, N_FEATURES, TaskParams, action_index, state_index
 
 from . import bayes, pipeline
-from .pipeline import default_tie
 from .best_response import InteractionConfig
 from .irl import TrajectoryError
 from .mdp import MDP, debris_mdp
+from .pipeline import default_tie
 
 
 def _clean(x: Any) -> Any:
