@@ -79,8 +79,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if os.environ.get("APPRENTICE_DEBUG"):
             raise
         print(
-            f"apprentice {args.command}: failed: {type(e).__name__}: {e} "
-            "(APPRENTICE_DEBUG=1 for a traceback)",
+            f"apprentice {args.command}: failed: {type(e).__name__}: {e} (APPRENTICE_DEBUG=1 for a traceback)",
             file=sys.stderr,
         )
         return EXIT_FAILED

@@ -103,22 +103,16 @@ def fetch_world_info(node: Node, stop: threading.Event, *, timeout: float = 60.0
 
 
 def grid_of(info: m.WorldInfo) -> Grid:
-    return Grid(
-        lane_x=info.lane_x, row_y0=info.row_y0, row_spacing=info.row_spacing, station_x=info.station_x
-    )
+    return Grid(lane_x=info.lane_x, row_y0=info.row_y0, row_spacing=info.row_spacing, station_x=info.station_x)
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser("observer", "Watch a robot as a camera would; infer its MDP states and actions.")
     p.add_argument("--target", default="expert", help="robot to watch (default expert)")
-    p.add_argument(
-        "--noise-xy", type=float, default=0.0, help="observation noise on x, y (m, Gaussian sigma)"
-    )
+    p.add_argument("--noise-xy", type=float, default=0.0, help="observation noise on x, y (m, Gaussian sigma)")
     p.add_argument("--noise-joint", type=float, default=0.0, help="observation noise on arm joints (rad)")
     p.add_argument("--seed", type=int, default=0, help="seed of the observation noise")
-    p.add_argument(
-        "--debounce", type=int, default=3, help="observations a new state must persist (default 3)"
-    )
+    p.add_argument("--debounce", type=int, default=3, help="observations a new state must persist (default 3)")
     p.add_argument("--noop-after", type=float, default=4.0, help="still this long (sim s) counts as a noop")
     p.add_argument("--info-timeout", type=float, default=60.0, help="wait this long for sim/info (s)")
     return p
@@ -136,9 +130,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     if info is None:
         if stop.is_set():
             return EXIT_OK
-        node.log.error(
-            "no reply from %s within %.0f s: is sim_host running?", node.keys.info, args.info_timeout
-        )
+        node.log.error("no reply from %s within %.0f s: is sim_host running?", node.keys.info, args.info_timeout)
         return EXIT_FAILED
     watcher = Watcher(
         args.target,

@@ -102,10 +102,7 @@ class Watcher:
         state = self.disc.discretise(x, y, joints, held, self.on_table == 0)
         moving = abs(s.v) > MOVING_V or abs(s.w) > MOVING_W
         if ep.last_joints and len(ep.last_joints) == len(s.joints):
-            moving = (
-                moving
-                or max(abs(a - b) for a, b in zip(ep.last_joints, s.joints, strict=True)) > MOVING_JOINT
-            )
+            moving = moving or max(abs(a - b) for a, b in zip(ep.last_joints, s.joints, strict=True)) > MOVING_JOINT
         ep.last_joints = s.joints
         before = ep.inferrer.current
         new_steps = ep.inferrer.observe(state, s.tick, s.sim_time, moving=moving)
@@ -120,16 +117,12 @@ class Watcher:
     def _done(new_steps: list[Step], now: State | None) -> bool:
         """Done: table empty, hand empty, and standing still long enough for a noop."""
         return (
-            now is not None
-            and now[4] == IS_EMPTY
-            and now[2] == H_NONE
-            and any(st.action == NOOP for st in new_steps)
+            now is not None and now[4] == IS_EMPTY and now[2] == H_NONE and any(st.action == NOOP for st in new_steps)
         )
 
 
 def trajectory_message(target: str, ep: Episode) -> m.Trajectory:
     steps = tuple(
-        m.TrajectoryStep(state=st.state, action=st.action_name, tick=st.tick, sim_time=st.sim_time)
-        for st in ep.steps
+        m.TrajectoryStep(state=st.state, action=st.action_name, tick=st.tick, sim_time=st.sim_time) for st in ep.steps
     )
     return m.Trajectory(target=target, steps=steps, complete=ep.complete, episode=ep.number)
