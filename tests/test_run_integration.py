@@ -1,0 +1,153 @@
+"""The whole pipeline as separate processes: `apprentice run` on 2 debris.
+
+Real Zenoh sessions on loopback, real PyBullet, OMPL and MCAP; every service
+its own OS process under the launcher, the orchestrator a process of its own.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import ROOT, free_port
+
+from protocols.codec import decode
+from protocols.keys import Keys
+from protocols.messages import Skill, Trajectory
+from services.recorder.reader import iter_messages
+
+pytestmark = pytest.mark.integration
+
+APPRENTICE = [sys.executable, "-m", "services.cli"]
+
+
+def run_cli(
+    args: list[str], tmp_path: Path, namespace: str, timeout: float = 240.0
+) -> subprocess.CompletedProcess[str]:
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    return subprocess.run(
+        [*APPRENTICE, "run", "--hub", hub, "--namespace", namespace, "--no-progress", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def test_expert_phase_observer_matches_skill_log_and_irl_learns_from_the_recording(
+    tmp_path: Path, namespace: str
+) -> None:
+    out = tmp_path / "run"
+    r = run_cli(
+        ["--phase", "expert", "--trials", "1", "--n-debris", "2", "--out", str(out), "--json"], tmp_path, namespace
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    metrics = json.loads(r.stdout.strip().splitlines()[-1])
+    assert metrics["expert"]["sorted_correct"] == [2]
+    assert len(metrics["expert"]["sim_time_at_sort_s"][0]) == 2
+    assert metrics["expert"]["rtf"][0] > 1.0
+    assert "team" not in metrics
+    assert (out / "metrics.json").exists() and (out / "report.md").exists()
+
+    # The observer never read the expert's skill key; the recorder did. Compare them.
+    keys = Keys(namespace)
+    skills: list[str] = []
+    inferred: list[str] = []
+    for msg in iter_messages(out / "recording.mcap"):
+        if msg.key == keys.robot_skill("expert"):
+            s = decode(msg.data, Skill)[1]
+            if s.status == "succeeded":
+                skills.append(s.action)
+        elif msg.key == keys.trajectory("expert"):
+            t = decode(msg.data, Trajectory)[1]
+            if t.complete:
+                inferred = [st.action for st in t.steps]
+    assert skills, "the expert's skill log was not recorded"
+    inferred = [a for a in inferred if a != "noop"][: len(skills)]
+    matches = sum(a == b for a, b in zip(inferred, skills, strict=False))
+    assert len(inferred) == len(skills)
+    assert matches / len(skills) >= 0.99, list(zip(inferred, skills, strict=False))
+
+    # offline IRL from that recording
+    irl = subprocess.run(
+        [*APPRENTICE, "irl", "--from", str(out / "recording.mcap"), "--namespace", namespace, "--json"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert irl.returncode == 0, irl.stderr
+    res = json.loads(irl.stdout)
+    assert res["steps"] >= len(skills)
+    assert len(res["weights"]) == 5
+    assert res["weights"][0] > 0 and res["weights"][1] > 0  # sorting into the right bin is learned as good
+    assert res["policy_divergence_pct"] is not None and res["ile"] is not None
+
+
+def test_team_episode_sorts_with_the_unaware_expert(tmp_path: Path, namespace: str) -> None:
+    out = tmp_path / "team"
+    r = run_cli(
+        ["--trials", "1", "--n-debris", "2", "--out", str(out), "--episodes", "200", "--json"], tmp_path, namespace
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads(r.stdout.strip().splitlines()[-1])
+    for section, fields in {
+        "expert": ("sorted_correct", "sim_time_s", "sim_time_at_sort_s", "rtf"),
+        "irl": ("policy_divergence_pct", "policy_divergence_5_debris_pct", "ile", "ile_per_state", "wall_s"),
+        "bayes_adaptive": ("sampler", "episodes", "linf_mean", "linf_active_mean"),
+        "team": ("sorted_correct", "sim_time_s", "sim_time_at_sort_s", "collisions", "disasters", "rtf"),
+    }.items():
+        for f in fields:
+            assert f in m[section], f"metrics.json lacks {section}.{f}"
+    assert m["trials"] == 1 and m["expert"]["sorted_correct"] == [2]
+    assert m["team"]["sorted_correct"][0] + m["team"]["disasters"] >= 1
+    assert m["bayes_adaptive"]["episodes"][-1] == 200
+    assert m["irl"]["policy_divergence_pct"][0] is not None
+    assert (out / "fig_team_histogram.png").stat().st_size > 1000
+    # The expert ran unchanged and unaware: nothing of the learner, observer or planner reaches it.
+    subs = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "robots.controller",
+            "--robot",
+            "expert",
+            "--role",
+            "expert",
+            "--namespace",
+            namespace,
+            "--print-subscriptions",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert subs.returncode == 0, subs.stderr
+    keys = Keys(namespace)
+    listed = json.loads(subs.stdout.strip().splitlines()[-1])
+    flat = json.dumps(listed)
+    assert keys.clock in flat and keys.robot_state("expert") in flat
+    for forbidden in (
+        f"{namespace}/robots/learner",
+        f"{namespace}/observer",
+        f"{namespace}/planner",
+        f"{namespace}/run",
+    ):
+        assert forbidden not in flat, f"the expert subscribes to {forbidden}: {listed}"
+
+
+def test_run_refuses_bad_arguments(tmp_path: Path, namespace: str) -> None:
+    for args, what in (
+        (["--trials", "0"], "--trials"),
+        (["--n-debris", "99"], "--n-debris"),
+        (["--episodes", "10"], "--episodes"),
+        (["--sampler", "magic"], "--sampler"),
+    ):
+        r = run_cli(args, tmp_path, namespace, timeout=60)
+        assert r.returncode == 2, (args, r.stderr)
+        assert what in r.stderr
+        assert "Traceback" not in r.stderr
