@@ -10,8 +10,8 @@ Options: ``--keys`` / ``--exclude`` (zenoh key expressions) pick channels;
 ``--start-offset S`` skips the first S seconds of the recording and
 ``--duration S`` stops S seconds after that; ``--loop`` starts again at the
 end until interrupted; ``--wait S`` waits up to S seconds for subscribers to
-match before the first message (so that a short file is not sent into the
-void while the mesh forms).
+match before the first message, then 0.3 s more while the peer mesh forms
+(so that a short file is not sent into the void).
 
 ``--clock`` publishes ``<ns>/sim/clock`` (``<ns>`` = the namespace the file
 was recorded in, from its ``apprentice.recording`` metadata, else the session
@@ -51,6 +51,7 @@ from .recorder.filters import KeyFilter
 from .recorder.reader import Channel, FileInfo, iter_messages, scan
 
 CLOCK_SCHEMA = "apprentice.Clock"
+SETTLE_S = 0.3
 
 
 def _number(lo: float, what: str, *, strict: bool = False) -> Any:
@@ -189,6 +190,7 @@ def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: 
         if all(p.matching_status for p in by_topic.values()) and (clock_pub is None or clock_pub.matching):
             break
         time.sleep(0.01)
+    stop.wait(SETTLE_S)  # a peer that has just joined can lose a first burst to route changes
     rate = args.rate
     sent = 0
     passes = 0

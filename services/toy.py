@@ -9,8 +9,10 @@ liveliness token (``node.ready()``) once its publisher is declared.
 Options: ``--rate 0`` publishes as fast as possible; ``--count 0`` never stops
 publishing; ``--size BYTES`` pads the label so that each payload is about that
 many bytes; ``--wait-match S`` waits up to S seconds for a matching subscriber
-before the first message, so that a finite burst is not published into the
-void; ``--drop`` publishes with congestion control DROP (a slow subscriber
+before the first message and then ``--settle S`` (default 0.5) more while
+the peer mesh forms (a peer that has just joined can lose the first
+messages of a burst to route changes otherwise), so that a finite burst is
+not published into the void; ``--drop`` publishes with congestion control DROP (a slow subscriber
 loses messages instead of slowing the publisher); ``--echo EXPR`` subscribes
 (validated, Telemetry only) to EXPR instead and republishes every good message
 it receives on its own key with label ``echo`` - the bad-input tests use this
@@ -54,6 +56,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--count", type=_nonneg(int, "--count"), default=100, metavar="N", help="0: forever")
     p.add_argument("--size", type=_nonneg(int, "--size"), default=0, metavar="BYTES", help="pad payloads")
     p.add_argument("--wait-match", type=_nonneg(float, "--wait-match"), default=3.0, metavar="S")
+    p.add_argument(
+        "--settle",
+        type=_nonneg(float, "--settle"),
+        default=0.5,
+        metavar="S",
+        help="pause after the match, while the peer mesh forms (default 0.5)",
+    )
     p.add_argument("--drop", action="store_true", help="congestion control DROP instead of BLOCK")
     p.add_argument("--exit", action="store_true", help="exit 0 once COUNT messages are out")
     p.add_argument("--echo", metavar="EXPR", help="republish good Telemetry received on EXPR instead")
@@ -94,6 +103,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     deadline = time.monotonic() + args.wait_match
     while not pub.matching and time.monotonic() < deadline and not stop.is_set():
         time.sleep(0.01)
+    stop.wait(args.settle)
     label = label_for(args.size, node.src, node.name)
     sent = _publish(pub, label, args.rate, args.count, stop)
     node.log.info("published %d message(s) on %s", sent, pub.key)

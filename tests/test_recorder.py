@@ -1,0 +1,230 @@
+"""The recorder: gap counting, the MCAP layout, splitting, and the recorder process itself."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from conftest import child_env, wait_for
+from mcap.reader import make_reader
+
+from protocols.codec import decode, decode_header, encode, json_schema
+from protocols.messages import Clock, Telemetry
+from protocols.node import Node
+from protocols.session import Settings
+from services import procs
+from services.recorder.core import Ledger, McapSink, split_path
+from services.recorder.reader import iter_messages, scan
+
+Spawn = Callable[..., subprocess.Popen[bytes]]
+
+
+def tele(i: int, label: str = "") -> Telemetry:
+    return Telemetry(tick=i, t=0.1 * i, x=1.0, y=2.0, z=3.0, qx=0.0, qy=0.0, qz=0.0, qw=1.0, label=label)
+
+
+# ------------------------------------------------------------------ unit: the ledger
+
+
+def test_ledger_counts_gaps_per_publisher_and_key() -> None:
+    led = Ledger()
+    for seq in (0, 1, 2, 5, 6, 10):  # 3, 4 and 7, 8, 9 missing
+        led.observe("ns/a", "p1", seq)
+    for seq in (7, 8, 9):  # a publisher that started before the recorder: no gap counted
+        led.observe("ns/a", "p2", seq)
+    for seq in (0, 1, 1, 0):  # a repeat and a step back: out of order, not missing
+        led.observe("ns/b", "p1", seq)
+    led.malformed["ns/b"] += 2
+    rows = led.per_key()
+    assert rows["ns/a"] == {"publishers": 2, "received": 9, "missing": 5, "out_of_order": 0, "malformed": 0}
+    assert rows["ns/b"] == {"publishers": 1, "received": 4, "missing": 0, "out_of_order": 2, "malformed": 2}
+    streams = {(s["key"], s["src"]): s for s in led.as_dict()["streams"]}
+    assert streams[("ns/a", "p2")]["first_seq"] == 7 and streams[("ns/a", "p1")]["last_seq"] == 10
+    assert led.received == 13 and led.missing == 5
+
+
+def test_split_path_numbers_files() -> None:
+    assert split_path(Path("/x/run.mcap"), 0) == Path("/x/run_000.mcap")
+    assert split_path(Path("/x/run"), 12) == Path("/x/run_012.mcap")
+
+
+# ------------------------------------------------------------------ unit: the MCAP layout
+
+
+def _write(tmp_path: Path, items: list[tuple[str, bytes, int]], **kw: Any) -> McapSink:
+    led = Ledger()
+    sink = McapSink(tmp_path / "out.mcap", metadata={"namespace": "ns"}, ledger=led, **kw)
+    for key, payload, t in items:
+        try:
+            h = decode_header(payload, key=key)
+        except Exception:
+            h = None
+            led.malformed[key] += 1
+        if h is not None:
+            led.observe(key, h.src, h.seq)
+        sink.write(key, payload, t, h)
+    sink.close()
+    return sink
+
+
+def test_sink_layout_is_read_back_by_the_mcap_library(tmp_path: Path) -> None:
+    items = []
+    for i in range(50):
+        items.append(("ns/toy/a", encode(tele(i), seq=i, stamp_ns=1000 + i, src="a"), 10_000 + 10 * i))
+        if i % 10 == 0:
+            items.append(
+                ("ns/sim/clock", encode(Clock(tick=i, sim_time=0.1 * i, dt=0.1), seq=i // 10), 10_001 + 10 * i)
+            )
+    items.append(("ns/toy/a", b"\xc1garbage", 20_000))
+    _write(tmp_path, items)
+
+    with open(tmp_path / "out.mcap", "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == len(items)
+        seen = [
+            (ch.topic, msg.data, msg.log_time, msg.publish_time, msg.sequence, sch)
+            for sch, ch, msg in reader.iter_messages(log_time_order=False)
+        ]
+    assert [(k, p, t) for k, p, t, *_ in seen] == items
+    schema_of = {}
+    for topic, data, _t, pub_time, seq, sch in seen:
+        if data.startswith(b"\xc1"):
+            assert sch is None  # malformed: a channel of its key with no schema
+            continue
+        h = decode_header(data)
+        assert (pub_time, seq) == (h.stamp_ns, h.seq)
+        schema_of[topic] = sch
+    assert schema_of["ns/toy/a"].name == "apprentice.Telemetry"
+    assert schema_of["ns/toy/a"].encoding == "jsonschema"
+    assert json.loads(schema_of["ns/toy/a"].data) == json.loads(json.dumps(json_schema(Telemetry)))
+    assert schema_of["ns/sim/clock"].name == "apprentice.Clock"
+
+    info = scan(tmp_path / "out.mcap")
+    assert info.finished and not info.truncation
+    by_topic = {(c.topic, c.schema_name): c for c in info.channels.values()}
+    assert by_topic[("ns/toy/a", "apprentice.Telemetry")].count == 50
+    assert by_topic[("ns/toy/a", "")].metadata["malformed"] == "true"
+    assert by_topic[("ns/toy/a", "")].message_encoding == "application/octet-stream"
+    assert by_topic[("ns/sim/clock", "apprentice.Clock")].message_encoding == "msgpack"
+    stats = info.metadata["apprentice.stats"]
+    assert (stats["received"], stats["missing"], stats["malformed"]) == ("55", "0", "1")
+    assert info.metadata["apprentice.recording"]["namespace"] == "ns"
+    assert (info.start_ns, info.end_ns) == (10_000, 20_000)
+
+
+def test_split_by_size_gives_numbered_complete_files(tmp_path: Path) -> None:
+    items = [("ns/toy/a", encode(tele(i, "x" * 60), seq=i, src="a"), 1_000_000 + i) for i in range(3000)]
+    sink = _write(tmp_path, items, split_bytes=100_000, chunk_bytes=16_384)
+    files = sink.files
+    assert len(files) >= 3
+    assert [f.name for f in files] == [f"out_{i:03d}.mcap" for i in range(len(files))]
+    got = []
+    for f in files:
+        info = scan(f)
+        assert info.finished
+        assert info.size < 100_000 + 40_000  # one chunk of slack over the limit
+        got += [m.data for m in iter_messages(f)]
+    assert got == [p for _k, p, _t in items]  # nothing lost or repeated at the seams
+
+
+def test_split_by_duration(tmp_path: Path) -> None:
+    items = [("ns/toy/a", encode(tele(i), seq=i, src="a"), i * 100_000_000) for i in range(1, 26)]  # 0.1 s apart
+    sink = _write(tmp_path, items, split_ns=1_000_000_000)
+    spans = [scan(f) for f in sink.files]
+    assert len(spans) == 3
+    assert all(s.end_ns - s.start_ns < 1_000_000_000 for s in spans)
+    assert sum(s.message_count for s in spans) == 25
+
+
+def test_reader_matches_mcap_library_message_for_message(tmp_path: Path) -> None:
+    items = [(f"ns/k{i % 3}", encode(tele(i), seq=i // 3, src="s"), 5_000 + i) for i in range(400)]
+    _write(tmp_path, items, chunk_bytes=4096)
+    with open(tmp_path / "out.mcap", "rb") as f:
+        theirs = [
+            (c.topic, m.log_time, m.publish_time, m.sequence, m.data)
+            for _s, c, m in make_reader(f).iter_messages(log_time_order=False)
+        ]
+    ours = [(m.key, m.log_time, m.publish_time, m.sequence, m.data) for m in iter_messages(tmp_path / "out.mcap")]
+    assert ours == theirs and len(ours) == 400
+    assert scan(tmp_path / "out.mcap").chunk_count > 3
+
+
+# ------------------------------------------------------------------ the recorder process
+
+
+def recorder_json(log: Path) -> dict[str, Any]:
+    for line in log.read_text().splitlines():
+        if line.startswith("{"):
+            out: dict[str, Any] = json.loads(line)
+            return out
+    raise AssertionError(f"no JSON summary in {log}:\n{log.read_text()}")
+
+
+def start_recorder(
+    spawn: Spawn, hub: Settings, node: Node, out: Path, name: str, *extra: str
+) -> subprocess.Popen[bytes]:
+    p = spawn(
+        procs.python_module("services.recorder", "-o", str(out), "--name", name, "--json", *extra),
+        env=child_env(hub),
+        log=f"{name}.log",
+    )
+    assert wait_for(lambda: bool(node.alive(node.keys.alive_service(name), timeout=0.5)), timeout=20), (
+        "recorder not ready"
+    )
+    return p
+
+
+def test_recorder_process_records_toy_publishers_in_order(spawn: Spawn, hub: Settings, tmp_path: Path) -> None:
+    out = tmp_path / "run.mcap"
+    with Node("test", hub) as node:
+        rec = start_recorder(spawn, hub, node, out, "rec1", "--exclude", node.keys.toy("ignored"))
+        toys = [
+            spawn(
+                procs.python_module("services.toy", "--name", "toyA", "--rate", "200", "--count", "300", "--exit"),
+                env=child_env(hub),
+            ),
+            spawn(
+                procs.python_module(
+                    "services.toy", "--name", "toyB", "--rate", "0", "--count", "3000", "--size", "200", "--exit"
+                ),
+                env=child_env(hub),
+            ),
+            spawn(
+                procs.python_module("services.toy", "--name", "ignored", "--rate", "100", "--count", "50", "--exit"),
+                env=child_env(hub),
+            ),
+        ]
+        for t in toys:
+            assert t.wait(timeout=60) == 0
+        assert procs.stop(rec) == 0
+    s = recorder_json(tmp_path / "rec1.log")
+    keys = s["keys"]
+    assert set(keys) == {node.keys.toy("toyA"), node.keys.toy("toyB")}  # the excluded toy is not there
+    assert keys[node.keys.toy("toyA")]["received"] == 300 and keys[node.keys.toy("toyB")]["received"] == 3000
+    assert s["missing"] == 0 and s["malformed"] == 0
+    for st in s["streams"]:
+        assert st["first_seq"] == 0 and st["last_seq"] == st["received"] - 1 and st["out_of_order"] == 0
+
+    # the file says the same, in order per publisher, payloads intact
+    per_key: dict[str, list[int]] = {}
+    sizes = []
+    prev_log = 0
+    for m in iter_messages(out):
+        h, msg = decode(m.data, Telemetry, key=m.key)
+        per_key.setdefault(m.key, []).append(h.seq)
+        assert msg.tick == h.seq and m.sequence == h.seq and m.publish_time == h.stamp_ns
+        assert m.publish_time <= m.log_time + 50_000_000  # sender stamp before receive (same clock)
+        assert m.log_time >= prev_log - 5_000_000  # file order is receive order
+        prev_log = max(prev_log, m.log_time)
+        if m.key.endswith("toyB"):
+            sizes.append(len(m.data))
+    assert per_key[node.keys.toy("toyA")] == list(range(300))
+    assert per_key[node.keys.toy("toyB")] == list(range(3000))
+    assert 190 <= min(sizes) and max(sizes) <= 210  # --size 200
+    info = scan(out)
+    assert info.finished and info.metadata["apprentice.stats"]["received"] == "3300"
