@@ -271,6 +271,10 @@ class _Scanner:
                 return
             op, length = _REC.unpack_from(mm, pos)
             body = pos + _REC.size
+            if first and op != OP_HEADER:
+                raise self._bad(f"first record is {OP_NAMES.get(op, f'opcode 0x{op:02x}')}, not a Header")
+            if op == 0 or 0x10 <= op < 0x80:
+                raise self._bad(f"invalid record opcode 0x{op:02x} at offset {pos}")
             if body + length > size:
                 name = OP_NAMES.get(op, f"opcode 0x{op:02x}")
                 info.truncation = (
@@ -278,8 +282,6 @@ class _Scanner:
                     f"({size - body} of {length} bytes present); no footer"
                 )
                 return
-            if first and op != OP_HEADER:
-                raise self._bad(f"first record is {OP_NAMES.get(op, hex(op))}, not a Header")
             first = False
             try:
                 if op == OP_CHUNK:
