@@ -49,6 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--active", action="store_true", help="active sampling for the learner's counts")
     p.add_argument("--n-debris", type=int, default=12, help="debris on the table")
+    p.add_argument("--control-dt", type=float, default=0.2, help="control period of the lockstep clock (sim s)")
+    p.add_argument("--physics-dt", type=float, default=1.0 / 240.0, help="physics step (sim s)")
     p.add_argument("--no-record", dest="record", action="store_false", help="do not write recording.mcap")
     p.add_argument("--expert-limit", type=float, default=1200.0, help="sim-s limit of an expert phase")
     p.add_argument("--team-limit", type=float, default=900.0, help="sim-s limit of a team phase")
@@ -66,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--n-debris must be in 1..64")
     if args.episodes < 100:
         raise UsageError("--episodes must be >= 100 (L∞ is measured every 100 episodes)")
+    if not 0.0 < args.physics_dt <= args.control_dt:
+        raise UsageError("--physics-dt must be > 0 and <= --control-dt")
     if args.workers < 1:
         raise UsageError("--workers must be >= 1")
     if args.out.exists() and not args.out.is_dir():
@@ -85,6 +89,8 @@ def run(args: argparse.Namespace) -> int:
         expert_limit_s=args.expert_limit,
         team_limit_s=args.team_limit,
         wall_limit_s=args.wall_limit,
+        control_dt=args.control_dt,
+        physics_dt=args.physics_dt,
         hub=args.hub,
         settings=settings_from_args(args),
         progress=args.progress,

@@ -71,6 +71,8 @@ class RunConfig:
     hub: str = "tcp/127.0.0.1:7447"
     settings: Settings = field(default_factory=Settings)
     progress: bool = True
+    control_dt: float = 0.2
+    physics_dt: float = 1.0 / 240.0
     extra_sim_args: tuple[str, ...] = ()
 
     @property
@@ -98,6 +100,10 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
             str(cfg.seed),
             "--n-debris",
             str(cfg.n_debris),
+            "--control-dt",
+            repr(cfg.control_dt),
+            "--physics-dt",
+            repr(cfg.physics_dt),
             *cfg.extra_sim_args,
         ],
         "after": after,
@@ -303,6 +309,7 @@ def _phase_json(results: list[PhaseResult]) -> dict[str, Any]:
         "on_floor": [r.on_floor for r in results],
         "sim_time_s": [r.sim_time_s for r in results],
         "sim_time_at_sort_s": [r.sim_time_at_sort_s for r in results],
+        "sorted_order": [r.sorted_order for r in results],
         "rtf": [r.rtf for r in results],
         "wall_s": [r.wall_s for r in results],
         "failed_skills": [sum(r.failed_skills.values()) for r in results],

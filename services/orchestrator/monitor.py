@@ -29,6 +29,8 @@ class PhaseResult:
     sim_time_s: float = 0.0
     sim_time_at_sort_s: list[float] = field(default_factory=list)
     """Sim time of each correct sort, in order."""
+    sorted_order: list[int] = field(default_factory=list)
+    """Debris ids in the order they landed in a bin (correct or not)."""
     contacts: int = 0
     faults: int = 0
     hard_lock: bool = False
@@ -126,6 +128,7 @@ class PhaseMonitor:
             r = self._result
             for e in ev.events:
                 if e.kind == "sorted":
+                    r.sorted_order.append(e.debris)
                     if e.correct:
                         r.sorted_correct += 1
                         r.sim_time_at_sort_s.append(ev.sim_time)
