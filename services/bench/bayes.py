@@ -46,6 +46,7 @@ def sampler_columns(
     every: int = 100,
     depth: int = 3,
     ties: Sequence[bayes.Tie] = bayes.TIES,
+    batch: int = 1,
 ) -> dict[str, Any]:
     """``{tie: {"linf_mean", "linf_active_mean", "linf_next_state_mean", "linf_active_next_state_mean",
     "linf_final_per_seed", "linf_active_final_per_seed", "transitions_mean", "wall_s"}}`` for one sampler."""
@@ -67,6 +68,7 @@ def sampler_columns(
                 tie=tie,
                 active=active,
                 factor=factor,
+                batch=batch,
             )
             for active in (False, True)
         }
@@ -98,12 +100,109 @@ def episodes_per_second(
     return n / (time.perf_counter() - t0)
 
 
+def physics_figures(
+    args: argparse.Namespace, expert_policy: np.ndarray, space: bayes.InteractionSpace
+) -> dict[str, Any]:
+    """Sandbox workers as separate processes on a loopback hub: episodes/s with 1 and 2 workers,
+    the cached large-sample true model, and L∞ columns of the physics sampler."""
+    import subprocess
+
+    from protocols.node import Node
+    from protocols.session import Settings
+    from services import procs
+    from services.planner.physics_truth import cached_truth
+    from services.planner.sandbox_client import PhysicsSampler
+
+    ns = f"benchbayes{int(time.time())}"
+    hub = Node("bench-bayes", Settings(namespace=ns, connect=(), listen=(args.hub,)))
+    env = {"APPRENTICE_CONNECT": args.hub, "APPRENTICE_NS": ns}
+    workers: list[subprocess.Popen[bytes]] = []
+    out: dict[str, Any] = {}
+    try:
+        rng = np.random.default_rng(0)
+        acts = list(space.actions)
+        plans = [
+            (tuple(int(v) for v in task.joint_of(int(j))), [int(a) for a in rng.choice(acts, size=args.depth)])
+            for j in rng.choice(space.states, size=args.physics_rate_episodes)
+        ]
+        for n in (1, 2):
+            while len(workers) < n:
+                workers.append(
+                    procs.spawn(
+                        procs.python_module("sim_host.sandbox", "--worker", f"w{len(workers) + 1}"),
+                        env=env,
+                        stdout=subprocess.DEVNULL,
+                        stderr=subprocess.DEVNULL,
+                    )
+                )
+            sampler = PhysicsSampler(hub, min_workers=n, wait_workers=120.0)
+            sampler.sample_batch(plans[:n], expert_policy, rng)  # warm-up: worlds built
+            t0 = time.perf_counter()
+            sampler.sample_batch(plans, expert_policy, rng)
+            out[f"physics_episodes_per_s_{n}_worker{'s' if n > 1 else ''}"] = len(plans) / (time.perf_counter() - t0)
+        out["physics_speedup_2_vs_1_workers"] = (
+            out["physics_episodes_per_s_2_workers"] / out["physics_episodes_per_s_1_worker"]
+        )
+        t0 = time.perf_counter()
+        p_true, path, was_cached = cached_truth(
+            hub, sampler, space, expert_policy, per_group=args.physics_truth_per_group, refresh=args.refresh_truth
+        )
+        out["physics_truth"] = {
+            "cache": str(path),
+            "cached": was_cached,
+            "estimate_s": time.perf_counter() - t0,
+            "per_group": args.physics_truth_per_group,
+            "p_collision_mean": float(p_true.mean()),
+            "p_collision_max": float(p_true.max()),
+        }
+        out["physics"] = sampler_columns(
+            "physics",
+            lambda _seed: sampler,
+            p_true,
+            expert_policy=expert_policy,
+            space=space,
+            seeds=range(args.physics_seeds),
+            episodes=args.physics_episodes,
+            every=100,
+            depth=args.depth,
+            ties=("expert_action", "all"),
+            batch=8,
+        )
+    finally:
+        for w in workers:
+            procs.stop(w)
+        hub.close()
+    return out
+
+
+def physics_summary(figures: dict[str, Any]) -> dict[str, str]:
+    out = {}
+    for t, col in figures.get("physics", {}).items():
+        out[f"physics {t}: L∞ at {col['episodes'][-1]} (random / active)"] = (
+            f"{col['linf_mean'][-1]:.4f} / {col['linf_active_mean'][-1]:.4f}"
+        )
+    return out
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, default=5, help="seeds per column (default 5)")
     p.add_argument("--episodes", type=int, default=1000, help="episodes per run (default 1000)")
     p.add_argument("--every", type=int, default=100, help="measure L∞ every N episodes (default 100)")
     p.add_argument("--depth", type=int, default=3, help="look-ahead depth d (default 3)")
     p.add_argument("--p-collision", type=float, default=0.95, help="abstract sampler's P(collision) (0.95)")
+    g = p.add_argument_group("physics sampler (sim_host sandbox workers as separate processes)")
+    g.add_argument("--physics", action="store_true", help="also measure the physics sampler (minutes)")
+    g.add_argument("--physics-episodes", type=int, default=300, help="episodes per physics run (default 300)")
+    g.add_argument("--physics-seeds", type=int, default=2, help="seeds per physics column (default 2)")
+    g.add_argument("--physics-rate-episodes", type=int, default=60, help="episodes timed for episodes/s")
+    g.add_argument(
+        "--physics-truth-per-group",
+        type=int,
+        default=40,
+        help="one-step samples per (expert action, learner action) pair for the cached true model",
+    )
+    g.add_argument("--refresh-truth", action="store_true", help="re-estimate the cached physics true model")
+    g.add_argument("--hub", default="tcp/127.0.0.1:7477", help="loopback endpoint for the sandbox workers")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -148,6 +247,9 @@ def run(args: argparse.Namespace) -> int:
         "transitions_per_episode": head["transitions_mean"] / args.episodes,
         "wall_s": time.perf_counter() - t0,
     }
+    if args.physics:
+        figures.update(physics_figures(args, expert_policy, space))
+        figures["wall_s"] = time.perf_counter() - t0
     if args.json:
         emit(figures, as_json=True, title="")
         return 0
@@ -171,6 +273,8 @@ def run(args: argparse.Namespace) -> int:
             "linf_active_mean_at_end": head["linf_active_mean"][-1],
             "abstract_episodes_per_s": eps,
             "transitions_per_episode": figures["transitions_per_episode"],
+            **{k: v for k, v in figures.items() if k.startswith("physics_episodes") or k.startswith("physics_speedup")},
+            **physics_summary(figures),
             "wall_s": figures["wall_s"],
         },
         as_json=False,

@@ -354,11 +354,16 @@ def run_sampling(
     prior: Sequence[float] = (1.0, 1.0),
     active: bool = False,
     factor: np.ndarray | None = None,
+    batch: int = 1,
 ) -> SamplingResult:
     """Bayes-adaptive sampling: each episode starts at a uniformly drawn S_I state with ``depth``
     learner actions drawn uniformly from A_I (``active``: the start state and first action are
     the cell of largest posterior variance, :func:`choose_active`); every step updates the
-    counts; L∞ (and, with ``factor``, L∞ over S′) is measured every ``every`` episodes."""
+    counts; L∞ (and, with ``factor``, L∞ over S′) is measured every ``every`` episodes.
+
+    ``batch`` > 1 with a sampler that has ``sample_batch(episodes, expert_policy, rng)`` (the
+    physics sampler: one query in flight per sandbox worker) draws that many episodes at once
+    and counts them in order; active choices within a batch see the posterior at its start."""
     t0 = time.perf_counter()
     counts = DirichletCounts(space, tie=tie, prior=prior, expert_policy=expert_policy)
     pol = np.asarray(expert_policy, dtype=np.int64)
@@ -366,15 +371,27 @@ def run_sampling(
     marks: list[int] = []
     errs: list[float] = []
     errs_s: list[float] = []
-    for ep in range(1, episodes + 1):
-        learner = acts[rng.integers(acts.size, size=depth)].tolist()
-        if active:
-            c = choose_active(counts, rng)
-            start = space.cell_state(c)
-            learner[0] = space.cell_action(c)
+    batch_fn = getattr(sampler, "sample_batch", None) if batch > 1 else None
+    ep = 0
+    while ep < episodes:
+        n = min(batch if batch_fn is not None else 1, episodes - ep, every - ep % every)
+        plans: list[tuple[tuple[int, ...], list[int]]] = []
+        for _ in range(n):
+            learner = acts[rng.integers(acts.size, size=depth)].tolist()
+            if active:
+                c = choose_active(counts, rng)
+                start = space.cell_state(c)
+                learner[0] = space.cell_action(c)
+            else:
+                start = task.joint_of(int(space.states[rng.integers(space.n_states)]))
+            plans.append((tuple(start), learner))
+        if batch_fn is not None:
+            results = batch_fn(plans, pol, rng)
         else:
-            start = task.joint_of(int(space.states[rng.integers(space.n_states)]))
-        counts.update_many(sampler.sample_episode(start, pol, learner, rng))
+            results = [sampler.sample_episode(s, pol, a, rng) for s, a in plans]
+        for steps in results:
+            counts.update_many(steps)
+        ep += n
         if ep % every == 0:
             marks.append(ep)
             errs.append(linf(counts, true_collision))
@@ -414,6 +431,7 @@ def linf_table(
     prior: Sequence[float] = (1.0, 1.0),
     active: bool = False,
     factor: np.ndarray | None = None,
+    batch: int = 1,
 ) -> TableColumn:
     """One column of table 4.2: :func:`run_sampling` for each seed (``np.random.default_rng(seed)``
     and ``factory(seed)``), averaged."""
@@ -432,6 +450,7 @@ def linf_table(
             prior=prior,
             active=active,
             factor=factor,
+            batch=batch,
         )
         for seed in seeds
     ]
