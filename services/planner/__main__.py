@@ -229,6 +229,7 @@ class Planner:
                 depth=self.args.depth,
                 tie=self.args.tie,
                 active=self.args.active,
+                batch=8 if self.args.sampler == "physics" else 1,
             )
         with self.state.lock:
             self.state.sampling = res

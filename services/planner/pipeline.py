@@ -116,8 +116,10 @@ def learn_interactions(
     tie: bayes.Tie = "action",
     active: bool = False,
     prior: Sequence[float] = (1.0, 1.0),
+    batch: int = 1,
 ) -> bayes.SamplingResult:
-    """Bayes-adaptive counts over S_I x A_I from ``episodes`` sampled episodes (seeded)."""
+    """Bayes-adaptive counts over S_I x A_I from ``episodes`` sampled episodes (seeded);
+    ``batch`` episodes at a time for samplers that run them in parallel."""
     space = bayes.InteractionSpace(params)
     return bayes.run_sampling(
         space,
@@ -130,6 +132,7 @@ def learn_interactions(
         tie=tie,
         active=active,
         prior=prior,
+        batch=batch,
     )
 
 
