@@ -105,8 +105,10 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         time.sleep(0.01)
     stop.wait(args.settle)
     label = label_for(args.size, node.src, node.name)
+    t0 = time.monotonic()
     sent = _publish(pub, label, args.rate, args.count, stop)
-    node.log.info("published %d message(s) on %s", sent, pub.key)
+    took = time.monotonic() - t0
+    node.log.info("published %d message(s) on %s in %.3f s (%.0f/s)", sent, pub.key, took, sent / took if took else 0.0)
     if args.exit:
         stop.wait(0.3)  # let the last batch leave before the session closes
         return EXIT_OK
