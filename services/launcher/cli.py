@@ -21,10 +21,8 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
-from protocols.keys import check_namespace
 from protocols.service import EXIT_FAILED, EXIT_USAGE, setup_logging
 from protocols.session import ConfigError, Settings, settings_from_args
 from protocols.session import add_arguments as add_session_arguments
@@ -38,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--log-dir",
         metavar="DIR",
-        help="per-service logs, launcher.log and pids.json (default logs/<manifest>-<time>)",
+        help="per-service logs, launcher.log and pids.json (default runs/launch/<manifest>-<time>)",
     )
     p.add_argument(
         "--hub",
@@ -65,7 +63,7 @@ def hub_for(settings: Settings, choice: str | None) -> str | None:
 
 
 def default_log_dir(manifest: str) -> Path:
-    return Path("logs") / f"{Path(manifest).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return Path("runs") / "launch" / f"{Path(manifest).stem}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -73,10 +71,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         manifest = load_manifest(args.manifest)
         settings = settings_from_args(args)
-        if args.namespace is not None:
-            check_namespace(args.namespace)
-            settings = replace(settings, namespace=args.namespace)
         hub = hub_for(settings, args.hub)
+        if hub is not None and settings.mode == "client":
+            raise ConfigError(
+                f"--hub {hub}: {settings.source} is a client deploy (it reaches a router); use --hub none"
+            )
         log_dir = Path(args.log_dir) if args.log_dir else default_log_dir(args.manifest)
         launcher = Launcher(
             manifest,
