@@ -394,3 +394,19 @@ def test_slow_console_never_blocks_a_child(tmp_path: Path, namespace: str, dummy
     text = out.decode()
     assert "flood    | flood line 000000" in text  # the merged view, prefixed
     assert "console line(s) dropped (console too slow)" in text  # and honest about what it left out
+
+
+def test_hub_already_taken_is_one_line_and_exit_1(tmp_path: Path, hub: Settings) -> None:
+    manifest = write_manifest(tmp_path / "m.toml", {"t": {"command": ["true"], "readiness": "none"}})
+    taken = hub.connect[0]  # the fixture's peer listens there
+    r = subprocess.run(
+        procs.python_module("services.launcher", str(manifest), "--hub", taken, "--log-dir", str(tmp_path / "l")),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and taken in lines[0] and "--hub" in lines[0], r.stderr
+    assert not (tmp_path / "l" / "t.log").exists()  # nothing was started

@@ -328,7 +328,8 @@ class Launcher:
             msg = f"cannot open the launcher's zenoh session {where}: {_trim_zenoh_error(e)}"
             if self.hub:
                 msg += " (is another launcher or router already there? choose another with --hub ENDPOINT)"
-            self._say(logging.ERROR, msg)
+            if self._launcher_log is not None:  # the caller reports it; keep a copy in the log
+                self._launcher_log.write(f"{time.strftime('%H:%M:%S')} launcher[{os.getpid()}] ERROR {msg}\n")
             self._close_outputs()
             raise LaunchError(msg) from None
         for ns in sorted({v.ns for v in self._svcs.values()}):
