@@ -79,6 +79,9 @@ TOKEN_GONE_WAIT_S = 5.0
 REPEAT_SIGNAL_S = 1.0
 """A second SIGINT/SIGTERM this long after the first kills every child at once."""
 CONSOLE_QUEUE_LINES = 10_000
+_WAKE_S = 0.25
+"""Longest untimed wait: a signal caught by one of zenoh's threads runs its Python
+handler only once the main thread runs bytecode again."""
 LINE_MAX = 65_536
 PIDS_FILE = "pids.json"
 LAUNCHER_LOG = "launcher.log"
@@ -367,8 +370,11 @@ class Launcher:
         """Wait until the launch has ended; its exit code, or None on timeout."""
         if self._thread is None:
             raise RuntimeError("launcher not started")
-        if not self._finished.wait(timeout):
-            return None
+        deadline = None if timeout is None else time.monotonic() + timeout
+        # short waits, so that a signal handler of the caller's main thread runs (see run_until_signalled)
+        while not self._finished.wait(_WAKE_S if deadline is None else min(_WAKE_S, deadline - time.monotonic())):
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
         self._thread.join(timeout=5.0)
         return self.exit_code()
 
@@ -408,7 +414,7 @@ class Launcher:
                 if left is not None and left <= 0:
                     pending = [n for n in wanted if not self._statuses[n].ready]
                     raise TimeoutError(f"not ready after {timeout:g} s: {', '.join(pending)}")
-                self._cond.wait(left)
+                self._cond.wait(_WAKE_S if left is None else min(left, _WAKE_S))
 
     def status(self) -> dict[str, ServiceStatus]:
         """A snapshot of every service, in manifest order."""
@@ -910,12 +916,9 @@ def run_until_signalled(launcher: Launcher, on_signal: Callable[[int], None] | N
     try:
         if launcher._thread is None:
             launcher.start()
-        while True:
-            # short waits: a signal caught by one of zenoh's threads runs its Python
-            # handler only once the main thread runs bytecode again
-            code = launcher.wait(timeout=0.25)
-            if code is not None:
-                return code
+        code = launcher.wait()
+        assert code is not None
+        return code
     finally:
         for s, h in old.items():
             signal.signal(s, h)
