@@ -49,6 +49,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--active", action="store_true", help="active sampling for the learner's counts")
     p.add_argument("--n-debris", type=int, default=12, help="debris on the table")
+    p.add_argument(
+        "--stacks",
+        type=int,
+        default=1,
+        help="independent service stacks run side by side (trial t on stack t %% stacks); 2 uses both cores",
+    )
     p.add_argument("--control-dt", type=float, default=0.2, help="control period of the lockstep clock (sim s)")
     p.add_argument("--physics-dt", type=float, default=1.0 / 240.0, help="physics step (sim s)")
     p.add_argument("--no-record", dest="record", action="store_false", help="do not write recording.mcap")
@@ -70,6 +76,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--episodes must be >= 100 (L∞ is measured every 100 episodes)")
     if not 0.0 < args.physics_dt <= args.control_dt:
         raise UsageError("--physics-dt must be > 0 and <= --control-dt")
+    if not 1 <= args.stacks <= 8:
+        raise UsageError("--stacks must be in 1..8")
     if args.workers < 1:
         raise UsageError("--workers must be >= 1")
     if args.out.exists() and not args.out.is_dir():
@@ -91,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
         wall_limit_s=args.wall_limit,
         control_dt=args.control_dt,
         physics_dt=args.physics_dt,
+        stacks=args.stacks,
         hub=args.hub,
         settings=settings_from_args(args),
         progress=args.progress,

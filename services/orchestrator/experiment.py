@@ -24,8 +24,9 @@ import json
 import logging
 import math
 import sys
+import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +74,10 @@ class RunConfig:
     progress: bool = True
     control_dt: float = 0.2
     physics_dt: float = 1.0 / 240.0
+    stacks: int = 1
+    recording: str = "recording.mcap"
+    logs: str = "logs"
+    phase_bars: bool = True
     extra_sim_args: tuple[str, ...] = ()
 
     @property
@@ -87,7 +92,7 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
     if cfg.record:
         services["recorder"] = {
             "module": "services.recorder",
-            "args": ["-o", str(cfg.out / "recording.mcap")],
+            "args": ["-o", str(cfg.out / cfg.recording)],
             "stop_sigint_timeout": 20.0,
         }
     after = ["recorder"] if cfg.record else []
@@ -209,7 +214,7 @@ class Experiment:
             desc=f"  trial {trial} {name}",
             unit="debris",
             leave=False,
-            disable=not self.cfg.progress,
+            disable=not (self.cfg.progress and self.cfg.phase_bars),
             file=sys.stderr,
         )
         self.control("start")
@@ -332,6 +337,9 @@ def metrics_of(cfg: RunConfig, records: list[TrialRecord], wall_s: float, table4
         "wall_s": wall_s,
         "n_debris": cfg.n_debris,
         "phase": cfg.phase,
+        "stacks": cfg.stacks,
+        "control_dt": cfg.control_dt,
+        "physics_dt": cfg.physics_dt,
         "seeds": [r.seed for r in records],
         "trial_wall_s": [r.wall_s for r in records],
         "expert": _phase_json([r.expert for r in records]),
@@ -408,40 +416,87 @@ def table_4_2(cfg: RunConfig) -> dict[str, Any]:
     }
 
 
-def run_experiment(cfg: RunConfig) -> dict[str, Any]:
-    """Launch, run every trial, write metrics.json and report.md; returns the metrics."""
-    from .report import render
+def stack_config(cfg: RunConfig, k: int) -> RunConfig:
+    """Stack ``k`` of a run with ``cfg.stacks`` stacks: its own hub port, namespace, recording, logs."""
+    if cfg.stacks == 1:
+        return cfg
+    host, _, port = cfg.hub.rpartition(":")
+    return replace(
+        cfg,
+        hub=f"{host}:{int(port) + k}",
+        settings=replace(cfg.settings, namespace=f"{cfg.settings.namespace}/s{k}"),
+        recording=f"recording_s{k}.mcap",
+        logs=f"logs/s{k}",
+        phase_bars=False,
+    )
 
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    t0 = time.monotonic()
+
+def _run_stack(
+    cfg: RunConfig, trials: list[int], records: dict[int, TrialRecord], bar: Any, lock: threading.Lock
+) -> None:
+    """Launch one stack and run ``trials`` on it in order."""
+    log_dir = cfg.out / cfg.logs
     manifest = manifest_from_dict(build_manifest(cfg), source="apprentice run")
-    launcher = Launcher(manifest, cfg.settings, log_dir=cfg.out / "logs", hub=cfg.hub)
-    records: list[TrialRecord] = []
+    launcher = Launcher(manifest, cfg.settings, log_dir=log_dir, hub=cfg.hub)
     try:
         launcher.start()
         try:
             launcher.wait_ready(timeout=180.0)
         except (LaunchFailed, TimeoutError) as e:
-            raise ExperimentError(f"the services did not start: {e} (logs in {cfg.out / 'logs'})") from None
+            raise ExperimentError(f"the services did not start: {e} (logs in {log_dir})") from None
         exp = Experiment(cfg, launcher.node)
-        bar = tqdm(range(cfg.trials), desc="trials", unit="trial", disable=not cfg.progress, file=sys.stderr)
-        for t in bar:
+        for t in trials:
             rec = exp.trial(t)
-            records.append(rec)
-            post = {"expert": f"{rec.expert.sorted_correct}/{cfg.n_debris}"}
-            if rec.team is not None:
-                post["team"] = f"{rec.team.sorted_correct}/{cfg.n_debris}"
-            bar.set_postfix(post)
+            with lock:
+                records[t] = rec
+                post = {"expert": f"{rec.expert.sorted_correct}/{cfg.n_debris}"}
+                if rec.team is not None:
+                    post["team"] = f"{rec.team.sorted_correct}/{cfg.n_debris}"
+                bar.set_postfix(post, refresh=False)
+                bar.update(1)
             if launcher.failure:
-                raise ExperimentError(f"a service failed: {launcher.failure} (logs in {cfg.out / 'logs'})")
-        table42 = table_4_2(cfg) if cfg.team and records else {}
+                raise ExperimentError(f"a service failed: {launcher.failure} (logs in {log_dir})")
         try:
             exp.control("shutdown")
         except ExperimentError:
             pass
     finally:
         launcher.stop(timeout=60.0)
-    metrics = metrics_of(cfg, records, time.monotonic() - t0, table42)
+
+
+def run_experiment(cfg: RunConfig) -> dict[str, Any]:
+    """Launch ``cfg.stacks`` stacks, run every trial, write metrics.json and report.md; returns the metrics.
+
+    Trial ``t`` runs on stack ``t % stacks`` (a fixed assignment, so a run is
+    repeatable for a given number of stacks); each stack is a complete set of
+    services with its own hub and namespace.
+    """
+    from .report import render
+
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    records: dict[int, TrialRecord] = {}
+    lock = threading.Lock()
+    errors: list[BaseException] = []
+    bar = tqdm(total=cfg.trials, desc="trials", unit="trial", disable=not cfg.progress, file=sys.stderr)
+
+    def work(k: int) -> None:
+        try:
+            _run_stack(stack_config(cfg, k), list(range(k, cfg.trials, cfg.stacks)), records, bar, lock)
+        except BaseException as e:  # reported below, after every stack has stopped
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(k,), name=f"stack{k}") for k in range(min(cfg.stacks, cfg.trials))]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    bar.close()
+    if errors:
+        raise errors[0]
+    ordered = [records[t] for t in sorted(records)]
+    table42 = table_4_2(cfg) if cfg.team and ordered else {}
+    metrics = metrics_of(cfg, ordered, time.monotonic() - t0, table42)
     (cfg.out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default))
     render(metrics, cfg.out)
     return metrics
