@@ -362,6 +362,10 @@ def encode(msg: Any, *, seq: int = 0, stamp_ns: int = 0, src: str = "") -> bytes
         "_stamp": stamp_ns,
         "_src": src,
     }
+    if _fast is not None:
+        fast = _fast.encode(msg, spec, seq, stamp_ns, src)
+        if fast is not None:
+            return fast
     for n in spec.names:
         d[n] = getattr(msg, n)
     return msgpack.packb(d, default=_packer_default, use_bin_type=True)
@@ -424,6 +428,10 @@ def _header(d: dict[str, Any], key: str, schema_hint: str) -> tuple[Header, Spec
 
 def decode_header(payload: Any, *, key: str = "") -> Header:
     """Only the header (schema, version, seq, stamp, src), validated."""
+    if _fast is not None and type(payload) is bytes and len(payload) <= MAX_PAYLOAD:
+        h = _fast.decode_header(payload)
+        if h is not None:
+            return h
     d = _unpack(payload, key, "")
     return _header(d, key, "")[0]
 
@@ -434,6 +442,10 @@ def decode(payload: Any, expected: type[T] | None = None, *, key: str = "") -> t
     With ``expected``, a payload of another type is refused. Raises
     :class:`ProtocolError` and nothing else.
     """
+    if _fast is not None and type(payload) is bytes and len(payload) <= MAX_PAYLOAD:
+        got = _fast.decode(payload, expected)
+        if got is not None:
+            return got  # type: ignore[return-value]
     hint = _SPECS[expected].schema if expected is not None and expected in _SPECS else ""
     d = _unpack(payload, key, hint)
     header, spec = _header(d, key, hint)
@@ -459,3 +471,11 @@ def to_dict(msg: Any) -> dict[str, Any]:
     """A message as plain data (nested messages as dicts, tuples as lists)."""
     out: dict[str, Any] = _to_wire(msg)
     return out
+
+
+# The fast path (msgspec, in C) is tried first; whatever it declines or refuses
+# comes back to the Python path above, which raises the errors.
+try:
+    from . import _fastcodec as _fast
+except ImportError:  # pragma: no cover - msgspec not installed: Python path only
+    _fast = None  # type: ignore[assignment]

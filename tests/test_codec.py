@@ -7,10 +7,12 @@ it is in ALL_TYPES.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import typing
+from collections.abc import Iterator
 from typing import Any
 
 import msgpack
@@ -18,6 +20,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from protocols import _fastcodec, codec
 from protocols.codec import DEFAULT_MAX_LEN, MAX_PAYLOAD, decode, decode_header, encode, json_schema, spec_of
 from protocols.errors import ProtocolError
 from protocols.messages import ALL_TYPES, Clock, Event, Events, RobotState, Telemetry, TrialResult, World
@@ -86,6 +89,35 @@ def same(a: Any, b: Any) -> bool:
     return type(a) is type(b) and a == b
 
 
+@contextlib.contextmanager
+def python_path_only() -> Iterator[None]:
+    """The codec without its msgspec fast path: the reference the fast path must agree with."""
+    saved = codec._fast
+    codec._fast = None
+    try:
+        yield
+    finally:
+        codec._fast = saved
+
+
+def reference_decode(payload: bytes, cls: type | None) -> tuple[Any, Any] | ProtocolError:
+    with python_path_only():
+        try:
+            return decode(payload, cls, key="k")
+        except ProtocolError as e:
+            return e
+
+
+def assert_fast_agrees(payload: bytes, cls: type | None) -> None:
+    """The fast path accepts only what the Python path accepts, and builds the same message."""
+    ref = reference_decode(payload, cls)
+    fast = _fastcodec.decode(payload, cls)
+    if fast is None:
+        return  # declined: the Python path decides, so the result is the reference by construction
+    assert not isinstance(ref, ProtocolError), f"fast path accepted what the Python path refuses: {ref}"
+    assert fast[0] == ref[0] and same(fast[1], ref[1]), (fast, ref)
+
+
 HEADERS = st.tuples(
     st.integers(0, 2**63 - 1), st.integers(0, 2**63 - 1), st.text(st.characters(codec="utf-8"), max_size=40)
 )
@@ -112,6 +144,11 @@ def test_round_trip_every_type(cls: type, data: st.DataObject, hdr: tuple[int, i
     assert same(decode(payload)[1], msg)
     # encoding is a function of the message: re-encoding what came back gives the same bytes
     assert encode(back, seq=seq, stamp_ns=stamp, src=src) == payload
+    # the fast path writes exactly what the Python path writes, and reads back the same
+    with python_path_only():
+        assert encode(msg, seq=seq, stamp_ns=stamp, src=src) == payload
+        assert same(decode(payload, cls)[1], msg)
+    assert _fastcodec.decode(payload, cls) is not None  # a valid message takes the fast path
 
 
 @pytest.mark.parametrize("cls", ALL_TYPES, ids=lambda c: c.__name__)
@@ -128,6 +165,7 @@ def test_json_schema_names_every_field(cls: type) -> None:
 @settings(max_examples=400, deadline=None)
 @given(st.binary(max_size=600))
 def test_arbitrary_bytes_raise_only_protocol_error(payload: bytes) -> None:
+    assert_fast_agrees(payload, None)
     for expected in (None, Telemetry, World):
         try:
             decode(payload, expected, key="bytes/key")
@@ -156,6 +194,7 @@ MSGPACK_VALUES = st.recursive(
 @given(st.dictionaries(TEXT | st.integers(-3, 3), MSGPACK_VALUES, max_size=8))
 def test_arbitrary_msgpack_maps_raise_only_protocol_error(d: dict[Any, Any]) -> None:
     payload = msgpack.packb(d, use_bin_type=True)
+    assert_fast_agrees(payload, None)
     try:
         decode(payload, key="map/key")
     except ProtocolError as e:
@@ -175,6 +214,8 @@ def test_valid_header_with_arbitrary_fields(cls: type, fields: st.DataObject, hd
     seq, stamp, src = hdr
     d = {"_schema": cls.SCHEMA, "_v": cls.VERSION, "_seq": seq, "_stamp": stamp, "_src": src, **body}  # type: ignore[attr-defined]
     payload = msgpack.packb(d, use_bin_type=True)
+    assert_fast_agrees(payload, cls)
+    assert_fast_agrees(payload, None)
     try:
         header, msg = decode(payload, cls, key="f/key")
     except ProtocolError as e:
@@ -281,3 +322,53 @@ def test_float_field_takes_int_and_gives_float() -> None:
 def test_spec_of_unregistered_type() -> None:
     with pytest.raises(TypeError):
         spec_of(int)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(cls=st.sampled_from(ALL_TYPES), data=st.data(), hdr=HEADERS)
+def test_fast_path_agrees_on_near_valid_messages(cls: type, data: st.DataObject, hdr: tuple[int, int, str]) -> None:
+    """Valid messages with one field replaced by an arbitrary value: where the two paths could differ."""
+    msg = data.draw(message_strategy(cls))
+    d = msgpack.unpackb(encode(msg, seq=hdr[0], stamp_ns=hdr[1], src=hdr[2]))
+    names = [f.name for f in dataclasses.fields(cls)] + ["_v", "_seq", "_stamp", "_src", "_schema"]
+    name = data.draw(st.sampled_from(names))
+    if data.draw(st.booleans()):
+        d[name] = data.draw(MSGPACK_VALUES)
+    else:
+        d.pop(name, None)
+    payload = msgpack.packb(d, use_bin_type=True)
+    assert_fast_agrees(payload, cls)
+    assert_fast_agrees(payload, None)
+
+
+def test_fast_path_edge_values() -> None:
+    """Boundaries the fast path encodes as types: ranges, finiteness, lengths, choices, int-as-float."""
+    good = _good_state()
+    cases = [
+        _raw(RobotState, **good),
+        _raw(RobotState, **_good_state(gripper=1.0)),
+        _raw(RobotState, **_good_state(gripper=1.0000001)),
+        _raw(RobotState, **_good_state(gripper=0)),
+        _raw(RobotState, **_good_state(x=1.7976931348623157e308)),
+        _raw(RobotState, **_good_state(x=float("-inf"))),
+        _raw(RobotState, **_good_state(joints=[0.0] * 16)),
+        _raw(RobotState, **_good_state(joints=[0.0] * 15 + [float("nan")])),
+        _raw(RobotState, **_good_state(name="é" * 64)),
+        _raw(RobotState, **_good_state(name="é" * 65)),
+        _raw(RobotState, **_good_state(held=-1)),
+        _raw(RobotState, **_good_state(held=-2)),
+        _raw(RobotState, **_good_state(fault="")),
+        _raw(RobotState, **_good_state(tick=2**64 - 1)),
+        _raw(RobotState, _seq=-1, **good),
+        _raw(RobotState, _src=5, **good),
+        _raw(RobotState, _v=True, **good),
+        _raw(Events, tick=0, sim_time=0.0, events=[{"kind": "contact", "robots": ["a"] * 9}]),
+        _raw(Events, tick=0, sim_time=0.0, events=[{"kind": "contact", "robots": ["a"] * 8}]),
+        _raw(TrialResult, trial=0, metrics={"a": float("nan")}),
+        _raw(TrialResult, trial=0, metrics={"a": 1}),
+        msgpack.packb({**msgpack.unpackb(_raw(RobotState, **good)), "extra": [1, 2]}),
+        _raw(RobotState, **good) + b"\x00",
+    ]
+    for p in cases:
+        assert_fast_agrees(p, RobotState if b"RobotState" in p else None)
+        assert_fast_agrees(p, None)
