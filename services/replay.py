@@ -18,7 +18,7 @@ was recorded in, from its ``apprentice.recording`` metadata, else the session
 namespace): if the recording holds Clock messages on that key they are
 re-emitted as recorded, whatever ``--keys`` / ``--exclude`` say; if it holds
 none, Clock messages are synthesized at ``--clock-hz`` (default 10, the
-control period) over the replayed span, with ``tick`` counting from 0 and
+control period) over the replayed span, with ``tick`` counting from 0 (on every pass of ``--loop``) and
 ``sim_time`` = recording time since the first replayed message, stamped and
 numbered by this process's own publisher.
 

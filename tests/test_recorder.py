@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
 from conftest import child_env, wait_for
 from mcap.reader import make_reader
 
@@ -228,3 +229,18 @@ def test_recorder_process_records_toy_publishers_in_order(spawn: Spawn, hub: Set
     assert 190 <= min(sizes) and max(sizes) <= 210  # --size 200
     info = scan(out)
     assert info.finished and info.metadata["apprentice.stats"]["received"] == "3300"
+
+
+def test_key_filter_include_exclude_and_overlap() -> None:
+    from protocols.service import UsageError
+    from services.recorder.filters import KeyFilter
+
+    f = KeyFilter(["ns/robots/**", "ns/robots/*/state", "ns/sim/*"], ["ns/robots/learner/**"])
+    assert f("ns/robots/expert/state") and f("ns/sim/clock") and f("ns/robots/expert/cmd")
+    assert not f("ns/robots/learner/state")  # excluded although included
+    assert not f("ns/planner/policy") and not f("ns/sim/a/b")
+    # overlapping includes: the sample is kept by the first subscriber that matches only
+    assert f.first_include("ns/robots/expert/state") == 0 and f.first_include("ns/sim/clock") == 2
+    assert KeyFilter()("anything/at/all")  # no include: everything
+    with pytest.raises(UsageError, match="--exclude 'a//b'"):
+        KeyFilter(["ns/**"], ["a//b"])

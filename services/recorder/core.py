@@ -13,6 +13,7 @@ Layout of a recording (see also docs/interfaces.md, "Recordings"):
 * a payload whose header does not decode is still recorded, on a channel of
   its key with no schema, message encoding ``application/octet-stream`` and
   metadata ``malformed=true``; it is counted as malformed, never as received;
+* DELETE samples carry no payload and are not recorded;
 * metadata record ``apprentice.recording`` (namespace, filters, recorder id,
   file index) at the start, ``apprentice.stats`` (counts so far) at the end;
 * zstd chunks, closed when they reach ``chunk_bytes`` and at least every
