@@ -244,3 +244,21 @@ def test_key_filter_include_exclude_and_overlap() -> None:
     assert KeyFilter()("anything/at/all")  # no include: everything
     with pytest.raises(UsageError, match="--exclude 'a//b'"):
         KeyFilter(["ns/**"], ["a//b"])
+
+
+def test_bench_wire_reports_its_figures() -> None:
+    """`apprentice bench wire --json` on tiny settings: every figure is there (no speed is asserted)."""
+    r = subprocess.run(
+        procs.python_module(
+            "services.cli", "bench", "wire", "--json", "--seconds", "0.3", "--pings", "50",
+            "--ramp", "2000", "--ramp-seconds", "0.5",
+        ),
+        capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    for k in ("throughput_ratio_vs_raw", "latency_p50_us", "raw_latency_p50_us", "recorder_lossless_msgs_per_s"):
+        assert d[k] > 0, k
+    step = d["recorder_ramp"][0]
+    assert step["ok"] and step["missing"] == 0 and step["in_file"] == step["sent"] == 1000
+    assert "machine" in d and "versions" in d
