@@ -14,7 +14,10 @@ loopback hub that this benchmark opens on a free port (namespace of its own):
    process sends one message, an echo process sends it back, N times in
    sequence. Through protocols the echo decodes, validates and re-encodes;
    raw, it puts the same bytes back. ``latency_p50_us`` / ``raw_latency_p50_us``
-   are round-trip medians.
+   are round-trip medians. ``codec_encode_us`` / ``codec_decode_us`` are the
+   in-process costs of one encode / validating decode of the same message,
+   which is most of what separates the two throughputs: the raw subscriber
+   spends about a microsecond of Python per message.
 3. **Recorder lossless rate**: a recorder process records a toy publisher of
    ~200-byte Telemetry messages at a ramp of offered rates (``--ramp``, each
    ``--ramp-seconds`` long, a fresh recorder per step; the toy publishes with
@@ -222,6 +225,23 @@ def _msg(i: int) -> Telemetry:
     return Telemetry(i, MESSAGE.t, MESSAGE.x, MESSAGE.y, MESSAGE.z, MESSAGE.qx, MESSAGE.qy, MESSAGE.qz, MESSAGE.qw, "p")
 
 
+def codec_costs(n: int = 20_000) -> dict[str, float]:
+    """In-process cost of one Telemetry encode / validating decode, microseconds."""
+    from protocols.codec import decode
+
+    payload = encode(MESSAGE, seq=123456, stamp_ns=time.time_ns(), src="bench:12345:abcdef")
+    out = {}
+    for name, fn in (
+        ("codec_encode_us", lambda: encode(MESSAGE, seq=123456, stamp_ns=1, src="bench:12345:abcdef")),
+        ("codec_decode_us", lambda: decode(payload, Telemetry)),
+    ):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        out[name] = round((time.perf_counter() - t0) / n * 1e6, 3)
+    return out
+
+
 def recorder_step(b: Bench, rate: int, seconds: float, size: int, step: int) -> dict[str, Any]:
     out = b.workdir / f"ramp{step}.mcap"
     name = f"rec{step}"
@@ -303,6 +323,7 @@ def run(args: argparse.Namespace) -> int:
                     "raw_latency_p99_us": round(lat_raw["p99_us"], 1),
                     "latency_ratio_vs_raw": round(lat["p50_us"] / lat_raw["p50_us"], 3),
                     "pings": args.pings,
+                    **codec_costs(),
                 }
             )
             if not args.skip_recorder:
