@@ -59,7 +59,7 @@ from services import procs
 from services.bench.common import emit
 from services.recorder.reader import scan
 
-DEFAULT_RAMP = (10_000, 20_000, 30_000, 40_000, 50_000, 60_000, 80_000)
+DEFAULT_RAMP = (10_000, 20_000, 30_000, 40_000, 50_000, 60_000, 80_000, 100_000, 120_000)
 MESSAGE = Telemetry(tick=1, t=0.5, x=1.0, y=2.0, z=0.25, qx=0.0, qy=0.0, qz=0.3826834, qw=0.9238795, label="bench")
 
 
