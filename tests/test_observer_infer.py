@@ -43,7 +43,7 @@ def scripted_expert(colours: list[int], lane: int = 3) -> list[tuple[State, int]
         s = ns
 
     for i, colour in enumerate(colours):
-        x, y, _, _, e = s
+        x, _, _, _, e = s
         while s[1] != P.pickup_row:
             step = 1 if P.pickup_row > s[1] else -1
             act(GOTO_PICKUP, (x, s[1] + step, H_NONE, ARM_CLOSED, e))
@@ -60,8 +60,14 @@ def scripted_expert(colours: list[int], lane: int = 3) -> list[tuple[State, int]
     return out
 
 
-def feed(inf: ActionInferrer, seq: list[tuple[State, int]], *, frames: int = 5, flicker: np.random.Generator | None = None,
-         end_still_s: float = 10.0) -> None:
+def feed(
+    inf: ActionInferrer,
+    seq: list[tuple[State, int]],
+    *,
+    frames: int = 5,
+    flicker: np.random.Generator | None = None,
+    end_still_s: float = 10.0,
+) -> None:
     """Observe each state for ``frames`` ticks (0.1 s each), optionally with 1-frame flickers."""
     tick = 0
     states = [s for s, _ in seq]
