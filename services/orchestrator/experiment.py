@@ -151,6 +151,8 @@ class TrialRecord:
     best_response: dict[str, Any] = field(default_factory=dict)
     team: PhaseResult | None = None
     wall_s: float = 0.0
+    observer_match_pct: float = float("nan")
+    """How many of the expert's succeeded skills (its own log) the observer inferred, in order (%)."""
 
 
 class Experiment:
@@ -250,6 +252,27 @@ class Experiment:
         self.phase(trial, name, "done", episode)
         return r
 
+    def observer_match(self, expert: PhaseResult, timeout: float = 10.0) -> float:
+        """% of the expert's skill log (succeeded actions) that the observer's trajectory names, step by step.
+
+        The observer never reads the skill key; the orchestrator does, only to measure it.
+        """
+        log = expert.succeeded_actions.get(EXPERT, [])
+        if not log:
+            return float("nan")
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                traj = self.node.query_one(self.keys.trajectory(EXPERT), None, m.Trajectory, timeout=5.0)
+            except QueryFailed:
+                return float("nan")
+            if (traj.complete and traj.episode == expert.episode) or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        inferred = [st.action for st in traj.steps if st.action != "noop"]
+        same = sum(a == b for a, b in zip(inferred, log, strict=False))
+        return 100.0 * same / max(len(log), len(inferred))
+
     def wait_trajectory(self, timeout: float = 30.0) -> None:
         deadline = time.monotonic() + timeout
         while True:
@@ -266,6 +289,7 @@ class Experiment:
         ep = self.reset(seed, learner_active=False)
         expert = self.run_phase(trial, "expert", ep, self.cfg.expert_limit_s)
         rec = TrialRecord(trial, seed, expert)
+        rec.observer_match_pct = self.observer_match(expert)
         if self.cfg.team:
             self.phase(trial, "irl", "started")
             self.wait_trajectory()
@@ -343,6 +367,7 @@ def metrics_of(cfg: RunConfig, records: list[TrialRecord], wall_s: float, table4
         "seeds": [r.seed for r in records],
         "trial_wall_s": [r.wall_s for r in records],
         "expert": _phase_json([r.expert for r in records]),
+        "observer_match_pct": [r.observer_match_pct for r in records],
     }
     if cfg.team:
         teams = [r.team for r in records if r.team is not None]
@@ -497,9 +522,23 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
     ordered = [records[t] for t in sorted(records)]
     table42 = table_4_2(cfg) if cfg.team and ordered else {}
     metrics = metrics_of(cfg, ordered, time.monotonic() - t0, table42)
-    (cfg.out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default))
+    metrics = _finite(metrics)
+    (cfg.out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default, allow_nan=False))
     render(metrics, cfg.out)
     return metrics
+
+
+def _finite(x: Any) -> Any:
+    """Strict JSON: NaN and infinities become null."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, (set, frozenset)):
+        return sorted(x)
+    return x
 
 
 def _json_default(o: Any) -> Any:

@@ -44,6 +44,8 @@ class PhaseResult:
     on_table: int = -1
     held: int = 0
     timed_out: bool = False
+    succeeded_actions: dict[str, list[str]] = field(default_factory=dict)
+    """Per robot, the actions its controller reported succeeded, in order (its skill log)."""
 
     @property
     def table_clear(self) -> bool:
@@ -152,6 +154,8 @@ class PhaseMonitor:
             if s.status in ("succeeded", "failed"):
                 r.skills[s.name] = r.skills.get(s.name, 0) + 1
                 r.replans[s.name] = r.replans.get(s.name, 0) + s.replans
+            if s.status == "succeeded":
+                r.succeeded_actions.setdefault(s.name, []).append(s.action)
             if s.status == "failed":
                 r.failed_skills[s.name] = r.failed_skills.get(s.name, 0) + 1
             if s.status == "idle":

@@ -187,6 +187,8 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
         f"| policy divergence, first 5 debris (%) | — | {irl_mean('policy_divergence_5_debris_pct')} |",
         f"| ILE, first 5 debris | ~{THESIS['ile_5_debris']:.2f} | {_fmt(_mean(irl.get('ile_5_debris', [])), 2)} |",
         f"| IRL wall time per trial (s) | — | {_fmt(_mean(irl.get('wall_s', [])), 3)} |",
+        f"| observer's inferred actions = expert's skill log (%) | — | "
+        f"{_fmt(_mean(metrics.get('observer_match_pct', [])), 2)} |",
         "",
         "Divergence counts a state when the learned greedy action is not among the expert's optimal actions "
         "(ties within tolerance), over all 216 states; the strict figure compares plain argmaxes.",
