@@ -78,6 +78,9 @@ class SkillConfig:
     """Pre-grasp height of gripper_center above the ball's centre."""
     drop_height: float = 0.10
     """gripper_center above the bin rim when dropping."""
+    bin_side: float = 0.06
+    """Drop over the robot's own half of the bin, this far from its centre line (m), so two robots
+    dropping into the shared bin at once do not reach into each other's arms."""
     goto_limit: float = 30.0
     arm_limit: float = 6.0
     pickup_limit: float = 14.0
@@ -387,6 +390,7 @@ def _extend_here(ctx: RobotContext, obs: Obs) -> Skill:
             )
     if row in (p.red_row, p.green_row):
         bx, by = ctx.station_xy(row)
+        bx += ctx.config.bin_side if ctx.info.lane_x[ctx.lane - 1] > bx else -ctx.config.bin_side
         tgt = to_robot_frame(obs.pose, (bx, by, ctx.info.bin_rim_z + ctx.config.drop_height))
         ik = ctx.arm.ik(tgt, min_lift=min_lift)
         if ik.ok:

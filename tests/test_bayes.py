@@ -189,7 +189,12 @@ def test_collision_table_covers_the_joint_space(expert_policy: np.ndarray) -> No
     assert tab.shape == (task.N_JOINT_STATES, task.N_ACTIONS)
     mask = joint.interaction_mask()
     assert mask.sum() == 648 and (tab[~mask] == 0).all()
-    assert (tab[:, task.GOTO_PICKUP] == 0).all()
+    # a learner goto is collision-free with its arm closed; with it extended it is a noop over the table
+    arm_ext = np.array([task.joint_of(int(j))[7] == task.ARM_EXTENDED for j in range(task.N_JOINT_STATES)])
+    assert (tab[~arm_ext, task.GOTO_PICKUP] == 0).all()
+    ext = mask & arm_ext
+    assert ext.any() and (tab[ext, task.GOTO_RED] == tab[ext, task.NOOP]).all()
+    assert (tab[ext, task.NOOP] == pytest.approx(0.5))
     assert tab[task.joint_index(s), task.EXTEND] == pytest.approx(2 / 3)
     # the same configuration in other lanes shares the cell
     assert tab[task.joint_index((1, 5, 2, 1, 3, 5, 0, 0, 0)), task.EXTEND] == pytest.approx(2 / 3)

@@ -471,7 +471,8 @@ def collision_table(
     params: task.TaskParams | None = None,
 ) -> np.ndarray:
     """``P_hat(collision)[j, a_L]`` over the whole joint space (23,328, 8) for the best response:
-    the posterior mean in S_I x A_I, 0 elsewhere. S_I states with the robots in other lanes
+    the posterior mean in S_I x A_I, 0 elsewhere - except a learner goto with its arm extended,
+    which the designer model makes a noop and so gets the noop's probability. S_I states with the robots in other lanes
     (which a run never visits) take the cell with the same (handE, armE, handL, armL, empty)."""
     space = counts.space
     params = space.params if params is None else params
@@ -479,7 +480,14 @@ def collision_table(
     by_key = {space.lane_free_key(task.joint_of(int(j))): i for i, j in enumerate(space.states)}
     out = np.zeros((task.N_JOINT_STATES, task.N_ACTIONS))
     mask = joint.interaction_mask(params)
+    gotos = [task.GOTO_PICKUP, task.GOTO_RED, task.GOTO_GREEN]
+    noop = list(space.actions).index(task.NOOP) if task.NOOP in space.actions else None
     for j in np.flatnonzero(mask):
-        i = by_key[space.lane_free_key(task.joint_of(int(j)))]
+        js = task.joint_of(int(j))
+        i = by_key[space.lane_free_key(js)]
         out[j, list(space.actions)] = mean[i]
+        if noop is not None and js[7] == task.ARM_EXTENDED:
+            # With the arm extended a goto does nothing (the designer model): it is a noop with
+            # the arm over the table, and risks what a noop risks - not a collision-free wait.
+            out[j, gotos] = mean[i, noop]
     return out
