@@ -139,10 +139,13 @@ class SimHost:
         """Wall seconds spent per phase of a tick since start-up (status reports ms per tick)."""
         self._pace_wall, self._pace_sim = time.perf_counter(), 0.0
 
-        self.pub_state = {n: node.publisher(keys.robot_state(n), express=True) for n in self.names}
-        self.pub_world = node.publisher(keys.world, express=True)
-        self.pub_events = node.publisher(keys.events, express=True)
-        self.pub_clock = node.publisher(keys.clock, express=True)
+        # not express: a put queues the message for zenoh's transmit thread (about 1 us instead
+        # of 30 us for an immediate send from this thread); measured the same round trip on
+        # loopback (52 vs 56 us median) and the same RTF of the full stack
+        self.pub_state = {n: node.publisher(keys.robot_state(n)) for n in self.names}
+        self.pub_world = node.publisher(keys.world)
+        self.pub_events = node.publisher(keys.events)
+        self.pub_clock = node.publisher(keys.clock)
         self._info = world_info(world)
 
     # ------------------------------------------------------------ wiring

@@ -724,9 +724,14 @@ class SimWorld:
         )
 
     def debris_signature(self) -> tuple[tuple[int, int, int, int, str], ...]:
-        """What changes in World: positions to the millimetre, and where."""
+        """What counts as a change of World: where each ball is, and the positions of free
+        balls to the millimetre. A held ball moves with its holder's gripper (its position
+        is refreshed by the periodic World), so carrying does not republish World every tick."""
         return tuple(
-            (d.id, round(d.pos[0] * 1000), round(d.pos[1] * 1000), round(d.pos[2] * 1000), d.where) for d in self.debris
+            (d.id, 0, 0, 0, "held")
+            if d.where == "held"
+            else (d.id, round(d.pos[0] * 1000), round(d.pos[1] * 1000), round(d.pos[2] * 1000), d.where)
+            for d in self.debris
         )
 
     # ------------------------------------------------------------ end

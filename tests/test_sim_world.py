@@ -371,3 +371,25 @@ def test_sandbox_refuses_bad_requests_by_field(sandbox: Sandbox) -> None:
         sandbox.run(
             SandboxRequest(start=(3, 5, 0, 0, 2, 5, 0, 0, 0), expert_policy=pol, learner_actions=("noop", "fly"))
         )
+
+
+def test_same_seed_and_commands_give_the_same_physics_bit_for_bit(world: SimWorld) -> None:
+    from sim_host.bare import canned
+
+    def episode(w: SimWorld) -> tuple[object, ...]:
+        w.reset(3)
+        for k in range(120):
+            v, yaw_rate, arm, grip = canned(k, w.control_dt)
+            w.command("expert", v, yaw_rate, arm, grip)
+            w.command("learner", v, -yaw_rate, arm, grip)
+            w.step()
+        return (w.robot_state("expert", 0, 0), w.robot_state("learner", 0, 0), w.debris_infos())
+
+    first = episode(world)
+    assert first == episode(world), "a reset of a used world"
+    fresh = SimWorld([RobotSpec("expert", 3), RobotSpec("learner", 2)])
+    try:
+        assert first == episode(fresh), "a fresh world in the same process"
+    finally:
+        fresh.close()
+    assert first[0].y != LAY.start_pose(3, 6)[1], "the robots did move"  # type: ignore[attr-defined]
