@@ -16,6 +16,7 @@ sim_host/README.md.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 
@@ -26,15 +27,16 @@ from protocols.task import DEFAULT_PARAMS
 
 from . import layout as L
 from .faults import FaultConfigError, FaultModel
-from .host import HostOptions, SimHost
-from .world import RobotSpec, SimWorld, WorldError
+
+# PyBullet (sim_host.world, sim_host.host) is imported only once the arguments are
+# checked: its import prints a banner on stderr, and bad input gets one line only.
 
 DEFAULT_LANES = {"expert": DEFAULT_PARAMS.expert_lane, "learner": DEFAULT_PARAMS.learner_lane}
 
 
-def parse_robots(text: str) -> list[RobotSpec]:
-    """``expert,learner`` or ``a:3,b:2`` -> robot specs; UsageError on anything else."""
-    out: list[RobotSpec] = []
+def parse_robots(text: str) -> list[tuple[str, int]]:
+    """``expert,learner`` or ``a:3,b:2`` -> (name, lane) pairs; UsageError on anything else."""
+    out: list[tuple[str, int]] = []
     for item in (t.strip() for t in text.split(",")):
         if not item:
             continue
@@ -54,10 +56,10 @@ def parse_robots(text: str) -> list[RobotSpec]:
             check_chunk(name, "robot")
         except ValueError as e:
             raise UsageError(f"--robots: {e}") from None
-        out.append(RobotSpec(name, lane))
+        out.append((name, lane))
     if not out:
         raise UsageError("--robots: at least one robot is needed")
-    if len({r.name for r in out}) != len(out):
+    if len({name for name, _ in out}) != len(out):
         raise UsageError("--robots: robot names must be unique")
     if len(out) > 2:
         raise UsageError("--robots: the world has room for two robots")
@@ -100,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     robots = parse_robots(args.robots)
-    names = {r.name for r in robots}
+    names = {name for name, _ in robots}
     wait_for = tuple(t.strip() for t in args.wait_for.split(",") if t.strip())
     for n in wait_for:
         if n not in names:
@@ -113,9 +115,24 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         raise UsageError(f"--n-debris must be in 0..{L.MAX_DEBRIS}")
     if args.seed < 0:
         raise UsageError("--seed must be >= 0")
-    faults = fault_model(args)
+    if args.gui and not os.environ.get("DISPLAY"):
+        raise UsageError("--gui needs a display ($DISPLAY is not set); leave it out for DIRECT mode")
     try:
-        world = SimWorld(robots, physics_dt=args.physics_dt, control_dt=args.control_dt, gui=args.gui, faults=faults)
+        L.substeps(args.control_dt, args.physics_dt)
+    except ValueError as e:
+        raise UsageError(f"--control-dt/--physics-dt: {e}") from None
+    faults = fault_model(args)
+    from .host import HostOptions, SimHost
+    from .world import RobotSpec, SimWorld, WorldError
+
+    try:
+        world = SimWorld(
+            [RobotSpec(n, lane) for n, lane in robots],
+            physics_dt=args.physics_dt,
+            control_dt=args.control_dt,
+            gui=args.gui,
+            faults=faults,
+        )
     except WorldError as e:
         raise UsageError(str(e)) from None
     try:

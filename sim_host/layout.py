@@ -156,6 +156,16 @@ ROBOT_RGBA = {
 DEFAULT_ROBOT_RGBA = (0.4, 0.4, 0.4, 1.0)
 
 
+def substeps(control_dt: float, physics_dt: float) -> int:
+    """Physics steps per control period; ValueError unless a whole number >= 1."""
+    if not (physics_dt > 0 and control_dt > 0):
+        raise ValueError("physics_dt and control_dt must be > 0")
+    n = control_dt / physics_dt
+    if abs(n - round(n)) > 1e-6 or round(n) < 1:
+        raise ValueError(f"control_dt={control_dt:g} must be a whole multiple of physics_dt={physics_dt:g}")
+    return round(n)
+
+
 @dataclass(frozen=True, slots=True)
 class BoxSpec:
     """A static box: centre, half extents, yaw (for OMPL and for the world)."""

@@ -168,15 +168,14 @@ class SimWorld:
         names = [r.name for r in robots]
         if len(set(names)) != len(names):
             raise WorldError(f"robot names must be unique, got {names}")
-        if physics_dt <= 0 or control_dt <= 0:
-            raise WorldError("physics_dt and control_dt must be > 0")
-        n = control_dt / physics_dt
-        if abs(n - round(n)) > 1e-6 or round(n) < 1:
-            raise WorldError(f"control_dt={control_dt:g} must be a whole multiple of physics_dt={physics_dt:g}")
+        try:
+            n = L.substeps(control_dt, physics_dt)
+        except ValueError as e:
+            raise WorldError(str(e)) from None
         self.specs = tuple(robots)
         self.physics_dt = physics_dt
         self.control_dt = control_dt
-        self.substeps = round(n)
+        self.substeps = n
         self.layout = layout
         self.faults = faults or FaultModel()
         self.solver_iterations = solver_iterations

@@ -223,12 +223,14 @@ def test_bad_arguments_exit_2_with_one_line(spawn: Callable[..., Any], hub: Sett
         (["--robots", "expert,bob"], "bob"),
         (["--fault", "arm_arm.lock_p=2"], "lock_p"),
         (["--wait-for", "learner", "--robots", "expert"], "--wait-for"),
+        (["--physics-dt", "0.03"], "whole multiple"),
     ):
         log = f"bad{len(args)}{needle}.log"
         proc = spawn([sys.executable, "-m", "sim_host", *args], env=child_env(hub), log=log)
         assert proc.wait(timeout=30) == 2
-        out = (tmp_path / log).read_text()
+        out = (tmp_path / log).read_text().strip()
         assert needle in out and "Traceback" not in out
+        assert len(out.splitlines()) == 1, out
 
 
 def expert_policy() -> bytes:
