@@ -22,7 +22,7 @@ One episode (:meth:`Sandbox.run`):
    in the worker's own kinematic copy):
 
    * ``extend`` - reach 6 cm above the nearest table ball (at the pickup
-     row) or 12 cm above the station's rim (elsewhere);
+     row), else 12 cm above the station's top (the table's or a bin's rim);
    * ``pickup`` - at the pickup row with the arm extended, an empty hand and
      balls on the table: descend onto the ball, close, lift back (the grasp
      is the simulator's rule: closing within 4 cm of a ball); else nothing;
@@ -254,8 +254,10 @@ class Sandbox:
             bx, by, bz = w.debris[ball].pos
             q = self._ik(pose, (bx, by, bz + PRE_GRASP_Z), L.REST_POSE)
         else:
-            row_y = self.layout.grid.row_y0 + (self.layout.grid.row_of(pose[1]) - 1) * self.layout.grid.row_spacing
-            q = self._ik(pose, (self.layout.grid.station_x, row_y, L.BIN_RIM + ABOVE_RIM_Z), L.REST_POSE)
+            row = self.layout.grid.row_of(pose[1])
+            row_y = self.layout.grid.row_y0 + (row - 1) * self.layout.grid.row_spacing
+            top = L.TABLE_TOP if row == self.layout.params.pickup_row else L.BIN_RIM
+            q = self._ik(pose, (self.layout.grid.station_x, row_y, top + ABOVE_RIM_Z), L.REST_POSE)
         if q[1] < ARM_EXTENDED_LIFT:  # an extended arm leans forward (protocols.task.arm_state)
             q = (q[0], ARM_EXTENDED_LIFT + 0.1, *q[2:])
         return q
