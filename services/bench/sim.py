@@ -2,7 +2,8 @@
 
 In one run:
 
-* **bare physics**: ``python -m sim_host.bare`` steps the same world (same
+* **bare physics**: ``python -m sim_host.bare --active expert`` steps the same
+  world as the stack's expert phase (same bodies, the learner parked, same
   physics and control periods, no Zenoh) and reports its RTF;
 * **full stack**: sim_host, the expert's and the (idle) learner's
   controllers, the observer and the recorder, each its own process under the
