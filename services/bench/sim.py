@@ -58,6 +58,8 @@ def bare_rtf(args: argparse.Namespace) -> dict[str, Any]:
             repr(args.physics_dt),
             "--control-dt",
             repr(args.control_dt),
+            "--active",
+            "expert",
         ],
         capture_output=True,
         text=True,
