@@ -224,20 +224,15 @@ class Experiment:
         last = 0
 
         def done(r: PhaseResult) -> bool:
-            return (
-                r.hard_lock
-                or (r.sorted_correct + r.sorted_wrong + r.on_floor >= n and r.table_clear)
-                or r.sim_time_s >= limit_s
-            )
+            return r.hard_lock or (r.accounted >= n and r.table_clear) or r.clock_s >= limit_s
 
         while True:
             finished = self.monitor.wait(done, timeout=0.5)
             r = self.monitor.snapshot()
-            accounted = r.sorted_correct + r.sorted_wrong + r.on_floor
-            if accounted > last:
-                bar.update(accounted - last)
-                last = accounted
-            bar.set_postfix(sim_s=f"{r.sim_time_s:.0f}", rtf=f"{r.rtf:.1f}", refresh=False)
+            if r.accounted > last:
+                bar.update(r.accounted - last)
+                last = r.accounted
+            bar.set_postfix(sim_s=f"{r.clock_s:.0f}", rtf=f"{r.rtf:.1f}", refresh=False)
             if finished:
                 break
             if time.monotonic() > deadline:
@@ -247,7 +242,8 @@ class Experiment:
         self.control("pause")
         bar.close()
         r = self.monitor.snapshot()
-        if r.sim_time_s >= limit_s:
+        r.sim_time_s = r.last_accounted_s if r.accounted >= n else r.clock_s
+        if r.clock_s >= limit_s:
             r.timed_out = True
         self.phase(trial, name, "done", episode)
         return r

@@ -27,6 +27,11 @@ class PhaseResult:
     sorted_wrong: int = 0
     on_floor: int = 0
     sim_time_s: float = 0.0
+    """Sim time the phase took: when its last debris was accounted for (bin or floor) - the same
+    for the same seed - or, if it ended otherwise, the clock when it was stopped."""
+    clock_s: float = 0.0
+    """The newest clock seen (runs on a little after the end: the pause is asynchronous)."""
+    last_accounted_s: float = 0.0
     sim_time_at_sort_s: list[float] = field(default_factory=list)
     """Sim time of each correct sort, in order."""
     sorted_order: list[int] = field(default_factory=list)
@@ -46,6 +51,11 @@ class PhaseResult:
     timed_out: bool = False
     succeeded_actions: dict[str, list[str]] = field(default_factory=dict)
     """Per robot, the actions its controller reported succeeded, in order (its skill log)."""
+
+    @property
+    def accounted(self) -> int:
+        """Debris that ended in a bin or on the floor."""
+        return self.sorted_correct + self.sorted_wrong + self.on_floor
 
     @property
     def table_clear(self) -> bool:
@@ -105,7 +115,7 @@ class PhaseMonitor:
             if c.episode != self._episode:
                 return
             r = self._result
-            r.sim_time_s = c.sim_time
+            r.clock_s = c.sim_time
             r.ticks = c.tick
             if self._t_first is None:
                 self._t_first = time.monotonic()
@@ -129,6 +139,8 @@ class PhaseMonitor:
                 return
             r = self._result
             for e in ev.events:
+                if e.kind in ("sorted", "floor"):
+                    r.last_accounted_s = ev.sim_time
                 if e.kind == "sorted":
                     r.sorted_order.append(e.debris)
                     if e.correct:
