@@ -54,6 +54,8 @@ ROLES = ("expert", "learner", "idle")
 
 def subscription_keys(keys: Keys, robot: str, role: str, expert: str = "expert") -> list[str]:
     """Every key a controller of ``role`` subscribes to (the expert's list names no learner key)."""
+    if role == "idle":
+        return []  # a parked robot: nothing to follow, no tick to answer
     out = [keys.clock, keys.robot_state(robot), keys.world]
     if role == "learner":
         out += [keys.mdp_state(expert), keys.planner_policy]
@@ -175,7 +177,10 @@ class Controller:
             self.node.subscribe(key, cls, cb)
             self.subscriptions.append(key)
         self.node.log.info("subscriptions: %s", json.dumps(self.subscriptions))
-        self.node.declare_token(self.keys.alive_controller(self.robot))
+        if self.role != "idle":
+            # Only a controller that drives its robot takes part in lockstep; an idle one would
+            # only make every tick wait for a "hold still" the simulator applies anyway.
+            self.node.declare_token(self.keys.alive_controller(self.robot))
         self.node.ready()
 
     def _on_clock(self, _key: str, _h: Header, msg: Clock) -> None:
@@ -219,6 +224,9 @@ class Controller:
     # ------------------------------------------------------------ loop
 
     def run(self, stop: threading.Event) -> None:
+        if self.role == "idle":
+            stop.wait()
+            return
         while not stop.is_set():
             with self._cv:
                 self._cv.wait_for(lambda: self._pending() or stop.is_set(), timeout=0.1)

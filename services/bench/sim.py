@@ -81,6 +81,7 @@ def stack(args: argparse.Namespace, out: Path, seed: int, trials: int) -> dict[s
         progress=not args.json,
         control_dt=args.control_dt,
         physics_dt=args.physics_dt,
+        observer=False,
     )
     return run_experiment(cfg)
 
@@ -112,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
             "rtf_ratio_vs_bare_physics": rtf / bare["bare_physics_rtf"],
             "control_dt": args.control_dt,
             "physics_dt": args.physics_dt,
-            "stack": "sim_host + expert + learner(idle) controllers + observer + recorder, one process each",
+            "stack": "sim_host + expert + learner (idle) controllers + recorder, one process each",
             "failed_seeds": [args.seed + i for i, good in enumerate(ok) if not good],
         }
         if args.determinism:

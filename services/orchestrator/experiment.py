@@ -75,6 +75,7 @@ class RunConfig:
     control_dt: float = 0.2
     physics_dt: float = 1.0 / 240.0
     stacks: int = 1
+    observer: bool = True
     recording: str = "recording.mcap"
     logs: str = "logs"
     phase_bars: bool = True
@@ -123,7 +124,8 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "args": ["--robot", LEARNER, "--role", "learner" if cfg.team else "idle", "--seed", str(cfg.seed + 1)],
         "after": ["sim"],
     }
-    services["observer"] = {"module": "services.observer", "args": ["--target", EXPERT], "after": ["sim"]}
+    if cfg.observer or cfg.team:
+        services["observer"] = {"module": "services.observer", "args": ["--target", EXPERT], "after": ["sim"]}
     if cfg.team:
         planner_args = ["--sampler", cfg.sampler, "--episodes", str(cfg.episodes), "--tie", cfg.tie, "--no-auto"]
         if cfg.active:
@@ -285,7 +287,8 @@ class Experiment:
         ep = self.reset(seed, learner_active=False)
         expert = self.run_phase(trial, "expert", ep, self.cfg.expert_limit_s)
         rec = TrialRecord(trial, seed, expert)
-        rec.observer_match_pct = self.observer_match(expert)
+        if self.cfg.observer or self.cfg.team:
+            rec.observer_match_pct = self.observer_match(expert)
         if self.cfg.team:
             self.phase(trial, "irl", "started")
             self.wait_trajectory()
