@@ -388,17 +388,13 @@ def _unpack(payload: Any, key: str, schema_hint: str) -> dict[str, Any]:
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise ProtocolError(f"payload is {type(payload).__name__}, not bytes", key=key, schema=schema_hint)
     if len(payload) > MAX_PAYLOAD:
-        raise ProtocolError(
-            f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}", key=key, schema=schema_hint
-        )
+        raise ProtocolError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}", key=key, schema=schema_hint)
     try:
         d = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
     except Exception as e:  # msgpack raises several unrelated types on garbage
         raise ProtocolError(f"not msgpack ({type(e).__name__})", key=key, schema=schema_hint) from None
     if type(d) is not dict:
-        raise ProtocolError(
-            f"payload is a msgpack {type(d).__name__}, not a map", key=key, schema=schema_hint
-        )
+        raise ProtocolError(f"payload is a msgpack {type(d).__name__}, not a map", key=key, schema=schema_hint)
     return d
 
 
@@ -450,9 +446,7 @@ def decode(payload: Any, expected: type[T] | None = None, *, key: str = "") -> t
     d = _unpack(payload, key, hint)
     header, spec = _header(d, key, hint)
     if expected is not None and spec.cls is not expected:
-        raise ProtocolError(
-            f"expected {hint}, got {spec.schema}", key=key, schema=spec.schema, field="_schema"
-        )
+        raise ProtocolError(f"expected {hint}, got {spec.schema}", key=key, schema=spec.schema, field="_schema")
     try:
         msg = _build(spec, d)
     except _Bad as e:

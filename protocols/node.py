@@ -265,11 +265,7 @@ class Node:
 
     def alive(self, key: str, *, timeout: float = 2.0) -> list[str]:
         """Keys of the liveliness tokens present now that match ``key``."""
-        return [
-            str(r.ok.key_expr)
-            for r in self.session.liveliness().get(key, timeout=timeout)
-            if r.ok is not None
-        ]
+        return [str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout) if r.ok is not None]
 
     # ------------------------------------------------------------ end
 

@@ -81,12 +81,22 @@ def run_service(
 ) -> int:
     """Parse, open the node, run ``main`` until it returns or a signal arrives."""
     args = parser.parse_args(argv)  # exits 2 with argparse's one-line message
+    return run_parsed(default_name, parser.prog, main, args)
+
+
+def run_parsed(
+    default_name: str,
+    prog: str,
+    main: Callable[[argparse.Namespace, Node, threading.Event], int],
+    args: argparse.Namespace,
+) -> int:
+    """:func:`run_service` after parsing: for a service that is also an ``apprentice`` subcommand."""
     name = getattr(args, "name", None) or default_name
     log = setup_logging(name, getattr(args, "log_level", None))
     try:
         settings = settings_from_args(args)
     except ConfigError as e:
-        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        print(f"{prog}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     stop = StopEvent()
 
@@ -99,12 +109,12 @@ def run_service(
     try:
         node = Node(name, settings, logger=log)
     except Exception as e:
-        print(f"{parser.prog}: error: cannot open zenoh session ({e})", file=sys.stderr)
+        print(f"{prog}: error: cannot open zenoh session ({e})", file=sys.stderr)
         return EXIT_FAILED
     try:
         return main(args, node, stop)
     except UsageError as e:
-        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        print(f"{prog}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         return EXIT_OK

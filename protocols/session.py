@@ -148,9 +148,7 @@ def _anchor_paths(table: dict[str, Any], base: Path) -> None:
 def settings_from_dict(raw: dict[str, Any], *, source: str = "<dict>") -> Settings:
     unknown = set(raw) - {"namespace", "zenoh"}
     if unknown:
-        raise ConfigError(
-            f"{source}: unknown top-level key(s) {sorted(unknown)}; expected namespace, [zenoh]"
-        )
+        raise ConfigError(f"{source}: unknown top-level key(s) {sorted(unknown)}; expected namespace, [zenoh]")
     ns = raw.get("namespace", DEFAULT_NS)
     if not isinstance(ns, str):
         raise ConfigError(f"{source}: namespace must be a string")
@@ -217,20 +215,12 @@ def _merge(tree: dict[str, Any], path: list[str], value: Any) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The zenoh-examples style options every process takes."""
     g = parser.add_argument_group("zenoh")
-    g.add_argument(
-        "--config", metavar="FILE", help="deploy TOML (default: $APPRENTICE_DEPLOY or the embedded default)"
-    )
+    g.add_argument("--config", metavar="FILE", help="deploy TOML (default: $APPRENTICE_DEPLOY or the embedded default)")
     g.add_argument("--mode", choices=MODES, help="zenoh session mode")
-    g.add_argument(
-        "--connect", "-e", action="append", metavar="ENDPOINT", help="endpoint to connect to (repeatable)"
-    )
-    g.add_argument(
-        "--listen", "-l", action="append", metavar="ENDPOINT", help="endpoint to listen on (repeatable)"
-    )
+    g.add_argument("--connect", "-e", action="append", metavar="ENDPOINT", help="endpoint to connect to (repeatable)")
+    g.add_argument("--listen", "-l", action="append", metavar="ENDPOINT", help="endpoint to listen on (repeatable)")
     g.add_argument("--namespace", "--ns", metavar="NS", help=f"key namespace (default {DEFAULT_NS})")
-    g.add_argument(
-        "--cfg", action="append", metavar="KEY:VALUE", help="raw zenoh config entry, VALUE in JSON5"
-    )
+    g.add_argument("--cfg", action="append", metavar="KEY:VALUE", help="raw zenoh config entry, VALUE in JSON5")
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:

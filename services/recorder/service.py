@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
-import sys
 import threading
 from pathlib import Path
 from typing import Any
 
 from protocols.node import Node
-from protocols.service import EXIT_FAILED, EXIT_OK, UsageError, setup_logging
+from protocols.service import EXIT_FAILED, EXIT_OK, UsageError, run_parsed
 from protocols.session import add_arguments as add_session_arguments
-from protocols.session import settings_from_args
 
 from .core import FLUSH_S, Ledger, McapSink, Recorder
 from .filters import KeyFilter
@@ -146,24 +143,5 @@ def format_summary(s: dict[str, Any]) -> str:
 
 
 def run_args(args: argparse.Namespace) -> int:
-    """Run with parsed ``args``: what protocols.service.run_service does after parsing."""
-    name = getattr(args, "name", None) or NAME
-    log = setup_logging(name, getattr(args, "log_level", None))
-    settings = settings_from_args(args)  # ConfigError: the CLI prints it, exit 2
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("received %s, stopping", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    try:
-        node = Node(name, settings, logger=log)
-    except Exception as e:
-        print(f"apprentice record: error: cannot open zenoh session ({e})", file=sys.stderr)
-        return EXIT_FAILED
-    try:
-        return main(args, node, stop)
-    finally:
-        node.close()
+    """Run with parsed ``args`` (the ``apprentice record`` subcommand)."""
+    return run_parsed(NAME, "apprentice record", main, args)
