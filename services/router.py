@@ -31,12 +31,11 @@ import json
 import re
 import signal
 import sys
-import threading
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from protocols.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, setup_logging
+from protocols.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, StopEvent, setup_logging
 from protocols.session import ConfigError, Settings, settings_from_args, zenoh_config_json
 from protocols.session import add_arguments as add_session_arguments
 
@@ -105,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     except Exception as e:
         print(f"{PROG}: error: {settings.source}: invalid zenoh configuration: {_trim(e)}", file=sys.stderr)
         return EXIT_USAGE
-    stop = threading.Event()
+    stop = StopEvent()  # wakes every 0.25 s: a signal caught by a zenoh thread still stops it
 
     def on_signal(signum: int, _frame: object) -> None:
         log.info("received %s, stopping", signal.Signals(signum).name)

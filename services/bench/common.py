@@ -9,6 +9,8 @@ import sys
 from importlib import metadata
 from typing import Any
 
+from ..jsonout import finite
+
 PACKAGES = ("eclipse-zenoh", "pybullet", "ompl", "mcap", "msgpack", "numpy", "scipy", "irl-maxent")
 
 
@@ -47,7 +49,8 @@ def versions() -> dict[str, str]:
 def emit(figures: dict[str, Any], *, as_json: bool, title: str) -> None:
     """Print figures as one JSON object (with machine and versions) or as a table."""
     if as_json:
-        print(json.dumps({**figures, "machine": machine(), "versions": versions()}, sort_keys=True))
+        out = finite({**figures, "machine": machine(), "versions": versions()})
+        print(json.dumps(out, sort_keys=True, allow_nan=False))
         return
     print(title)
     width = max(len(k) for k in figures) if figures else 0

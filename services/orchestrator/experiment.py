@@ -30,7 +30,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from tqdm import tqdm
 
 from protocols import messages as m
@@ -38,6 +37,7 @@ from protocols.node import Node, QueryFailed
 from protocols.session import Settings
 from protocols.task import TaskParams
 
+from ..jsonout import finite
 from ..launcher import Launcher, LaunchFailed, manifest_from_dict
 from .monitor import PhaseMonitor, PhaseResult
 
@@ -521,28 +521,7 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
     ordered = [records[t] for t in sorted(records)]
     table42 = table_4_2(cfg) if cfg.team and ordered else {}
     metrics = metrics_of(cfg, ordered, time.monotonic() - t0, table42)
-    metrics = _finite(metrics)
-    (cfg.out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default, allow_nan=False))
+    metrics = finite(metrics)
+    (cfg.out / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=False))
     render(metrics, cfg.out)
     return metrics
-
-
-def _finite(x: Any) -> Any:
-    """Strict JSON: NaN and infinities become null."""
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, (set, frozenset)):
-        return sorted(x)
-    return x
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, (set, frozenset)):
-        return sorted(o)
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(f"cannot write {type(o).__name__} to JSON")

@@ -36,22 +36,12 @@ from protocols.node import Node
 from protocols.service import EXIT_OK, EXIT_USAGE, run_service, service_parser
 from protocols.task import FEATURES, N_FEATURES, TaskParams, action_index, state_index
 
+from ..jsonout import finite
 from . import bayes, pipeline
 from .best_response import InteractionConfig
 from .irl import TrajectoryError
 from .mdp import MDP, debris_mdp
 from .pipeline import default_tie
-
-
-def _clean(x: Any) -> Any:
-    """JSON-safe figures (NaN -> None)."""
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    return x
 
 
 @dataclass
@@ -145,7 +135,7 @@ class Planner:
 
     @staticmethod
     def _reply(ok: bool, detail: dict[str, Any]) -> m.Reply:
-        return m.Reply(ok=ok, detail=json.dumps(_clean(detail)))
+        return m.Reply(ok=ok, detail=json.dumps(finite(detail), allow_nan=False))
 
     # ------------------------------------------------------------ steps
 
