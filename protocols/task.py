@@ -343,15 +343,6 @@ def arm_state(joints: Sequence[float]) -> int:
 
 
 @dataclass(frozen=True, slots=True)
-class DebrisView:
-    """What discretisation needs of one debris: its colour and where it is."""
-
-    colour: str
-    where: str
-    holder: str = ""
-
-
-@dataclass(frozen=True, slots=True)
 class Discretiser:
     """Continuous robot state + world -> MDP state, the same for every process."""
 

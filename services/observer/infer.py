@@ -71,7 +71,6 @@ class ActionInferrer:
     noop_after: float = 4.0
     steps: list[Step] = field(default_factory=list)
     _accepted: State | None = None
-    _accepted_time: float = 0.0
     _candidate: State | None = None
     _candidate_count: int = 0
     _candidate_tick: int = 0
@@ -100,7 +99,6 @@ class ActionInferrer:
             return []
         prev = self._accepted
         self._accepted = state
-        self._accepted_time = sim_time
         self._still_since = None
         self._candidate = None
         self._candidate_count = 0

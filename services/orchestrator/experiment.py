@@ -79,7 +79,6 @@ class RunConfig:
     recording: str = "recording.mcap"
     logs: str = "logs"
     phase_bars: bool = True
-    extra_sim_args: tuple[str, ...] = ()
 
     @property
     def team(self) -> bool:
@@ -110,7 +109,6 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
             repr(cfg.control_dt),
             "--physics-dt",
             repr(cfg.physics_dt),
-            *cfg.extra_sim_args,
         ],
         "after": after,
     }
@@ -292,9 +290,8 @@ class Experiment:
         if self.cfg.team:
             self.phase(trial, "irl", "started")
             self.wait_trajectory()
-            rec.irl = self.planner("irl")
-            rec.irl5 = self.planner("irl", max_debris=5)
-            rec.irl = self.planner("irl")  # the full-trajectory estimate is the one the learner uses
+            rec.irl = self.planner("irl")  # the estimate the learner uses
+            rec.irl5 = self.planner("irl", max_debris=5)  # measured only: the planner keeps the full one
             self.phase(trial, "irl", "done")
             self.phase(trial, "sampling", "started")
             rec.sampling = self.planner("sample", seed=seed)

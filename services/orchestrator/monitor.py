@@ -42,10 +42,8 @@ class PhaseResult:
     failed_skills: dict[str, int] = field(default_factory=dict)
     skills: dict[str, int] = field(default_factory=dict)
     replans: dict[str, int] = field(default_factory=dict)
-    idle: set[str] = field(default_factory=set)
     rtf: float = 0.0
     wall_s: float = 0.0
-    ticks: int = 0
     on_table: int = -1
     held: int = 0
     timed_out: bool = False
@@ -116,7 +114,6 @@ class PhaseMonitor:
                 return
             r = self._result
             r.clock_s = c.sim_time
-            r.ticks = c.tick
             if self._t_first is None:
                 self._t_first = time.monotonic()
             elif c.sim_time > 0:
@@ -170,8 +167,4 @@ class PhaseMonitor:
                 r.succeeded_actions.setdefault(s.name, []).append(s.action)
             if s.status == "failed":
                 r.failed_skills[s.name] = r.failed_skills.get(s.name, 0) + 1
-            if s.status == "idle":
-                r.idle.add(s.name)
-            elif s.status == "started":
-                r.idle.discard(s.name)
             self._changed.notify_all()
