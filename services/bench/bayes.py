@@ -6,7 +6,7 @@ abstract sampler (collision with p = 0.95, the thesis's true model), plus the
 abstract sampler's episodes/s. The expert acts by the optimal policy of the
 true reward.
 
-The physics columns plug in through :func:`sampler_columns`: give it a
+The physics columns come from the same :func:`services.planner.bayes.linf_columns`: give it a
 ``factory(seed) -> Sampler`` (e.g. a sandbox client) and that sampler's true
 collision probabilities per cell (estimated once from a large sample), and it
 returns the same columns as the abstract ones below.
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -32,58 +31,6 @@ THESIS_LINF_MEAN = [0.112499, 0.070754, 0.046153, 0.035436, 0.031640, 0.025816, 
 HEADLINE_TIE: bayes.Tie = "all"
 """The tie reported as ``linf_mean`` / ``linf_active_mean``: the abstract true model has one
 collision probability for all of S_I x A_I (the other ties are reported beside it)."""
-
-
-def sampler_columns(
-    name: str,
-    factory: bayes.SamplerFactory,
-    true_collision: np.ndarray | float,
-    *,
-    expert_policy: np.ndarray,
-    space: bayes.InteractionSpace | None = None,
-    seeds: Sequence[int] = (0, 1, 2, 3, 4),
-    episodes: int = 1000,
-    every: int = 100,
-    depth: int = 3,
-    ties: Sequence[bayes.Tie] = bayes.TIES,
-    batch: int = 1,
-) -> dict[str, Any]:
-    """``{tie: {"linf_mean", "linf_active_mean", "linf_next_state_mean", "linf_active_next_state_mean",
-    "linf_final_per_seed", "linf_active_final_per_seed", "transitions_mean", "wall_s"}}`` for one sampler."""
-    space = bayes.InteractionSpace() if space is None else space
-    factor = bayes.no_collision_factor(space, expert_policy)
-    out: dict[str, Any] = {}
-    for tie in ties:
-        cols = {
-            active: bayes.linf_table(
-                f"{name}/{tie}/{'active' if active else 'random'}",
-                factory,
-                space,
-                expert_policy,
-                true_collision,
-                seeds=seeds,
-                episodes=episodes,
-                every=every,
-                depth=depth,
-                tie=tie,
-                active=active,
-                factor=factor,
-                batch=batch,
-            )
-            for active in (False, True)
-        }
-        out[tie] = {
-            "episodes": cols[False].episodes,
-            "linf_mean": cols[False].linf_mean,
-            "linf_active_mean": cols[True].linf_mean,
-            "linf_next_state_mean": cols[False].linf_next_state_mean,
-            "linf_active_next_state_mean": cols[True].linf_next_state_mean,
-            "linf_final_per_seed": [row[-1] for row in cols[False].per_seed],
-            "linf_active_final_per_seed": [row[-1] for row in cols[True].per_seed],
-            "transitions_mean": cols[False].transitions_mean,
-            "wall_s": cols[False].wall_s + cols[True].wall_s,
-        }
-    return out
 
 
 def episodes_per_second(
@@ -155,7 +102,7 @@ def physics_figures(
             "p_collision_mean": float(p_true.mean()),
             "p_collision_max": float(p_true.max()),
         }
-        out["physics"] = sampler_columns(
+        out["physics"] = bayes.linf_columns(
             "physics",
             lambda _seed: sampler,
             p_true,
@@ -218,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
     expert_policy = measures.truth(mdp_mod.debris_mdp()).policy
     space = bayes.InteractionSpace()
     sampler = bayes.AbstractSampler(p_collision=args.p_collision)
-    cols = sampler_columns(
+    cols = bayes.linf_columns(
         "abstract",
         lambda _seed: sampler,
         sampler.true_collision(space),

@@ -412,24 +412,20 @@ def table_4_2(cfg: RunConfig) -> dict[str, Any]:
     sampler = bayes.AbstractSampler(p)
     true = sampler.true_collision(space)
     seeds = tuple(range(cfg.table42_seeds))
-    cols = {
-        active: bayes.linf_table(
-            "active" if active else "random",
-            lambda _s: sampler,
-            space,
-            pol,
-            true,
-            seeds=seeds,
-            episodes=max(cfg.episodes, 100),
-            tie=cfg.tie,  # type: ignore[arg-type]
-            active=active,
-        )
-        for active in (False, True)
-    }
+    col = bayes.linf_columns(
+        "abstract",
+        lambda _s: sampler,
+        true,
+        expert_policy=pol,
+        space=space,
+        seeds=seeds,
+        episodes=max(cfg.episodes, 100),
+        ties=(cfg.tie,),  # type: ignore[arg-type]
+    )[cfg.tie]
     return {
-        "episodes": cols[False].episodes,
-        "linf_mean": cols[False].linf_mean,
-        "linf_active_mean": cols[True].linf_mean,
+        "episodes": col["episodes"],
+        "linf_mean": col["linf_mean"],
+        "linf_active_mean": col["linf_active_mean"],
         "table42_seeds": list(seeds),
         "table42_sampler": "abstract",
         "note": f"Counts tied by `{cfg.tie}` (see services/planner/bayes.py); L∞ over every (s, a) cell of "

@@ -44,7 +44,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal, NamedTuple, Protocol
+from typing import Any, Literal, NamedTuple, Protocol
 
 import numpy as np
 
@@ -490,4 +490,56 @@ def collision_table(
             # With the arm extended a goto does nothing (the designer model): it is a noop with
             # the arm over the table, and risks what a noop risks - not a collision-free wait.
             out[j, gotos] = mean[i, noop]
+    return out
+
+
+def linf_columns(
+    name: str,
+    factory: SamplerFactory,
+    true_collision: np.ndarray | float,
+    *,
+    expert_policy: np.ndarray,
+    space: InteractionSpace | None = None,
+    seeds: Sequence[int] = (0, 1, 2, 3, 4),
+    episodes: int = 1000,
+    every: int = 100,
+    depth: int = 3,
+    ties: Sequence[Tie] = TIES,
+    batch: int = 1,
+) -> dict[str, Any]:
+    """``{tie: {"linf_mean", "linf_active_mean", "linf_next_state_mean", "linf_active_next_state_mean",
+    "linf_final_per_seed", "linf_active_final_per_seed", "transitions_mean", "wall_s"}}`` for one sampler."""
+    space = InteractionSpace() if space is None else space
+    factor = no_collision_factor(space, expert_policy)
+    out: dict[str, Any] = {}
+    for tie in ties:
+        cols = {
+            active: linf_table(
+                f"{name}/{tie}/{'active' if active else 'random'}",
+                factory,
+                space,
+                expert_policy,
+                true_collision,
+                seeds=seeds,
+                episodes=episodes,
+                every=every,
+                depth=depth,
+                tie=tie,
+                active=active,
+                factor=factor,
+                batch=batch,
+            )
+            for active in (False, True)
+        }
+        out[tie] = {
+            "episodes": cols[False].episodes,
+            "linf_mean": cols[False].linf_mean,
+            "linf_active_mean": cols[True].linf_mean,
+            "linf_next_state_mean": cols[False].linf_next_state_mean,
+            "linf_active_next_state_mean": cols[True].linf_next_state_mean,
+            "linf_final_per_seed": [row[-1] for row in cols[False].per_seed],
+            "linf_active_final_per_seed": [row[-1] for row in cols[True].per_seed],
+            "transitions_mean": cols[False].transitions_mean,
+            "wall_s": cols[False].wall_s + cols[True].wall_s,
+        }
     return out
