@@ -307,7 +307,7 @@ class TransitionCounts:
 
     sampler: str = F(max_len=32)
     episodes: tuple[int, ...] = F(max_len=10_000)
-    linf: tuple[float, ...] = F(max_len=10_000)
+    linf: tuple[float, ...] = F(max_len=10_000, nan=True, doc="NaN where the true model is unknown (physics)")
     collision_mean: tuple[float, ...] = F(default=(), max_len=100_000, doc="posterior mean P(collision) per cell")
     wall_s: float = F(default=0.0, lo=0.0)
     episode: int = F(default=0, lo=0)

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -227,7 +226,7 @@ class Planner:
             m.TransitionCounts(
                 sampler=self.args.sampler,
                 episodes=tuple(res.episodes),
-                linf=tuple(float(x) if math.isfinite(x) else -1.0 for x in res.linf),
+                linf=tuple(float(x) for x in res.linf),
                 collision_mean=tuple(float(x) for x in res.counts.collision_mean()),
                 wall_s=res.wall_s,
             )
