@@ -48,6 +48,15 @@ def _mean(xs: list[float]) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
+def _vals(xs: list[float]) -> list[float]:
+    return [x for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
+
+
+def _stat(xs: list[float], fn: Any) -> float:
+    vals = _vals(xs)
+    return float(fn(vals)) if vals else float("nan")
+
+
 def _fmt(x: float, digits: int = 3) -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "—"
@@ -163,8 +172,11 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
     ge11 = 100.0 * np.mean([c >= 11 for c in team_sorted]) if team_sorted else float("nan")
     disasters = int(team.get("disasters", 0))
     dis_pct = 100.0 * disasters / len(team_sorted) if team_sorted else float("nan")
-    exp_t = _mean(exp.get("sim_time_s", []))
-    team_t = _mean([t for t, c in zip(team.get("sim_time_s", []), team_sorted, strict=False) if c >= n])
+    exp_times = exp.get("sim_time_s", [])
+    complete = [(t, e) for t, e, c in zip(team.get("sim_time_s", []), exp_times, team_sorted, strict=False) if c >= n]
+    exp_t = _mean(exp_times)
+    team_t = _mean([t for t, _ in complete])
+    worst_ratio = max((t / e for t, e in complete if e), default=float("nan"))
 
     def irl_mean(name: str, digits: int = 2) -> str:
         return _fmt(_mean(irl.get(name, [])), digits)
@@ -184,11 +196,14 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
         f"| policy divergence, visited states (%) | — | {irl_mean('policy_divergence_visited_pct')} |",
         f"| strict argmax divergence (%) | — | {_fmt(_mean(irl.get('strict_divergence_pct', [])), 2)} |",
         f"| ILE, 12 debris | {THESIS['ile']:.2f} | {_fmt(_mean(irl.get('ile', [])), 2)} |",
-        f"| policy divergence, first 5 debris (%) | — | {irl_mean('policy_divergence_5_debris_pct')} |",
+        f"| policy divergence, first 5 debris (%) | — | {irl_mean('policy_divergence_5_debris_pct')} "
+        f"(median {_fmt(_stat(irl.get('policy_divergence_5_debris_pct', []), np.median), 2)}) |",
         f"| ILE, first 5 debris | ~{THESIS['ile_5_debris']:.2f} | {_fmt(_mean(irl.get('ile_5_debris', [])), 2)} |",
-        f"| IRL wall time per trial (s) | — | {_fmt(_mean(irl.get('wall_s', [])), 3)} |",
+        f"| IRL wall time per trial (s) | — | {_fmt(_mean(irl.get('wall_s', [])), 3)} "
+        f"(max {_fmt(_stat(irl.get('wall_s', []), max), 3)}) |",
         f"| observer's inferred actions = expert's skill log (%) | — | "
-        f"{_fmt(_mean(metrics.get('observer_match_pct', [])), 2)} |",
+        f"{_fmt(_mean(metrics.get('observer_match_pct', [])), 2)} "
+        f"(worst trial {_fmt(_stat(metrics.get('observer_match_pct', []), min), 2)}) |",
         "",
         "Divergence counts a state when the learned greedy action is not among the expert's optimal actions "
         "(ties within tolerance), over all 216 states; the strict figure compares plain argmaxes.",
@@ -227,9 +242,12 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
         "",
         "| measure | thesis | ours |",
         "|---|---|---|",
-        f"| expert alone, sim time to sort all (s, mean) | — | {_fmt(exp_t, 1)} |",
-        f"| team, sim time to sort all (s, mean over complete runs) | 'statistically less' | {_fmt(team_t, 1)} |",
-        f"| team / expert sim time | < 1 | {_fmt(team_t / exp_t if exp_t and exp_t == exp_t else float('nan'), 2)} |",
+        f"| expert alone, sim time to sort all (s, mean ± sd) | — | {_fmt(exp_t, 1)} ± "
+        f"{_fmt(_stat(exp_times, np.std), 1)} |",
+        f"| team, sim time to sort all (s, mean ± sd over complete runs) | 'statistically less' | {_fmt(team_t, 1)} ± "
+        f"{_fmt(_stat([t for t, _ in complete], np.std), 1)} |",
+        f"| team / expert sim time (mean; worst trial) | < 1 | "
+        f"{_fmt(team_t / exp_t if exp_t and exp_t == exp_t else float('nan'), 2)}; {_fmt(worst_ratio, 2)} |",
         f"| expert sorted correctly (mean of {n}) | {n} | {_fmt(_mean(exp.get('sorted_correct', [])), 2)} |",
         f"| RTF, expert phase | {THESIS['rtf_expert']} | {_fmt(_mean(exp.get('rtf', [])), 1)} |",
         f"| RTF, team phase | {THESIS['rtf_team']} | {_fmt(_mean(team.get('rtf', [])), 1)} |",
@@ -240,3 +258,26 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.orchestrator.report RUN_DIR``: render report.md and figures again from metrics.json."""
+    import argparse
+    import json
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m services.orchestrator.report", description=main.__doc__)
+    ap.add_argument("run_dir", type=Path, help="an 'apprentice run' output directory (holds metrics.json)")
+    args = ap.parse_args(argv)
+    path = args.run_dir / "metrics.json"
+    try:
+        metrics = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        print(f"{ap.prog}: error: {path}: {e}", file=sys.stderr)
+        return 2
+    print(render(metrics, args.run_dir))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
