@@ -54,6 +54,7 @@ def value_iteration(
     tol: float = 1e-9,
     max_iter: int = 100_000,
     tie_tol: float = 1e-9,
+    preference: np.ndarray | None = None,
 ) -> Solution:
     """Optimal values for reward R[s, a] under T[s, a, s'] and discount ``gamma``.
 
@@ -61,9 +62,8 @@ def value_iteration(
     ``tol * (1 - gamma) / gamma`` (so V is within ``tol`` of V*), or
     ``max_iter`` sweeps (for gamma = 1 on a model without proper termination).
     The greedy policy takes, among the actions within ``tie_tol`` of the best
-    Q, the first in :func:`protocols.task.preference` order (head for the
-    station where the motion will stop) when Q is over the debris MDP's
-    states, else the lowest index - a deterministic tie-break.
+    Q, the first in ``preference[s]`` (a permutation of the actions per state),
+    or the lowest index without one - a deterministic tie-break.
     """
     if T.ndim != 3 or T.shape[0] != T.shape[2] or T.shape[:2] != R.shape:
         raise ValueError(f"T {T.shape} and R {R.shape} do not fit T[s, a, s'], R[s, a]")
@@ -84,10 +84,9 @@ def value_iteration(
             break
     best = Q.max(axis=1, keepdims=True)
     ties = Q >= best - tie_tol
-    if (n_s, n_a) == (task.N_STATES, task.N_ACTIONS):
-        order = np.array([task.preference(task.state_of(i)) for i in range(n_s)])
-        first = np.argmax(np.take_along_axis(ties, order, axis=1), axis=1)
-        policy = order[np.arange(n_s), first].astype(np.int64)
+    if preference is not None:
+        first = np.argmax(np.take_along_axis(ties, preference, axis=1), axis=1)
+        policy = preference[np.arange(n_s), first].astype(np.int64)
     else:
         policy = np.argmax(ties, axis=1).astype(np.int64)
     return Solution(V, Q, policy, it)
@@ -97,4 +96,6 @@ def expert_policy(params: task.TaskParams = task.DEFAULT_PARAMS) -> Solution:
     """The expert's optimal policy under the true weights (protocols.task.TaskParams)."""
     T = transition_matrix(params)
     R = feature_matrix(params) @ np.asarray(params.true_weights, dtype=float)
-    return value_iteration(T, R, gamma=params.gamma)
+    # among equally good gotos, head for the station where the motion will stop (task.preference)
+    order = np.array([task.preference(task.state_of(s)) for s in range(task.N_STATES)])
+    return value_iteration(T, R, gamma=params.gamma, preference=order)

@@ -103,3 +103,14 @@ def test_with_penalty_minus_one_the_expert_does_not_sort(rng: np.random.Generato
     # the same MDP with -0.5 sorts everything (above): the penalty alone makes the difference
     start = task.state_index(task.start_state(3, params))
     assert sol.V[start] < 0.1 < expert_policy().V[start]
+
+
+def test_equally_good_gotos_head_for_where_the_robot_will_stop() -> None:
+    # From the table both bins lie south: goto_red and goto_green are equally good until the
+    # green row. The expert names the one a camera can recover from where the motion ends.
+    from protocols import task
+    from robots.mdp import expert_policy
+
+    pol = expert_policy().policy
+    name = {st: task.ACTIONS[pol[task.state_index(st)]] for st in [(3, 5, 2, 0, 0), (3, 4, 2, 0, 0), (3, 5, 1, 0, 0)]}
+    assert name == {(3, 5, 2, 0, 0): "goto_green", (3, 4, 2, 0, 0): "goto_green", (3, 5, 1, 0, 0): "goto_red"}
