@@ -108,9 +108,6 @@ def test_with_penalty_minus_one_the_expert_does_not_sort(rng: np.random.Generato
 def test_equally_good_gotos_head_for_where_the_robot_will_stop() -> None:
     # From the table both bins lie south: goto_red and goto_green are equally good until the
     # green row. The expert names the one a camera can recover from where the motion ends.
-    from protocols import task
-    from robots.mdp import expert_policy
-
     pol = expert_policy().policy
     name = {st: task.ACTIONS[pol[task.state_index(st)]] for st in [(3, 5, 2, 0, 0), (3, 4, 2, 0, 0), (3, 5, 1, 0, 0)]}
     assert name == {(3, 5, 2, 0, 0): "goto_green", (3, 4, 2, 0, 0): "goto_green", (3, 5, 1, 0, 0): "goto_red"}
