@@ -105,7 +105,8 @@ def test_team_episode_sorts_with_the_unaware_expert(tmp_path: Path, namespace: s
         for f in fields:
             assert f in m[section], f"metrics.json lacks {section}.{f}"
     assert m["trials"] == 1 and m["expert"]["sorted_correct"] == [2]
-    assert m["team"]["sorted_correct"][0] + m["team"]["disasters"] >= 1
+    # both debris sorted correctly, unless a hard lock ended the team phase
+    assert m["team"]["sorted_correct"][0] == 2 or m["team"]["disasters"] == 1
     assert m["bayes_adaptive"]["episodes"][-1] == 200
     assert m["irl"]["policy_divergence_pct"][0] is not None
     assert (out / "fig_team_histogram.png").stat().st_size > 1000
