@@ -6,11 +6,14 @@ that every error is still raised - with the same wording - by the Python
 path, and the fast path only ever has to *accept* exactly what the Python
 path accepts and build the same message.
 
-Decoding a payload takes two msgspec passes: one into a generated
-``msgspec.Struct`` of the type (header fields included, ``_schema`` and
-``_v`` as literals) whose annotations carry the F() constraints (ranges, choices,
-max_len, finiteness), which validates; one into the dataclass itself, which
-builds the message. Both run in C. Encoding lets msgspec write the
+Decoding a payload takes two msgspec passes, both in C: one into
+:class:`~protocols.codec.Header` (a Struct whose fields are renamed to the
+wire's header keys), one straight into the message dataclass. For the second
+to validate as well as build, the first use of a type rewrites its
+``__annotations__`` to ``Annotated[T, msgspec.Meta(...)]`` forms that carry
+the F() constraints (ranges, choices, max_len, finiteness); the dataclass's
+fields, ``typing.get_type_hints`` without extras and the type checker see the
+plain types as before. Encoding lets msgspec write the
 dataclass's fields and splices the five header entries in front, which gives
 the same bytes as the Python path.
 """
@@ -29,24 +32,17 @@ from . import codec
 FMAX = 1.7976931348623157e308
 """Largest finite float: bounds of ±FMAX refuse inf and NaN, as the Python path does."""
 
-_STRUCTS: dict[tuple[type, bool], Any] = {}
-_CHECK: dict[type, msgspec.msgpack.Decoder[Any]] = {}
-_BUILD: dict[type, msgspec.msgpack.Decoder[Any]] = {}
-_PREFIX: dict[type, tuple[bytes, int]] = {}
+_ONE: dict[type, msgspec.msgpack.Decoder[Any]] = {}
+_CONSTRAINED: set[type] = set()
 _PYTHON_ONLY: set[type] = set()
+_PREFIX: dict[type, tuple[bytes, int]] = {}
 _ENC = msgspec.msgpack.Encoder()
+_STAMP_KEY = b"\xa6_stamp"  # msgpack fixstr keys
+_SRC_KEY = b"\xa4_src"
 _encode = _ENC.encode
 
 
-class _Hdr(msgspec.Struct):
-    schema: str = msgspec.field(name="_schema")
-    v: int = msgspec.field(name="_v")
-    seq: Annotated[int, msgspec.Meta(ge=0)] = msgspec.field(name="_seq")
-    stamp: Annotated[int, msgspec.Meta(ge=0)] = msgspec.field(name="_stamp")
-    src: str = msgspec.field(name="_src")
-
-
-_HDR = msgspec.msgpack.Decoder(_Hdr)
+_HEADER = msgspec.msgpack.Decoder(codec.Header)
 
 
 def _annotation(tp: Any, meta: dict[str, Any]) -> Any:
@@ -89,116 +85,97 @@ def _annotation(tp: Any, meta: dict[str, Any]) -> Any:
     if origin is dict:
         return Annotated[dict[str, _annotation(args[1], inner_meta)], msgspec.Meta(max_length=max_len)]  # type: ignore[misc]
     if isinstance(tp, type) and tp in codec._SPECS:
-        return _struct(tp, header=False)
+        _constrain(tp)
+        return tp
     raise TypeError(f"no fast path for {tp!r}")
 
 
-def _struct(cls: type, *, header: bool) -> Any:
-    """The validating Struct of a message type (with the header fields when ``header``)."""
-    key = (cls, header)
-    got = _STRUCTS.get(key)
-    if got is not None:
-        return got
-    spec = codec._SPECS[cls]
+def _constrain(cls: type) -> None:
+    """Give a message type's annotations the msgspec form of its F() constraints (once)."""
+    if cls in _CONSTRAINED:
+        return
     hints = typing.get_type_hints(cls)
-    fields: list[Any] = []
-    for f in dataclasses.fields(cls):
-        meta = dict(f.metadata) if f.metadata else {}
-        ann = _annotation(hints[f.name], meta)
-        if f.default is dataclasses.MISSING:
-            fields.append((f.name, ann))
-        else:
-            fields.append((f.name, ann, f.default))
-    opts: dict[str, Any] = {"kw_only": True}
-    if header:
-        fields += [  # required, unlike a msgspec tag, which a single-type decoder lets go missing
-            ("h_schema", Literal[spec.schema], msgspec.field(name="_schema")),
-            ("h_v", Literal[spec.version], msgspec.field(name="_v")),
-            ("h_seq", Annotated[int, msgspec.Meta(ge=0)], msgspec.field(name="_seq")),
-            ("h_stamp", Annotated[int, msgspec.Meta(ge=0)], msgspec.field(name="_stamp")),
-            ("h_src", str, msgspec.field(name="_src")),
-        ]
-    s = msgspec.defstruct(f"Wire{cls.__name__}", fields, **opts)
-    _STRUCTS[key] = s
-    return s
+    new = {f.name: _annotation(hints[f.name], dict(f.metadata) if f.metadata else {}) for f in dataclasses.fields(cls)}
+    cls.__annotations__.update(new)  # all or nothing: _annotation raised before any change
+    _CONSTRAINED.add(cls)
 
 
-def _decoders(cls: type) -> tuple[msgspec.msgpack.Decoder[Any], msgspec.msgpack.Decoder[Any]] | None:
-    """(validating decoder, building decoder) of a type, or None if it always takes the Python path."""
-    check = _CHECK.get(cls)
-    if check is not None:
-        return check, _BUILD[cls]
+def _decoder(cls: type) -> msgspec.msgpack.Decoder[Any] | None:
+    """The validating decoder of a type, or None if it always takes the Python path."""
+    dec = _ONE.get(cls)
+    if dec is not None:
+        return dec
     if cls in _PYTHON_ONLY:
         return None
     spec = codec._SPECS[cls]
     try:
         if len(codec.REGISTRY.get(spec.schema, {})) != 1:
             raise TypeError("several versions of one schema: the Python path tells them apart")
-        check = msgspec.msgpack.Decoder(_struct(cls, header=True))
-        build: msgspec.msgpack.Decoder[Any] = msgspec.msgpack.Decoder(cls)
+        _constrain(cls)
+        dec = msgspec.msgpack.Decoder(cls)
     except Exception:  # e.g. a field type msgspec cannot express
         _PYTHON_ONLY.add(cls)
         return None
-    _CHECK[cls] = check
-    _BUILD[cls] = build
-    return check, build
+    _ONE[cls] = dec
+    return dec
 
 
 def decode_header(payload: Any) -> codec.Header | None:
     """The header, or None to let the Python path decide (and raise)."""
     try:
-        h = _HDR.decode(payload)
+        h = _HEADER.decode(payload)
     except Exception:
         return None
     versions = codec.REGISTRY.get(h.schema)
-    if versions is None or h.v not in versions:
+    if versions is None or h.version not in versions:
         return None
-    return codec.Header(h.schema, h.v, h.seq, h.stamp, h.src)
+    return h
 
 
 def decode(payload: Any, expected: type | None) -> tuple[codec.Header, Any] | None:
     """(header, message), or None to let the Python path decide (and raise)."""
-    if expected is not None:  # one pass validates the header too: the Struct holds it
-        decs = _decoders(expected)
-        if decs is None:
-            return None
-        try:
-            s = decs[0].decode(payload)
-            msg = decs[1].decode(payload)
-        except Exception:
-            return None
-        spec = codec._SPECS[expected]
-        return codec.Header(spec.schema, spec.version, s.h_seq, s.h_stamp, s.h_src), msg
-    header = decode_header(payload)
-    if header is None:
-        return None
-    cls = codec.REGISTRY[header.schema][header.version].cls
-    if expected is not None and cls is not expected:
-        return None
-    decs = _decoders(cls)
-    if decs is None:
-        return None
     try:
-        decs[0].decode(payload)
-        msg = decs[1].decode(payload)
+        h = _HEADER.decode(payload)
     except Exception:
         return None
-    return header, msg
+    if expected is None:
+        versions = codec.REGISTRY.get(h.schema)
+        spec = versions.get(h.version) if versions is not None else None
+        if spec is None:
+            return None
+        cls = spec.cls
+    else:
+        spec = codec._SPECS[expected]
+        if h.schema != spec.schema or h.version != spec.version:
+            return None
+        cls = expected
+    dec = _decoder(cls)
+    if dec is None:
+        return None
+    try:
+        return h, dec.decode(payload)
+    except Exception:
+        return None
 
 
 def encode(msg: Any, spec: codec.Spec, seq: int, stamp_ns: int, src: str) -> bytes | None:
-    """The same bytes as the Python path, or None if msgspec cannot write a value."""
+    """The same bytes as the Python path, or None if msgspec cannot write a value.
+
+    The map's header (entry count, ``_schema``, ``_v`` and the ``_seq`` key)
+    is made once per type; the three varying header values are written
+    between fixed key bytes, and the message's own entries (msgspec's map of
+    the dataclass, less its map header) follow.
+    """
     cls = spec.cls
     pre = _PREFIX.get(cls)
     if pre is None:
         n = len(spec.names) + 5
         head = bytes([0x80 | n]) if n <= 15 else b"\xde" + n.to_bytes(2, "big")
         body_skip = 1 if n - 5 <= 15 else 3
-        pre = (head + _encode({"_schema": spec.schema, "_v": spec.version})[1:], body_skip)
+        pre = (head + _encode({"_schema": spec.schema, "_v": spec.version, "_seq": 0})[1:-1], body_skip)
         _PREFIX[cls] = pre
     try:
         body = _encode(msg)
-        tail = _encode({"_seq": seq, "_stamp": stamp_ns, "_src": src})
+        return b"".join((pre[0], _encode(seq), _STAMP_KEY, _encode(stamp_ns), _SRC_KEY, _encode(src), body[pre[1] :]))
     except Exception:
         return None
-    return pre[0] + tail[1:] + body[pre[1] :]

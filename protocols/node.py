@@ -69,6 +69,8 @@ class Pub:
             congestion_control=zenoh.CongestionControl.BLOCK if reliable else zenoh.CongestionControl.DROP,
             express=express,
         )
+        self._put = self._pub.put
+        self._src = node.src
 
     @property
     def seq(self) -> int:
@@ -79,9 +81,8 @@ class Pub:
         """Encode and publish; returns the sequence number used."""
         with self._lock:
             seq = self._seq
-            self._seq += 1
-            payload = encode(msg, seq=seq, stamp_ns=time.time_ns(), src=self._node.src)
-            self._pub.put(payload)
+            self._seq = seq + 1
+            self._put(encode(msg, seq=seq, stamp_ns=time.time_ns(), src=self._src))
         return seq
 
     @property
@@ -138,10 +139,13 @@ class Node:
         Exceptions raised by ``callback`` are logged and do not end the process.
         """
 
+        put_kind = zenoh.SampleKind.PUT
+        literal = key if not any(c in key for c in "*$") else ""  # no wildcard: every sample's key is this
+
         def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind != zenoh.SampleKind.PUT:
+            if sample.kind != put_kind:
                 return
-            k = str(sample.key_expr)
+            k = literal or str(sample.key_expr)
             try:
                 header, msg = decode(sample.payload.to_bytes(), cls, key=k)
             except ProtocolError as e:

@@ -310,8 +310,17 @@ def test_oversized_payload_and_non_map() -> None:
 def test_map_value_of_wrong_type() -> None:
     e = _error(_raw(TrialResult, trial=0, metrics={"a": 1.0, "b": "x"}), TrialResult)
     assert e.field == "metrics['b']" and "expected float" in e.reason
-    # a map key that is not a string is refused while unpacking
-    assert "not msgpack" in _error(_raw(TrialResult, trial=0, metrics={1: 1.0}), TrialResult).reason
+    # a map key that is not a string is refused, naming the field
+    e = _error(_raw(TrialResult, trial=0, metrics={1: 1.0}), TrialResult)
+    assert e.field == "metrics" and "map key 1 is not a string" in e.reason
+
+
+def test_unknown_field_is_ignored_whatever_it_holds() -> None:
+    """Forward compatibility: a field this version does not know is skipped, by both paths alike."""
+    payload = _raw(TrialResult, trial=3, metrics={"a": 1.0}, newer={0: [None, {"x": b""}]})
+    assert_fast_agrees(payload, TrialResult)
+    _, msg = decode(payload, TrialResult)
+    assert msg.trial == 3 and msg.metrics == {"a": 1.0}
 
 
 def test_float_field_takes_int_and_gives_float() -> None:
