@@ -77,10 +77,37 @@ class StaticMap:
         return np.array([self.clearance(float(p[0]), float(p[1])) for p in xy])
 
     def checker(self, inflation: float) -> Callable[[float, float], bool]:
-        """A validity checker: True where the clearance exceeds ``inflation`` (m)."""
+        """A validity checker: True where the clearance exceeds ``inflation`` (m).
+
+        The test ``clearance(x, y) > inflation``, but OMPL calls it thousands of
+        times per plan, so it is written for speed: each rectangle's rotation
+        is computed once, the test is on squared distances (no square root)
+        and it returns at the first rectangle that is too close.
+        """
+        xmin, xmax, ymin, ymax = self.bounds
+        lo_x, hi_x, lo_y, hi_y = xmin + inflation, xmax - inflation, ymin + inflation, ymax - inflation
+        r2 = inflation * inflation
+        rects = tuple(
+            (f.cx, f.cy, math.cos(f.yaw), math.sin(f.yaw), f.hx, f.hy) for f in self.obstacles
+        )  # fmt: skip
 
         def ok(x: float, y: float) -> bool:
-            return self.clearance(x, y) > inflation
+            if not (lo_x < x < hi_x and lo_y < y < hi_y):
+                return False
+            for cx, cy, c, s, hx, hy in rects:
+                dx = x - cx
+                dy = y - cy
+                ex = abs(c * dx + s * dy) - hx
+                ey = abs(c * dy - s * dx) - hy
+                if ex <= 0.0:
+                    if ey <= 0.0 or ey * ey <= r2:
+                        return False
+                elif ey <= 0.0:
+                    if ex * ex <= r2:
+                        return False
+                elif ex * ex + ey * ey <= r2:
+                    return False
+            return True
 
         return ok
 

@@ -47,6 +47,18 @@ def clear_of_boxes(x: float, y: float, r: float) -> bool:
     return True
 
 
+def test_checker_agrees_with_an_independent_disc_test(rng: np.random.Generator) -> None:
+    """The fast validity checker against clear_of_boxes, on points near every edge and corner."""
+    smap = static_map(BOXES, BOUNDS)
+    for r in (0.0, 0.05, INFLATION):
+        check = smap.checker(r)
+        pts = rng.uniform([BOUNDS[0] - 0.1, BOUNDS[2] - 0.1], [BOUNDS[1] + 0.1, BOUNDS[3] + 0.1], size=(20000, 2))
+        got = np.array([check(float(x), float(y)) for x, y in pts])
+        want = np.array([clear_of_boxes(float(x), float(y), r) for x, y in pts])
+        assert got.any() and not got.all()  # both sides of the test are exercised
+        assert (got == want).all(), pts[got != want][:5]
+
+
 def test_paths_clear_every_inflated_obstacle(rng: np.random.Generator) -> None:
     smap = static_map(BOXES, BOUNDS)
     assert {f.name for f in smap.obstacles} == {"table", "green_bin", "red_bin", "divider"}
