@@ -10,7 +10,11 @@ It asks ``<ns>/sim/info`` for the static world (retrying until sim_host
 answers), builds its own kinematic copy of the robot and its OMPL planner,
 subscribes, declares ``<ns>/alive/controller/<robot>`` and answers every
 clock tick with exactly one ``RobotCmd`` once that tick's ``RobotState`` has
-arrived (docs/interfaces.md, lockstep). With no tick for ``--clock-timeout``
+arrived (docs/interfaces.md, lockstep). The answer is computed on the Zenoh
+callback thread of whichever input (clock, state, world) completed the tick,
+so no thread hand-off sits on the lockstep's critical path; the loop thread
+only steps in for a tick whose inputs are late (it waits ``--state-wait`` for
+the state, then holds). With no tick for ``--clock-timeout``
 wall seconds it publishes ``Skill(status="stalled")`` and holds the robot
 (its next command has ``hold=True``). A new ``episode`` restarts the state
 machine.
@@ -50,6 +54,8 @@ from .pursuit import Localiser, NoiseConfig
 from .skills import HOLD, Cmd, RobotContext, SkillConfig
 
 ROLES = ("expert", "learner", "idle")
+LATE_POLL_S = 0.005
+"""How often the loop thread looks for a tick the callbacks could not answer (s)."""
 
 
 def subscription_keys(keys: Keys, robot: str, role: str, expert: str = "expert") -> list[str]:
@@ -147,6 +153,9 @@ class Controller:
         self.subscriptions: list[str] = []
         """Every key this controller subscribed to, in order (a test checks the expert's)."""
         self._cv = threading.Condition()
+        self._answering = threading.Lock()
+        """Held while one tick is answered (by a callback thread or the loop)."""
+        self._stop = threading.Event()
         self._inputs = threading.Lock()
         """Guards the learner's policy and expert state against the brain's tick."""
         self._clock: Clock | None = None
@@ -161,6 +170,9 @@ class Controller:
         self.answered = 0
         self._waiting = ""
         self.missing_state = 0
+        self._clock_in = 0.0
+        self.answer_s = 0.0
+        """Total wall time from a tick's clock arriving to its command sent (s)."""
 
     # ------------------------------------------------------------ wiring
 
@@ -187,7 +199,11 @@ class Controller:
         with self._cv:
             self._clock = msg
             self._last_tick_wall = time.monotonic()
+            self._clock_in = time.perf_counter()
             self._cv.notify_all()
+            ready = self._ready()
+        if ready:
+            self._answer_now()
 
     def _on_state(self, _key: str, _h: Header, msg: RobotState) -> None:
         if msg.name != self.robot:
@@ -195,11 +211,40 @@ class Controller:
         with self._cv:
             self._state = msg
             self._cv.notify_all()
+            ready = self._ready()
+        if ready:
+            self._answer_now()
 
     def _on_world(self, _key: str, _h: Header, msg: World) -> None:
         with self._cv:
             self._world = msg
             self._cv.notify_all()
+            ready = self._ready()
+        if ready:
+            self._answer_now()
+
+    def _ready(self) -> bool:
+        """(Under ``_cv``.) A tick is unanswered and all its inputs are here."""
+        c = self._clock
+        return self.role != "idle" and c is not None and self._pending() and self._state_for(c)
+
+    def _answer_now(self) -> None:
+        """Answer the pending tick on this thread, unless another thread is answering.
+
+        That thread looks again when it is done, so a tick whose inputs came
+        in while it was busy is answered by it without waiting for the loop.
+        """
+        while self._answering.acquire(blocking=False):
+            try:
+                with self._cv:
+                    clock = self._clock if self._pending() else None
+                if clock is not None:
+                    self._answer(clock, self._stop)
+            finally:
+                self._answering.release()
+            with self._cv:
+                if not self._ready():
+                    return
 
     def _on_expert_state(self, _key: str, _h: Header, msg: MdpState) -> None:
         beh = self.brain.behaviour
@@ -224,17 +269,23 @@ class Controller:
     # ------------------------------------------------------------ loop
 
     def run(self, stop: threading.Event) -> None:
+        self._stop = stop
         if self.role == "idle":
             stop.wait()
             return
-        while not stop.is_set():
+        while not stop.wait(LATE_POLL_S):
             with self._cv:
-                self._cv.wait_for(lambda: self._pending() or stop.is_set(), timeout=0.1)
                 clock = self._clock if self._pending() else None
+                late = clock is not None and time.monotonic() - (self._last_tick_wall or 0.0) >= LATE_POLL_S
             if clock is None:
                 self._check_stall()
                 continue
-            self._answer(clock, stop)
+            if late:  # the callbacks did not complete this tick: wait for its state here, then hold
+                with self._answering:
+                    with self._cv:
+                        clock = self._clock if self._pending() else None
+                    if clock is not None:
+                        self._answer(clock, stop)
 
     def _pending(self) -> bool:
         c = self._clock
@@ -296,6 +347,7 @@ class Controller:
             self._hold_next = False
             cmd = HOLD
         self._publish_cmd(clock, cmd)
+        self.answer_s += time.perf_counter() - self._clock_in
         self._last_answer = (clock.episode, clock.tick)
         self.answered += 1
         for r in reports:
@@ -438,10 +490,12 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     finally:
         stats = brain.ctx.planner.stats if isinstance(brain.ctx.planner, MapPlanner) else {}
         node.log.info(
-            "answered %d ticks (%d without state, %.2f ms CPU per tick); skills %s; planner %s",
+            "answered %d ticks (%d without state, %.2f ms CPU per tick, %.3f ms from clock to command); "
+            "skills %s; planner %s",
             ctl.answered,
             ctl.missing_state,
             1000.0 * (time.process_time() - cpu0) / max(ctl.answered, 1),
+            1000.0 * ctl.answer_s / max(ctl.answered, 1),
             brain.counts,
             stats,
         )
