@@ -274,6 +274,8 @@ class SimHost:
                 continue
             self._one_tick(stop)
         self._serve_pending(shutting_down=True)
+        st = self.status()
+        log.info("stopped after %d ticks: rtf %.1f, ms per tick %s", self.ticks_run, self.rtf, st["ms_per_tick"])
 
     def _maybe_autostart(self) -> None:
         if not self.opts.autostart or self._autostarted:
