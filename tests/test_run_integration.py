@@ -17,6 +17,7 @@ from conftest import ROOT, free_port
 from protocols.codec import decode
 from protocols.keys import Keys
 from protocols.messages import Skill, Trajectory
+from services.bench.sim import command_script
 from services.recorder.reader import iter_messages
 
 pytestmark = pytest.mark.integration
@@ -70,6 +71,22 @@ def test_expert_phase_observer_matches_skill_log_and_irl_learns_from_the_recordi
     matches = sum(a == b for a, b in zip(inferred, skills, strict=False))
     assert len(inferred) == len(skills)
     assert matches / len(skills) >= 0.99, list(zip(inferred, skills, strict=False))
+
+    # The physics is a function of the commands alone: the expert's recorded commands, stepped
+    # by sim_host.bare in one process without Zenoh, sort the same debris at the same sim times.
+    script = tmp_path / "commands.bin"
+    assert command_script(out / "recording.mcap", namespace, 2, [0], script) == 1
+    rep = subprocess.run(
+        [sys.executable, "-m", "sim_host.bare", "--replay", str(script), "--control-dt", "0.2", "--json"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert rep.returncode == 0, rep.stderr
+    ep = json.loads(rep.stdout.strip().splitlines()[-1])["episodes"][0]
+    assert ep["sorted_order"] == metrics["expert"]["sorted_order"][0]
+    assert ep["sim_time_at_sort_s"] == pytest.approx(metrics["expert"]["sim_time_at_sort_s"][0], abs=1e-9)
 
     # offline IRL from that recording
     irl = subprocess.run(

@@ -2,14 +2,23 @@
 
 In one run:
 
-* **bare physics**: ``python -m sim_host.bare --active expert`` steps the same
-  world as the stack's expert phase (same bodies, the learner parked, same
-  physics and control periods, no Zenoh) and reports its RTF;
 * **full stack**: sim_host, the expert's and the (idle) learner's
-  controllers, the observer and the recorder, each its own process under the
-  launcher; the expert sorts 12 debris for each of ``--seeds`` seeds. RTF is
-  total sim time over total wall time of the expert phases;
-  ``rtf_ratio_vs_bare_physics`` = stack RTF / bare RTF;
+  controllers and the recorder, each its own process under the launcher; the
+  expert sorts 12 debris for each of ``--seeds`` seeds. RTF is total sim time
+  over total wall time of the expert phases;
+* **bare physics of the same world**: the commands the expert's controller
+  sent in the first ``--replay-seeds`` episodes are taken from the stack's
+  recording and stepped by ``python -m sim_host.bare --replay`` into the same
+  world (same bodies, resets, physics and control periods, the learner
+  parked), one process, no Zenoh: the very physics of the run, contacts and
+  grasps included, less the middleware. ``rtf_ratio_vs_bare_physics`` = stack
+  RTF / that RTF. The replay must sort the same debris at the same sim times
+  as the stack did (``replay_reproduces_stack``): the physics is a function
+  of the commands alone;
+* **canned pattern** (for reference): ``python -m sim_host.bare --active
+  expert`` drives the expert back and forth along its lane with its arm
+  swinging, a lighter load than the real task (no grasps, no carried
+  debris); ``canned_physics_rtf`` and ``rtf_ratio_vs_canned_physics``;
 * **determinism**: a second stack, launched anew, repeats the first seed; the
   debris order, the sorted count and the sim times of the sorts must be equal.
 
@@ -28,9 +37,14 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from protocols.codec import decode, encode
+from protocols.keys import Keys
+from protocols.messages import RobotCmd
 from protocols.service import UsageError
+from protocols.task import TaskParams
 
-from ..orchestrator.experiment import RunConfig, run_experiment
+from ..orchestrator.experiment import EXPERT, LEARNER, RunConfig, reset_request, run_experiment
+from ..recorder.reader import iter_messages
 from .common import emit
 
 
@@ -43,36 +57,57 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hub", default="tcp/127.0.0.1:7467", help="endpoint the benchmark's services meet at")
     p.add_argument("--out", type=Path, default=None, help="keep the runs' outputs here (default: a temp dir)")
     p.add_argument("--no-determinism", dest="determinism", action="store_false", help="skip the repeat run")
-
-
-def bare_rtf(args: argparse.Namespace) -> dict[str, Any]:
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "sim_host.bare",
-            "--seconds",
-            repr(args.bare_seconds),
-            "--json",
-            "--physics-dt",
-            repr(args.physics_dt),
-            "--control-dt",
-            repr(args.control_dt),
-            "--active",
-            "expert",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
+    p.add_argument(
+        "--replay-seeds", type=int, default=5, help="episodes of the stack replayed as bare physics (default 5)"
     )
+
+
+def _bare(args: argparse.Namespace, *extra: str) -> dict[str, Any]:
+    argv = [sys.executable, "-m", "sim_host.bare", "--json", "--physics-dt", repr(args.physics_dt)]
+    argv += ["--control-dt", repr(args.control_dt), *extra]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=1800)
     if r.returncode != 0:
         raise RuntimeError(f"sim_host.bare failed: {r.stderr.strip()[-500:]}")
     out: dict[str, Any] = json.loads(r.stdout.strip().splitlines()[-1])
     return out
 
 
-def stack(args: argparse.Namespace, out: Path, seed: int, trials: int) -> dict[str, Any]:
-    cfg = RunConfig(
+def bare_rtf(args: argparse.Namespace) -> dict[str, Any]:
+    """The canned pattern (module docstring)."""
+    return _bare(args, "--seconds", repr(args.bare_seconds), "--active", "expert")
+
+
+def command_script(recording: Path, namespace: str, n_debris: int, seeds: list[int], script: Path) -> int:
+    """Write the first episodes' commands from ``recording`` as a sim_host.bare command script.
+
+    An episode's commands start at the expert's answer to tick 0. Returns the
+    number of episodes written.
+    """
+    keys = Keys(namespace)
+    cmd_keys = {keys.robot_cmd(EXPERT): EXPERT, keys.robot_cmd(LEARNER): LEARNER}
+    episodes: list[tuple[bytes, list[bytes]]] = []
+    for msg in iter_messages(recording):
+        robot = cmd_keys.get(msg.key)
+        if robot is None:
+            continue
+        _, cmd = decode(msg.data, RobotCmd, key=msg.key)
+        if robot == EXPERT and cmd.tick == 0:
+            if len(episodes) == len(seeds):
+                break
+            req = reset_request(TaskParams(), seeds[len(episodes)], n_debris, learner_active=False)
+            episodes.append((encode(req), []))
+        if episodes:
+            episodes[-1][1].append(msg.data)
+    with open(script, "wb") as f:  # the format sim_host.bare --replay reads: length-prefixed payloads
+        for reset, cmds in episodes:
+            for payload in (reset, *cmds):
+                f.write(len(payload).to_bytes(4, "big"))
+                f.write(payload)
+    return len(episodes)
+
+
+def stack_config(args: argparse.Namespace, out: Path, seed: int, trials: int) -> RunConfig:
+    return RunConfig(
         out=out,
         trials=trials,
         seed=seed,
@@ -83,7 +118,6 @@ def stack(args: argparse.Namespace, out: Path, seed: int, trials: int) -> dict[s
         physics_dt=args.physics_dt,
         observer=False,
     )
-    return run_experiment(cfg)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -91,14 +125,25 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--seeds must be >= 1")
     with tempfile.TemporaryDirectory(prefix="apprentice-bench-sim-") as tmp:
         base = args.out or Path(tmp)
-        bare = bare_rtf(args)
-        m = stack(args, base / "seeds", args.seed, args.seeds)
+        canned = bare_rtf(args)
+        cfg = stack_config(args, base / "seeds", args.seed, args.seeds)
+        m = run_experiment(cfg)
         exp = m["expert"]
         n = m["n_debris"]
         ok = [c == n and w == 0 for c, w in zip(exp["sorted_correct"], exp["sorted_wrong"], strict=True)]
         sim_total = sum(exp["sim_time_s"])
         wall_total = sum(exp["wall_s"])
         rtf = sim_total / wall_total if wall_total > 0 else 0.0
+        n_replay = min(args.replay_seeds, args.seeds)
+        script = base / "commands.bin"
+        seeds = [args.seed + i for i in range(n_replay)]
+        command_script(cfg.out / cfg.recording, cfg.settings.namespace, cfg.n_debris, seeds, script)
+        rep = _bare(args, "--replay", str(script))
+        replay_same = [
+            e["sorted_order"] == exp["sorted_order"][i]
+            and _close(e["sim_time_at_sort_s"], exp["sim_time_at_sort_s"][i])
+            for i, e in enumerate(rep["episodes"])
+        ]
         figures: dict[str, Any] = {
             "seeds": args.seeds,
             "first_seed": args.seed,
@@ -109,15 +154,20 @@ def run(args: argparse.Namespace) -> int:
             "replans_total": sum(exp["replans"]),
             "rtf": rtf,
             "rtf_min": min(exp["rtf"]),
-            "bare_physics_rtf": bare["bare_physics_rtf"],
-            "rtf_ratio_vs_bare_physics": rtf / bare["bare_physics_rtf"],
+            "bare_physics_rtf": rep["replay_physics_rtf"],
+            "rtf_ratio_vs_bare_physics": rtf / rep["replay_physics_rtf"],
+            "bare_physics": "the stack's own commands of its first "
+            f"{len(rep['episodes'])} episode(s), replayed into the same world by sim_host.bare --replay",
+            "replay_reproduces_stack": len(replay_same) == n_replay and all(replay_same),
+            "canned_physics_rtf": canned["bare_physics_rtf"],
+            "rtf_ratio_vs_canned_physics": rtf / canned["bare_physics_rtf"],
             "control_dt": args.control_dt,
             "physics_dt": args.physics_dt,
             "stack": "sim_host + expert + learner (idle) controllers + recorder, one process each",
             "failed_seeds": [args.seed + i for i, good in enumerate(ok) if not good],
         }
         if args.determinism:
-            again = stack(args, base / "repeat", args.seed, 1)["expert"]
+            again = run_experiment(stack_config(args, base / "repeat", args.seed, 1))["expert"]
             same = all(
                 again[k][0] == exp[k][0] for k in ("sorted_order", "sorted_correct", "sim_time_at_sort_s", "sim_time_s")
             )
@@ -128,3 +178,7 @@ def run(args: argparse.Namespace) -> int:
             }
     emit(figures, as_json=args.json, title=f"bench sim: the expert over {args.seeds} seed(s)")
     return 0
+
+
+def _close(a: list[float], b: list[float], tol: float = 1e-6) -> bool:
+    return len(a) == len(b) and all(abs(x - y) <= tol for x, y in zip(a, b, strict=True))

@@ -50,6 +50,15 @@ class ExperimentError(RuntimeError):
     """The run cannot go on (a service failed, a query got no answer); the message says which."""
 
 
+def reset_request(p: TaskParams, seed: int, n_debris: int, *, learner_active: bool) -> m.ResetRequest:
+    """The sim/reset a trial starts with: both robots at their lanes' start row, the learner parked unless active."""
+    robots = (
+        m.RobotStart(name=EXPERT, lane=p.expert_lane, row=p.start_row, active=True),
+        m.RobotStart(name=LEARNER, lane=p.learner_lane, row=p.start_row, active=learner_active),
+    )
+    return m.ResetRequest(seed=seed, n_debris=n_debris, robots=robots)
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """What ``apprentice run`` was asked to do."""
@@ -180,14 +189,8 @@ class Experiment:
         return rep
 
     def reset(self, seed: int, *, learner_active: bool) -> int:
-        p = self.params
-        robots = (
-            m.RobotStart(name=EXPERT, lane=p.expert_lane, row=p.start_row, active=True),
-            m.RobotStart(name=LEARNER, lane=p.learner_lane, row=p.start_row, active=learner_active),
-        )
-        rep: m.Reply = self._query(
-            self.keys.reset, m.ResetRequest(seed=seed, n_debris=self.cfg.n_debris, robots=robots), m.Reply, timeout=30.0
-        )
+        req = reset_request(self.params, seed, self.cfg.n_debris, learner_active=learner_active)
+        rep: m.Reply = self._query(self.keys.reset, req, m.Reply, timeout=30.0)
         if not rep.ok:
             raise ExperimentError(f"{self.keys.reset}: {rep.detail}")
         return rep.episode
