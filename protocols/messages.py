@@ -39,6 +39,7 @@ class Clock:
     dt: float = F(lo=0.0, doc="control period (sim s) until the next tick")
     rtf: float = F(default=0.0, lo=0.0, doc="measured real-time factor so far")
     episode: int = F(default=0, lo=0, doc="increments at every reset")
+    world_tick: int = F(default=-1, lo=-1, doc="tick of the newest World published before this clock (-1: not stated)")
 
 
 @message("apprentice.DebrisInfo", 1)

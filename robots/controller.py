@@ -354,10 +354,13 @@ class Controller:
             self._publish_skill(clock, r)
 
     def _state_for(self, clock: Clock) -> bool:
-        """The tick's own RobotState is here, and a World of its episode.
+        """The tick's own RobotState is here, and the World the clock names (``world_tick``;
+        any World of the episode when the clock does not say).
 
         Each subscription has its own callback thread, so samples of different
-        keys may arrive in any order even though sim_host sends them in order.
+        keys may arrive in any order even though sim_host sends them in order;
+        answering from whatever World came first would make the command depend
+        on thread timing, and the run on the machine's load.
         """
         s = self._state
         w = self._world
@@ -367,6 +370,7 @@ class Controller:
             and s.episode == clock.episode
             and w is not None
             and w.episode == clock.episode
+            and w.tick >= clock.world_tick
         )
 
     def _state_is(self, clock: Clock) -> bool:

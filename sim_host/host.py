@@ -4,7 +4,9 @@ Per tick ``k`` (docs/interfaces.md, "Time: the lockstep clock"):
 
 1. publish ``RobotState(tick=k)`` of every robot, ``World`` when it changed
    (and at least every ``world_every`` ticks), ``Events`` when there are
-   some, and last ``Clock(tick=k)``;
+   some, and last ``Clock(tick=k)``, whose ``world_tick`` names the newest
+   World sent, so that a controller knows which World the tick's answer
+   must be computed from;
 2. wait until every live controller (liveliness ``alive/controller/<robot>``)
    has answered with ``RobotCmd(tick=k)``, or ``tick_timeout`` wall seconds;
 3. apply the answers - a robot without one is held still (base stopped, arm
@@ -129,6 +131,8 @@ class SimHost:
         self._events: list[Event] = []
         self._world_sig: object = None
         self._world_age = 0
+        self._world_tick = -1
+        """Tick of the newest World published (Clock.world_tick)."""
         self._run_wall = 0.0
         self._run_sim = 0.0
         self.rtf = 0.0
@@ -329,6 +333,7 @@ class SimHost:
 
     def _world_msg(self) -> World:
         w = self.world
+        self._world_tick = self.tick
         return World(tick=self.tick, sim_time=w.sim_time, debris=w.debris_infos(), seed=w.seed, episode=self.episode)
 
     def _publish_tick(self) -> None:
@@ -345,7 +350,16 @@ class SimHost:
         if self._events:
             self.pub_events.put(Events(tick=tick, sim_time=w.sim_time, events=tuple(self._events), episode=ep))
             self._events = []
-        self.pub_clock.put(Clock(tick=tick, sim_time=w.sim_time, dt=w.control_dt, rtf=self.rtf, episode=ep))
+        self.pub_clock.put(
+            Clock(
+                tick=tick,
+                sim_time=w.sim_time,
+                dt=w.control_dt,
+                rtf=self.rtf,
+                episode=ep,
+                world_tick=self._world_tick,
+            )
+        )
 
     def _one_tick(self, stop: threading.Event) -> None:
         w = self.world
