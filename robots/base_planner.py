@@ -71,7 +71,6 @@ class PlannerConfig:
     time_budget: float = DEFAULT_TIME_BUDGET
     check_resolution: float = 0.01
     step: float = 0.05
-    simplify_s: float = 0.02
 
 
 def plan_base(
@@ -86,8 +85,9 @@ def plan_base(
     Fails fast and clearly: a start or goal that ``is_valid`` refuses is
     reported without planning; an unreachable goal ends when the time budget
     runs out (status ``TIMEOUT`` or an approximate solution, both failures).
-    The solution is simplified, interpolated every ``config.step`` metres and
-    every interpolated state is checked again with ``is_valid``.
+    The solution is simplified to convergence (deterministic for a seed, unlike a
+    simplification budget in wall time), interpolated every ``config.step``
+    metres and every interpolated state is checked again with ``is_valid``.
     """
     t0 = time.perf_counter()
     xmin, xmax, ymin, ymax = (float(v) for v in bounds)
@@ -154,8 +154,10 @@ def _solve(
             plan_s=time.perf_counter() - t0,
             detail=f"no path to {gx:.3f},{gy:.3f} within {config.time_budget:g} s ({name})",
         )
-    ss.simplifySolution(config.simplify_s)
     path = ss.getSolutionPath()
+    # Simplified to convergence, not for a wall-clock budget: a budget would make the path,
+    # and every run after it, depend on how busy the machine was.
+    ss.getPathSimplifier().simplifyMax(path)
     way = np.array(
         [
             (path.getState(i).getX(), path.getState(i).getY(), path.getState(i).getYaw())
