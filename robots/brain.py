@@ -162,15 +162,16 @@ class Brain:
         self.waiting = ""
         """Why the last tick held still for want of input ('' when it did not)."""
 
-    def reset(self, episode: int) -> None:
-        """A new episode: forget the running skill, the pose estimate and the counters."""
+    def reset(self, episode: int, seed: int | None = None) -> None:
+        """A new episode (of world ``seed``): forget the running skill, the pose estimate and
+        the counters, and restart the localisation noise from the seed."""
         self.episode = episode
         self.skill = None
         self.skill_state = None
         self.step_no = 0
         self.idle_sent = False
         self.own = None
-        self.localiser.reset()
+        self.localiser.reset(seed)
         self.ctx.chosen_ball = -1
         self._rest_until = -1.0
         self.behaviour.new_episode(episode)
@@ -180,16 +181,16 @@ class Brain:
         if state is None:
             return (HOLD, [])
         reports: list[Report] = []
+        if world is None or world.episode != state.episode:
+            self.waiting = "no sim/world of this episode yet"
+            return (HOLD, reports)
         if state.episode != self.episode:
-            self.reset(state.episode)
+            self.reset(state.episode, world.seed)
             if len(state.joints) >= 4 and task.arm_state(state.joints) == task.ARM_CLOSED:
                 self.ctx.rest_pose = tuple(float(v) for v in state.joints[:4])
         measured = self.localiser.measure(state.x, state.y, state.yaw)
         pose = self.localiser.update(measured, state.v, state.w, dt)
         self.waiting = ""
-        if world is None or world.episode != state.episode:
-            self.waiting = "no sim/world of this episode yet"
-            return (HOLD, reports)
         if len(state.joints) < 4:
             self.waiting = f"state lists {len(state.joints)} arm joints, need 4"
             return (HOLD, reports)

@@ -194,7 +194,10 @@ class Localiser:
 
     ``measure`` draws the noisy pose a localiser would report; ``update``
     predicts from the last command and blends in the measurement with gain
-    ``gain`` (1 = raw measurement).
+    ``gain`` (1 = raw measurement). ``reset(seed)`` starts an episode: the
+    noise stream restarts from ``(a key drawn from rng, seed)``, so that an
+    episode's noise does not depend on how many ticks the episodes before it
+    happened to run.
     """
 
     def __init__(self, noise: NoiseConfig, rng: np.random.Generator, gain: float = 0.35) -> None:
@@ -204,9 +207,12 @@ class Localiser:
         self.rng = rng
         self.gain = gain
         self.estimate: Pose | None = None
+        self._key = int(rng.integers(2**63))
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         self.estimate = None
+        if seed is not None:
+            self.rng = np.random.default_rng([self._key, int(seed)])
 
     def measure(self, x: float, y: float, yaw: float) -> Pose:
         n = self.noise

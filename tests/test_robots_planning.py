@@ -201,3 +201,20 @@ def test_localisation_noise_is_seeded_and_the_filter_reduces_it() -> None:
     assert np.std(est[100:]) < 0.7 * np.std(raw)
     quiet = Localiser(NoiseConfig(0.0, 0.0), np.random.default_rng(0))
     assert quiet.measure(1.0, 2.0, 0.5) == (1.0, 2.0, 0.5)
+
+
+def test_an_episode_s_noise_does_not_depend_on_the_ticks_before_it() -> None:
+    """reset(seed) restarts the stream: how many ticks an earlier episode ran (the tail while a
+    phase is stopped depends on timing) must not change the next episode's noise."""
+    noise = NoiseConfig()
+    short, long_ = Localiser(noise, np.random.default_rng(5)), Localiser(noise, np.random.default_rng(5))
+    for loc, ticks in ((short, 3), (long_, 4)):
+        for _ in range(ticks):
+            loc.measure(1.0, 2.0, 0.0)
+        loc.reset(7)
+    assert [short.measure(1.0, 2.0, 0.0) for _ in range(5)] == [long_.measure(1.0, 2.0, 0.0) for _ in range(5)]
+    other = Localiser(noise, np.random.default_rng(5))
+    other.reset(8)  # another world seed, other noise
+    fresh = Localiser(noise, np.random.default_rng(5))
+    fresh.reset(7)
+    assert fresh.measure(1.0, 2.0, 0.0) != other.measure(1.0, 2.0, 0.0)
