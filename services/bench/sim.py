@@ -19,7 +19,7 @@ In one run:
   expert`` drives the expert back and forth along its lane with its arm
   swinging, a lighter load than the real task (no grasps, no carried
   debris); ``canned_physics_rtf`` and ``rtf_ratio_vs_canned_physics``;
-* **determinism**: a second stack, launched anew, repeats the first seed; the
+* **determinism**: a second stack, launched anew, repeats the first two seeds; the
   debris order, the sorted count and the sim times of the sorts must be equal.
 
 ``--json`` prints ``rtf``, ``bare_physics_rtf``, ``rtf_ratio_vs_bare_physics``,
@@ -167,15 +167,21 @@ def run(args: argparse.Namespace) -> int:
             "failed_seeds": [args.seed + i for i, good in enumerate(ok) if not good],
         }
         if args.determinism:
-            again = run_experiment(stack_config(args, base / "repeat", args.seed, 1))["expert"]
-            same = all(
-                again[k][0] == exp[k][0] for k in ("sorted_order", "sorted_correct", "sim_time_at_sort_s", "sim_time_s")
-            )
+            # the first two seeds again in a fresh launch: the second episode also checks that
+            # nothing of the first one's tail (ticks run while the phase was being stopped) leaks in
+            n_rep = min(2, args.seeds)
+            again = run_experiment(stack_config(args, base / "repeat", args.seed, n_rep))["expert"]
+            keys = ("sorted_order", "sorted_correct", "sim_time_at_sort_s", "sim_time_s")
+            same = all(again[k][i] == exp[k][i] for k in keys for i in range(n_rep))
             figures["deterministic"] = same
-            figures["determinism_detail"] = {
-                "first": {"order": exp["sorted_order"][0], "times": exp["sim_time_at_sort_s"][0]},
-                "repeat": {"order": again["sorted_order"][0], "times": again["sim_time_at_sort_s"][0]},
-            }
+            figures["determinism_detail"] = [
+                {
+                    "seed": args.seed + i,
+                    "first": {"order": exp["sorted_order"][i], "times": exp["sim_time_at_sort_s"][i]},
+                    "repeat": {"order": again["sorted_order"][i], "times": again["sim_time_at_sort_s"][i]},
+                }
+                for i in range(n_rep)
+            ]
     emit(figures, as_json=args.json, title=f"bench sim: the expert over {args.seeds} seed(s)")
     return 0
 
