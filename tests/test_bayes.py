@@ -194,7 +194,7 @@ def test_collision_table_covers_the_joint_space(expert_policy: np.ndarray) -> No
     assert (tab[~arm_ext, task.GOTO_PICKUP] == 0).all()
     ext = mask & arm_ext
     assert ext.any() and (tab[ext, task.GOTO_RED] == tab[ext, task.NOOP]).all()
-    assert (tab[ext, task.NOOP] == pytest.approx(0.5))
+    assert tab[ext, task.NOOP] == pytest.approx(0.5)
     assert tab[task.joint_index(s), task.EXTEND] == pytest.approx(2 / 3)
     # the same configuration in other lanes shares the cell
     assert tab[task.joint_index((1, 5, 2, 1, 3, 5, 0, 0, 0)), task.EXTEND] == pytest.approx(2 / 3)
