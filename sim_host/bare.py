@@ -53,6 +53,11 @@ def canned(k: int, control_dt: float) -> tuple[float, float, tuple[float, ...], 
     return v, w, arm, grip
 
 
+def _specs(robots: str) -> list[RobotSpec]:
+    """The world's robots from ``--robots`` (expert in lane 3, learner in lane 2, others lane 1)."""
+    return [RobotSpec(name, {"expert": 3, "learner": 2}.get(name, 1)) for name in robots.split(",")]
+
+
 def measure(
     seconds: float,
     *,
@@ -66,10 +71,7 @@ def measure(
 
     ``active`` names the robots that take part (comma separated; default all).
     """
-    specs = []
-    for name in robots.split(","):
-        lane = {"expert": 3, "learner": 2}.get(name, 1)
-        specs.append(RobotSpec(name, lane))
+    specs = _specs(robots)
     names = {s.name for s in specs}
     act = [a for a in active.split(",") if a] or sorted(names)
     for a in act:
@@ -152,8 +154,12 @@ def replay(
 ) -> dict[str, object]:
     """Step the episodes of a command script; returns the figures and what each episode sorted."""
     episodes = read_script(path)
-    specs = [RobotSpec(name, {"expert": 3, "learner": 2}.get(name, 1)) for name in robots.split(",")]
+    specs = _specs(robots)
     names = [s.name for s in specs]
+    for i, ep in enumerate(episodes):
+        strangers = sorted({n for _, n in ep.cmds} - set(names))
+        if strangers:
+            raise ScriptError(f"{path}: episode {i + 1} commands {', '.join(strangers)}, not one of --robots {robots}")
     wall = sim_s = 0.0
     ticks_total = 0
     results = []

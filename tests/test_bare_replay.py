@@ -87,6 +87,12 @@ def test_bad_scripts_get_one_clear_error_and_exit_2(tmp_path: Path, records: lis
     assert "Traceback" not in r2.stderr
 
 
+def test_a_command_for_a_robot_the_world_lacks_is_refused(tmp_path: Path) -> None:
+    script = write(tmp_path / "s.bin", [encode(RESET), encode(RobotCmd(tick=0, name="ghost"))])
+    with pytest.raises(ScriptError, match="episode 1 commands ghost, not one of --robots expert,learner"):
+        replay(script)
+
+
 def test_missing_script_file(tmp_path: Path) -> None:
     with pytest.raises(ScriptError, match=r"nope\.bin"):
         read_script(tmp_path / "nope.bin")
