@@ -171,3 +171,10 @@ def test_run_refuses_bad_arguments(tmp_path: Path, namespace: str) -> None:
         assert r.returncode == 2, (args, r.stderr)
         assert what in r.stderr
         assert "Traceback" not in r.stderr
+
+
+def test_bench_sim_refuses_bad_arguments() -> None:
+    for args, what in ((["--seeds", "0"], "--seeds"), (["--replay-seeds", "0"], "--replay-seeds")):
+        r = subprocess.run([*APPRENTICE, "bench", "sim", *args], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, (args, r.stderr)
+        assert what in r.stderr and "Traceback" not in r.stderr

@@ -123,6 +123,8 @@ def stack_config(args: argparse.Namespace, out: Path, seed: int, trials: int) ->
 def run(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise UsageError("--seeds must be >= 1")
+    if args.replay_seeds < 1:
+        raise UsageError("--replay-seeds must be >= 1 (the bare reference replays that many episodes)")
     with tempfile.TemporaryDirectory(prefix="apprentice-bench-sim-") as tmp:
         base = args.out or Path(tmp)
         canned = bare_rtf(args)
