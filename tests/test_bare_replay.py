@@ -31,8 +31,8 @@ def drive(ticks: range, v: float) -> list[bytes]:
     return [encode(RobotCmd(tick=k, name="expert", v=v)) for k in ticks]
 
 
-def test_replay_steps_every_tick_and_holds_where_a_command_is_missing(tmp_path: Path) -> None:
-    # episode 1 drives 10 ticks; episode 2 has commands for ticks 0-1 and 8-9 only: held in between
+def test_replay_steps_each_episode_through_its_last_commanded_tick(tmp_path: Path) -> None:
+    # episode 1 drives 10 ticks; episode 2 has commands for ticks 0-1 and 8-9 only (the gap is stepped, held)
     script = write(tmp_path / "s.bin", [encode(RESET), *drive(range(10), 0.3), encode(RESET), *drive(range(2), 0.3)])
     with open(script, "ab") as f:
         for p in drive(range(8, 10), 0.3):
