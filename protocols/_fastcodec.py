@@ -134,21 +134,12 @@ def decode_header(payload: Any) -> codec.Header | None:
 
 def decode(payload: Any, expected: type | None) -> tuple[codec.Header, Any] | None:
     """(header, message), or None to let the Python path decide (and raise)."""
-    try:
-        h = _HEADER.decode(payload)
-    except Exception:
+    h = decode_header(payload)
+    if h is None:
         return None
-    if expected is None:
-        versions = codec.REGISTRY.get(h.schema)
-        spec = versions.get(h.version) if versions is not None else None
-        if spec is None:
-            return None
-        cls = spec.cls
-    else:
-        spec = codec._SPECS[expected]
-        if h.schema != spec.schema or h.version != spec.version:
-            return None
-        cls = expected
+    cls = codec.REGISTRY[h.schema][h.version].cls
+    if expected is not None and cls is not expected:
+        return None
     dec = _decoder(cls)
     if dec is None:
         return None

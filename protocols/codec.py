@@ -479,8 +479,6 @@ def to_dict(msg: Any) -> dict[str, Any]:
 
 
 # The fast path (msgspec, in C) is tried first; whatever it declines or refuses
-# comes back to the Python path above, which raises the errors.
-try:
-    from . import _fastcodec as _fast
-except ImportError:  # pragma: no cover - msgspec not installed: Python path only
-    _fast = None  # type: ignore[assignment]
+# comes back to the Python path above, which raises the errors. msgspec is a hard
+# dependency (Header is a msgspec Struct); ``_fast = None`` (tests) forces the Python path.
+from . import _fastcodec as _fast  # noqa: E402 - it imports this module
