@@ -53,14 +53,16 @@ def rollouts(m: M.MDP, policy: np.ndarray, starts: list[int], rng: np.random.Gen
 
 
 @pytest.mark.parametrize("gamma", [0.0, 0.5, 0.9])
-def test_gradient_matches_finite_differences(gamma: float, rng: np.random.Generator) -> None:
+@pytest.mark.parametrize("truncated", [[False] * 3, [True] * 3, [False, True, True]])
+def test_gradient_matches_finite_differences(gamma: float, truncated: list[bool], rng: np.random.Generator) -> None:
+    """Complete demonstrations, prefixes, and both together."""
     S, A, K = 4, 3, 3
     T = rng.dirichlet(np.ones(S), size=(S, A))
     phi = rng.normal(size=(S, A, K))
     m = M.from_dense(T, phi, gamma)
     trajs = [[(int(rng.integers(S)), int(rng.integers(A))) for _ in range(6)] for _ in range(3)]
-    f_emp, p0 = irl.empirical_statistics(m, irl.validate_trajectories(m, trajs))
-    obj = irl.Objective(m, f_emp, p0, l2=0.05, tol=1e-13)
+    demos = irl.empirical_statistics(m, irl.validate_trajectories(m, trajs), truncated)
+    obj = irl.Objective(m, demos, l2=0.05, tol=1e-13)
     theta = rng.normal(size=K)
     _, grad = obj(theta)
     h = 1e-5
@@ -71,9 +73,29 @@ def test_gradient_matches_finite_differences(gamma: float, rng: np.random.Genera
 def test_empirical_counts_are_discounted_per_trajectory() -> None:
     m = chain(0.5)
     # trajectory 0: (2, right), (3, stay) -> moving 1, delivered 0.5; trajectory 1: (0, left) twice -> moving 1.5
-    f, p0 = irl.empirical_statistics(m, irl.validate_trajectories(m, [[(2, 1), (3, 2)], [(0, 0), (0, 0)]]))
+    d = irl.empirical_statistics(m, irl.validate_trajectories(m, [[(2, 1), (3, 2)], [(0, 0), (0, 0)]]))
+    f, p0 = d.f_emp, d.p0
     np.testing.assert_allclose(f, [0.5 / 2, 2.5 / 2])
     np.testing.assert_allclose(p0, [0.5, 0.0, 0.5, 0.0, 0.0])
+
+
+def test_a_prefix_enters_by_its_own_likelihood() -> None:
+    """By hand on the chain (gamma 0.5): the prefix (2, right), (3, stay) has weights 1, 0.5 and
+    the signed start measure nu = e2 - 0.5 T[2, right] + 0.5 (e3 - 0.5 T[3, stay]) =
+    (0, 0, 0.9, 0.1, -0.25); its objective is -sum_t gamma^t log pi(a_t | s_t)."""
+    m = chain(0.5)
+    d = irl.empirical_statistics(m, irl.validate_trajectories(m, [[(2, 1), (3, 2)]]), [True])
+    np.testing.assert_allclose(d.nu, [0.0, 0.0, 0.9, 0.1, -0.25])
+    np.testing.assert_allclose(d.prefix_w, [1.0, 0.5])
+    np.testing.assert_allclose(d.p0, 0.0)
+    np.testing.assert_allclose(d.f_emp, [0.5, 1.0])
+    np.testing.assert_allclose(d.f_complete, 0.0)
+    theta = np.array([1.0, -0.1])
+    obj = irl.Objective(m, d, tol=1e-13)
+    pi = obj.soft(theta).policy
+    assert obj(theta)[0] == pytest.approx(-(np.log(pi[2, 1]) + 0.5 * np.log(pi[3, 2])), rel=1e-9)
+    with pytest.raises(ValueError, match="2 flags for 1 trajectories"):
+        irl.empirical_statistics(m, irl.validate_trajectories(m, [[(2, 1)]]), [True, False])
 
 
 def test_recovers_the_expert_policy_on_a_small_mdp(rng: np.random.Generator) -> None:
@@ -105,8 +127,50 @@ def test_debris_irl_meets_the_issue_targets(rng: np.random.Generator) -> None:
     w = full.weights
     assert w[0] > 0 and w[1] > 0 and w[4] < 0  # correct sorting rewarded, actions penalised
     five = M.cut_to_debris(m, demo, 5)
-    res5 = irl.maxent_irl(m, [five])
+    res5 = irl.maxent_irl(m, [five], truncated=True)
     assert measures.policy_divergence(tr, res5.greedy_policy).pct <= 1.7
+
+
+def test_five_debris_prefixes_meet_the_target_where_the_stopped_reading_does_not() -> None:
+    """Twenty expert episodes cut to their first 5 of 12 debris. Read as prefixes (with the sign
+    prior and the idle preference) the mean divergence meets the 1.7 % target; read as "the
+    expert stopped there" every episode diverges in the states where the learner drops a red
+    debris at the table to gamble on a green; without the sign prior the prefix reading
+    cannot tell a cost of moving from a reward for it and the learner never idles."""
+    m = M.debris_mdp()
+    free = M.debris_mdp(sign_prior=False)
+    tr = measures.truth(m)
+    rng = np.random.default_rng(11)
+    cuts = [M.cut_to_debris(m, M.expert_episode(tr.policy, rng), 5) for _ in range(20)]
+    prefix, stopped, unsigned = [], [], []
+    for c in cuts:
+        res = irl.maxent_irl(m, [c], truncated=True)
+        assert res.converged and res.weights[4] <= 0.0
+        prefix.append(measures.policy_divergence(tr, res.greedy_policy).pct)
+        stopped.append(measures.policy_divergence(tr, irl.maxent_irl(m, [c]).greedy_policy).pct)
+    for c in cuts[:3]:
+        res = irl.maxent_irl(free, [c], truncated=True)
+        assert res.weights[4] > 0.0  # moving "rewarded": the expert never idled in the prefix
+        unsigned.append(res.greedy_policy)
+    assert np.mean(prefix) <= 1.7 and np.median(prefix) == 0.0
+    assert min(stopped) > 0.0 and np.mean(stopped) > np.mean(prefix)
+    done = [s for s in range(216) if task.state_of(s)[2] == task.H_NONE and task.state_of(s)[4] == task.IS_EMPTY]
+    for pol in unsigned:  # in the finished states the expert idles; this learner moves
+        assert (pol[done] != task.NOOP).all() and not tr.optimal[done, pol[done]].any()
+
+
+def test_the_greedy_policy_idles_where_moving_gains_nothing() -> None:
+    """With no cost of moving, every action ties in the finished states; the idle action wins."""
+    m = M.debris_mdp()
+    res = irl.maxent_irl(m, [M.expert_episode(measures.truth(m).policy, np.random.default_rng(0))])
+    best = solve.optimal_solution(m.T, m.reward([10, 10, -10, -10, 0.0]), m.gamma)
+    pol = irl._prefer_idle(m, best)
+    done = [s for s in range(216) if task.state_of(s)[2] == task.H_NONE and task.state_of(s)[4] == task.IS_EMPTY]
+    assert all(solve.optimal_action_mask(best.Q)[s].all() for s in done)
+    assert all(pol[s] == task.NOOP for s in done) and best.policy[done[0]] != task.NOOP
+    changed = np.flatnonzero(pol != best.policy)  # only to noop, and only where noop is optimal
+    assert (pol[changed] == task.NOOP).all() and solve.optimal_action_mask(best.Q)[changed, task.NOOP].all()
+    assert res.greedy_policy[done].tolist() == [task.NOOP] * len(done)
 
 
 def test_divergence_counts_ties_as_agreement() -> None:

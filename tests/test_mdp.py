@@ -282,10 +282,23 @@ def test_export_mdp_writes_the_documented_file(tmp_path, capsys: pytest.CaptureF
         assert list(z["action_names"]) == list(task.ACTIONS)
         assert float(z["gamma"]) == 0.99 and z["true_weights"].tolist() == list(task.TRUE_WEIGHTS)
         assert z["traj_offsets"].size == 4
-    m, trajs = export.load(out)
-    assert len(trajs) == 3
+    m, trajs, truncated = export.load(out)
+    assert len(trajs) == 3 and truncated == [False] * 3
     assert trajs == export.synthetic_trajectories(M.debris_mdp(), 3, 4)
     assert (m.T != M.debris_mdp().T).nnz == 0
+    assert m.weight_bounds == M.PENALTY_SIGN and m.idle_action == task.NOOP
+
+
+def test_export_mdp_marks_the_trajectories_a_cut_shortened(tmp_path) -> None:
+    out = tmp_path / "mdp5.npz"
+    assert cli.main(["export-mdp", "--out", str(out), "--synthetic", "2", "--max-debris", "5"]) == 0
+    _, trajs, truncated = export.load(out)
+    assert truncated == [True, True]
+    full = export.synthetic_trajectories(M.debris_mdp(), 2, 0)
+    assert all(t == f[: len(t)] and len(t) < len(f) for t, f in zip(trajs, full, strict=True))
+    out12 = tmp_path / "mdp12.npz"  # a cut at the full count shortens nothing
+    assert cli.main(["export-mdp", "--out", str(out12), "--synthetic", "2", "--max-debris", "12"]) == 0
+    assert export.load(out12)[2] == [False, False]
 
 
 def test_export_mdp_reads_trajectories(tmp_path) -> None:

@@ -100,7 +100,7 @@ def worker(path: Path, trial: int, variant: str, max_steps: int, lr: float) -> i
     import irl_maxent.trajectory as TJ
 
     X.np = _numpy_with_float_alias()  # type: ignore[attr-defined]
-    m, trajs = export.load(path)
+    m, trajs, _ = export.load(path)
     demo = trajs[trial]
     xs, P, F, terminal = post_decision(m, int(demo[0][0]))
     idx = {x: i for i, x in enumerate(xs)}
@@ -239,7 +239,7 @@ def run(args: argparse.Namespace) -> int:
         path = Path(tmp) / "problem.npz"
         m0 = mdp_mod.debris_mdp()
         export.write(path, export.problem_arrays(m0, export.synthetic_trajectories(m0, args.trials, args.seed)))
-        m, trajs = export.load(path)
+        m, trajs, _ = export.load(path)
         tr = measures.truth(m)
         ours = []
         for t in trajs:
@@ -260,7 +260,7 @@ def run(args: argparse.Namespace) -> int:
         five = []
         for t in trajs:
             cut = mdp_mod.cut_to_debris(m, t, 5)
-            res5 = irl.maxent_irl(m, [cut])
+            res5 = irl.maxent_irl(m, [cut], truncated=len(cut) < len(t))
             five.append(
                 (
                     measures.policy_divergence(tr, res5.greedy_policy).pct,

@@ -31,6 +31,13 @@ key                 shape, dtype         meaning
 ``traj_states``     (N,) int64           all demonstrations' state indices, concatenated
 ``traj_actions``    (N,) int64           their action indices
 ``traj_offsets``    (n+1,) int64         trajectory i = ``[offsets[i], offsets[i+1])``
+``traj_truncated``  (n,) bool            trajectory i is a prefix of a longer episode
+                                         (``--max-debris`` cut it): model it as one, not
+                                         as the expert stopping (services.planner.irl)
+``weight_low``,     (K,) float64         sign prior on the weights (-inf / +inf: free);
+``weight_high``                          the default bounds ``action_penalty <= 0``
+``idle_action``     () int64             the action a learner indifferent to moving
+                                         takes (noop), -1 for none
 ``params_json``     () str               the TaskParams used, as JSON
 ==================  ===================  ==============================================
 
@@ -74,16 +81,29 @@ def synthetic_trajectories(
     policy = measures.truth(m).policy
     rng = np.random.default_rng(seed)
     out = [mdp_mod.expert_episode(policy, rng, params) for _ in range(n)]
-    return [mdp_mod.cut_to_debris(m, t, max_debris) for t in out] if max_debris > 0 else out
+    return cut_all(m, out, max_debris)[0]
+
+
+def cut_all(
+    m: mdp_mod.MDP, trajectories: Sequence[Sequence[tuple[int, int]]], max_debris: int
+) -> tuple[list[list[tuple[int, int]]], list[bool]]:
+    """Each trajectory cut to its first ``max_debris`` sorts (0: all), and whether the cut shortened it."""
+    cut = [mdp_mod.cut_to_debris(m, t, max_debris) for t in trajectories]
+    return cut, [len(c) < len(t) for c, t in zip(cut, trajectories, strict=True)]
 
 
 def problem_arrays(
     m: mdp_mod.MDP,
     trajectories: Sequence[Sequence[tuple[int, int]]],
     params: task.TaskParams = task.DEFAULT_PARAMS,
+    truncated: Sequence[bool] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Everything :func:`write` stores, as arrays (module docstring)."""
+    """Everything :func:`write` stores, as arrays (module docstring); ``truncated`` default: none."""
     T = m.T.tocsr()
+    flags = [False] * len(trajectories) if truncated is None else list(truncated)
+    if len(flags) != len(trajectories):
+        raise ValueError(f"truncated has {len(flags)} flags for {len(trajectories)} trajectories")
+    bounds = m.weight_bounds or ((None, None),) * m.n_features
     return {
         "T": m.dense_T().astype(np.float32),
         "T_data": T.data.astype(np.float64),
@@ -98,6 +118,10 @@ def problem_arrays(
         "state_variables": np.array(("x", "y", "hand", "arm", "empty"), dtype=str),
         "states": np.asarray(m.states, dtype=np.int64),
         **mdp_mod.pack_trajectories(trajectories),
+        "traj_truncated": np.array(flags, dtype=bool),
+        "weight_low": np.array([-np.inf if lo is None else lo for lo, _ in bounds], dtype=np.float64),
+        "weight_high": np.array([np.inf if hi is None else hi for _, hi in bounds], dtype=np.float64),
+        "idle_action": np.int64(-1 if m.idle_action is None else m.idle_action),  # type: ignore[dict-item]
         "params_json": np.array(json.dumps(dataclasses.asdict(params), sort_keys=True)),
     }
 
@@ -132,13 +156,19 @@ def read_trajectories(path: Path, m: mdp_mod.MDP) -> list[list[tuple[int, int]]]
     return trajs
 
 
-def load(path: str | Path) -> tuple[mdp_mod.MDP, list[list[tuple[int, int]]]]:
-    """Read an exported problem back: the MDP (from the CSR parts) and the trajectories."""
+def load(path: str | Path) -> tuple[mdp_mod.MDP, list[list[tuple[int, int]]], list[bool]]:
+    """Read an exported problem back: the MDP (from the CSR parts, with its weight bounds and
+    idle action), the trajectories and which of them are truncated."""
     import scipy.sparse as sp
 
     with np.load(path, allow_pickle=False) as z:
         S, A, _ = z["phi"].shape
         T = sp.csr_matrix((z["T_data"], z["T_indices"], z["T_indptr"]), shape=(S * A, S))
+        bounds = tuple(
+            (None if np.isinf(lo) else float(lo), None if np.isinf(hi) else float(hi))
+            for lo, hi in zip(z["weight_low"], z["weight_high"], strict=True)
+        )
+        idle = int(z["idle_action"])
         m = mdp_mod.MDP(
             T=T,
             phi=z["phi"],
@@ -148,9 +178,12 @@ def load(path: str | Path) -> tuple[mdp_mod.MDP, list[list[tuple[int, int]]]]:
             feature_names=tuple(str(x) for x in z["feature_names"]),
             true_weights=z["true_weights"],
             states=z["states"],
+            weight_bounds=() if all(b == (None, None) for b in bounds) else bounds,
+            idle_action=None if idle < 0 else idle,
         )
         trajs = mdp_mod.unpack_trajectories(*(z[k] for k in TRAJ_KEYS))
-    return m, trajs
+        truncated = [bool(x) for x in z["traj_truncated"]]
+    return m, trajs, truncated
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -179,14 +212,13 @@ def run(args: argparse.Namespace) -> int:
     m = mdp_mod.debris_mdp(params, start="uniform" if args.uniform_start else "robot")
     if args.trajectories is not None:
         trajs = read_trajectories(args.trajectories, m)
-        if args.max_debris > 0:
-            trajs = [mdp_mod.cut_to_debris(m, t, args.max_debris) for t in trajs]
         source = str(args.trajectories)
     else:
         n = 1 if args.synthetic is None else args.synthetic
-        trajs = synthetic_trajectories(m, n, args.seed, params, max_debris=args.max_debris)
+        trajs = synthetic_trajectories(m, n, args.seed, params)
         source = f"{n} synthetic (seed {args.seed})"
-    write(out, problem_arrays(m, trajs, params))
+    trajs, truncated = cut_all(m, trajs, args.max_debris)
+    write(out, problem_arrays(m, trajs, params, truncated))
     steps = sum(len(t) for t in trajs)
     print(
         f"wrote {out}: {m.n_states} states, {m.n_actions} actions, {m.n_features} features, "

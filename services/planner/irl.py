@@ -18,9 +18,32 @@ Objective (minimised with scipy's L-BFGS-B, value and gradient together)::
 is convex in ``theta`` and its gradient is exactly "expected minus empirical
 feature counts". For deterministic dynamics it equals minus the discounted
 log-likelihood ``sum_t gamma^t log pi_theta(a_t | s_t)`` of the demonstrations
-up to the tail term ``gamma^T V(s_T)`` (the sum telescopes). A demonstration is taken to continue after its last step
-with zero features - for the debris task, the expert idles (``noop``, whose
-features are all 0) once the table and its hand are empty.
+up to the tail term ``gamma^T V(s_T)`` (the sum telescopes). A *complete*
+demonstration is taken to continue after its last step with zero features - for
+the debris task, the expert idles (``noop``, whose features are all 0) once the
+table and its hand are empty.
+
+A *truncated* demonstration (``truncated=True``: the observer stopped watching,
+e.g. after the first 5 of 12 debris; the expert went on) must not be read that
+way: "the expert stopped with debris left" is evidence that working does not
+pay, and it lowers the learned reward-to-penalty ratio until the policy drops a
+red debris at the table to gamble on a green. A prefix enters the objective by
+its own likelihood only, the unobserved rest marginalised under the model::
+
+    NLL_prefix(theta) = - sum_t gamma^t (Q_theta[s_t, a_t] - V_theta[s_t])
+    grad              = F . nu_prefix - sum_t gamma^t phi[s_t, a_t]
+
+with ``F[s, k]`` the soft policy's discounted feature counts from ``s`` (the
+derivative of ``V[s]``) and ``nu_prefix = sum_t gamma^t (e_{s_t} - gamma
+T[s_t, a_t, .])`` a signed start measure - so complete and truncated
+demonstrations share one forward pass from ``nu = p0 + sum nu_prefix``
+(:class:`Demonstrations`). This term is not convex in general; L-BFGS-B starts
+from zero. Inside a prefix the expert never idles, so the data cannot tell a
+cost of moving from a reward for it: the debris MDP supplies the designer's
+sign prior ``action_penalty <= 0`` (``MDP.weight_bounds``), the likelihood then
+pushes the penalty to that bound, and the learned reward is indifferent between
+idling and any move that gains nothing; among such tied optimal actions the
+greedy policy takes the MDP's ``idle_action``.
 """
 
 from __future__ import annotations
@@ -81,24 +104,72 @@ def validate_trajectories(mdp: MDP, trajectories: Sequence[Sequence[tuple[object
     return out
 
 
-def empirical_statistics(mdp: MDP, trajectories: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """``(f_emp[k], p0[s])``: mean discounted feature counts and the start distribution."""
-    f = np.zeros(mdp.n_features)
-    p0 = np.zeros(mdp.n_states)
-    for tr in trajectories:
-        disc = mdp.gamma ** np.arange(len(tr)) if mdp.gamma > 0 else (np.arange(len(tr)) == 0).astype(float)
-        f += disc @ mdp.phi[tr[:, 0], tr[:, 1]]
-        p0[tr[0, 0]] += 1.0
+@dataclass(frozen=True)
+class Demonstrations:
+    """The sufficient statistics of the demonstrations for :class:`Objective`, each a mean over
+    the ``n`` trajectories.
+
+    * ``f_emp[k]``: discounted feature counts ``sum_t gamma^t phi[s_t, a_t]`` (all trajectories);
+    * ``f_complete[k]``, ``p0[s]``: the same counts and the start distribution of the
+      complete trajectories only (they enter as ``V(s_0) - theta . f``);
+    * ``prefix``: the (state, action) steps of the truncated trajectories, concatenated, and
+      ``prefix_w`` their weights ``gamma^t / n`` (they enter as ``-sum_t gamma^t log pi(a_t|s_t)``);
+    * ``nu[s]``: the signed start measure of the expected counts: ``p0`` plus, per truncated
+      step, ``w (e_{s_t} - gamma T[s_t, a_t, .])``, so that the gradient is one forward pass.
+    """
+
+    f_emp: np.ndarray
+    f_complete: np.ndarray
+    p0: np.ndarray
+    prefix: np.ndarray
+    prefix_w: np.ndarray
+    nu: np.ndarray
+
+
+def _discounts(gamma: float, n: int) -> np.ndarray:
+    out: np.ndarray = gamma ** np.arange(n) if gamma > 0 else (np.arange(n) == 0).astype(float)
+    return out
+
+
+def empirical_statistics(
+    mdp: MDP, trajectories: Sequence[np.ndarray], truncated: Sequence[bool] | None = None
+) -> Demonstrations:
+    """The statistics of validated ``trajectories``; ``truncated[i]`` marks a prefix (default: none)."""
     n = len(trajectories)
-    return f / n, p0 / n
+    cut = [False] * n if truncated is None else [bool(x) for x in truncated]
+    if len(cut) != n:
+        raise ValueError(f"truncated has {len(cut)} flags for {n} trajectories")
+    S, A, K = mdp.n_states, mdp.n_actions, mdp.n_features
+    f = np.zeros(K)
+    fc = np.zeros(K)
+    p0 = np.zeros(S)
+    steps: list[np.ndarray] = []
+    weights: list[np.ndarray] = []
+    for tr, is_cut in zip(trajectories, cut, strict=True):
+        disc = _discounts(mdp.gamma, len(tr))
+        counts = disc @ mdp.phi[tr[:, 0], tr[:, 1]]
+        f += counts
+        if is_cut:
+            steps.append(tr)
+            weights.append(disc / n)
+        else:
+            fc += counts
+            p0[tr[0, 0]] += 1.0
+    prefix = np.concatenate(steps) if steps else np.empty((0, 2), dtype=np.int64)
+    w = np.concatenate(weights) if weights else np.empty(0)
+    nu = p0 / n
+    if len(w):
+        np.add.at(nu, prefix[:, 0], w)
+        nu -= mdp.gamma * np.asarray(mdp.T[prefix[:, 0] * A + prefix[:, 1]].T @ w).ravel()
+    return Demonstrations(f / n, fc / n, p0 / n, prefix, w, nu)
 
 
 @dataclass(frozen=True)
 class IRLResult:
     """Learned ``weights[k]``; the MaxEnt ``soft_policy[s, a]``; the ``greedy_policy[s]`` of the
-    learned reward (exact optimal policy, lowest index among ties) with its ``Q[s, a]``;
-    optimiser iterations / function evaluations, convergence flag and message, the final
-    objective and gradient norm, wall time (s)."""
+    learned reward (exact optimal policy; among tied optimal actions the MDP's idle action if it
+    has one, else the lowest index) with its ``Q[s, a]``; optimiser iterations / function
+    evaluations, convergence flag and message, the final objective and gradient norm, wall time (s)."""
 
     weights: np.ndarray
     soft_policy: np.ndarray
@@ -116,10 +187,9 @@ class IRLResult:
 class Objective:
     """``NLL(theta)`` and its gradient for fixed demonstrations (warm-starts the soft values)."""
 
-    def __init__(self, mdp: MDP, f_emp: np.ndarray, p0: np.ndarray, *, l2: float = 0.0, tol: float = 1e-10):
+    def __init__(self, mdp: MDP, demos: Demonstrations, *, l2: float = 0.0, tol: float = 1e-10):
         self.mdp = mdp
-        self.f_emp = np.asarray(f_emp, dtype=float)
-        self.p0 = np.asarray(p0, dtype=float)
+        self.demos = demos
         self.l2 = float(l2)
         self.tol = tol
         self._V: np.ndarray | None = None
@@ -135,18 +205,30 @@ class Objective:
     def __call__(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         self.evaluations += 1
         theta = np.asarray(theta, dtype=float)
+        d = self.demos
         res = self.soft(theta)
-        D = solve.state_action_occupancy(self.T, res.policy, self.p0, self.mdp.gamma)
+        D = solve.state_action_occupancy(self.T, res.policy, d.nu, self.mdp.gamma)
         f_exp = np.einsum("sa,sak->k", D, self.mdp.phi)
-        value = float(self.p0 @ res.V - theta @ self.f_emp + 0.5 * self.l2 * theta @ theta)
-        grad = f_exp - self.f_emp + self.l2 * theta
+        value = float(d.p0 @ res.V - theta @ d.f_complete + 0.5 * self.l2 * theta @ theta)
+        if len(d.prefix_w):
+            s, a = d.prefix[:, 0], d.prefix[:, 1]
+            value -= float(d.prefix_w @ (res.Q[s, a] - res.V[s]))
+        grad = f_exp - d.f_emp + self.l2 * theta
         return value, grad
+
+
+def _prefer_idle(mdp: MDP, best: solve.VIResult) -> np.ndarray:
+    if mdp.idle_action is None:
+        return best.policy
+    tied = solve.optimal_action_mask(best.Q)[:, mdp.idle_action]
+    return np.where(tied, mdp.idle_action, best.policy).astype(np.int64)
 
 
 def maxent_irl(
     mdp: MDP,
     trajectories: Sequence[Sequence[tuple[object, object]]],
     *,
+    truncated: bool | Sequence[bool] = False,
     l2: float = 1e-3,
     theta0: np.ndarray | None = None,
     gtol: float = 1e-6,
@@ -155,26 +237,40 @@ def maxent_irl(
 ) -> IRLResult:
     """MaxEnt IRL on ``mdp`` from ``trajectories`` (lists of (state_index, action_index)).
 
-    ``l2`` is the L2 weight on theta (keeps the weights of never-demonstrated
-    features, e.g. wrong-bin drops, finite); ``theta0`` defaults to zeros;
-    L-BFGS-B stops at projected gradient ``<= gtol`` or ``max_iter`` iterations.
-    Raises :class:`TrajectoryError` for a bad demonstration.
+    ``truncated`` marks demonstrations that are prefixes of longer ones (one flag for
+    all, or one per trajectory; module docstring). ``l2`` is the L2 weight on theta
+    (keeps the weights of never-demonstrated features, e.g. wrong-bin drops,
+    finite); ``mdp.weight_bounds`` constrain the weights; ``theta0`` defaults to
+    zeros (clipped into the bounds); L-BFGS-B stops at projected gradient
+    ``<= gtol`` or ``max_iter`` iterations. Raises :class:`TrajectoryError` for a
+    bad demonstration.
     """
     t0 = time.perf_counter()
     trajs = validate_trajectories(mdp, trajectories)
-    f_emp, p0 = empirical_statistics(mdp, trajs)
-    obj = Objective(mdp, f_emp, p0, l2=l2, tol=soft_tol)
+    flags = [truncated] * len(trajs) if isinstance(truncated, bool) else list(truncated)
+    if len(flags) != len(trajs):
+        raise ValueError(f"truncated has {len(flags)} flags for {len(trajs)} trajectories")
+    obj = Objective(mdp, empirical_statistics(mdp, trajs, flags), l2=l2, tol=soft_tol)
+    bounds = list(mdp.weight_bounds) or None
     x0 = np.zeros(mdp.n_features) if theta0 is None else np.asarray(theta0, dtype=float)
-    opt = so.minimize(obj, x0, jac=True, method="L-BFGS-B", options={"gtol": gtol, "maxiter": max_iter})
+    if bounds is not None:
+        lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds])
+        hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
+        x0 = np.clip(x0, lo, hi)
+    opt = so.minimize(
+        obj, x0, jac=True, method="L-BFGS-B", bounds=bounds, options={"gtol": gtol, "maxiter": max_iter}
+    )
     theta = np.asarray(opt.x, dtype=float)
     soft = obj.soft(theta)
     _, grad = obj(theta)
+    if bounds is not None:  # the projected gradient: a bound that holds a weight back is not a residual
+        grad = np.where(((theta <= lo) & (grad > 0)) | ((theta >= hi) & (grad < 0)), 0.0, grad)
     # the MaxEnt policy's mode is (nearly) optimal for the learned reward: polish it exactly
     best = solve.optimal_solution(mdp.T, mdp.reward(theta), mdp.gamma, policy0=solve.greedy_policy(soft.Q))
     return IRLResult(
         weights=theta,
         soft_policy=soft.policy,
-        greedy_policy=best.policy,
+        greedy_policy=_prefer_idle(mdp, best),
         Q=best.Q,
         iterations=int(opt.nit),
         evaluations=obj.evaluations,

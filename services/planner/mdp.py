@@ -19,6 +19,7 @@ indexing); nothing here re-states those rules. Pure numpy/scipy, no I/O.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -50,6 +51,12 @@ class MDP:
     true_weights: np.ndarray | None = None
     states: np.ndarray | None = field(default=None, repr=False)
     """Optional decoding table ``states[s] = state variables of s`` (S, n_vars) int."""
+    weight_bounds: tuple[tuple[float | None, float | None], ...] = ()
+    """Optional prior knowledge for IRL: ``(low, high)`` per feature weight (None: unbounded);
+    empty means every weight is free."""
+    idle_action: int | None = None
+    """Optional action that does nothing and has no features: among optimal actions a
+    learned policy prefers it (a learner indifferent between moving and not stays put)."""
 
     def __post_init__(self) -> None:
         phi = np.asarray(self.phi, dtype=float)
@@ -79,6 +86,17 @@ class MDP:
             if w.shape != (phi.shape[2],):
                 raise ValueError(f"true_weights must have {phi.shape[2]} entries")
             object.__setattr__(self, "true_weights", w)
+        if self.weight_bounds:
+            if len(self.weight_bounds) != phi.shape[2]:
+                raise ValueError(f"weight_bounds must have {phi.shape[2]} (low, high) pairs")
+            for k, (lo, hi) in enumerate(self.weight_bounds):
+                if lo is not None and hi is not None and lo > hi:
+                    raise ValueError(f"weight_bounds[{k}] = ({lo}, {hi}): low is above high")
+        if self.idle_action is not None:
+            if not 0 <= self.idle_action < A:
+                raise ValueError(f"idle_action {self.idle_action} is not an action 0..{A - 1}")
+            if phi[:, self.idle_action].any():
+                raise ValueError(f"idle_action {self.idle_action} has non-zero features")
 
     @property
     def n_states(self) -> int:
@@ -105,16 +123,7 @@ class MDP:
         return np.asarray(self.T.toarray()).reshape(self.n_states, self.n_actions, self.n_states)
 
     def with_start(self, p0: np.ndarray) -> MDP:
-        return MDP(
-            self.T,
-            self.phi,
-            p0,
-            self.gamma,
-            self.action_names,
-            self.feature_names,
-            self.true_weights,
-            self.states,
-        )
+        return dataclasses.replace(self, p0=p0)
 
 
 def from_dense(
@@ -182,13 +191,27 @@ def start_distribution(
     return p0
 
 
+PENALTY_SIGN: tuple[tuple[float | None, float | None], ...] = tuple(
+    (None, 0.0) if name == "action_penalty" else (None, None) for name in task.FEATURES
+)
+"""Weight bounds of the debris task's sign prior: every action but noop costs effort
+(the weight of ``action_penalty`` is at most 0); the sort weights are free. A demonstration
+cut before the expert finishes never shows it idling, so without this bound the data
+cannot tell a cost of moving from a reward for it (see :mod:`services.planner.irl`)."""
+
+
 def debris_mdp(
     params: task.TaskParams = task.DEFAULT_PARAMS,
     *,
     start: Literal["robot", "uniform"] = "robot",
     lane: int | None = None,
+    sign_prior: bool = True,
 ) -> MDP:
-    """The single-robot debris MDP of DESIGN.md (216 states, 8 actions, 5 features)."""
+    """The single-robot debris MDP of DESIGN.md (216 states, 8 actions, 5 features).
+
+    ``sign_prior``: IRL may assume what the designer knows of the reward's shape,
+    that moving costs (``action_penalty <= 0``, :data:`PENALTY_SIGN`); noop is the
+    idle action."""
     return MDP(
         T=transition_matrix(params),
         phi=feature_array(params),
@@ -198,6 +221,8 @@ def debris_mdp(
         feature_names=task.FEATURES,
         true_weights=np.asarray(params.true_weights, dtype=float),
         states=state_table(),
+        weight_bounds=PENALTY_SIGN if sign_prior else (),
+        idle_action=task.NOOP,
     )
 
 

@@ -42,6 +42,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--target", default="expert", help="the robot whose reward to learn (default expert)")
     p.add_argument("--namespace", "--ns", default=DEFAULT_NS, help=f"key namespace of the recording ({DEFAULT_NS})")
     p.add_argument("--max-debris", type=int, default=0, help="cut each trajectory to its first N sorts (0: all)")
+    p.add_argument(
+        "--truncation",
+        choices=("prefix", "stopped"),
+        default="prefix",
+        help="how a trajectory --max-debris shortened is read: as a prefix of the expert's episode"
+        " (default) or as if the expert had stopped there (the old reading, for comparison)",
+    )
     p.add_argument("--per-episode", action="store_true", help="also learn from each episode alone")
     p.add_argument("--save-trajectories", type=Path, metavar="FILE.npz", help="write the inferred trajectories")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -59,11 +66,11 @@ def run(args: argparse.Namespace) -> int:
     trajs = list(rec.episodes.values())
     mdp = debris_mdp(params, lane=state_of(trajs[0][0][0])[0])  # start distribution in the robot's own lane
     try:
-        rep = learn_reward(mdp, trajs, max_debris=args.max_debris)
+        rep = learn_reward(mdp, trajs, max_debris=args.max_debris, truncation=args.truncation)
         per: dict[int, Any] = {}
         if args.per_episode:
             for ep, t in rec.episodes.items():
-                r = learn_reward(mdp, [t], max_debris=args.max_debris)
+                r = learn_reward(mdp, [t], max_debris=args.max_debris, truncation=args.truncation)
                 per[ep] = {"policy_divergence_pct": _num(r.divergence_pct), "ile": _num(r.ile), "wall_s": r.wall_s}
     except TrajectoryError as e:
         raise UsageError(f"{args.recording}: {e}") from None

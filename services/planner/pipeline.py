@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -64,18 +65,27 @@ def learn_reward(
     max_debris: int = 0,
     true_weights: Sequence[float] | np.ndarray | None = None,
     l2: float = 1e-3,
+    truncation: Literal["prefix", "stopped"] = "prefix",
 ) -> RewardReport:
     """MaxEnt IRL on ``trajectories`` (each cut to its first ``max_debris`` sorts if > 0).
+
+    A trajectory the cut shortened is a prefix of the expert's episode: with
+    ``truncation="prefix"`` it enters IRL as one (:mod:`services.planner.irl`);
+    ``"stopped"`` reads it as if the expert had stopped there (the reading
+    before prefixes were modelled, kept for comparison).
 
     With ``true_weights`` (or ``mdp.true_weights``) the result is measured:
     ILE over all states and tie-aware policy divergence over all and over
     visited states. Raises :class:`services.planner.irl.TrajectoryError` on a
     bad trajectory.
     """
+    if truncation not in ("prefix", "stopped"):
+        raise ValueError(f"truncation={truncation!r}: expected 'prefix' or 'stopped'")
     trajs = (
         [cut_to_debris(mdp, t, max_debris) for t in trajectories] if max_debris > 0 else [list(t) for t in trajectories]
     )
-    res = maxent_irl(mdp, trajs, l2=l2)
+    cut = [truncation == "prefix" and len(c) < len(t) for c, t in zip(trajs, trajectories, strict=True)]
+    res = maxent_irl(mdp, trajs, truncated=cut, l2=l2)
     n_steps = sum(len(t) for t in trajs)
     w = true_weights if true_weights is not None else mdp.true_weights
     if w is None:
