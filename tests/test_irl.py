@@ -173,6 +173,35 @@ def test_the_greedy_policy_idles_where_moving_gains_nothing() -> None:
     assert res.greedy_policy[done].tolist() == [task.NOOP] * len(done)
 
 
+RECORDED_EPISODE = (  # the observer's trajectory of one 12-debris expert episode in PyBullet ("state:action")
+    "204:0 192:3 194:5 202:4 200:2 188:2 176:3 178:6 170:4 168:0 180:0 192:3 194:5 202:4 200:2 188:2 "
+    "176:3 178:6 170:4 168:0 180:0 192:3 194:5 202:4 200:2 188:2 176:3 178:6 170:4 168:0 180:0 192:3 "
+    "194:5 202:4 200:2 188:2 176:3 178:6 170:4 168:0 180:0 192:3 194:5 202:4 200:2 188:2 176:3 178:6 "
+    "170:4 168:0 180:0 192:3 194:5 198:4 196:1 184:1 172:1 160:1 148:3 150:6 146:4 144:0 156:0 168:0 "
+    "180:0 192:3 194:5 198:4 196:1 184:1 172:1 160:1 148:3 150:6 146:4 144:0 156:0 168:0 180:0 192:3 "
+    "194:5 198:4 196:1 184:1 172:1 160:1 148:3 150:6 146:4 144:0 156:0 168:0 180:0 192:3 194:5 198:4 "
+    "196:1 184:1 172:1 160:1 148:3 150:6 146:4 144:0 156:0 168:0 180:0 192:3 194:5 198:4 196:1 184:1 "
+    "172:1 160:1 148:3 150:6 146:4 144:0 156:0 168:0 180:0 192:3 194:5 198:4 196:1 184:1 172:1 160:1 "
+    "148:3 150:6 146:4 144:0 156:0 168:0 180:0 192:3 194:5 203:4 201:2 189:2 177:3 "
+)
+
+
+def test_a_recorded_episode_is_learned_to_convergence() -> None:
+    """On this recorded episode L-BFGS-B with scipy's default relative-reduction stop (ftol
+    2.2e-9) ends early at a reward-to-penalty ratio that drops a red debris at the table
+    (1.39 % divergence); the objective is flat along the weights' scale, so IRL stops on the
+    projected gradient instead."""
+    m = M.debris_mdp()
+    tr = measures.truth(m)
+    demo = [(int(s), int(a)) for s, a in (p.split(":") for p in RECORDED_EPISODE.split())]
+    early = irl.maxent_irl(m, [demo], ftol=2.2e-9)
+    assert measures.policy_divergence(tr, early.greedy_policy).pct > 0.0
+    res = irl.maxent_irl(m, [demo])
+    assert res.converged and res.grad_norm < 1e-3
+    assert measures.policy_divergence(tr, res.greedy_policy).pct == 0.0
+    assert res.nll < early.nll
+
+
 def test_divergence_counts_ties_as_agreement() -> None:
     """A learned action that ties with the expert's argmax is not a divergence; the strict
     figure counts it."""

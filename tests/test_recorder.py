@@ -257,8 +257,15 @@ def test_bench_wire_reports_its_figures() -> None:
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     d = json.loads(r.stdout)
-    for k in ("throughput_ratio_vs_raw", "latency_p50_us", "raw_latency_p50_us", "recorder_lossless_msgs_per_s"):
+    for k in (
+        "throughput_ratio_vs_raw",
+        "throughput_ratio_vs_msgpack",
+        "latency_p50_us",
+        "raw_latency_p50_us",
+        "recorder_lossless_msgs_per_s",
+    ):
         assert d[k] > 0, k
+    assert d["msgpack_msgs_per_s"] > 0
     step = d["recorder_ramp"][0]
     assert step["ok"] and step["missing"] == 0 and step["in_file"] == step["sent"] == 1000
     assert "machine" in d and "versions" in d

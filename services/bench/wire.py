@@ -10,6 +10,11 @@ loopback hub that this benchmark opens on a free port (namespace of its own):
    counts. Both publish as fast as they can for ``--seconds`` with congestion
    control BLOCK (so the slower side sets the pace); the rate is measured at
    the subscriber. ``throughput_ratio_vs_raw`` = protocol / raw (target >= 0.7).
+   A third pair, for reference, does what any msgpack node must: the publisher
+   packs the same header and fields with ``msgpack.packb`` per message, the
+   subscriber unpacks every payload with ``msgpack.unpackb`` (no validation, no
+   dataclass); ``throughput_ratio_vs_msgpack`` = protocol / that, the cost of
+   validation and typed dispatch alone.
 2. **Round-trip latency** (ping-pong, express publishers): the benchmark
    process sends one message, an echo process sends it back, N times in
    sequence. Through protocols the echo decodes, validates and re-encodes;
@@ -47,9 +52,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import zenoh
 
-from protocols.codec import Header, encode
+from protocols.codec import Header, encode, spec_of, to_dict
 from protocols.keys import Keys
 from protocols.messages import Telemetry
 from protocols.node import Node
@@ -306,6 +312,7 @@ def run(args: argparse.Namespace) -> int:
             print("throughput ...", file=sys.stderr, flush=True)
             raw = throughput(b, "raw", args.seconds)
             proto = throughput(b, "proto", args.seconds)
+            packed = throughput(b, "msgpack", args.seconds)
             print("latency ...", file=sys.stderr, flush=True)
             lat_raw = latency(b, "raw", args.pings)
             lat = latency(b, "proto", args.pings)
@@ -316,6 +323,8 @@ def run(args: argparse.Namespace) -> int:
                     "proto_msgs_per_s": round(proto["msgs_per_s"], 1),
                     "raw_msgs_per_s": round(raw["msgs_per_s"], 1),
                     "throughput_ratio_vs_raw": round(proto["msgs_per_s"] / raw["msgs_per_s"], 4),
+                    "msgpack_msgs_per_s": round(packed["msgs_per_s"], 1),
+                    "throughput_ratio_vs_msgpack": round(proto["msgs_per_s"] / packed["msgs_per_s"], 4),
                     "proto_received": proto["received"],
                     "latency_p50_us": round(lat["p50_us"], 1),
                     "latency_p99_us": round(lat["p99_us"], 1),
@@ -353,7 +362,8 @@ def _role_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--role",
         required=True,
-        choices=["sub-proto", "sub-raw", "pub-proto", "pub-raw", "echo-proto", "echo-raw"],
+        choices=[f"{side}-{kind}" for side in ("sub", "pub") for kind in ("proto", "raw", "msgpack")]
+        + ["echo-proto", "echo-raw"],
     )
     p.add_argument("--key", required=True)
     p.add_argument("--reply", default="")
@@ -377,6 +387,18 @@ def _role_main(args: argparse.Namespace, node: Node, stop: threading.Event) -> i
                 n[2] = t
 
             node.subscribe(args.key, Telemetry, on_msg)
+        elif role == "sub-msgpack":
+            unpackb = msgpack.unpackb
+
+            def on_packed(s: zenoh.Sample) -> None:
+                unpackb(s.payload.to_bytes())
+                t = clock()
+                if n[0] == 0:
+                    n[1] = t
+                n[0] += 1
+                n[2] = t
+
+            node.subscribe_raw(args.key, on_packed)
         else:
 
             def on_sample(_s: zenoh.Sample) -> None:
@@ -398,6 +420,18 @@ def _role_main(args: argparse.Namespace, node: Node, stop: threading.Event) -> i
             _wait_match(lambda: pub.matching)
             put: Any = pub.put
             item: Any = MESSAGE
+        elif role == "pub-msgpack":
+            plain = node.session.declare_publisher(args.key, congestion_control=zenoh.CongestionControl.BLOCK)
+            _wait_match(lambda: bool(plain.matching_status))
+            packb, now, src, fields = msgpack.packb, time.time_ns, node.src, to_dict(MESSAGE)
+            counter = iter(range(1 << 62))
+            spec = spec_of(Telemetry)
+            head = {"_schema": spec.schema, "_v": spec.version}
+
+            def put_packed(m: dict[str, Any]) -> None:
+                plain.put(packb({**head, "_seq": next(counter), "_stamp": now(), "_src": src, **m}))
+
+            put, item = put_packed, fields
         else:
             raw = node.session.declare_publisher(args.key, congestion_control=zenoh.CongestionControl.BLOCK)
             _wait_match(lambda: bool(raw.matching_status))

@@ -232,6 +232,7 @@ def maxent_irl(
     l2: float = 1e-3,
     theta0: np.ndarray | None = None,
     gtol: float = 1e-6,
+    ftol: float = 1e-13,
     max_iter: int = 200,
     soft_tol: float = 1e-10,
 ) -> IRLResult:
@@ -242,7 +243,11 @@ def maxent_irl(
     (keeps the weights of never-demonstrated features, e.g. wrong-bin drops,
     finite); ``mdp.weight_bounds`` constrain the weights; ``theta0`` defaults to
     zeros (clipped into the bounds); L-BFGS-B stops at projected gradient
-    ``<= gtol`` or ``max_iter`` iterations. Raises :class:`TrajectoryError` for a
+    ``<= gtol``, a relative reduction of the objective ``<= ftol`` or ``max_iter``
+    iterations. ``ftol`` is far below scipy's default (2.2e-9): the objective is
+    flat along the weights' scale (sort weights reach the hundreds), and the
+    default stopped some recorded episodes early, at a reward-to-penalty ratio
+    that drops a red debris at the table. Raises :class:`TrajectoryError` for a
     bad demonstration.
     """
     t0 = time.perf_counter()
@@ -258,7 +263,7 @@ def maxent_irl(
         hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
         x0 = np.clip(x0, lo, hi)
     opt = so.minimize(
-        obj, x0, jac=True, method="L-BFGS-B", bounds=bounds, options={"gtol": gtol, "maxiter": max_iter}
+        obj, x0, jac=True, method="L-BFGS-B", bounds=bounds, options={"gtol": gtol, "ftol": ftol, "maxiter": max_iter}
     )
     theta = np.asarray(opt.x, dtype=float)
     soft = obj.soft(theta)
