@@ -299,6 +299,9 @@ def test_export_mdp_marks_the_trajectories_a_cut_shortened(tmp_path) -> None:
     out12 = tmp_path / "mdp12.npz"  # a cut at the full count shortens nothing
     assert cli.main(["export-mdp", "--out", str(out12), "--synthetic", "2", "--max-debris", "12"]) == 0
     assert export.load(out12)[2] == [False, False]
+    again = tmp_path / "again.npz"  # an exported problem read back as input keeps its flags
+    assert cli.main(["export-mdp", "--out", str(again), "--trajectories", str(out)]) == 0
+    assert export.load(again)[1:] == (trajs, [True, True])
 
 
 def test_export_mdp_reads_trajectories(tmp_path) -> None:
@@ -335,6 +338,10 @@ def test_export_mdp_bad_input_is_one_line_exit_2(tmp_path, capsys: pytest.Captur
     np.savez(bad, **M.pack_trajectories([[(0, 0)], [(1, 1), (2, 9)]]))
     err = _error(capsys, ["export-mdp", "--out", out, "--trajectories", str(bad)])
     assert "trajectory 1 step 1" in err and "unknown action 9" in err
+    flags = tmp_path / "flags.npz"
+    np.savez(flags, **M.pack_trajectories([[(0, 0)], [(1, 1)]]), traj_truncated=np.array([1, 0]))
+    err = _error(capsys, ["export-mdp", "--out", out, "--trajectories", str(flags)])
+    assert "flags.npz: traj_truncated must be 2 booleans, got int64" in err
     assert "--synthetic 0" in _error(capsys, ["export-mdp", "--out", out, "--synthetic", "0"])
     assert "does not exist" in _error(capsys, ["export-mdp", "--out", str(tmp_path / "no" / "x.npz")])
     assert "not allowed with" in _error(

@@ -42,7 +42,8 @@ key                 shape, dtype         meaning
 ==================  ===================  ==============================================
 
 ``--trajectories FILE`` reads an ``.npz`` with the same three ``traj_*`` arrays
-(the ragged layout above; the offline tool writes it from recordings). Synthetic
+(the ragged layout above; the offline tool writes it from recordings) and, if
+present, ``traj_truncated`` (so an exported problem can be read back as input). Synthetic
 demonstrations are the optimal expert (true weights) played under the designer
 model from its start state until the table (exactly ``n_debris`` debris) and its
 hand are empty (:func:`services.planner.mdp.expert_episode`), seeded.
@@ -134,14 +135,16 @@ def write(path: Path, arrays: dict[str, np.ndarray]) -> None:
         raise UsageError(f"--out {path}: cannot write ({e.strerror or e})") from None
 
 
-def read_trajectories(path: Path, m: mdp_mod.MDP) -> list[list[tuple[int, int]]]:
-    """The ragged trajectories of an ``.npz``, validated against ``m``; UsageError naming the file."""
+def read_trajectories(path: Path, m: mdp_mod.MDP) -> tuple[list[list[tuple[int, int]]], list[bool]]:
+    """The ragged trajectories of an ``.npz``, validated against ``m``, and which are truncated
+    (its optional ``traj_truncated``; default none); UsageError naming the file."""
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in TRAJ_KEYS if k not in z.files]
             if missing:
                 raise UsageError(f"--trajectories {path}: missing array(s) {', '.join(missing)}")
             arrays = [z[k] for k in TRAJ_KEYS]
+            cut = z["traj_truncated"] if "traj_truncated" in z.files else None
     except FileNotFoundError:
         raise UsageError(f"--trajectories {path}: no such file") from None
     except IsADirectoryError:
@@ -153,7 +156,13 @@ def read_trajectories(path: Path, m: mdp_mod.MDP) -> list[list[tuple[int, int]]]
         irl.validate_trajectories(m, trajs)
     except ValueError as e:
         raise UsageError(f"--trajectories {path}: {e}") from None
-    return trajs
+    if cut is None:
+        return trajs, [False] * len(trajs)
+    if cut.shape != (len(trajs),) or cut.dtype != np.bool_:
+        raise UsageError(
+            f"--trajectories {path}: traj_truncated must be {len(trajs)} booleans, got {cut.dtype} {cut.shape}"
+        )
+    return trajs, [bool(x) for x in cut]
 
 
 def load(path: str | Path) -> tuple[mdp_mod.MDP, list[list[tuple[int, int]]], list[bool]]:
@@ -211,13 +220,15 @@ def run(args: argparse.Namespace) -> int:
     params = task.DEFAULT_PARAMS
     m = mdp_mod.debris_mdp(params, start="uniform" if args.uniform_start else "robot")
     if args.trajectories is not None:
-        trajs = read_trajectories(args.trajectories, m)
+        trajs, given = read_trajectories(args.trajectories, m)
         source = str(args.trajectories)
     else:
         n = 1 if args.synthetic is None else args.synthetic
         trajs = synthetic_trajectories(m, n, args.seed, params)
+        given = [False] * n
         source = f"{n} synthetic (seed {args.seed})"
-    trajs, truncated = cut_all(m, trajs, args.max_debris)
+    trajs, shortened = cut_all(m, trajs, args.max_debris)
+    truncated = [a or b for a, b in zip(given, shortened, strict=True)]
     write(out, problem_arrays(m, trajs, params, truncated))
     steps = sum(len(t) for t in trajs)
     print(
