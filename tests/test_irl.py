@@ -299,3 +299,20 @@ def test_bench_irl_json_with_a_tiny_budget(capsys: pytest.CaptureFixture[str]) -
     assert out["speedup_vs_irl_maxent"] == pytest.approx(out["irl_maxent_wall_s"] / out["wall_s"])
     for key in ("irl_maxent_divergence_pct", "machine", "versions"):
         assert key in out
+
+
+def test_learn_reward_reads_every_unfinished_trajectory_as_a_prefix() -> None:
+    """Cut after 5 sorts, or an episode stopped with debris on the table: a prefix. Ending with
+    the table empty (the last debris sorted or still in hand): complete."""
+    from services.planner import pipeline
+
+    m = M.debris_mdp()
+    demo = M.expert_episode(measures.truth(m).policy, np.random.default_rng(2))
+    assert pipeline.is_complete(m, demo) and pipeline.is_complete(m, demo[:-1])  # last drop unseen
+    assert not pipeline.is_complete(m, demo[:60])
+    assert pipeline.learn_reward(m, [demo]).n_truncated == 0
+    assert pipeline.learn_reward(m, [demo], max_debris=5).n_truncated == 1
+    assert pipeline.learn_reward(m, [demo, demo[:60]]).n_truncated == 1
+    assert pipeline.learn_reward(m, [demo], max_debris=5, truncation="stopped").n_truncated == 0
+    with pytest.raises(ValueError, match="truncation='maybe'"):
+        pipeline.learn_reward(m, [demo], truncation="maybe")  # type: ignore[arg-type]

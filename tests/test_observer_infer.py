@@ -144,3 +144,19 @@ def test_pending_moves_are_labelled_at_episode_end() -> None:
     assert inf.steps == []  # which goto is not known yet
     out = inf.flush()
     assert [st.action for st in out] == [GOTO_RED]  # heading down with red in hand
+
+
+def test_a_state_pending_its_debounce_is_accepted_at_episode_end() -> None:
+    """The phase ends at the last sort, often before the post-drop state was seen ``debounce``
+    times: the end of the episode accepts it (the final drop is not lost)."""
+    inf = ActionInferrer(P, debounce=3)
+    at_bin: State = (3, 1, H_RED, ARM_EXTENDED, IS_EMPTY)
+    for t in range(3):
+        inf.observe(at_bin, t, 0.1 * t)
+    dropped: State = (3, 1, H_NONE, ARM_EXTENDED, IS_EMPTY)
+    inf.observe(dropped, 3, 0.3)
+    inf.observe(dropped, 4, 0.4)
+    assert inf.steps == []
+    out = inf.flush()
+    assert [(st.state, st.action) for st in out] == [(at_bin, DROP)]
+    assert inf.current == dropped and inf.flush() == []

@@ -107,8 +107,17 @@ class ActionInferrer:
         return self._transition(prev, state, self._candidate_tick, self._candidate_time)
 
     def flush(self) -> list[Step]:
-        """End of the episode: label a pending run of moves and return it."""
-        return self._close_moves(None)
+        """End of the episode: accept a state still pending its ``debounce`` (no later
+        observation can contradict it - typically the final drop, seen a tick or two before
+        the phase ends at the sort), label a pending run of moves, and return the steps."""
+        out: list[Step] = []
+        pending, prev = self._candidate, self._accepted
+        if pending is not None and prev is not None:
+            self._accepted = pending
+            self._candidate = None
+            self._candidate_count = 0
+            out = self._transition(prev, pending, self._candidate_tick, self._candidate_time)
+        return out + self._close_moves(None)
 
     # ------------------------------------------------------------ internals
 

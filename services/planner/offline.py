@@ -80,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
         "recording": str(args.recording),
         "episodes": sorted(rec.episodes),
         "steps": rep.n_steps,
+        "truncated_trajectories": rep.n_truncated,
         "truncated": rec.truncated,
         "features": list(FEATURES),
         "weights": [float(w) for w in rep.weights],
@@ -98,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     note = " (recording truncated: read up to the last complete record)" if rec.truncated else ""
     print(f"{args.recording}: {len(rec.episodes)} expert episode(s), {rep.n_steps} inferred steps{note}")
+    if rep.n_truncated:
+        print(f"  {rep.n_truncated} trajectory(ies) end before the task is done: learned from as prefixes")
     width = max(len(f) for f in FEATURES)
     for f, w in zip(FEATURES, rep.weights, strict=True):
         print(f"  {f:<{width}}  {w:+.4f}")

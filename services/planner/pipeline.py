@@ -36,6 +36,8 @@ class RewardReport:
     converged: bool
     wall_s: float
     n_steps: int
+    n_truncated: int = 0
+    """How many trajectories entered IRL as prefixes (:func:`is_complete`)."""
     ile: float = float("nan")
     ile_per_state: np.ndarray | None = None
     divergence_pct: float = float("nan")
@@ -58,6 +60,17 @@ class RewardReport:
         }
 
 
+def is_complete(mdp: MDP, trajectory: Sequence[tuple[int, int]]) -> bool:
+    """Whether a debris trajectory ends with the task done: in its last state the table is
+    empty (the last debris is sorted or in hand - an observed episode may end before the
+    final drop is seen). Anything else - a cut after N sorts, an episode stopped with debris
+    left on the table - is a prefix of what the expert went on to do. An MDP without a state
+    table (``mdp.states``) cannot tell: its trajectories count as complete."""
+    if mdp.states is None or len(trajectory) == 0:
+        return True
+    return int(mdp.states[int(trajectory[-1][0])][4]) == task.IS_EMPTY
+
+
 def learn_reward(
     mdp: MDP,
     trajectories: Sequence[Sequence[tuple[int, int]]],
@@ -69,10 +82,11 @@ def learn_reward(
 ) -> RewardReport:
     """MaxEnt IRL on ``trajectories`` (each cut to its first ``max_debris`` sorts if > 0).
 
-    A trajectory the cut shortened is a prefix of the expert's episode: with
-    ``truncation="prefix"`` it enters IRL as one (:mod:`services.planner.irl`);
-    ``"stopped"`` reads it as if the expert had stopped there (the reading
-    before prefixes were modelled, kept for comparison).
+    A trajectory that does not end with the task done (:func:`is_complete`: the
+    cut shortened it, or the episode was stopped early) is a prefix of the
+    expert's episode: with ``truncation="prefix"`` it enters IRL as one
+    (:mod:`services.planner.irl`); ``"stopped"`` reads it as if the expert had
+    stopped there (the reading before prefixes were modelled, kept for comparison).
 
     With ``true_weights`` (or ``mdp.true_weights``) the result is measured:
     ILE over all states and tie-aware policy divergence over all and over
@@ -84,12 +98,14 @@ def learn_reward(
     trajs = (
         [cut_to_debris(mdp, t, max_debris) for t in trajectories] if max_debris > 0 else [list(t) for t in trajectories]
     )
-    cut = [truncation == "prefix" and len(c) < len(t) for c, t in zip(trajs, trajectories, strict=True)]
+    cut = [truncation == "prefix" and not is_complete(mdp, t) for t in trajs]
     res = maxent_irl(mdp, trajs, truncated=cut, l2=l2)
     n_steps = sum(len(t) for t in trajs)
     w = true_weights if true_weights is not None else mdp.true_weights
     if w is None:
-        return RewardReport(res.weights, res.greedy_policy, res.iterations, res.converged, res.wall_s, n_steps)
+        return RewardReport(
+            res.weights, res.greedy_policy, res.iterations, res.converged, res.wall_s, n_steps, sum(cut)
+        )
     tr = measures.truth(mdp, w)
     ile, per_state = measures.ile(mdp, tr, res.greedy_policy)
     div = measures.policy_divergence(tr, res.greedy_policy, measures.visited_states(trajs))
@@ -100,6 +116,7 @@ def learn_reward(
         res.converged,
         res.wall_s,
         n_steps,
+        sum(cut),
         ile=ile,
         ile_per_state=per_state,
         divergence_pct=div.pct,

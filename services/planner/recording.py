@@ -73,6 +73,8 @@ def trajectories_from_recording(
                 saw_phases = True
                 if ph.phase == "expert" and ph.status == "started":
                     expert_episodes.add(ph.episode)
+                elif ph.phase == "expert" and ph.status == "done":
+                    watcher.finish()  # as the live observer does when the phase ends
         except ProtocolError:
             malformed += 1
     watcher.finish()
