@@ -347,3 +347,22 @@ def test_export_mdp_bad_input_is_one_line_exit_2(tmp_path, capsys: pytest.Captur
     assert "not allowed with" in _error(
         capsys, ["export-mdp", "--out", out, "--synthetic", "2", "--trajectories", str(bad)]
     )
+
+
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        ({"weight_bounds": ((None, 0.0),)}, "weight_bounds must have 2"),
+        ({"weight_bounds": ((None, None), (1.0, -1.0))}, r"weight_bounds\[1\] = \(1.0, -1.0\): low is above high"),
+        ({"idle_action": 3}, "idle_action 3 is not an action 0..1"),
+        ({"idle_action": 0}, "idle_action 0 has non-zero features"),
+    ],
+)
+def test_irl_prior_knowledge_is_validated(kw: dict, message: str) -> None:
+    T = np.zeros((2, 2, 2))
+    T[:, :, 0] = 1.0
+    phi = np.zeros((2, 2, 2))
+    phi[:, 0, 0] = 1.0
+    assert M.from_dense(T, phi, 0.9, idle_action=1, weight_bounds=((None, 0.0), (-1.0, None))).idle_action == 1
+    with pytest.raises(ValueError, match=message):
+        M.from_dense(T, phi, 0.9, **kw)
