@@ -77,6 +77,10 @@ class RunConfig:
     expert_limit_s: float = 1200.0
     team_limit_s: float = 900.0
     wall_limit_s: float = 600.0
+    settle_s: float = 1.0
+    """Sim seconds the clock runs on after the last sort, so that the skill in hand ends (a drop
+    reports success 0.3 s after the release) and the skill log and the observer both see it;
+    the phase's sim time is still that of the last sort."""
     table42_seeds: int = 5
     hub: str = "tcp/127.0.0.1:7447"
     settings: Settings = field(default_factory=Settings)
@@ -242,6 +246,9 @@ class Experiment:
                 r.timed_out = True
                 log.warning("trial %d %s: wall-time limit %.0f s reached", trial, name, self.cfg.wall_limit_s)
                 break
+        if finished and r.accounted >= n and not r.hard_lock and self.cfg.settle_s > 0:
+            settle_until = r.last_accounted_s + self.cfg.settle_s
+            self.monitor.wait(lambda x: x.clock_s >= settle_until or x.hard_lock, timeout=10.0)
         self.control("pause")
         bar.close()
         r = self.monitor.snapshot()
