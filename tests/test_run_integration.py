@@ -67,10 +67,13 @@ def test_expert_phase_observer_matches_skill_log_and_irl_learns_from_the_recordi
             if t.complete:
                 inferred = [st.action for st in t.steps]
     assert skills, "the expert's skill log was not recorded"
-    inferred = [a for a in inferred if a != "noop"][: len(skills)]
+    inferred = [a for a in inferred if a != "noop"]
     matches = sum(a == b for a, b in zip(inferred, skills, strict=False))
-    assert len(inferred) == len(skills)
+    assert len(inferred) == len(skills), (inferred, skills)
     assert matches / len(skills) >= 0.99, list(zip(inferred, skills, strict=False))
+    # the phase ends at the last sort; the final drop is still in both (the clock settles)
+    assert skills[-1] == inferred[-1] == "drop"
+    assert metrics["observer_match_pct"] == [100.0]
 
     # The physics is a function of the commands alone: the expert's recorded commands, stepped
     # by sim_host.bare in one process without Zenoh, sort the same debris at the same sim times.
