@@ -376,6 +376,8 @@ def _role_main(args: argparse.Namespace, node: Node, stop: threading.Event) -> i
     if role.startswith("sub-"):
         n = [0, 0, 0]  # count, first, last (monotonic ns)
         clock = time.monotonic_ns
+        # The counting is written out in each callback on purpose: a shared helper would add a
+        # Python call to every message, a visible share of the raw side's ~0.8 us.
 
         if role == "sub-proto":
 
