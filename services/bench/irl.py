@@ -260,7 +260,7 @@ def run(args: argparse.Namespace) -> int:
         five = []
         for t in trajs:
             cut = mdp_mod.cut_to_debris(m, t, 5)
-            res5 = irl.maxent_irl(m, [cut], truncated=len(cut) < len(t))
+            res5 = irl.maxent_irl(m, [cut], truncated=not mdp_mod.is_complete(m, cut))
             five.append(
                 (
                     measures.policy_divergence(tr, res5.greedy_policy).pct,

@@ -32,8 +32,9 @@ key                 shape, dtype         meaning
 ``traj_actions``    (N,) int64           their action indices
 ``traj_offsets``    (n+1,) int64         trajectory i = ``[offsets[i], offsets[i+1])``
 ``traj_truncated``  (n,) bool            trajectory i is a prefix of a longer episode
-                                         (``--max-debris`` cut it): model it as one, not
-                                         as the expert stopping (services.planner.irl)
+                                         (it ends with debris on the table, e.g. after a
+                                         ``--max-debris`` cut): model it as one, not as
+                                         the expert stopping (services.planner.irl)
 ``weight_low``,     (K,) float64         sign prior on the weights (-inf / +inf: free);
 ``weight_high``                          the default bounds ``action_penalty <= 0``
 ``idle_action``     () int64             the action a learner indifferent to moving
@@ -88,9 +89,10 @@ def synthetic_trajectories(
 def cut_all(
     m: mdp_mod.MDP, trajectories: Sequence[Sequence[tuple[int, int]]], max_debris: int
 ) -> tuple[list[list[tuple[int, int]]], list[bool]]:
-    """Each trajectory cut to its first ``max_debris`` sorts (0: all), and whether the cut shortened it."""
+    """Each trajectory cut to its first ``max_debris`` sorts (0: all), and whether it is now a
+    prefix (:func:`services.planner.mdp.is_complete`)."""
     cut = [mdp_mod.cut_to_debris(m, t, max_debris) for t in trajectories]
-    return cut, [len(c) < len(t) for c, t in zip(cut, trajectories, strict=True)]
+    return cut, [not mdp_mod.is_complete(m, c) for c in cut]
 
 
 def problem_arrays(

@@ -295,6 +295,17 @@ def cut_to_debris(mdp: MDP, trajectory: Trajectory, n_debris: int) -> list[tuple
     return out
 
 
+def is_complete(mdp: MDP, trajectory: Sequence[tuple[int, int]]) -> bool:
+    """Whether a debris trajectory ends with the task done: in its last state the table is
+    empty (the last debris is sorted or in hand - an observed episode may end before the
+    final drop is seen). Anything else - a cut after N sorts, an episode stopped with debris
+    left on the table - is a prefix of what the expert went on to do. An MDP without a state
+    table (``mdp.states``) cannot tell: its trajectories count as complete."""
+    if mdp.states is None or len(trajectory) == 0:
+        return True
+    return int(mdp.states[int(trajectory[-1][0])][4]) == task.IS_EMPTY
+
+
 # ---------------------------------------------------------------- ragged trajectory arrays
 
 

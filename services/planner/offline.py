@@ -46,8 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--truncation",
         choices=("prefix", "stopped"),
         default="prefix",
-        help="how a trajectory --max-debris shortened is read: as a prefix of the expert's episode"
-        " (default) or as if the expert had stopped there (the old reading, for comparison)",
+        help="how a trajectory that ends with debris on the table (a --max-debris cut, an episode"
+        " stopped early) is read: as a prefix of the expert's episode (default) or as if the expert"
+        " had stopped there (the old reading, for comparison)",
     )
     p.add_argument("--per-episode", action="store_true", help="also learn from each episode alone")
     p.add_argument("--save-trajectories", type=Path, metavar="FILE.npz", help="write the inferred trajectories")

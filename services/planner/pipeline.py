@@ -23,7 +23,7 @@ from protocols import task
 
 from . import bayes, best_response, measures
 from .irl import maxent_irl
-from .mdp import MDP, cut_to_debris
+from .mdp import MDP, cut_to_debris, is_complete
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,7 @@ class RewardReport:
     wall_s: float
     n_steps: int
     n_truncated: int = 0
-    """How many trajectories entered IRL as prefixes (:func:`is_complete`)."""
+    """How many trajectories entered IRL as prefixes (:func:`services.planner.mdp.is_complete`)."""
     ile: float = float("nan")
     ile_per_state: np.ndarray | None = None
     divergence_pct: float = float("nan")
@@ -60,17 +60,6 @@ class RewardReport:
         }
 
 
-def is_complete(mdp: MDP, trajectory: Sequence[tuple[int, int]]) -> bool:
-    """Whether a debris trajectory ends with the task done: in its last state the table is
-    empty (the last debris is sorted or in hand - an observed episode may end before the
-    final drop is seen). Anything else - a cut after N sorts, an episode stopped with debris
-    left on the table - is a prefix of what the expert went on to do. An MDP without a state
-    table (``mdp.states``) cannot tell: its trajectories count as complete."""
-    if mdp.states is None or len(trajectory) == 0:
-        return True
-    return int(mdp.states[int(trajectory[-1][0])][4]) == task.IS_EMPTY
-
-
 def learn_reward(
     mdp: MDP,
     trajectories: Sequence[Sequence[tuple[int, int]]],
@@ -82,7 +71,7 @@ def learn_reward(
 ) -> RewardReport:
     """MaxEnt IRL on ``trajectories`` (each cut to its first ``max_debris`` sorts if > 0).
 
-    A trajectory that does not end with the task done (:func:`is_complete`: the
+    A trajectory that does not end with the task done (:func:`services.planner.mdp.is_complete`: the
     cut shortened it, or the episode was stopped early) is a prefix of the
     expert's episode: with ``truncation="prefix"`` it enters IRL as one
     (:mod:`services.planner.irl`); ``"stopped"`` reads it as if the expert had
