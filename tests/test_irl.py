@@ -131,6 +131,11 @@ def test_debris_irl_meets_the_issue_targets(rng: np.random.Generator) -> None:
     assert measures.policy_divergence(tr, res5.greedy_policy).pct <= 1.7
 
 
+def finished_states() -> list[int]:
+    """The debris states with the table and the hand empty: nothing is left to gain."""
+    return [s for s in range(216) if task.state_of(s)[2] == task.H_NONE and task.state_of(s)[4] == task.IS_EMPTY]
+
+
 def test_five_debris_prefixes_meet_the_target_where_the_stopped_reading_does_not() -> None:
     """Twenty expert episodes cut to their first 5 of 12 debris. Read as prefixes (with the sign
     prior and the idle preference) the mean divergence meets the 1.7 % target; read as "the
@@ -154,18 +159,21 @@ def test_five_debris_prefixes_meet_the_target_where_the_stopped_reading_does_not
         unsigned.append(res.greedy_policy)
     assert np.mean(prefix) <= 1.7 and np.median(prefix) == 0.0
     assert min(stopped) > 0.0 and np.mean(stopped) > np.mean(prefix)
-    done = [s for s in range(216) if task.state_of(s)[2] == task.H_NONE and task.state_of(s)[4] == task.IS_EMPTY]
+    done = finished_states()
     for pol in unsigned:  # in the finished states the expert idles; this learner moves
         assert (pol[done] != task.NOOP).all() and not tr.optimal[done, pol[done]].any()
 
 
 def test_the_greedy_policy_idles_where_moving_gains_nothing() -> None:
-    """With no cost of moving, every action ties in the finished states; the idle action wins."""
+    """With no cost of moving, every action ties in the finished states; the idle action wins.
+    A prefix drives the learned penalty to its bound 0, so IRL's own greedy policy meets the tie."""
     m = M.debris_mdp()
-    res = irl.maxent_irl(m, [M.expert_episode(measures.truth(m).policy, np.random.default_rng(0))])
+    demo = M.expert_episode(measures.truth(m).policy, np.random.default_rng(0))
+    res = irl.maxent_irl(m, [M.cut_to_debris(m, demo, 5)], truncated=True)
+    assert res.weights[4] == 0.0
     best = solve.optimal_solution(m.T, m.reward([10, 10, -10, -10, 0.0]), m.gamma)
     pol = irl._prefer_idle(m, best)
-    done = [s for s in range(216) if task.state_of(s)[2] == task.H_NONE and task.state_of(s)[4] == task.IS_EMPTY]
+    done = finished_states()
     assert all(solve.optimal_action_mask(best.Q)[s].all() for s in done)
     assert all(pol[s] == task.NOOP for s in done) and best.policy[done[0]] != task.NOOP
     changed = np.flatnonzero(pol != best.policy)  # only to noop, and only where noop is optimal

@@ -252,9 +252,7 @@ def maxent_irl(
     """
     t0 = time.perf_counter()
     trajs = validate_trajectories(mdp, trajectories)
-    flags = [truncated] * len(trajs) if isinstance(truncated, bool) else list(truncated)
-    if len(flags) != len(trajs):
-        raise ValueError(f"truncated has {len(flags)} flags for {len(trajs)} trajectories")
+    flags = [truncated] * len(trajs) if isinstance(truncated, bool) else truncated
     obj = Objective(mdp, empirical_statistics(mdp, trajs, flags), l2=l2, tol=soft_tol)
     bounds = list(mdp.weight_bounds) or None
     x0 = np.zeros(mdp.n_features) if theta0 is None else np.asarray(theta0, dtype=float)
