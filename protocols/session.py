@@ -42,6 +42,11 @@ ENV_CONFIG = "APPRENTICE_DEPLOY"
 """Environment variable naming a deploy TOML (the launcher sets it for its children)."""
 ENV_CONNECT = "APPRENTICE_CONNECT"
 ENV_NAMESPACE = "APPRENTICE_NS"
+ENV_MODE = "APPRENTICE_MODE"
+"""Session mode the launcher resolved (its ``--mode`` included) for its children."""
+ENV_ZENOH = "APPRENTICE_ZENOH"
+"""JSON object of zenoh sections (``--cfg`` entries and the deploy file's own) the launcher
+resolved for its children; it may hold credentials, as the deploy file does."""
 
 
 class ConfigError(ValueError):
@@ -101,8 +106,10 @@ class Settings:
 def load_settings(path: str | os.PathLike[str] | None = None) -> Settings:
     """Settings from ``path``, else from $APPRENTICE_DEPLOY, else the embedded default.
 
-    $APPRENTICE_CONNECT (comma separated) and $APPRENTICE_NS override the file,
-    so that a launcher can point its children at its own hub.
+    $APPRENTICE_CONNECT (comma separated), $APPRENTICE_NS, $APPRENTICE_MODE and
+    $APPRENTICE_ZENOH (a JSON object of zenoh sections, merged over the file's)
+    override the file, so that a launcher can hand its children the session it
+    resolved from its own file and command line. A bad value names the variable.
     """
     s = Settings()
     if path is None:
@@ -114,8 +121,41 @@ def load_settings(path: str | os.PathLike[str] | None = None) -> Settings:
         s = replace(s, connect=tuple(e for e in env_connect.split(",") if e))
     env_ns = os.environ.get(ENV_NAMESPACE)
     if env_ns:
-        s = s.with_overrides(namespace=env_ns)
+        s = _env_override(s, ENV_NAMESPACE, namespace=env_ns)
+    env_mode = os.environ.get(ENV_MODE)
+    if env_mode:
+        s = _env_override(s, ENV_MODE, mode=env_mode)
+    env_zenoh = os.environ.get(ENV_ZENOH)
+    if env_zenoh:
+        try:
+            extra = json.loads(env_zenoh)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"${ENV_ZENOH}: not valid JSON ({e})") from None
+        if not isinstance(extra, dict):
+            raise ConfigError(f"${ENV_ZENOH}: expected a JSON object of zenoh sections")
+        s = replace(s, passthrough={**s.passthrough, **extra})
     return s
+
+
+def _env_override(s: Settings, var: str, **kw: str) -> Settings:
+    try:
+        return s.with_overrides(**kw)
+    except ConfigError as e:
+        raise ConfigError(f"${var}: {str(e).split(': ', 1)[-1]}") from None
+
+
+def child_environment(s: Settings) -> dict[str, str]:
+    """The variables with which a child process's :func:`load_settings` gives back ``s``
+    (connect endpoints, namespace, mode, zenoh sections; the deploy file when there is one)."""
+    env = {
+        ENV_CONNECT: ",".join(s.connect),
+        ENV_NAMESPACE: s.namespace,
+        ENV_MODE: s.mode,
+        ENV_ZENOH: json.dumps(s.passthrough),
+    }
+    if Path(s.source).is_file():
+        env[ENV_CONFIG] = str(Path(s.source).resolve())
+    return env
 
 
 def _from_file(path: Path) -> Settings:

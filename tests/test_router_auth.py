@@ -21,7 +21,7 @@ from conftest import ROOT, free_port, wait_for
 from protocols.codec import Header
 from protocols.messages import Telemetry
 from protocols.node import Node
-from protocols.session import DEFAULT_HUB, Settings, load_settings
+from protocols.session import DEFAULT_HUB, ConfigError, Settings, child_environment, load_settings, zenoh_config_json
 from services import procs
 from services.router import router_settings
 
@@ -134,19 +134,30 @@ def test_router_refuses_wrong_credentials_and_enforces_the_acl(tmp_path: Path, n
     assert got == [("locked", "alice", 0), ("open", "last", 0)]
 
 
-def test_launcher_children_reach_a_router_with_the_deploy_credentials(
-    tmp_path: Path, namespace: str, spawn: Spawn
+@pytest.mark.parametrize("given", ["deploy file", "command line"])
+def test_launcher_children_reach_a_router_with_the_launchers_credentials(
+    tmp_path: Path, namespace: str, spawn: Spawn, given: str
 ) -> None:
-    """A client-mode deploy: no hub; the launcher and its toy connect to the router with the
-    credentials of the deploy file ($APPRENTICE_DEPLOY), and the toy's token passes the router."""
+    """No hub; the launcher and its toy connect to the router as clients with credentials,
+    given either in a client-mode deploy file or only on the launcher's command line
+    (``--mode client --connect ... --cfg transport/auth/usrpwd/...``), which the launcher must
+    hand on to its children. The toy's token passing the router shows that it got them:
+    without them the router refuses its session."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     start_router(spawn, tmp_path, router_toml(tmp_path, namespace, endpoint, acl=False))
     deploy = client_toml(tmp_path, namespace, endpoint, "alice", "wonderland")
     manifest = tmp_path / "m.toml"
     manifest.write_text('[services.toyR]\nmodule = "services.toy"\nargs = ["--rate", "10", "--count", "0"]\n')
     log_dir = tmp_path / "logs"
+    if given == "deploy file":
+        session_args = ["--config", str(deploy)]
+    else:
+        session_args = [
+            "--hub", "none", "--mode", "client", "--connect", endpoint, "--namespace", namespace,
+            "--cfg", 'transport/auth/usrpwd/user:"alice"', "--cfg", 'transport/auth/usrpwd/password:"wonderland"',
+        ]  # fmt: skip
     la = spawn(
-        procs.python_module("services.launcher", str(manifest), "--config", str(deploy), "--log-dir", str(log_dir)),
+        procs.python_module("services.launcher", str(manifest), *session_args, "--log-dir", str(log_dir)),
         env=ENV,
         log="launcher.out",
     )
@@ -214,3 +225,32 @@ def test_router_listens_where_its_clients_connect() -> None:
     assert dict_file == ROOT / "deploy" / "credentials" / "users.txt" and dict_file.is_file()
     acl = load_settings(ROOT / "deploy" / "acl-example.toml")
     assert acl.passthrough["access_control"]["enabled"] is True
+
+
+def test_child_environment_gives_a_child_the_parents_session(monkeypatch: pytest.MonkeyPatch) -> None:
+    """What the launcher resolved (file, --mode, --cfg) is what a child's load_settings gives back."""
+    parent = load_settings(ROOT / "deploy" / "client.toml").with_overrides(
+        mode="client",
+        namespace="lab7",
+        cfg=['transport/auth/usrpwd/user:"alice"', "scouting/delay:250"],
+    )
+    for k in ("APPRENTICE_DEPLOY", "APPRENTICE_CONNECT", "APPRENTICE_NS", "APPRENTICE_MODE", "APPRENTICE_ZENOH"):
+        monkeypatch.delenv(k, raising=False)
+    for k, v in child_environment(parent).items():
+        monkeypatch.setenv(k, v)
+    child = load_settings()
+    assert (child.mode, child.connect, child.namespace) == ("client", parent.connect, "lab7")
+    assert child.passthrough == parent.passthrough
+    assert json.loads(zenoh_config_json(child)) == json.loads(zenoh_config_json(parent))
+
+    for var, value, needle in (
+        ("APPRENTICE_ZENOH", "{not json", "$APPRENTICE_ZENOH: not valid JSON"),
+        ("APPRENTICE_ZENOH", "[1, 2]", "$APPRENTICE_ZENOH: expected a JSON object"),
+        ("APPRENTICE_MODE", "sideways", "$APPRENTICE_MODE: expected one of peer, client, router"),
+        ("APPRENTICE_NS", "a/*", "$APPRENTICE_NS:"),
+    ):
+        with monkeypatch.context() as m:
+            m.setenv(var, value)
+            with pytest.raises(ConfigError) as err:
+                load_settings()
+            assert str(err.value).startswith(needle), err.value

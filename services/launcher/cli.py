@@ -7,6 +7,9 @@ its session listens on the deploy's connect endpoint (``tcp/127.0.0.1:7447``)
 and every child connects there ($APPRENTICE_CONNECT, $APPRENTICE_NS,
 $APPRENTICE_DEPLOY). With a router elsewhere (a client-mode deploy, or
 ``--hub none``) the launcher and its children connect as the deploy says.
+Either way a child gets the session the launcher resolved from its deploy
+file and its own options: ``--mode`` ($APPRENTICE_MODE) and ``--cfg``
+entries such as credentials ($APPRENTICE_ZENOH) as well.
 
 Output: ``<log-dir>/<service>.log`` per service, ``launcher.log``,
 ``pids.json`` (the launcher's and every child's pids), and a merged console

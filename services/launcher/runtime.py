@@ -67,7 +67,7 @@ from typing import IO, Any
 
 from protocols.keys import Keys
 from protocols.node import Node
-from protocols.session import Settings
+from protocols.session import ENV_NAMESPACE, Settings, child_environment
 from services import procs
 
 from .manifest import Manifest, ManifestError, ServiceSpec
@@ -300,13 +300,11 @@ class Launcher:
         return self.settings
 
     def child_env(self, spec: ServiceSpec) -> dict[str, str]:
-        """Environment a child gets on top of the launcher's: hub, namespace, deploy file."""
-        env = {
-            "APPRENTICE_CONNECT": self.hub if self.hub is not None else ",".join(self.settings.connect),
-            "APPRENTICE_NS": spec.namespace or self.settings.namespace,
-        }
-        if Path(self.settings.source).is_file():
-            env["APPRENTICE_DEPLOY"] = str(Path(self.settings.source).resolve())
+        """Environment a child gets on top of the launcher's: the session the launcher resolved
+        (hub or connect endpoints, mode, zenoh sections of the deploy file and of ``--cfg``,
+        the deploy file) and the service's namespace; then the manifest's ``env``."""
+        env = child_environment(self.child_settings)
+        env[ENV_NAMESPACE] = spec.namespace or self.settings.namespace
         for k, v in spec.env.items():
             env[k] = self._subst(v, spec)
         return env
