@@ -3,12 +3,14 @@
 Every child is started with ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` so that it
 dies when the process that started it dies for any reason, ``kill -9``
 included, and in a process group of its own so that signals can be sent to
-it and whatever it started.
+it and whatever it started. A child whose parent died in the moment between
+fork and ``prctl`` exits before it execs (:data:`ORPHANED_EXIT`).
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import signal
 import subprocess
@@ -21,16 +23,20 @@ PR_SET_PDEATHSIG = 1
 _libc: Any = None
 
 
-def _set_pdeathsig() -> None:  # runs in the child between fork and exec
+ORPHANED_EXIT = 125
+"""Exit code of a child whose parent died between fork and ``prctl`` (it never runs)."""
+
+
+def _set_pdeathsig(parent_pid: int) -> None:  # runs in the child between fork and exec
     global _libc
     if _libc is None:
         _libc = ctypes.CDLL("libc.so.6", use_errno=True)
     _libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    # The parent may have died after fork and before prctl: then no signal will ever come
+    # (the child was already re-parented), so the child must not go on to exec.
+    if os.getppid() != parent_pid:
+        os._exit(ORPHANED_EXIT)
     os.setpgrp()
-
-
-def _preexec() -> None:
-    _set_pdeathsig()
 
 
 def spawn(
@@ -54,7 +60,7 @@ def spawn(
         stdout=stdout,
         stderr=stderr,
         cwd=cwd,
-        preexec_fn=_preexec,
+        preexec_fn=functools.partial(_set_pdeathsig, os.getpid()),
         close_fds=True,
     )
 

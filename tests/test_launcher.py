@@ -410,3 +410,40 @@ def test_hub_already_taken_is_one_line_and_exit_1(tmp_path: Path, hub: Settings)
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and taken in lines[0] and "--hub" in lines[0], r.stderr
     assert not (tmp_path / "l" / "t.log").exists()  # nothing was started
+
+
+def test_child_whose_parent_dies_before_prctl_never_runs(tmp_path: Path) -> None:
+    """The fork -> prctl window: a parent that dies there leaves a re-parented child that no
+    PDEATHSIG will ever reach. The child's setup must notice and exit before it execs. Here the
+    window is held open on purpose: the parent forks and exits, the child waits until it has
+    been re-parented, then runs the very setup ``procs.spawn`` runs between fork and exec."""
+    marker = tmp_path / "ran"
+    script = f"""
+import os, sys, time
+sys.path.insert(0, {str(ROOT)!r})
+from services import procs
+parent = os.getpid()
+r, w = os.pipe()
+if os.fork() == 0:  # child
+    os.close(r)
+    os.write(w, str(os.getpid()).encode()); os.close(w)
+    while os.getppid() == parent:
+        time.sleep(0.01)
+    procs._set_pdeathsig(parent)
+    open({str(marker)!r}, "w").write("ran")  # only if the setup let it through
+    os._exit(0)
+os.close(w)
+print(os.read(r, 32).decode(), flush=True)
+os._exit(0)  # the parent dies inside the window
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30)
+    child = int(out.stdout.strip())
+    assert procs.wait_dead([child], timeout=10) == []
+    assert not marker.exists()
+    # and the same setup, parent alive, lets the child through
+    ok = subprocess.run(
+        [sys.executable, "-c", f"import os, sys; sys.path.insert(0, {str(ROOT)!r}); from services import procs; "
+         f"procs._set_pdeathsig(os.getppid()); print('through')"],
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert ok.returncode == 0 and ok.stdout.strip() == "through", ok.stderr
