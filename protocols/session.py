@@ -137,9 +137,9 @@ def load_settings(path: str | os.PathLike[str] | None = None) -> Settings:
     return s
 
 
-def _env_override(s: Settings, var: str, **kw: str) -> Settings:
+def _env_override(s: Settings, var: str, *, namespace: str | None = None, mode: str | None = None) -> Settings:
     try:
-        return s.with_overrides(**kw)
+        return s.with_overrides(namespace=namespace, mode=mode)
     except ConfigError as e:
         raise ConfigError(f"${var}: {str(e).split(': ', 1)[-1]}") from None
 
