@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import typing
+from collections.abc import Callable
 from typing import Annotated, Any, Literal
 
 import msgspec
@@ -147,6 +148,26 @@ def decode(payload: Any, expected: type | None) -> tuple[codec.Header, Any] | No
         return h, dec.decode(payload)
     except Exception:
         return None
+
+
+def typed_decoder(cls: type) -> Callable[[bytes], tuple[codec.Header, Any] | None] | None:
+    """:func:`decode` for one expected type with its lookups done once, or None if the type
+    always takes the Python path. The returned function gives None when the payload is of
+    another schema or version, and raises (msgspec's errors) when it does not validate."""
+    dec = _decoder(cls)
+    if dec is None:
+        return None
+    spec = codec._SPECS[cls]
+    schema, version = spec.schema, spec.version
+    header, body = _HEADER.decode, dec.decode
+
+    def fast(payload: bytes) -> tuple[codec.Header, Any] | None:
+        h = header(payload)
+        if h.schema == schema and h.version == version:  # registered, and the only version: _decoder
+            return h, body(payload)
+        return None
+
+    return fast
 
 
 def encode(msg: Any, spec: codec.Spec, seq: int, stamp_ns: int, src: str) -> bytes | None:

@@ -467,6 +467,34 @@ def decode(payload: Any, expected: type[T] | None = None, *, key: str = "") -> t
     return header, msg
 
 
+def decoder(expected: type[T]) -> Callable[[Any, str], tuple[Header, T]]:
+    """``decode(payload, expected, key=key)`` as a function of ``(payload, key)``, with the
+    per-type work (the registry lookups, the choice of decoder) done here once rather than
+    per message. It accepts and refuses exactly what :func:`decode` does, with the same
+    errors; subscribers use it (``Node.subscribe``)."""
+    spec_of(expected)
+    fast = _fast.typed_decoder(expected) if _fast is not None else None
+
+    if fast is None:
+
+        def slow(payload: Any, key: str = "") -> tuple[Header, T]:
+            return decode(payload, expected, key=key)
+
+        return slow
+
+    def typed(payload: Any, key: str = "") -> tuple[Header, T]:
+        if type(payload) is bytes and len(payload) <= MAX_PAYLOAD:
+            try:
+                got = fast(payload)
+            except Exception:  # refused by msgspec: decode() below says why, in its words
+                got = None
+            if got is not None:
+                return got
+        return decode(payload, expected, key=key)
+
+    return typed
+
+
 def json_schema(cls: type) -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of a message type, as the recorder stores it."""
     return spec_of(cls).json_schema

@@ -19,7 +19,7 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from .codec import Header, decode, encode
+from .codec import Header, decode, decoder, encode
 from .errors import ProtocolError
 from .keys import Keys
 from .session import Settings, zenoh_config_json
@@ -141,13 +141,20 @@ class Node:
 
         put_kind = zenoh.SampleKind.PUT
         literal = key if not any(c in key for c in "*$") else ""  # no wildcard: every sample's key is this
+        dec: Callable[[Any, str], tuple[Header, Any]]
+        if cls is not None:
+            dec = decoder(cls)
+        else:
+
+            def dec(payload: Any, k: str) -> tuple[Header, Any]:
+                return decode(payload, None, key=k)
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != put_kind:
                 return
             k = literal or str(sample.key_expr)
             try:
-                header, msg = decode(sample.payload.to_bytes(), cls, key=k)
+                header, msg = dec(sample.payload.to_bytes(), k)
             except ProtocolError as e:
                 self.bad.record(e)
                 return

@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from protocols import _fastcodec, codec
-from protocols.codec import DEFAULT_MAX_LEN, MAX_PAYLOAD, decode, decode_header, encode, json_schema, spec_of
+from protocols.codec import DEFAULT_MAX_LEN, MAX_PAYLOAD, decode, decode_header, decoder, encode, json_schema, spec_of
 from protocols.errors import ProtocolError
 from protocols.messages import ALL_TYPES, Clock, Event, Events, RobotState, Telemetry, TrialResult, World
 
@@ -109,8 +109,20 @@ def reference_decode(payload: bytes, cls: type | None) -> tuple[Any, Any] | Prot
 
 
 def assert_fast_agrees(payload: bytes, cls: type | None) -> None:
-    """The fast path accepts only what the Python path accepts, and builds the same message."""
+    """The fast path accepts only what the Python path accepts, and builds the same message;
+    with an expected type, the subscribers' ``decoder(cls)`` gives exactly the reference's
+    result too: the same message, or a ProtocolError with the same words."""
     ref = reference_decode(payload, cls)
+    if cls is not None:
+        try:
+            typed: tuple[Any, Any] | ProtocolError = decoder(cls)(payload, "k")
+        except ProtocolError as e:
+            typed = e
+        if isinstance(ref, ProtocolError):
+            assert isinstance(typed, ProtocolError) and str(typed) == str(ref), (typed, ref)
+        else:
+            assert not isinstance(typed, ProtocolError), typed
+            assert typed[0] == ref[0] and same(typed[1], ref[1]), (typed, ref)
     fast = _fastcodec.decode(payload, cls)
     if fast is None:
         return  # declined: the Python path decides, so the result is the reference by construction
@@ -166,6 +178,7 @@ def test_json_schema_names_every_field(cls: type) -> None:
 @given(st.binary(max_size=600))
 def test_arbitrary_bytes_raise_only_protocol_error(payload: bytes) -> None:
     assert_fast_agrees(payload, None)
+    assert_fast_agrees(payload, Telemetry)
     for expected in (None, Telemetry, World):
         try:
             decode(payload, expected, key="bytes/key")
@@ -195,6 +208,7 @@ MSGPACK_VALUES = st.recursive(
 def test_arbitrary_msgpack_maps_raise_only_protocol_error(d: dict[Any, Any]) -> None:
     payload = msgpack.packb(d, use_bin_type=True)
     assert_fast_agrees(payload, None)
+    assert_fast_agrees(payload, World)
     try:
         decode(payload, key="map/key")
     except ProtocolError as e:
@@ -381,3 +395,31 @@ def test_fast_path_edge_values() -> None:
     for p in cases:
         assert_fast_agrees(p, RobotState if b"RobotState" in p else None)
         assert_fast_agrees(p, None)
+
+
+def test_typed_decoder_refuses_other_types_versions_and_sizes_like_decode() -> None:
+    """The subscribers' decoder: a payload of another schema, of an unknown version of its own
+    schema, too large, or not bytes is refused with decode()'s own error; a valid one is built."""
+    dec = decoder(Telemetry)
+    good = encode(Telemetry(tick=3, t=0.0, x=1.0, y=2.0, z=0.0, qx=0.0, qy=0.0, qz=0.0, qw=1.0), seq=7, src="s")
+    header, msg = dec(good, "k")
+    assert (header.seq, header.src, msg.tick, msg.x) == (7, "s", 3, 1.0)
+    clock = encode(Clock(tick=1, sim_time=0.1, dt=0.01), seq=1)
+    future = msgpack.packb({**msgpack.unpackb(good), "_v": 99})
+    huge = good + b"\x00" * MAX_PAYLOAD
+    for payload, words in (
+        (clock, "expected apprentice.Telemetry, got apprentice.Clock"),
+        (future, "_v"),
+        (huge, "bytes"),
+        (bytearray(good), ""),
+    ):
+        if isinstance(payload, bytearray):
+            assert dec(payload, "k") == decode(bytes(payload), Telemetry)  # decode's Python path takes it
+            continue
+        with pytest.raises(ProtocolError) as err:
+            dec(payload, "k")
+        with pytest.raises(ProtocolError) as ref:
+            decode(payload, Telemetry, key="k")
+        assert str(err.value) == str(ref.value) and words in str(err.value), err.value
+    with pytest.raises(TypeError):
+        decoder(int)

@@ -260,12 +260,34 @@ def test_bench_wire_reports_its_figures() -> None:
     for k in (
         "throughput_ratio_vs_raw",
         "throughput_ratio_vs_msgpack",
+        "parse_only_ratio_vs_raw",
+        "parse_only_us",
         "latency_p50_us",
         "raw_latency_p50_us",
         "recorder_lossless_msgs_per_s",
     ):
         assert d[k] > 0, k
-    assert d["msgpack_msgs_per_s"] > 0
+    assert d["msgpack_msgs_per_s"] > 0 and d["parse_only_msgs_per_s"] > 0
     step = d["recorder_ramp"][0]
     assert step["ok"] and step["missing"] == 0 and step["in_file"] == step["sent"] == 1000
     assert "machine" in d and "versions" in d
+
+
+def test_bench_wire_parse_only_struct_reads_every_wire_field() -> None:
+    """The parse-only reference must read the whole payload: every header key and field, typed."""
+    import msgspec
+
+    from protocols.codec import decode, encode
+    from protocols.messages import Telemetry
+    from services.bench.wire import MESSAGE, wire_struct
+
+    payload = encode(MESSAGE, seq=41, stamp_ns=42, src="bench:1:2")
+    got = msgspec.structs.asdict(msgspec.msgpack.Decoder(wire_struct()).decode(payload))
+    header, msg = decode(payload, Telemetry)
+    assert got == {
+        "schema": header.schema, "v": header.version, "seq": 41, "stamp": 42, "src": "bench:1:2",
+        **{f: getattr(msg, f) for f in Telemetry.__dataclass_fields__},
+    }  # fmt: skip
+    wrong = {**msgspec.msgpack.decode(payload), "x": "one"}
+    with pytest.raises(msgspec.ValidationError, match=r"\$\.x"):  # typed: a str is not read as the float
+        msgspec.msgpack.Decoder(wire_struct()).decode(msgspec.msgpack.encode(wrong))

@@ -14,7 +14,13 @@ loopback hub that this benchmark opens on a free port (namespace of its own):
    packs the same header and fields with ``msgpack.packb`` per message, the
    subscriber unpacks every payload with ``msgpack.unpackb`` (no validation, no
    dataclass); ``throughput_ratio_vs_msgpack`` = protocol / that, the cost of
-   validation and typed dispatch alone.
+   validation and typed dispatch alone. A fourth run bounds what any subscriber
+   that reads its payloads can reach: the raw publisher's bytes to a subscriber
+   that only parses each one with msgspec (C) into a plain Struct of its 15 wire
+   fields (:func:`wire_struct`: no checks, no dataclass, nothing else);
+   ``parse_only_ratio_vs_raw`` = that / raw is the
+   ceiling of ``throughput_ratio_vs_raw`` with this zenoh binding and Python
+   (the protocol side must also encode at the publisher).
 2. **Round-trip latency** (ping-pong, express publishers): the benchmark
    process sends one message, an echo process sends it back, N times in
    sequence. Through protocols the echo decodes, validates and re-encodes;
@@ -39,6 +45,7 @@ The worker roles run as ``python -m services.bench.wire --role ROLE ...``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import socket
@@ -48,11 +55,13 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+import typing
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import msgpack
+import msgspec
 import zenoh
 
 from protocols.codec import Header, encode, spec_of, to_dict
@@ -146,11 +155,12 @@ def _last_json(log: Path) -> dict[str, Any]:
     raise RuntimeError(f"no result in {log}:\n{log.read_text(errors='replace')[-2000:]}")
 
 
-def throughput(b: Bench, kind: str, seconds: float) -> dict[str, Any]:
+def throughput(b: Bench, kind: str, seconds: float, *, pub_kind: str = "") -> dict[str, Any]:
+    pub_kind = pub_kind or kind
     key = b.keys.bench(f"tp-{kind}")
     sub, sub_log = b.role(f"sub-{kind}", f"sub-{kind}", "--key", key)
     b.wait_ready(f"sub-{kind}")
-    pub, pub_log = b.role(f"pub-{kind}", f"pub-{kind}", "--key", key, "--seconds", str(seconds))
+    pub, pub_log = b.role(f"pub-{pub_kind}", f"pub-{pub_kind}", "--key", key, "--seconds", str(seconds))
     if pub.wait(timeout=seconds + 60) != 0:
         raise RuntimeError(f"publisher failed: {pub_log.read_text()[-2000:]}")
     time.sleep(0.5)
@@ -231,15 +241,30 @@ def _msg(i: int) -> Telemetry:
     return Telemetry(i, MESSAGE.t, MESSAGE.x, MESSAGE.y, MESSAGE.z, MESSAGE.qx, MESSAGE.qy, MESSAGE.qz, MESSAGE.qw, "p")
 
 
+def wire_struct() -> type:
+    """A msgspec Struct of Telemetry's wire map, header keys included, plain types, no checks:
+    the fastest reading of every field of a payload there is here (C, typed, no dict)."""
+    hints = typing.get_type_hints(Telemetry)
+    header = [("schema", str), ("v", int), ("seq", int), ("stamp", int), ("src", str)]
+    return msgspec.defstruct(
+        "TelemetryWire",
+        header + [(f.name, hints[f.name]) for f in dataclasses.fields(Telemetry)],
+        rename={name: "_" + name for name, _ in header},
+        gc=False,
+    )
+
+
 def codec_costs(n: int = 20_000) -> dict[str, float]:
-    """In-process cost of one Telemetry encode / validating decode, microseconds."""
+    """In-process cost of one Telemetry encode / validating decode / parse-only read, microseconds."""
     from protocols.codec import decode
 
     payload = encode(MESSAGE, seq=123456, stamp_ns=time.time_ns(), src="bench:12345:abcdef")
+    parse: Callable[[bytes], Any] = msgspec.msgpack.Decoder(wire_struct()).decode
     out = {}
     for name, fn in (
         ("codec_encode_us", lambda: encode(MESSAGE, seq=123456, stamp_ns=1, src="bench:12345:abcdef")),
         ("codec_decode_us", lambda: decode(payload, Telemetry)),
+        ("parse_only_us", lambda: parse(payload)),
     ):
         t0 = time.perf_counter()
         for _ in range(n):
@@ -313,6 +338,7 @@ def run(args: argparse.Namespace) -> int:
             raw = throughput(b, "raw", args.seconds)
             proto = throughput(b, "proto", args.seconds)
             packed = throughput(b, "msgpack", args.seconds)
+            parsed = throughput(b, "parse", args.seconds, pub_kind="raw")
             print("latency ...", file=sys.stderr, flush=True)
             lat_raw = latency(b, "raw", args.pings)
             lat = latency(b, "proto", args.pings)
@@ -325,6 +351,8 @@ def run(args: argparse.Namespace) -> int:
                     "throughput_ratio_vs_raw": round(proto["msgs_per_s"] / raw["msgs_per_s"], 4),
                     "msgpack_msgs_per_s": round(packed["msgs_per_s"], 1),
                     "throughput_ratio_vs_msgpack": round(proto["msgs_per_s"] / packed["msgs_per_s"], 4),
+                    "parse_only_msgs_per_s": round(parsed["msgs_per_s"], 1),
+                    "parse_only_ratio_vs_raw": round(parsed["msgs_per_s"] / raw["msgs_per_s"], 4),
                     "proto_received": proto["received"],
                     "latency_p50_us": round(lat["p50_us"], 1),
                     "latency_p99_us": round(lat["p99_us"], 1),
@@ -363,7 +391,7 @@ def _role_parser() -> argparse.ArgumentParser:
         "--role",
         required=True,
         choices=[f"{side}-{kind}" for side in ("sub", "pub") for kind in ("proto", "raw", "msgpack")]
-        + ["echo-proto", "echo-raw"],
+        + ["sub-parse", "echo-proto", "echo-raw"],
     )
     p.add_argument("--key", required=True)
     p.add_argument("--reply", default="")
@@ -389,6 +417,18 @@ def _role_main(args: argparse.Namespace, node: Node, stop: threading.Event) -> i
                 n[2] = t
 
             node.subscribe(args.key, Telemetry, on_msg)
+        elif role == "sub-parse":
+            parse: Callable[[bytes], Any] = msgspec.msgpack.Decoder(wire_struct()).decode
+
+            def on_parsed(s: zenoh.Sample) -> None:
+                parse(s.payload.to_bytes())
+                t = clock()
+                if n[0] == 0:
+                    n[1] = t
+                n[0] += 1
+                n[2] = t
+
+            node.subscribe_raw(args.key, on_parsed)
         elif role == "sub-msgpack":
             unpackb = msgpack.unpackb
 
