@@ -1,4 +1,10 @@
-"""``apprentice info FILE [--json]``: what a recording holds, like ``mcap info``.
+"""``apprentice info FILE [FILE ...] [--json]``: what a recording holds, like ``mcap info``.
+
+FILE may name a split recording by the name it was recorded under
+(``run.mcap`` for run_000.mcap, run_001.mcap, ...), or several files: each
+part is described, then the whole (``recording:``; in ``--json`` one object
+``{"parts": [...], "total": {...}}``). A single file gives the same output as
+always.
 
 Channels (key, message type, count, rate), schemas, duration, start and end,
 chunks and compression, the recorder's own counts when it finished, and
@@ -16,11 +22,16 @@ from typing import Any
 
 from protocols.service import EXIT_OK
 
-from .recorder.reader import FileInfo, scan
+from .recorder.reader import FileInfo, recording_files, scan
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", metavar="FILE", help="MCAP recording")
+    p.add_argument(
+        "file",
+        metavar="FILE",
+        nargs="+",
+        help="MCAP recording: a file, a split set by its recorded name (run.mcap for run_000.mcap, ...), or several",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -143,8 +154,74 @@ def format_text(d: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def total(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """Several described files as one recording: counts and bytes summed per key and schema."""
+    with_msgs = [d for d in parts if d["messages"]]
+    start = min((d["start_ns"] for d in with_msgs), default=0)
+    end = max((d["end_ns"] for d in with_msgs), default=0)
+    keys: dict[tuple[str, str], dict[str, Any]] = {}
+    for d in parts:
+        for c in d["channels"]:
+            row = keys.setdefault(
+                (c["key"], c["schema"]),
+                {
+                    "key": c["key"],
+                    "schema": c["schema"],
+                    "messages": 0,
+                    "bytes": 0,
+                    "first_ns": c["first_ns"],
+                    "last_ns": 0,
+                },
+            )
+            row["messages"] += c["messages"]
+            row["bytes"] += c["bytes"]
+            row["first_ns"] = min(row["first_ns"], c["first_ns"])
+            row["last_ns"] = max(row["last_ns"], c["last_ns"])
+    for row in keys.values():
+        row["rate_hz"] = round(_rate(row["messages"], row["first_ns"], row["last_ns"]), 3)
+    return {
+        "files": [d["file"] for d in parts],
+        "size_bytes": sum(d["size_bytes"] for d in parts),
+        "messages": sum(d["messages"] for d in parts),
+        "start_ns": start,
+        "end_ns": end,
+        "start": _iso(start) if with_msgs else "",
+        "end": _iso(end) if with_msgs else "",
+        "duration_s": round((end - start) / 1e9, 6),
+        "channels": [keys[k] for k in sorted(keys)],
+        "truncated_files": [d["file"] for d in parts if d["truncated"]],
+    }
+
+
+def format_total(t: dict[str, Any]) -> str:
+    lines = [
+        f"recording:   {len(t['files'])} files ({_size(t['size_bytes'])})",
+        f"messages:    {t['messages']}",
+        f"duration:    {t['duration_s']:.3f} s",
+    ]
+    if t["messages"]:
+        lines.append(f"start:       {t['start']} ({t['start_ns'] / 1e9:.9f})")
+        lines.append(f"end:         {t['end']} ({t['end_ns'] / 1e9:.9f})")
+    lines.append(f"keys:        {len(t['channels'])}")
+    width = max([0] + [len(c["key"]) for c in t["channels"]])
+    cwidth = max([0] + [len(str(c["messages"])) for c in t["channels"]])
+    for c in t["channels"]:
+        what = c["schema"] or "(malformed payloads, no schema)"
+        lines.append(f"  {c['key']:<{width}}  {c['messages']:>{cwidth}} msgs ({c['rate_hz']:.2f} Hz)  {what}")
+    cut = t["truncated_files"]
+    lines.append(f"truncated:   {', '.join(cut)}" if cut else "truncated:   none")
+    return "\n".join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
-    info = scan(args.file)  # McapFileError is a UsageError: one line, exit 2
-    d = describe(info)
-    print(json.dumps(d, sort_keys=True) if args.json else format_text(d))
+    files = recording_files(args.file)  # McapFileError is a UsageError: one line, exit 2
+    parts = [describe(scan(f)) for f in files]
+    if len(parts) == 1:
+        print(json.dumps(parts[0], sort_keys=True) if args.json else format_text(parts[0]))
+        return EXIT_OK
+    t = total(parts)
+    if args.json:
+        print(json.dumps({"parts": parts, "total": t}, sort_keys=True))
+    else:
+        print("\n\n".join([*(format_text(d) for d in parts), format_total(t)]))
     return EXIT_OK

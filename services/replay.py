@@ -1,4 +1,10 @@
-"""``apprentice replay FILE``: republish a recording byte-for-byte with its timing.
+"""``apprentice replay FILE [FILE ...]``: republish a recording byte-for-byte with its timing.
+
+FILE is one MCAP file, or a split recording by the name it was recorded
+under (``run.mcap`` for the recorder's run_000.mcap, run_001.mcap, ...), or
+several files, which are replayed as one recording in receive-time order
+(the parts of a split set one after another; recordings made side by side
+interleaved).
 
 Every recorded payload goes out unchanged (a raw put, no re-encoding) on the
 key it was recorded on, at its recorded receive time (log_time) relative to
@@ -48,7 +54,7 @@ from protocols.session import add_arguments as add_session_arguments
 from protocols.session import settings_from_args
 
 from .recorder.filters import KeyFilter
-from .recorder.reader import Channel, FileInfo, iter_messages, scan
+from .recorder.reader import FileInfo, iter_merged, recording_files, scan
 
 CLOCK_SCHEMA = "apprentice.Clock"
 SETTLE_S = 0.3
@@ -68,7 +74,13 @@ def _number(lo: float, what: str, *, strict: bool = False) -> Any:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", metavar="FILE", help="MCAP recording")
+    p.add_argument(
+        "file",
+        metavar="FILE",
+        nargs="+",
+        help="MCAP recording: a file, a split set by its recorded name (run.mcap for run_000.mcap, "
+        "run_001.mcap, ...), or several files, replayed as one in time order",
+    )
     p.add_argument(
         "--rate", type=_number(0, "--rate"), default=1.0, help="time scale (default 1; 0: as fast as possible)"
     )
@@ -102,63 +114,79 @@ def recorded_namespace(info: FileInfo) -> str | None:
 
 
 class Plan:
-    """Which channels go out, in which window of recording time, and the clock."""
+    """Which channels of which files go out, in which window of recording time, and the clock."""
 
-    def __init__(self, info: FileInfo, args: argparse.Namespace, session_ns: str) -> None:
-        self.info = info
+    def __init__(self, infos: list[FileInfo], args: argparse.Namespace, session_ns: str) -> None:
+        self.infos = infos
         filt = KeyFilter(args.keys, args.exclude)
-        ns = recorded_namespace(info) or session_ns
+        ns = next((n for n in map(recorded_namespace, infos) if n), None) or session_ns
         self.clock_key = Keys(ns).clock
-        self.selected: dict[int, Channel] = {cid: ch for cid, ch in info.channels.items() if filt(ch.topic)}
-        self.clock_channels = {
-            cid for cid, ch in info.channels.items() if ch.topic == self.clock_key and ch.schema_name == CLOCK_SCHEMA
-        }
-        self.synth_clock = False
-        if args.clock:
-            if self.clock_channels:
-                for cid in self.clock_channels:
-                    self.selected[cid] = info.channels[cid]
-            else:
-                self.synth_clock = True
-        self.t0 = info.start_ns + int(args.start_offset * 1e9)
+        # per file: channel id -> key, for the channels that go out
+        self.selected: list[dict[int, str]] = []
+        recorded_clock = False
+        for info in infos:
+            sel = {cid: ch.topic for cid, ch in info.channels.items() if filt(ch.topic)}
+            clock = {
+                cid: ch.topic
+                for cid, ch in info.channels.items()
+                if ch.topic == self.clock_key and ch.schema_name == CLOCK_SCHEMA
+            }
+            recorded_clock = recorded_clock or bool(clock)
+            if args.clock:
+                sel.update(clock)
+            self.selected.append(sel)
+        self.keys = sorted({k for sel in self.selected for k in sel.values()})
+        self.synth_clock = bool(args.clock) and not recorded_clock
+        starts = [i.start_ns for i in infos if i.message_count]
+        self.t0 = (min(starts) if starts else 0) + int(args.start_offset * 1e9)
         self.t1 = self.t0 + int(args.duration * 1e9) if args.duration is not None else None
         self.clock_period_ns = int(1e9 / args.clock_hz)
+
+    @property
+    def truncated(self) -> bool:
+        return any(i.truncated for i in self.infos)
 
     def in_window(self, t: int) -> bool:
         return t >= self.t0 and (self.t1 is None or t < self.t1)
 
 
-def _events(path: str, plan: Plan) -> Iterator[tuple[int, int, bytes]]:
-    """(log_time, channel id, payload) of the selected messages, in file order; cid -1 = synthetic tick."""
+def _events(plan: Plan) -> Iterator[tuple[int, str, bytes]]:
+    """(log_time, key, payload) of the selected messages in receive-time order; key "" = synthetic tick."""
     next_tick: int | None = None
-    for m in iter_messages(path):
-        if m.channel.id not in plan.selected or not plan.in_window(m.log_time):
+    for i, m in iter_merged([info.path for info in plan.infos]):
+        key = plan.selected[i].get(m.channel.id)
+        if key is None or not plan.in_window(m.log_time):
             continue
         if plan.synth_clock:
             if next_tick is None:
                 next_tick = m.log_time
             while next_tick <= m.log_time:
-                yield next_tick, -1, b""
+                yield next_tick, "", b""
                 next_tick += plan.clock_period_ns
-        yield m.log_time, m.channel.id, m.data
+        yield m.log_time, key, m.data
 
 
 def run(args: argparse.Namespace) -> int:
     log = setup_logging("replay", getattr(args, "log_level", None))
-    info = scan(args.file)  # McapFileError: one line, exit 2
-    if info.truncated:
-        log.warning(
-            "%s is truncated (%s): replaying the %d messages it holds",
-            args.file,
-            info.truncation,
-            info.message_count,
-        )
+    files = recording_files(args.file)  # McapFileError: one line, exit 2
+    infos = [scan(f) for f in files]
+    for info in infos:
+        if info.truncated:
+            log.warning(
+                "%s is truncated (%s): replaying the %d messages it holds",
+                info.path,
+                info.truncation,
+                info.message_count,
+            )
+    if len(infos) > 1:
+        log.info("replaying %d files as one recording: %s", len(infos), ", ".join(i.path for i in infos))
     settings = settings_from_args(args)
-    plan = Plan(info, args, settings.namespace)
-    total = sum(1 for _t, cid, _p in _events(args.file, plan) if cid >= 0)
+    plan = Plan(infos, args, settings.namespace)
+    total = sum(1 for _t, key, _p in _events(plan) if key)
     if total == 0:
+        recorded = sum(i.message_count for i in infos)
         raise UsageError(
-            f"{args.file}: no messages to replay ({info.message_count} recorded; none match "
+            f"{' '.join(args.file)}: no messages to replay ({recorded} recorded; none match "
             "--keys/--exclude and the --start-offset/--duration window)"
         )
     stop = threading.Event()
@@ -176,14 +204,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: threading.Event) -> int:
-    pubs: dict[int, Any] = {}
-    by_topic: dict[str, Any] = {}
-    for cid, ch in plan.selected.items():
-        if ch.topic not in by_topic:
-            by_topic[ch.topic] = node.session.declare_publisher(
-                ch.topic, congestion_control=zenoh.CongestionControl.BLOCK
-            )
-        pubs[cid] = by_topic[ch.topic]
+    by_topic: dict[str, Any] = {
+        key: node.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK) for key in plan.keys
+    }
     clock_pub = node.publisher(plan.clock_key) if plan.synth_clock else None
     deadline = time.monotonic() + args.wait
     while time.monotonic() < deadline and not stop.is_set():
@@ -212,7 +235,7 @@ def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: 
             wall0 = -1.0
             log0 = 0
             tick = 0
-            for log_time, cid, payload in _events(args.file, plan):
+            for log_time, key, payload in _events(plan):
                 if stop.is_set():
                     break
                 if wall0 < 0:
@@ -226,7 +249,7 @@ def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: 
                         wait = wall0 + (log_time - log0) / 1e9 / rate - time.monotonic()
                     if wait > 0:
                         time.sleep(wait)
-                if cid < 0:
+                if not key:
                     assert clock_pub is not None
                     clock_pub.put(
                         Clock(
@@ -238,7 +261,7 @@ def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: 
                     )
                     tick += 1
                     continue
-                pubs[cid].put(payload)
+                by_topic[key].put(payload)
                 sent += 1
                 bar.update(1)
             if not args.loop:
@@ -251,7 +274,15 @@ def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: 
         f"replayed {sent} messages on {len(by_topic)} keys in {wall:.2f} s"
         + (f" ({passes} passes)" if passes > 1 else "")
         + (f", {tick} synthesized clock ticks" if plan.synth_clock else "")
-        + (" from a truncated file" if plan.info.truncated else ""),
+        + _source(plan),
         flush=True,
     )
     return EXIT_OK
+
+
+def _source(plan: Plan) -> str:
+    n = len(plan.infos)
+    cut = sum(1 for i in plan.infos if i.truncated)
+    if n == 1:
+        return " from a truncated file" if cut else ""
+    return f" from {n} files" + (f" ({cut} truncated)" if cut else "")

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import pytest
 import zenoh
 from conftest import child_env, wait_for
 from test_recorder import recorder_json, start_recorder, tele
@@ -27,7 +28,7 @@ from protocols.session import Settings
 from services import procs
 from services.mcapinfo import describe
 from services.recorder.core import Ledger, McapSink
-from services.recorder.reader import iter_messages, scan
+from services.recorder.reader import McapFileError, iter_merged, iter_messages, recording_files, recording_parts, scan
 
 Spawn = Callable[..., subprocess.Popen[bytes]]
 GAP_ABS_S = 0.020
@@ -258,3 +259,90 @@ def test_info_json_describes_channels(tmp_path: Path) -> None:
     assert abs(a["rate_hz"] - 10.0) < 1e-6
     assert d["recorder_stats"]["received"] == 40 and d["recorder_stats"]["missing"] == 0
     assert d["compression"] == {"zstd": 1}
+
+
+# ------------------------------------------------------------------ split sets and several files
+
+
+def split_recording(out: Path, ns: str, *, n: int = 60, split_s: float = 1.0) -> list[tuple[str, bytes, int]]:
+    """What ``apprentice record -o out --split-duration split_s`` writes: 10 Hz on two keys,
+    parts out_000.mcap, out_001.mcap, ... (the recorder's own McapSink)."""
+    keys = Keys(ns)
+    t0 = 1_700_000_000_000_000_000
+    items = []
+    for i in range(n):
+        for name, off in (("a", 0), ("b", 1000)):
+            p = encode(tele(i, name), seq=i, stamp_ns=t0 + i * 100_000_000, src=name)
+            items.append((keys.toy(name), p, t0 + i * 100_000_000 + off))
+    led = Ledger()
+    sink = McapSink(out, metadata={"namespace": ns}, ledger=led, split_ns=int(split_s * 1e9))
+    for k, p, t in items:
+        h = decode_header(p)
+        led.observe(k, h.src, h.seq)
+        sink.write(k, p, t, h)
+    sink.close()
+    assert not out.exists() and len(sink.files) == n // 10 / split_s
+    return items
+
+
+def test_recording_parts_resolve_a_split_set_and_refuse_a_hole(tmp_path: Path) -> None:
+    out = tmp_path / "run.mcap"
+    split_recording(out, "ns")
+    parts = recording_parts(out)
+    assert [p.name for p in parts] == [f"run_{i:03d}.mcap" for i in range(6)]
+    assert recording_parts(parts[2]) == [parts[2]]  # a part named on its own is just that file
+    assert recording_files([out, parts[0], parts[5]]) == parts  # each file once, in set order
+    (tmp_path / "run_003.mcap").unlink()
+    with pytest.raises(McapFileError, match=r"run.mcap: split set of 5 parts is missing run_003.mcap"):
+        recording_parts(out)
+    with pytest.raises(McapFileError, match=r"nope.mcap: no such file \(nor a split set nope_000.mcap"):
+        recording_parts(tmp_path / "nope.mcap")
+
+
+def test_iter_merged_interleaves_recordings_made_side_by_side(tmp_path: Path) -> None:
+    """Two recorders' files of one run (say one per host): merged by receive time, every message once."""
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    for path, offset, name in ((a, 0, "a"), (b, 50_000_000, "b")):  # b's messages fall between a's
+        led = Ledger()
+        sink = McapSink(path, metadata={"namespace": "ns"}, ledger=led)
+        for i in range(10):
+            p = encode(tele(i, name), seq=i, src=name)
+            sink.write(f"ns/toy/{name}", p, 1_000_000_000 + i * 100_000_000 + offset, decode_header(p))
+        sink.close()
+    merged = [(i, m.log_time, m.key) for i, m in iter_merged([a, b])]
+    assert [t for _i, t, _k in merged] == sorted(t for _i, t, _k in merged)
+    assert [k for _i, _t, k in merged] == ["ns/toy/a", "ns/toy/b"] * 10
+    assert {i for i, _t, k in merged if k == "ns/toy/b"} == {1}
+
+
+def test_info_and_replay_of_a_split_set_by_its_recorded_name(spawn: Spawn, hub: Settings, tmp_path: Path) -> None:
+    out = tmp_path / "run.mcap"
+    items = split_recording(out, hub.namespace)
+    r = run_cli(hub, "info", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "recording:   6 files" in r.stdout and "messages:    120" in r.stdout and "truncated:   none" in r.stdout
+    d = json.loads(run_cli(hub, "info", str(out), "--json").stdout)
+    assert [Path(f).name for f in d["total"]["files"]] == [f"run_{i:03d}.mcap" for i in range(6)]
+    assert sum(p["messages"] for p in d["parts"]) == d["total"]["messages"] == 120
+    assert {c["key"]: c["messages"] for c in d["total"]["channels"]} == {
+        Keys(hub.namespace).toy("a"): 60,
+        Keys(hub.namespace).toy("b"): 60,
+    }
+    assert abs(d["total"]["duration_s"] - 5.9) < 1e-3
+
+    second = tmp_path / "second.mcap"
+    with Node("test", hub) as node:
+        rec = start_recorder(spawn, hub, node, second, "rec2")
+        r = run_cli(hub, "replay", str(out), "--rate", "0", "--no-progress")
+        assert r.returncode == 0, r.stderr
+        assert "replayed 120 messages on 2 keys" in r.stdout and "from 6 files" in r.stdout
+        assert procs.stop(rec) == 0
+    assert recorder_json(tmp_path / "rec2.log")["missing"] == 0
+    assert [(m.key, m.data) for m in iter_messages(second)] == [(k, p) for k, p, _t in items]  # across the seams
+
+    (tmp_path / "run_002.mcap").unlink()
+    for command in ("info", "replay"):
+        r = run_cli(hub, command, str(out))
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1, r.stderr
+        assert "run.mcap: split set of 5 parts is missing run_002.mcap" in lines[0] and "Traceback" not in r.stderr

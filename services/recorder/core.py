@@ -54,6 +54,7 @@ from protocols.node import Node
 from protocols.service import UsageError
 
 from .filters import KeyFilter
+from .reader import split_path
 
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
@@ -127,12 +128,6 @@ class Ledger:
             "keys": self.per_key(),
             "streams": [{"key": k, "src": s, **st.__dict__} for (k, s), st in sorted(self.streams.items())],
         }
-
-
-def split_path(out: Path, index: int) -> Path:
-    """``out`` = run.mcap -> run_000.mcap, run_001.mcap, ..."""
-    suffix = out.suffix or ".mcap"
-    return out.with_name(f"{out.stem}_{index:03d}{suffix}")
 
 
 class McapSink:

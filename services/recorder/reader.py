@@ -18,11 +18,13 @@ against the ``mcap`` package on finished files.
 
 from __future__ import annotations
 
+import heapq
 import mmap
 import os
+import re
 import struct
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -199,6 +201,62 @@ class _Cursor:
             k = self.string()
             out[k] = self.string()
         return out
+
+
+def split_path(out: Path, index: int) -> Path:
+    """Part ``index`` of a split recording: ``run.mcap`` -> run_000.mcap, run_001.mcap, ..."""
+    suffix = out.suffix or ".mcap"
+    return out.with_name(f"{out.stem}_{index:03d}{suffix}")
+
+
+def recording_parts(path: str | os.PathLike[str]) -> list[Path]:
+    """The file(s) a recording named on a command line stands for: ``path`` itself when it
+    exists, else its split set (the recorder's ``-o run.mcap --split-...`` wrote run_000.mcap,
+    run_001.mcap, ...), in order. A set with a part missing between its first and last is
+    refused (:class:`McapFileError` naming the missing part) rather than replayed with a hole."""
+    p = Path(path)
+    if p.exists():
+        return [p]
+    suffix = p.suffix or ".mcap"
+    pattern = re.compile(re.escape(p.stem) + r"_(\d{3,})" + re.escape(suffix) + "$")
+    parts: dict[int, Path] = {}
+    if p.parent.is_dir():
+        for q in p.parent.iterdir():
+            m = pattern.match(q.name)
+            if m and q.is_file():
+                parts[int(m.group(1))] = q
+    if not parts:
+        raise McapFileError(path, f"no such file (nor a split set {split_path(p, 0).name}, ...)")
+    missing = [i for i in range(max(parts) + 1) if i not in parts]
+    if missing:
+        raise McapFileError(
+            path,
+            f"split set of {len(parts)} parts is missing {split_path(p, missing[0]).name}"
+            + (f" and {len(missing) - 1} more" if len(missing) > 1 else "")
+            + " (name the parts you have, to read them anyway)",
+        )
+    return [parts[i] for i in sorted(parts)]
+
+
+def recording_files(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
+    """Every file that the recordings named on a command line stand for, each once."""
+    out: list[Path] = []
+    seen: set[Path] = set()
+    for path in paths:
+        for f in recording_parts(path):
+            r = f.resolve()
+            if r not in seen:
+                seen.add(r)
+                out.append(f)
+    return out
+
+
+def iter_merged(paths: Sequence[str | os.PathLike[str]]) -> Iterator[tuple[int, Message]]:
+    """(file index, message) of several recordings in receive-time order: a split set's parts
+    one after the other, recordings made side by side interleaved (ties: the earlier file first)."""
+    streams = [((m.log_time, i, m) for m in iter_messages(p)) for i, p in enumerate(paths)]
+    for _t, i, m in heapq.merge(*streams, key=lambda e: (e[0], e[1])):
+        yield i, m
 
 
 def _decompress(path: str, compression: str, data: bytes, size: int, offset: int) -> bytes:
