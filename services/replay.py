@@ -28,6 +28,11 @@ control period) over the replayed span, with ``tick`` counting from 0 (on every 
 ``sim_time`` = recording time since the first replayed message, stamped and
 numbered by this process's own publisher.
 
+``--to-namespace NS`` publishes every key of the recorded namespace under NS
+instead (``<rec>/robot/expert/state`` -> ``NS/robot/expert/state``; the
+clock as well); payloads stay byte-for-byte as recorded, and ``--keys`` /
+``--exclude`` still match the recorded keys.
+
 A truncated recording (``kill -9`` of the recorder) is replayed up to its last
 complete record, with a warning that says so. A file that cannot be read is
 one error line and exit code 2.
@@ -46,7 +51,7 @@ from typing import Any
 import zenoh
 from tqdm import tqdm
 
-from protocols.keys import Keys
+from protocols.keys import Keys, check_namespace
 from protocols.messages import Clock
 from protocols.node import Node
 from protocols.service import EXIT_OK, UsageError, setup_logging
@@ -91,6 +96,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=_number(0, "--duration", strict=True), metavar="S", help="replay S seconds")
     p.add_argument("--clock", action="store_true", help="publish <ns>/sim/clock from the recording")
     p.add_argument(
+        "--to-namespace",
+        type=_namespace,
+        metavar="NS",
+        help="publish the recorded namespace's keys under NS instead (payloads unchanged)",
+    )
+    p.add_argument(
         "--clock-hz",
         type=_number(0, "--clock-hz", strict=True),
         default=10.0,
@@ -103,6 +114,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_session_arguments(p)
     p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default $APPRENTICE_LOG or INFO)")
+
+
+def _namespace(text: str) -> str:
+    try:
+        return check_namespace(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--to-namespace {text!r}: {e}") from None
 
 
 def recorded_namespace(info: FileInfo) -> str | None:
@@ -120,16 +138,19 @@ class Plan:
         self.infos = infos
         filt = KeyFilter(args.keys, args.exclude)
         ns = next((n for n in map(recorded_namespace, infos) if n), None) or session_ns
-        self.clock_key = Keys(ns).clock
-        # per file: channel id -> key, for the channels that go out
+        self.recorded_ns = ns
+        self.out_ns = getattr(args, "to_namespace", None) or ns
+        recorded_clock_key = Keys(ns).clock
+        self.clock_key = Keys(self.out_ns).clock
+        # per file: channel id -> key it goes out on, for the channels that go out
         self.selected: list[dict[int, str]] = []
         recorded_clock = False
         for info in infos:
-            sel = {cid: ch.topic for cid, ch in info.channels.items() if filt(ch.topic)}
+            sel = {cid: self.out_key(ch.topic) for cid, ch in info.channels.items() if filt(ch.topic)}
             clock = {
-                cid: ch.topic
+                cid: self.clock_key
                 for cid, ch in info.channels.items()
-                if ch.topic == self.clock_key and ch.schema_name == CLOCK_SCHEMA
+                if ch.topic == recorded_clock_key and ch.schema_name == CLOCK_SCHEMA
             }
             recorded_clock = recorded_clock or bool(clock)
             if args.clock:
@@ -141,6 +162,13 @@ class Plan:
         self.t0 = (min(starts) if starts else 0) + int(args.start_offset * 1e9)
         self.t1 = self.t0 + int(args.duration * 1e9) if args.duration is not None else None
         self.clock_period_ns = int(1e9 / args.clock_hz)
+
+    def out_key(self, key: str) -> str:
+        """The key a recorded key goes out on (``--to-namespace``)."""
+        prefix = self.recorded_ns + "/"
+        if self.out_ns != self.recorded_ns and key.startswith(prefix):
+            return self.out_ns + "/" + key[len(prefix) :]
+        return key
 
     @property
     def truncated(self) -> bool:
@@ -274,7 +302,8 @@ def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: 
         f"replayed {sent} messages on {len(by_topic)} keys in {wall:.2f} s"
         + (f" ({passes} passes)" if passes > 1 else "")
         + (f", {tick} synthesized clock ticks" if plan.synth_clock else "")
-        + _source(plan),
+        + _source(plan)
+        + (f", {plan.recorded_ns} -> {plan.out_ns}" if plan.out_ns != plan.recorded_ns else ""),
         flush=True,
     )
     return EXIT_OK

@@ -346,3 +346,27 @@ def test_info_and_replay_of_a_split_set_by_its_recorded_name(spawn: Spawn, hub: 
         lines = r.stderr.strip().splitlines()
         assert r.returncode == 2 and len(lines) == 1, r.stderr
         assert "run.mcap: split set of 5 parts is missing run_002.mcap" in lines[0] and "Traceback" not in r.stderr
+
+
+def test_replay_to_another_namespace_keeps_payloads(hub: Settings, tmp_path: Path) -> None:
+    """A recording of namespace ``lab`` played into the test's namespace: same bytes, new keys,
+    the clock too; --keys still names the recorded keys."""
+    path = tmp_path / "lab.mcap"
+    items = synthetic(path, "lab")
+    ns = hub.namespace
+    with Node("test", hub) as node:
+        got = Collector(node)
+        r = run_cli(
+            hub, "replay", str(path), "--rate", "0", "--no-progress", "--to-namespace", ns,
+            "--keys", "lab/toy/a", "--clock",
+        )  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        assert f"lab -> {ns}" in r.stdout
+        assert wait_for(lambda: got.count() >= 20 + 20, timeout=10)
+        time.sleep(0.2)
+    assert [(k, p) for k, p, _t in got.items if k != f"{ns}/sim/clock"] == [
+        (f"{ns}/toy/a", p) for k, p, _t in items if k == "lab/toy/a"
+    ]
+    assert sum(1 for k, _p, _t in got.items if k == f"{ns}/sim/clock") == 20  # 10 Hz over 1.9 s
+    r = run_cli(hub, "replay", str(path), "--to-namespace", "a//b")
+    assert r.returncode == 2 and "--to-namespace 'a//b'" in r.stderr and "Traceback" not in r.stderr
