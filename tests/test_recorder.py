@@ -262,6 +262,7 @@ def test_bench_wire_reports_its_figures() -> None:
         "throughput_ratio_vs_msgpack",
         "parse_only_ratio_vs_raw",
         "parse_only_us",
+        "subscriber_decode_us",
         "latency_p50_us",
         "raw_latency_p50_us",
         "recorder_lossless_msgs_per_s",

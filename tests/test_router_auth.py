@@ -228,18 +228,23 @@ def test_router_listens_where_its_clients_connect() -> None:
 
 
 def test_child_environment_gives_a_child_the_parents_session(monkeypatch: pytest.MonkeyPatch) -> None:
-    """What the launcher resolved (file, --mode, --cfg) is what a child's load_settings gives back."""
-    parent = load_settings(ROOT / "deploy" / "client.toml").with_overrides(
+    """What the launcher resolved (file, --mode, --cfg) is what a child's load_settings gives back:
+    the deploy file it is handed says peer and has no credentials; the overrides win."""
+    parent = load_settings(ROOT / "deploy" / "local.toml").with_overrides(
         mode="client",
         namespace="lab7",
         cfg=['transport/auth/usrpwd/user:"alice"', "scouting/delay:250"],
     )
     for k in ("APPRENTICE_DEPLOY", "APPRENTICE_CONNECT", "APPRENTICE_NS", "APPRENTICE_MODE", "APPRENTICE_ZENOH"):
         monkeypatch.delenv(k, raising=False)
+    assert load_settings(ROOT / "deploy" / "local.toml").mode == "peer"
     for k, v in child_environment(parent).items():
         monkeypatch.setenv(k, v)
     child = load_settings()
+    assert os.environ["APPRENTICE_DEPLOY"] == str((ROOT / "deploy" / "local.toml").resolve())
     assert (child.mode, child.connect, child.namespace) == ("client", parent.connect, "lab7")
+    tree = json.loads(zenoh_config_json(child))
+    assert tree["mode"] == "client" and tree["transport"]["auth"]["usrpwd"]["user"] == "alice"
     assert child.passthrough == parent.passthrough
     assert json.loads(zenoh_config_json(child)) == json.loads(zenoh_config_json(parent))
 

@@ -255,15 +255,18 @@ def wire_struct() -> type:
 
 
 def codec_costs(n: int = 20_000) -> dict[str, float]:
-    """In-process cost of one Telemetry encode / validating decode / parse-only read, microseconds."""
-    from protocols.codec import decode
+    """In-process cost of one Telemetry encode, validating decode (``decode``, and the per-type
+    ``decoder`` subscribers use) and parse-only read, microseconds."""
+    from protocols.codec import decode, decoder
 
     payload = encode(MESSAGE, seq=123456, stamp_ns=time.time_ns(), src="bench:12345:abcdef")
     parse: Callable[[bytes], Any] = msgspec.msgpack.Decoder(wire_struct()).decode
+    typed = decoder(Telemetry)  # what Node.subscribe decodes with
     out = {}
     for name, fn in (
         ("codec_encode_us", lambda: encode(MESSAGE, seq=123456, stamp_ns=1, src="bench:12345:abcdef")),
         ("codec_decode_us", lambda: decode(payload, Telemetry)),
+        ("subscriber_decode_us", lambda: typed(payload, "")),
         ("parse_only_us", lambda: parse(payload)),
     ):
         t0 = time.perf_counter()
