@@ -467,13 +467,14 @@ def decode(payload: Any, expected: type[T] | None = None, *, key: str = "") -> t
     return header, msg
 
 
-def decoder(expected: type[T]) -> Callable[[Any, str], tuple[Header, T]]:
+def decoder(expected: type[T] | None) -> Callable[[Any, str], tuple[Header, T]]:
     """``decode(payload, expected, key=key)`` as a function of ``(payload, key)``, with the
     per-type work (the registry lookups, the choice of decoder) done here once rather than
     per message. It accepts and refuses exactly what :func:`decode` does, with the same
-    errors; subscribers use it (``Node.subscribe``)."""
-    spec_of(expected)
-    fast = _fast.typed_decoder(expected) if _fast is not None else None
+    errors; subscribers use it (``Node.subscribe``). ``None``: any registered type."""
+    if expected is not None:
+        spec_of(expected)
+    fast = _fast.typed_decoder(expected) if _fast is not None and expected is not None else None
 
     if fast is None:
 

@@ -141,13 +141,7 @@ class Node:
 
         put_kind = zenoh.SampleKind.PUT
         literal = key if not any(c in key for c in "*$") else ""  # no wildcard: every sample's key is this
-        dec: Callable[[Any, str], tuple[Header, Any]]
-        if cls is not None:
-            dec = decoder(cls)
-        else:
-
-            def dec(payload: Any, k: str) -> tuple[Header, Any]:
-                return decode(payload, None, key=k)
+        dec = decoder(cls)
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != put_kind:

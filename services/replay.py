@@ -139,7 +139,7 @@ class Plan:
         filt = KeyFilter(args.keys, args.exclude)
         ns = next((n for n in map(recorded_namespace, infos) if n), None) or session_ns
         self.recorded_ns = ns
-        self.out_ns = getattr(args, "to_namespace", None) or ns
+        self.out_ns = args.to_namespace or ns
         recorded_clock_key = Keys(ns).clock
         self.clock_key = Keys(self.out_ns).clock
         # per file: channel id -> key it goes out on, for the channels that go out
@@ -169,10 +169,6 @@ class Plan:
         if self.out_ns != self.recorded_ns and key.startswith(prefix):
             return self.out_ns + "/" + key[len(prefix) :]
         return key
-
-    @property
-    def truncated(self) -> bool:
-        return any(i.truncated for i in self.infos)
 
     def in_window(self, t: int) -> bool:
         return t >= self.t0 and (self.t1 is None or t < self.t1)

@@ -407,15 +407,13 @@ def test_typed_decoder_refuses_other_types_versions_and_sizes_like_decode() -> N
     clock = encode(Clock(tick=1, sim_time=0.1, dt=0.01), seq=1)
     future = msgpack.packb({**msgpack.unpackb(good), "_v": 99})
     huge = good + b"\x00" * MAX_PAYLOAD
+    assert dec(bytearray(good), "k") == decode(good, Telemetry)  # not bytes: decode's Python path takes it
+    assert decoder(None)(clock, "k") == decode(clock, None)  # None: any registered type
     for payload, words in (
         (clock, "expected apprentice.Telemetry, got apprentice.Clock"),
         (future, "_v"),
         (huge, "bytes"),
-        (bytearray(good), ""),
     ):
-        if isinstance(payload, bytearray):
-            assert dec(payload, "k") == decode(bytes(payload), Telemetry)  # decode's Python path takes it
-            continue
         with pytest.raises(ProtocolError) as err:
             dec(payload, "k")
         with pytest.raises(ProtocolError) as ref:

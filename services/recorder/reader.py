@@ -254,9 +254,8 @@ def recording_files(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
 def iter_merged(paths: Sequence[str | os.PathLike[str]]) -> Iterator[tuple[int, Message]]:
     """(file index, message) of several recordings in receive-time order: a split set's parts
     one after the other, recordings made side by side interleaved (ties: the earlier file first)."""
-    streams = [((m.log_time, i, m) for m in iter_messages(p)) for i, p in enumerate(paths)]
-    for _t, i, m in heapq.merge(*streams, key=lambda e: (e[0], e[1])):
-        yield i, m
+    streams = [((i, m) for m in iter_messages(p)) for i, p in enumerate(paths)]
+    yield from heapq.merge(*streams, key=lambda e: e[1].log_time)  # stable: ties keep file order
 
 
 def _decompress(path: str, compression: str, data: bytes, size: int, offset: int) -> bytes:
