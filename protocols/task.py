@@ -48,7 +48,16 @@ N_ROBOT_PART = LANES * ROWS * len(HAND) * len(ARM)  # 108: a robot's part of the
 N_JOINT_STATES = N_ROBOT_PART * N_ROBOT_PART * len(EMPTY)  # 23,328
 
 TRUE_WEIGHTS = (10.0, 10.0, -10.0, -10.0, -0.5)
+"""DESIGN.md's default expert: the weights of its reward over :data:`FEATURES`. A run's expert may
+have others (``apprentice run --expert-weights``); only the expert and the evaluation know them."""
 GAMMA = 0.99
+
+END_FINISHED, END_WINDOW, END_IDLE = "finished", "window", "idle"
+TRAJECTORY_ENDS = (END_FINISHED, END_WINDOW, END_IDLE)
+"""How an observed demonstration ended: the task was finished (table empty, nothing held); the
+observation window closed while the expert went on (a cut after N sorts, or the phase ended
+first) - the only end that makes it a *prefix*; or the expert went idle (no action for a stated
+sim time) with debris left - it stopped, and that is evidence about its reward."""
 
 State = tuple[int, int, int, int, int]
 JointState = tuple[int, int, int, int, int, int, int, int, int]
@@ -103,6 +112,29 @@ class TaskParams:
 
 
 DEFAULT_PARAMS = TaskParams()
+
+
+def parse_weights(text: str | Sequence[float], *, what: str = "weights") -> tuple[float, ...]:
+    """Reward weights over :data:`FEATURES` from ``"RR,GG,RG,GR,AP"`` (or a sequence): exactly
+    ``N_FEATURES`` finite numbers, else one ValueError that names ``what`` and says how to fix it."""
+    order = ",".join(FEATURES)
+    if isinstance(text, str):
+        parts = [p.strip() for p in text.split(",")]
+        try:
+            values = [float(p) for p in parts]
+        except ValueError:
+            raise ValueError(f"{what} {text!r}: expected {N_FEATURES} comma-separated numbers ({order})") from None
+    else:
+        try:
+            values = [float(v) for v in text]
+        except (TypeError, ValueError):
+            raise ValueError(f"{what} {text!r}: expected {N_FEATURES} numbers ({order})") from None
+    if len(values) != N_FEATURES:
+        raise ValueError(f"{what}: got {len(values)} value(s), need {N_FEATURES} ({order})")
+    bad = [FEATURES[i] for i, v in enumerate(values) if not math.isfinite(v)]
+    if bad:
+        raise ValueError(f"{what}: {', '.join(bad)} is not a finite number")
+    return tuple(values)
 
 
 # ---------------------------------------------------------------- indexing

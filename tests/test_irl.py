@@ -316,8 +316,8 @@ def test_learn_reward_reads_every_unfinished_trajectory_as_a_prefix() -> None:
 
     m = M.debris_mdp()
     demo = M.expert_episode(measures.truth(m).policy, np.random.default_rng(2))
-    assert M.is_complete(m, demo) and M.is_complete(m, demo[:-1])  # last drop unseen
-    assert not M.is_complete(m, demo[:60])
+    assert M.end_of(m, demo) == M.end_of(m, demo[:-1]) == "finished"  # last drop unseen
+    assert M.end_of(m, demo[:60]) == "window"
     assert pipeline.learn_reward(m, [demo]).n_truncated == 0
     assert pipeline.learn_reward(m, [demo], max_debris=5).n_truncated == 1
     assert pipeline.learn_reward(m, [demo, demo[:60]]).n_truncated == 1

@@ -259,8 +259,8 @@ def run(args: argparse.Namespace) -> int:
             )
         five = []
         for t in trajs:
-            cut = mdp_mod.cut_to_debris(m, t, 5)
-            res5 = irl.maxent_irl(m, [cut], truncated=not mdp_mod.is_complete(m, cut))
+            cut, end = mdp_mod.cut_with_end(m, t, mdp_mod.end_of(m, t), 5)
+            res5 = irl.maxent_irl(m, [cut], truncated=mdp_mod.is_prefix(end))
             five.append(
                 (
                     measures.policy_divergence(tr, res5.greedy_policy).pct,

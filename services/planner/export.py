@@ -71,6 +71,23 @@ from . import mdp as mdp_mod
 TRAJ_KEYS = ("traj_states", "traj_actions", "traj_offsets")
 
 
+def synthetic_demonstrations(
+    m: mdp_mod.MDP,
+    n: int,
+    seed: int,
+    params: task.TaskParams = task.DEFAULT_PARAMS,
+    *,
+    max_debris: int = 0,
+) -> tuple[list[list[tuple[int, int]]], list[str]]:
+    """``n`` demonstrations of the expert whose weights are ``m.true_weights`` (one seeded generator
+    for all; :func:`services.planner.mdp.demonstration`), each cut to ``max_debris`` sorts (0: all),
+    and how each ended (``protocols.task.TRAJECTORY_ENDS``)."""
+    policy = measures.truth(m).policy
+    rng = np.random.default_rng(seed)
+    demos = [mdp_mod.demonstration(policy, rng, params) for _ in range(n)]
+    return cut_all(m, [d for d, _ in demos], max_debris, [e for _, e in demos])
+
+
 def synthetic_trajectories(
     m: mdp_mod.MDP,
     n: int,
@@ -79,20 +96,21 @@ def synthetic_trajectories(
     *,
     max_debris: int = 0,
 ) -> list[list[tuple[int, int]]]:
-    """``n`` expert episodes (one seeded generator for all), each cut to ``max_debris`` sorts (0: all)."""
-    policy = measures.truth(m).policy
-    rng = np.random.default_rng(seed)
-    out = [mdp_mod.expert_episode(policy, rng, params) for _ in range(n)]
-    return cut_all(m, out, max_debris)[0]
+    """The trajectories of :func:`synthetic_demonstrations`."""
+    return synthetic_demonstrations(m, n, seed, params, max_debris=max_debris)[0]
 
 
 def cut_all(
-    m: mdp_mod.MDP, trajectories: Sequence[Sequence[tuple[int, int]]], max_debris: int
-) -> tuple[list[list[tuple[int, int]]], list[bool]]:
-    """Each trajectory cut to its first ``max_debris`` sorts (0: all), and whether it is now a
-    prefix (:func:`services.planner.mdp.is_complete`)."""
-    cut = [mdp_mod.cut_to_debris(m, t, max_debris) for t in trajectories]
-    return cut, [not mdp_mod.is_complete(m, c) for c in cut]
+    m: mdp_mod.MDP,
+    trajectories: Sequence[Sequence[tuple[int, int]]],
+    max_debris: int,
+    ends: Sequence[str] | None = None,
+) -> tuple[list[list[tuple[int, int]]], list[str]]:
+    """Each trajectory cut to its first ``max_debris`` sorts (0: all), and how it now ends
+    (:func:`services.planner.mdp.cut_with_end`; ``ends`` default: :func:`services.planner.mdp.end_of`)."""
+    given = [mdp_mod.end_of(m, t) for t in trajectories] if ends is None else list(ends)
+    pairs = [mdp_mod.cut_with_end(m, t, e, max_debris) for t, e in zip(trajectories, given, strict=True)]
+    return [t for t, _ in pairs], [e for _, e in pairs]
 
 
 def problem_arrays(
@@ -229,8 +247,8 @@ def run(args: argparse.Namespace) -> int:
         trajs = synthetic_trajectories(m, n, args.seed, params)
         given = [False] * n
         source = f"{n} synthetic (seed {args.seed})"
-    trajs, shortened = cut_all(m, trajs, args.max_debris)
-    truncated = [a or b for a, b in zip(given, shortened, strict=True)]
+    trajs, ends = cut_all(m, trajs, args.max_debris)
+    truncated = [a or mdp_mod.is_prefix(e) for a, e in zip(given, ends, strict=True)]
     write(out, problem_arrays(m, trajs, params, truncated))
     steps = sum(len(t) for t in trajs)
     print(

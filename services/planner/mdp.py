@@ -234,23 +234,28 @@ def is_sort_step(mdp: MDP, s: int, a: int) -> bool:
     return bool(mdp.phi[s, a, :4].any())
 
 
-def expert_episode(
+def demonstration(
     policy: np.ndarray,
     rng: np.random.Generator,
     params: task.TaskParams = task.DEFAULT_PARAMS,
     *,
     lane: int | None = None,
     max_steps: int = 10_000,
-) -> list[tuple[int, int]]:
-    """One demonstration like the physical expert's: the robot plays ``policy[s]`` from its start
-    state under the designer model until the table is empty and its hand is empty.
+) -> tuple[list[tuple[int, int]], str]:
+    """One demonstration like the physical expert's, and how it ended: the robot plays
+    ``policy[s]`` from its start state under the designer model until the table is empty and
+    its hand is empty (``task.END_FINISHED``), or until the policy says ``noop`` with work left
+    (``task.END_IDLE``: the designer model's noop changes nothing, so a deterministic expert
+    that idles once idles for good; that last noop step is part of the demonstration - the
+    observer sees the expert stand still).
 
     Like the simulator (and unlike the designer model's 1/n_debris coin), the table
     holds exactly ``params.n_debris`` debris: colours are a seeded shuffle of
     ``n_debris // 2`` green and the rest red, and ``empty`` becomes ``yes`` when the
     last one is picked up. Every other outcome (moves, pick failures) is drawn from
     ``task.transitions``; every step is a transition of non-zero designer
-    probability. Returns ``[(state_index, action_index), ...]``.
+    probability. Returns ``([(state_index, action_index), ...], end)``; RuntimeError if
+    neither end comes within ``max_steps``.
     """
     pol = np.asarray(policy)
     if pol.shape != (task.N_STATES,):
@@ -264,10 +269,12 @@ def expert_episode(
     for _ in range(max_steps):
         hand, empty = state[2], state[4]
         if empty == task.IS_EMPTY and hand == task.H_NONE:
-            return out
+            return out, task.END_FINISHED
         s = task.state_index(state)
         a = int(pol[s])
         out.append((s, a))
+        if a == task.NOOP:
+            return out, task.END_IDLE
         outcomes = task.transitions(state, a, params)
         probs = np.array([p for p, _ in outcomes])
         nxt = outcomes[int(rng.choice(len(outcomes), p=probs / probs.sum()))][1]
@@ -277,7 +284,23 @@ def expert_episode(
             left -= 1
             nxt = (nxt[0], nxt[1], colour, nxt[3], task.IS_EMPTY if left == 0 else task.NOT_EMPTY)
         state = task.check_state(nxt)
-    raise RuntimeError(f"the expert did not finish within {max_steps} steps (policy never empties the table?)")
+    raise RuntimeError(f"the expert neither finished nor went idle within {max_steps} steps")
+
+
+def expert_episode(
+    policy: np.ndarray,
+    rng: np.random.Generator,
+    params: task.TaskParams = task.DEFAULT_PARAMS,
+    *,
+    lane: int | None = None,
+    max_steps: int = 10_000,
+) -> list[tuple[int, int]]:
+    """The steps of a :func:`demonstration` that must finish the task (RuntimeError if the expert
+    goes idle with debris left)."""
+    steps, end = demonstration(policy, rng, params, lane=lane, max_steps=max_steps)
+    if end != task.END_FINISHED:
+        raise RuntimeError(f"the expert went {end} with debris left after {len(steps)} steps")
+    return steps
 
 
 def cut_to_debris(mdp: MDP, trajectory: Trajectory, n_debris: int) -> list[tuple[int, int]]:
@@ -295,15 +318,36 @@ def cut_to_debris(mdp: MDP, trajectory: Trajectory, n_debris: int) -> list[tuple
     return out
 
 
-def is_complete(mdp: MDP, trajectory: Sequence[tuple[int, int]]) -> bool:
-    """Whether a debris trajectory ends with the task done: in its last state the table is
-    empty (the last debris is sorted or in hand - an observed episode may end before the
-    final drop is seen). Anything else - a cut after N sorts, an episode stopped with debris
-    left on the table - is a prefix of what the expert went on to do. An MDP without a state
-    table (``mdp.states``) cannot tell: its trajectories count as complete."""
+def cut_with_end(
+    mdp: MDP, trajectory: Trajectory, end: str, n_debris: int
+) -> tuple[list[tuple[int, int]], str]:
+    """:func:`cut_to_debris`, and how the cut demonstration ended: a cut that shortened it closed
+    the observation window (``task.END_WINDOW``); otherwise it keeps its own ``end``."""
+    cut = cut_to_debris(mdp, trajectory, n_debris)
+    return cut, (task.END_WINDOW if len(cut) < len(trajectory) else end)
+
+
+def is_prefix(end: str) -> bool:
+    """Whether a demonstration that ended this way is a prefix of what the expert went on to do:
+    only when the observation window closed (``task.END_WINDOW``). A finished task and an expert
+    that went idle are whole demonstrations."""
+    if end not in task.TRAJECTORY_ENDS:
+        raise ValueError(f"unknown trajectory end {end!r}; expected one of {list(task.TRAJECTORY_ENDS)}")
+    return end == task.END_WINDOW
+
+
+def end_of(mdp: MDP, trajectory: Sequence[tuple[int, int]]) -> str:
+    """A guess at how a demonstration of unknown provenance ended, for trajectories that do not
+    say (old export files): ``finished`` when its last state has the table empty, ``idle`` when it
+    ends in the idle action, else ``window``. Observed demonstrations carry their end instead."""
     if mdp.states is None or len(trajectory) == 0:
-        return True
-    return int(mdp.states[int(trajectory[-1][0])][4]) == task.IS_EMPTY
+        return task.END_FINISHED
+    s, a = trajectory[-1]
+    if int(mdp.states[int(s)][4]) == task.IS_EMPTY:
+        return task.END_FINISHED
+    if mdp.idle_action is not None and int(a) == mdp.idle_action:
+        return task.END_IDLE
+    return task.END_WINDOW
 
 
 # ---------------------------------------------------------------- ragged trajectory arrays

@@ -23,7 +23,7 @@ from protocols import task
 
 from . import bayes, best_response, measures
 from .irl import maxent_irl
-from .mdp import MDP, cut_to_debris, is_complete
+from .mdp import MDP, cut_with_end, end_of, is_prefix
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,7 @@ class RewardReport:
     wall_s: float
     n_steps: int
     n_truncated: int = 0
-    """How many trajectories entered IRL as prefixes (:func:`services.planner.mdp.is_complete`)."""
+    """How many trajectories entered IRL as prefixes (their observation window closed first)."""
     ile: float = float("nan")
     ile_per_state: np.ndarray | None = None
     divergence_pct: float = float("nan")
@@ -64,6 +64,7 @@ def learn_reward(
     mdp: MDP,
     trajectories: Sequence[Sequence[tuple[int, int]]],
     *,
+    ends: Sequence[str] | None = None,
     max_debris: int = 0,
     true_weights: Sequence[float] | np.ndarray | None = None,
     l2: float = 1e-3,
@@ -71,11 +72,13 @@ def learn_reward(
 ) -> RewardReport:
     """MaxEnt IRL on ``trajectories`` (each cut to its first ``max_debris`` sorts if > 0).
 
-    A trajectory that does not end with the task done (:func:`services.planner.mdp.is_complete`: the
-    cut shortened it, or the episode was stopped early) is a prefix of the
-    expert's episode: with ``truncation="prefix"`` it enters IRL as one
-    (:mod:`services.planner.irl`); ``"stopped"`` reads it as if the expert had
-    stopped there (the reading before prefixes were modelled, kept for comparison).
+    ``ends[i]`` says how trajectory ``i`` ended (``protocols.task.TRAJECTORY_ENDS``, as the
+    observer recorded it; default: guessed by :func:`services.planner.mdp.end_of`). A cut that
+    shortens a trajectory closes its observation window. Only a closed window makes a
+    *prefix* of the expert's episode: with ``truncation="prefix"`` it enters IRL as one
+    (:mod:`services.planner.irl`); ``"stopped"`` reads it as if the expert had stopped there
+    (the reading before prefixes were modelled, kept for comparison). A finished task and an
+    expert that went idle with debris left are whole demonstrations.
 
     With ``true_weights`` (or ``mdp.true_weights``) the result is measured:
     ILE over all states and tie-aware policy divergence over all and over
@@ -84,10 +87,12 @@ def learn_reward(
     """
     if truncation not in ("prefix", "stopped"):
         raise ValueError(f"truncation={truncation!r}: expected 'prefix' or 'stopped'")
-    trajs = (
-        [cut_to_debris(mdp, t, max_debris) for t in trajectories] if max_debris > 0 else [list(t) for t in trajectories]
-    )
-    cut = [truncation == "prefix" and not is_complete(mdp, t) for t in trajs]
+    given = [end_of(mdp, t) for t in trajectories] if ends is None else list(ends)
+    if len(given) != len(trajectories):
+        raise ValueError(f"ends has {len(given)} entries for {len(trajectories)} trajectories")
+    pairs = [cut_with_end(mdp, t, e, max_debris) for t, e in zip(trajectories, given, strict=True)]
+    trajs = [t for t, _ in pairs]
+    cut = [truncation == "prefix" and is_prefix(e) for _, e in pairs]
     res = maxent_irl(mdp, trajs, truncated=cut, l2=l2)
     n_steps = sum(len(t) for t in trajs)
     w = true_weights if true_weights is not None else mdp.true_weights
