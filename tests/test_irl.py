@@ -3,6 +3,8 @@ demonstrations; ILE and policy divergence."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -198,8 +200,10 @@ def test_a_recorded_episode_is_learned_to_convergence() -> None:
     """On this recorded episode L-BFGS-B with scipy's default relative-reduction stop (ftol
     2.2e-9) ends early at a reward-to-penalty ratio that drops a red debris at the table
     (1.39 % divergence); the objective is flat along the weights' scale, so IRL stops on the
-    projected gradient instead."""
-    m = M.debris_mdp()
+    projected gradient instead. (With only the penalty's sign bound: the sort signs of
+    SIGN_PRIOR happen to keep the early stop clear of that ratio on this episode.)"""
+    penalty_only = tuple((None, 0.0) if f == "action_penalty" else (None, None) for f in task.FEATURES)
+    m = dataclasses.replace(M.debris_mdp(), weight_bounds=penalty_only)
     tr = measures.truth(m)
     demo = [(int(s), int(a)) for s, a in (p.split(":") for p in RECORDED_EPISODE.split())]
     early = irl.maxent_irl(m, [demo], ftol=2.2e-9)

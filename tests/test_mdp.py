@@ -286,7 +286,7 @@ def test_export_mdp_writes_the_documented_file(tmp_path, capsys: pytest.CaptureF
     assert len(trajs) == 3 and truncated == [False] * 3
     assert trajs == export.synthetic_trajectories(M.debris_mdp(), 3, 4)
     assert (m.T != M.debris_mdp().T).nnz == 0
-    assert m.weight_bounds == M.PENALTY_SIGN and m.idle_action == task.NOOP
+    assert m.weight_bounds == M.SIGN_PRIOR and m.idle_action == task.NOOP
 
 
 def test_export_mdp_marks_the_trajectories_a_cut_shortened(tmp_path) -> None:

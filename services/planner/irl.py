@@ -55,7 +55,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize as so
 
-from . import solve
+from . import posterior, solve
 from .mdp import MDP
 
 
@@ -182,6 +182,16 @@ class IRLResult:
     nll: float
     grad_norm: float
     wall_s: float
+    maxent_weights: np.ndarray | None = None
+    """The MaxEnt fit's weights when a committee vote chose the policy (``weights`` is then the
+    committee member that agrees most with the vote, at the fit's scale)."""
+    maxent_policy: np.ndarray | None = None
+    """The MaxEnt fit's greedy policy when a committee vote chose ``greedy_policy``."""
+    support: np.ndarray | None = None
+    """Per state, the share of the kept committee members for which the chosen action is optimal."""
+    committee_kept: int = 0
+    unexplained: int = 0
+    """Demonstrated steps that no kept committee member explains (0: every step is explained)."""
 
 
 class Objective:
@@ -235,8 +245,15 @@ def maxent_irl(
     ftol: float = 1e-13,
     max_iter: int = 200,
     soft_tol: float = 1e-10,
+    committee: posterior.Committee | None = None,
 ) -> IRLResult:
     """MaxEnt IRL on ``mdp`` from ``trajectories`` (lists of (state_index, action_index)).
+
+    With a ``committee`` (:mod:`services.planner.posterior`), the greedy policy is the
+    committee's posterior-predictive vote among the rewards that explain every demonstrated
+    step, the MaxEnt fit's own greedy action deciding equal shares; ``weights`` is then the
+    member that agrees most with the vote (scaled to the fit's largest weight) and the fit is
+    kept in ``maxent_weights`` / ``maxent_policy``.
 
     ``truncated`` marks demonstrations that are prefixes of longer ones (one flag for
     all, or one per trajectory; module docstring). ``l2`` is the L2 weight on theta
@@ -270,10 +287,28 @@ def maxent_irl(
         grad = np.where(((theta <= lo) & (grad > 0)) | ((theta >= hi) & (grad < 0)), 0.0, grad)
     # the MaxEnt policy's mode is (nearly) optimal for the learned reward: polish it exactly
     best = solve.optimal_solution(mdp.T, mdp.reward(theta), mdp.gamma, policy0=solve.greedy_policy(soft.Q))
+    greedy = _prefer_idle(mdp, best)
+    extra: dict[str, object] = {}
+    weights = theta
+    if committee is not None:
+        steps = np.concatenate(trajs)
+        prefs = [greedy] if mdp.idle_action is None else [greedy, np.full(mdp.n_states, mdp.idle_action)]
+        v = posterior.vote(committee, steps, prefs)
+        k = posterior.representative(committee, v)
+        u = committee.directions[k]
+        weights = u * (float(np.max(np.abs(theta))) / float(np.max(np.abs(u)))) if np.any(theta) else u.copy()
+        extra = {
+            "maxent_weights": theta,
+            "maxent_policy": greedy,
+            "support": v.support,
+            "committee_kept": int(v.kept.sum()),
+            "unexplained": v.unexplained,
+        }
+        greedy = v.policy
     return IRLResult(
-        weights=theta,
+        weights=weights,
         soft_policy=soft.policy,
-        greedy_policy=_prefer_idle(mdp, best),
+        greedy_policy=greedy,
         Q=best.Q,
         iterations=int(opt.nit),
         evaluations=obj.evaluations,
@@ -282,4 +317,5 @@ def maxent_irl(
         nll=float(opt.fun),
         grad_norm=float(np.max(np.abs(grad))),
         wall_s=time.perf_counter() - t0,
+        **extra,  # type: ignore[arg-type]
     )

@@ -191,14 +191,17 @@ def start_distribution(
     return p0
 
 
-PENALTY_SIGN: tuple[tuple[float | None, float | None], ...] = tuple(
-    (None, 0.0) if name == "action_penalty" else (None, None) for name in task.FEATURES
+SIGN_PRIOR: tuple[tuple[float | None, float | None], ...] = tuple(
+    (0.0, None) if name in ("red_in_red", "green_in_green") else (None, 0.0) for name in task.FEATURES
 )
-"""Weight bounds of the debris task's sign prior: every action but noop costs effort
-(the weight of ``action_penalty`` is at most 0); the sort weights are free. A demonstration
-cut before the expert finishes never shows it idling, so without this bound the data
-cannot tell a cost of moving from a reward for it (see :mod:`services.planner.irl`)."""
-
+"""Weight bounds of the debris task's sign prior, what the designer knows of the features' meaning:
+a debris sorted into the bin of its colour is worth something (``red_in_red``, ``green_in_green``
+at least 0), into the other bin it is not (``red_in_green``, ``green_in_red`` at most 0), and every
+action but noop costs effort (``action_penalty`` at most 0). Magnitudes and ratios are left to the
+data. A demonstration cut before the expert finishes never shows it idling, so without the
+penalty's bound the data cannot tell a cost of moving from a reward for it (see
+:mod:`services.planner.irl`); the committee of :mod:`services.planner.posterior` draws its reward
+directions inside these signs."""
 
 def debris_mdp(
     params: task.TaskParams = task.DEFAULT_PARAMS,
@@ -209,9 +212,8 @@ def debris_mdp(
 ) -> MDP:
     """The single-robot debris MDP of DESIGN.md (216 states, 8 actions, 5 features).
 
-    ``sign_prior``: IRL may assume what the designer knows of the reward's shape,
-    that moving costs (``action_penalty <= 0``, :data:`PENALTY_SIGN`); noop is the
-    idle action."""
+    ``sign_prior``: IRL may assume what the designer knows of the reward's signs
+    (:data:`SIGN_PRIOR`); noop is the idle action."""
     return MDP(
         T=transition_matrix(params),
         phi=feature_array(params),
@@ -221,7 +223,7 @@ def debris_mdp(
         feature_names=task.FEATURES,
         true_weights=np.asarray(params.true_weights, dtype=float),
         states=state_table(),
-        weight_bounds=PENALTY_SIGN if sign_prior else (),
+        weight_bounds=SIGN_PRIOR if sign_prior else (),
         idle_action=task.NOOP,
     )
 
