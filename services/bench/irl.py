@@ -199,8 +199,31 @@ def run_worker(path: Path, trial: int, variant: str, budget_s: float, max_steps:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--family",
+        type=int,
+        default=0,
+        metavar="N",
+        help="instead of the irl-maxent comparison: IRL on N experts of other rewards drawn from the documented"
+        " family (services/bench/irl_family.py), against behaviour cloning and plain MaxEnt (0: off)",
+    )
+    p.add_argument(
+        "--figure",
+        type=Path,
+        default=Path("runs/bench/irl_family.png"),
+        metavar="PNG",
+        help="with --family: where to draw divergence against the number of demonstrations",
+    )
+    p.add_argument(
+        "--committee-size",
+        type=int,
+        default=4000,
+        metavar="K",
+        help="with --family: reward directions in the committee (services/planner/posterior.py)",
+    )
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="with --family: no progress bar")
     p.add_argument("--trials", type=int, default=3, help="synthetic 12-debris demonstrations for ours (default 3)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the demonstrations (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the demonstrations and of the --family draws (0)")
     p.add_argument(
         "--irl-maxent-budget",
         type=float,
@@ -230,6 +253,25 @@ def divergence_of(
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.family < 0:
+        raise UsageError(f"--family {args.family}: must be >= 0")
+    if args.committee_size < 1:
+        raise UsageError(f"--committee-size {args.committee_size}: must be >= 1")
+    if args.family:
+        from services.bench import irl_family
+
+        fam = irl_family.run_family(
+            args.family,
+            args.seed,
+            progress=args.progress and not args.json,
+            figure=args.figure,
+            committee_size=args.committee_size,
+        )
+        if args.json:
+            emit(fam, as_json=True, title="")
+        else:
+            irl_family.print_family(fam)
+        return 0
     if args.trials < 1:
         raise UsageError(f"--trials {args.trials}: need at least 1")
     if args.irl_maxent_budget <= 0 or args.irl_maxent_steps < 1:

@@ -21,7 +21,7 @@ import numpy as np
 
 from protocols import task
 
-from . import bayes, best_response, measures
+from . import bayes, best_response, measures, posterior
 from .irl import maxent_irl
 from .mdp import MDP, cut_with_end, end_of, is_prefix
 
@@ -69,8 +69,13 @@ def learn_reward(
     true_weights: Sequence[float] | np.ndarray | None = None,
     l2: float = 1e-3,
     truncation: Literal["prefix", "stopped"] = "prefix",
+    vote: bool = True,
+    committee: posterior.Committee | None = None,
 ) -> RewardReport:
-    """MaxEnt IRL on ``trajectories`` (each cut to its first ``max_debris`` sorts if > 0).
+    """MaxEnt IRL on ``trajectories`` (each cut to its first ``max_debris`` sorts if > 0), and with
+    ``vote`` the committee's posterior-predictive policy where the demonstrations leave the
+    expert's action open (:mod:`services.planner.posterior`; its committee is built once per
+    process and MDP, about a second, and not counted in ``wall_s``; ``committee`` gives another).
 
     ``ends[i]`` says how trajectory ``i`` ended (``protocols.task.TRAJECTORY_ENDS``, as the
     observer recorded it; default: guessed by :func:`services.planner.mdp.end_of`). A cut that
@@ -93,7 +98,9 @@ def learn_reward(
     pairs = [cut_with_end(mdp, t, e, max_debris) for t, e in zip(trajectories, given, strict=True)]
     trajs = [t for t, _ in pairs]
     cut = [truncation == "prefix" and is_prefix(e) for _, e in pairs]
-    res = maxent_irl(mdp, trajs, truncated=cut, l2=l2)
+    res = maxent_irl(
+        mdp, trajs, truncated=cut, l2=l2, committee=(committee or posterior.committee_for(mdp)) if vote else None
+    )
     n_steps = sum(len(t) for t in trajs)
     w = true_weights if true_weights is not None else mdp.true_weights
     if w is None:

@@ -45,7 +45,6 @@ import scipy.sparse.linalg as spla
 from . import solve
 from .mdp import MDP
 
-
 DEFAULT_SIZE = 4000
 """Committee members by default: the posterior shares are means over the members that explain the
 demonstrations, so more members resolve them finer (about 1 s to build at 4000 on the debris MDP)."""
