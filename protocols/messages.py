@@ -7,7 +7,7 @@ Each is a frozen dataclass with a schema name and version; see
 from __future__ import annotations
 
 from .codec import F, message
-from .task import ACTIONS, COLOURS, N_JOINT_STATES, N_STATES
+from .task import ACTIONS, COLOURS, N_JOINT_STATES, N_STATES, TRAJECTORY_ENDS
 
 ROBOT_NAME = 64
 WHERE = ("table", "held", "red_bin", "green_bin", "floor")
@@ -274,12 +274,20 @@ class TrajectoryStep:
 
 @message("apprentice.Trajectory", 1)
 class Trajectory:
-    """The (state, action) pairs inferred so far; ``complete`` once the robot is done."""
+    """The (state, action) pairs inferred so far; ``complete`` once the trajectory has ended, and
+    ``end`` says how (protocols.task.TRAJECTORY_ENDS; empty while it is still open, and in
+    recordings made before it was observed)."""
 
     target: str = F(max_len=ROBOT_NAME)
     steps: tuple[TrajectoryStep, ...] = F(max_len=100_000)
     complete: bool = False
     episode: int = F(default=0, lo=0)
+    end: str = F(
+        default="",
+        choices=("", *TRAJECTORY_ENDS),
+        doc="finished (table and hand empty), window (observation closed while the robot went on:"
+        " a prefix) or idle (no action for the observer's idle time with debris left); '' while open",
+    )
 
 
 # ---------------------------------------------------------------- planner

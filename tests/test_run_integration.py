@@ -57,6 +57,7 @@ def test_expert_phase_observer_matches_skill_log_and_irl_learns_from_the_recordi
     keys = Keys(namespace)
     skills: list[str] = []
     inferred: list[str] = []
+    end = ""
     for msg in iter_messages(out / "recording.mcap"):
         if msg.key == keys.robot_skill("expert"):
             s = decode(msg.data, Skill)[1]
@@ -66,6 +67,7 @@ def test_expert_phase_observer_matches_skill_log_and_irl_learns_from_the_recordi
             t = decode(msg.data, Trajectory)[1]
             if t.complete:
                 inferred = [st.action for st in t.steps]
+                end = t.end
     assert skills, "the expert's skill log was not recorded"
     inferred = [a for a in inferred if a != "noop"]
     matches = sum(a == b for a, b in zip(inferred, skills, strict=False))
@@ -74,6 +76,7 @@ def test_expert_phase_observer_matches_skill_log_and_irl_learns_from_the_recordi
     # the phase ends at the last sort; the final drop is still in both (the clock settles)
     assert skills[-1] == inferred[-1] == "drop"
     assert metrics["observer_match_pct"] == [100.0]
+    assert end == "finished"  # every debris sorted: not a window the phase's end closed
 
     # The physics is a function of the commands alone: the expert's recorded commands, stepped
     # by sim_host.bare in one process without Zenoh, sort the same debris at the same sim times.
@@ -102,6 +105,7 @@ def test_expert_phase_observer_matches_skill_log_and_irl_learns_from_the_recordi
     assert irl.returncode == 0, irl.stderr
     res = json.loads(irl.stdout)
     assert res["steps"] >= len(skills)
+    assert res["truncated_trajectories"] == 0  # the recording's episode ended finished, offline too
     assert len(res["weights"]) == 5
     # two debris (one red, one green) are little to learn from, but the red one is plain:
     # red into the red bin is learned as good, and better than red into the green bin

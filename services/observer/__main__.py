@@ -1,15 +1,24 @@
 """The passive observer: watches one robot as a camera would and infers its actions.
 
-``python -m services.observer [--target expert] [--noise-xy M] [--noise-joint RAD] [--seed S]``
+``python -m services.observer [--target expert] [--noise-xy M] [--noise-joint RAD] [--seed S]
+[--noop-after S] [--idle-after S] [--max-sorts N]``
 
 Subscribes to the target's ``state`` and to ``sim/world`` (never to its
 ``skill`` key), discretises every observation to the MDP state (the grid comes
 from the ``sim/info`` query), infers actions (:mod:`services.observer.infer`),
 and publishes the live ``mdp_state`` and the trajectory so far on
-``<ns>/observer/<target>/trajectory`` (``complete=True`` once the robot is done:
-table empty, hand empty, and still; or when the orchestrator ends the expert
-phase on ``run/phase``). The trajectory is also served on request as a
-queryable at the same key.
+``<ns>/observer/<target>/trajectory``. The trajectory is also served on request
+as a queryable at the same key.
+
+Each trajectory says how it ended (``Trajectory.end``, :mod:`services.observer.watch`), with
+``complete=True`` from then on and no more steps:
+
+* ``finished`` - table empty, hand empty, and still for a noop;
+* ``idle`` - no action (no motion, no change of state) for ``--idle-after`` sim s with debris
+  left on the table or in hand; the noops the camera saw are its last steps;
+* ``window`` - the observation window closed while the robot went on: the orchestrator ended
+  the expert phase on ``run/phase`` first (``finished`` instead when the table and the hand
+  were empty by then), or ``--max-sorts N`` drops at a bin station were seen.
 """
 
 from __future__ import annotations
@@ -24,7 +33,7 @@ from protocols.node import Node, QueryFailed
 from protocols.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, run_service, service_parser
 from protocols.task import Grid, TaskParams, state_index
 
-from .watch import Watcher, trajectory_message
+from .watch import IDLE_AFTER, Watcher, trajectory_message
 
 
 class Observer:
@@ -79,7 +88,7 @@ class Observer:
                         episode=obs.episode.number,
                     )
                 )
-            if obs.new_steps and (not obs.episode.complete or obs.became_complete):
+            if obs.became_complete or (obs.new_steps and not obs.episode.complete):
                 self.pub_traj.put(trajectory_message(self.watcher.target, obs.episode))
 
     def trajectory(self) -> m.Trajectory:
@@ -114,6 +123,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the observation noise")
     p.add_argument("--debounce", type=int, default=3, help="observations a new state must persist (default 3)")
     p.add_argument("--noop-after", type=float, default=4.0, help="still this long (sim s) counts as a noop")
+    p.add_argument(
+        "--idle-after",
+        type=float,
+        default=IDLE_AFTER,
+        help="no action (no motion, no change of state) this long (sim s) with debris left ends the"
+        f" trajectory 'idle' (default {IDLE_AFTER:g}; must be longer than --noop-after)",
+    )
+    p.add_argument(
+        "--max-sorts",
+        type=int,
+        default=0,
+        help="end the trajectory 'window' after this many sorts (drops at a bin station; default 0: no limit)",
+    )
     p.add_argument("--info-timeout", type=float, default=60.0, help="wait this long for sim/info (s)")
     return p
 
@@ -125,6 +147,16 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
             return EXIT_USAGE
     if args.debounce < 1:
         print("observer: error: --debounce must be >= 1", file=sys.stderr)
+        return EXIT_USAGE
+    if not args.idle_after > args.noop_after:
+        print(
+            f"observer: error: --idle-after ({args.idle_after:g} s) must be longer than --noop-after"
+            f" ({args.noop_after:g} s)",
+            file=sys.stderr,
+        )
+        return EXIT_USAGE
+    if args.max_sorts < 0:
+        print("observer: error: --max-sorts must be >= 0 (0: no limit)", file=sys.stderr)
         return EXIT_USAGE
     info = fetch_world_info(node, stop, timeout=args.info_timeout)
     if info is None:
@@ -141,6 +173,8 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         seed=args.seed,
         debounce=args.debounce,
         noop_after=args.noop_after,
+        idle_after=args.idle_after,
+        max_sorts=args.max_sorts,
     )
     obs = Observer(node, watcher)
     obs.start()

@@ -48,6 +48,8 @@ class PlannerState:
     """What the planner has learned so far (guarded by ``lock``)."""
 
     trajectories: dict[int, list[tuple[int, int]]] = field(default_factory=dict)
+    ends: dict[int, str] = field(default_factory=dict)
+    """How each trajectory ended, as the observer said ('' from an observer that did not say)."""
     latest_episode: int = -1
     reward: pipeline.RewardReport | None = None
     reward_episode: int = -1
@@ -89,6 +91,7 @@ class Planner:
             return
         with self.state.lock:
             self.state.trajectories[t.episode] = steps
+            self.state.ends[t.episode] = t.end
             self.state.latest_episode = max(self.state.latest_episode, t.episode)
         if self.args.auto:
             threading.Thread(target=self._auto_irl, args=(t.episode,), daemon=True).start()
@@ -149,10 +152,17 @@ class Planner:
     def irl(self, episode: int, max_debris: int) -> pipeline.RewardReport:
         with self.state.lock:
             traj = self.state.trajectories.get(episode)
+            end = self.state.ends.get(episode, "")
         if traj is None:
             raise RuntimeError(f"no complete trajectory for episode {episode}")
         with self.work:
-            rep = pipeline.learn_reward(self.mdp, [traj], max_debris=max_debris, true_weights=self.true_weights)
+            rep = pipeline.learn_reward(
+                self.mdp,
+                [traj],
+                ends=[end] if end else None,  # None: guessed, for an observer that did not say
+                max_debris=max_debris,
+                true_weights=self.true_weights,
+            )
         if max_debris == 0:
             with self.state.lock:
                 self.state.reward = rep

@@ -67,11 +67,12 @@ def run(args: argparse.Namespace) -> int:
     trajs = list(rec.episodes.values())
     mdp = debris_mdp(params, lane=state_of(trajs[0][0][0])[0])  # start distribution in the robot's own lane
     try:
-        rep = learn_reward(mdp, trajs, max_debris=args.max_debris, truncation=args.truncation)
+        ends = [rec.ends[e] for e in rec.episodes]
+        rep = learn_reward(mdp, trajs, ends=ends, max_debris=args.max_debris, truncation=args.truncation)
         per: dict[int, Any] = {}
         if args.per_episode:
             for ep, t in rec.episodes.items():
-                r = learn_reward(mdp, [t], max_debris=args.max_debris, truncation=args.truncation)
+                r = learn_reward(mdp, [t], ends=[rec.ends[ep]], max_debris=args.max_debris, truncation=args.truncation)
                 per[ep] = {"policy_divergence_pct": _num(r.divergence_pct), "ile": _num(r.ile), "wall_s": r.wall_s}
     except TrajectoryError as e:
         raise UsageError(f"{args.recording}: {e}") from None

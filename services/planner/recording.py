@@ -4,13 +4,15 @@ A recording of ``apprentice run --phase expert`` holds the expert's
 ``RobotState`` and the ``World`` of every tick. Reading them back in receive
 order through the same :class:`~services.observer.watch.Watcher` the live
 observer uses gives the trajectories a camera would have seen, one per
-episode. When the recording has the orchestrator's ``run/phase`` messages,
-only the episodes of expert phases are kept.
+episode, and how each ended as the live observer decides it (finished, idle, or window when
+the phase - or the recording - ended first; ``protocols.task.TRAJECTORY_ENDS``). When the
+recording has the orchestrator's ``run/phase`` messages, only the episodes of expert phases
+are kept.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from protocols import messages as m
@@ -20,18 +22,21 @@ from protocols.keys import Keys
 from protocols.service import UsageError
 from protocols.task import Grid, state_index
 
-from ..observer.watch import Watcher
+from ..observer.watch import IDLE_AFTER, Watcher
 from ..recorder.reader import FileInfo, iter_messages
 
 
 @dataclass(frozen=True)
 class RecordedTrajectories:
-    """Per expert episode: (state index, action index) steps, and what was read."""
+    """Per expert episode: (state index, action index) steps and how the trajectory ended; and
+    what was read."""
 
     episodes: dict[int, list[tuple[int, int]]]
     messages_read: int
     malformed: int
     truncated: bool
+    ends: dict[int, str] = field(default_factory=dict)
+    """Per episode of ``episodes``: how it ended (``protocols.task.TRAJECTORY_ENDS``)."""
 
 
 def _iter_records(path: Path, topics: set[str]) -> tuple[list[tuple[int, str, bytes]], bool]:
@@ -50,15 +55,23 @@ def trajectories_from_recording(
     grid: Grid | None = None,
     noise_xy: float = 0.0,
     seed: int = 0,
+    idle_after: float = IDLE_AFTER,
+    max_sorts: int = 0,
 ) -> RecordedTrajectories:
-    """Infer the target's trajectories from the recorded states; raises UsageError on a bad file."""
+    """Infer the target's trajectories from the recorded states, with the observer's
+    ``idle_after`` and ``max_sorts``; raises UsageError on a bad file."""
     p = Path(path)
     if not p.exists():
         raise UsageError(f"{p}: recording not found")
     keys = Keys(namespace)
     k_state, k_world, k_phase = keys.robot_state(target), keys.world, keys.run_phase
     records, truncated = _iter_records(p, {k_state, k_world, k_phase})
-    watcher = Watcher(target, grid or Grid(), noise_xy=noise_xy, seed=seed)
+    try:
+        watcher = Watcher(
+            target, grid or Grid(), noise_xy=noise_xy, seed=seed, idle_after=idle_after, max_sorts=max_sorts
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     expert_episodes: set[int] = set()
     saw_phases = False
     malformed = 0
@@ -77,16 +90,18 @@ def trajectories_from_recording(
                     watcher.finish()  # as the live observer does when the phase ends
         except ProtocolError:
             malformed += 1
-    watcher.finish()
     episodes: dict[int, list[tuple[int, int]]] = {}
+    ends: dict[int, str] = {}
     for number, ep in sorted(watcher.episodes.items()):
+        watcher.finish(ep)  # the recording ended: an episode still open ends here
         if saw_phases and number not in expert_episodes:
             continue
         if ep.steps:
             episodes[number] = [(state_index(st.state), st.action) for st in ep.steps]
+            ends[number] = ep.end
     if not episodes:
         raise UsageError(
             f"{p}: no {target} trajectory in this recording (it needs {k_state} and {k_world}; "
             "record one with 'apprentice run --phase expert')"
         )
-    return RecordedTrajectories(episodes, len(records), malformed, truncated)
+    return RecordedTrajectories(episodes, len(records), malformed, truncated, ends)
