@@ -349,18 +349,22 @@ def test_only_window_ends_enter_irl_as_prefixes() -> None:
 
 def test_an_expert_that_went_idle_is_learned_as_idle_not_as_cut_short() -> None:
     """The bug this fixes: an expert that stops after one delivery, read as a prefix (its
-    window closed while it went on), is learned as one that would have kept working."""
+    window closed while it went on), is learned by MaxEnt as one that would have kept working
+    (``vote=False``: the fit alone; the committee's vote, on by default, follows the
+    demonstrated action at every visited state, so there both readings idle where it idled)."""
     mdp = M.debris_mdp()
     w = np.asarray(IDLING, dtype=float)
     demo, end = demo_of(IDLING)
     assert end == END_IDLE
     where = demo[-1][0]  # the state of its last noop
-    idle = pipeline.learn_reward(mdp, [demo], ends=[END_IDLE], true_weights=w)
-    prefix = pipeline.learn_reward(mdp, [demo], ends=[END_WINDOW], true_weights=w)
+    idle = pipeline.learn_reward(mdp, [demo], ends=[END_IDLE], true_weights=w, vote=False)
+    prefix = pipeline.learn_reward(mdp, [demo], ends=[END_WINDOW], true_weights=w, vote=False)
     assert idle.n_truncated == 0 and prefix.n_truncated == 1
     assert int(idle.policy[where]) == NOOP
     assert int(prefix.policy[where]) != NOOP
     assert prefix.ile > 1000.0 and idle.ile < prefix.ile / 4
+    voted = pipeline.learn_reward(mdp, [demo], ends=[END_IDLE], true_weights=w)
+    assert int(voted.policy[where]) == NOOP and voted.ile <= idle.ile
 
 
 def test_the_observed_idle_end_reaches_irl() -> None:
