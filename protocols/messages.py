@@ -310,6 +310,28 @@ class RewardEstimate:
     episode: int = F(default=0, lo=0)
 
 
+@message("apprentice.IrlReply", 1)
+class IrlReply:
+    """The planner's answer to an ``irl`` request: what it learned, never how good it is (the
+    planner does not know the expert's weights; the evaluation scores ``policy`` itself)."""
+
+    ok: bool
+    detail: str = F(default="", max_len=4096, doc="why not, when not ok")
+    episode: int = F(default=0, lo=0, doc="the sim episode of the trajectory learned from")
+    max_debris: int = F(default=0, lo=0, doc="the trajectory was cut to its first N sorts (0: all)")
+    weights: tuple[float, ...] = F(default=(), max_len=64, doc="learned weights over features")
+    features: tuple[str, ...] = F(default=(), max_len=64)
+    policy: bytes = F(default=b"", max_len=N_STATES, doc="greedy learned policy, one action index per state")
+    visited: tuple[int, ...] = F(
+        default=(), max_len=N_STATES, lo=0, hi=N_STATES - 1, doc="sorted states of the trajectory learned from"
+    )
+    iterations: int = F(default=0, lo=0)
+    converged: bool = False
+    wall_s: float = F(default=0.0, lo=0.0)
+    n_steps: int = F(default=0, lo=0)
+    n_truncated: int = F(default=0, lo=0, doc="trajectories that entered IRL as prefixes")
+
+
 @message("apprentice.TransitionCounts", 1)
 class TransitionCounts:
     """Bayes-adaptive progress: L∞ against the true model every 100 episodes."""
@@ -403,6 +425,7 @@ ALL_TYPES: tuple[type, ...] = (
     TrajectoryStep,
     Trajectory,
     RewardEstimate,
+    IrlReply,
     TransitionCounts,
     BestResponse,
     PlannerRequest,

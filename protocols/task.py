@@ -137,6 +137,11 @@ def parse_weights(text: str | Sequence[float], *, what: str = "weights") -> tupl
     return tuple(values)
 
 
+def format_weights(weights: Sequence[float]) -> str:
+    """``"RR,GG,RG,GR,AP"`` as :func:`parse_weights` reads it back exactly (``repr`` of each float)."""
+    return ",".join(repr(float(w)) for w in weights)
+
+
 # ---------------------------------------------------------------- indexing
 
 

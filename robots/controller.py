@@ -2,7 +2,7 @@
 
 ::
 
-    python -m robots.controller --robot expert --role expert [--noise-xy 0.01] [--seed 1]
+    python -m robots.controller --robot expert --role expert [--weights RR,GG,RG,GR,AP] [--noise-xy 0.01] [--seed 1]
     python -m robots.controller --robot learner --role learner --expert expert
     python -m robots.controller --robot learner --role idle
 
@@ -22,12 +22,14 @@ machine.
 Subscriptions by role (:func:`subscription_keys`): every role takes the
 clock, its own ``state`` and ``sim/world``; only the learner adds the
 observer's ``mdp_state`` of the expert and the planner's policy. The expert
-hears nothing of the learner.
+hears nothing of the learner. The expert's reward weights come on its command
+line (``--weights``, from the run's launch manifest) and go on no key.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -81,6 +83,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the localisation noise and of OMPL (default 0)")
     p.add_argument(
+        "--weights",
+        default=task.format_weights(task.TRUE_WEIGHTS),
+        metavar="RR,GG,RG,GR,AP",
+        help="expert role: the weights of its reward over " + ",".join(task.FEATURES) + " (default DESIGN.md's "
+        "%(default)s; write --weights=W when the first is negative); the expert's own, never published",
+    )
+    p.add_argument(
         "--plan-time", type=float, default=0.1, metavar="S", help="OMPL time budget per plan, s (default 0.1)"
     )
     p.add_argument(
@@ -126,6 +135,10 @@ def check_args(args: argparse.Namespace) -> None:
         raise UsageError("--clock-timeout must be > 0")
     if args.seed < 0:
         raise UsageError(f"--seed {args.seed}: must be >= 0")
+    try:
+        args.weights = task.parse_weights(args.weights, what="--weights")
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 class Controller:
@@ -455,7 +468,9 @@ def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace
     ctx = RobotContext(robot, rinfo.lane, info, grid, params, arm, planner, SkillConfig())
     behaviour: Behaviour
     if role == "expert":
-        behaviour = ExpertBehaviour(expert_policy(params).policy)
+        # its reward is its own: solved here from --weights, published nowhere
+        own = task.parse_weights(args.weights, what="--weights")
+        behaviour = ExpertBehaviour(expert_policy(dataclasses.replace(params, true_weights=own)).policy)
     elif role == "learner":
         behaviour = LearnerBehaviour()
     else:

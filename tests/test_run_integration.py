@@ -13,12 +13,14 @@ from pathlib import Path
 
 import pytest
 from conftest import ROOT, free_port
+from test_expert_weights import OTHER, OTHER_ARG, assert_recording_never_carries
 
-from protocols.codec import decode
+from protocols.codec import decode, decode_header
 from protocols.keys import Keys
 from protocols.messages import Skill, Trajectory
 from services.bench.sim import command_script
-from services.recorder.reader import iter_messages
+from services.recorder.core import McapSink
+from services.recorder.reader import iter_messages, metadata
 
 pytestmark = pytest.mark.integration
 
@@ -42,11 +44,11 @@ def test_expert_phase_observer_matches_skill_log_and_irl_learns_from_the_recordi
     tmp_path: Path, namespace: str
 ) -> None:
     out = tmp_path / "run"
-    r = run_cli(
-        ["--phase", "expert", "--trials", "1", "--n-debris", "2", "--out", str(out), "--json"], tmp_path, namespace
-    )
+    argv = ["--phase", "expert", "--trials", "1", "--n-debris", "2", "--out", str(out), "--json"]
+    r = run_cli([*argv, f"--expert-weights={OTHER_ARG}"], tmp_path, namespace)  # another expert, same policy
     assert r.returncode == 0, r.stderr[-3000:]
     metrics = json.loads(r.stdout.strip().splitlines()[-1])
+    assert metrics["expert_weights"] == list(OTHER)
     assert metrics["expert"]["sorted_correct"] == [2]
     assert len(metrics["expert"]["sim_time_at_sort_s"][0]) == 2
     assert metrics["expert"]["rtf"][0] > 1.0
@@ -111,15 +113,37 @@ def test_expert_phase_observer_matches_skill_log_and_irl_learns_from_the_recordi
     # red into the red bin is learned as good, and better than red into the green bin
     assert res["weights"][0] > 0 and res["weights"][0] > res["weights"][2]
     assert res["policy_divergence_pct"] is not None and res["ile"] is not None
+    # scored against the expert's weights the recording carries (the recorder's apprentice.run metadata)
+    assert res["truth"] == "recording" and res["true_weights"] == list(OTHER)
+    meta = metadata(out / "recording.mcap", "apprentice.run")
+    assert meta is not None and json.loads(meta["expert_weights"]) == list(OTHER) and meta["seed"] == "0"
+    # the same messages without that record: nothing to score against, unless given
+    bare = tmp_path / "bare.mcap"
+    sink = McapSink(bare, metadata={})
+    for msg in iter_messages(out / "recording.mcap"):
+        sink.write(msg.key, msg.data, msg.log_time, decode_header(msg.data))
+    sink.close()
+    for extra, truth in (([], "none"), (["--true-weights", "10,10,-10,-10,-0.5"], "argument")):
+        again = subprocess.run(
+            [*APPRENTICE, "irl", "--from", str(bare), "--namespace", namespace, "--json", *extra],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert again.returncode == 0, again.stderr
+        got = json.loads(again.stdout)
+        assert got["truth"] == truth and got["weights"] == pytest.approx(res["weights"])
+        assert (got["ile"] is None) == (truth == "none") and (got["policy_divergence_pct"] is None) == (truth == "none")
 
 
 def test_team_episode_sorts_with_the_unaware_expert(tmp_path: Path, namespace: str) -> None:
     out = tmp_path / "team"
-    r = run_cli(
-        ["--trials", "1", "--n-debris", "2", "--out", str(out), "--episodes", "200", "--json"], tmp_path, namespace
-    )
+    argv = ["--trials", "1", "--n-debris", "2", "--out", str(out), "--episodes", "200", "--json"]
+    r = run_cli([*argv, f"--expert-weights={OTHER_ARG}"], tmp_path, namespace)
     assert r.returncode == 0, r.stderr[-3000:]
     m = json.loads(r.stdout.strip().splitlines()[-1])
+    assert m["expert_weights"] == list(OTHER)
     for section, fields in {
         "expert": ("sorted_correct", "sim_time_s", "sim_time_at_sort_s", "rtf"),
         "irl": ("policy_divergence_pct", "policy_divergence_5_debris_pct", "ile", "ile_per_state", "wall_s"),
@@ -133,6 +157,11 @@ def test_team_episode_sorts_with_the_unaware_expert(tmp_path: Path, namespace: s
     assert m["team"]["sorted_correct"][0] == 2 or m["team"]["disasters"] == 1
     assert m["bayes_adaptive"]["episodes"][-1] == 200
     assert m["irl"]["policy_divergence_pct"][0] is not None
+    # the planner learned blind; the orchestrator scored its answer against the run's weights
+    for f in ("policy_divergence_visited_pct", "strict_divergence_pct", "ile", "ile_5_debris", "weights", "n_steps"):
+        assert m["irl"][f][0] is not None, f
+    # no message of the run (every key was recorded) carried the expert's weights
+    assert assert_recording_never_carries(out / "recording.mcap", OTHER) > 1000
     assert (out / "fig_team_histogram.png").stat().st_size > 1000
     # The expert ran unchanged and unaware: nothing of the learner, observer or planner reaches it.
     subs = subprocess.run(

@@ -16,6 +16,7 @@ from pathlib import Path
 from protocols.service import UsageError
 from protocols.session import add_arguments as add_zenoh_arguments
 from protocols.session import settings_from_args
+from protocols.task import FEATURES, TRUE_WEIGHTS, format_weights, parse_weights
 
 from ..planner.pipeline import default_tie
 from .experiment import ExperimentError, RunConfig, run_experiment
@@ -50,6 +51,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--active", action="store_true", help="active sampling for the learner's counts")
     p.add_argument("--n-debris", type=int, default=12, help="debris on the table")
     p.add_argument(
+        "--expert-weights",
+        default=format_weights(TRUE_WEIGHTS),
+        metavar="RR,GG,RG,GR,AP",
+        help="the expert's reward weights over " + ",".join(FEATURES) + " (write --expert-weights=W when the "
+        "first is negative); only the expert and the evaluation know them, the learner must learn them",
+    )
+    p.add_argument(
         "--stacks",
         type=int,
         default=1,
@@ -82,6 +90,10 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--workers must be >= 1")
     if args.out.exists() and not args.out.is_dir():
         raise UsageError(f"--out {args.out}: exists and is not a directory")
+    try:
+        expert_weights = parse_weights(args.expert_weights, what="--expert-weights")
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     cfg = RunConfig(
         out=args.out,
         trials=args.trials,
@@ -103,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
         hub=args.hub,
         settings=settings_from_args(args),
         progress=args.progress,
+        expert_weights=expert_weights,
     )
     try:
         metrics = run_experiment(cfg)
@@ -120,6 +133,7 @@ def summarise(metrics: dict, out: Path) -> None:  # type: ignore[type-arg]
     exp = metrics["expert"]
     n = metrics["n_debris"]
     print(f"{metrics['trials']} trial(s) in {metrics['wall_s']:.1f} s wall; outputs in {out}/")
+    print(f"  expert's weights: {format_weights(metrics['expert_weights'])} ({','.join(FEATURES)})")
     print(
         f"  expert alone: sorted {exp['sorted_correct']} of {n}; sim time {[round(t) for t in exp['sim_time_s']]} s;"
         f" RTF {[round(r, 1) for r in exp['rtf']]}"

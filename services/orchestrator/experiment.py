@@ -8,7 +8,9 @@ drives every trial over Zenoh only:
 1. reset (seed + trial) with the expert active and the learner parked; the
    expert sorts while the observer watches; the phase ends when every debris
    is accounted for (bin or floor), at a hard lock, or at the sim-time limit;
-2. IRL on the observer's trajectory (and again cut to 5 debris, for table 4.1);
+2. IRL on the observer's trajectory (and again cut to 5 debris, for table 4.1),
+   by the planner, which never knows the expert's weights; the orchestrator
+   scores what it learned against them (:meth:`Experiment.score`);
 3. Bayes-adaptive sampling with the expert on its IRL-derived policy;
 4. reset with both robots; the best response, published for that episode;
 5. expert (unchanged, unaware) and learner together, ended as in 1;
@@ -16,6 +18,12 @@ drives every trial over Zenoh only:
 
 It writes ``metrics.json`` (DESIGN.md's fields and more), ``report.md`` with
 the figures, and ``recording.mcap`` in the output directory.
+
+The expert's reward weights (``RunConfig.expert_weights``) are an input of the
+run, private to the expert: they reach the expert controller on its command
+line and the recorder (which writes them into the recording's ``apprentice.run``
+metadata for later evaluation), and no Zenoh key; the observer, the planner and
+the learner never see them.
 """
 
 from __future__ import annotations
@@ -30,15 +38,18 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
 from protocols import messages as m
 from protocols.node import Node, QueryFailed
 from protocols.session import Settings
-from protocols.task import TaskParams
+from protocols.task import FEATURES, N_STATES, TRUE_WEIGHTS, TaskParams, format_weights
 
 from ..jsonout import finite
 from ..launcher import Launcher, LaunchFailed, manifest_from_dict
+from ..planner import measures
+from ..planner.mdp import MDP, debris_mdp
 from .monitor import PhaseMonitor, PhaseResult
 
 log = logging.getLogger("apprentice.run")
@@ -92,6 +103,8 @@ class RunConfig:
     recording: str = "recording.mcap"
     logs: str = "logs"
     phase_bars: bool = True
+    expert_weights: tuple[float, ...] = TRUE_WEIGHTS
+    """The expert's reward weights over protocols.task.FEATURES (only the expert and the evaluation know them)."""
 
     @property
     def team(self) -> bool:
@@ -99,13 +112,16 @@ class RunConfig:
 
 
 def build_manifest(cfg: RunConfig) -> dict[str, Any]:
-    """The services of a run, as a launcher manifest dict."""
-    p = TaskParams()
+    """The services of a run, as a launcher manifest dict.
+
+    The expert's weights go to the expert controller (``--weights``) and to the recorder (the
+    recording's ``apprentice.run`` metadata), to no other service."""
+    p = TaskParams(true_weights=cfg.expert_weights)
     services: dict[str, Any] = {}
     if cfg.record:
         services["recorder"] = {
             "module": "services.recorder",
-            "args": ["-o", str(cfg.out / cfg.recording)],
+            "args": ["-o", str(cfg.out / cfg.recording), "--metadata", f"apprentice.run={run_metadata(cfg)}"],
             "stop_sigint_timeout": 20.0,
         }
     after = ["recorder"] if cfg.record else []
@@ -127,7 +143,15 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
     }
     services["expert"] = {
         "module": "robots.controller",
-        "args": ["--robot", EXPERT, "--role", "expert", "--seed", str(cfg.seed)],
+        "args": [
+            "--robot",
+            EXPERT,
+            "--role",
+            "expert",
+            "--seed",
+            str(cfg.seed),
+            f"--weights={format_weights(cfg.expert_weights)}",
+        ],
         "after": ["sim"],
     }
     services["learner"] = {
@@ -149,6 +173,21 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "defaults": {"required": True, "ready_timeout": 120.0, "stop_sigint_timeout": 5.0},
         "services": services,
     }
+
+
+def run_metadata(cfg: RunConfig) -> str:
+    """The recording's ``apprentice.run`` metadata record, as the recorder's ``--metadata`` JSON."""
+    return json.dumps(
+        {
+            "expert_weights": list(cfg.expert_weights),
+            "features": list(FEATURES),
+            "seed": cfg.seed,
+            "trials": cfg.trials,
+            "n_debris": cfg.n_debris,
+            "phase": cfg.phase,
+            "namespace": cfg.settings.namespace,
+        }
+    )
 
 
 @dataclass
@@ -178,7 +217,8 @@ class Experiment:
         self.monitor = PhaseMonitor(node, (EXPERT, LEARNER))
         self.pub_phase = node.publisher(self.keys.run_phase)
         self.pub_result = node.publisher(self.keys.run_result)
-        self.params = TaskParams()
+        self.params = TaskParams(true_weights=cfg.expert_weights)
+        self._truth: tuple[MDP, measures.Truth] | None = None
 
     # ------------------------------------------------------------ zenoh helpers
 
@@ -207,6 +247,26 @@ class Experiment:
         if not rep.ok:
             raise ExperimentError(f"planner {command}: {detail.get('error', rep.detail)}")
         return detail
+
+    def irl(self, max_debris: int = 0) -> m.IrlReply:
+        """The planner's IRL on the latest trajectory (cut to ``max_debris`` sorts if > 0), unscored."""
+        rep: m.IrlReply = self._query(
+            self.keys.planner_request,
+            m.PlannerRequest(command="irl", max_debris=max_debris),
+            m.IrlReply,
+            timeout=600.0,
+        )
+        if not rep.ok:
+            raise ExperimentError(f"planner irl: {rep.detail}")
+        return rep
+
+    def score(self, rep: m.IrlReply) -> dict[str, Any]:
+        """What the planner learned, scored against the run's expert weights (the evaluation)."""
+        if self._truth is None:
+            mdp = debris_mdp(self.params, lane=self.params.expert_lane)
+            self._truth = (mdp, measures.truth(mdp))
+        mdp, tr = self._truth
+        return score_irl(mdp, tr, rep)
 
     def phase(self, trial: int, phase: str, status: str, episode: int = 0, detail: str = "") -> None:
         self.pub_phase.put(m.RunPhase(trial=trial, phase=phase, status=status, episode=episode, detail=detail))
@@ -300,8 +360,8 @@ class Experiment:
         if self.cfg.team:
             self.phase(trial, "irl", "started")
             self.wait_trajectory()
-            rec.irl = self.planner("irl")  # the estimate the learner uses
-            rec.irl5 = self.planner("irl", max_debris=5)  # measured only: the planner keeps the full one
+            rec.irl = self.score(self.irl())  # the estimate the learner uses
+            rec.irl5 = self.score(self.irl(max_debris=5))  # measured only: the planner keeps the full one
             self.phase(trial, "irl", "done")
             self.phase(trial, "sampling", "started")
             rec.sampling = self.planner("sample", seed=seed)
@@ -314,6 +374,32 @@ class Experiment:
         rec.wall_s = time.monotonic() - t0
         self.pub_result.put(m.TrialResult(trial=trial, metrics=trial_summary(rec)))
         return rec
+
+
+def score_irl(mdp: MDP, tr: measures.Truth, rep: m.IrlReply) -> dict[str, Any]:
+    """An unscored :class:`protocols.messages.IrlReply` measured on ``mdp`` against its truth ``tr``
+    (:func:`services.planner.measures.truth`): the figures of
+    :meth:`services.planner.pipeline.RewardReport.figures`, and what the reply says besides."""
+    policy = np.frombuffer(rep.policy, dtype=np.uint8).astype(np.int64)
+    if policy.shape != (N_STATES,):
+        raise ExperimentError(f"planner irl: a policy of {policy.size} states, expected {N_STATES}")
+    ile, per_state = measures.ile(mdp, tr, policy)
+    div = measures.policy_divergence(tr, policy, rep.visited)
+    return {
+        "episode": rep.episode,
+        "weights": list(rep.weights),
+        "ile": ile,
+        "ile_per_state_mean": float(np.mean(per_state)),
+        "policy_divergence_pct": div.pct,
+        "policy_divergence_visited_pct": div.visited_pct,
+        "strict_divergence_pct": div.strict_pct,
+        "wall_s": rep.wall_s,
+        "iterations": float(rep.iterations),
+        "converged": rep.converged,
+        "n_steps": float(rep.n_steps),
+        "n_truncated": rep.n_truncated,
+        "n_visited": div.n_visited,
+    }
 
 
 def trial_summary(rec: TrialRecord) -> dict[str, float]:
@@ -365,6 +451,8 @@ def metrics_of(cfg: RunConfig, records: list[TrialRecord], wall_s: float, table4
         "trials": len(records),
         "seed": cfg.seed,
         "wall_s": wall_s,
+        "expert_weights": [float(w) for w in cfg.expert_weights],
+        "features": list(FEATURES),
         "n_debris": cfg.n_debris,
         "phase": cfg.phase,
         "stacks": cfg.stacks,
@@ -388,6 +476,8 @@ def metrics_of(cfg: RunConfig, records: list[TrialRecord], wall_s: float, table4
             "weights": irl_list("weights"),
             "wall_s": irl_list("wall_s"),
             "n_steps": irl_list("n_steps"),
+            "n_truncated": irl_list("n_truncated"),
+            "converged": irl_list("converged"),
         }
         out["bayes_adaptive"] = {
             "sampler": cfg.sampler,
@@ -416,7 +506,7 @@ def table_4_2(cfg: RunConfig) -> dict[str, Any]:
     from ..planner.mdp import debris_mdp
     from ..planner.measures import truth
 
-    p = TaskParams()
+    p = TaskParams(true_weights=cfg.expert_weights)
     space = bayes.InteractionSpace(p)
     pol = truth(debris_mdp(p, lane=p.expert_lane)).policy
     sampler = bayes.AbstractSampler(p)

@@ -17,6 +17,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from protocols.task import FEATURES
+
 THESIS: dict[str, Any] = {
     "policy_divergence_pct": 1.71296,
     "ile": 1.549747691,
@@ -157,6 +159,19 @@ def figure_linf(metrics: dict[str, Any], out: Path) -> Path:
     return path
 
 
+def _weights_line(metrics: dict[str, Any]) -> str:
+    """The expert's reward weights, named by feature (metrics.json of older runs: DESIGN.md's default)."""
+    w = metrics.get("expert_weights")
+    names = metrics.get("features") or list(FEATURES)
+    if not w:
+        return "Expert's reward weights: not recorded (runs before they were an input: DESIGN.md's default)."
+    pairs = ", ".join(f"{n} {float(x):g}" for n, x in zip(names, w, strict=False))
+    return (
+        f"Expert's reward weights: {pairs}. The observer, the planner and the learner never see them; "
+        "the IRL figures below score the planner's result against them."
+    )
+
+
 def render(metrics: dict[str, Any], out: Path) -> Path:
     """Write report.md and the figures into ``out``; returns the report's path."""
     out.mkdir(parents=True, exist_ok=True)
@@ -186,6 +201,8 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
         "",
         f"{trials} trial(s), seed {metrics.get('seed')}, {n} debris, sampler `{ba.get('sampler', '?')}`, "
         f"wall {metrics.get('wall_s', float('nan')):.1f} s.",
+        "",
+        _weights_line(metrics),
         "",
         "## Table 4.1: IRL",
         "",

@@ -2,17 +2,19 @@
 
 ``python -m services.planner [--target expert] [--sampler abstract|physics] [--episodes N] ...``
 
-* Subscribes to the observer's trajectory of ``--target``. When a trajectory
-  arrives complete (the expert finished), it runs MaxEnt IRL and publishes a
-  ``RewardEstimate`` on ``<ns>/planner/reward`` - with ILE and policy
-  divergence when the true weights are configured for evaluation (default:
-  DESIGN.md's; ``--no-evaluate`` to learn blind).
+* Subscribes to the observer's trajectory of ``--target`` (and to nothing
+  else: :func:`subscription_keys`). When a trajectory arrives complete, it
+  runs MaxEnt IRL and publishes a ``RewardEstimate`` on ``<ns>/planner/reward``.
+  The planner never knows the expert's weights (its MDP has none), so it cannot
+  score what it learned: the estimate's ILE and divergence fields stay NaN; the
+  orchestrator scores after the phase, against the run's weights.
 * Serves ``<ns>/planner/request`` (``PlannerRequest``): ``irl`` (on the latest
-  complete trajectory; ``max_debris`` cuts it), ``sample`` (Bayes-adaptive
-  counts with the expert on its IRL-derived policy; publishes
-  ``TransitionCounts`` on ``<ns>/planner/counts``), ``best_response``
-  (publishes ``BestResponse`` on ``<ns>/planner/policy``), ``status``. Each
-  reply's ``detail`` is a JSON object of the step's figures.
+  complete trajectory; ``max_debris`` cuts it) replies an ``IrlReply`` (learned
+  weights, greedy policy, the visited states, the optimiser's figures);
+  ``sample`` (Bayes-adaptive counts with the expert on its IRL-derived policy;
+  publishes ``TransitionCounts`` on ``<ns>/planner/counts``), ``best_response``
+  (publishes ``BestResponse`` on ``<ns>/planner/policy``) and ``status`` reply a
+  ``Reply`` whose ``detail`` is a JSON object of the step's figures.
 
 The algorithms are the pure functions of :mod:`services.planner.pipeline`;
 this module only wires them to Zenoh.
@@ -21,6 +23,7 @@ this module only wires them to Zenoh.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import threading
@@ -31,16 +34,22 @@ import numpy as np
 
 from protocols import messages as m
 from protocols.codec import Header
+from protocols.keys import Keys
 from protocols.node import Node
 from protocols.service import EXIT_OK, EXIT_USAGE, run_service, service_parser
 from protocols.task import FEATURES, N_FEATURES, TaskParams, action_index, state_index
 
 from ..jsonout import finite
-from . import bayes, pipeline
+from . import bayes, measures, pipeline
 from .best_response import InteractionConfig
 from .irl import TrajectoryError
-from .mdp import MDP, debris_mdp
+from .mdp import MDP, cut_to_debris, debris_mdp
 from .pipeline import default_tie
+
+
+def subscription_keys(keys: Keys, target: str) -> list[str]:
+    """Every key the planner subscribes to: the observer's trajectory of ``target``, nothing else."""
+    return [keys.trajectory(target)]
 
 
 @dataclass
@@ -64,8 +73,8 @@ class Planner:
         self.node = node
         self.args = args
         self.params = TaskParams()
-        self.mdp: MDP = debris_mdp(self.params, lane=self.params.expert_lane)
-        self.true_weights = None if args.no_evaluate else np.asarray(self.params.true_weights, dtype=float)
+        # the designer's model without any true weights: the expert's reward is what it learns
+        self.mdp: MDP = dataclasses.replace(debris_mdp(self.params, lane=self.params.expert_lane), true_weights=None)
         self.state = PlannerState()
         self.work = threading.Lock()  # one planning step at a time
         k = node.keys
@@ -74,9 +83,14 @@ class Planner:
         self.pub_policy = node.publisher(k.planner_policy)
         self._sampler: bayes.Sampler | None = None
 
+    @property
+    def subscriptions(self) -> list[str]:
+        return subscription_keys(self.node.keys, self.args.target)
+
     def start(self) -> None:
         k = self.node.keys
-        self.node.subscribe(k.trajectory(self.args.target), m.Trajectory, self.on_trajectory)
+        (key,) = self.subscriptions
+        self.node.subscribe(key, m.Trajectory, self.on_trajectory)
         self.node.queryable(k.planner_request, m.PlannerRequest, self.on_request)
 
     # ------------------------------------------------------------ inputs
@@ -102,18 +116,13 @@ class Planner:
         except TrajectoryError as e:
             self.node.log.warning("IRL on episode %d failed: %s", episode, e)
 
-    def on_request(self, _key: str, req: m.PlannerRequest | None) -> m.Reply:
+    def on_request(self, _key: str, req: m.PlannerRequest | None) -> m.Reply | m.IrlReply:
         assert req is not None
+        if req.command == "irl":
+            return self.irl_reply(req.max_debris)
         try:
             if req.command == "status":
                 return self._reply(True, self.status())
-            if req.command == "irl":
-                with self.state.lock:
-                    ep = self.state.latest_episode
-                if ep < 0:
-                    return self._reply(False, {"error": "no complete trajectory yet"})
-                rep = self.irl(ep, req.max_debris)
-                return self._reply(True, {"episode": ep, **rep.figures()})
             if req.command == "sample":
                 res = self.sample(req.seed)
                 return self._reply(
@@ -139,6 +148,31 @@ class Planner:
     def _reply(ok: bool, detail: dict[str, Any]) -> m.Reply:
         return m.Reply(ok=ok, detail=json.dumps(finite(detail), allow_nan=False))
 
+    def irl_reply(self, max_debris: int) -> m.IrlReply:
+        """IRL on the latest complete trajectory, as the ``irl`` request's reply (unscored)."""
+        with self.state.lock:
+            ep = self.state.latest_episode
+        if ep < 0:
+            return m.IrlReply(ok=False, detail="no complete trajectory yet", max_debris=max_debris)
+        try:
+            rep, visited = self.irl(ep, max_debris)
+        except (TrajectoryError, RuntimeError, ValueError) as e:
+            return m.IrlReply(ok=False, detail=f"{type(e).__name__}: {e}"[:4096], episode=ep, max_debris=max_debris)
+        return m.IrlReply(
+            ok=True,
+            episode=ep,
+            max_debris=max_debris,
+            weights=tuple(float(w) for w in rep.weights),
+            features=FEATURES[:N_FEATURES],
+            policy=bytes(rep.policy.astype(np.uint8)),
+            visited=tuple(int(s) for s in visited),
+            iterations=rep.iterations,
+            converged=bool(rep.converged),
+            wall_s=rep.wall_s,
+            n_steps=rep.n_steps,
+            n_truncated=rep.n_truncated,
+        )
+
     # ------------------------------------------------------------ steps
 
     def status(self) -> dict[str, Any]:
@@ -149,7 +183,9 @@ class Planner:
                 "has_counts": self.state.sampling is not None,
             }
 
-    def irl(self, episode: int, max_debris: int) -> pipeline.RewardReport:
+    def irl(self, episode: int, max_debris: int) -> tuple[pipeline.RewardReport, np.ndarray]:
+        """The learned reward of ``episode``'s trajectory (cut to ``max_debris`` sorts if > 0) and
+        the sorted states of the trajectory it learned from; kept (and published) when not cut."""
         with self.state.lock:
             traj = self.state.trajectories.get(episode)
             end = self.state.ends.get(episode, "")
@@ -161,20 +197,16 @@ class Planner:
                 [traj],
                 ends=[end] if end else None,  # None: guessed, for an observer that did not say
                 max_debris=max_debris,
-                true_weights=self.true_weights,
             )
+        visited = measures.visited_states([cut_to_debris(self.mdp, traj, max_debris)])
         if max_debris == 0:
             with self.state.lock:
                 self.state.reward = rep
                 self.state.reward_episode = episode
             self.pub_reward.put(
-                m.RewardEstimate(
+                m.RewardEstimate(  # ILE and divergence stay NaN: the planner has nothing to score against
                     weights=tuple(float(w) for w in rep.weights),
                     features=FEATURES[:N_FEATURES],
-                    ile=rep.ile,
-                    policy_divergence_pct=rep.divergence_pct,
-                    policy_divergence_visited_pct=rep.divergence_visited_pct,
-                    strict_divergence_pct=rep.strict_divergence_pct,
                     iterations=rep.iterations,
                     n_steps=rep.n_steps,
                     wall_s=rep.wall_s,
@@ -183,14 +215,14 @@ class Planner:
                 )
             )
             self.node.log.info(
-                "IRL on episode %d: weights %s, divergence %.2f %%, ILE %.3f (%.3f s)",
+                "IRL on episode %d: weights %s from %d steps (%d iterations, %.3f s)",
                 episode,
                 np.round(rep.weights, 3).tolist(),
-                rep.divergence_pct,
-                rep.ile,
+                rep.n_steps,
+                rep.iterations,
                 rep.wall_s,
             )
-        return rep
+        return rep, visited
 
     def _reward(self) -> pipeline.RewardReport:
         with self.state.lock:
@@ -296,7 +328,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=InteractionConfig().collision_penalty,
         help="designer reward of a collision, weighted by its learned probability",
     )
-    p.add_argument("--no-evaluate", action="store_true", help="do not measure ILE/divergence against true weights")
     p.add_argument("--no-auto", dest="auto", action="store_false", help="run IRL only on request")
     p.add_argument("--worker-timeout", type=float, default=30.0, help="wait this long for sandbox workers (s)")
     return p

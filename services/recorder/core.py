@@ -15,7 +15,9 @@ Layout of a recording (see also docs/interfaces.md, "Recordings"):
   metadata ``malformed=true``; it is counted as malformed, never as received;
 * DELETE samples carry no payload and are not recorded;
 * metadata record ``apprentice.recording`` (namespace, filters, recorder id,
-  file index) at the start, ``apprentice.stats`` (counts so far) at the end;
+  file index) at the start, then those given with ``--metadata`` (``apprentice run``
+  writes ``apprentice.run``: the expert's weights, seed, ...), ``apprentice.stats``
+  (counts so far) at the end;
 * zstd chunks, closed when they reach ``chunk_bytes`` and at least every
   ``flush_s`` seconds, and flushed to the OS then, so that after ``kill -9``
   everything but the last ``flush_s`` (plus the writer's backlog) is on disk.
@@ -143,6 +145,7 @@ class McapSink:
         out: Path,
         *,
         metadata: dict[str, str],
+        records: dict[str, dict[str, str]] | None = None,
         split_bytes: int = 0,
         split_ns: int = 0,
         chunk_bytes: int = CHUNK_BYTES,
@@ -154,6 +157,8 @@ class McapSink:
         self.split_ns = split_ns
         self.chunk_bytes = chunk_bytes
         self.metadata = dict(metadata)
+        self.records = dict(records or {})
+        """Further metadata records (name -> map), written after ``apprentice.recording`` in every file."""
         self.ledger = ledger
         self.files: list[Path] = []
         self.messages = 0
@@ -179,6 +184,8 @@ class McapSink:
         meta = dict(self.metadata)
         meta["file_index"] = str(len(self.files))
         w.add_metadata("apprentice.recording", meta)
+        for name, values in self.records.items():
+            w.add_metadata(name, dict(values))
         self._writer = w
         self.files.append(path)
         self._schemas.clear()

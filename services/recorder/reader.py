@@ -472,6 +472,20 @@ def iter_messages(path: str | os.PathLike[str], info: list[FileInfo] | None = No
         s.close()
 
 
+def metadata(path: str | os.PathLike[str], name: str) -> dict[str, str] | None:
+    """The metadata record ``name`` of a recording, or None. Records written at the start (as
+    the recorder writes ``apprentice.recording`` and its ``--metadata``) are found without
+    reading past the first message; others cost a full read."""
+    s = _Scanner(path)
+    try:
+        for _ in s.messages():
+            if name in s.info.metadata:
+                break
+    finally:
+        s.close()
+    return s.info.metadata.get(name)
+
+
 def scan(path: str | os.PathLike[str]) -> FileInfo:
     """Read a whole recording and return what is in it (see :class:`FileInfo`)."""
     out: list[FileInfo] = []

@@ -36,6 +36,27 @@ def _positive(kind: type, what: str) -> Any:
     return conv
 
 
+def metadata_arg(text: str) -> tuple[str, dict[str, str]]:
+    """``NAME=JSON`` (a JSON object) -> an MCAP metadata record: string values as they are,
+    any other value as its JSON text (MCAP metadata maps strings to strings)."""
+    name, sep, body = text.partition("=")
+    name = name.strip()
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=JSON-OBJECT, not {text!r}")
+    try:
+        obj = json.loads(body)
+    except json.JSONDecodeError as e:
+        raise argparse.ArgumentTypeError(f"{name}: not JSON ({e.msg} at column {e.colno})") from None
+    if not isinstance(obj, dict):
+        raise argparse.ArgumentTypeError(f"{name}: expected a JSON object, got {type(obj).__name__}")
+    if name in RESERVED_METADATA:
+        raise argparse.ArgumentTypeError(f"{name}: the recorder writes that record itself")
+    return name, {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in obj.items()}
+
+
+RESERVED_METADATA = ("apprentice.recording", "apprentice.stats")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Recorder options, the zenoh options, ``--name`` and ``--log-level``."""
     p.add_argument("-o", "--output", required=True, metavar="FILE", help="MCAP file to write")
@@ -65,6 +86,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=FLUSH_S,
         metavar="S",
         help=f"close and flush the chunk in progress at least this often (default {FLUSH_S} s)",
+    )
+    p.add_argument(
+        "--metadata",
+        action="append",
+        type=metadata_arg,
+        default=[],
+        metavar="NAME=JSON",
+        help="also write an MCAP metadata record NAME with the JSON object's entries (repeatable; in every "
+        "file of a split recording), e.g. 'apprentice.run={\"seed\": 0}'",
     )
     p.add_argument("--json", action="store_true", help="print the exit summary as one JSON object")
     add_session_arguments(p)
@@ -97,6 +127,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     sink = McapSink(
         out,
         metadata=meta,
+        records=dict(args.metadata),
         split_bytes=int((args.split_size or 0) * 1e6),
         split_ns=int((args.split_duration or 0) * 1e9),
         ledger=ledger,
