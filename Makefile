@@ -12,7 +12,7 @@ RUN_ARGS ?= --trials 3 --out runs/default
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[dev,bench]'
+	$(BIN)/pip install --quiet -e '.[dev,bench,env]'
 	touch $(STAMP)
 
 run: $(STAMP)

@@ -1,0 +1,33 @@
+"""Gymnasium and PettingZoo environments of the debris task (``pip install apprentice[env]``).
+
+* :class:`services.envs.debris.DebrisEnv` - one robot in the debris MDP (``gymnasium.Env``,
+  registered as ``apprentice/Debris-v0``);
+* :class:`services.envs.team.TeamEnv` - the expert and the learner on the joint state space
+  (``pettingzoo.ParallelEnv``), with the abstract collision model in S_I;
+* :mod:`services.envs.check` - ``apprentice env check``: the libraries' API checkers and a speed test.
+
+Nothing else in the project imports gymnasium or pettingzoo; this package imports them only when
+one of its modules is used, so ``import services.envs`` works without the ``env`` extra.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .debris import DebrisEnv
+    from .team import TeamEnv
+
+__all__ = ["DebrisEnv", "TeamEnv"]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "DebrisEnv":
+        from .debris import DebrisEnv
+
+        return DebrisEnv
+    if name == "TeamEnv":
+        from .team import TeamEnv
+
+        return TeamEnv
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
