@@ -43,6 +43,7 @@ import numpy as np
 from protocols import task
 from protocols.codec import Header
 from protocols.keys import Keys, check_chunk
+from protocols.mdp import debris_mdp, expert_policy
 from protocols.messages import BestResponse, Clock, MdpState, RobotCmd, RobotState, Skill, World, WorldInfo
 from protocols.node import Node, QueryFailed
 from protocols.service import EXIT_OK, UsageError, run_service, service_parser
@@ -51,7 +52,6 @@ from .arm import ArmModel, ArmModelError
 from .base_planner import MapPlanner, PlannerConfig, quiet_ompl, seed_ompl
 from .brain import Behaviour, Brain, ExpertBehaviour, IdleBehaviour, LearnerBehaviour, Report
 from .geometry import static_map
-from .mdp import expert_policy
 from .pursuit import Localiser, NoiseConfig
 from .skills import HOLD, Cmd, RobotContext, SkillConfig
 
@@ -443,6 +443,14 @@ def fetch_info(node: Node, stop: threading.Event, timeout: float) -> WorldInfo |
     return None
 
 
+def expert_behaviour(params: task.TaskParams, weights: str) -> ExpertBehaviour:
+    """The expert acting on its own reward: ``weights`` (from ``--weights``, published nowhere) solved
+    on the shared model (:func:`protocols.mdp.expert_policy`, the policy the planner and the
+    benchmarks take for the expert's)."""
+    own = task.parse_weights(weights, what="--weights")
+    return ExpertBehaviour(expert_policy(debris_mdp(dataclasses.replace(params, true_weights=own))).policy)
+
+
 def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace) -> Brain:
     rinfo = next((r for r in info.robots if r.name == robot), None)
     if rinfo is None:
@@ -468,9 +476,7 @@ def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace
     ctx = RobotContext(robot, rinfo.lane, info, grid, params, arm, planner, SkillConfig())
     behaviour: Behaviour
     if role == "expert":
-        # its reward is its own: solved here from --weights, published nowhere
-        own = task.parse_weights(args.weights, what="--weights")
-        behaviour = ExpertBehaviour(expert_policy(dataclasses.replace(params, true_weights=own)).policy)
+        behaviour = expert_behaviour(params, args.weights)
     elif role == "learner":
         behaviour = LearnerBehaviour()
     else:

@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 
 from protocols import task
+from protocols.mdp import debris_mdp, expert_policy
 from protocols.messages import Box, DebrisInfo, RobotInfo, RobotState, World, WorldInfo
 from robots.arm import ArmModel
 from robots.base_planner import MapPlanner, PlannerConfig, quiet_ompl, seed_ompl
 from robots.brain import Brain, ExpertBehaviour, LearnerBehaviour
 from robots.geometry import static_map
-from robots.mdp import expert_policy
 from robots.pursuit import Localiser, NoiseConfig
 from robots.skills import Cmd, RobotContext, to_robot_frame
 
@@ -189,7 +189,7 @@ def two_balls(info: WorldInfo) -> list[Ball]:
 
 
 def test_expert_sorts_two_balls_in_a_kinematic_world(info: WorldInfo) -> None:
-    brain, arm = make_brain(info, "expert", ExpertBehaviour(expert_policy().policy))
+    brain, arm = make_brain(info, "expert", ExpertBehaviour(expert_policy(debris_mdp()).policy))
     x, y = info.lane_x[2], info.row_y0 + 5 * info.row_spacing
     fw = FakeWorld(info, "expert", [x, y, math.pi / 2], two_balls(info), ArmModel(URDF.read_text()))
     reports = run_episode(brain, fw, 4000)
@@ -302,7 +302,7 @@ def goto_run(info: WorldInfo, fw: FakeWorld, brain: Brain, action: int, disturb,
 
 
 def test_goto_replans_when_pushed_off_its_path_or_blocked(info: WorldInfo) -> None:
-    brain, arm = make_brain(info, "expert", ExpertBehaviour(expert_policy().policy))
+    brain, arm = make_brain(info, "expert", ExpertBehaviour(expert_policy(debris_mdp()).policy))
     x, y3 = info.lane_x[2], info.row_y0 + 2 * info.row_spacing
     try:
         # pushed 0.25 m sideways halfway between rows 3 and 4

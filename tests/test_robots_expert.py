@@ -1,4 +1,4 @@
-"""The expert's value iteration on the debris MDP (robots.mdp), simulated abstractly."""
+"""The expert's policy on the shared debris MDP (protocols.mdp), simulated abstractly."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from protocols import task
-from robots.mdp import expert_policy, feature_matrix, transition_matrix, value_iteration
+from protocols.mdp import debris_mdp, expert_policy, feature_array, transition_matrix, value_iteration
 
 
 def simulate(policy: np.ndarray, rng: np.random.Generator, params: task.TaskParams, max_steps: int = 3000):
@@ -47,9 +47,8 @@ def simulate(policy: np.ndarray, rng: np.random.Generator, params: task.TaskPara
 
 
 def test_model_arrays_are_well_formed() -> None:
-    T = transition_matrix()
-    phi = feature_matrix()
-    assert T.shape == (task.N_STATES, task.N_ACTIONS, task.N_STATES)
+    T = transition_matrix().toarray().reshape(task.N_STATES, task.N_ACTIONS, task.N_STATES)
+    phi = feature_array()
     assert np.allclose(T.sum(axis=2), 1.0)
     assert set(np.unique(phi)) <= {0.0, 1.0}
     # a drop of red at the red bin with the arm extended is exactly red_in_red (+ the penalty)
@@ -65,7 +64,7 @@ def test_value_iteration_on_a_two_state_chain(gamma: float) -> None:
     T = np.zeros((2, 2, 2))
     T[0, 0, 0] = T[0, 1, 1] = T[1, 0, 1] = T[1, 1, 0] = 1.0
     R = np.array([[0.0, -1.0], [1.0, 0.0]])
-    sol = value_iteration(T, R, gamma=gamma, tol=1e-12)
+    sol = value_iteration(T.reshape(4, 2), R, gamma, tol=1e-12)
     v1 = 1.0 / (1.0 - gamma)
     v0 = max(0.0, -1.0 + gamma * v1)
     assert sol.V == pytest.approx([v0, v1], abs=1e-8)
@@ -74,7 +73,7 @@ def test_value_iteration_on_a_two_state_chain(gamma: float) -> None:
 
 
 def test_expert_policy_sorts_all_twelve_under_the_designer_model(rng: np.random.Generator) -> None:
-    sol = expert_policy()
+    sol = expert_policy(debris_mdp())
     params = task.DEFAULT_PARAMS
     for _ in range(20):
         correct, wrong, steps, final = simulate(sol.policy, rng, params)
@@ -91,7 +90,7 @@ def test_with_penalty_minus_one_the_expert_does_not_sort(rng: np.random.Generato
     the one debris it can reach from its start (row 6 is one row from the table;
     DESIGN.md's 'never moves' holds from every row two or more rows away)."""
     params = dataclasses.replace(task.DEFAULT_PARAMS, true_weights=(10.0, 10.0, -10.0, -10.0, -1.0))
-    sol = expert_policy(params)
+    sol = expert_policy(debris_mdp(params))
     for row in (params.red_row, params.green_row, 2):
         for arm in (task.ARM_CLOSED, task.ARM_EXTENDED):
             s = task.state_index((3, row, task.H_NONE, arm, task.NOT_EMPTY))
@@ -102,12 +101,41 @@ def test_with_penalty_minus_one_the_expert_does_not_sort(rng: np.random.Generato
         assert correct + wrong <= 1 and steps == 400 and final[4] == task.NOT_EMPTY
     # the same MDP with -0.5 sorts everything (above): the penalty alone makes the difference
     start = task.state_index(task.start_state(3, params))
-    assert sol.V[start] < 0.1 < expert_policy().V[start]
+    assert sol.V[start] < 0.1 < expert_policy(debris_mdp()).V[start]
 
 
 def test_equally_good_gotos_head_for_where_the_robot_will_stop() -> None:
     # From the table both bins lie south: goto_red and goto_green are equally good until the
     # green row. The expert names the one a camera can recover from where the motion ends.
-    pol = expert_policy().policy
+    pol = expert_policy(debris_mdp()).policy
     name = {st: task.ACTIONS[pol[task.state_index(st)]] for st in [(3, 5, 2, 0, 0), (3, 4, 2, 0, 0), (3, 5, 1, 0, 0)]}
     assert name == {(3, 5, 2, 0, 0): "goto_green", (3, 4, 2, 0, 0): "goto_green", (3, 5, 1, 0, 0): "goto_red"}
+
+
+@pytest.mark.parametrize(
+    "weights",
+    [
+        task.TRUE_WEIGHTS,
+        (6.7327, 3.4281, -9.5903, -9.8347, -0.4141),  # discards green, delivers one red, idles
+        (5.0, 5.0, -5.0, -5.0, -0.5),  # one delivery, then idle
+        (2.6, 9.7, -2.0, -5.2, -0.4),
+        (9.6, 2.3, -0.3, -1.1, -0.4),
+        (4.0, 9.0, -6.0, -2.0, -0.3),
+    ],
+)
+def test_the_expert_plays_the_policy_the_planner_takes_for_its(weights: tuple[float, ...]) -> None:
+    """One model for every room (issue 15): the controller's expert, the planner's reference
+    (services.planner.measures.truth, which the benchmarks, synthetic demonstrations and table 4.2
+    sample) are the same policy, tie-break included."""
+    from robots.controller import expert_behaviour
+    from services.planner import mdp as planner_mdp
+    from services.planner import measures
+
+    played = expert_behaviour(task.DEFAULT_PARAMS, task.format_weights(weights)).policy
+    params = dataclasses.replace(task.DEFAULT_PARAMS, true_weights=weights)
+    reference = measures.truth(planner_mdp.debris_mdp(params)).policy
+    assert (played == reference).all()
+    # and the tie-break is the expert's, not the lowest index: carrying green from the table
+    # (both gotos move toward the bins there) it names the green bin
+    if weights == task.TRUE_WEIGHTS:
+        assert played[task.state_index((3, 5, task.H_GREEN, task.ARM_CLOSED, 0))] == task.GOTO_GREEN

@@ -201,7 +201,7 @@ def run_family(
     }
     per_vector: list[dict[str, Any]] = []
     agg: dict[str, dict[str, list[dict[str, Any]]]] = {k: {c: [] for c, _, _ in CONFIGS} for k in methods}
-    curve: dict[str, dict[int, list[float]]] = {k: {e: [] for e in CURVE_EPISODES} for k in ("ours", "plain", "bc")}
+    curve: dict[str, dict[int, list[float]]] = {k: {e: [] for e in CURVE_EPISODES} for k in methods}
     misses: list[dict[str, Any]] = []
     for i, e in enumerate(tqdm(experts, desc="family", unit="expert", disable=not progress)):
         row: dict[str, Any] = {"vector": i, "weights": [round(float(x), 4) for x in e.weights]}
@@ -231,7 +231,7 @@ def run_family(
                 )
         for n_ep in CURVE_EPISODES:
             trajs, ends = demonstrations(e, n_ep, 0, seed * 1000 + i)
-            for mname in ("ours", "plain", "bc"):
+            for mname in methods:
                 pol, _ = methods[mname](e, trajs, ends)
                 curve[mname][n_ep].append(score(e, pol, trajs)["div_pct"])
         per_vector.append(row)
@@ -279,11 +279,17 @@ def draw_curve(curve: dict[str, dict[str, float]], path: Path, n: int, seed: int
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = {"ours": "ours (MaxEnt + sign prior + committee vote)", "plain": "plain MaxEnt", "bc": "behaviour cloning"}
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    labels = {
+        "ours": "ours (MaxEnt + sign prior + committee vote)",
+        "plain": "plain MaxEnt",
+        "bc": "behaviour cloning",
+        "oracle": "vote with the family as prior (a floor, not a method)",
+    }
+    fig, ax = plt.subplots(figsize=(7.0, 4.4), dpi=100)
     for mname, pts in curve.items():
         xs = [int(k) for k in pts]
-        ax.plot(xs, [pts[k] for k in pts], marker="o", label=labels.get(mname, mname))
+        style = ":" if mname == "oracle" else "-"
+        ax.plot(xs, [pts[k] for k in pts], marker="o", linestyle=style, label=labels.get(mname, mname))
     ax.axhline(1.71, color="grey", linestyle="--", linewidth=1, label="thesis, default expert (1.71 %)")
     ax.set_xscale("log")
     ax.set_xticks(list(CURVE_EPISODES))
@@ -293,7 +299,7 @@ def draw_curve(curve: dict[str, dict[str, float]], path: Path, n: int, seed: int
     ax.set_ylabel("policy divergence, % of 216 states (mean)")
     ax.set_title(f"IRL on {n} experts of other rewards (family seed {seed})")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="center right")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)

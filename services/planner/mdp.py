@@ -1,231 +1,39 @@
-"""The debris-sorting MDP as arrays, and a generic finite MDP container.
-
-Array conventions used throughout ``services.planner``:
-
-* ``T`` is a ``scipy.sparse.csr_matrix`` of shape ``(S * A, S)``; row
-  ``s * A + a`` is the distribution of the next state, so
-  ``T[s * A + a, s'] = T[s, a, s']`` and ``(T @ V).reshape(S, A)[s, a] =
-  E[V(s') | s, a]``.
-* ``phi[s, a, k]`` dense float: feature ``k`` of taking action ``a`` in state ``s``.
-* ``R[s, a]`` dense float: reward (``phi @ theta``).
-* ``p0[s]``: start distribution.
-* a deterministic policy is an int array ``pi[s]``; a stochastic one a float
-  array ``pi[s, a]`` whose rows sum to 1.
-
-The debris MDP is built from ``protocols.task`` (the designer transition model
-``transitions(s, a, params)``, ``features(s, a, params)`` and the state
-indexing); nothing here re-states those rules. Pure numpy/scipy, no I/O.
+"""The debris MDP as the planner uses it: the shared model of :mod:`protocols.mdp` (its names are
+re-exported here), demonstrations of an expert on it, cuts, and the ragged trajectory layout.
+Pure numpy, no I/O.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
-import scipy.sparse as sp
 
 from protocols import task
+from protocols.mdp import (
+    MDP,
+    SIGN_PRIOR,
+    debris_mdp,
+    feature_array,
+    from_dense,
+    start_distribution,
+    state_table,
+    transition_matrix,
+)
+
+__all__ = [
+    "MDP",
+    "SIGN_PRIOR",
+    "debris_mdp",
+    "feature_array",
+    "from_dense",
+    "start_distribution",
+    "state_table",
+    "transition_matrix",
+]
 
 Trajectory = Sequence[tuple[int, int]]
 """One demonstration: a sequence of ``(state_index, action_index)`` pairs."""
-
-
-@dataclass(frozen=True, eq=False)
-class MDP:
-    """A finite discounted MDP with state-action features.
-
-    ``T`` (S*A, S) CSR with row ``s*A + a`` = T[s, a, .]; ``phi[s, a, k]``;
-    ``p0[s]``; ``gamma`` in [0, 1]. Names are optional labels for actions and
-    features. Validated on construction (shapes, row sums, probabilities).
-    """
-
-    T: sp.csr_matrix
-    phi: np.ndarray
-    p0: np.ndarray
-    gamma: float
-    action_names: tuple[str, ...] = ()
-    feature_names: tuple[str, ...] = ()
-    true_weights: np.ndarray | None = None
-    states: np.ndarray | None = field(default=None, repr=False)
-    """Optional decoding table ``states[s] = state variables of s`` (S, n_vars) int."""
-    weight_bounds: tuple[tuple[float | None, float | None], ...] = ()
-    """Optional prior knowledge for IRL: ``(low, high)`` per feature weight (None: unbounded);
-    empty means every weight is free."""
-    idle_action: int | None = None
-    """Optional action that does nothing and has no features: among optimal actions a
-    learned policy prefers it (a learner indifferent between moving and not stays put)."""
-
-    def __post_init__(self) -> None:
-        phi = np.asarray(self.phi, dtype=float)
-        if phi.ndim != 3:
-            raise ValueError(f"phi must be (S, A, K), got shape {phi.shape}")
-        S, A, _ = phi.shape
-        T = sp.csr_matrix(self.T, dtype=float)
-        if T.shape != (S * A, S):
-            raise ValueError(f"T must be (S*A, S) = ({S * A}, {S}), got {T.shape}")
-        if T.nnz and T.data.min() < 0.0:
-            raise ValueError("T has negative probabilities")
-        rows = np.asarray(T.sum(axis=1)).ravel()
-        bad = np.flatnonzero(np.abs(rows - 1.0) > 1e-9)
-        if bad.size:
-            s, a = divmod(int(bad[0]), A)
-            raise ValueError(f"T[s={s}, a={a}, :] sums to {rows[bad[0]]:.6g}, not 1")
-        p0 = np.asarray(self.p0, dtype=float)
-        if p0.shape != (S,) or p0.min() < 0.0 or abs(p0.sum() - 1.0) > 1e-9:
-            raise ValueError(f"p0 must be a distribution over {S} states")
-        if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"gamma={self.gamma} is not in [0, 1]")
-        object.__setattr__(self, "T", T)
-        object.__setattr__(self, "phi", phi)
-        object.__setattr__(self, "p0", p0)
-        if self.true_weights is not None:
-            w = np.asarray(self.true_weights, dtype=float)
-            if w.shape != (phi.shape[2],):
-                raise ValueError(f"true_weights must have {phi.shape[2]} entries")
-            object.__setattr__(self, "true_weights", w)
-        if self.weight_bounds:
-            if len(self.weight_bounds) != phi.shape[2]:
-                raise ValueError(f"weight_bounds must have {phi.shape[2]} (low, high) pairs")
-            for k, (lo, hi) in enumerate(self.weight_bounds):
-                if lo is not None and hi is not None and lo > hi:
-                    raise ValueError(f"weight_bounds[{k}] = ({lo}, {hi}): low is above high")
-        if self.idle_action is not None:
-            if not 0 <= self.idle_action < A:
-                raise ValueError(f"idle_action {self.idle_action} is not an action 0..{A - 1}")
-            if phi[:, self.idle_action].any():
-                raise ValueError(f"idle_action {self.idle_action} has non-zero features")
-
-    @property
-    def n_states(self) -> int:
-        return int(self.phi.shape[0])
-
-    @property
-    def n_actions(self) -> int:
-        return int(self.phi.shape[1])
-
-    @property
-    def n_features(self) -> int:
-        return int(self.phi.shape[2])
-
-    def reward(self, theta: Sequence[float] | np.ndarray) -> np.ndarray:
-        """``R[s, a] = theta . phi[s, a]``."""
-        th = np.asarray(theta, dtype=float)
-        if th.shape != (self.n_features,):
-            raise ValueError(f"theta needs {self.n_features} entries, got shape {th.shape}")
-        r: np.ndarray = self.phi @ th
-        return r
-
-    def dense_T(self) -> np.ndarray:
-        """``T[s, a, s']`` as a dense (S, A, S) array (small MDPs only)."""
-        return np.asarray(self.T.toarray()).reshape(self.n_states, self.n_actions, self.n_states)
-
-    def with_start(self, p0: np.ndarray) -> MDP:
-        return dataclasses.replace(self, p0=p0)
-
-
-def from_dense(
-    T: np.ndarray,
-    phi: np.ndarray,
-    gamma: float,
-    p0: np.ndarray | None = None,
-    **kw: object,
-) -> MDP:
-    """An MDP from a dense ``T[s, a, s']`` (hand-built test MDPs); ``p0`` uniform by default."""
-    T = np.asarray(T, dtype=float)
-    S, A, S2 = T.shape
-    if S != S2:
-        raise ValueError(f"T must be (S, A, S), got {T.shape}")
-    if p0 is None:
-        p0 = np.full(S, 1.0 / S)
-    return MDP(sp.csr_matrix(T.reshape(S * A, S)), phi, p0, gamma, **kw)  # type: ignore[arg-type]
-
-
-# ---------------------------------------------------------------- the debris MDP
-
-
-def state_table() -> np.ndarray:
-    """``states[s] = (x, y, hand, arm, empty)`` for every single-robot state index, (216, 5) int."""
-    return np.array([task.state_of(i) for i in range(task.N_STATES)], dtype=np.int64)
-
-
-def transition_matrix(params: task.TaskParams = task.DEFAULT_PARAMS) -> sp.csr_matrix:
-    """The designer model as CSR (S*A, S): row ``s*A + a`` = ``task.transitions(s, a)``."""
-    S, A = task.N_STATES, task.N_ACTIONS
-    rows: list[int] = []
-    cols: list[int] = []
-    vals: list[float] = []
-    for s in range(S):
-        st = task.state_of(s)
-        for a in range(A):
-            for p, ns in task.transitions(st, a, params):
-                rows.append(s * A + a)
-                cols.append(task.state_index(ns))
-                vals.append(p)
-    return sp.csr_matrix((vals, (rows, cols)), shape=(S * A, S))
-
-
-def feature_array(params: task.TaskParams = task.DEFAULT_PARAMS) -> np.ndarray:
-    """``phi[s, a, k] = task.features(state_of(s), a)[k]``, (216, 8, 5) float."""
-    return np.array(
-        [[task.features(task.state_of(s), a, params) for a in range(task.N_ACTIONS)] for s in range(task.N_STATES)],
-        dtype=float,
-    )
-
-
-def start_distribution(
-    params: task.TaskParams = task.DEFAULT_PARAMS,
-    *,
-    start: Literal["robot", "uniform"] = "robot",
-    lane: int | None = None,
-) -> np.ndarray:
-    """``p0[s]``: a point mass on ``task.start_state(lane)`` (lane default: the expert's), or uniform."""
-    if start == "uniform":
-        return np.full(task.N_STATES, 1.0 / task.N_STATES)
-    if start != "robot":
-        raise ValueError(f"start={start!r}: expected 'robot' or 'uniform'")
-    p0 = np.zeros(task.N_STATES)
-    p0[task.state_index(task.start_state(params.expert_lane if lane is None else lane, params))] = 1.0
-    return p0
-
-
-SIGN_PRIOR: tuple[tuple[float | None, float | None], ...] = tuple(
-    (0.0, None) if name in ("red_in_red", "green_in_green") else (None, 0.0) for name in task.FEATURES
-)
-"""Weight bounds of the debris task's sign prior, what the designer knows of the features' meaning:
-a debris sorted into the bin of its colour is worth something (``red_in_red``, ``green_in_green``
-at least 0), into the other bin it is not (``red_in_green``, ``green_in_red`` at most 0), and every
-action but noop costs effort (``action_penalty`` at most 0). Magnitudes and ratios are left to the
-data. A demonstration cut before the expert finishes never shows it idling, so without the
-penalty's bound the data cannot tell a cost of moving from a reward for it (see
-:mod:`services.planner.irl`); the committee of :mod:`services.planner.posterior` draws its reward
-directions inside these signs."""
-
-def debris_mdp(
-    params: task.TaskParams = task.DEFAULT_PARAMS,
-    *,
-    start: Literal["robot", "uniform"] = "robot",
-    lane: int | None = None,
-    sign_prior: bool = True,
-) -> MDP:
-    """The single-robot debris MDP of DESIGN.md (216 states, 8 actions, 5 features).
-
-    ``sign_prior``: IRL may assume what the designer knows of the reward's signs
-    (:data:`SIGN_PRIOR`); noop is the idle action."""
-    return MDP(
-        T=transition_matrix(params),
-        phi=feature_array(params),
-        p0=start_distribution(params, start=start, lane=lane),
-        gamma=params.gamma,
-        action_names=task.ACTIONS,
-        feature_names=task.FEATURES,
-        true_weights=np.asarray(params.true_weights, dtype=float),
-        states=state_table(),
-        weight_bounds=SIGN_PRIOR if sign_prior else (),
-        idle_action=task.NOOP,
-    )
 
 
 # ---------------------------------------------------------------- synthetic demonstrations

@@ -12,7 +12,7 @@ Both are measured on the expert's MDP under the true reward (DESIGN.md):
   quarter of the debris MDP's states have tied optimal actions, so a plain
   argmax comparison measures tie-breaking, not learning. Reported over all
   states and over a given state set (the visited states), with the strict figure
-  (``pi_L(s) != pi*(s)``, argmax with lowest-index tie-breaking) beside it.
+  (``pi_L(s) != pi*(s)``, the expert's own choice among tied actions) beside it.
 """
 
 from __future__ import annotations
@@ -22,8 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocols.mdp import MDP, expert_policy
+
 from . import solve
-from .mdp import MDP
 
 DIVERGENCE_RTOL = 1e-6
 DIVERGENCE_ATOL = 1e-9
@@ -32,7 +33,7 @@ DIVERGENCE_ATOL = 1e-9
 @dataclass(frozen=True)
 class Truth:
     """The expert's MDP solved exactly under the true reward: ``R[s, a]``, ``V*[s]``,
-    ``Q*[s, a]``, ``policy[s]`` (optimal, lowest index among ties) and ``optimal[s, a]``."""
+    ``Q*[s, a]``, ``policy[s]`` (the expert's: optimal, its tie-break) and ``optimal[s, a]``."""
 
     R: np.ndarray
     V: np.ndarray
@@ -42,12 +43,13 @@ class Truth:
 
 
 def truth(mdp: MDP, true_weights: Sequence[float] | np.ndarray | None = None) -> Truth:
-    """Solve ``mdp`` exactly under ``true_weights`` (default ``mdp.true_weights``)."""
+    """Solve ``mdp`` exactly under ``true_weights`` (default ``mdp.true_weights``); ``policy`` is the
+    one the expert plays (:func:`protocols.mdp.expert_policy`: its tie-break among optimal actions)."""
     w = mdp.true_weights if true_weights is None else np.asarray(true_weights, dtype=float)
     if w is None:
         raise ValueError("no true weights: pass true_weights or build the MDP with them")
     R = mdp.reward(w)
-    best = solve.optimal_solution(mdp.T, R, mdp.gamma)
+    best = expert_policy(mdp, w)
     V = solve.policy_evaluation(mdp.T, R, mdp.gamma, best.policy) if mdp.gamma < 1.0 else best.V
     Q = solve.q_values(mdp.T, R, mdp.gamma, V)
     mask = solve.optimal_action_mask(Q, rtol=DIVERGENCE_RTOL, atol=DIVERGENCE_ATOL)
