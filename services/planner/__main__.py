@@ -40,7 +40,7 @@ from protocols.service import EXIT_OK, EXIT_USAGE, run_service, service_parser
 from protocols.task import FEATURES, N_FEATURES, TaskParams, action_index, state_index
 
 from ..jsonout import finite
-from . import bayes, measures, pipeline
+from . import bayes, measures, pipeline, posterior
 from .best_response import InteractionConfig
 from .irl import TrajectoryError
 from .mdp import MDP, cut_to_debris, debris_mdp
@@ -92,6 +92,8 @@ class Planner:
         (key,) = self.subscriptions
         self.node.subscribe(key, m.Trajectory, self.on_trajectory)
         self.node.queryable(k.planner_request, m.PlannerRequest, self.on_request)
+        # the IRL committee depends on the MDP only: build it now, not in the first trial's IRL
+        threading.Thread(target=posterior.committee_for, args=(self.mdp,), name="committee", daemon=True).start()
 
     # ------------------------------------------------------------ inputs
 

@@ -35,6 +35,7 @@ so it is built once per MDP and reused for every IRL run on it.
 from __future__ import annotations
 
 import hashlib
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -200,6 +201,7 @@ def default_prior(mdp: MDP, *, size: int = DEFAULT_SIZE, seed: int = 0) -> Prior
 
 
 _CACHE: dict[str, Committee] = {}
+_CACHE_LOCK = threading.Lock()
 
 
 def _key(mdp: MDP, prior: Prior) -> str:
@@ -216,10 +218,11 @@ def committee_for(mdp: MDP, prior: Prior | None = None) -> Committee:
     process for each (MDP, prior) and then reused: it depends on no demonstration."""
     pr = default_prior(mdp) if prior is None else prior
     key = _key(mdp, pr)
-    com = _CACHE.get(key)
-    if com is None:
-        com = build_committee(mdp, draw_prior(pr))
-        _CACHE[key] = com
+    with _CACHE_LOCK:  # one build per key, whichever thread asks first
+        com = _CACHE.get(key)
+        if com is None:
+            com = build_committee(mdp, draw_prior(pr))
+            _CACHE[key] = com
     return com
 
 
