@@ -12,6 +12,14 @@ toward its station and does nothing with the arm extended; extend / close set
 the arm; pickup needs the pickup row, an extended arm, an empty hand and a
 ball on the table; drop needs an extended arm and a held ball; noop waits.
 An action whose precondition fails ends ``failed`` at once, without motion.
+
+A drop at a bin station row opens the gripper where the arm is (above the
+bin). A drop anywhere else *discards* the ball, as the MDP says (the debris
+leaves the task): the arm first swings to a discard pose over the floor
+beside the robot's own lane, on the side away from the station islands, so
+the ball lands on the floor clear of the table, the islands and the lanes. A
+base facing the islands (the pickup row) turns in place to face along its
+lane for it and back after it (:class:`Discard`).
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from protocols.messages import DebrisInfo, WorldInfo
 
 from .arm import ArmModel, IkResult, JointTrajectory
 from .base_planner import PlanResult
+from .geometry import wrap_angle
 from .pursuit import AlignConfig, Aligner, PurePursuit, PursuitConfig
 
 Pose = tuple[float, float, float]
@@ -88,6 +97,20 @@ class SkillConfig:
     grasp_wait: float = 1.5
     release_wait: float = 2.0
     drop_settle: float = 0.3
+    discard_height: float = 0.44
+    """gripper_center above the floor when discarding (near the shoulder's height: the arm's longest
+    reach)."""
+    discard_gap: float = 0.10
+    """A discarded ball's centre lands at least robot radius + this from the lane's centre line (m)."""
+    discard_reach: float = 0.20
+    """Widest gap tried (m): the discard point is the farthest from the lane the arm reaches, in 1 cm
+    steps down to ``discard_gap``."""
+    discard_spacing: float = 0.08
+    """Centre distance kept from every ball already on the floor (m), so that a discarded ball
+    never lands on another and rolls off it."""
+    discard_turn: float = 0.35
+    """A robot heading more than this (rad) off its lane first turns in place to face along the lane
+    (at a station row it faces the islands, and the pan joint cannot point the arm behind it)."""
     noop_s: float = 0.5
     retry_s: float = 1.0
     """Wait before deciding again after an action failed at once (a precondition)."""
@@ -495,12 +518,189 @@ class Drop(Skill):
         return (cmd, RUNNING)
 
 
+class Discard(Skill):
+    """A drop away from a bin: the ball goes onto the floor beside the robot's lane.
+
+    Phases: ``clear`` (the arm, gripper shut, swings to the carry pose: the discard pose of the
+    base's discard heading), ``turn`` (only when the base does not face along its lane - at a
+    station row it faces the islands: it turns in place to ``heading``; the arm then points out of
+    the lane), ``reach`` (IK of the discard point again from the pose the turn ended at),
+    ``open`` (until the ball is released), ``settle``, and ``return`` (turn back to ``home``, so
+    that a following pickup or extend starts from the pose it would have had). The arm stays
+    extended throughout (every target has the shoulder lift past ``ARM_EXTENDED_LIFT``) and ends
+    at the discard pose until a ``close``.
+    """
+
+    action = "drop"
+
+    def __init__(
+        self,
+        ctx: RobotContext,
+        obs: Obs,
+        point: tuple[float, float, float],
+        carry: IkResult,
+        home: Pose,
+        heading: float,
+    ) -> None:
+        super().__init__(ctx, obs)
+        c = ctx.config
+        self.ball = obs.held
+        self.point = point
+        """The release point (world frame)."""
+        self.home = home
+        self.turn = abs(wrap_angle(heading - obs.pose[2])) > c.discard_turn
+        self.heading = heading
+        self.detail = f"ball {obs.held}: discard at ({point[0]:.2f}, {point[1]:.2f})" + (
+            f" after turning to {math.degrees(heading):.0f} deg" if self.turn else ""
+        )
+        self.phase = "clear"
+        self.target = carry.q
+        self.traj = JointTrajectory.between(obs.joints[:4], self.target, obs.t, c.joint_speed)
+        self.aligner = Aligner((home[0], home[1], heading), c.align)
+        self.limit = self.traj.duration + 3 * c.arm_limit + c.drop_limit
+        self._t_phase = obs.t
+        self._released_t: float | None = None
+
+    def _arm(self, obs: Obs, target: tuple[float, ...]) -> None:
+        self.target = target
+        self.traj = JointTrajectory.between(obs.joints[:4], target, obs.t, self.ctx.config.joint_speed)
+
+    def step(self, obs: Obs) -> tuple[Cmd, str]:
+        c = self.ctx.config
+        if obs.t - self.t0 > self.limit:
+            return self._fail(f"time limit {self.limit:.1f} s ({self.phase}, ball {self.ball})")
+        if obs.held < 0 and self._released_t is None:
+            self._released_t = obs.t
+            if self.phase != "open":
+                self.detail = f"ball {self.ball} lost ({self.phase})"
+            self.phase = "settle"
+        arm = self.traj.at(obs.t + self.ctx.info.control_dt)
+        arrived = self.traj.finished(obs.t) and _near(obs.joints, self.target, c.joint_tolerance)
+        v = w = 0.0
+        if self.phase == "clear" and arrived:
+            self.phase = "turn" if self.turn else "reach"
+        if self.phase == "turn":
+            v, w, done = self.aligner.step(*obs.pose)
+            if not done:
+                return (Cmd(v=v, w=w, arm=arm, gripper=0.0), RUNNING)
+            v = w = 0.0
+            rx, ry, rz = to_robot_frame(obs.pose, self.point)
+            ik = self.ctx.arm.ik((rx, ry, rz), min_lift=task.ARM_EXTENDED_LIFT + 0.05, seeds=[self.target])
+            if ik.ok:
+                self._arm(obs, ik.q)
+                arm = self.traj.at(obs.t + self.ctx.info.control_dt)
+            self.phase = "reach"
+            return (Cmd(arm=arm, gripper=0.0), RUNNING)
+        if self.phase == "reach" and arrived:
+            self.phase, self._t_phase = "open", obs.t
+        if self.phase in ("clear", "reach"):
+            return (Cmd(arm=arm, gripper=0.0), RUNNING)
+        if self.phase == "open":
+            if obs.t - self._t_phase > c.release_wait:
+                return self._fail(f"ball {self.ball} not released within {c.release_wait:g} s")
+            return (Cmd(arm=arm, gripper=1.0), RUNNING)
+        if self.phase == "settle":
+            assert self._released_t is not None
+            if obs.t - self._released_t < c.drop_settle:
+                return (Cmd(arm=arm, gripper=1.0), RUNNING)
+            if not self.turn:
+                return (Cmd(arm=arm, gripper=1.0), SUCCEEDED)
+            self.phase = "return"
+            self.aligner = Aligner(self.home, c.align)
+        v, w, done = self.aligner.step(*obs.pose)
+        if done:
+            return (Cmd(arm=arm, gripper=1.0), SUCCEEDED)
+        return (Cmd(v=v, w=w, arm=arm, gripper=1.0), RUNNING)
+
+
+def to_world_frame(pose: Pose, p: Sequence[float]) -> tuple[float, float, float]:
+    """Point ``p`` of the frame of a base at ``pose`` in the world (z unchanged)."""
+    x, y, yaw = pose
+    c, s = math.cos(yaw), math.sin(yaw)
+    return (x + c * float(p[0]) - s * float(p[1]), y + s * float(p[0]) + c * float(p[1]), float(p[2]))
+
+
+DISCARD_ALONG = tuple(sorted((0.02 * k for k in range(-20, 21)), key=lambda d: (abs(d), -d)))
+"""Offsets along the lane (m) from the arm's pan axis tried for the discard point, nearest first."""
+
+
+def _in_box(info: WorldInfo, x: float, y: float, margin: float) -> bool:
+    for b in info.obstacles:
+        c, s = math.cos(b.yaw), math.sin(b.yaw)
+        dx, dy = x - b.x, y - b.y
+        if abs(c * dx + s * dy) <= b.hx + margin and abs(-s * dx + c * dy) <= b.hy + margin:
+            return True
+    return False
+
+
+def discard_point(
+    ctx: RobotContext, pose: Pose, debris: Sequence[DebrisInfo]
+) -> tuple[tuple[float, float, float], IkResult] | None:
+    """Where a base at ``pose`` discards a ball, and the IK of it; None if nowhere in reach.
+
+    A point ``discard_height`` above the floor beside the robot's lane, on the side away from
+    the station islands (the arena's outer side, where no robot drives: east of the expert's
+    lane 3 the wall, west of the learner's lane 2 the unused lane 1), as far from the lane as
+    the arm reaches - from ``discard_reach`` down to ``discard_gap`` beyond the robot's radius -,
+    ``discard_spacing`` from every ball already on the floor and clear of every box of the map.
+    """
+    c = ctx.config
+    lane_x = ctx.info.lane_x[ctx.lane - 1]
+    away = 1.0 if lane_x > ctx.grid.station_x else -1.0
+    radius = next((r.radius for r in ctx.info.robots if r.name == ctx.name), 0.0)
+    pan_lo, pan_hi = (float(v) for v in ctx.arm.limits[0])
+    # the pan axis (arm straight up) and the arm's horizontal reach from it (lifted level)
+    axis = ctx.arm.fk((0.0, 0.0, 0.0, 0.0))
+    level = ctx.arm.fk((0.0, math.pi / 2, 0.0, 0.0))
+    reach = math.hypot(float(level[0] - axis[0]), float(level[1] - axis[1])) - 0.01
+    ax, ay, _ = to_world_frame(pose, (float(axis[0]), float(axis[1]), 0.0))
+    floor = [(d.x, d.y) for d in debris if d.where == "floor"]
+    min_lift = task.ARM_EXTENDED_LIFT + 0.05
+    z = c.discard_height
+    n = max(round((c.discard_reach - c.discard_gap) / 0.01), 0)
+    for k in range(n + 1):
+        x = lane_x + away * (radius + max(c.discard_reach - 0.01 * k, c.discard_gap))
+        for dy in DISCARD_ALONG:
+            y = ay + dy
+            if math.hypot(x - ax, y - ay) > reach or _in_box(ctx.info, x, y, 0.05):
+                continue
+            if any(math.hypot(x - fx, y - fy) < c.discard_spacing for fx, fy in floor):
+                continue
+            rx, ry, rz = to_robot_frame(pose, (x, y, z))
+            pan = math.atan2(ry - float(axis[1]), rx - float(axis[0]))
+            if not pan_lo + 0.02 <= pan <= pan_hi - 0.02:
+                continue
+            ik = ctx.arm.ik((rx, ry, rz), min_lift=min_lift, seeds=[(pan, 1.2, 0.3, 0.3)])
+            if ik.ok:
+                return ((x, y, z), ik)
+    return None
+
+
 def make_drop(ctx: RobotContext, obs: Obs) -> Skill:
+    """Drop: at a bin station row open where the arm is (above the bin); elsewhere discard the
+    ball onto the floor beside the lane (:class:`Discard`), or, should no discard point be in
+    reach, open where the arm is."""
     if task.arm_state(obs.joints) != task.ARM_EXTENDED:
         return Failed(ctx, obs, "drop", "arm not extended")
     if obs.held < 0:
         return Failed(ctx, obs, "drop", "hand empty")
-    return Drop(ctx, obs)
+    row = ctx.grid.row_of(obs.pose[1])
+    p = ctx.params
+    if row in (p.red_row, p.green_row):
+        return Drop(ctx, obs)
+    yaw = obs.pose[2]
+    home: Pose = station_goal(ctx, row) if row == p.pickup_row else obs.pose
+    # face along the lane (the nearer way, north on a tie): the arm then reaches out of the lane
+    headings = sorted((math.pi / 2, -math.pi / 2), key=lambda h: (round(abs(wrap_angle(h - yaw)), 6), -h))
+    for h in headings:
+        turn = abs(wrap_angle(h - yaw)) > ctx.config.discard_turn
+        base: Pose = (home[0], home[1], h) if turn else obs.pose
+        found = discard_point(ctx, base, obs.debris)
+        if found is not None:
+            return Discard(ctx, obs, found[0], found[1], home, h if turn else yaw)
+    drop = Drop(ctx, obs)
+    drop.detail += ": no discard point in reach, released where the arm is"
+    return drop
 
 
 def make_skill(ctx: RobotContext, obs: Obs, action: int) -> Skill:
