@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -229,6 +230,34 @@ def test_recorder_process_records_toy_publishers_in_order(spawn: Spawn, hub: Set
     assert 190 <= min(sizes) and max(sizes) <= 210  # --size 200
     info = scan(out)
     assert info.finished and info.metadata["apprentice.stats"]["received"] == "3300"
+
+
+def test_recorder_budgets_count_what_they_do_not_write(spawn: Spawn, hub: Settings, tmp_path: Path) -> None:
+    """Issue 12: 10 MB messages (an attacker's) are not written, and once the total budget is spent
+    nothing more is; both are counted per key, and what was within budget is intact."""
+    out = tmp_path / "budget.mcap"
+    with Node("test", hub) as node:
+        rec = start_recorder(spawn, hub, node, out, "rec3", "--max-message-mb", "1", "--max-total-mb", "0.05")
+        small = node.publisher(node.keys.toy("small"))
+        big = node.publisher(node.keys.toy("big"))
+        assert wait_for(lambda: small.matching and big.matching, timeout=20)
+        for _ in range(3):
+            big.put_raw(b"\x00" * 10_000_000)
+        for i in range(400):  # ~150 bytes each: the 50 kB total budget is spent after about 330
+            small.put(tele(i, label="x" * 40))
+        time.sleep(1.5)  # let the last ones arrive
+        assert procs.stop(rec) == 0
+    s = recorder_json(tmp_path / "rec3.log")
+    k_small, k_big = node.keys.toy("small"), node.keys.toy("big")
+    assert s["keys"][k_big]["over_budget"] == 3 and s["over_budget_by_reason"]["message"] == 3
+    written = list(iter_messages(out))
+    assert all(m.key == k_small for m in written)
+    total = sum(len(m.data) for m in written)
+    assert 0 < total <= 50_000 and len(written) < 400
+    assert s["keys"][k_small]["over_budget"] == 400 - len(written) == s["over_budget_by_reason"]["total"]
+    seqs = [decode(m.data, Telemetry, key=m.key)[0].seq for m in written]
+    assert seqs == list(range(len(written)))  # the first ones, in order, nothing torn
+    assert out.stat().st_size < 1_000_000
 
 
 def test_key_filter_include_exclude_and_overlap() -> None:

@@ -85,6 +85,9 @@ class Ledger:
     def __init__(self) -> None:
         self.streams: dict[tuple[str, str], StreamStats] = {}
         self.malformed: Counter[str] = Counter()
+        self.over_budget: Counter[tuple[str, str]] = Counter()
+        """Messages not written, per (key, reason): ``message`` (larger than the per-message budget)
+        or ``total`` (the recording's total budget was spent)."""
 
     def observe(self, key: str, src: str, seq: int) -> None:
         st = self.streams.get((key, src))
@@ -120,6 +123,9 @@ class Ledger:
         for key, n in self.malformed.items():
             row = out.setdefault(key, {"publishers": 0, "received": 0, "missing": 0, "out_of_order": 0, "malformed": 0})
             row["malformed"] = n
+        for (key, _reason), n in self.over_budget.items():
+            row = out.setdefault(key, {"publishers": 0, "received": 0, "missing": 0, "out_of_order": 0, "malformed": 0})
+            row["over_budget"] = row.get("over_budget", 0) + n
         return dict(sorted(out.items()))
 
     def as_dict(self) -> dict[str, Any]:
@@ -127,6 +133,10 @@ class Ledger:
             "received": self.received,
             "missing": self.missing,
             "malformed": sum(self.malformed.values()),
+            "over_budget": sum(self.over_budget.values()),
+            "over_budget_by_reason": {
+                r: sum(n for (_k, why), n in self.over_budget.items() if why == r) for r in ("message", "total")
+            },
             "keys": self.per_key(),
             "streams": [{"key": k, "src": s, **st.__dict__} for (k, s), st in sorted(self.streams.items())],
         }
@@ -269,6 +279,13 @@ class McapSink:
 _STOP = object()
 
 
+def _next(q: queue.SimpleQueue[Any]) -> Any:
+    try:
+        return q.get_nowait()
+    except queue.Empty:
+        return None
+
+
 class Recorder:
     """Subscribes raw to the include expressions and writes every accepted sample to a sink."""
 
@@ -281,7 +298,12 @@ class Recorder:
         *,
         flush_s: float = FLUSH_S,
         on_failure: Callable[[BaseException], None] | None = None,
+        max_message_bytes: int = 0,
+        max_total_bytes: int = 0,
     ) -> None:
+        """``max_message_bytes`` / ``max_total_bytes`` > 0: budgets. A payload larger than the first,
+        or one that would take the payload bytes written past the second, is not written (nor
+        queued): it is counted per key in ``ledger.over_budget``."""
         if not keys.include:
             raise ValueError("a Recorder needs at least one include expression")
         self.node = node
@@ -290,6 +312,9 @@ class Recorder:
         self.keys = keys
         self.flush_s = flush_s
         self.on_failure = on_failure
+        self.max_message_bytes = max_message_bytes
+        self.max_total_bytes = max_total_bytes
+        self.payload_bytes = 0
         self.failed: BaseException | None = None
         self.max_backlog = 0
         self.started_ns = 0
@@ -306,6 +331,8 @@ class Recorder:
         now = time.time_ns
         keys = self.keys
         PUT = zenoh.SampleKind.PUT
+        over = self.ledger.over_budget
+        max_message = self.max_message_bytes
 
         def on_sample(sample: zenoh.Sample) -> None:
             t = now()
@@ -317,7 +344,11 @@ class Recorder:
                 ok = keys(key) and keys.first_include(key) == index
                 accept[key] = ok
             if ok:
-                put((t, key, sample.payload.to_bytes()))
+                payload = sample.payload.to_bytes()
+                if max_message and len(payload) > max_message:
+                    over[(key, "message")] += 1
+                    return
+                put((t, key, payload))
 
         return on_sample
 
@@ -373,6 +404,12 @@ class Recorder:
                     sink.flush()
                     return
                 t, key, payload = item
+                if self.max_total_bytes and self.payload_bytes + len(payload) > self.max_total_bytes:
+                    ledger.over_budget[(key, "total")] += 1
+                    item = None if n + 1 >= 512 else _next(q)
+                    n += 1
+                    continue
+                self.payload_bytes += len(payload)
                 try:
                     header: Header | None = decode_header(payload, key=key)
                 except ProtocolError as e:

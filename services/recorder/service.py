@@ -55,6 +55,11 @@ def metadata_arg(text: str) -> tuple[str, dict[str, str]]:
 
 
 RESERVED_METADATA = ("apprentice.recording", "apprentice.stats")
+MAX_MESSAGE_MB = 4.0
+"""Budget of one message: the largest message of a run (a best-response policy, a long
+trajectory) is well under 1 MB."""
+MAX_TOTAL_MB = 4096.0
+"""Budget of a recording's payloads: a 100-trial run records about 100 MB."""
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -96,6 +101,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also write an MCAP metadata record NAME with the JSON object's entries (repeatable; in every "
         "file of a split recording), e.g. 'apprentice.run={\"seed\": 0}'",
     )
+    p.add_argument(
+        "--max-message-mb",
+        type=_positive(float, "--max-message-mb"),
+        default=MAX_MESSAGE_MB,
+        metavar="MB",
+        help=f"do not write a message larger than this; count it per key (default {MAX_MESSAGE_MB:g} MB)",
+    )
+    p.add_argument(
+        "--max-total-mb",
+        type=_positive(float, "--max-total-mb"),
+        default=MAX_TOTAL_MB,
+        metavar="MB",
+        help="stop writing messages once their payloads reach this many MB; count the rest per key"
+        f" (default {MAX_TOTAL_MB:g} MB)",
+    )
     p.add_argument("--json", action="store_true", help="print the exit summary as one JSON object")
     add_session_arguments(p)
     p.add_argument("--name", help="service name (liveliness token, log prefix)")
@@ -132,7 +152,16 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         split_ns=int((args.split_duration or 0) * 1e9),
         ledger=ledger,
     )
-    rec = Recorder(node, sink, ledger, keys, flush_s=args.flush_interval, on_failure=lambda _e: stop.set())
+    rec = Recorder(
+        node,
+        sink,
+        ledger,
+        keys,
+        flush_s=args.flush_interval,
+        on_failure=lambda _e: stop.set(),
+        max_message_bytes=int(args.max_message_mb * 1e6),
+        max_total_bytes=int(args.max_total_mb * 1e6),
+    )
     rec.start()
     node.ready()
     node.log.info("recording %s to %s", " ".join(include), sink.files[0])
@@ -164,10 +193,18 @@ def format_summary(s: dict[str, Any]) -> str:
     lines.append(head)
     for k, r in rows.items():
         extra = f"  ({r['out_of_order']} out of order)" if r["out_of_order"] else ""
+        if r.get("over_budget"):
+            extra += f"  ({r['over_budget']} over budget, not written)"
         lines.append(
             f"  {k:<{width}}  {r['publishers']:>4}  {r['received']:>9}  {r['missing']:>8}  {r['malformed']:>9}{extra}"
         )
     lines.append(f"  {'total':<{width}}  {'':>4}  {s['received']:>9}  {s['missing']:>8}  {s['malformed']:>9}")
+    if s.get("over_budget"):
+        why = s.get("over_budget_by_reason", {})
+        lines.append(
+            f"  over budget, not written: {s['over_budget']} ({why.get('message', 0)} too large,"
+            f" {why.get('total', 0)} past the total budget)"
+        )
     if s.get("failed"):
         lines.append(f"  writing failed: {s['failed']}")
     return "\n".join(lines)
