@@ -10,11 +10,12 @@ infinity), and its greedy policy there is a guess with a systematic bias. This m
 that guess by a vote:
 
 * **prior**: reward directions ``u`` over the features, drawn once per MDP (:func:`draw_prior`):
-  each weight's sign is the designer's (:data:`services.planner.mdp.SORT_SIGNS`: a sort into the
-  right bin is worth something, into the wrong bin costs, every action but noop costs effort),
-  its magnitude log-uniform over ``magnitude_decades`` decades - no scale, no ratio between the
-  weights, is preferred. Only directions matter: an optimal policy does not change when the
-  reward is scaled.
+  each weight's sign is the designer's (``MDP.weight_bounds``; for the debris task
+  :data:`protocols.mdp.SIGN_PRIOR`: a sort into the right bin is worth something, into the wrong
+  bin costs, every action but noop costs effort), its magnitude ``|N(0, 1)|``, so the directions
+  are uniform on the part of the sphere the signs allow - no scale, no ratio between the weights,
+  is preferred (:func:`default_prior`; ``kind="loguniform"`` and ``"box"`` exist for comparison).
+  Only directions matter: an optimal policy does not change when the reward is scaled.
 * **committee** (:func:`build_committee`): each direction's optimal-action mask
   ``optimal[k, s, a]``, solved exactly. Many directions share one optimal policy: a direction
   ``u`` lies in the cone of a policy ``pi`` already solved when ``pi`` is greedy for
@@ -38,6 +39,7 @@ import hashlib
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -48,19 +50,20 @@ from .mdp import MDP
 
 DEFAULT_SIZE = 4000
 """Committee members by default: the posterior shares are means over the members that explain the
-demonstrations, so more members resolve them finer (about 1 s to build at 4000 on the debris MDP)."""
+demonstrations, so more members resolve them finer (about 2 s to build at 4000 on the debris MDP)."""
 
 
 @dataclass(frozen=True)
 class Prior:
-    """Reward directions: ``signs[k]`` in {-1, 0, +1} (0: either sign), magnitudes log-uniform
-    over ``magnitude_decades`` decades; ``size`` draws from ``seed``."""
+    """Reward directions: ``signs[k]`` in {-1, 0, +1} (0: either sign); magnitudes ``|N(0, 1)|``
+    (``kind="gaussian"``), log-uniform over ``magnitude_decades`` decades (``"loguniform"``), or
+    uniform in the box ``low``..``high`` (``"box"``, signs unused); ``size`` draws from ``seed``."""
 
     signs: tuple[float, ...]
     size: int = DEFAULT_SIZE
     magnitude_decades: float = 3.0
     seed: int = 0
-    kind: str = "loguniform"
+    kind: Literal["gaussian", "loguniform", "box"] = "gaussian"
     low: tuple[float, ...] = ()
     high: tuple[float, ...] = ()
 
@@ -197,7 +200,7 @@ def prior_signs(mdp: MDP) -> tuple[float, ...]:
 def default_prior(mdp: MDP, *, size: int = DEFAULT_SIZE, seed: int = 0) -> Prior:
     """The prior this project uses: the MDP's stated signs, Gaussian magnitudes (directions uniform
     on the part of the sphere those signs allow: no scale and no ratio between weights preferred)."""
-    return Prior(prior_signs(mdp), size=size, seed=seed, kind="gaussian")
+    return Prior(prior_signs(mdp), size=size, seed=seed)
 
 
 _CACHE: dict[str, Committee] = {}
