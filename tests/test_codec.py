@@ -13,9 +13,11 @@ import json
 import math
 import typing
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import msgpack
+import msgspec
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -421,3 +423,41 @@ def test_typed_decoder_refuses_other_types_versions_and_sizes_like_decode() -> N
         assert str(err.value) == str(ref.value) and words in str(err.value), err.value
     with pytest.raises(TypeError):
         decoder(int)
+
+
+# ------------------------------------------------------------------ the compatibility contract
+
+WIRE_V1 = Path(__file__).parent / "data" / "wire_v1.msgpack-list"
+
+
+def _plain(a: Any) -> Any:
+    """A decoded message as plain data, NaN made comparable (NaN != NaN)."""
+    if isinstance(a, float) and math.isnan(a):
+        return "NaN"
+    if isinstance(a, (list, tuple)):
+        return [_plain(x) for x in a]
+    if isinstance(a, dict):
+        return {k: _plain(v) for k, v in a.items()}
+    return a
+
+
+def test_wire_v1_recording_decodes() -> None:
+    """Payloads written by the codec before it became one msgspec declaration per type (one
+    message of every type, and the older shape without defaulted fields; see
+    tests/data/make_wire_v1.py) decode to the same fields, with the same header, forever."""
+    pairs = msgpack.unpackb(WIRE_V1.read_bytes())
+    seen = set()
+    for payload, expected in pairs:
+        raw = msgpack.unpackb(payload)
+        cls = next(c for c in ALL_TYPES if c.SCHEMA == raw["_schema"])  # type: ignore[attr-defined]
+        seen.add(cls)
+        header, msg = decode(payload, cls, key="k")
+        assert (header.schema, header.version, header.seq, header.stamp_ns, header.src) == (
+            raw["_schema"], raw["_v"], raw["_seq"], raw["_stamp"], raw["_src"],
+        )  # fmt: skip
+        got = msgspec.to_builtins(msg, builtin_types=(bytes,))
+        assert _plain(got) == _plain(expected), cls
+        typed_header, typed = decoder(cls)(payload, "k")  # the subscribers' decoder
+        assert typed_header == header and _plain(msgspec.to_builtins(typed, builtin_types=(bytes,))) == _plain(got)
+        assert decode_header(payload) == header
+    assert seen == set(ALL_TYPES)
