@@ -18,6 +18,7 @@ from protocols.session import add_arguments as add_zenoh_arguments
 from protocols.session import settings_from_args
 from protocols.task import FEATURES, TRUE_WEIGHTS, format_weights, parse_weights
 
+from ..observer.watch import IDLE_AFTER
 from ..planner.pipeline import default_tie
 from .experiment import ExperimentError, RunConfig, run_experiment
 
@@ -69,6 +70,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--expert-limit", type=float, default=1200.0, help="sim-s limit of an expert phase")
     p.add_argument("--team-limit", type=float, default=900.0, help="sim-s limit of a team phase")
     p.add_argument("--wall-limit", type=float, default=600.0, help="wall-s limit of any phase")
+    p.add_argument(
+        "--idle-end",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="a phase ends 'idle' when no robot has started a non-noop skill for S sim s while debris are left "
+        "(an expert that stops early); metrics.json says how each phase ended. Must exceed the observer's "
+        f"idle time ({IDLE_AFTER:g} s), so the observer ends the expert's trajectory 'idle' (a whole "
+        "demonstration) before the phase ends",
+    )
     p.add_argument("--hub", default="tcp/127.0.0.1:7447", help="endpoint the run's services meet at")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print metrics.json to stdout at the end")
@@ -88,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--stacks must be in 1..8")
     if args.workers < 1:
         raise UsageError("--workers must be >= 1")
+    if not args.idle_end > IDLE_AFTER:
+        raise UsageError(f"--idle-end must exceed the observer's idle time ({IDLE_AFTER:g} s), got {args.idle_end:g}")
     if args.out.exists() and not args.out.is_dir():
         raise UsageError(f"--out {args.out}: exists and is not a directory")
     try:
@@ -109,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
         expert_limit_s=args.expert_limit,
         team_limit_s=args.team_limit,
         wall_limit_s=args.wall_limit,
+        idle_end_s=args.idle_end,
         control_dt=args.control_dt,
         physics_dt=args.physics_dt,
         stacks=args.stacks,
@@ -136,13 +150,20 @@ def summarise(metrics: dict, out: Path) -> None:  # type: ignore[type-arg]
     print(f"  expert's weights: {format_weights(metrics['expert_weights'])} ({','.join(FEATURES)})")
     print(
         f"  expert alone: sorted {exp['sorted_correct']} of {n}; sim time {[round(t) for t in exp['sim_time_s']]} s;"
-        f" RTF {[round(r, 1) for r in exp['rtf']]}"
+        f" RTF {[round(r, 1) for r in exp['rtf']]}; ended {exp.get('ended', [])}"
     )
     if "team" in metrics:
         team, irl = metrics["team"], metrics["irl"]
         print(f"  IRL: divergence {irl['policy_divergence_pct']} %, ILE {irl['ile']}")
         print(
             f"  team: sorted {team['sorted_correct']} of {n}; sim time {[round(t) for t in team['sim_time_s']]} s;"
-            f" collisions {team['collisions']}; disasters {team['disasters']}"
+            f" collisions {team['collisions']}; disasters {team['disasters']}; ended {team.get('ended', [])}"
         )
+        if "return" in team and "return" in exp:
+            print(
+                f"  by the expert's reward: return alone {[round(x, 1) for x in exp['return']]}, in the team "
+                f"{[round(x, 1) for x in team['return']]}; valued/penalised sorts alone "
+                f"{exp['valued_sorts']}/{exp['penalised_sorts']}, team {team['valued_sorts']}/"
+                f"{team['penalised_sorts']}; penalised by the learner {team['penalised_by_learner']}"
+            )
     print(f"  report: {out / 'report.md'}")

@@ -7,7 +7,11 @@ drives every trial over Zenoh only:
 
 1. reset (seed + trial) with the expert active and the learner parked; the
    expert sorts while the observer watches; the phase ends when every debris
-   is accounted for (bin or floor), at a hard lock, or at the sim-time limit;
+   is accounted for (bin or floor) with table and hands clear (``done``), when
+   no robot has started a non-noop skill for ``idle_end_s`` sim s with debris
+   left (``idle``: an expert that stops early; the observer, idle after 20 s,
+   has ended its trajectory ``idle`` by then), at a hard lock, or at the
+   sim-time limit;
 2. IRL on the observer's trajectory (and again cut to 5 debris, for table 4.1),
    by the planner, which never knows the expert's weights; the orchestrator
    scores what it learned against them (:meth:`Experiment.score`);
@@ -18,6 +22,11 @@ drives every trial over Zenoh only:
 
 It writes ``metrics.json`` (DESIGN.md's fields and more), ``report.md`` with
 the figures, and ``recording.mcap`` in the output directory.
+
+Each phase is also measured in the expert's own terms (:func:`expert_terms`): every sort and
+floor drop is attributed to the robot that released it and valued by the run's expert weights,
+so that an expert that discards a colour, or stops early, is judged by what it wants, not by
+``sorted_correct``.
 
 The expert's reward weights (``RunConfig.expert_weights``) are an input of the
 run, private to the expert: they reach the expert controller on its command
@@ -50,7 +59,7 @@ from ..jsonout import finite
 from ..launcher import Launcher, LaunchFailed, manifest_from_dict
 from ..planner import measures
 from ..planner.mdp import MDP, debris_mdp
-from .monitor import PhaseMonitor, PhaseResult
+from .monitor import PhaseMonitor, PhaseResult, Sort
 
 log = logging.getLogger("apprentice.run")
 
@@ -105,6 +114,10 @@ class RunConfig:
     phase_bars: bool = True
     expert_weights: tuple[float, ...] = TRUE_WEIGHTS
     """The expert's reward weights over protocols.task.FEATURES (only the expert and the evaluation know them)."""
+    idle_end_s: float = 30.0
+    """A phase ends ``idle`` when no robot has started a non-noop skill for this many sim s with debris
+    left. Must exceed the observer's ``--idle-after`` (20 s), so that the observer ends the expert's
+    trajectory ``idle`` (a whole demonstration) before the phase's end would close it as a window."""
 
     @property
     def team(self) -> bool:
@@ -205,6 +218,8 @@ class TrialRecord:
     wall_s: float = 0.0
     observer_match_pct: float = float("nan")
     """How many of the expert's succeeded skills (its own log) the observer inferred, in order (%)."""
+    expert_weights: tuple[float, ...] = TRUE_WEIGHTS
+    """The run's expert weights, which the trial's phases are valued by (the evaluation)."""
 
 
 class Experiment:
@@ -274,7 +289,8 @@ class Experiment:
     # ------------------------------------------------------------ phases
 
     def run_phase(self, trial: int, name: str, episode: int, limit_s: float) -> PhaseResult:
-        """Run the clock until every debris is accounted for, a hard lock, or the limits."""
+        """Run the clock until every debris is accounted for, the robots idle with debris left, a
+        hard lock, or the limits; ``ended`` says which."""
         n = self.cfg.n_debris
         self.monitor.begin(episode)
         self.phase(trial, name, "started", episode)
@@ -290,8 +306,12 @@ class Experiment:
         deadline = time.monotonic() + self.cfg.wall_limit_s
         last = 0
 
-        def done(r: PhaseResult) -> bool:
-            return r.hard_lock or (r.accounted >= n and r.table_clear) or r.clock_s >= limit_s
+        idle_s = self.cfg.idle_end_s
+        why = [""]
+
+        def done(r: PhaseResult) -> bool:  # under the monitor's lock: why it ended is what held then
+            why[0] = phase_end(r, n, idle_s, limit_s)
+            return bool(why[0])
 
         while True:
             finished = self.monitor.wait(done, timeout=0.5)
@@ -306,13 +326,18 @@ class Experiment:
                 r.timed_out = True
                 log.warning("trial %d %s: wall-time limit %.0f s reached", trial, name, self.cfg.wall_limit_s)
                 break
-        if finished and r.accounted >= n and not r.hard_lock and self.cfg.settle_s > 0:
+        ended = why[0] if finished else "limit"
+        if ended == "done" and self.cfg.settle_s > 0:
             settle_until = r.last_accounted_s + self.cfg.settle_s
             self.monitor.wait(lambda x: x.clock_s >= settle_until or x.hard_lock, timeout=10.0)
         self.control("pause")
         bar.close()
         r = self.monitor.snapshot()
-        r.sim_time_s = r.last_accounted_s if r.accounted >= n else r.clock_s
+        r.ended = "hard_lock" if r.hard_lock else ended
+        if r.ended == "idle":  # when the robots last worked: the idle wait itself is no part of it
+            r.sim_time_s = max(r.last_accounted_s, r.last_active_s)
+        else:
+            r.sim_time_s = r.last_accounted_s if r.accounted >= n else r.clock_s
         if r.clock_s >= limit_s:
             r.timed_out = True
         self.phase(trial, name, "done", episode)
@@ -321,9 +346,11 @@ class Experiment:
     def observer_match(self, expert: PhaseResult, timeout: float = 10.0) -> float:
         """% of the expert's skill log (succeeded actions) that the observer's trajectory names, step by step.
 
+        Both without noops: the controller logs a noop skill every 0.5 s of waiting, the observer a
+        noop step per stretch of standing still, so noops would count waiting time, not actions.
         The observer never reads the skill key; the orchestrator does, only to measure it.
         """
-        log = expert.succeeded_actions.get(EXPERT, [])
+        log = [a for a in expert.succeeded_actions.get(EXPERT, []) if a != "noop"]
         if not log:
             return float("nan")
         deadline = time.monotonic() + timeout
@@ -354,7 +381,7 @@ class Experiment:
         seed = self.cfg.seed + trial
         ep = self.reset(seed, learner_active=False)
         expert = self.run_phase(trial, "expert", ep, self.cfg.expert_limit_s)
-        rec = TrialRecord(trial, seed, expert)
+        rec = TrialRecord(trial, seed, expert, expert_weights=self.cfg.expert_weights)
         if self.cfg.observer or self.cfg.team:
             rec.observer_match_pct = self.observer_match(expert)
         if self.cfg.team:
@@ -374,6 +401,61 @@ class Experiment:
         rec.wall_s = time.monotonic() - t0
         self.pub_result.put(m.TrialResult(trial=trial, metrics=trial_summary(rec)))
         return rec
+
+
+def phase_end(r: PhaseResult, n_debris: int, idle_s: float, limit_s: float) -> str:
+    """Whether a phase ends now, and why (:data:`services.orchestrator.monitor.ENDS`); ``""`` while
+    it goes on."""
+    if r.hard_lock:
+        return "hard_lock"
+    if r.all_done(n_debris):
+        return "done"
+    if r.idle_for(idle_s, n_debris):
+        return "idle"
+    if r.clock_s >= limit_s:
+        return "limit"
+    return ""
+
+
+SORT_FEATURE = {
+    ("red", "red"): "red_in_red",
+    ("green", "green"): "green_in_green",
+    ("red", "green"): "red_in_green",
+    ("green", "red"): "green_in_red",
+}
+"""(debris colour, bin) -> the feature a drop there fires (protocols.task.FEATURES)."""
+
+
+def sort_value(sort: Sort, weights: tuple[float, ...]) -> float:
+    """What ``sort`` is worth to an expert of ``weights``: the weight of the feature it fires; a
+    drop on the floor (a discard) fires none and is worth 0."""
+    feature = SORT_FEATURE.get((sort.colour, sort.where))
+    return float(weights[FEATURES.index(feature)]) if feature is not None else 0.0
+
+
+def expert_terms(r: PhaseResult, weights: tuple[float, ...]) -> dict[str, Any]:
+    """A phase measured by the expert's own reward ``weights``: sorts it values (> 0) and penalises
+    (< 0), in total and by the learner, floor drops by the learner, and its undiscounted return,
+    Σ sort values + action_penalty × the non-noop skills the expert ran (the learner's actions
+    cost the expert nothing; whoever sorted, the debris is sorted). For DESIGN.md's default weights
+    ``valued_sorts`` is ``sorted_correct`` and ``penalised_sorts`` ``sorted_wrong``."""
+    values = [sort_value(s, weights) for s in r.sorts]
+    by_learner = [(s, v) for s, v in zip(r.sorts, values, strict=True) if s.robot == LEARNER]
+    penalty = float(weights[FEATURES.index("action_penalty")])
+    expert_actions = r.actions.get(EXPERT, 0)
+    return {
+        "return": sum(values) + penalty * expert_actions,
+        "sort_value": sum(values),
+        "valued_sorts": sum(1 for v in values if v > 0),
+        "penalised_sorts": sum(1 for v in values if v < 0),
+        "neutral_sorts": sum(1 for v in values if v == 0),
+        "valued_by_learner": sum(1 for _, v in by_learner if v > 0),
+        "penalised_by_learner": sum(1 for _, v in by_learner if v < 0),
+        "floor_by_learner": sum(1 for s, _ in by_learner if s.where == "floor"),
+        "sorts_by_learner": len(by_learner),
+        "expert_actions": expert_actions,
+        "learner_actions": r.actions.get(LEARNER, 0),
+    }
 
 
 def score_irl(mdp: MDP, tr: measures.Truth, rep: m.IrlReply) -> dict[str, Any]:
@@ -403,8 +485,10 @@ def score_irl(mdp: MDP, tr: measures.Truth, rep: m.IrlReply) -> dict[str, Any]:
 
 
 def trial_summary(rec: TrialRecord) -> dict[str, float]:
+    w = rec.expert_weights
     out = {
         "expert_sorted_correct": float(rec.expert.sorted_correct),
+        "expert_return": expert_terms(rec.expert, w)["return"],
         "expert_sim_time_s": rec.expert.sim_time_s,
         "expert_rtf": rec.expert.rtf,
         "wall_s": rec.wall_s,
@@ -419,12 +503,19 @@ def trial_summary(rec: TrialRecord) -> dict[str, float]:
             team_sim_time_s=rec.team.sim_time_s,
             team_collisions=float(rec.team.contacts),
             team_rtf=rec.team.rtf,
+            team_return=expert_terms(rec.team, w)["return"],
+            team_penalised_by_learner=float(expert_terms(rec.team, w)["penalised_by_learner"]),
         )
     return {k: v for k, v in out.items() if math.isfinite(v)}
 
 
-def _phase_json(results: list[PhaseResult]) -> dict[str, Any]:
+def _phase_json(results: list[PhaseResult], weights: tuple[float, ...] = TRUE_WEIGHTS) -> dict[str, Any]:
+    terms = [expert_terms(r, weights) for r in results]
     return {
+        "ended": [r.ended for r in results],
+        "ended_at_s": [r.clock_s for r in results],
+        **{k: [t[k] for t in terms] for k in expert_terms(PhaseResult(0), weights)},
+        "sorts": [[s._asdict() for s in r.sorts] for r in results],
         "sorted_correct": [r.sorted_correct for r in results],
         "sorted_wrong": [r.sorted_wrong for r in results],
         "on_floor": [r.on_floor for r in results],
@@ -460,7 +551,7 @@ def metrics_of(cfg: RunConfig, records: list[TrialRecord], wall_s: float, table4
         "physics_dt": cfg.physics_dt,
         "seeds": [r.seed for r in records],
         "trial_wall_s": [r.wall_s for r in records],
-        "expert": _phase_json([r.expert for r in records]),
+        "expert": _phase_json([r.expert for r in records], cfg.expert_weights),
         "observer_match_pct": [r.observer_match_pct for r in records],
     }
     if cfg.team:
@@ -486,7 +577,7 @@ def metrics_of(cfg: RunConfig, records: list[TrialRecord], wall_s: float, table4
             "per_trial_wall_s": [r.sampling.get("wall_s") for r in records],
             **table42,
         }
-        team = _phase_json(teams)
+        team = _phase_json(teams, cfg.expert_weights)
         team["collisions"] = team.pop("contacts")
         team["disasters"] = sum(1 for t in teams if t.hard_lock)
         team["best_response_s"] = [

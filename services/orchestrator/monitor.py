@@ -1,10 +1,12 @@
 """What the orchestrator watches during a phase: clock, world, events, skills.
 
 A :class:`PhaseMonitor` subscribes once and keeps per-episode tallies: debris
-sorted (correct or not) with the sim time of each, robot-robot contacts,
-faults and hard locks, failed skills and replans per robot, the clock's sim
-time and RTF. The orchestrator resets it when it starts a phase and reads a
-:class:`PhaseResult` when the phase ends.
+sorted (correct or not) with the sim time of each, every sort and floor drop
+with its colour and the robot that released it, robot-robot contacts, faults
+and hard locks, failed skills and replans per robot, the non-noop skills each
+robot started and when the last one started or ended (how long the robots
+have been idle), the clock's sim time and RTF. The orchestrator resets it when
+it starts a phase and reads a :class:`PhaseResult` when the phase ends.
 """
 
 from __future__ import annotations
@@ -12,10 +14,29 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from protocols import messages as m
 from protocols.codec import Header
 from protocols.node import Node
+
+ENDS = ("done", "idle", "hard_lock", "limit")
+"""How a phase ended (``PhaseResult.ended``): every debris accounted for with table and hands
+clear; no robot started a non-noop skill for the idle time with debris left; a hard lock; the
+sim-time (or wall-time) limit."""
+
+
+class Sort(NamedTuple):
+    """One debris that left the task: into a bin or onto the floor."""
+
+    debris: int
+    colour: str
+    """``red`` / ``green`` (``""`` if the world never named it)."""
+    where: str
+    """The bin's colour (``red`` / ``green``) or ``floor``."""
+    robot: str
+    """The robot that released it last (``""`` if none did: it was knocked off the table)."""
+    sim_time: float
 
 
 @dataclass
@@ -49,6 +70,16 @@ class PhaseResult:
     timed_out: bool = False
     succeeded_actions: dict[str, list[str]] = field(default_factory=dict)
     """Per robot, the actions its controller reported succeeded, in order (its skill log)."""
+    sorts: list[Sort] = field(default_factory=list)
+    """Every sort and floor drop, in order, with the robot that released the debris."""
+    actions: dict[str, int] = field(default_factory=dict)
+    """Per robot, the non-noop skills it started (failed ones included: each is an MDP action)."""
+    running: dict[str, str] = field(default_factory=dict)
+    """Per robot, the non-noop skill it is running now."""
+    last_active_s: float = 0.0
+    """Sim time a robot last started or ended a non-noop skill (0: the episode's start)."""
+    ended: str = ""
+    """How the phase ended (:data:`ENDS`); set by the orchestrator."""
 
     @property
     def accounted(self) -> int:
@@ -59,6 +90,14 @@ class PhaseResult:
     def table_clear(self) -> bool:
         """No debris left on the table or in a gripper."""
         return self.on_table == 0 and self.held == 0
+
+    def all_done(self, n_debris: int) -> bool:
+        """Every debris in a bin or on the floor, table and hands clear."""
+        return self.accounted >= n_debris and self.table_clear
+
+    def idle_for(self, seconds: float, n_debris: int) -> bool:
+        """No robot started (or is running) a non-noop skill for ``seconds`` sim s, with debris left."""
+        return not self.running and self.clock_s - self.last_active_s >= seconds and not self.all_done(n_debris)
 
 
 class PhaseMonitor:
@@ -73,6 +112,8 @@ class PhaseMonitor:
         self._result = PhaseResult(-1)
         self._wall0 = time.monotonic()
         self._t_first: float | None = None
+        self._colours: dict[int, str] = {}
+        self._released_by: dict[int, str] = {}
         k = node.keys
         node.subscribe(k.clock, m.Clock, self._on_clock)
         node.subscribe(k.world, m.World, self._on_world)
@@ -87,6 +128,8 @@ class PhaseMonitor:
             self._result = PhaseResult(episode)
             self._wall0 = time.monotonic()
             self._t_first = None
+            self._colours = {}
+            self._released_by = {}
 
     def snapshot(self) -> PhaseResult:
         with self._lock:
@@ -128,6 +171,8 @@ class PhaseMonitor:
             r = self._result
             r.on_table = sum(1 for d in w.debris if d.where == "table")
             r.held = sum(1 for d in w.debris if d.where == "held")
+            for d in w.debris:
+                self._colours[d.id] = d.colour
             self._changed.notify_all()
 
     def _on_events(self, _k: str, _h: Header, ev: m.Events) -> None:
@@ -138,6 +183,10 @@ class PhaseMonitor:
             for e in ev.events:
                 if e.kind in ("sorted", "floor"):
                     r.last_accounted_s = ev.sim_time
+                    r.sorts.append(self._sort(e, ev.sim_time))
+                if e.kind == "release" or (e.kind == "fault" and e.detail == "dropped"):
+                    if e.robots and e.debris >= 0:
+                        self._released_by[e.debris] = e.robots[0]
                 if e.kind == "sorted":
                     r.sorted_order.append(e.debris)
                     if e.correct:
@@ -155,11 +204,26 @@ class PhaseMonitor:
                     r.hard_lock = True
             self._changed.notify_all()
 
+    def _sort(self, e: m.Event, sim_time: float) -> Sort:
+        colour = self._colours.get(e.debris, "")
+        if not colour and e.kind == "sorted" and e.bin:  # the bin and whether it was right name it too
+            colour = e.bin if e.correct else ("green" if e.bin == "red" else "red")
+        where = e.bin if e.kind == "sorted" else "floor"
+        return Sort(e.debris, colour, where, self._released_by.get(e.debris, ""), sim_time)
+
     def _on_skill(self, _k: str, _h: Header, s: m.Skill) -> None:
         with self._changed:
             if s.episode != self._episode:
                 return
             r = self._result
+            if s.action and s.action != "noop":
+                if s.status == "started":
+                    r.actions[s.name] = r.actions.get(s.name, 0) + 1
+                    r.running[s.name] = s.action
+                    r.last_active_s = max(r.last_active_s, s.sim_time)
+                elif s.status in ("succeeded", "failed"):
+                    r.running.pop(s.name, None)
+                    r.last_active_s = max(r.last_active_s, s.sim_time)
             if s.status in ("succeeded", "failed"):
                 r.skills[s.name] = r.skills.get(s.name, 0) + 1
                 r.replans[s.name] = r.replans.get(s.name, 0) + s.replans

@@ -172,6 +172,90 @@ def _weights_line(metrics: dict[str, Any]) -> str:
     )
 
 
+def _num(x: Any, digits: int = 1) -> str:
+    return _fmt(float(x), digits) if isinstance(x, (int, float)) else "—"
+
+
+def expert_terms_section(metrics: dict[str, Any]) -> list[str]:
+    """'The team by the expert's reward': each trial's return, sim time and sorts alone and in the
+    team, valued by the run's expert weights, and whether the learner made it worse. Empty when
+    metrics.json has no team phase or predates these measures."""
+    exp, team = metrics.get("expert", {}), metrics.get("team", {})
+    if "return" not in exp or "return" not in team:
+        return []
+    cols = {
+        "ret_a": exp.get("return", []),
+        "ret_t": team.get("return", []),
+        "time_a": exp.get("sim_time_s", []),
+        "time_t": team.get("sim_time_s", []),
+        "val_a": exp.get("valued_sorts", []),
+        "val_t": team.get("valued_sorts", []),
+        "pen_a": exp.get("penalised_sorts", []),
+        "pen_t": team.get("penalised_sorts", []),
+        "pen_l": team.get("penalised_by_learner", []),
+        "floor_l": team.get("floor_by_learner", []),
+    }
+    ended_a, ended_t = exp.get("ended", []), team.get("ended", [])
+    n = min(len(v) for v in cols.values())
+    lines = [
+        "## The team by the expert's reward",
+        "",
+        "Every sort and floor drop is valued by the expert's own weights (a floor drop is worth 0) and "
+        "attributed to the robot that released it; the return is Σ sort values + action_penalty × the "
+        "expert's non-noop actions (undiscounted; the learner's actions cost the expert nothing).",
+        "",
+        "| trial | return alone | return in team | sim time alone (s) | sim time team (s) | valued sorts "
+        "alone / team | penalised sorts alone / team | penalised by the learner | floor drops by the learner "
+        "| ended alone / team |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for i in range(n):
+        c = {k: v[i] for k, v in cols.items()}
+        ea = ended_a[i] if i < len(ended_a) else "—"
+        et = ended_t[i] if i < len(ended_t) else "—"
+        lines.append(
+            f"| {i} | {_num(c['ret_a'])} | {_num(c['ret_t'])} | {_num(c['time_a'])} | {_num(c['time_t'])} | "
+            f"{c['val_a']} / {c['val_t']} | {c['pen_a']} / {c['pen_t']} | {c['pen_l']} | {c['floor_l']} | "
+            f"{ea} / {et} |"
+        )
+    m = {k: _mean(v[:n]) for k, v in cols.items()}
+    lines.append(
+        f"| mean | {_fmt(m['ret_a'], 1)} | {_fmt(m['ret_t'], 1)} | {_fmt(m['time_a'], 1)} | "
+        f"{_fmt(m['time_t'], 1)} | {_fmt(m['val_a'], 2)} / {_fmt(m['val_t'], 2)} | {_fmt(m['pen_a'], 2)} / "
+        f"{_fmt(m['pen_t'], 2)} | {_fmt(m['pen_l'], 2)} | {_fmt(m['floor_l'], 2)} | |"
+    )
+    worse = [
+        i
+        for i in range(n)
+        if (_is_num(cols["ret_t"][i]) and _is_num(cols["ret_a"][i]) and cols["ret_t"][i] < cols["ret_a"][i])
+        or (_is_num(cols["pen_l"][i]) and cols["pen_l"][i] > 0)
+    ]
+    if not n:
+        verdict = "No trial to judge."
+    elif worse:
+        verdict = (
+            f"**The learner made the outcome worse by the expert's reward in {len(worse)} of {n} trial(s)** "
+            f"(trials {', '.join(map(str, worse))}: a lower return in the team than alone, or a sort the "
+            "expert penalises made by the learner)."
+        )
+    else:
+        verdict = (
+            f"The learner did not make the outcome worse by the expert's reward in any of {n} trial(s): "
+            "the team's return is at least the expert's alone, and the learner made no sort the expert penalises."
+        )
+    floors = sum(int(x) for x in cols["floor_l"][:n] if _is_num(x))
+    if floors:
+        verdict += (
+            f" The learner dropped {floors} debris on the floor: worth nothing to the expert's reward either way, "
+            "but no longer there to sort."
+        )
+    return [*lines, "", verdict, ""]
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not (isinstance(x, float) and math.isnan(x))
+
+
 def render(metrics: dict[str, Any], out: Path) -> Path:
     """Write report.md and the figures into ``out``; returns the report's path."""
     out.mkdir(parents=True, exist_ok=True)
@@ -187,8 +271,17 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
     ge11 = 100.0 * np.mean([c >= 11 for c in team_sorted]) if team_sorted else float("nan")
     disasters = int(team.get("disasters", 0))
     dis_pct = 100.0 * disasters / len(team_sorted) if team_sorted else float("nan")
-    exp_times = exp.get("sim_time_s", [])
-    complete = [(t, e) for t, e, c in zip(team.get("sim_time_s", []), exp_times, team_sorted, strict=False) if c >= n]
+    exp_sorted = exp.get("sorted_correct", [])
+    # the time to sort all means something only where the expert alone sorted all (an expert that
+    # discards a colour or stops early does not: those trials are judged by its reward, below)
+    exp_times = [t for t, c in zip(exp.get("sim_time_s", []), exp_sorted, strict=False) if c >= n]
+    complete = [
+        (t, e)
+        for t, e, c, ce in zip(
+            team.get("sim_time_s", []), exp.get("sim_time_s", []), team_sorted, exp_sorted, strict=False
+        )
+        if c >= n and ce >= n
+    ]
     exp_t = _mean(exp_times)
     team_t = _mean([t for t, _ in complete])
     worst_ratio = max((t / e for t, e in complete if e), default=float("nan"))
@@ -259,9 +352,10 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
         "",
         "| measure | thesis | ours |",
         "|---|---|---|",
-        f"| expert alone, sim time to sort all (s, mean ± sd) | — | {_fmt(exp_t, 1)} ± "
+        f"| expert alone, sim time to sort all (s, mean ± sd over trials it sorted all) | — | {_fmt(exp_t, 1)} ± "
         f"{_fmt(_stat(exp_times, np.std), 1)} |",
-        f"| team, sim time to sort all (s, mean ± sd over complete runs) | 'statistically less' | {_fmt(team_t, 1)} ± "
+        f"| team, sim time to sort all (s, mean ± sd over runs both sorted all) | 'statistically less' | "
+        f"{_fmt(team_t, 1)} ± "
         f"{_fmt(_stat([t for t, _ in complete], np.std), 1)} |",
         f"| team / expert sim time (mean; worst trial) | < 1 | "
         f"{_fmt(team_t / exp_t if exp_t and exp_t == exp_t else float('nan'), 2)}; {_fmt(worst_ratio, 2)} |",
@@ -271,6 +365,7 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
         "",
         f"![sim time vs sorted]({figs[0].name})",
         "",
+        *expert_terms_section(metrics),
     ]
     path = out / "report.md"
     path.write_text("\n".join(lines))
