@@ -256,11 +256,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The zenoh-examples style options every process takes."""
     g = parser.add_argument_group("zenoh")
     g.add_argument("--config", metavar="FILE", help="deploy TOML (default: $APPRENTICE_DEPLOY or the embedded default)")
-    g.add_argument("--mode", choices=MODES, help="zenoh session mode")
-    g.add_argument("--connect", "-e", action="append", metavar="ENDPOINT", help="endpoint to connect to (repeatable)")
-    g.add_argument("--listen", "-l", action="append", metavar="ENDPOINT", help="endpoint to listen on (repeatable)")
+    g.add_argument("--mode", choices=MODES, help="zenoh session mode (default: the deploy TOML's)")
+    g.add_argument(
+        "--connect",
+        "-e",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to connect to (repeatable; default: the deploy's)",
+    )
+    g.add_argument(
+        "--listen",
+        "-l",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to listen on (repeatable; default: the deploy's)",
+    )
     g.add_argument("--namespace", "--ns", metavar="NS", help=f"key namespace (default {DEFAULT_NS})")
-    g.add_argument("--cfg", action="append", metavar="KEY:VALUE", help="raw zenoh config entry, VALUE in JSON5")
+    g.add_argument(
+        "--cfg",
+        action="append",
+        metavar="KEY:VALUE",
+        help="raw zenoh config entry, VALUE in JSON5 (repeatable; none by default)",
+    )
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:

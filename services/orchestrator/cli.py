@@ -23,8 +23,20 @@ from ..planner.pipeline import default_tie
 from .experiment import ExperimentError, RunConfig, run_experiment
 
 
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends ``(default: X)`` only where it says what happens: not to on/off flags (their help says
+    what turning them on does), not where there is no default value, and not where the help
+    already names its default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if action.nargs == 0 or action.default in (None, argparse.SUPPRESS) or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+    p.formatter_class = DefaultsHelpFormatter
     p.epilog = (
         "Each trial: (1) the expert sorts alone while the observer watches, (2) MaxEnt IRL, "
         "(3) Bayes-adaptive sampling, (4) best response, (5) expert and learner together, (6) metrics. "
@@ -65,7 +77,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="independent service stacks run side by side (trial t on stack t %% stacks); 2 uses both cores",
     )
     p.add_argument("--control-dt", type=float, default=0.2, help="control period of the lockstep clock (sim s)")
-    p.add_argument("--physics-dt", type=float, default=1.0 / 240.0, help="physics step (sim s)")
+    p.add_argument("--physics-dt", type=float, default=1.0 / 240.0, help="physics step (sim s; default 1/240)")
     p.add_argument("--no-record", dest="record", action="store_false", help="do not write recording.mcap")
     p.add_argument("--expert-limit", type=float, default=1200.0, help="sim-s limit of an expert phase")
     p.add_argument("--team-limit", type=float, default=900.0, help="sim-s limit of a team phase")
