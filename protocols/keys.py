@@ -181,3 +181,257 @@ class Keys:
 
     def last_chunk(self, key: str) -> str:
         return key.rsplit("/", 1)[-1]
+
+
+# ---------------------------------------------------------------- ownership
+#
+# Who may do what with each key: DESIGN.md's rule that every key has one
+# owning role, as data. A secure deployment's zenoh ACL is generated from it
+# (protocols.acl, ``apprentice acl``) and docs/interfaces.md renders it
+# ("Key ownership"). Each row is a key below the namespace, with at most one
+# ``{placeholder}``; who may use it is a tuple of entries, each one of
+#
+# * ``"role"``        - the role, on every instance of the key through one
+#                       wildcard expression (``sim`` subscribes ``robots/*/cmd``);
+# * ``"{robot}"``,
+#   ``"{service}"``   - each instance's own role (robot ``learner``'s controller,
+#                       role ``learner``, puts ``robots/learner/cmd``, no other);
+# * ``"role@value"``  - the role, on the one instance ``value``
+#                       (``learner@expert``: the learner reads ``observer/expert/mdp_state``).
+#
+# The owner puts a topic, answers a queryable, declares a token; subscribers
+# declare subscribers (topics) or liveliness subscribers (tokens); queriers
+# query (queryables) or ask which tokens are alive (tokens).
+
+TOPIC = "topic"
+QUERYABLE = "queryable"
+TOKEN = "token"
+KINDS = (TOPIC, QUERYABLE, TOKEN)
+
+ROBOTS: tuple[str, ...] = ("expert", "learner")
+"""Robot names of a run; the controller of robot ``R`` runs as role ``R``."""
+OBSERVED: tuple[str, ...] = ("expert",)
+"""The robots the observer watches (``observer/{target}/...``)."""
+
+FIXED_ROLES: dict[str, str] = {
+    "sim": "the simulator (sim_host): clock, world, robot states; applies commands",
+    "sandbox": "a sandbox worker (sim_host.sandbox): sampled episodes in PyBullet",
+    "observer": "the observer (services.observer): infers the expert's MDP states and trajectories",
+    "planner": "the planner (services.planner): IRL, Bayes-adaptive counts, best response",
+    "recorder": "the recorder (services.recorder): every message under the namespace to MCAP",
+    "orchestrator": "the run (apprentice run / the launcher's session): phases, resets, the clock's start and stop",
+    "toy": "toy publishers of tests and benchmarks (services.toy)",
+    "bench": "the wire benchmark's workers (services.bench.wire)",
+}
+SERVICE_NAMES: dict[str, tuple[str, ...]] = {
+    "sim": ("sim", "sim_host"),
+    "sandbox": ("sandbox$*",),
+    "observer": ("observer",),
+    "planner": ("planner",),
+    "recorder": ("recorder",),
+    "toy": ("toy$*",),
+}
+"""The service names (``alive/service/<name>``) each role may declare; a robot's controller
+declares ``<robot>`` or ``controller_<robot>``. ``$*`` is zenoh's within-chunk wildcard."""
+
+
+@dataclass(frozen=True, slots=True)
+class KeyUse:
+    """One row of the ownership table (:data:`KEY_TABLE`)."""
+
+    key: str
+    """Below the namespace, with at most one ``{placeholder}`` chunk."""
+    builder: str
+    """The :class:`Keys` member that builds it."""
+    kind: str
+    """``topic`` (put / subscribe), ``queryable`` (answer / query) or ``token`` (liveliness)."""
+    owner: str | None
+    """The role that puts it, answers it or declares it (an entry, see above); None: no one."""
+    subscribe: tuple[str, ...] = ()
+    query: tuple[str, ...] = ()
+    about: str = ""
+
+    @property
+    def placeholder(self) -> str | None:
+        found = re.findall(r"\{(\w+)\}", self.key)
+        return found[0] if found else None
+
+    def expr(self, ns: str, value: str | None = None) -> str:
+        """The key expression under ``ns``: one instance (``value``), or every one (``*``)."""
+        ph = self.placeholder
+        key = self.key if ph is None else self.key.replace(f"{{{ph}}}", value if value is not None else "*")
+        return f"{ns}/{key}"
+
+
+KEY_TABLE: tuple[KeyUse, ...] = (
+    KeyUse("**", "all", TOPIC, None, subscribe=("recorder",), about="everything: the recorder's one subscription"),
+    KeyUse(
+        "sim/clock",
+        "clock",
+        TOPIC,
+        "sim",
+        subscribe=("expert", "learner", "observer", "orchestrator"),
+        about="lockstep tick",
+    ),
+    KeyUse(
+        "sim/world", "world", TOPIC, "sim", subscribe=("expert", "learner", "observer", "orchestrator"), about="debris"
+    ),
+    KeyUse("sim/events", "events", TOPIC, "sim", subscribe=("orchestrator",), about="contacts, sorts, faults"),
+    KeyUse("sim/info", "info", QUERYABLE, "sim", query=("expert", "learner", "observer", "planner"), about="the map"),
+    KeyUse("sim/reset", "reset", QUERYABLE, "sim", query=("orchestrator",), about="reset the world with a seed"),
+    KeyUse("sim/control", "control", QUERYABLE, "sim", query=("orchestrator",), about="start / pause / shutdown"),
+    KeyUse("sim/sandbox/{worker}", "sandbox", QUERYABLE, "sandbox", query=("planner",), about="one sampled episode"),
+    KeyUse(
+        "robots/{robot}/state",
+        "robot_state",
+        TOPIC,
+        "sim",
+        subscribe=("{robot}", "observer@expert"),
+        about="pose, joints, gripper, held debris",
+    ),
+    KeyUse("robots/{robot}/cmd", "robot_cmd", TOPIC, "{robot}", subscribe=("sim",), about="base, arm, gripper command"),
+    KeyUse(
+        "robots/{robot}/skill", "robot_skill", TOPIC, "{robot}", subscribe=("orchestrator",), about="MDP action (log)"
+    ),
+    KeyUse(
+        "observer/{target}/mdp_state",
+        "mdp_state",
+        TOPIC,
+        "observer",
+        subscribe=("learner@expert", "sim"),
+        about="the watched robot's MDP state (the sim waits for it in lockstep)",
+    ),
+    KeyUse(
+        "observer/{target}/trajectory",
+        "trajectory",
+        TOPIC,
+        "observer",
+        subscribe=("planner@expert",),
+        about="inferred (state, action) pairs",
+    ),
+    KeyUse(
+        "observer/{target}/trajectory",
+        "trajectory",
+        QUERYABLE,
+        "observer",
+        query=("orchestrator@expert",),
+        about="the trajectory so far",
+    ),
+    KeyUse("planner/reward", "planner_reward", TOPIC, "planner", about="reward estimate"),
+    KeyUse("planner/counts", "planner_counts", TOPIC, "planner", about="transition counts"),
+    KeyUse("planner/policy", "planner_policy", TOPIC, "planner", subscribe=("learner",), about="best response"),
+    KeyUse("planner/request", "planner_request", QUERYABLE, "planner", query=("orchestrator",), about="run a stage"),
+    KeyUse("run/phase", "run_phase", TOPIC, "orchestrator", subscribe=("observer",), about="phase changes"),
+    KeyUse("run/result", "run_result", TOPIC, "orchestrator", about="per-trial results"),
+    KeyUse(
+        "alive/service/{service}",
+        "alive_service",
+        TOKEN,
+        "{service}",
+        subscribe=("orchestrator",),
+        query=("orchestrator",),
+        about="a service is ready",
+    ),
+    KeyUse(
+        "alive/controller/{robot}",
+        "alive_controller",
+        TOKEN,
+        "{robot}",
+        subscribe=("sim",),
+        about="a controller takes part in lockstep",
+    ),
+    KeyUse("alive/clock", "alive_clock", TOKEN, "sim", subscribe=("expert", "learner"), about="the clock runs"),
+    KeyUse(
+        "alive/observer/{target}",
+        "alive_observer",
+        TOKEN,
+        "observer",
+        subscribe=("sim", "learner@expert"),
+        about="an observer takes part in lockstep",
+    ),
+    KeyUse("alive/sandbox/{worker}", "alive_sandbox", TOKEN, "sandbox", query=("planner",), about="a sandbox worker"),
+    KeyUse("toy/{toy}", "toy", TOPIC, "toy", about="test traffic"),
+    KeyUse("bench/{bench}", "bench", TOPIC, "bench", subscribe=("bench",), about="benchmark traffic (own hub)"),
+)
+"""Every key of the key space: who owns it, who may subscribe, who may query."""
+
+OWNER_OP = {TOPIC: "put", QUERYABLE: "answer", TOKEN: "token"}
+SUBSCRIBE_OP = {TOPIC: "subscribe", TOKEN: "watch"}
+QUERY_OP = {QUERYABLE: "query", TOKEN: "liveliness_query"}
+OPS = ("put", "subscribe", "answer", "query", "token", "watch", "liveliness_query")
+"""What a :class:`Grant` allows: put a topic, subscribe to it; answer a queryable, query it;
+declare a liveliness token, subscribe to tokens (``watch``), ask which are alive."""
+
+
+@dataclass(frozen=True, slots=True, order=True)
+class Grant:
+    """Role ``role`` may do ``op`` on every key that ``key`` (a key expression) includes."""
+
+    role: str
+    op: str
+    key: str
+
+
+def roles(robots: tuple[str, ...] = ROBOTS) -> dict[str, str]:
+    """Every role of a deployment and what runs as it (one zenoh user name each)."""
+    clash = sorted(set(robots) & set(FIXED_ROLES))
+    if clash:
+        raise ValueError(f"robot name {clash[0]!r} is also the name of a role; choose another")
+    fixed = list(FIXED_ROLES.items())
+    out = dict(fixed[:2])  # sim, sandbox, then the robots, then the services
+    for r in robots:
+        out[check_chunk(r, "robot")] = f"the controller of robot {r} (robots.controller --robot {r})"
+    out.update(fixed[2:])
+    return out
+
+
+def service_names(robots: tuple[str, ...] = ROBOTS) -> dict[str, tuple[str, ...]]:
+    """The ``alive/service/<name>`` names each role may declare."""
+    out = dict(SERVICE_NAMES)
+    for r in robots:
+        out[r] = (r, f"controller_{r}")
+    return out
+
+
+def _instances(row: KeyUse, robots: tuple[str, ...]) -> list[tuple[str, str]]:
+    """(value, role it belongs to) of a row whose entries say ``{placeholder}``."""
+    if row.placeholder == "robot":
+        return [(r, r) for r in robots]
+    if row.placeholder == "service":
+        return [(name, role) for role, names in service_names(robots).items() for name in names]
+    raise ValueError(f"{row.key}: {{{row.placeholder}}} has no per-role instances")
+
+
+def _resolve(entry: str, row: KeyUse, ns: str, robots: tuple[str, ...]) -> list[tuple[str, str]]:
+    """(role, key expression) pairs of one access entry of ``row``."""
+    if entry.startswith("{"):
+        if entry != f"{{{row.placeholder}}}":
+            raise ValueError(f"{row.key}: entry {entry!r} does not name the key's placeholder")
+        return [(role, row.expr(ns, value)) for value, role in _instances(row, robots)]
+    role, _, value = entry.partition("@")
+    if value and row.placeholder is None:
+        raise ValueError(f"{row.key}: entry {entry!r} names an instance of a key without one")
+    return [(role, row.expr(ns, value or None))]
+
+
+def key_grants(namespaces: tuple[str, ...] = (DEFAULT_NS,), robots: tuple[str, ...] = ROBOTS) -> tuple[Grant, ...]:
+    """What :data:`KEY_TABLE` allows each role, as key expressions under each namespace."""
+    known = roles(robots)
+    out: set[Grant] = set()
+    for ns in namespaces:
+        check_namespace(ns)
+        for row in KEY_TABLE:
+            uses: list[tuple[str, tuple[str, ...]]] = []
+            if row.owner is not None:
+                uses.append((OWNER_OP[row.kind], (row.owner,)))
+            if row.subscribe:
+                uses.append((SUBSCRIBE_OP[row.kind], row.subscribe))
+            if row.query:
+                uses.append((QUERY_OP[row.kind], row.query))
+            for op, entries in uses:
+                for entry in entries:
+                    for role, key in _resolve(entry, row, ns, robots):
+                        if role not in known:
+                            raise ValueError(f"{row.key}: unknown role {role!r}")
+                        out.add(Grant(role, op, key))
+    return tuple(sorted(out))

@@ -17,6 +17,13 @@ session without matching credentials; a relative path is relative to the
 deploy file) and ``[zenoh.access_control]`` (rules, subjects, policies: see
 ``deploy/acl-example.toml``).
 
+``--acl-namespace NS`` (repeatable) gives the router the ACL generated
+from the key table for those namespaces instead (``protocols.acl``, the
+same as ``apprentice acl --namespace NS``): default deny, one usrpwd user
+name per role, so the deploy must have a ``dictionary_file`` (``apprentice
+acl --credentials DIR`` writes one) and no access_control section of its
+own. See ``deploy/secure/``.
+
 Once the router is up it declares the liveliness token
 ``<ns>/alive/service/<name>`` (``--name``, default ``router``) and prints one
 line with its endpoints. Exit codes: 0 after a signal, 1 when the router
@@ -45,6 +52,12 @@ PROG = "apprentice router"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_session_arguments(p)
     p.add_argument("--name", default="router", help="liveliness token name (default router)")
+    p.add_argument(
+        "--acl-namespace",
+        action="append",
+        metavar="NS",
+        help="apply the ACL generated from the key table for namespace NS (repeatable; needs usrpwd credentials)",
+    )
     p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default $APPRENTICE_LOG or INFO)")
 
 
@@ -55,6 +68,26 @@ def router_settings(s: Settings, *, explicit_listen: bool) -> Settings:
     if s.mode == "router":
         return s
     return replace(s, mode="router", listen=s.connect, connect=())
+
+
+def with_generated_acl(s: Settings, namespaces: list[str]) -> Settings:
+    """``s`` with the access_control generated for ``namespaces`` (ConfigError when it cannot apply)."""
+    from protocols.acl import access_control
+    from protocols.keys import check_namespace
+
+    for ns in namespaces:
+        try:
+            check_namespace(ns)
+        except ValueError as e:
+            raise ConfigError(f"--acl-namespace: {e}") from None
+    if _dig(s, "access_control") is not None:
+        raise ConfigError(f"{s.source}: has its own access_control section; drop it or --acl-namespace")
+    if not isinstance(_dig(s, "transport", "auth", "usrpwd", "dictionary_file"), str):
+        raise ConfigError(
+            f"{s.source}: --acl-namespace identifies sessions by usrpwd user names; the deploy needs "
+            "[zenoh.transport.auth.usrpwd] dictionary_file (apprentice acl --credentials DIR writes one)"
+        )
+    return replace(s, passthrough={**s.passthrough, "access_control": access_control(namespaces)})
 
 
 def check_files(s: Settings) -> None:
@@ -88,6 +121,8 @@ def run(args: argparse.Namespace) -> int:
     log = setup_logging(args.name, args.log_level)
     try:
         settings = router_settings(settings_from_args(args), explicit_listen=bool(args.listen))
+        if args.acl_namespace:
+            settings = with_generated_acl(settings, args.acl_namespace)
         if not settings.listen:
             raise ConfigError(f"{settings.source}: nothing to listen on; give --listen ENDPOINT")
         check_files(settings)
@@ -121,12 +156,13 @@ def run(args: argparse.Namespace) -> int:
         node.ready()
         auth = "credentials required" if _dig(settings, "transport", "auth", "usrpwd", "dictionary_file") else "no auth"
         acl_on = _dig(settings, "access_control", "enabled") is True
+        generated = f" generated for {', '.join(args.acl_namespace)}" if args.acl_namespace else ""
         log.info(
             "router %s listening on %s (%s%s), namespace %s",
             node.session.info.zid(),
             ", ".join(settings.listen),
             auth,
-            ", access control on" if acl_on else "",
+            f", access control on{generated}" if acl_on else "",
             settings.namespace,
         )
         stop.wait()
