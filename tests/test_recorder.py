@@ -156,6 +156,42 @@ def test_reader_matches_mcap_library_message_for_message(tmp_path: Path) -> None
     assert scan(tmp_path / "out.mcap").chunk_count > 3
 
 
+def test_reader_reads_a_cut_file_up_to_its_last_complete_record(tmp_path: Path) -> None:
+    """Cut inside a chunk's header, inside its data, in the summary section, in the footer and in
+    the closing magic: never an error; the messages of the complete chunks before the cut, and
+    the report names the record the file ends in."""
+    items = [(f"ns/k{i % 3}", encode(tele(i), seq=i // 3, src="s"), 5_000 + i) for i in range(400)]
+    _write(tmp_path, items, chunk_bytes=4096)
+    raw = (tmp_path / "out.mcap").read_bytes()
+    with open(tmp_path / "out.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    second = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)[1]
+    first_end = next(c.message_end_time for c in summary.chunk_indexes if c.message_start_time == 5_000)
+    footer = len(raw) - 8 - 29  # opcode, length, summary start, summary offset start, crc; then the magic
+    summary_start = int.from_bytes(raw[footer + 9 : footer + 17], "little")
+    assert 0 < summary_start < footer
+    full = [m.log_time for m in iter_messages(tmp_path / "out.mcap")]
+    cuts = {
+        second.chunk_start_offset + 9 + 12: (f"inside a Chunk record at offset {second.chunk_start_offset}", first_end),
+        second.chunk_start_offset + second.chunk_length // 2: ("inside a Chunk record", first_end),
+        summary_start + 3: (f"torn record header at offset {summary_start} (3 trailing bytes)", full[-1]),
+        (summary_start + footer) // 2: ("no footer", full[-1]),
+        footer + 12: (f"inside a Footer record at offset {footer}", full[-1]),
+        len(raw) - 3: (f"footer at offset {footer} is not followed by the closing magic", full[-1]),
+    }
+    for cut, (where, last) in cuts.items():
+        part = tmp_path / f"cut{cut}.mcap"
+        part.write_bytes(raw[:cut])
+        info = scan(part)
+        got = [m.log_time for m in iter_messages(part)]
+        assert info.truncated and where in info.truncation, (cut, info.truncation)
+        assert got == [t for t in full if t <= last] and info.message_count == len(got)
+        assert info.readable_bytes <= cut and info.metadata["apprentice.recording"]["namespace"] == "ns"
+    assert info.channels.keys() == scan(tmp_path / "out.mcap").channels.keys()
+    assert set(info.metadata) == {"apprentice.recording", "apprentice.stats"}  # the stats go before the summary
+
+
 # ------------------------------------------------------------------ the recorder process
 
 

@@ -1,70 +1,39 @@
-"""Read a recording sequentially, finished or not.
+"""Read a recording through the ``mcap`` package, finished or not.
 
-A recording cut short (the recorder was killed with ``kill -9``, the disk
-filled up) has no summary section and no footer, and its last record may be
-incomplete. :func:`scan` and :func:`iter_messages` read every complete record
-from the start of the file, in file order (which is receive order), and say
-whether and where the file was truncated. A file that is damaged rather than
-cut short (bad magic, a chunk whose CRC or compression does not check out, a
-message on an undeclared channel) raises :class:`McapFileError`, whose message
-is one line naming the file and what is wrong.
-
-This reader is independent of the ``mcap`` package's readers on purpose: those
-need the summary section (seeking reader) or give up with assorted exceptions
-at the first torn record (stream reader). The record layouts are those of the
-MCAP specification (https://mcap.dev/spec); the tests check this reader
-against the ``mcap`` package on finished files.
+A recording cut short (``kill -9`` of the recorder, a full disk) has no summary or footer and
+its last record may be torn. :func:`scan` and :func:`iter_messages` read every complete record
+in file (= receive) order and say whether and where the file was cut; a damaged file (bad
+magic, a chunk whose CRC or compression does not check out, a message on an undeclared channel)
+raises :class:`McapFileError`, one line naming the file and what is wrong. The library parses
+the records and decompresses and checks the chunks; this module adds what it lacks: framing
+that tells a torn record from a damaged one, the truncation report, split sets
+(:func:`recording_parts`) and several files merged by receive time (:func:`iter_merged`).
 """
 
 from __future__ import annotations
 
 import heapq
-import mmap
+import io
 import os
 import re
 import struct
-import zlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Generator, Iterator, Sequence
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mcap import records
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile
+from mcap.opcode import Opcode
+from mcap.stream_reader import CRCValidationError, breakup_chunk
+
 from protocols.service import UsageError
 
 MAGIC = b"\x89MCAP0\r\n"
-
-OP_HEADER = 0x01
-OP_FOOTER = 0x02
-OP_SCHEMA = 0x03
-OP_CHANNEL = 0x04
-OP_MESSAGE = 0x05
-OP_CHUNK = 0x06
-OP_DATA_END = 0x0F
-OP_METADATA = 0x0C
-OP_NAMES = {
-    0x01: "Header",
-    0x02: "Footer",
-    0x03: "Schema",
-    0x04: "Channel",
-    0x05: "Message",
-    0x06: "Chunk",
-    0x07: "MessageIndex",
-    0x08: "ChunkIndex",
-    0x09: "Attachment",
-    0x0A: "AttachmentIndex",
-    0x0B: "Statistics",
-    0x0C: "Metadata",
-    0x0D: "MetadataIndex",
-    0x0E: "SummaryOffset",
-    0x0F: "DataEnd",
-}
-
-_U16 = struct.Struct("<H")
-_U32 = struct.Struct("<I")
-_U64 = struct.Struct("<Q")
 _REC = struct.Struct("<BQ")
-_MSG = struct.Struct("<HIQQ")
-_CHUNK_HEAD = struct.Struct("<QQQI")
+Schema = records.Schema
 
 
 class McapFileError(UsageError):
@@ -77,22 +46,9 @@ class McapFileError(UsageError):
 
 
 @dataclass
-class Schema:
-    id: int
-    name: str
-    encoding: str
-    data: bytes
-
-
-@dataclass
-class Channel:
+class Channel(records.Channel):
     """One MCAP channel (one key, and one message type on it) and what was read of it."""
 
-    id: int
-    topic: str
-    message_encoding: str
-    schema_id: int
-    metadata: dict[str, str]
     schema: Schema | None = None
     count: int = 0
     bytes: int = 0
@@ -105,14 +61,10 @@ class Channel:
 
 
 @dataclass
-class Message:
-    """A recorded payload: its channel, receive time, sender's stamp and bytes as received."""
+class Message(records.Message):
+    """A recorded payload (receive time, sender's stamp and sequence, bytes as received) and its channel."""
 
     channel: Channel
-    log_time: int
-    publish_time: int
-    sequence: int
-    data: bytes
 
     @property
     def key(self) -> str:
@@ -150,59 +102,6 @@ class FileInfo:
         return (self.end_ns - self.start_ns) / 1e9 if self.message_count else 0.0
 
 
-class _Cursor:
-    """Bounds-checked little-endian reads over one record body."""
-
-    __slots__ = ("buf", "end", "pos")
-
-    def __init__(self, buf: Any, pos: int, end: int) -> None:
-        self.buf = buf
-        self.pos = pos
-        self.end = end
-
-    def _need(self, n: int) -> None:
-        if self.pos + n > self.end:
-            raise ValueError(f"field runs past the end of its record ({n} bytes needed)")
-
-    def u16(self) -> int:
-        self._need(2)
-        v: int = _U16.unpack_from(self.buf, self.pos)[0]
-        self.pos += 2
-        return v
-
-    def u32(self) -> int:
-        self._need(4)
-        v: int = _U32.unpack_from(self.buf, self.pos)[0]
-        self.pos += 4
-        return v
-
-    def u64(self) -> int:
-        self._need(8)
-        v: int = _U64.unpack_from(self.buf, self.pos)[0]
-        self.pos += 8
-        return v
-
-    def raw(self, n: int) -> bytes:
-        self._need(n)
-        out = bytes(self.buf[self.pos : self.pos + n])
-        self.pos += n
-        return out
-
-    def string(self) -> str:
-        return self.raw(self.u32()).decode("utf-8")
-
-    def str_map(self) -> dict[str, str]:
-        n = self.u32()
-        stop = self.pos + n
-        if stop > self.end:
-            raise ValueError("map runs past the end of its record")
-        out = {}
-        while self.pos < stop:
-            k = self.string()
-            out[k] = self.string()
-        return out
-
-
 def split_path(out: Path, index: int) -> Path:
     """Part ``index`` of a split recording: ``run.mcap`` -> run_000.mcap, run_001.mcap, ..."""
     suffix = out.suffix or ".mcap"
@@ -219,12 +118,8 @@ def recording_parts(path: str | os.PathLike[str]) -> list[Path]:
         return [p]
     suffix = p.suffix or ".mcap"
     pattern = re.compile(re.escape(p.stem) + r"_(\d{3,})" + re.escape(suffix) + "$")
-    parts: dict[int, Path] = {}
-    if p.parent.is_dir():
-        for q in p.parent.iterdir():
-            m = pattern.match(q.name)
-            if m and q.is_file():
-                parts[int(m.group(1))] = q
+    listing = p.parent.iterdir() if p.parent.is_dir() else ()
+    parts = {int(m[1]): q for q in listing if (m := pattern.match(q.name)) and q.is_file()}
     if not parts:
         raise McapFileError(path, f"no such file (nor a split set {split_path(p, 0).name}, ...)")
     missing = [i for i in range(max(parts) + 1) if i not in parts]
@@ -240,15 +135,10 @@ def recording_parts(path: str | os.PathLike[str]) -> list[Path]:
 
 def recording_files(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
     """Every file that the recordings named on a command line stand for, each once."""
-    out: list[Path] = []
-    seen: set[Path] = set()
-    for path in paths:
-        for f in recording_parts(path):
-            r = f.resolve()
-            if r not in seen:
-                seen.add(r)
-                out.append(f)
-    return out
+    out: dict[Path, Path] = {}
+    for f in (f for path in paths for f in recording_parts(path)):
+        out.setdefault(f.resolve(), f)
+    return list(out.values())
 
 
 def iter_merged(paths: Sequence[str | os.PathLike[str]]) -> Iterator[tuple[int, Message]]:
@@ -258,232 +148,166 @@ def iter_merged(paths: Sequence[str | os.PathLike[str]]) -> Iterator[tuple[int, 
     yield from heapq.merge(*streams, key=lambda e: e[1].log_time)  # stable: ties keep file order
 
 
-def _decompress(path: str, compression: str, data: bytes, size: int, offset: int) -> bytes:
+class _Body(io.BytesIO):
+    """One record's bytes, on which a field running past the end raises EndOfFile (the library's
+    ReadDataStream would return the bytes there are)."""
+
+    def read(self, n: int | None = -1, /) -> bytes:
+        data = super().read(n)
+        if n is not None and n > len(data):
+            raise EndOfFile()
+        return data
+
+
+def _name(op: int) -> str:
     try:
-        if compression == "":
-            return data
-        if compression == "zstd":
-            import zstandard
-
-            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-        if compression == "lz4":
-            import lz4.frame
-
-            out: bytes = lz4.frame.decompress(data)
-            return out
-    except Exception as e:
-        raise McapFileError(
-            path, f"corrupted: chunk at offset {offset} does not decompress ({compression}: {e})"
-        ) from None
-    raise McapFileError(path, f"chunk at offset {offset} uses unsupported compression {compression!r}")
+        return Opcode(op).name.title().replace("_", "")
+    except ValueError:
+        return f"opcode 0x{op:02x}"
 
 
-class _Scanner:
-    """One pass over a file: records in order, state kept in ``info``."""
-
-    def __init__(self, path: str | os.PathLike[str]) -> None:
-        self.path = str(path)
-        p = Path(path)
-        try:
-            size = p.stat().st_size
-            self._f = open(p, "rb")
-        except FileNotFoundError:
-            raise McapFileError(path, "no such file") from None
-        except IsADirectoryError:
-            raise McapFileError(path, "is a directory, not an MCAP file") from None
-        except OSError as e:
-            raise McapFileError(path, f"cannot read ({e.strerror})") from None
-        self.info = FileInfo(path=self.path, size=size)
-        if size < len(MAGIC):
-            self._f.close()
-            raise McapFileError(path, f"not an MCAP file ({size} bytes, too short for the magic)")
-        self._mm = mmap.mmap(self._f.fileno(), 0, access=mmap.ACCESS_READ)
-        if self._mm[: len(MAGIC)] != MAGIC:
-            self.close()
-            raise McapFileError(path, "not an MCAP file (bad magic)")
-
-    def close(self) -> None:
-        try:
-            self._mm.close()
-        except Exception:
-            pass
-        self._f.close()
-
-    def _bad(self, what: str) -> McapFileError:
-        return McapFileError(self.path, f"corrupted: {what}")
-
-    def messages(self) -> Iterator[Message]:
-        """Every message in file order; fills ``info`` as it goes."""
-        mm, info = self._mm, self.info
-        size = len(mm)
-        pos = len(MAGIC)
-        first = True
-        while True:
-            info.readable_bytes = pos
-            if pos == size:
-                info.truncation = f"no footer: the file ends after {pos} bytes without a summary"
-                return
-            if pos + _REC.size > size:
-                info.truncation = f"torn record header at offset {pos} ({size - pos} trailing bytes); no footer"
-                return
-            op, length = _REC.unpack_from(mm, pos)
-            body = pos + _REC.size
-            if first and op != OP_HEADER:
-                raise self._bad(f"first record is {OP_NAMES.get(op, f'opcode 0x{op:02x}')}, not a Header")
-            if op == 0 or 0x10 <= op < 0x80:
-                raise self._bad(f"invalid record opcode 0x{op:02x} at offset {pos}")
-            if body + length > size:
-                name = OP_NAMES.get(op, f"opcode 0x{op:02x}")
-                info.truncation = (
-                    f"the file ends inside a {name} record at offset {pos} "
-                    f"({size - body} of {length} bytes present); no footer"
-                )
-                return
-            first = False
-            try:
-                if op == OP_CHUNK:
-                    yield from self._chunk(mm, body, body + length, pos)
-                elif op == OP_MESSAGE:
-                    m = self._message(mm, body, body + length)
-                    yield m
-                elif op == OP_FOOTER:
-                    end = body + length
-                    if mm[end : end + len(MAGIC)] != MAGIC:
-                        info.truncation = f"footer at offset {pos} is not followed by the closing magic"
-                    else:
-                        info.finished = True
-                        info.readable_bytes = end + len(MAGIC)
-                    return
-                else:
-                    self._other(op, mm, body, body + length)
-            except ValueError as e:
-                raise self._bad(f"{OP_NAMES.get(op, hex(op))} record at offset {pos}: {e}") from None
-            pos = body + length
-
-    def _other(self, op: int, buf: Any, start: int, end: int) -> None:
-        info = self.info
-        c = _Cursor(buf, start, end)
-        if op == OP_HEADER:
-            info.profile = c.string()
-            info.library = c.string()
-        elif op == OP_SCHEMA:
-            self._schema(c)
-        elif op == OP_CHANNEL:
-            self._channel(c)
-        elif op == OP_METADATA:
-            name = c.string()
-            info.metadata[name] = c.str_map()
-        # indexes, statistics, attachments, data end: not needed for a sequential read
-
-    def _schema(self, c: _Cursor) -> None:
-        sid = c.u16()
-        name = c.string()
-        enc = c.string()
-        data = c.raw(c.u32())
-        self.info.schemas[sid] = Schema(sid, name, enc, data)
-
-    def _channel(self, c: _Cursor) -> None:
-        cid = c.u16()
-        sid = c.u16()
-        topic = c.string()
-        enc = c.string()
-        meta = c.str_map()
-        schema = None
-        if sid != 0:
-            schema = self.info.schemas.get(sid)
-            if schema is None:
-                raise ValueError(f"channel {cid} ({topic}) names schema {sid}, which was never declared")
-        if cid not in self.info.channels:
-            self.info.channels[cid] = Channel(cid, topic, enc, sid, meta, schema)
-
-    def _message(self, buf: Any, start: int, end: int) -> Message:
-        if end - start < _MSG.size:
-            raise ValueError("message record too short")
-        cid, seq, log_time, pub_time = _MSG.unpack_from(buf, start)
-        ch = self.info.channels.get(cid)
-        if ch is None:
-            raise ValueError(f"message on channel {cid}, which was never declared")
-        data = bytes(buf[start + _MSG.size : end])
-        info = self.info
-        if info.message_count == 0:
-            info.start_ns = info.end_ns = log_time
-        else:
-            if log_time < info.start_ns:
-                info.start_ns = log_time
-            if log_time > info.end_ns:
-                info.end_ns = log_time
-        info.message_count += 1
-        if ch.count == 0:
-            ch.first_ns = log_time
-        ch.count += 1
-        ch.bytes += len(data)
-        if log_time > ch.last_ns:
-            ch.last_ns = log_time
-        return Message(ch, log_time, pub_time, seq, data)
-
-    def _chunk(self, buf: Any, start: int, end: int, offset: int) -> Iterator[Message]:
-        c = _Cursor(buf, start, end)
-        c._need(_CHUNK_HEAD.size)
-        _t0, _t1, usize, crc = _CHUNK_HEAD.unpack_from(buf, c.pos)
-        c.pos += _CHUNK_HEAD.size
-        compression = c.string()
-        n = c.u64()
-        data = c.raw(n)
-        raw = _decompress(self.path, compression, data, usize, offset)
-        if len(raw) != usize:
-            raise ValueError(f"chunk decompresses to {len(raw)} bytes, its header says {usize}")
-        if crc != 0 and zlib.crc32(raw) != crc:
-            raise ValueError("chunk CRC mismatch")
-        info = self.info
-        info.chunk_count += 1
-        info.compression[compression or "none"] = info.compression.get(compression or "none", 0) + 1
-        info.compressed_bytes += n
-        info.uncompressed_bytes += usize
-        pos = 0
-        size = len(raw)
-        while pos < size:
-            if pos + _REC.size > size:
-                raise ValueError("torn record inside a chunk")
-            op, length = _REC.unpack_from(raw, pos)
-            body = pos + _REC.size
-            if body + length > size:
-                raise ValueError(f"{OP_NAMES.get(op, hex(op))} record runs past the end of its chunk")
-            if op == OP_MESSAGE:
-                yield self._message(raw, body, body + length)
-            elif op in (OP_SCHEMA, OP_CHANNEL):
-                self._other(op, raw, body, body + length)
-            pos = body + length
+def _bad(info: FileInfo, what: str) -> McapFileError:
+    return McapFileError(info.path, f"corrupted: {what}")
 
 
-def iter_messages(path: str | os.PathLike[str], info: list[FileInfo] | None = None) -> Iterator[Message]:
+# the records a sequential read needs; indexes, statistics, attachments, data end are skipped
+_PARSE: dict[int, Any] = {
+    Opcode.HEADER: records.Header,
+    Opcode.SCHEMA: records.Schema,
+    Opcode.CHANNEL: records.Channel,
+    Opcode.CHUNK: records.Chunk,
+    Opcode.METADATA: records.Metadata,
+}
+
+
+def iter_messages(path: str | os.PathLike[str], info: list[FileInfo] | None = None) -> Generator[Message, None, None]:
     """Every message of a recording in file (= receive) order.
 
-    If ``info`` is a list, the :class:`FileInfo` being filled is appended to
-    it first, so that a caller can look at channels and truncation as it goes
-    and at the end. Raises :class:`McapFileError` for a file that is not a
-    readable MCAP file; a truncated file ends early without error.
+    If ``info`` is a list, the :class:`FileInfo` being filled is appended to it first, so that a
+    caller can look at channels and truncation as it goes and at the end. Raises
+    :class:`McapFileError` for a file that is not a readable MCAP file; a truncated file ends
+    early without error (a record the end of the file cut is framed here, never parsed).
     """
-    s = _Scanner(path)
-    if info is not None:
-        info.append(s.info)
     try:
-        yield from s.messages()
-    finally:
-        s.close()
+        f = open(path, "rb")
+    except OSError as e:
+        what = {FileNotFoundError: "no such file", IsADirectoryError: "is a directory, not an MCAP file"}
+        raise McapFileError(path, what.get(type(e), f"cannot read ({e.strerror})")) from None
+    with f:
+        fi = FileInfo(path=str(path), size=(size := os.fstat(f.fileno()).st_size))
+        if size < len(MAGIC):
+            raise McapFileError(path, f"not an MCAP file ({size} bytes, too short for the magic)")
+        if f.read(len(MAGIC)) != MAGIC:
+            raise McapFileError(path, "not an MCAP file (bad magic)")
+        if info is not None:
+            info.append(fi)
+        pos = fi.readable_bytes = len(MAGIC)
+        while (head := f.read(min(9, size - pos))) and len(head) == 9:
+            op, length = _REC.unpack(head)
+            name = _name(op)
+            if pos == len(MAGIC) and op != Opcode.HEADER:
+                raise _bad(fi, f"first record is {name}, not a Header")
+            if op == 0 or 0x10 <= op < 0x80:
+                raise _bad(fi, f"invalid record opcode 0x{op:02x} at offset {pos}")
+            if length > size - pos - 9:
+                fi.truncation = (
+                    f"the file ends inside a {name} record at offset {pos} "
+                    f"({size - pos - 9} of {length} bytes present); no footer"
+                )
+                return
+            if op == Opcode.FOOTER:
+                f.seek(length, io.SEEK_CUR)
+                if f.read(min(len(MAGIC), size - pos - 9 - length)) == MAGIC:
+                    fi.finished, fi.readable_bytes = True, pos + 9 + length + len(MAGIC)
+                else:
+                    fi.truncation = f"footer at offset {pos} is not followed by the closing magic"
+                return
+            if op in _PARSE or op == Opcode.MESSAGE:
+                try:
+                    body = ReadDataStream(_Body(f.read(length)))
+                    rec = records.Message.read(body, length) if op == Opcode.MESSAGE else _PARSE[op].read(body)
+                    if isinstance(rec, records.Chunk):
+                        yield from _chunk(fi, rec, pos)
+                    elif (m := _take(fi, rec)) is not None:
+                        yield m
+                except EndOfFile:
+                    raise _bad(fi, f"{name} record at offset {pos}: a field runs past the end of its record") from None
+                except McapFileError:
+                    raise
+                except Exception as e:  # struct.error, UnicodeDecodeError, an undeclared channel, ...
+                    raise _bad(fi, f"{name} record at offset {pos}: {e}") from None
+            else:
+                f.seek(length, io.SEEK_CUR)
+            pos = fi.readable_bytes = pos + 9 + length
+        fi.truncation = (
+            f"torn record header at offset {pos} ({len(head)} trailing bytes); no footer"
+            if head
+            else f"no footer: the file ends after {pos} bytes without a summary"
+        )
+
+
+def _take(fi: FileInfo, rec: records.McapRecord) -> Message | None:
+    """Keep what a record says in ``fi``; a message comes back with its channel."""
+    if isinstance(rec, records.Message):
+        ch = fi.channels.get(rec.channel_id)
+        if ch is None:
+            raise ValueError(f"message on channel {rec.channel_id}, which was never declared")
+        t = rec.log_time
+        fi.start_ns = min(fi.start_ns, t) if fi.message_count else t
+        fi.end_ns = max(fi.end_ns, t) if fi.message_count else t
+        fi.message_count += 1
+        ch.first_ns = ch.first_ns if ch.count else t
+        ch.last_ns = max(ch.last_ns, t)
+        ch.count += 1
+        ch.bytes += len(rec.data)
+        return Message(rec.channel_id, t, rec.data, rec.publish_time, rec.sequence, ch)
+    if isinstance(rec, records.Header):
+        fi.profile, fi.library = rec.profile, rec.library
+    elif isinstance(rec, records.Schema):
+        fi.schemas[rec.id] = rec
+    elif isinstance(rec, records.Channel):
+        schema = fi.schemas.get(sid := rec.schema_id)
+        if sid != 0 and schema is None:
+            raise ValueError(f"channel {rec.id} ({rec.topic}) names schema {sid}, which was never declared")
+        if rec.id not in fi.channels:
+            fi.channels[rec.id] = Channel(rec.id, rec.topic, rec.message_encoding, rec.metadata, sid, schema)
+    elif isinstance(rec, records.Metadata):
+        fi.metadata[rec.name] = rec.metadata
+    return None
+
+
+def _chunk(fi: FileInfo, chunk: records.Chunk, pos: int) -> Iterator[Message]:
+    """The messages of a chunk, decompressed and CRC-checked by the library."""
+    comp = chunk.compression
+    if comp not in ("", "zstd", "lz4"):
+        raise McapFileError(fi.path, f"chunk at offset {pos} uses unsupported compression {comp!r}")
+    try:
+        inner = breakup_chunk(chunk, validate_crc=True)
+    except CRCValidationError:
+        raise _bad(fi, f"Chunk record at offset {pos}: chunk CRC mismatch") from None
+    except (EndOfFile, struct.error, UnicodeDecodeError):
+        raise  # a record inside that does not parse: reported as the chunk's
+    except Exception as e:
+        raise _bad(fi, f"chunk at offset {pos} does not decompress ({comp}: {e})") from None
+    fi.chunk_count += 1
+    fi.compression[comp or "none"] = fi.compression.get(comp or "none", 0) + 1
+    fi.compressed_bytes += len(chunk.data)
+    fi.uncompressed_bytes += chunk.uncompressed_size
+    for rec in inner:
+        if (m := _take(fi, rec)) is not None:
+            yield m
 
 
 def metadata(path: str | os.PathLike[str], name: str) -> dict[str, str] | None:
     """The metadata record ``name`` of a recording, or None. Records written at the start (as
     the recorder writes ``apprentice.recording`` and its ``--metadata``) are found without
     reading past the first message; others cost a full read."""
-    s = _Scanner(path)
-    try:
-        for _ in s.messages():
-            if name in s.info.metadata:
+    out: list[FileInfo] = []
+    with closing(iter_messages(path, out)) as it:
+        for _ in it:
+            if name in out[0].metadata:
                 break
-    finally:
-        s.close()
-    return s.info.metadata.get(name)
+    return out[0].metadata.get(name)
 
 
 def scan(path: str | os.PathLike[str]) -> FileInfo:
