@@ -1,90 +1,68 @@
-"""Frozen dataclass messages, their msgpack codec and their JSON Schemas.
+"""Message types, their MessagePack wire and their JSON Schemas.
 
-A message type is a frozen dataclass decorated with :func:`message`, which
-gives it a schema name and version and registers it. On the wire a message is
-one msgpack map: the header keys ``_schema``, ``_v``, ``_seq``, ``_stamp``
-(sender's wall clock, ns) and ``_src`` (publisher id), then one entry per
-field. Field types are ``int``, ``float``, ``bool``, ``str``, ``bytes``,
-``tuple[T, ...]`` of those or of nested messages, a nested message, and
-``dict[str, float]``. Constraints come from :func:`F` metadata (``lo``/``hi``
-ranges, ``max_len`` for strings, bytes and tuples, ``choices``,
-``nan`` to allow non-finite floats).
+A message type is a frozen msgspec Struct (a :class:`Message`: built with keywords, read by
+attribute, compared by value), declared once in :mod:`protocols.messages` with its constraints as
+msgspec annotations - ``Annotated[int, Meta(ge=0)]``, ``Meta(max_length=...)``, ``Literal[...]`` for
+a choice, ``Meta(description=...)`` for the docs - and registered under a schema name and version
+by :func:`message`, which refuses a declaration that leaves a string, bytes, array or map without
+a largest length, or a float that may be NaN or infinite without saying so (:data:`Real` and
+ranges are finite, :data:`MaybeNan` is not).
 
-:func:`decode` validates every field and raises exactly one
-:class:`~protocols.errors.ProtocolError` naming key, type and field.
+On the wire a message is one msgpack map: the header keys ``_schema``, ``_v``, ``_seq``,
+``_stamp`` (sender's wall clock, ns) and ``_src`` (publisher id), then one entry per field;
+nested messages are maps of their fields. Decoding is one msgspec pass (C) per type that
+validates every field; whatever it refuses becomes exactly one
+:class:`~protocols.errors.ProtocolError` naming key, type, field and reason. The JSON Schemas the
+recorder stores are generated from the same declarations.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
-import typing
-from collections.abc import Callable, Iterable
+import numbers
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, Any, TypeVar, dataclass_transform
+from typing import Annotated, Any, ClassVar, TypeVar, dataclass_transform
 
-import msgpack
 import msgspec
+import msgspec.inspect as mi
 
 from .errors import ProtocolError
 
 MAX_PAYLOAD = 8 * 1024 * 1024
 """Largest payload accepted by :func:`decode` (bytes)."""
-DEFAULT_MAX_LEN = 4096
-"""Largest tuple, string or bytes length when a field states none."""
+FMAX = sys.float_info.max
+Real = Annotated[float, msgspec.Meta(ge=-FMAX, le=FMAX)]
+"""A finite float (NaN and ±inf refused): the float of a field that states no range."""
+MaybeNan = Annotated[float, msgspec.Meta(extra={"nan": True})]
+"""A float that may be NaN or ±inf (a measure that is not known)."""
 
 HEADER_KEYS = ("_schema", "_v", "_seq", "_stamp", "_src")
-
 T = TypeVar("T")
-Checker = Callable[[Any], Any]
+M = TypeVar("M", bound="Message")
 
 
-class _Bad(Exception):
-    """Internal: a field failed validation (reason, dotted sub-field)."""
+class _MessageMeta(msgspec.StructMeta):
+    """Every message type is keyword-only (msgspec applies ``kw_only`` to the class that says it)."""
 
-    def __init__(self, reason: str, sub: str = "") -> None:
-        super().__init__(reason)
-        self.reason = reason
-        self.sub = sub
+    def __new__(mcls, name: str, bases: tuple[type, ...], ns: dict[str, Any], **kw: Any) -> Any:
+        return super().__new__(mcls, name, bases, ns, **{"kw_only": True, **kw})
 
 
-def F(
-    *,
-    default: Any = dataclasses.MISSING,
-    lo: float | None = None,
-    hi: float | None = None,
-    max_len: int | None = None,
-    choices: Iterable[Any] | None = None,
-    nan: bool = False,
-    doc: str = "",
-) -> Any:
-    """A dataclass field with wire constraints (see module docstring)."""
-    meta = {
-        "lo": lo,
-        "hi": hi,
-        "max_len": max_len,
-        "choices": tuple(choices) if choices is not None else None,
-        "nan": nan,
-        "doc": doc,
-    }
-    if default is dataclasses.MISSING:
-        return dataclasses.field(metadata=meta)
-    if isinstance(default, (list, dict, set)):
-        raise TypeError("mutable defaults are not allowed; use a tuple")
-    return dataclasses.field(default=default, metadata=meta)
+@dataclass_transform(frozen_default=True, kw_only_default=True, field_specifiers=(msgspec.field,))
+class Message(msgspec.Struct, metaclass=_MessageMeta, frozen=True, gc=False):
+    """A message type: frozen, built with keywords, compared by value; :func:`message` names it.
+    ``gc=False``: a message holds numbers, strings, bytes and tuples of messages, never a cycle."""
+
+    SCHEMA: ClassVar[str]
+    VERSION: ClassVar[int]
 
 
-_HEADER_WIRE = {"schema": "_schema", "version": "_v", "seq": "_seq", "stamp_ns": "_stamp", "src": "_src"}
+_HEADER_WIRE = dict(zip(("schema", "version", "seq", "stamp_ns", "src"), HEADER_KEYS, strict=True))
 
 
 class Header(msgspec.Struct, frozen=True, gc=False, rename=_HEADER_WIRE):
-    """What travels with every message: schema, version, sequence, stamp, source.
-
-    A frozen msgspec Struct rather than a dataclass: one is built per message
-    received, and the fast path decodes it straight from the payload (the
-    ``rename`` maps each field to its wire key) in a tenth of the time a
-    frozen dataclass takes to build.
-    """
+    """What travels with every message: schema, version, sequence, stamp, source."""
 
     schema: str
     version: int
@@ -95,14 +73,17 @@ class Header(msgspec.Struct, frozen=True, gc=False, rename=_HEADER_WIRE):
 
 @dataclass(frozen=True, slots=True)
 class Spec:
-    """Compiled wire description of one message type."""
+    """The wire of one message type: its decoder, its header bytes, its JSON Schema."""
 
     cls: type
     schema: str
     version: int
-    names: tuple[str, ...]
-    checkers: tuple[Checker, ...]
-    required: frozenset[str]
+    decode: Callable[[Any], Any]
+    """The type's msgspec decoder: builds the message and validates every field, one pass."""
+    prefix: bytes
+    """Encoded map header, ``_schema``, ``_v`` and the ``_seq`` key: what starts every payload."""
+    skip: int
+    """Bytes of the map header msgspec writes in front of the fields alone."""
     json_schema: dict[str, Any]
 
 
@@ -110,20 +91,116 @@ REGISTRY: dict[str, dict[int, Spec]] = {}
 _SPECS: dict[type, Spec] = {}
 
 
-@dataclass_transform(frozen_default=True, field_specifiers=(dataclasses.field, F))
-def message(schema: str, version: int = 1) -> Callable[[type[T]], type[T]]:
-    """Class decorator: a frozen, slotted dataclass registered under ``schema``/``version``."""
+def _enc_hook(obj: Any) -> Any:
+    """Numbers of other types (numpy scalars): as the float or int they are."""
+    if isinstance(obj, numbers.Integral):
+        return int(obj)
+    if isinstance(obj, numbers.Real):
+        return float(obj)
+    raise TypeError(f"cannot encode {type(obj).__name__}")
 
-    def wrap(cls: type[T]) -> type[T]:
-        dc = dataclass(frozen=True, slots=True)(cls)
-        spec = _compile(dc, schema, version)
+
+_enc = msgspec.msgpack.Encoder(enc_hook=_enc_hook).encode
+_HEADER = msgspec.msgpack.Decoder(Header).decode
+_STAMP_KEY, _SRC_KEY = _enc("_stamp"), _enc("_src")
+
+
+def _map_header(n: int) -> bytes:
+    return bytes([0x80 | n]) if n < 16 else b"\xde" + n.to_bytes(2, "big")
+
+
+def message(schema: str, version: int = 1) -> Callable[[type[M]], type[M]]:
+    """Class decorator: register a :class:`Message` type under ``schema``/``version``."""
+
+    def register(cls: type[M]) -> type[M]:
+        if not issubclass(cls, Message):
+            raise TypeError(f"{cls.__name__} is not a protocols.codec.Message")
+        if version in REGISTRY.get(schema, {}):
+            raise TypeError(f"{schema} version {version} is registered twice")
+        fields = mi.type_info(cls).fields  # type: ignore[attr-defined]
+        for f in fields:
+            if f.name.startswith("_"):
+                raise TypeError(f"{cls.__name__}.{f.name}: field names may not start with '_'")
+            _check(f.type, f"{cls.__name__}.{f.name}")
+        cls.SCHEMA, cls.VERSION = schema, version
+        n = len(fields)
+        prefix = _map_header(n + 5) + b"".join(_enc(v) for v in ("_schema", schema, "_v", version, "_seq"))
+        js = _object_schema(fields)
+        js = {
+            "$schema": "https://json-schema.org/draft/2020-12/schema",
+            "title": schema,
+            "description": (cls.__doc__ or "").strip().split("\n\n")[0],
+            "type": "object",
+            "properties": {
+                "_schema": {"const": schema},
+                "_v": {"const": version},
+                "_seq": {"type": "integer", "minimum": 0},
+                "_stamp": {"type": "integer", "minimum": 0},
+                "_src": {"type": "string"},
+                **js["properties"],
+            },
+            "required": [*HEADER_KEYS, *js["required"]],
+        }
+        spec = Spec(cls, schema, version, msgspec.msgpack.Decoder(cls).decode, prefix, len(_map_header(n)), js)
         REGISTRY.setdefault(schema, {})[version] = spec
-        _SPECS[dc] = spec
-        dc.SCHEMA = schema  # type: ignore[attr-defined]
-        dc.VERSION = version  # type: ignore[attr-defined]
-        return dc
+        _SPECS[cls] = spec
+        return cls
 
-    return wrap
+    return register
+
+
+def _check(t: Any, where: str, nan: bool = False) -> None:
+    """Refuse what the wire must not carry unbounded: a length, or a float that is not finite."""
+    if isinstance(t, mi.Metadata):
+        return _check(t.type, where, nan or bool((t.extra or {}).get("nan")))
+    if isinstance(t, mi.FloatType):
+        if not nan and ((t.ge is None and t.gt is None) or (t.le is None and t.lt is None)):
+            raise TypeError(f"{where}: a float is finite (Real, or a range on both sides) or MaybeNan")
+    elif isinstance(t, (mi.StrType, mi.BytesType, mi.VarTupleType, mi.DictType)):
+        if t.max_length is None:
+            raise TypeError(f"{where}: states no max_length")
+        for inner in (getattr(t, "item_type", None), getattr(t, "key_type", None), getattr(t, "value_type", None)):
+            if inner is not None:
+                _check(inner, f"{where}[]", nan)
+    elif isinstance(t, mi.StructType):
+        if t.cls not in _SPECS:
+            raise TypeError(f"{where}: {t.cls.__name__} is not a registered message type")
+    elif not isinstance(t, (mi.IntType, mi.BoolType, mi.LiteralType)):
+        raise TypeError(f"{where}: unsupported field type {t!r}")
+
+
+def _json_type(t: Any) -> dict[str, Any]:
+    extra: dict[str, Any] = {}
+    if isinstance(t, mi.Metadata):
+        extra, t = dict(t.extra_json_schema or {}), t.type
+    out: dict[str, Any]
+    if isinstance(t, mi.BoolType):
+        out = {"type": "boolean"}
+    elif isinstance(t, (mi.IntType, mi.FloatType)):
+        out = {"type": "integer" if isinstance(t, mi.IntType) else "number"}
+        for word, bound in (("minimum", t.ge), ("maximum", t.le)):
+            if bound is not None and abs(bound) < FMAX:  # ±FMAX only says finite, as JSON is
+                out[word] = bound
+    elif isinstance(t, mi.StrType):
+        out = {"type": "string", "maxLength": t.max_length}
+    elif isinstance(t, mi.BytesType):
+        out = {"type": "string", "contentEncoding": "binary", "maxLength": t.max_length}
+    elif isinstance(t, mi.VarTupleType):
+        out = {"type": "array", "items": _json_type(t.item_type), "maxItems": t.max_length}
+    elif isinstance(t, mi.DictType):
+        out = {"type": "object", "additionalProperties": _json_type(t.value_type), "maxProperties": t.max_length}
+    elif isinstance(t, mi.LiteralType):
+        out = {"enum": list(t.values)}
+    else:  # a nested message (_check let nothing else through)
+        out = {"type": "object", "title": _SPECS[t.cls].schema, **_object_schema(t.fields)}
+    return {**out, **extra}
+
+
+def _object_schema(fields: tuple[Any, ...]) -> dict[str, Any]:
+    return {
+        "properties": {f.encode_name: _json_type(f.type) for f in fields},
+        "required": [f.encode_name for f in fields if f.required],
+    }
 
 
 def spec_of(cls: type) -> Spec:
@@ -133,314 +210,82 @@ def spec_of(cls: type) -> Spec:
         raise TypeError(f"{cls.__name__} is not a registered message type") from None
 
 
-# ---------------------------------------------------------------- compiling
+def json_schema(cls: type) -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of a message type, as the recorder stores it."""
+    return spec_of(cls).json_schema
 
 
-def _compile(cls: type, schema: str, version: int) -> Spec:
-    hints = typing.get_type_hints(cls)
-    names: list[str] = []
-    checkers: list[Checker] = []
-    required: set[str] = set()
-    props: dict[str, Any] = {
-        "_schema": {"const": schema},
-        "_v": {"const": version},
-        "_seq": {"type": "integer", "minimum": 0},
-        "_stamp": {"type": "integer", "minimum": 0},
-        "_src": {"type": "string"},
-    }
-    for f in dataclasses.fields(cls):
-        if f.name.startswith("_"):
-            raise TypeError(f"{cls.__name__}.{f.name}: field names may not start with '_'")
-        meta = dict(f.metadata) if f.metadata else {}
-        tp = hints[f.name]
-        names.append(f.name)
-        checkers.append(_checker(tp, meta))
-        props[f.name] = _json_type(tp, meta)
-        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            required.add(f.name)
-    js = {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": schema,
-        "description": (cls.__doc__ or "").strip().split("\n\n")[0],
-        "type": "object",
-        "properties": props,
-        "required": list(HEADER_KEYS) + [n for n in names if n in required],
-    }
-    return Spec(cls, schema, version, tuple(names), tuple(checkers), frozenset(required), js)
-
-
-def _checker(tp: Any, meta: dict[str, Any]) -> Checker:
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    lo, hi = meta.get("lo"), meta.get("hi")
-    choices = meta.get("choices")
-    max_len = meta.get("max_len") or DEFAULT_MAX_LEN
-
-    if tp is bool:
-
-        def check_bool(v: Any) -> Any:
-            if v is True or v is False:
-                return v
-            raise _Bad(f"expected bool, got {type(v).__name__}")
-
-        return check_bool
-    if tp is int:
-
-        def check_int(v: Any) -> Any:
-            if type(v) is not int:
-                raise _Bad(f"expected int, got {type(v).__name__}")
-            if (lo is not None and v < lo) or (hi is not None and v > hi):
-                raise _Bad(f"{v} out of range [{lo}, {hi}]")
-            if choices is not None and v not in choices:
-                raise _Bad(f"{v!r} not one of {list(choices)}")
-            return v
-
-        return check_int
-    if tp is float:
-        allow_nan = bool(meta.get("nan"))
-
-        def check_float(v: Any) -> Any:
-            t = type(v)
-            if t is float:
-                pass
-            elif t is int:
-                v = float(v)
-            else:
-                raise _Bad(f"expected float, got {t.__name__}")
-            if not allow_nan and not math.isfinite(v):
-                raise _Bad(f"{v} is not finite")
-            if (lo is not None and v < lo) or (hi is not None and v > hi):
-                raise _Bad(f"{v} out of range [{lo}, {hi}]")
-            return v
-
-        return check_float
-    if tp is str:
-
-        def check_str(v: Any) -> Any:
-            if type(v) is not str:
-                raise _Bad(f"expected str, got {type(v).__name__}")
-            if len(v) > max_len:
-                raise _Bad(f"string of {len(v)} chars exceeds {max_len}")
-            if choices is not None and v not in choices:
-                raise _Bad(f"{v!r} not one of {list(choices)}")
-            return v
-
-        return check_str
-    if tp is bytes:
-
-        def check_bytes(v: Any) -> Any:
-            if type(v) is not bytes:
-                raise _Bad(f"expected bytes, got {type(v).__name__}")
-            if len(v) > max_len:
-                raise _Bad(f"{len(v)} bytes exceed {max_len}")
-            return v
-
-        return check_bytes
-    if origin is tuple:
-        if len(args) != 2 or args[1] is not Ellipsis:
-            raise TypeError(f"only tuple[T, ...] is supported, not {tp}")
-        inner = _checker(args[0], {k: v for k, v in meta.items() if k != "max_len"})
-
-        def check_tuple(v: Any) -> Any:
-            if type(v) is not list and type(v) is not tuple:
-                raise _Bad(f"expected array, got {type(v).__name__}")
-            if len(v) > max_len:
-                raise _Bad(f"array of {len(v)} items exceeds {max_len}")
-            out = []
-            for i, item in enumerate(v):
-                try:
-                    out.append(inner(item))
-                except _Bad as e:
-                    raise _Bad(e.reason, f"[{i}]{e.sub}") from None
-            return tuple(out)
-
-        return check_tuple
-    if origin is dict:
-        if args[0] is not str:
-            raise TypeError("only dict[str, V] is supported")
-        inner = _checker(args[1], {k: v for k, v in meta.items() if k != "max_len"})
-
-        def check_dict(v: Any) -> Any:
-            if type(v) is not dict:
-                raise _Bad(f"expected map, got {type(v).__name__}")
-            if len(v) > max_len:
-                raise _Bad(f"map of {len(v)} entries exceeds {max_len}")
-            out = {}
-            for k, item in v.items():
-                if type(k) is not str:
-                    raise _Bad(f"map key {k!r} is not a string")
-                try:
-                    out[k] = inner(item)
-                except _Bad as e:
-                    raise _Bad(e.reason, f"[{k!r}]{e.sub}") from None
-            return out
-
-        return check_dict
-    if isinstance(tp, type) and tp in _SPECS:
-        sub = _SPECS[tp]
-
-        def check_nested(v: Any) -> Any:
-            if type(v) is not dict:
-                raise _Bad(f"expected map ({sub.schema}), got {type(v).__name__}")
-            try:
-                return _build(sub, v)
-            except _Bad as e:
-                raise _Bad(e.reason, f".{e.sub}" if e.sub else "") from None
-
-        return check_nested
-    raise TypeError(f"unsupported field type {tp!r}")
-
-
-def _json_type(tp: Any, meta: dict[str, Any]) -> dict[str, Any]:
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    out: dict[str, Any]
-    if tp is bool:
-        out = {"type": "boolean"}
-    elif tp is int:
-        out = {"type": "integer"}
-    elif tp is float:
-        out = {"type": "number"}
-    elif tp is str:
-        out = {"type": "string", "maxLength": meta.get("max_len") or DEFAULT_MAX_LEN}
-    elif tp is bytes:
-        out = {
-            "type": "string",
-            "contentEncoding": "binary",
-            "maxLength": meta.get("max_len") or DEFAULT_MAX_LEN,
-        }
-    elif origin is tuple:
-        inner_meta = {k: v for k, v in meta.items() if k not in ("max_len", "doc")}
-        out = {
-            "type": "array",
-            "items": _json_type(args[0], inner_meta),
-            "maxItems": meta.get("max_len") or DEFAULT_MAX_LEN,
-        }
-        meta = {"doc": meta.get("doc")}
-    elif origin is dict:
-        out = {"type": "object", "additionalProperties": _json_type(args[1], {})}
-    elif isinstance(tp, type) and tp in _SPECS:
-        sub = _SPECS[tp].json_schema
-        props = {k: v for k, v in sub["properties"].items() if not k.startswith("_")}
-        req = [r for r in sub["required"] if not r.startswith("_")]
-        out = {"type": "object", "title": sub["title"], "properties": props, "required": req}
-    else:  # pragma: no cover - _checker already refused it
-        raise TypeError(f"unsupported field type {tp!r}")
-    if meta.get("lo") is not None:
-        out["minimum"] = meta["lo"]
-    if meta.get("hi") is not None:
-        out["maximum"] = meta["hi"]
-    if meta.get("choices") is not None:
-        out["enum"] = list(meta["choices"])
-    if meta.get("doc"):
-        out["description"] = meta["doc"]
+def to_dict(msg: Any) -> dict[str, Any]:
+    """A message as plain data (nested messages as dicts, tuples as lists, bytes kept)."""
+    out: dict[str, Any] = msgspec.to_builtins(msg, builtin_types=(bytes,))
     return out
 
 
-# ---------------------------------------------------------------- encode / decode
+# ---------------------------------------------------------------- encode
 
 
-def _to_wire(value: Any) -> Any:
-    spec = _SPECS.get(type(value))
-    if spec is not None:
-        return {n: _to_wire(getattr(value, n)) for n in spec.names}
-    if isinstance(value, (tuple, list)):
-        return [_to_wire(v) for v in value]
-    return value
+def encoder(src: str) -> Callable[[Any, int, int], bytes]:
+    """``encode(msg, seq=seq, stamp_ns=stamp_ns, src=src)`` as a function of
+    ``(msg, seq, stamp_ns)``, the source's bytes made once: what a publisher calls."""
+    tail, specs, enc, join = _SRC_KEY + _enc(src), _SPECS, _enc, b"".join
 
+    def encode_from(msg: Any, seq: int, stamp_ns: int) -> bytes:
+        spec = specs.get(type(msg))
+        if spec is None:
+            raise TypeError(f"{type(msg).__name__} is not a registered message type")
+        # msgspec writes the fields as one map; the header goes in front of its entries
+        return join((spec.prefix, enc(seq), _STAMP_KEY, enc(stamp_ns), tail, enc(msg)[spec.skip :]))
 
-def _default(obj: Any) -> Any:
-    spec = _SPECS.get(type(obj))
-    if spec is not None:
-        return {n: getattr(obj, n) for n in spec.names}
-    raise TypeError(f"cannot encode {type(obj).__name__}")
-
-
-_packer_default = _default
+    return encode_from
 
 
 def encode(msg: Any, *, seq: int = 0, stamp_ns: int = 0, src: str = "") -> bytes:
     """One msgpack map: header keys, then the message's fields."""
-    spec = _SPECS.get(type(msg))
-    if spec is None:
-        raise TypeError(f"{type(msg).__name__} is not a registered message type")
-    if _fast is not None:
-        fast = _fast.encode(msg, spec, seq, stamp_ns, src)
-        if fast is not None:
-            return fast
-    d: dict[str, Any] = {
-        "_schema": spec.schema,
-        "_v": spec.version,
-        "_seq": seq,
-        "_stamp": stamp_ns,
-        "_src": src,
-    }
-    for n in spec.names:
-        d[n] = getattr(msg, n)
-    return msgpack.packb(d, default=_packer_default, use_bin_type=True)
+    return encoder(src)(msg, seq, stamp_ns)
 
 
-def _build(spec: Spec, d: dict[str, Any]) -> Any:
-    kwargs = {}
-    for name, check in zip(spec.names, spec.checkers, strict=True):
-        if name in d:
-            try:
-                kwargs[name] = check(d[name])
-            except _Bad as e:
-                raise _Bad(e.reason, name + e.sub) from None
-        elif name in spec.required:
-            raise _Bad("missing required field", name)
-    return spec.cls(**kwargs)
+# ---------------------------------------------------------------- decode
 
 
-def _unpack(payload: Any, key: str, schema_hint: str) -> dict[str, Any]:
+def _refusal(e: msgspec.MsgspecError, key: str, schema: str) -> ProtocolError:
+    """msgspec's words ("Expected `int`, got `str` - at `$.events[1].tick`") as a ProtocolError."""
+    if not isinstance(e, msgspec.ValidationError):
+        return ProtocolError(f"not msgpack: {e}", key=key, schema=schema)
+    reason, _, at = str(e).partition(" - at `")
+    map_key = at.startswith("key` in `$")  # "at `key` in `$.metrics`"
+    field = at[len("key` in `$") if map_key else 1 : -1]
+    missing = "Object missing required field `"
+    if reason.startswith(missing):
+        field, reason = f"{field}.{reason[len(missing) : -1]}", "missing required field"
+    field, reason = field.lstrip("."), reason.replace("`", "")
+    reason = ("map key: " if map_key else "") + reason[:1].lower() + reason[1:]
+    if not field and reason.startswith("expected object, got "):
+        reason = f"payload is a msgpack {reason[len('expected object, got ') :]}, not a map"
+    return ProtocolError(reason, key=key, schema=schema, field=field)
+
+
+def _header(payload: Any, key: str, hint: str) -> tuple[Header, Spec]:
     if not isinstance(payload, (bytes, bytearray, memoryview)):
-        raise ProtocolError(f"payload is {type(payload).__name__}, not bytes", key=key, schema=schema_hint)
+        raise ProtocolError(f"payload is {type(payload).__name__}, not bytes", key=key, schema=hint)
     if len(payload) > MAX_PAYLOAD:
-        raise ProtocolError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}", key=key, schema=schema_hint)
+        raise ProtocolError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}", key=key, schema=hint)
     try:
-        # non-string keys are let through: the checkers refuse them where a field is a map, and an
-        # unknown field is ignored whatever it holds (as the fast path does)
-        d = msgpack.unpackb(payload, raw=False, strict_map_key=False, use_list=True)
-    except Exception as e:  # msgpack raises several unrelated types on garbage
-        raise ProtocolError(f"not msgpack ({type(e).__name__})", key=key, schema=schema_hint) from None
-    if type(d) is not dict:
-        raise ProtocolError(f"payload is a msgpack {type(d).__name__}, not a map", key=key, schema=schema_hint)
-    return d
-
-
-def _header(d: dict[str, Any], key: str, schema_hint: str) -> tuple[Header, Spec]:
-    schema = d.get("_schema")
-    if type(schema) is not str:
-        raise ProtocolError("missing or non-string _schema", key=key, schema=schema_hint, field="_schema")
-    versions = REGISTRY.get(schema)
+        h = _HEADER(payload)
+    except msgspec.MsgspecError as e:
+        raise _refusal(e, key, hint) from None
+    versions = REGISTRY.get(h.schema)
     if versions is None:
-        raise ProtocolError("unknown schema", key=key, schema=schema[:80], field="_schema")
-    v = d.get("_v")
-    if type(v) is not int or v not in versions:
-        raise ProtocolError(
-            f"unknown schema version {v!r} (supported: {sorted(versions)})",
-            key=key,
-            schema=schema,
-            field="_v",
-        )
-    seq, stamp, src = d.get("_seq"), d.get("_stamp"), d.get("_src")
-    for fname, val in (("_seq", seq), ("_stamp", stamp)):
-        if type(val) is not int or val < 0:
-            raise ProtocolError(f"bad header value {val!r}", key=key, schema=schema, field=fname)
-    if type(src) is not str:
-        raise ProtocolError(f"bad header value {src!r}", key=key, schema=schema, field="_src")
-    return Header(schema, v, seq, stamp, src), versions[v]  # type: ignore[arg-type]
+        raise ProtocolError("unknown schema", key=key, schema=h.schema[:80], field="_schema")
+    spec = versions.get(h.version)
+    if spec is None:
+        why = f"unknown schema version {h.version} (supported: {sorted(versions)})"
+        raise ProtocolError(why, key=key, schema=h.schema, field="_v")
+    return h, spec
 
 
 def decode_header(payload: Any, *, key: str = "") -> Header:
     """Only the header (schema, version, seq, stamp, src), validated."""
-    if _fast is not None and type(payload) is bytes and len(payload) <= MAX_PAYLOAD:
-        h = _fast.decode_header(payload)
-        if h is not None:
-            return h
-    d = _unpack(payload, key, "")
-    return _header(d, key, "")[0]
+    return _header(payload, key, "")[0]
 
 
 def decode(payload: Any, expected: type[T] | None = None, *, key: str = "") -> tuple[Header, T]:
@@ -449,65 +294,37 @@ def decode(payload: Any, expected: type[T] | None = None, *, key: str = "") -> t
     With ``expected``, a payload of another type is refused. Raises
     :class:`ProtocolError` and nothing else.
     """
-    if _fast is not None and type(payload) is bytes and len(payload) <= MAX_PAYLOAD:
-        got = _fast.decode(payload, expected)
-        if got is not None:
-            return got  # type: ignore[return-value]
-    hint = _SPECS[expected].schema if expected is not None and expected in _SPECS else ""
-    d = _unpack(payload, key, hint)
-    header, spec = _header(d, key, hint)
+    hint = spec_of(expected).schema if expected is not None else ""
+    header, spec = _header(payload, key, hint)
     if expected is not None and spec.cls is not expected:
         raise ProtocolError(f"expected {hint}, got {spec.schema}", key=key, schema=spec.schema, field="_schema")
     try:
-        msg = _build(spec, d)
-    except _Bad as e:
-        raise ProtocolError(e.reason, key=key, schema=spec.schema, field=e.sub) from None
-    except Exception as e:  # a dataclass __post_init__ or similar refused it
-        raise ProtocolError(f"{type(e).__name__}: {e}", key=key, schema=spec.schema) from None
-    return header, msg
+        return header, spec.decode(payload)
+    except msgspec.MsgspecError as e:
+        raise _refusal(e, key, spec.schema) from None
 
 
 def decoder(expected: type[T] | None) -> Callable[[Any, str], tuple[Header, T]]:
     """``decode(payload, expected, key=key)`` as a function of ``(payload, key)``, with the
-    per-type work (the registry lookups, the choice of decoder) done here once rather than
-    per message. It accepts and refuses exactly what :func:`decode` does, with the same
-    errors; subscribers use it (``Node.subscribe``). ``None``: any registered type."""
-    if expected is not None:
-        spec_of(expected)
-    fast = _fast.typed_decoder(expected) if _fast is not None and expected is not None else None
+    per-type lookups done once: what subscribers call (``Node.subscribe``). It accepts and
+    refuses exactly what :func:`decode` does, with the same errors. ``None``: any registered type."""
+    if expected is None:
 
-    if fast is None:
+        def untyped(payload: Any, key: str = "") -> tuple[Header, Any]:
+            return decode(payload, None, key=key)
 
-        def slow(payload: Any, key: str = "") -> tuple[Header, T]:
-            return decode(payload, expected, key=key)
-
-        return slow
+        return untyped
+    spec = spec_of(expected)
+    header, body, schema, version = _HEADER, spec.decode, spec.schema, spec.version
 
     def typed(payload: Any, key: str = "") -> tuple[Header, T]:
         if type(payload) is bytes and len(payload) <= MAX_PAYLOAD:
             try:
-                got = fast(payload)
-            except Exception:  # refused by msgspec: decode() below says why, in its words
-                got = None
-            if got is not None:
-                return got
-        return decode(payload, expected, key=key)
+                h = header(payload)
+                if h.schema == schema and h.version == version:
+                    return h, body(payload)
+            except msgspec.MsgspecError:
+                pass
+        return decode(payload, expected, key=key)  # another type, or refused: decode says why
 
     return typed
-
-
-def json_schema(cls: type) -> dict[str, Any]:
-    """The JSON Schema (draft 2020-12) of a message type, as the recorder stores it."""
-    return spec_of(cls).json_schema
-
-
-def to_dict(msg: Any) -> dict[str, Any]:
-    """A message as plain data (nested messages as dicts, tuples as lists)."""
-    out: dict[str, Any] = _to_wire(msg)
-    return out
-
-
-# The fast path (msgspec, in C) is tried first; whatever it declines or refuses
-# comes back to the Python path above, which raises the errors. msgspec is a hard
-# dependency (Header is a msgspec Struct); ``_fast = None`` (tests) forces the Python path.
-from . import _fastcodec as _fast  # noqa: E402 - it imports this module

@@ -29,6 +29,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import msgspec
+
 from protocols.codec import Header, encode
 from protocols.messages import Telemetry
 from protocols.node import Node, Pub
@@ -147,7 +149,7 @@ def _echo(args: argparse.Namespace, node: Node, stop: threading.Event, pub: Pub)
 
     def on_msg(_key: str, _h: Header, msg: Telemetry) -> None:
         nonlocal echoed
-        pub.put(Telemetry(msg.tick, msg.t, msg.x, msg.y, msg.z, msg.qx, msg.qy, msg.qz, msg.qw, "echo"))
+        pub.put(msgspec.structs.replace(msg, label="echo"))
         echoed += 1
 
     node.subscribe(args.echo, Telemetry, on_msg)

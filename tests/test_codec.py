@@ -1,135 +1,124 @@
 """Property tests of the wire codec (protocols.codec) over every message type.
 
-Strategies are built from each dataclass's fields and their F() constraints
-(ranges, choices, max_len, nan), so a new message type is covered as soon as
-it is in ALL_TYPES.
+Strategies are built from each type's msgspec declarations (ranges, lengths, choices, NaN), read
+back with msgspec.inspect, so a new message type is covered as soon as it is in ALL_TYPES. There
+is one codec, so these tests do not compare two halves: they check that what is valid round-trips
+to the same bytes, that what is not raises one ProtocolError naming the field that is wrong, that
+the subscribers' per-type decoder says exactly what decode() says, and that payloads written by the
+codec of before (tests/data/wire_v1.msgpack-list) still decode to the same fields.
 """
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import json
 import math
-import typing
-from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import msgpack
 import msgspec
+import msgspec.inspect as mi
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protocols import _fastcodec, codec
-from protocols.codec import DEFAULT_MAX_LEN, MAX_PAYLOAD, decode, decode_header, decoder, encode, json_schema, spec_of
+from protocols.codec import (
+    FMAX,
+    MAX_PAYLOAD,
+    Message,
+    Real,
+    decode,
+    decode_header,
+    decoder,
+    encode,
+    encoder,
+    json_schema,
+    message,
+    spec_of,
+    to_dict,
+)
 from protocols.errors import ProtocolError
 from protocols.messages import ALL_TYPES, Clock, Event, Events, RobotState, Telemetry, TrialResult, World
 
 INT_MIN, INT_MAX = -(2**63), 2**64 - 1
 TEXT = st.text(st.characters(codec="utf-8"), max_size=24)
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+HEADER_KEYS = {"_schema", "_v", "_seq", "_stamp", "_src"}
 
 
-def _meta(f: dataclasses.Field[Any]) -> dict[str, Any]:
-    return dict(f.metadata) if f.metadata else {}
-
-
-def strategy_for(tp: Any, meta: dict[str, Any]) -> st.SearchStrategy[Any]:
-    """Values of type ``tp`` that satisfy the F() constraints in ``meta``."""
-    origin, args = typing.get_origin(tp), typing.get_args(tp)
-    lo, hi, choices = meta.get("lo"), meta.get("hi"), meta.get("choices")
-    max_len = meta.get("max_len") or DEFAULT_MAX_LEN
-    if choices is not None:
-        return st.sampled_from(list(choices))
-    if tp is bool:
+def strategy_for(t: Any, nan: bool = False) -> st.SearchStrategy[Any]:
+    """Values of the msgspec type ``t`` (from msgspec.inspect) that satisfy its constraints."""
+    if isinstance(t, mi.Metadata):
+        return strategy_for(t.type, nan or bool((t.extra or {}).get("nan")))
+    if isinstance(t, mi.LiteralType):
+        return st.sampled_from(t.values)
+    if isinstance(t, mi.BoolType):
         return st.booleans()
-    if tp is int:
-        return st.integers(
-            min_value=INT_MIN if lo is None else math.ceil(lo),
-            max_value=INT_MAX if hi is None else math.floor(hi),
-        )
-    if tp is float:
-        nan = bool(meta.get("nan"))
-        return st.floats(min_value=lo, max_value=hi, allow_nan=nan, allow_infinity=nan)
-    if tp is str:
-        return st.text(st.characters(codec="utf-8"), max_size=min(max_len, 24))
-    if tp is bytes:
-        return st.binary(max_size=min(max_len, 48))
-    inner_meta = {k: v for k, v in meta.items() if k != "max_len"}
-    if origin is tuple:
-        return st.lists(strategy_for(args[0], inner_meta), max_size=min(max_len, 4)).map(tuple)
-    if origin is dict:
-        return st.dictionaries(TEXT, strategy_for(args[1], inner_meta), max_size=min(max_len, 4))
-    return message_strategy(tp)
+    if isinstance(t, mi.IntType):
+        return st.integers(INT_MIN if t.ge is None else t.ge, INT_MAX if t.le is None else t.le)
+    if isinstance(t, mi.FloatType):
+        return st.floats(min_value=t.ge, max_value=t.le, allow_nan=nan, allow_infinity=nan)
+    if isinstance(t, mi.StrType):
+        return st.text(st.characters(codec="utf-8"), max_size=min(t.max_length, 24))
+    if isinstance(t, mi.BytesType):
+        return st.binary(max_size=min(t.max_length, 48))
+    if isinstance(t, mi.VarTupleType):
+        return st.lists(strategy_for(t.item_type, nan), max_size=min(t.max_length, 4)).map(tuple)
+    if isinstance(t, mi.DictType):
+        return st.dictionaries(strategy_for(t.key_type), strategy_for(t.value_type, nan), max_size=min(t.max_length, 4))
+    assert isinstance(t, mi.StructType), t
+    return message_strategy(t.cls)
+
+
+def fields_of(cls: type) -> tuple[Any, ...]:
+    info = mi.type_info(cls)
+    assert isinstance(info, mi.StructType)
+    return info.fields
 
 
 def message_strategy(cls: type) -> st.SearchStrategy[Any]:
     """Messages of ``cls``; fields with defaults are sometimes left out (they take the default)."""
-    hints = typing.get_type_hints(cls)
-    required, optional = {}, {}
-    for f in dataclasses.fields(cls):
-        s = strategy_for(hints[f.name], _meta(f))
-        if f.default is dataclasses.MISSING:
-            required[f.name] = s
-        else:
-            optional[f.name] = s
+    required = {f.name: strategy_for(f.type) for f in fields_of(cls) if f.required}
+    optional = {f.name: strategy_for(f.type) for f in fields_of(cls) if not f.required}
     return st.fixed_dictionaries(required, optional=optional).map(lambda kw: cls(**kw))
 
 
-def same(a: Any, b: Any) -> bool:
-    """Equality that takes NaN == NaN (a NaN-allowed float must come back as NaN)."""
-    if isinstance(a, float) and isinstance(b, float):
-        return (math.isnan(a) and math.isnan(b)) or a == b
-    if dataclasses.is_dataclass(a):
-        return type(a) is type(b) and all(same(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
-    if isinstance(a, (tuple, list)):
-        return type(a) is type(b) and len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+def plain(a: Any) -> Any:
+    """A message as plain data with NaN made comparable (NaN != NaN) and types kept apart."""
+    if isinstance(a, Message):
+        return (type(a).__name__, plain(to_dict(a)))
+    if isinstance(a, float):
+        return ("float", "NaN" if math.isnan(a) else a)
+    if isinstance(a, (list, tuple)):
+        return [plain(x) for x in a]
     if isinstance(a, dict):
-        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
-    return type(a) is type(b) and a == b
+        return {k: plain(v) for k, v in a.items()}
+    return (type(a).__name__, a)
 
 
-@contextlib.contextmanager
-def python_path_only() -> Iterator[None]:
-    """The codec without its msgspec fast path: the reference the fast path must agree with."""
-    saved = codec._fast
-    codec._fast = None
+def same(a: Any, b: Any) -> bool:
+    return type(a) is type(b) and plain(a) == plain(b)
+
+
+def result(payload: Any, cls: type | None, how: str = "decode") -> tuple[Any, Any] | ProtocolError:
     try:
-        yield
-    finally:
-        codec._fast = saved
-
-
-def reference_decode(payload: bytes, cls: type | None) -> tuple[Any, Any] | ProtocolError:
-    with python_path_only():
-        try:
+        if how == "decode":
             return decode(payload, cls, key="k")
-        except ProtocolError as e:
-            return e
+        return decoder(cls)(payload, "k")
+    except ProtocolError as e:
+        return e
 
 
-def assert_fast_agrees(payload: bytes, cls: type | None) -> None:
-    """The fast path accepts only what the Python path accepts, and builds the same message;
-    with an expected type, the subscribers' ``decoder(cls)`` gives exactly the reference's
-    result too: the same message, or a ProtocolError with the same words."""
-    ref = reference_decode(payload, cls)
-    if cls is not None:
-        try:
-            typed: tuple[Any, Any] | ProtocolError = decoder(cls)(payload, "k")
-        except ProtocolError as e:
-            typed = e
-        if isinstance(ref, ProtocolError):
-            assert isinstance(typed, ProtocolError) and str(typed) == str(ref), (typed, ref)
-        else:
-            assert not isinstance(typed, ProtocolError), typed
-            assert typed[0] == ref[0] and same(typed[1], ref[1]), (typed, ref)
-    fast = _fastcodec.decode(payload, cls)
-    if fast is None:
-        return  # declined: the Python path decides, so the result is the reference by construction
-    assert not isinstance(ref, ProtocolError), f"fast path accepted what the Python path refuses: {ref}"
-    assert fast[0] == ref[0] and same(fast[1], ref[1]), (fast, ref)
+def assert_decoder_agrees(payload: Any, cls: type | None) -> None:
+    """The subscribers' ``decoder(cls)`` gives exactly what ``decode`` gives: the same header and
+    message, or a ProtocolError with the same words."""
+    ref, typed = result(payload, cls), result(payload, cls, "decoder")
+    if isinstance(ref, ProtocolError):
+        assert isinstance(typed, ProtocolError) and str(typed) == str(ref), (typed, ref)
+    else:
+        assert not isinstance(typed, ProtocolError), typed
+        assert typed[0] == ref[0] and same(typed[1], ref[1]), (typed, ref)
 
 
 HEADERS = st.tuples(
@@ -156,32 +145,48 @@ def test_round_trip_every_type(cls: type, data: st.DataObject, hdr: tuple[int, i
     assert decode_header(payload) == header
     # decoding without an expected type finds the type from the header
     assert same(decode(payload)[1], msg)
+    # the subscribers' decoder and a publisher's encoder say the same
+    assert_decoder_agrees(payload, cls)
+    assert encoder(src)(msg, seq, stamp) == payload
     # encoding is a function of the message: re-encoding what came back gives the same bytes
     assert encode(back, seq=seq, stamp_ns=stamp, src=src) == payload
-    # the fast path writes exactly what the Python path writes, and reads back the same
-    with python_path_only():
-        assert encode(msg, seq=seq, stamp_ns=stamp, src=src) == payload
-        assert same(decode(payload, cls)[1], msg)
-    assert _fastcodec.decode(payload, cls) is not None  # a valid message takes the fast path
+    # the wire is a plain msgpack map: header keys first, then every field
+    d = msgpack.unpackb(payload, raw=False)
+    assert list(d)[:5] == ["_schema", "_v", "_seq", "_stamp", "_src"]
+    assert list(d)[5:] == list(cls.__struct_fields__)  # type: ignore[attr-defined]
 
 
 @pytest.mark.parametrize("cls", ALL_TYPES, ids=lambda c: c.__name__)
 def test_json_schema_names_every_field(cls: type) -> None:
     js = json_schema(cls)
     json.dumps(js)  # serialisable as the recorder stores it
-    names = {f.name for f in dataclasses.fields(cls)}
-    assert set(js["properties"]) == names | {"_schema", "_v", "_seq", "_stamp", "_src"}
-    required = {f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING}
-    assert set(js["required"]) == required | {"_schema", "_v", "_seq", "_stamp", "_src"}
+    names = {f.name for f in fields_of(cls)}
+    assert set(js["properties"]) == names | HEADER_KEYS
+    required = {f.name for f in fields_of(cls) if f.required}
+    assert set(js["required"]) == required | HEADER_KEYS
     assert js["title"] == cls.SCHEMA  # type: ignore[attr-defined]
+    assert js["properties"]["_schema"] == {"const": cls.SCHEMA}  # type: ignore[attr-defined]
+
+
+def test_json_schema_carries_the_declared_constraints() -> None:
+    props = json_schema(RobotState)["properties"]
+    assert props["gripper"] == {
+        "type": "number", "minimum": 0.0, "maximum": 1.0, "description": "gripper opening, 0 closed .. 1 open"
+    }  # fmt: skip
+    assert props["x"] == {"type": "number"}  # finite, as every JSON number is
+    assert props["name"] == {"type": "string", "maxLength": 64}
+    assert props["fault"] == {"enum": ["", "jammed", "locked"]}
+    assert props["joints"]["maxItems"] == 16 and props["joints"]["items"] == {"type": "number"}
+    debris = json_schema(World)["properties"]["debris"]["items"]
+    assert debris["title"] == "apprentice.DebrisInfo" and debris["required"] == ["id", "colour", "x", "y", "z", "where"]
+    assert json_schema(TrialResult)["properties"]["metrics"]["maxProperties"] == 256
 
 
 @settings(max_examples=400, deadline=None)
 @given(st.binary(max_size=600))
 def test_arbitrary_bytes_raise_only_protocol_error(payload: bytes) -> None:
-    assert_fast_agrees(payload, None)
-    assert_fast_agrees(payload, Telemetry)
     for expected in (None, Telemetry, World):
+        assert_decoder_agrees(payload, expected)
         try:
             decode(payload, expected, key="bytes/key")
         except ProtocolError as e:
@@ -209,12 +214,22 @@ MSGPACK_VALUES = st.recursive(
 @given(st.dictionaries(TEXT | st.integers(-3, 3), MSGPACK_VALUES, max_size=8))
 def test_arbitrary_msgpack_maps_raise_only_protocol_error(d: dict[Any, Any]) -> None:
     payload = msgpack.packb(d, use_bin_type=True)
-    assert_fast_agrees(payload, None)
-    assert_fast_agrees(payload, World)
+    assert_decoder_agrees(payload, None)
+    assert_decoder_agrees(payload, World)
     try:
         decode(payload, key="map/key")
     except ProtocolError as e:
         assert e.key == "map/key"
+
+
+def _names(cls: type) -> list[str]:
+    return [f.name for f in fields_of(cls)]
+
+
+def _assert_names_a_field(e: ProtocolError, cls: type) -> None:
+    assert e.key == "f/key"
+    if e.field:
+        assert e.field.split("[")[0].split(".")[0] in _names(cls) or e.field in HEADER_KEYS, e
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -225,22 +240,46 @@ def test_arbitrary_msgpack_maps_raise_only_protocol_error(d: dict[Any, Any]) -> 
 )
 def test_valid_header_with_arbitrary_fields(cls: type, fields: st.DataObject, hdr: tuple[int, int, str]) -> None:
     """The hard case: a header that passes, then field values of any shape."""
-    names = [f.name for f in dataclasses.fields(cls)]
+    names = _names(cls)
     body = fields.draw(st.dictionaries(st.sampled_from(names) | TEXT, MSGPACK_VALUES, max_size=len(names) + 2))
     seq, stamp, src = hdr
     d = {"_schema": cls.SCHEMA, "_v": cls.VERSION, "_seq": seq, "_stamp": stamp, "_src": src, **body}  # type: ignore[attr-defined]
     payload = msgpack.packb(d, use_bin_type=True)
-    assert_fast_agrees(payload, cls)
-    assert_fast_agrees(payload, None)
+    assert_decoder_agrees(payload, cls)
+    assert_decoder_agrees(payload, None)
     try:
         header, msg = decode(payload, cls, key="f/key")
     except ProtocolError as e:
-        assert e.key == "f/key"
         assert e.schema == cls.SCHEMA  # type: ignore[attr-defined]
-        if e.field:
-            assert e.field.split("[")[0].split(".")[0] in names or e.field.startswith("_")
+        _assert_names_a_field(e, cls)
     else:
         assert type(msg) is cls and header.seq == seq
+        assert same(decode(encode(msg), cls)[1], msg)  # what was accepted is a valid message
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(cls=st.sampled_from(ALL_TYPES), data=st.data(), hdr=HEADERS)
+def test_near_valid_messages_name_the_field_they_break(
+    cls: type, data: st.DataObject, hdr: tuple[int, int, str]
+) -> None:
+    """Valid messages with one field replaced by an arbitrary value or removed: the payload is
+    accepted as a valid message, or refused naming that field (or the header key)."""
+    msg = data.draw(message_strategy(cls))
+    d = msgpack.unpackb(encode(msg, seq=hdr[0], stamp_ns=hdr[1], src=hdr[2]))
+    name = data.draw(st.sampled_from([*_names(cls), *sorted(HEADER_KEYS)]))
+    if data.draw(st.booleans()):
+        d[name] = data.draw(MSGPACK_VALUES)
+    else:
+        d.pop(name, None)
+    payload = msgpack.packb(d, use_bin_type=True)
+    assert_decoder_agrees(payload, cls)
+    assert_decoder_agrees(payload, None)
+    try:
+        _, back = decode(payload, cls, key="f/key")
+    except ProtocolError as e:
+        assert e.field.split("[")[0].split(".")[0] == name or (name == "_schema" and e.field == ""), (name, e)
+    else:
+        assert same(decode(encode(back), cls)[1], back)
 
 
 # ------------------------------------------------------------------ named failures
@@ -255,6 +294,7 @@ def _raw(cls: type, **fields: Any) -> bytes:
 def _error(payload: bytes, cls: type | None = None) -> ProtocolError:
     with pytest.raises(ProtocolError) as ei:
         decode(payload, cls, key="robots/a/state")
+    assert_decoder_agrees(payload, cls)
     return ei.value
 
 
@@ -279,28 +319,41 @@ def test_missing_required_field() -> None:
     fields = _good_state()
     del fields["yaw"]
     e = _error(_raw(RobotState, **fields))
-    assert e.field == "yaw" and "missing" in e.reason
+    assert e.field == "yaw" and e.reason == "missing required field"
+    e = _error(msgpack.packb({"_schema": "apprentice.Clock", "_v": 1, "_stamp": 0, "_src": ""}))
+    assert e.field == "_seq" and e.reason == "missing required field"
 
 
 def test_wrong_type() -> None:
     e = _error(_raw(RobotState, **_good_state(tick="one")))
-    assert e.field == "tick" and "expected int" in e.reason
+    assert e.field == "tick" and e.reason == "expected int, got str"
     e = _error(_raw(RobotState, **_good_state(x=True)))
-    assert e.field == "x" and "expected float" in e.reason
+    assert e.field == "x" and e.reason == "expected float, got bool"
+    assert str(e) == "robots/a/state: apprentice.RobotState.x: expected float, got bool"
 
 
 def test_oversized_array_and_string() -> None:
     e = _error(_raw(RobotState, **_good_state(joints=[0.0] * 17)))
-    assert e.field == "joints" and "17" in e.reason
+    assert e.field == "joints" and "length <= 16" in e.reason
     e = _error(_raw(RobotState, **_good_state(name="n" * 65)))
-    assert e.field == "name" and "65" in e.reason
+    assert e.field == "name" and "length <= 64" in e.reason
 
 
 def test_out_of_range_and_choices_and_non_finite() -> None:
-    assert _error(_raw(RobotState, **_good_state(gripper=1.5))).field == "gripper"
-    assert _error(_raw(RobotState, **_good_state(fault="broken"))).field == "fault"
-    assert _error(_raw(RobotState, **_good_state(x=float("nan")))).field == "x"
-    assert _error(_raw(RobotState, **_good_state(y=float("inf")))).field == "y"
+    assert _error(_raw(RobotState, **_good_state(gripper=1.5))).reason == "expected float <= 1.0"
+    assert _error(_raw(RobotState, **_good_state(fault="broken"))).reason == "invalid enum value 'broken'"
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        assert _error(_raw(RobotState, **_good_state(x=bad))).field == "x"
+        assert _error(_raw(RobotState, **_good_state(joints=[0.0, bad]))).field == "joints[1]"
+        assert _error(_raw(RobotState, **_good_state(gripper=bad))).field == "gripper"
+    assert _error(_raw(RobotState, **_good_state(held=-2))).reason == "expected int >= -1"
+    # NaN where it is declared allowed
+    from protocols.messages import RewardEstimate, TransitionCounts
+
+    _, r = decode(_raw(RewardEstimate, weights=[], features=[], ile=float("inf")), RewardEstimate)
+    assert r.ile == float("inf") and math.isnan(r.policy_divergence_pct)
+    _, t = decode(_raw(TransitionCounts, sampler="p", episodes=[1], linf=[float("nan")]), TransitionCounts)
+    assert math.isnan(t.linf[0])
 
 
 def test_nested_error_names_the_path() -> None:
@@ -308,6 +361,8 @@ def test_nested_error_names_the_path() -> None:
     bad_item = {"kind": "sorted", "bin": "purple"}
     e = _error(_raw(Events, tick=0, sim_time=0.0, events=[{"kind": "contact"}, bad_item]), Events)
     assert e.field == "events[1].bin" and e.schema == "apprentice.Events"
+    e = _error(_raw(Events, tick=0, sim_time=0.0, events=[{"kind": "contact"}, {"bin": "red"}]), Events)
+    assert e.field == "events[1].kind" and e.reason == "missing required field"
 
 
 def test_wrong_expected_type() -> None:
@@ -321,20 +376,22 @@ def test_oversized_payload_and_non_map() -> None:
     assert "exceeds" in e.reason
     assert "not a map" in _error(msgpack.packb([1, 2, 3])).reason
     assert "not msgpack" in _error(b"\xc1").reason
+    assert "not msgpack" in _error(encode(Clock(tick=1, sim_time=0.1, dt=0.1)) + b"\x00").reason
+    assert "not bytes" in _error(None).reason  # type: ignore[arg-type]
 
 
 def test_map_value_of_wrong_type() -> None:
     e = _error(_raw(TrialResult, trial=0, metrics={"a": 1.0, "b": "x"}), TrialResult)
-    assert e.field == "metrics['b']" and "expected float" in e.reason
+    assert e.field == "metrics[...]" and e.reason == "expected float, got str"
     # a map key that is not a string is refused, naming the field
     e = _error(_raw(TrialResult, trial=0, metrics={1: 1.0}), TrialResult)
-    assert e.field == "metrics" and "map key 1 is not a string" in e.reason
+    assert e.field == "metrics" and e.reason == "map key: expected str, got int"
 
 
 def test_unknown_field_is_ignored_whatever_it_holds() -> None:
-    """Forward compatibility: a field this version does not know is skipped, by both paths alike."""
+    """Forward compatibility: a field this version does not know is skipped."""
     payload = _raw(TrialResult, trial=3, metrics={"a": 1.0}, newer={0: [None, {"x": b""}]})
-    assert_fast_agrees(payload, TrialResult)
+    assert_decoder_agrees(payload, TrialResult)
     _, msg = decode(payload, TrialResult)
     assert msg.trial == 3 and msg.metrics == {"a": 1.0}
 
@@ -344,59 +401,57 @@ def test_float_field_takes_int_and_gives_float() -> None:
     assert msg.x == 3.0 and type(msg.x) is float
 
 
+def test_numbers_of_other_types_encode_as_what_they_are() -> None:
+    """numpy scalars in a field travel as the float or int they hold; other objects are refused."""
+    msg = RobotState(tick=np.int64(4), sim_time=np.float64(0.5), name="e", x=np.float32(1.5), y=0.0, yaw=0.0)  # type: ignore[arg-type]
+    _, back = decode(encode(msg), RobotState)
+    assert (back.tick, back.sim_time, back.x) == (4, 0.5, 1.5)
+    with pytest.raises(TypeError):
+        encode(RobotState(tick=1, sim_time=0.0, name="e", x=object(), y=0.0, yaw=0.0))  # type: ignore[arg-type]
+
+
+def test_messages_are_frozen_keyword_values() -> None:
+    a = Clock(tick=1, sim_time=0.5, dt=0.2)
+    assert a == Clock(tick=1, sim_time=0.5, dt=0.2) and hash(a) == hash(Clock(tick=1, sim_time=0.5, dt=0.2))
+    with pytest.raises(AttributeError):
+        a.tick = 2  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        Clock(1, 0.5, 0.2)  # type: ignore[misc]
+
+
 def test_spec_of_unregistered_type() -> None:
     with pytest.raises(TypeError):
         spec_of(int)
+    with pytest.raises(TypeError):
+        decoder(int)
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(cls=st.sampled_from(ALL_TYPES), data=st.data(), hdr=HEADERS)
-def test_fast_path_agrees_on_near_valid_messages(cls: type, data: st.DataObject, hdr: tuple[int, int, str]) -> None:
-    """Valid messages with one field replaced by an arbitrary value: where the two paths could differ."""
-    msg = data.draw(message_strategy(cls))
-    d = msgpack.unpackb(encode(msg, seq=hdr[0], stamp_ns=hdr[1], src=hdr[2]))
-    names = [f.name for f in dataclasses.fields(cls)] + ["_v", "_seq", "_stamp", "_src", "_schema"]
-    name = data.draw(st.sampled_from(names))
-    if data.draw(st.booleans()):
-        d[name] = data.draw(MSGPACK_VALUES)
-    else:
-        d.pop(name, None)
-    payload = msgpack.packb(d, use_bin_type=True)
-    assert_fast_agrees(payload, cls)
-    assert_fast_agrees(payload, None)
+def test_declarations_state_every_bound() -> None:
+    """message() refuses a float that may be NaN without saying so, or a length left open."""
 
+    class Open(Message):
+        x: float
 
-def test_fast_path_edge_values() -> None:
-    """Boundaries the fast path encodes as types: ranges, finiteness, lengths, choices, int-as-float."""
-    good = _good_state()
-    cases = [
-        _raw(RobotState, **good),
-        _raw(RobotState, **_good_state(gripper=1.0)),
-        _raw(RobotState, **_good_state(gripper=1.0000001)),
-        _raw(RobotState, **_good_state(gripper=0)),
-        _raw(RobotState, **_good_state(x=1.7976931348623157e308)),
-        _raw(RobotState, **_good_state(x=float("-inf"))),
-        _raw(RobotState, **_good_state(joints=[0.0] * 16)),
-        _raw(RobotState, **_good_state(joints=[0.0] * 15 + [float("nan")])),
-        _raw(RobotState, **_good_state(name="é" * 64)),
-        _raw(RobotState, **_good_state(name="é" * 65)),
-        _raw(RobotState, **_good_state(held=-1)),
-        _raw(RobotState, **_good_state(held=-2)),
-        _raw(RobotState, **_good_state(fault="")),
-        _raw(RobotState, **_good_state(tick=2**64 - 1)),
-        _raw(RobotState, _seq=-1, **good),
-        _raw(RobotState, _src=5, **good),
-        _raw(RobotState, _v=True, **good),
-        _raw(Events, tick=0, sim_time=0.0, events=[{"kind": "contact", "robots": ["a"] * 9}]),
-        _raw(Events, tick=0, sim_time=0.0, events=[{"kind": "contact", "robots": ["a"] * 8}]),
-        _raw(TrialResult, trial=0, metrics={"a": float("nan")}),
-        _raw(TrialResult, trial=0, metrics={"a": 1}),
-        msgpack.packb({**msgpack.unpackb(_raw(RobotState, **good)), "extra": [1, 2]}),
-        _raw(RobotState, **good) + b"\x00",
-    ]
-    for p in cases:
-        assert_fast_agrees(p, RobotState if b"RobotState" in p else None)
-        assert_fast_agrees(p, None)
+    class Long(Message):
+        s: str
+
+    class Fine(Message):
+        x: Real
+        s: Annotated[str, msgspec.Meta(max_length=8)]
+        r: Annotated[float, msgspec.Meta(ge=0.0, le=FMAX)]
+
+    for cls in (Open, Long):
+        with pytest.raises(TypeError):
+            message(f"test.{cls.__name__}")(cls)
+    message("test.Fine")(Fine)
+    with pytest.raises(TypeError):
+        message("test.Fine")(Fine)  # twice
+    with pytest.raises(TypeError):
+
+        class Private(Message):
+            _x: int
+
+        message("test.Private")(Private)
 
 
 def test_typed_decoder_refuses_other_types_versions_and_sizes_like_decode() -> None:
@@ -409,20 +464,21 @@ def test_typed_decoder_refuses_other_types_versions_and_sizes_like_decode() -> N
     clock = encode(Clock(tick=1, sim_time=0.1, dt=0.01), seq=1)
     future = msgpack.packb({**msgpack.unpackb(good), "_v": 99})
     huge = good + b"\x00" * MAX_PAYLOAD
-    assert dec(bytearray(good), "k") == decode(good, Telemetry)  # not bytes: decode's Python path takes it
+    assert dec(bytearray(good), "k") == decode(good, Telemetry)  # not bytes: decode takes it
+    assert dec(memoryview(good), "k") == decode(good, Telemetry)
     assert decoder(None)(clock, "k") == decode(clock, None)  # None: any registered type
     for payload, words in (
         (clock, "expected apprentice.Telemetry, got apprentice.Clock"),
         (future, "_v"),
         (huge, "bytes"),
+        (msgpack.packb({**msgpack.unpackb(good), "_seq": -1}), "_seq"),
+        (msgpack.packb({**msgpack.unpackb(good), "_src": 5}), "_src"),
     ):
         with pytest.raises(ProtocolError) as err:
             dec(payload, "k")
         with pytest.raises(ProtocolError) as ref:
             decode(payload, Telemetry, key="k")
         assert str(err.value) == str(ref.value) and words in str(err.value), err.value
-    with pytest.raises(TypeError):
-        decoder(int)
 
 
 # ------------------------------------------------------------------ the compatibility contract
@@ -444,7 +500,8 @@ def _plain(a: Any) -> Any:
 def test_wire_v1_recording_decodes() -> None:
     """Payloads written by the codec before it became one msgspec declaration per type (one
     message of every type, and the older shape without defaulted fields; see
-    tests/data/make_wire_v1.py) decode to the same fields, with the same header, forever."""
+    tests/data/make_wire_v1.py) decode to the same fields, with the same header, forever; a field
+    declared since then is not in them and takes its default."""
     pairs = msgpack.unpackb(WIRE_V1.read_bytes())
     seen = set()
     for payload, expected in pairs:
@@ -456,7 +513,9 @@ def test_wire_v1_recording_decodes() -> None:
             raw["_schema"], raw["_v"], raw["_seq"], raw["_stamp"], raw["_src"],
         )  # fmt: skip
         got = msgspec.to_builtins(msg, builtin_types=(bytes,))
-        assert _plain(got) == _plain(expected), cls
+        # a field declared since the recording was made takes its default
+        defaults = to_dict(cls(**{k: getattr(msg, k) for k in expected}))
+        assert set(expected) <= set(got) and _plain(got) == _plain({**defaults, **expected}), cls
         typed_header, typed = decoder(cls)(payload, "k")  # the subscribers' decoder
         assert typed_header == header and _plain(msgspec.to_builtins(typed, builtin_types=(bytes,))) == _plain(got)
         assert decode_header(payload) == header

@@ -19,6 +19,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+import msgspec
 import numpy as np
 import pytest
 from conftest import child_env
@@ -213,7 +214,7 @@ def test_observer_planner_and_learner_subscribe_to_nothing_that_carries_the_weig
     learner = controller.subscription_keys(k, "learner", "learner", "expert")
     expert = controller.subscription_keys(k, "expert", "expert")
     # what each may hear, and nothing more
-    assert set(observer) == {k.robot_state("expert"), k.world, k.run_phase}
+    assert set(observer) == {k.clock, k.robot_state("expert"), k.world, k.run_phase}
     assert planner == [k.trajectory("expert")]
     assert set(learner) == {k.clock, k.robot_state("learner"), k.world, k.mdp_state("expert"), k.planner_policy}
     assert set(expert) == {k.clock, k.robot_state("expert"), k.world}
@@ -228,7 +229,7 @@ def test_observer_planner_and_learner_subscribe_to_nothing_that_carries_the_weig
     with_weights = {
         cls.__name__
         for cls in m.ALL_TYPES
-        for f in dataclasses.fields(cls)
+        for f in msgspec.structs.fields(cls)
         if "weight" in f.name or "reward" in f.name or "truth" in f.name
     }
     assert with_weights == {"RewardEstimate", "IrlReply"}

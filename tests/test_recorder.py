@@ -352,7 +352,7 @@ def test_bench_wire_parse_only_struct_reads_every_wire_field() -> None:
     header, msg = decode(payload, Telemetry)
     assert got == {
         "schema": header.schema, "v": header.version, "seq": 41, "stamp": 42, "src": "bench:1:2",
-        **{f: getattr(msg, f) for f in Telemetry.__dataclass_fields__},
+        **{f: getattr(msg, f) for f in Telemetry.__struct_fields__},
     }  # fmt: skip
     wrong = {**msgspec.msgpack.decode(payload), "x": "one"}
     with pytest.raises(msgspec.ValidationError, match=r"\$\.x"):  # typed: a str is not read as the float

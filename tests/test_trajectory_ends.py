@@ -14,7 +14,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from test_codec import assert_fast_agrees
+from test_codec import assert_decoder_agrees
 
 from protocols import messages as m
 from protocols import task
@@ -268,7 +268,7 @@ def test_trajectory_end_on_the_wire_and_from_old_recordings() -> None:
     # a trajectory recorded before the end was observed: no "end" field, same schema version
     header = {"_schema": "apprentice.Trajectory", "_v": 1, "_seq": 0, "_stamp": 0, "_src": "observer"}
     old = msgpack.packb({**header, "target": "expert", "steps": [], "complete": True, "episode": 2})
-    assert_fast_agrees(old, m.Trajectory)
+    assert_decoder_agrees(old, m.Trajectory)
     got = decode(old, m.Trajectory)[1]
     assert got.complete and got.end == "" and got.episode == 2
     with pytest.raises(ProtocolError) as e:

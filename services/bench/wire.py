@@ -45,7 +45,6 @@ The worker roles run as ``python -m services.bench.wire --role ROLE ...``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import socket
@@ -238,17 +237,17 @@ def _wait_match(pred: Any, timeout: float = 10.0) -> None:
 
 
 def _msg(i: int) -> Telemetry:
-    return Telemetry(i, MESSAGE.t, MESSAGE.x, MESSAGE.y, MESSAGE.z, MESSAGE.qx, MESSAGE.qy, MESSAGE.qz, MESSAGE.qw, "p")
+    return msgspec.structs.replace(MESSAGE, tick=i, label="p")
 
 
 def wire_struct() -> type:
     """A msgspec Struct of Telemetry's wire map, header keys included, plain types, no checks:
     the fastest reading of every field of a payload there is here (C, typed, no dict)."""
-    hints = typing.get_type_hints(Telemetry)
+    hints = typing.get_type_hints(Telemetry)  # without extras: the plain types, no constraints
     header = [("schema", str), ("v", int), ("seq", int), ("stamp", int), ("src", str)]
     return msgspec.defstruct(
         "TelemetryWire",
-        header + [(f.name, hints[f.name]) for f in dataclasses.fields(Telemetry)],
+        header + [(name, hints[name]) for name in Telemetry.__struct_fields__],
         rename={name: "_" + name for name, _ in header},
         gc=False,
     )
