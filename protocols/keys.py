@@ -101,6 +101,10 @@ class Keys:
     def mdp_state(self, target: str) -> str:
         return f"{self.ns}/observer/{check_chunk(target, 'target')}/mdp_state"
 
+    @property
+    def mdp_state_all(self) -> str:
+        return f"{self.ns}/observer/*/mdp_state"
+
     def trajectory(self, target: str) -> str:
         return f"{self.ns}/observer/{check_chunk(target, 'target')}/trajectory"
 
@@ -155,6 +159,19 @@ class Keys:
     @property
     def alive_controller_all(self) -> str:
         return f"{self.ns}/alive/controller/*"
+
+    def alive_observer(self, target: str) -> str:
+        """Declared by the observer of ``target``, which takes part in lockstep (one mdp_state per tick)."""
+        return f"{self.ns}/alive/observer/{check_chunk(target, 'target')}"
+
+    @property
+    def alive_observer_all(self) -> str:
+        return f"{self.ns}/alive/observer/*"
+
+    @property
+    def alive_clock(self) -> str:
+        """Declared by sim_host while its clock runs (a controller silent while it is absent is not stalled)."""
+        return f"{self.ns}/alive/clock"
 
     def alive_sandbox(self, worker: str) -> str:
         return f"{self.ns}/alive/sandbox/{check_chunk(worker, 'worker')}"
