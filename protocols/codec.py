@@ -18,11 +18,12 @@ recorder stores are generated from the same declarations.
 
 from __future__ import annotations
 
+import functools
 import numbers
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, Any, ClassVar, TypeVar, dataclass_transform
+from typing import Annotated, Any, ClassVar, Protocol, TypeVar, dataclass_transform
 
 import msgspec
 import msgspec.inspect as mi
@@ -61,14 +62,55 @@ class Message(msgspec.Struct, metaclass=_MessageMeta, frozen=True, gc=False):
 _HEADER_WIRE = dict(zip(("schema", "version", "seq", "stamp_ns", "src"), HEADER_KEYS, strict=True))
 
 
-class Header(msgspec.Struct, frozen=True, gc=False, rename=_HEADER_WIRE):
+class Header(Protocol):
     """What travels with every message: schema, version, sequence, stamp, source."""
+
+    @property
+    def schema(self) -> str: ...
+    @property
+    def version(self) -> int: ...
+    @property
+    def seq(self) -> int: ...
+    @property
+    def stamp_ns(self) -> int: ...
+    @property
+    def src(self) -> str: ...
+
+
+class DecodedHeader(msgspec.Struct, frozen=True, gc=False, rename=_HEADER_WIRE):
+    """A header decoded and validated (:func:`decode`, :func:`decode_header`)."""
 
     schema: str
     version: int
     seq: Annotated[int, msgspec.Meta(ge=0)]
     stamp_ns: Annotated[int, msgspec.Meta(ge=0)]
     src: str
+
+
+class PendingHeader(msgspec.Struct, frozen=True, gc=False):
+    """The header a subscription hands over: schema and version checked with the message, the
+    rest read from ``payload`` - and validated, raising :class:`ProtocolError` - when asked for,
+    so that a subscriber that never reads them does not decode them."""
+
+    payload: bytes
+    key: str
+    schema: str
+    version: int
+
+    @property
+    def seq(self) -> int:
+        return self.read().seq
+
+    @property
+    def stamp_ns(self) -> int:
+        return self.read().stamp_ns
+
+    @property
+    def src(self) -> str:
+        return self.read().src
+
+    def read(self) -> DecodedHeader:
+        return _header(self.payload, self.key, self.schema)[0]
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,7 +143,7 @@ def _enc_hook(obj: Any) -> Any:
 
 
 _enc = msgspec.msgpack.Encoder(enc_hook=_enc_hook).encode
-_HEADER = msgspec.msgpack.Decoder(Header).decode
+_HEADER = msgspec.msgpack.Decoder(DecodedHeader).decode
 _STAMP_KEY, _SRC_KEY = _enc("_stamp"), _enc("_src")
 
 
@@ -224,6 +266,7 @@ def to_dict(msg: Any) -> dict[str, Any]:
 # ---------------------------------------------------------------- encode
 
 
+@functools.lru_cache(maxsize=256)
 def encoder(src: str) -> Callable[[Any, int, int], bytes]:
     """``encode(msg, seq=seq, stamp_ns=stamp_ns, src=src)`` as a function of
     ``(msg, seq, stamp_ns)``, the source's bytes made once: what a publisher calls."""
@@ -264,7 +307,7 @@ def _refusal(e: msgspec.MsgspecError, key: str, schema: str) -> ProtocolError:
     return ProtocolError(reason, key=key, schema=schema, field=field)
 
 
-def _header(payload: Any, key: str, hint: str) -> tuple[Header, Spec]:
+def _header(payload: Any, key: str, hint: str) -> tuple[DecodedHeader, Spec]:
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise ProtocolError(f"payload is {type(payload).__name__}, not bytes", key=key, schema=hint)
     if len(payload) > MAX_PAYLOAD:
@@ -283,12 +326,12 @@ def _header(payload: Any, key: str, hint: str) -> tuple[Header, Spec]:
     return h, spec
 
 
-def decode_header(payload: Any, *, key: str = "") -> Header:
+def decode_header(payload: Any, *, key: str = "") -> DecodedHeader:
     """Only the header (schema, version, seq, stamp, src), validated."""
     return _header(payload, key, "")[0]
 
 
-def decode(payload: Any, expected: type[T] | None = None, *, key: str = "") -> tuple[Header, T]:
+def decode(payload: Any, expected: type[T] | None = None, *, key: str = "") -> tuple[DecodedHeader, T]:
     """Validate ``payload`` and return (header, message).
 
     With ``expected``, a payload of another type is refused. Raises
@@ -305,9 +348,13 @@ def decode(payload: Any, expected: type[T] | None = None, *, key: str = "") -> t
 
 
 def decoder(expected: type[T] | None) -> Callable[[Any, str], tuple[Header, T]]:
-    """``decode(payload, expected, key=key)`` as a function of ``(payload, key)``, with the
-    per-type lookups done once: what subscribers call (``Node.subscribe``). It accepts and
-    refuses exactly what :func:`decode` does, with the same errors. ``None``: any registered type."""
+    """``decode(payload, expected, key=key)`` as a function of ``(payload, key)``: what
+    subscribers call (``Node.subscribe``). A payload as this codec writes it - its header's
+    schema and version those of ``expected`` in the first bytes - is decoded in one pass, into the
+    message alone, and comes with a :class:`PendingHeader`; anything else goes through
+    :func:`decode`, which also says why it is refused. So the message is refused exactly when
+    :func:`decode` refuses it; a header's sequence, stamp and source are checked when read.
+    ``None``: any registered type, through :func:`decode`."""
     if expected is None:
 
         def untyped(payload: Any, key: str = "") -> tuple[Header, Any]:
@@ -315,16 +362,14 @@ def decoder(expected: type[T] | None) -> Callable[[Any, str], tuple[Header, T]]:
 
         return untyped
     spec = spec_of(expected)
-    header, body, schema, version = _HEADER, spec.decode, spec.schema, spec.version
+    prefix, body, schema, version = spec.prefix, spec.decode, spec.schema, spec.version
 
     def typed(payload: Any, key: str = "") -> tuple[Header, T]:
-        if type(payload) is bytes and len(payload) <= MAX_PAYLOAD:
+        if type(payload) is bytes and payload.startswith(prefix) and len(payload) <= MAX_PAYLOAD:
             try:
-                h = header(payload)
-                if h.schema == schema and h.version == version:
-                    return h, body(payload)
+                return PendingHeader(payload, key, schema, version), body(payload)
             except msgspec.MsgspecError:
                 pass
-        return decode(payload, expected, key=key)  # another type, or refused: decode says why
+        return decode(payload, expected, key=key)
 
     return typed

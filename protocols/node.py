@@ -19,12 +19,13 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from .codec import Header, decode, decoder, encode
+from .codec import Header, decode, decoder, encode, encoder
 from .errors import ProtocolError
 from .keys import Keys
 from .session import Settings, zenoh_config_json
 
 log = logging.getLogger("apprentice.node")
+_now = time.time_ns
 
 M = TypeVar("M")
 R = TypeVar("R")
@@ -70,7 +71,7 @@ class Pub:
             express=express,
         )
         self._put = self._pub.put
-        self._src = node.src
+        self._encode = encoder(node.src)
 
     @property
     def seq(self) -> int:
@@ -82,7 +83,7 @@ class Pub:
         with self._lock:
             seq = self._seq
             self._seq = seq + 1
-            self._put(encode(msg, seq=seq, stamp_ns=time.time_ns(), src=self._src))
+            self._put(self._encode(msg, seq, _now()))
         return seq
 
     @property
@@ -135,8 +136,10 @@ class Node:
     ) -> Any:
         """Validated subscription: ``callback(key, header, msg)`` for good payloads only.
 
-        With ``cls`` given, payloads of any other type are refused as malformed.
-        Exceptions raised by ``callback`` are logged and do not end the process.
+        With ``cls`` given, payloads of any other type are refused as malformed; the header's
+        sequence, stamp and source are decoded when the callback reads them (codec.decoder), and
+        one that does not validate then counts as malformed too. Other exceptions raised by
+        ``callback`` are logged and do not end the process.
         """
 
         put_kind = zenoh.SampleKind.PUT
@@ -144,16 +147,19 @@ class Node:
         dec = decoder(cls)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind != put_kind:
+            payload = sample.payload.to_bytes()
+            if not payload and sample.kind != put_kind:  # a DELETE, which carries nothing
                 return
             k = literal or str(sample.key_expr)
             try:
-                header, msg = dec(sample.payload.to_bytes(), k)
+                header, msg = dec(payload, k)
             except ProtocolError as e:
                 self.bad.record(e)
                 return
             try:
                 callback(k, header, msg)
+            except ProtocolError as e:  # the handler read a header field that does not validate
+                self.bad.record(e)
             except Exception:
                 self.log.exception("handler for %s failed", k)
 

@@ -20,13 +20,16 @@ import msgspec
 import msgspec.inspect as mi
 import numpy as np
 import pytest
+from conftest import wait_for
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from protocols.codec import (
     FMAX,
     MAX_PAYLOAD,
+    Header,
     Message,
+    PendingHeader,
     Real,
     decode,
     decode_header,
@@ -40,6 +43,8 @@ from protocols.codec import (
 )
 from protocols.errors import ProtocolError
 from protocols.messages import ALL_TYPES, Clock, Event, Events, RobotState, Telemetry, TrialResult, World
+from protocols.node import Node
+from protocols.session import Settings
 
 INT_MIN, INT_MAX = -(2**63), 2**64 - 1
 TEXT = st.text(st.characters(codec="utf-8"), max_size=24)
@@ -101,18 +106,23 @@ def same(a: Any, b: Any) -> bool:
     return type(a) is type(b) and plain(a) == plain(b)
 
 
+def values(h: Header) -> tuple[str, int, int, int, str]:
+    """A header's five values (a subscription's PendingHeader reads, and validates, them here)."""
+    return (h.schema, h.version, h.seq, h.stamp_ns, h.src)
+
+
 def result(payload: Any, cls: type | None, how: str = "decode") -> tuple[Any, Any] | ProtocolError:
     try:
-        if how == "decode":
-            return decode(payload, cls, key="k")
-        return decoder(cls)(payload, "k")
+        h, msg = decode(payload, cls, key="k") if how == "decode" else decoder(cls)(payload, "k")
+        return values(h), msg
     except ProtocolError as e:
         return e
 
 
 def assert_decoder_agrees(payload: Any, cls: type | None) -> None:
     """The subscribers' ``decoder(cls)`` gives exactly what ``decode`` gives: the same header and
-    message, or a ProtocolError with the same words."""
+    message, or a ProtocolError with the same words - raised when its header is read, if the
+    message itself is valid and only the header's sequence, stamp or source is not."""
     ref, typed = result(payload, cls), result(payload, cls, "decoder")
     if isinstance(ref, ProtocolError):
         assert isinstance(typed, ProtocolError) and str(typed) == str(ref), (typed, ref)
@@ -147,6 +157,7 @@ def test_round_trip_every_type(cls: type, data: st.DataObject, hdr: tuple[int, i
     assert same(decode(payload)[1], msg)
     # the subscribers' decoder and a publisher's encoder say the same
     assert_decoder_agrees(payload, cls)
+    assert isinstance(decoder(cls)(payload, "k")[0], PendingHeader)  # what this codec writes: one pass
     assert encoder(src)(msg, seq, stamp) == payload
     # encoding is a function of the message: re-encoding what came back gives the same bytes
     assert encode(back, seq=seq, stamp_ns=stamp, src=src) == payload
@@ -456,11 +467,14 @@ def test_declarations_state_every_bound() -> None:
 
 def test_typed_decoder_refuses_other_types_versions_and_sizes_like_decode() -> None:
     """The subscribers' decoder: a payload of another schema, of an unknown version of its own
-    schema, too large, or not bytes is refused with decode()'s own error; a valid one is built."""
+    schema, too large, or not bytes is refused with decode()'s own error; a valid one is built,
+    and its header's sequence, stamp and source are read - and refused - when asked for."""
     dec = decoder(Telemetry)
     good = encode(Telemetry(tick=3, t=0.0, x=1.0, y=2.0, z=0.0, qx=0.0, qy=0.0, qz=0.0, qw=1.0), seq=7, src="s")
     header, msg = dec(good, "k")
+    assert isinstance(header, PendingHeader) and (header.schema, header.version) == ("apprentice.Telemetry", 1)
     assert (header.seq, header.src, msg.tick, msg.x) == (7, "s", 3, 1.0)
+    assert header.read() == decode_header(good)
     clock = encode(Clock(tick=1, sim_time=0.1, dt=0.01), seq=1)
     future = msgpack.packb({**msgpack.unpackb(good), "_v": 99})
     huge = good + b"\x00" * MAX_PAYLOAD
@@ -471,11 +485,20 @@ def test_typed_decoder_refuses_other_types_versions_and_sizes_like_decode() -> N
         (clock, "expected apprentice.Telemetry, got apprentice.Clock"),
         (future, "_v"),
         (huge, "bytes"),
-        (msgpack.packb({**msgpack.unpackb(good), "_seq": -1}), "_seq"),
-        (msgpack.packb({**msgpack.unpackb(good), "_src": 5}), "_src"),
     ):
         with pytest.raises(ProtocolError) as err:
             dec(payload, "k")
+        with pytest.raises(ProtocolError) as ref:
+            decode(payload, Telemetry, key="k")
+        assert str(err.value) == str(ref.value) and words in str(err.value), err.value
+    for payload, words in (
+        (msgpack.packb({**msgpack.unpackb(good), "_seq": -1}), "_seq"),
+        (msgpack.packb({**msgpack.unpackb(good), "_src": 5}), "_src"),
+    ):
+        header, msg = dec(payload, "k")
+        assert msg.tick == 3
+        with pytest.raises(ProtocolError) as err:
+            values(header)
         with pytest.raises(ProtocolError) as ref:
             decode(payload, Telemetry, key="k")
         assert str(err.value) == str(ref.value) and words in str(err.value), err.value
@@ -517,6 +540,27 @@ def test_wire_v1_recording_decodes() -> None:
         defaults = to_dict(cls(**{k: getattr(msg, k) for k in expected}))
         assert set(expected) <= set(got) and _plain(got) == _plain({**defaults, **expected}), cls
         typed_header, typed = decoder(cls)(payload, "k")  # the subscribers' decoder
-        assert typed_header == header and _plain(msgspec.to_builtins(typed, builtin_types=(bytes,))) == _plain(got)
+        assert values(typed_header) == values(header)
+        assert _plain(msgspec.to_builtins(typed, builtin_types=(bytes,))) == _plain(got)
         assert decode_header(payload) == header
     assert seen == set(ALL_TYPES)
+
+
+def test_subscription_counts_a_header_that_does_not_validate_when_read(hub: Settings) -> None:
+    """Node.subscribe: a valid message whose header's sequence is not is delivered to a handler
+    that never reads it, and counted as malformed - not delivered - where the handler reads it."""
+    good = encode(Telemetry(tick=3, t=0.0, x=1.0, y=2.0, z=0.0, qx=0.0, qy=0.0, qz=0.0, qw=1.0), seq=7, src="s")
+    bad_seq = msgpack.packb({**msgpack.unpackb(good), "_seq": -1})
+    with Node("test", hub) as node:
+        key_a, key_b = node.keys.toy("a"), node.keys.toy("b")
+        ticks: list[int] = []
+        seqs: list[int] = []
+        node.subscribe(key_a, Telemetry, lambda _k, _h, m: ticks.append(m.tick))
+        node.subscribe(key_b, Telemetry, lambda _k, h, _m: seqs.append(h.seq))
+        pubs = [node.session.declare_publisher(k) for k in (key_a, key_b)]
+        for p in pubs:
+            p.put(bad_seq)
+            p.put(good)
+        assert wait_for(lambda: len(ticks) == 2 and len(seqs) == 1 and node.bad.total == 1, timeout=10)
+        assert seqs == [7] and ticks == [3, 3]
+        assert list(node.bad.counts) == [(key_b, "apprentice.Telemetry._seq: expected int >= 0")]

@@ -20,15 +20,23 @@ loopback hub that this benchmark opens on a free port (namespace of its own):
    fields (:func:`wire_struct`: no checks, no dataclass, nothing else);
    ``parse_only_ratio_vs_raw`` = that / raw is the
    ceiling of ``throughput_ratio_vs_raw`` with this zenoh binding and Python
-   (the protocol side must also encode at the publisher).
+   (the protocol side must also encode at the publisher), and
+   ``throughput_ratio_vs_parse_only`` = protocol / that (target >= 0.6), both
+   from the same run.
 2. **Round-trip latency** (ping-pong, express publishers): the benchmark
    process sends one message, an echo process sends it back, N times in
    sequence. Through protocols the echo decodes, validates and re-encodes;
    raw, it puts the same bytes back. ``latency_p50_us`` / ``raw_latency_p50_us``
    are round-trip medians. ``codec_encode_us`` / ``codec_decode_us`` are the
-   in-process costs of one encode / validating decode of the same message,
+   in-process costs of one encode / validating decode of the same message
+   (``publisher_encode_us``: a publisher's encoder; ``subscriber_decode_us``:
+   what a subscription does per payload, the header read only when asked;
+   ``validated_decode_us``: the type's one-pass validating decoder alone),
    which is most of what separates the two throughputs: the raw subscriber
    spends about a microsecond of Python per message.
+   ``validated_vs_parse_only_decode_ratio`` = validated / parse-only decode
+   (target <= 1.3), ``subscriber_vs_parse_only_decode_ratio`` the same for the
+   subscription's whole decode.
 3. **Recorder lossless rate**: a recorder process records a toy publisher of
    ~200-byte Telemetry messages at a ramp of offered rates (``--ramp``, each
    ``--ramp-seconds`` long, a fresh recorder per step; the toy publishes with
@@ -253,25 +261,36 @@ def wire_struct() -> type:
     )
 
 
-def codec_costs(n: int = 20_000) -> dict[str, float]:
-    """In-process cost of one Telemetry encode, validating decode (``decode``, and the per-type
-    ``decoder`` subscribers use) and parse-only read, microseconds."""
-    from protocols.codec import decode, decoder
+def codec_costs(n: int = 20_000, rounds: int = 5) -> dict[str, float]:
+    """In-process cost of one Telemetry encode (``encode``, and the per-publisher ``encoder``
+    ``Pub.put`` uses), validating decode (``decode``; the per-type ``decoder`` subscribers use,
+    header and message; the message's own one-pass validating decoder) and parse-only read,
+    microseconds: the best of ``rounds`` interleaved rounds, so that the ratios compare like with
+    like on a loaded machine."""
+    from protocols.codec import decode, decoder, encoder
 
     payload = encode(MESSAGE, seq=123456, stamp_ns=time.time_ns(), src="bench:12345:abcdef")
     parse: Callable[[bytes], Any] = msgspec.msgpack.Decoder(wire_struct()).decode
     typed = decoder(Telemetry)  # what Node.subscribe decodes with
-    out = {}
-    for name, fn in (
-        ("codec_encode_us", lambda: encode(MESSAGE, seq=123456, stamp_ns=1, src="bench:12345:abcdef")),
-        ("codec_decode_us", lambda: decode(payload, Telemetry)),
-        ("subscriber_decode_us", lambda: typed(payload, "")),
-        ("parse_only_us", lambda: parse(payload)),
-    ):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        out[name] = round((time.perf_counter() - t0) / n * 1e6, 3)
+    validated = spec_of(Telemetry).decode
+    publish = encoder("bench:12345:abcdef")
+    best: dict[str, float] = {}
+    for _ in range(rounds):
+        for name, fn in (
+            ("codec_encode_us", lambda: encode(MESSAGE, seq=123456, stamp_ns=1, src="bench:12345:abcdef")),
+            ("publisher_encode_us", lambda: publish(MESSAGE, 123456, 1)),
+            ("codec_decode_us", lambda: decode(payload, Telemetry)),
+            ("subscriber_decode_us", lambda: typed(payload, "")),
+            ("validated_decode_us", lambda: validated(payload)),
+            ("parse_only_us", lambda: parse(payload)),
+        ):
+            t0 = time.perf_counter()
+            for _ in range(n):
+                fn()
+            best[name] = min(best.get(name, float("inf")), (time.perf_counter() - t0) / n * 1e6)
+    out = {k: round(v, 3) for k, v in best.items()}
+    out["validated_vs_parse_only_decode_ratio"] = round(best["validated_decode_us"] / best["parse_only_us"], 3)
+    out["subscriber_vs_parse_only_decode_ratio"] = round(best["subscriber_decode_us"] / best["parse_only_us"], 3)
     return out
 
 
@@ -355,6 +374,7 @@ def run(args: argparse.Namespace) -> int:
                     "throughput_ratio_vs_msgpack": round(proto["msgs_per_s"] / packed["msgs_per_s"], 4),
                     "parse_only_msgs_per_s": round(parsed["msgs_per_s"], 1),
                     "parse_only_ratio_vs_raw": round(parsed["msgs_per_s"] / raw["msgs_per_s"], 4),
+                    "throughput_ratio_vs_parse_only": round(proto["msgs_per_s"] / parsed["msgs_per_s"], 4),
                     "proto_received": proto["received"],
                     "latency_p50_us": round(lat["p50_us"], 1),
                     "latency_p99_us": round(lat["p99_us"], 1),
