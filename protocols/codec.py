@@ -12,8 +12,10 @@ On the wire a message is one msgpack map: the header keys ``_schema``, ``_v``, `
 ``_stamp`` (sender's wall clock, ns) and ``_src`` (publisher id), then one entry per field;
 nested messages are maps of their fields. Decoding is one msgspec pass (C) per type that
 validates every field; whatever it refuses becomes exactly one
-:class:`~protocols.errors.ProtocolError` naming key, type, field and reason. The JSON Schemas the
-recorder stores are generated from the same declarations.
+:class:`~protocols.errors.ProtocolError` naming key, type, field and reason. :func:`decode`
+validates the header too; a subscription (:func:`decoder`) reads the message alone and hands
+over a :class:`PendingHeader`, decoded when read. The JSON Schemas the recorder stores are
+generated from the same declarations.
 """
 
 from __future__ import annotations

@@ -24,6 +24,7 @@ from conftest import wait_for
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from protocols import codec
 from protocols.codec import (
     FMAX,
     MAX_PAYLOAD,
@@ -454,9 +455,14 @@ def test_declarations_state_every_bound() -> None:
     for cls in (Open, Long):
         with pytest.raises(TypeError):
             message(f"test.{cls.__name__}")(cls)
-    message("test.Fine")(Fine)
-    with pytest.raises(TypeError):
-        message("test.Fine")(Fine)  # twice
+    try:
+        message("test.Fine")(Fine)
+        assert decode(encode(Fine(x=1.0, s="ok", r=0.0)), Fine)[1] == Fine(x=1.0, s="ok", r=0.0)
+        with pytest.raises(TypeError):
+            message("test.Fine")(Fine)  # twice
+    finally:
+        codec.REGISTRY.pop("test.Fine", None)
+        codec._SPECS.pop(Fine, None)
     with pytest.raises(TypeError):
 
         class Private(Message):
