@@ -6,8 +6,14 @@ bounds and a time budget, and returns a :class:`PlanResult`. The controller
 builds ``is_valid`` from WorldInfo's boxes inflated by the robot radius
 (:mod:`robots.geometry`); tests pass their own.
 
-OMPL's random generator is process-wide: call :func:`seed_ompl` once before
-the first plan for a reproducible sequence of plans.
+Plans are reproducible: OMPL's random generators (one per planner, sampler and
+path simplifier, created anew for every plan) take their seeds from one
+process-wide seed generator, which :func:`seed_ompl` (re)seeds - the
+controller does so at the start of every episode, from the episode's world
+seed, so that an episode's plans depend on that seed only, not on what was
+planned before. A plan's budget is a number of planner iterations, not wall
+time (a wall-clock budget would make the outcome depend on the machine's load);
+a generous wall-clock cap only guards against a hang.
 """
 
 from __future__ import annotations
@@ -28,18 +34,33 @@ from .geometry import wrap_angle
 Validity = Callable[[float, float], bool]
 Pose = tuple[float, float, float]
 
-DEFAULT_TIME_BUDGET = 0.1
-"""Seconds of planning per call (RRTConnect usually stops far earlier)."""
-
-_seeded = False
+DEFAULT_MAX_ITERATIONS = 2000
+"""RRTConnect iterations per plan: the budget (the lane plans of the task take 2-12, 0.2 ms each;
+an unreachable goal uses it all in about 0.2 s)."""
+DEFAULT_TIME_BUDGET = 1.0
+"""Wall-clock cap per plan (s): a guard against a hang, never reached by a healthy plan. A plan
+that reaches it ends early by how busy the machine is, so its outcome is not reproducible."""
 
 
 def seed_ompl(seed: int) -> None:
-    """Seed OMPL's process-wide generator (effective only before the first plan)."""
-    global _seeded
-    if not _seeded:
+    """(Re)seed OMPL's process-wide seed generator: the plans that follow depend on ``seed`` only.
+
+    Every OMPL random generator takes its seed from this one when it is created, and each plan
+    creates its own (planner, samplers, simplifier), so reseeding between plans restarts the
+    sequence. OMPL logs an error when the seed changes after generators were made, although it
+    does reseed (checked by tests/test_robots_planning.py); the log is silenced around the call.
+    """
+    level = ou.getLogLevel()
+    ou.setLogLevel(ou.LOG_NONE)
+    try:
         ou.RNG.setSeed(int(seed) & 0x7FFFFFFF or 1)
-        _seeded = True
+    finally:
+        ou.setLogLevel(level)
+
+
+def episode_seed(*parts: int) -> int:
+    """A 31-bit seed, nonzero, mixed from ``parts`` (e.g. a controller's salt and a world seed)."""
+    return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(1)[0]) & 0x7FFFFFFF or 1
 
 
 def quiet_ompl() -> None:
@@ -62,15 +83,37 @@ class PlanResult:
     plan_s: float = 0.0
     length: float = 0.0
     detail: str = ""
+    capped: bool = False
+    """The wall-clock cap ended the planning (not the iteration budget): not reproducible."""
 
 
 @dataclass(frozen=True, slots=True)
 class PlannerConfig:
-    """Time budget (s), collision-check resolution (m) and interpolation step (m)."""
+    """Iteration budget, wall-clock cap (s), collision-check resolution (m) and interpolation step (m)."""
 
     time_budget: float = DEFAULT_TIME_BUDGET
     check_resolution: float = 0.01
     step: float = 0.05
+    max_iterations: int = DEFAULT_MAX_ITERATIONS
+
+
+class _Budget:
+    """OMPL's termination condition: ``max_iterations`` checks (RRTConnect checks once per
+    iteration), or the wall-clock cap. ``capped`` says whether the cap ended it."""
+
+    def __init__(self, max_iterations: int, cap_s: float) -> None:
+        self.left = max_iterations
+        self.until = time.perf_counter() + cap_s
+        self.capped = False
+
+    def __call__(self) -> bool:
+        self.left -= 1
+        if self.left < 0:
+            return True
+        if time.perf_counter() > self.until:
+            self.capped = True
+            return True
+        return False
 
 
 def plan_base(
@@ -83,9 +126,10 @@ def plan_base(
     """An SE(2) path from ``start`` to ``goal`` (x, y, yaw) with RRTConnect.
 
     Fails fast and clearly: a start or goal that ``is_valid`` refuses is
-    reported without planning; an unreachable goal ends when the time budget
-    runs out (status ``TIMEOUT`` or an approximate solution, both failures).
-    The solution is simplified to convergence (deterministic for a seed, unlike a
+    reported without planning; an unreachable goal ends when the iteration budget
+    runs out (status ``Timeout`` or an approximate solution, both failures).
+    A free straight segment is the plan (status ``direct``, no OMPL); otherwise the
+    RRTConnect solution is simplified to convergence (deterministic for a seed, unlike a
     simplification budget in wall time), interpolated every ``config.step``
     metres and every interpolated state is checked again with ``is_valid``.
     """
@@ -108,7 +152,31 @@ def plan_base(
         return PlanResult(
             False, "invalid_goal", plan_s=time.perf_counter() - t0, detail=f"goal {gx:.3f},{gy:.3f} is in collision"
         )
+    direct = _direct(sx, sy, syaw, gx, gy, gyaw, is_valid, config)
+    if direct is not None:
+        return PlanResult(True, "direct", direct, time.perf_counter() - t0, math.hypot(gx - sx, gy - sy))
     return _solve(sx, sy, syaw, gx, gy, gyaw, is_valid, (xmin, xmax, ymin, ymax), config, t0)
+
+
+def _direct(
+    sx: float, sy: float, syaw: float, gx: float, gy: float, gyaw: float, is_valid: Validity, config: PlannerConfig
+) -> np.ndarray | None:
+    """The straight segment from start to goal, resampled, if every point of it every
+    ``check_resolution`` metres is valid (else None).
+
+    What RRTConnect plus simplification to convergence returns when the segment is free (the
+    one-row gotos of the task, nearly all of its plans) - a shortcut to the straight line - at a
+    hundredth of the cost (about 80 checks instead of about 4500), and with no randomness."""
+    d = math.hypot(gx - sx, gy - sy)
+    n = max(1, math.ceil(d / config.check_resolution))
+    for k in range(n + 1):
+        u = k / n
+        if not is_valid(sx + u * (gx - sx), sy + u * (gy - sy)):
+            return None
+    pts = resample(np.array([(sx, sy, syaw), (gx, gy, gyaw)]), config.step)
+    if not all(is_valid(float(p[0]), float(p[1])) for p in pts):
+        return None
+    return pts
 
 
 def _solve(
@@ -145,14 +213,19 @@ def _solve(
     goal.setYaw(gyaw)
     ss.setStartAndGoalStates(start, goal)
     ss.setPlanner(og.RRTConnect(ss.getSpaceInformation()))
-    status = ss.solve(config.time_budget)
+    budget = _Budget(config.max_iterations, config.time_budget)
+    status = ss.solve(ob.PlannerTerminationCondition(budget))
     name = status.asString()
     if not ss.haveExactSolutionPath():
+        within = f"{config.max_iterations} iterations"
+        if budget.capped:
+            within = f"{config.time_budget:g} s (the wall-clock cap)"
         return PlanResult(
             False,
             name,
             plan_s=time.perf_counter() - t0,
-            detail=f"no path to {gx:.3f},{gy:.3f} within {config.time_budget:g} s ({name})",
+            detail=f"no path to {gx:.3f},{gy:.3f} within {within} ({name})",
+            capped=budget.capped,
         )
     path = ss.getSolutionPath()
     # Simplified to convergence, not for a wall-clock budget: a budget would make the path,
@@ -206,6 +279,9 @@ class MapPlanner:
     tight_factor``. A plan is reused when the same goal is asked for from
     within ``reuse_within`` metres of a cached start (its first state is
     replaced by the actual start).
+
+    :meth:`new_episode` empties the cache and reseeds OMPL, so that what an episode plans
+    depends on its own seed and its own plans, never on an earlier episode's.
     """
 
     def __init__(
@@ -225,7 +301,13 @@ class MapPlanner:
         self.reuse_within = reuse_within
         self.cache_size = cache_size
         self._cache: dict[tuple[float, float, float], list[np.ndarray]] = {}
-        self.stats = {"plans": 0, "cache_hits": 0, "failures": 0, "tight": 0}
+        self.stats = {"plans": 0, "cache_hits": 0, "failures": 0, "tight": 0, "capped": 0, "episodes": 0}
+
+    def new_episode(self, seed: int) -> None:
+        """Forget every cached plan and reseed OMPL with ``seed`` (:func:`seed_ompl`)."""
+        self._cache.clear()
+        seed_ompl(seed)
+        self.stats["episodes"] += 1
 
     def __call__(self, start: Sequence[float], goal: Sequence[float]) -> PlanResult:
         key = (round(float(goal[0]), 3), round(float(goal[1]), 3), round(float(goal[2]), 3))
@@ -244,6 +326,7 @@ class MapPlanner:
             res = plan_base(start, goal, self.tight_valid, self.bounds, self.config)
         if not res.ok:
             self.stats["failures"] += 1
+            self.stats["capped"] += int(res.capped)
             return res
         paths = self._cache.setdefault(key, [])
         paths.append(res.path)

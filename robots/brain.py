@@ -17,6 +17,7 @@ import numpy as np
 from protocols import task
 from protocols.messages import DebrisInfo, RobotState, World
 
+from .base_planner import episode_seed
 from .pursuit import Localiser
 from .skills import FAILED, HOLD, RUNNING, STOP, Cmd, Obs, RobotContext, Skill, make_skill
 
@@ -113,6 +114,11 @@ class LearnerBehaviour(Behaviour):
         self.expert = tuple(task.check_state(state))
         self.expert_episode = episode
 
+    def clear_expert(self) -> None:
+        """No estimate of the expert's state to act on (this tick)."""
+        self.expert = None
+        self.expert_episode = None
+
     def joint_state(self, own: task.State) -> tuple[int, ...] | None:
         if self.expert is None:
             return None
@@ -146,8 +152,10 @@ def held_colour(held: int, debris: Sequence[DebrisInfo]) -> str | None:
 class Brain:
     """The per-tick loop of one robot (see the module docstring)."""
 
-    def __init__(self, ctx: RobotContext, behaviour: Behaviour, localiser: Localiser) -> None:
+    def __init__(self, ctx: RobotContext, behaviour: Behaviour, localiser: Localiser, *, salt: int = 0) -> None:
         self.ctx = ctx
+        self.salt = salt
+        """Mixed with each episode's world seed into the seed of that episode's plans."""
         self.behaviour = behaviour
         self.localiser = localiser
         self.discretiser = task.Discretiser(ctx.grid)
@@ -164,7 +172,8 @@ class Brain:
 
     def reset(self, episode: int, seed: int | None = None) -> None:
         """A new episode (of world ``seed``): forget the running skill, the pose estimate and
-        the counters, and restart the localisation noise from the seed."""
+        the counters, and restart the localisation noise and the planner (empty plan cache,
+        OMPL reseeded) from the seed, so that nothing of an earlier episode carries over."""
         self.episode = episode
         self.skill = None
         self.skill_state = None
@@ -172,6 +181,9 @@ class Brain:
         self.idle_sent = False
         self.own = None
         self.localiser.reset(seed)
+        new_episode = getattr(self.ctx.planner, "new_episode", None)
+        if new_episode is not None:
+            new_episode(episode_seed(self.salt, 0 if seed is None else seed))
         self.ctx.chosen_ball = -1
         self._rest_until = -1.0
         self.behaviour.new_episode(episode)

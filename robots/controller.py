@@ -15,9 +15,18 @@ callback thread of whichever input (clock, state, world) completed the tick,
 so no thread hand-off sits on the lockstep's critical path; the loop thread
 only steps in for a tick whose inputs are late (it waits ``--state-wait`` for
 the state, then holds). With no tick for ``--clock-timeout``
-wall seconds it publishes ``Skill(status="stalled")`` and holds the robot
-(its next command has ``hold=True``). A new ``episode`` restarts the state
-machine.
+wall seconds while the clock runs (sim_host's token ``alive/clock``: a paused
+clock is not a stall) it publishes ``Skill(status="stalled")`` and holds the
+robot (its next command has ``hold=True``). A new ``episode`` restarts the
+state machine, its localisation noise and its planner (plan cache emptied,
+OMPL reseeded from the episode's world seed): an episode's commands depend on
+its own seed, never on the episodes the process ran before.
+
+The learner answers tick ``k`` from the observer's estimate of tick ``k - 1``
+(a camera one control period late, always the same): the observer takes part
+in the lockstep (``alive/observer/<expert>``), so that estimate was published
+before the sim stepped tick ``k - 1``; the learner waits for it as it waits for
+its own state. Without a live observer it takes the newest estimate it has.
 
 Subscriptions by role (:func:`subscription_keys`): every role takes the
 clock, its own ``state`` and ``sim/world``; only the learner adds the
@@ -35,6 +44,7 @@ import math
 import sys
 import threading
 import time
+import zlib
 from collections.abc import Sequence
 from typing import Any
 
@@ -49,7 +59,15 @@ from protocols.node import Node, QueryFailed
 from protocols.service import EXIT_OK, UsageError, run_service, service_parser
 
 from .arm import ArmModel, ArmModelError
-from .base_planner import MapPlanner, PlannerConfig, quiet_ompl, seed_ompl
+from .base_planner import (
+    DEFAULT_MAX_ITERATIONS,
+    DEFAULT_TIME_BUDGET,
+    MapPlanner,
+    PlannerConfig,
+    episode_seed,
+    quiet_ompl,
+    seed_ompl,
+)
 from .brain import Behaviour, Brain, ExpertBehaviour, IdleBehaviour, LearnerBehaviour, Report
 from .geometry import static_map
 from .pursuit import Localiser, NoiseConfig
@@ -81,7 +99,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--noise-yaw", type=float, default=0.5, metavar="DEG", help="localisation noise sigma, deg (default 0.5)"
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the localisation noise and of OMPL (default 0)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="salt of the localisation noise and of OMPL, mixed with the robot's name and each episode's world "
+        "seed: an episode's noise and plans depend on these only (default 0)",
+    )
     p.add_argument(
         "--weights",
         default=task.format_weights(task.TRUE_WEIGHTS),
@@ -90,7 +114,19 @@ def build_parser() -> argparse.ArgumentParser:
         "%(default)s; write --weights=W when the first is negative); the expert's own, never published",
     )
     p.add_argument(
-        "--plan-time", type=float, default=0.1, metavar="S", help="OMPL time budget per plan, s (default 0.1)"
+        "--plan-iterations",
+        type=int,
+        default=DEFAULT_MAX_ITERATIONS,
+        metavar="N",
+        help="OMPL budget per plan, in planner iterations (default %(default)s; a budget in iterations, unlike "
+        "one in wall time, gives the same plans on a busy machine)",
+    )
+    p.add_argument(
+        "--plan-time",
+        type=float,
+        default=DEFAULT_TIME_BUDGET,
+        metavar="S",
+        help="wall-clock cap per plan, s: a guard against a hang (default %(default)s)",
     )
     p.add_argument(
         "--clock-timeout",
@@ -131,6 +167,8 @@ def check_args(args: argparse.Namespace) -> None:
             raise UsageError(f"--{name.replace('_', '-')} {v}: must be a finite number >= 0")
     if not (math.isfinite(args.plan_time) and 0 < args.plan_time <= 10):
         raise UsageError(f"--plan-time {args.plan_time}: must be in (0, 10] seconds")
+    if not 1 <= args.plan_iterations <= 1_000_000:
+        raise UsageError(f"--plan-iterations {args.plan_iterations}: must be in 1..1000000")
     if args.clock_timeout <= 0:
         raise UsageError("--clock-timeout must be > 0")
     if args.seed < 0:
@@ -175,6 +213,13 @@ class Controller:
         self._state: RobotState | None = None
         self._world: World | None = None
         self._last_answer: tuple[int, int] | None = None
+        self._estimates: dict[tuple[int, int], tuple[int, ...]] = {}
+        """The learner's estimates of the expert's state by (episode, tick); () for none."""
+        self._newest_estimate: tuple[int, int, tuple[int, ...]] | None = None
+        """(episode, tick, state) of the newest estimate."""
+        self._observer_live = False
+        self._clock_runs = True
+        """sim_host's clock runs (its token ``alive/clock``); assumed until heard otherwise."""
         self._last_tick_wall: float | None = None
         self._stalled = False
         self._hold_next = False
@@ -202,6 +247,10 @@ class Controller:
             self.node.subscribe(key, cls, cb)
             self.subscriptions.append(key)
         self.node.log.info("subscriptions: %s", json.dumps(self.subscriptions))
+        if self.role != "idle":
+            self.node.watch_liveliness(self.keys.alive_clock, self._on_clock_token)
+        if self.role == "learner":
+            self.node.watch_liveliness(self.keys.alive_observer(self.expert), self._on_observer_token)
         if self.role != "idle":
             # Only a controller that drives its robot takes part in lockstep; an idle one would
             # only make every tick wait for a "hold still" the simulator applies anyway.
@@ -236,10 +285,34 @@ class Controller:
         if ready:
             self._answer_now()
 
+    def _on_clock_token(self, _key: str, alive: bool) -> None:
+        with self._cv:
+            self._clock_runs = alive
+            self._last_tick_wall = time.monotonic() if self._last_tick_wall is not None else None
+
+    def _on_observer_token(self, _key: str, alive: bool) -> None:
+        with self._cv:
+            self._observer_live = alive
+            self._cv.notify_all()
+            ready = self._ready()
+        self.node.log.info("observer of %s %s", self.expert, "live" if alive else "gone")
+        if ready:
+            self._answer_now()
+
     def _ready(self) -> bool:
         """(Under ``_cv``.) A tick is unanswered and all its inputs are here."""
         c = self._clock
-        return self.role != "idle" and c is not None and self._pending() and self._state_for(c)
+        return self.role != "idle" and c is not None and self._pending() and self._inputs_for(c)
+
+    def _inputs_for(self, clock: Clock) -> bool:
+        """(Under ``_cv``.) The tick's own inputs are here: its state and World
+        (:meth:`_state_for`), and for the learner the observer's estimate of the tick before."""
+        return self._state_for(clock) and self._estimate_for(clock)
+
+    def _estimate_for(self, clock: Clock) -> bool:
+        if self.role != "learner" or not self._observer_live or clock.tick == 0:
+            return True
+        return (clock.episode, clock.tick - 1) in self._estimates
 
     def _answer_now(self) -> None:
         """Answer the pending tick on this thread, unless another thread is answering.
@@ -260,13 +333,34 @@ class Controller:
                     return
 
     def _on_expert_state(self, _key: str, _h: Header, msg: MdpState) -> None:
-        beh = self.brain.behaviour
-        if isinstance(beh, LearnerBehaviour):
-            with self._inputs:
-                try:
-                    beh.set_expert(msg.state, msg.episode)
-                except ValueError as e:
-                    self.node.log.warning("ignored expert mdp_state: %s", e)
+        if msg.state:
+            try:
+                task.check_state(msg.state)
+            except ValueError as e:
+                self.node.log.warning("ignored expert mdp_state: %s", e)
+                return
+        with self._cv:
+            est = self._estimates
+            est[(msg.episode, msg.tick)] = tuple(msg.state)
+            if len(est) > 64:  # keep the last few ticks of the newest episode
+                for k in [k for k in est if k[0] != msg.episode or k[1] < msg.tick - 32]:
+                    del est[k]
+            newest = self._newest_estimate
+            if newest is None or (msg.episode, msg.tick) >= newest[:2]:
+                self._newest_estimate = (msg.episode, msg.tick, tuple(msg.state))
+            self._cv.notify_all()
+            ready = self._ready()
+        if ready:
+            self._answer_now()
+
+    def _expert_estimate(self, clock: Clock) -> tuple[int, tuple[int, ...]] | None:
+        """(Under ``_cv``.) The (episode, state) the learner acts on at ``clock``'s tick: the
+        observer's estimate of the tick before (none at tick 0), or the newest one without a live observer."""
+        if not self._observer_live:
+            newest = self._newest_estimate
+            return (newest[0], newest[2]) if newest is not None and newest[2] else None
+        state = self._estimates.get((clock.episode, clock.tick - 1)) if clock.tick > 0 else None
+        return (clock.episode, state) if state else None
 
     def _on_policy(self, _key: str, _h: Header, msg: BestResponse) -> None:
         beh = self.brain.behaviour
@@ -308,6 +402,9 @@ class Controller:
         last = self._last_tick_wall
         if last is None or self._stalled or time.monotonic() - last < self.clock_timeout:
             return
+        if not self._clock_runs:  # paused (between phases, say): silence is no stall
+            self._last_tick_wall = time.monotonic()
+            return
         self._stalled = True
         self._hold_next = True
         c = self._clock
@@ -332,17 +429,15 @@ class Controller:
         deadline = time.monotonic() + self.state_wait
         with self._cv:
             self._cv.wait_for(
-                lambda: self._state_for(clock) or stop.is_set() or time.monotonic() >= deadline,
+                lambda: self._inputs_for(clock) or stop.is_set() or time.monotonic() >= deadline,
                 timeout=self.state_wait,
             )
+            newest = self._clock
+            if newest is not None and (newest.episode, newest.tick) != (clock.episode, clock.tick):
+                clock = newest  # a newer tick came while waiting: answer that one
             state = self._state if self._state_is(clock) else None
             world = self._world
-            newest = self._clock
-        if newest is not None and (newest.episode, newest.tick) != (clock.episode, clock.tick):
-            clock = newest  # a newer tick came while waiting: answer that one
-            with self._cv:
-                state = self._state if self._state_is(clock) else None
-                world = self._world
+            expert = self._expert_estimate(clock) if self.role == "learner" else None
         if self._stalled:
             self._stalled = False
             self.node.log.info("clock back at tick %d", clock.tick)
@@ -352,6 +447,12 @@ class Controller:
             cmd = HOLD
         else:
             with self._inputs:  # the learner's inputs change under the zenoh threads
+                beh = self.brain.behaviour
+                if isinstance(beh, LearnerBehaviour):
+                    if expert is None:
+                        beh.clear_expert()
+                    else:
+                        beh.set_expert(expert[1], expert[0])
                 cmd, reports = self.brain.tick(state, world, clock.dt or 0.1)
             if self.brain.waiting and self.brain.waiting != self._waiting:
                 self.node.log.debug("tick %d: holding, %s", clock.tick, self.brain.waiting)
@@ -359,12 +460,12 @@ class Controller:
         if self._hold_next:
             self._hold_next = False
             cmd = HOLD
+        for r in reports:  # before the command: sent before the tick can complete
+            self._publish_skill(clock, r)
         self._publish_cmd(clock, cmd)
         self.answer_s += time.perf_counter() - self._clock_in
         self._last_answer = (clock.episode, clock.tick)
         self.answered += 1
-        for r in reports:
-            self._publish_skill(clock, r)
 
     def _state_for(self, clock: Clock) -> bool:
         """The tick's own RobotState is here, and the World the clock names (``world_tick``;
@@ -460,13 +561,14 @@ def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace
         raise UsageError(f"sim/info has {len(info.lane_x)} lanes and {len(info.bounds)} bounds; need 3 and 4")
     grid = task.Grid(tuple(info.lane_x), info.row_y0, info.row_spacing, info.station_x)
     quiet_ompl()
-    seed_ompl(args.seed + 1)
+    salt = episode_seed(args.seed, zlib.crc32(robot.encode()))
+    seed_ompl(salt)  # reseeded at every episode (Brain.reset) from the salt and the world seed
     smap = static_map(info.obstacles, info.bounds)
     planner = MapPlanner(
         smap.checker(rinfo.radius + 0.02),
         smap.checker(rinfo.radius * 0.8),
         smap.bounds,
-        PlannerConfig(time_budget=args.plan_time),
+        PlannerConfig(time_budget=args.plan_time, max_iterations=args.plan_iterations),
     )
     try:
         arm = ArmModel(rinfo.urdf)
@@ -482,7 +584,7 @@ def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace
     else:
         behaviour = IdleBehaviour()
     noise = NoiseConfig(sigma_xy=args.noise_xy, sigma_yaw=math.radians(args.noise_yaw))
-    return Brain(ctx, behaviour, Localiser(noise, np.random.default_rng(args.seed)))
+    return Brain(ctx, behaviour, Localiser(noise, np.random.default_rng(salt)), salt=salt)
 
 
 def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:

@@ -7,13 +7,27 @@ Per tick ``k`` (docs/interfaces.md, "Time: the lockstep clock"):
    some, and last ``Clock(tick=k)``, whose ``world_tick`` names the newest
    World sent, so that a controller knows which World the tick's answer
    must be computed from;
-2. wait until every live controller (liveliness ``alive/controller/<robot>``)
-   has answered with ``RobotCmd(tick=k)``, or ``tick_timeout`` wall seconds;
+2. wait until every live participant has answered tick ``k``, or
+   ``tick_timeout`` wall seconds: each controller (liveliness
+   ``alive/controller/<robot>``) with ``RobotCmd(tick=k)``, and each observer
+   (liveliness ``alive/observer/<target>``) with its estimate
+   ``MdpState(tick=k)`` of the episode - a learner acts on that estimate at tick
+   ``k + 1``, so it must be fixed before the tick completes;
 3. apply the answers - a robot without one is held still (base stopped, arm
-   frozen) and a live controller that missed the tick gets one
+   frozen) and a live participant that missed the tick gets one
    ``controller_timeout`` event per outage (while in an outage it is not
    waited for; any answer, even to an old tick, ends it) - step the physics one
    control period and ``k += 1``.
+
+A ``start`` request may carry stop rules, which make the end of a phase a
+tick of the simulation rather than the moment a pause request arrives:
+``until`` (pause at the first tick at or after that sim time) and ``settle``
+(pause ``settle`` sim s after every debris is accounted for - as many
+``sorted`` and ``floor`` events as debris, none on the table or held - and at
+the tick that reports a hard lock). Such a tick is published and answered, not
+stepped; the next ``start`` steps it. While the clock runs, sim_host declares
+the token ``alive/clock``, so that a controller told nothing for a while can
+tell a paused clock from a stalled one.
 
 With ``realtime`` the loop is paced to the wall clock instead: it waits at most
 until the end of the period; a controller that missed a tick keeps its last
@@ -43,6 +57,7 @@ from protocols.messages import (
     ControlRequest,
     Event,
     Events,
+    MdpState,
     Reply,
     ResetRequest,
     RobotCmd,
@@ -57,6 +72,10 @@ from .urdfgen import robot_urdf
 from .world import SimWorld, Start, WorldError
 
 log = logging.getLogger("apprentice.sim_host")
+
+OBSERVER = "observer:"
+"""Prefix of an observer's participant id (``observer:<target>``; a robot's id is its name, and a
+name cannot hold a colon)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -119,7 +138,8 @@ class SimHost:
         self.timeouts = 0
         self.late_cmds = 0
         self._lock = threading.Lock()
-        self._answered: dict[str, RobotCmd] = {}
+        self._answered: dict[str, RobotCmd | MdpState] = {}
+        """This tick's answers by participant id (a robot's name, ``observer:<target>``)."""
         self._expected: frozenset[str] = frozenset()
         self._all_in = threading.Event()
         self._wake = threading.Event()
@@ -142,6 +162,16 @@ class SimHost:
         self.phase_s = {"publish": 0.0, "wait": 0.0, "apply": 0.0, "step": 0.0}
         """Wall seconds spent per phase of a tick since start-up (status reports ms per tick)."""
         self._pace_wall, self._pace_sim = time.perf_counter(), 0.0
+        self._until = 0.0
+        self._settle = -1.0
+        """The stop rules of the last start (module docstring); cleared at a reset."""
+        self._accounted = 0
+        self._last_accounted = 0.0
+        self._locked = False
+        """This episode's sorted + floor events, the sim time of the last, and whether a lock was reported."""
+        self._held_tick: tuple[int, int] | None = None
+        """(episode, tick) published and answered but not stepped: a stop rule paused there."""
+        self._clock_token = False
 
         # not express: a put queues the message for zenoh's transmit thread (about 1 us instead
         # of 30 us for an immediate send from this thread); measured the same round trip on
@@ -157,7 +187,9 @@ class SimHost:
     def declare(self) -> None:
         k = self.keys
         self.node.subscribe(k.robot_cmd_all, RobotCmd, self._on_cmd)
+        self.node.subscribe(k.mdp_state_all, MdpState, self._on_estimate)
         self.node.watch_liveliness(k.alive_controller_all, self._on_live)
+        self.node.watch_liveliness(k.alive_observer_all, self._on_live_observer)
         self.node.queryable(k.info, None, lambda _k, _r: self._info)
         self.node.queryable(k.reset, ResetRequest, self._on_reset)
         self.node.queryable(k.control, ControlRequest, self._on_control)
@@ -177,32 +209,53 @@ class SimHost:
         if cmd.arm and len(cmd.arm) != 4:
             self._bad(key, "arm", f"{len(cmd.arm)} arm targets, expected 0 or 4")
             return
+        self._take_answer(robot, cmd, cmd.tick, None)
+
+    def _on_estimate(self, key: str, _header: Header, est: MdpState) -> None:
+        target = key.rsplit("/", 2)[-2]
+        if est.target != target:
+            self._bad(key, "target", f"estimate of {est.target!r} on the key of {target!r}")
+            return
+        self._take_answer(OBSERVER + target, est, est.tick, est.episode)
+
+    def _take_answer(self, who: str, answer: RobotCmd | MdpState, tick: int, episode: int | None) -> None:
+        """Count ``answer`` (of the current tick, and of the current episode when it says one)."""
         with self._lock:
-            if cmd.tick != self.tick:
+            ep = self.episode if episode is None else episode
+            if tick != self.tick or ep != self.episode:
                 self.late_cmds += 1
-                if robot in self._outage and cmd.tick < self.tick:
+                if who in self._outage and (ep, tick) < (self.episode, self.tick):
                     # a sign of life: wait for it again from the next tick on
-                    self._outage.discard(robot)
-                    log.info("controller of %s is back (answered tick %d late)", robot, cmd.tick)
+                    self._outage.discard(who)
+                    log.info("%s is back (answered tick %d late)", who, tick)
                 return
-            self._answered[robot] = cmd
+            self._answered[who] = answer
             if self._expected and self._expected.issubset(self._answered):
                 self._all_in.set()
 
     def _on_live(self, key: str, alive: bool) -> None:
-        robot = self.keys.last_chunk(key)
+        self._participant(self.keys.last_chunk(key), alive)
+
+    def _on_live_observer(self, key: str, alive: bool) -> None:
+        self._participant(OBSERVER + self.keys.last_chunk(key), alive)
+
+    def _participant(self, who: str, alive: bool) -> None:
         with self._lock:
             if alive:
-                self._live.add(robot)
-                self._live_since[robot] = time.perf_counter()
+                self._live.add(who)
+                self._live_since[who] = time.perf_counter()
             else:
-                self._live.discard(robot)
-                self._outage.discard(robot)
-                # a vanished controller must not hold up the tick
-                if self._expected and self._expected - {robot} <= set(self._answered):
+                self._live.discard(who)
+                self._outage.discard(who)
+                # a vanished participant must not hold up the tick
+                if self._expected and self._expected - {who} <= set(self._answered):
                     self._all_in.set()
-        log.info("controller %s %s", robot, "alive" if alive else "gone")
+        log.info("%s %s", who if who.startswith(OBSERVER) else f"controller {who}", "alive" if alive else "gone")
         self._wake.set()
+
+    def _participates(self, who: str) -> bool:
+        """A live id that the loop waits for: a robot of this world, or an observer of one."""
+        return who in self.names or (who.startswith(OBSERVER) and who[len(OBSERVER) :] in self.names)
 
     def _on_reset(self, _key: str, req: ResetRequest | None) -> Reply:
         assert req is not None
@@ -220,6 +273,8 @@ class SimHost:
         assert req is not None
         cmd = req.command
         if cmd == "start":
+            with self._lock:
+                self._until, self._settle = req.until, req.settle
             self._start_running()
         elif cmd == "pause":
             self.running = False
@@ -237,7 +292,8 @@ class SimHost:
 
     def status(self) -> dict[str, object]:
         with self._lock:
-            live = sorted(self._live)
+            live = sorted(r for r in self._live if not r.startswith(OBSERVER))
+            observers = sorted(r[len(OBSERVER) :] for r in self._live if r.startswith(OBSERVER))
             outage = sorted(self._outage)
         return {
             "running": self.running,
@@ -246,6 +302,8 @@ class SimHost:
             "episode": self.episode,
             "rtf": round(self.rtf, 3),
             "live_controllers": live,
+            "live_observers": observers,
+            "stop_rules": {"until": self._until, "settle": self._settle},
             "controller_timeouts": self.timeouts,
             "outage": outage,
             "late_cmds": self.late_cmds,
@@ -272,14 +330,26 @@ class SimHost:
         while not stop.is_set():
             self._serve_pending()
             self._maybe_autostart()
+            self._clock_liveliness()
             if not self.running:
                 self._wake.wait(0.1)
                 self._wake.clear()
                 continue
             self._one_tick(stop)
         self._serve_pending(shutting_down=True)
+        self.running = False
+        self._clock_liveliness()
         st = self.status()
         log.info("stopped after %d ticks: rtf %.1f, ms per tick %s", self.ticks_run, self.rtf, st["ms_per_tick"])
+
+    def _clock_liveliness(self) -> None:
+        """Declare ``alive/clock`` while running, undeclare it while paused."""
+        if self.running != self._clock_token:
+            self._clock_token = self.running
+            if self.running:
+                self.node.declare_token(self.keys.alive_clock)
+            else:
+                self.node.undeclare_token(self.keys.alive_clock)
 
     def _maybe_autostart(self) -> None:
         if not self.opts.autostart or self._autostarted:
@@ -314,6 +384,9 @@ class SimHost:
             self._outage = set()
             self._last_cmd = {}
             self._last_answer_wall = {}
+            self._until, self._settle = 0.0, -1.0
+        self._accounted, self._last_accounted, self._locked = 0, 0.0, False
+        self._held_tick = None
         self._events = [Event(kind="reset", detail=f"seed {req.seed}")]
         self._world_sig = None
         self._run_wall = self._run_sim = 0.0
@@ -348,6 +421,12 @@ class SimHost:
             self._world_sig = sig
             self._world_age = 0
         if self._events:
+            for e in self._events:
+                if e.kind in ("sorted", "floor"):
+                    self._accounted += 1
+                    self._last_accounted = w.sim_time
+                elif e.kind == "trial_end":
+                    self._locked = True
             self.pub_events.put(Events(tick=tick, sim_time=w.sim_time, events=tuple(self._events), episode=ep))
             self._events = []
         self.pub_clock.put(
@@ -361,15 +440,34 @@ class SimHost:
             )
         )
 
+    def _stop_rule(self) -> str:
+        """Which stop rule of the last start holds at this tick ('' for none; module docstring)."""
+        w = self.world
+        if self._until > 0 and w.sim_time >= self._until:
+            return f"sim time {w.sim_time:g} s reached {self._until:g} s"
+        if self._settle < 0:
+            return ""
+        if self._locked:
+            return "a hard lock"
+        if (
+            self._accounted >= len(w.debris)
+            and w.sim_time >= self._last_accounted + self._settle
+            and not any(d.where in ("table", "held") for d in w.debris)
+        ):
+            return f"every debris accounted for, {self._settle:g} s after the last"
+        return ""
+
     def _one_tick(self, stop: threading.Event) -> None:
         w = self.world
         realtime = self.opts.realtime
         t_start = time.perf_counter()
         with self._lock:
-            self._expected = frozenset(r for r in self._live if r in self.names and r not in self._outage)
+            self._expected = frozenset(r for r in self._live if self._participates(r) and r not in self._outage)
             self._all_in.clear()
             done = self._expected.issubset(self._answered)
-        self._publish_tick()
+        if self._held_tick != (self.episode, self.tick):
+            self._publish_tick()  # (a tick a stop rule paused at was published already)
+        self._held_tick = None
         t_pub = time.perf_counter()
         if not done:
             if realtime:
@@ -384,6 +482,13 @@ class SimHost:
         with self._lock:
             if self._pending or stop.is_set():
                 return  # a reset (or the end) arrived: serve it before stepping
+            why = self._stop_rule()
+            if why:
+                self._held_tick = (self.episode, self.tick)
+                self._until, self._settle = 0.0, -1.0  # spent: a new start runs on without them
+                self.running = False
+                log.info("paused at tick %d (sim time %g s): %s", self.tick, w.sim_time, why)
+                return
             answered, self._answered = self._answered, {}
             expected = self._expected
             now = time.perf_counter()
@@ -391,8 +496,15 @@ class SimHost:
                 self._outage.discard(r)
                 self._last_answer_wall[r] = now
             self.tick += 1
+        for obs in sorted(r for r in expected - set(answered) if r.startswith(OBSERVER)):
+            with self._lock:
+                self._outage.add(obs)
+            self.timeouts += 1
+            self._events.append(Event(kind="controller_timeout", detail=f"{obs}: no estimate for tick {self.tick - 1}"))
+            log.warning("%s missed tick %d", obs, self.tick - 1)
         for n in self.names:
-            cmd = answered.get(n)
+            ans = answered.get(n)
+            cmd = ans if isinstance(ans, RobotCmd) else None
             if cmd is None and n in expected:
                 silent = now - self._last_answer_wall.get(n, self._live_since.get(n, now))
                 if realtime and silent < self.opts.tick_timeout:

@@ -21,6 +21,7 @@ from protocols.messages import (
     Clock,
     ControlRequest,
     Events,
+    MdpState,
     Reply,
     ResetRequest,
     RobotCmd,
@@ -291,3 +292,54 @@ def test_sandbox_worker_runs_episodes_and_reports_collisions(
         )
     # the worker is still serving
     assert node.query_one(key, calm, SandboxReply, timeout=60).steps
+
+
+def test_lockstep_waits_for_a_live_observer_and_a_stop_rule_pauses_at_a_tick(
+    spawn: Callable[..., Any], hub: Settings, node: Node
+) -> None:
+    """The observer takes part in lockstep like a controller (issue 15.3), and a start's ``until``
+    pauses the clock at a tick of the simulation, not whenever a pause request arrives."""
+    start_sim(spawn, hub, node, "--tick-timeout", "5")
+    clocks = Tap(node, node.keys.clock, Clock)
+    cmd = node.publisher(node.keys.robot_cmd("expert"))
+    est = node.publisher(node.keys.mdp_state("expert"))
+    node.declare_token(node.keys.alive_controller("expert"))
+    node.declare_token(node.keys.alive_observer("expert"))
+    assert wait_for(lambda: control(node, "status")["live_observers"] == ["expert"], timeout=10)
+    assert not node.alive(node.keys.alive_clock, timeout=0.5), "a paused clock declares no token"
+    r = node.query_one(node.keys.control, ControlRequest(command="start", until=0.5), Reply, timeout=10)
+    assert r.ok and json.loads(r.detail)["stop_rules"]["until"] == 0.5
+
+    def estimate(k: int) -> MdpState:
+        return MdpState(tick=k, sim_time=0.1 * k, target="expert", state=(3, 6, 0, 0, 0), index=0, episode=0)
+
+    for k in range(3):
+        c = clocks.next(lambda m, k=k: m.tick == k)
+        assert c.sim_time == pytest.approx(0.1 * k)
+        cmd.put(RobotCmd(tick=k, name="expert"))
+        with pytest.raises(AssertionError):
+            clocks.next(timeout=0.3)  # the controller answered; the observer has not
+        est.put(estimate(k + 1))  # an estimate of another tick does not count
+        with pytest.raises(AssertionError):
+            clocks.next(timeout=0.2)
+        est.put(estimate(k))
+    assert node.alive(node.keys.alive_clock, timeout=2.0), "a running clock declares its token"
+    for k in range(3, 6):
+        clocks.next(lambda m, k=k: m.tick == k)
+        est.put(estimate(k))
+        cmd.put(RobotCmd(tick=k, name="expert"))
+    # tick 5 (sim time 0.5) is published and answered, then the clock stops there by itself
+    with pytest.raises(AssertionError):
+        clocks.next(timeout=0.5)
+    st = control(node, "status")
+    assert (st["running"], st["tick"], st["sim_time"]) == (False, 5, pytest.approx(0.5))
+    assert wait_for(lambda: not node.alive(node.keys.alive_clock, timeout=0.5), timeout=5)
+    # started again, it steps the tick it paused at (not published twice) and runs on without the rule
+    node.undeclare_token(node.keys.alive_observer("expert"))  # and no longer waits for a gone observer
+    assert wait_for(lambda: control(node, "status")["live_observers"] == [], timeout=10)
+    control(node, "start")
+    c = clocks.next(lambda m: m.tick == 6)
+    assert sum(m.tick == 5 for m in clocks.snapshot()) == 1
+    cmd.put(RobotCmd(tick=6, name="expert"))
+    clocks.next(lambda m: m.tick == 7)
+    control(node, "pause")

@@ -3,12 +3,21 @@
 ``python -m services.observer [--target expert] [--noise-xy M] [--noise-joint RAD] [--seed S]
 [--noop-after S] [--idle-after S] [--max-sorts N]``
 
-Subscribes to the target's ``state`` and to ``sim/world`` (never to its
+Subscribes to the clock, the target's ``state`` and ``sim/world`` (never to its
 ``skill`` key), discretises every observation to the MDP state (the grid comes
 from the ``sim/info`` query), infers actions (:mod:`services.observer.infer`),
 and publishes the live ``mdp_state`` and the trajectory so far on
 ``<ns>/observer/<target>/trajectory``. The trajectory is also served on request
 as a queryable at the same key.
+
+The observer takes part in the lockstep as a controller does (docs/interfaces.md, "Time"): it
+declares ``<ns>/alive/observer/<target>``, and sim_host waits every tick for its estimate. Per
+``Clock(tick=k)`` it waits for the target's ``RobotState(tick=k)`` and the ``World`` the clock
+names (``world_tick``) - samples of different keys arrive in any order - then publishes exactly
+one ``MdpState(tick=k)``: the state it infers after that observation (``state=()`` while it has
+none yet: before the debounce has settled on a first state). So the estimate of tick ``k`` is a
+function of the episode's observations up to ``k``, fixed before the tick completes, and a learner
+that acts on the estimate of ``k - 1`` at tick ``k`` acts on the same estimate in every run.
 
 Each trajectory says how it ended (``Trajectory.end``, :mod:`services.observer.watch`), with
 ``complete=True`` from then on and no more steps:
@@ -46,22 +55,57 @@ class Observer:
         k = node.keys
         self.pub_state = node.publisher(k.mdp_state(watcher.target))
         self.pub_traj = node.publisher(k.trajectory(watcher.target))
+        self._clock: m.Clock | None = None
+        self._state: m.RobotState | None = None
+        self._world: m.World | None = None
+        self._answered: tuple[int, int] | None = None
+        """(episode, tick) of the last clock answered."""
+        self.answered = 0
 
     @property
     def subscriptions(self) -> tuple[str, ...]:
         k = self.node.keys
-        return (k.robot_state(self.watcher.target), k.world, k.run_phase)
+        return (k.clock, k.robot_state(self.watcher.target), k.world, k.run_phase)
 
     def start(self) -> None:
         k = self.node.keys
+        self.node.subscribe(k.clock, m.Clock, self.on_clock)
         self.node.subscribe(k.robot_state(self.watcher.target), m.RobotState, self.on_state)
         self.node.subscribe(k.world, m.World, self.on_world)
         self.node.subscribe(k.run_phase, m.RunPhase, self.on_phase)
         self.node.queryable(k.trajectory(self.watcher.target), None, lambda _k, _r: self.trajectory())
+        self.node.declare_token(k.alive_observer(self.watcher.target))  # sim_host waits for us from now on
+
+    # ------------------------------------------------------------ lockstep
+
+    def on_clock(self, _key: str, _h: Header, c: m.Clock) -> None:
+        with self.lock:
+            self._clock = c
+            self._try_answer()
+
+    def on_state(self, _key: str, _h: Header, s: m.RobotState) -> None:
+        if s.name != self.watcher.target:
+            return
+        with self.lock:
+            self._state = s
+            self._try_answer()
 
     def on_world(self, _key: str, _h: Header, w: m.World) -> None:
         with self.lock:
-            self.watcher.on_world(w)
+            self._world = w
+            self._try_answer()
+
+    def _try_answer(self) -> None:
+        """(Under ``lock``.) Answer the clock's tick once its state and World are here."""
+        c, s, w = self._clock, self._state, self._world
+        if c is None or s is None or w is None or (c.episode, c.tick) == self._answered:
+            return
+        if (s.episode, s.tick) != (c.episode, c.tick) or w.episode != c.episode or w.tick < c.world_tick:
+            return
+        self._answered = (c.episode, c.tick)
+        self.answered += 1
+        self.watcher.on_world(w)
+        self.observe(s)
 
     def on_phase(self, _key: str, _h: Header, p: m.RunPhase) -> None:
         if p.phase != "expert" or p.status != "done":
@@ -72,24 +116,23 @@ class Observer:
                 self.watcher.finish()
                 self.pub_traj.put(trajectory_message(self.watcher.target, ep))
 
-    def on_state(self, _key: str, _h: Header, s: m.RobotState) -> None:
-        with self.lock:
-            obs = self.watcher.on_state(s)
-            if obs is None or obs.state is None:
-                return
-            if obs.changed or s.tick % 10 == 0:
-                self.pub_state.put(
-                    m.MdpState(
-                        tick=s.tick,
-                        sim_time=s.sim_time,
-                        target=self.watcher.target,
-                        state=obs.state,
-                        index=state_index(obs.state),
-                        episode=obs.episode.number,
-                    )
-                )
-            if obs.became_complete or (obs.new_steps and not obs.episode.complete):
-                self.pub_traj.put(trajectory_message(self.watcher.target, obs.episode))
+    def observe(self, s: m.RobotState) -> None:
+        """(Under ``lock``.) One tick's observation: the estimate of the tick, always, and the
+        trajectory when it grew or ended."""
+        obs = self.watcher.on_state(s)
+        state = obs.state if obs is not None else None
+        self.pub_state.put(
+            m.MdpState(
+                tick=s.tick,
+                sim_time=s.sim_time,
+                target=self.watcher.target,
+                state=state if state is not None else (),
+                index=state_index(state) if state is not None else 0,
+                episode=s.episode,
+            )
+        )
+        if obs is not None and (obs.became_complete or (obs.new_steps and not obs.episode.complete)):
+            self.pub_traj.put(trajectory_message(self.watcher.target, obs.episode))
 
     def trajectory(self) -> m.Trajectory:
         with self.lock:
@@ -181,6 +224,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     node.log.info("watching %s via %s", args.target, ", ".join(obs.subscriptions))
     node.ready()
     stop.wait()
+    node.log.info("answered %d ticks", obs.answered)
     return EXIT_OK
 
 

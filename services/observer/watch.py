@@ -110,6 +110,7 @@ class Watcher:
     colours: dict[int, str] = field(default_factory=dict)
     on_table: int = -1
     world_episode: int = -1
+    world_seed: int = 0
     episodes: dict[int, Episode] = field(default_factory=dict)
     current: Episode | None = None
 
@@ -126,6 +127,7 @@ class Watcher:
             self.colours[d.id] = d.colour
         self.on_table = sum(1 for d in w.debris if d.where == "table")
         self.world_episode = w.episode
+        self.world_seed = w.seed
 
     def finish(self, ep: Episode | None = None) -> Episode | None:
         """End an episode (default the current one) because the run's phase ended: ``finished``
@@ -148,6 +150,8 @@ class Watcher:
         if ep is None:
             ep = Episode(s.episode, ActionInferrer(self.params, self.debounce, self.noop_after))
             self.episodes[s.episode] = ep
+            # the noise restarts from the seed and the world's: an episode's does not depend on the ones before
+            self.rng = np.random.default_rng([self.seed, self.world_seed & 0xFFFFFFFF])
         self.current = ep
         x, y, joints = s.x, s.y, s.joints
         if self.noise_xy > 0:

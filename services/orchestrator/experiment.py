@@ -134,7 +134,14 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
     if cfg.record:
         services["recorder"] = {
             "module": "services.recorder",
-            "args": ["-o", str(cfg.out / cfg.recording), "--metadata", f"apprentice.run={run_metadata(cfg)}"],
+            "args": [
+                "-o",
+                str(cfg.out / cfg.recording),
+                "--metadata",
+                f"apprentice.run={run_metadata(cfg)}",
+                "--nice",  # it queues and writes in the gaps: the lockstep's processes go first
+                "10",
+            ],
             "stop_sigint_timeout": 20.0,
         }
     after = ["recorder"] if cfg.record else []
@@ -160,16 +167,14 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
             "--robot",
             EXPERT,
             "--role",
-            "expert",
-            "--seed",
-            str(cfg.seed),
+            "expert",  # no --seed: the controllers' noise and plans follow each episode's world seed (issue 15)
             f"--weights={format_weights(cfg.expert_weights)}",
         ],
         "after": ["sim"],
     }
     services["learner"] = {
         "module": "robots.controller",
-        "args": ["--robot", LEARNER, "--role", "learner" if cfg.team else "idle", "--seed", str(cfg.seed + 1)],
+        "args": ["--robot", LEARNER, "--role", "learner" if cfg.team else "idle"],
         "after": ["sim"],
     }
     if cfg.observer or cfg.team:
@@ -243,8 +248,9 @@ class Experiment:
         except QueryFailed as e:
             raise ExperimentError(str(e)) from None
 
-    def control(self, command: str) -> m.Reply:
-        rep: m.Reply = self._query(self.keys.control, m.ControlRequest(command=command), m.Reply, timeout=10.0)
+    def control(self, command: str, **rules: float) -> m.Reply:
+        req = m.ControlRequest(command=command, **rules)  # start: the sim's stop rules (until, settle)
+        rep: m.Reply = self._query(self.keys.control, req, m.Reply, timeout=10.0)
         return rep
 
     def reset(self, seed: int, *, learner_active: bool) -> int:
@@ -302,7 +308,7 @@ class Experiment:
             disable=not (self.cfg.progress and self.cfg.phase_bars),
             file=sys.stderr,
         )
-        self.control("start")
+        self.control("start", until=limit_s, settle=self.cfg.settle_s)  # the phase ends at a tick, not a wall time
         deadline = time.monotonic() + self.cfg.wall_limit_s
         last = 0
 
@@ -366,14 +372,16 @@ class Experiment:
         same = sum(a == b for a, b in zip(inferred, log, strict=False))
         return 100.0 * same / max(len(log), len(inferred))
 
-    def wait_trajectory(self, timeout: float = 30.0) -> None:
+    def wait_trajectory(self, episode: int, timeout: float = 30.0) -> None:
+        """Until the planner has the expert phase's own trajectory (IRL learns from the newest it has:
+        an earlier phase's must not stand in for it)."""
         deadline = time.monotonic() + timeout
         while True:
             st = self.planner("status")
-            if st.get("trajectories"):
+            if episode in st.get("trajectories", []):
                 return
             if time.monotonic() > deadline:
-                raise ExperimentError(f"no complete trajectory reached the planner within {timeout:g} s")
+                raise ExperimentError(f"the trajectory of episode {episode} did not reach the planner in {timeout:g} s")
             time.sleep(0.1)
 
     def trial(self, trial: int) -> TrialRecord:
@@ -386,7 +394,7 @@ class Experiment:
             rec.observer_match_pct = self.observer_match(expert)
         if self.cfg.team:
             self.phase(trial, "irl", "started")
-            self.wait_trajectory()
+            self.wait_trajectory(expert.episode)
             rec.irl = self.score(self.irl())  # the estimate the learner uses
             rec.irl5 = self.score(self.irl(max_debris=5))  # measured only: the planner keeps the full one
             self.phase(trial, "irl", "done")
