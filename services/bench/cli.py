@@ -19,6 +19,7 @@ BENCHES = {
         "services.bench.bayes",
         "Bayes-adaptive sampling: L∞ every 100 episodes; episodes/s, 1 vs 2 workers",
     ),
+    "repro": ("services.bench.repro", "same seed, same run: two launches (one beside a CPU hog) and a trial alone"),
 }
 
 

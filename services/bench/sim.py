@@ -19,10 +19,14 @@ In one run:
   expert`` drives the expert back and forth along its lane with its arm
   swinging, a lighter load than the real task (no grasps, no carried
   debris); ``canned_physics_rtf`` and ``rtf_ratio_vs_canned_physics``;
+* **team phase**: ``--team-trials`` whole trials (``apprentice run``: the observer, the
+  planner with the abstract sampler, the learner) from the same first seed; ``team_rtf`` is
+  total sim time over total wall time of their team phases, ``expert_rtf_with_observer`` the
+  same of their expert phases, with the observer in the lockstep;
 * **determinism**: a second stack, launched anew, repeats the first two seeds; the
   debris order, the sorted count and the sim times of the sorts must be equal.
 
-``--json`` prints ``rtf``, ``bare_physics_rtf``, ``rtf_ratio_vs_bare_physics``,
+``--json`` prints ``rtf``, ``bare_physics_rtf``, ``rtf_ratio_vs_bare_physics``, ``team_rtf``,
 ``expert_success_rate`` (fraction of seeds with every debris sorted
 correctly), ``seeds``, ``deterministic`` and more.
 """
@@ -34,6 +38,7 @@ import json
 import subprocess
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +64,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-determinism", dest="determinism", action="store_false", help="skip the repeat run")
     p.add_argument(
         "--replay-seeds", type=int, default=5, help="episodes of the stack replayed as bare physics (default 5)"
+    )
+    p.add_argument(
+        "--team-trials", type=int, default=3, help="whole trials run for the team phase's RTF (default 3; 0: none)"
     )
 
 
@@ -120,11 +128,27 @@ def stack_config(args: argparse.Namespace, out: Path, seed: int, trials: int) ->
     )
 
 
+def team_rtf(args: argparse.Namespace, out: Path) -> dict[str, Any]:
+    """The team phase's speed: ``--team-trials`` whole trials (module docstring)."""
+    cfg = replace(stack_config(args, out, args.seed, args.team_trials), phase="all", observer=True, table42_seeds=1)
+    m = run_experiment(cfg)
+    team, exp = m["team"], m["expert"]
+    return {
+        "team_rtf": sum(team["sim_time_s"]) / max(sum(team["wall_s"]), 1e-9),
+        "team_rtf_min": min(team["rtf"]),
+        "team_trials": args.team_trials,
+        "team_sorted_correct_mean": sum(team["sorted_correct"]) / len(team["sorted_correct"]),
+        "expert_rtf_with_observer": sum(exp["sim_time_s"]) / max(sum(exp["wall_s"]), 1e-9),
+    }
+
+
 def run(args: argparse.Namespace) -> int:
     if args.seeds < 1:
         raise UsageError("--seeds must be >= 1")
     if args.replay_seeds < 1:
         raise UsageError("--replay-seeds must be >= 1 (the bare reference replays that many episodes)")
+    if args.team_trials < 0:
+        raise UsageError("--team-trials must be >= 0")
     with tempfile.TemporaryDirectory(prefix="apprentice-bench-sim-") as tmp:
         base = args.out or Path(tmp)
         canned = bare_rtf(args)
@@ -168,6 +192,8 @@ def run(args: argparse.Namespace) -> int:
             "stack": "sim_host + expert + learner (idle) controllers + recorder, one process each",
             "failed_seeds": [args.seed + i for i, good in enumerate(ok) if not good],
         }
+        if args.team_trials > 0:
+            figures.update(team_rtf(args, base / "team"))
         if args.determinism:
             # the first two seeds again in a fresh launch: the second episode also checks that
             # nothing of the first one's tail (ticks run while the phase was being stopped) leaks in
