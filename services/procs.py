@@ -27,7 +27,7 @@ ORPHANED_EXIT = 125
 """Exit code of a child whose parent died between fork and ``prctl`` (it never runs)."""
 
 
-def _set_pdeathsig(parent_pid: int) -> None:  # runs in the child between fork and exec
+def _set_pdeathsig(parent_pid: int, nice: int = 0) -> None:  # runs in the child between fork and exec
     global _libc
     if _libc is None:
         _libc = ctypes.CDLL("libc.so.6", use_errno=True)
@@ -37,6 +37,8 @@ def _set_pdeathsig(parent_pid: int) -> None:  # runs in the child between fork a
     if os.getppid() != parent_pid:
         os._exit(ORPHANED_EXIT)
     os.setpgrp()
+    if nice:
+        os.nice(nice)  # before exec: every thread the program starts inherits it
 
 
 def spawn(
@@ -47,8 +49,10 @@ def spawn(
     stdout: IO[Any] | int | None = None,
     stderr: IO[Any] | int | None = None,
     cwd: str | None = None,
+    nice: int = 0,
 ) -> subprocess.Popen[bytes]:
-    """Start ``argv`` as a child that dies with this process."""
+    """Start ``argv`` as a child that dies with this process (its scheduling priority lowered by
+    ``nice``, 0..19)."""
     full_env = dict(os.environ)
     if env:
         full_env.update(env)
@@ -60,7 +64,7 @@ def spawn(
         stdout=stdout,
         stderr=stderr,
         cwd=cwd,
-        preexec_fn=functools.partial(_set_pdeathsig, os.getpid()),
+        preexec_fn=functools.partial(_set_pdeathsig, os.getpid(), nice),
         close_fds=True,
     )
 

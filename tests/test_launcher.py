@@ -156,6 +156,14 @@ def test_manifest_from_dict_for_the_orchestrator() -> None:
     assert [sim.respawn_wait(k) for k in range(3)] == [0.25, 0.5, 1.0]
     capped = manifest_from_dict({"services": {"x": {"module": "m", "respawn_delay": 4, "respawn_delay_max": 10}}})
     assert [capped.get("x").respawn_wait(k) for k in range(4)] == [4.0, 8.0, 10.0, 10.0]
+    assert sim.nice == 0 and manifest_from_dict({"services": {"r": {"module": "m", "nice": 10}}}).get("r").nice == 10
+
+
+def test_a_niced_child_runs_at_that_priority_in_every_thread() -> None:
+    code = "import os, threading\nt = threading.Thread(target=lambda: print(os.nice(0)))\nt.start(); t.join()"
+    p = procs.spawn([sys.executable, "-c", code], stdout=subprocess.PIPE, nice=7)
+    out, _ = p.communicate(timeout=30)
+    assert p.returncode == 0 and int(out.decode().strip()) == os.nice(0) + 7
 
 
 @pytest.mark.parametrize(
@@ -170,6 +178,8 @@ def test_manifest_from_dict_for_the_orchestrator() -> None:
         ({"services": {"a": {"module": "m", "respawn_delay": -1}}}, "services.a.respawn_delay"),
         ({"services": {"a": {"module": "m", "respawn_max_retries": 1.5}}}, "services.a.respawn_max_retries"),
         ({"services": {"a": {"module": "m", "ready_timeout": 0}}}, "services.a.ready_timeout"),
+        ({"services": {"a": {"module": "m", "nice": 20}}}, "services.a.nice"),
+        ({"services": {"a": {"module": "m", "nice": True}}}, "services.a.nice"),
         ({"services": {"a": {"module": "m", "readiness": "maybe"}}}, "services.a.readiness"),
         ({"services": {"a": {"module": "m", "required": "yes"}}}, "services.a.required"),
         ({"services": {"a": {"module": "m", "args": ["x", {"y": 1}]}}}, "services.a.args[1]"),

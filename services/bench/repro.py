@@ -1,6 +1,7 @@
 """``apprentice bench repro``: same seed, same run (issue 15).
 
-Runs ``apprentice run`` three times in this process, each a launch of its own:
+Runs ``apprentice run`` (its defaults: the tie of the sampler) three times in this process, each
+a launch of its own:
 
 * **first**: ``--trials N --seed S``;
 * **second**: the same trials again, with a CPU hog beside them (``--hogs`` busy-loop child
@@ -53,6 +54,8 @@ from protocols.session import settings_from_args
 
 from .. import procs
 from ..orchestrator.experiment import RunConfig, run_experiment, stack_config
+from ..planner.bayes import TIES
+from ..planner.pipeline import default_tie
 from ..recorder.reader import iter_messages
 from .common import emit
 
@@ -335,8 +338,13 @@ def launch(name: str, cfg: RunConfig, first_trial: int = 0) -> Launch:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", type=int, default=6, help="trials of the two full launches (default 6)")
     p.add_argument("--seed", type=int, default=0, help="seed of trial 0 (default 0)")
-    p.add_argument("--alone", type=int, default=None, help="the trial run again alone (default: the last)")
+    p.add_argument(
+        "--alone", type=int, default=None, help="the trial run again alone (default 4, or the last of fewer trials)"
+    )
     p.add_argument("--sampler", choices=("abstract", "physics"), default="abstract")
+    p.add_argument(
+        "--tie", choices=TIES, default=None, help="cells sharing a Dirichlet (default: apprentice run's, by sampler)"
+    )
     p.add_argument("--n-debris", type=int, default=12, help="debris on the table (default 12)")
     p.add_argument("--episodes", type=int, default=1000, help="sampled episodes per trial (default 1000)")
     p.add_argument("--workers", type=int, default=2, help="sandbox workers of the physics sampler (default 2)")
@@ -354,7 +362,7 @@ def check(args: argparse.Namespace) -> None:
     if args.trials < 1:
         raise UsageError("--trials must be >= 1")
     if args.alone is None:
-        args.alone = args.trials - 1
+        args.alone = min(4, args.trials - 1)  # --seed 4 --trials 1 against trial 4 of --seed 0 --trials 6
     if not 0 <= args.alone < args.trials:
         raise UsageError(f"--alone {args.alone}: must be a trial of the launch, 0..{args.trials - 1}")
     if args.hogs < 0 or args.hog_limit <= 0:
@@ -374,6 +382,7 @@ def run(args: argparse.Namespace) -> int:
             trials=args.trials,
             seed=args.seed,
             sampler=args.sampler,
+            tie=args.tie or default_tie(args.sampler),  # apprentice run's defaults: its trials are the ones compared
             n_debris=args.n_debris,
             episodes=args.episodes,
             workers=args.workers,
@@ -401,6 +410,7 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "alone": args.alone,
         "sampler": args.sampler,
+        "tie": args.tie or default_tie(args.sampler),
         "n_debris": args.n_debris,
         "episodes": args.episodes,
         "second": {"hogs": len(hogs), "hog_pids": hogs, "stacks": args.stacks_second},

@@ -49,6 +49,7 @@ from protocols.service import UsageError
 from protocols.task import TaskParams
 
 from ..orchestrator.experiment import EXPERT, LEARNER, RunConfig, reset_request, run_experiment
+from ..planner.pipeline import default_tie
 from ..recorder.reader import iter_messages
 from .common import emit
 
@@ -130,7 +131,13 @@ def stack_config(args: argparse.Namespace, out: Path, seed: int, trials: int) ->
 
 def team_rtf(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     """The team phase's speed: ``--team-trials`` whole trials (module docstring)."""
-    cfg = replace(stack_config(args, out, args.seed, args.team_trials), phase="all", observer=True, table42_seeds=1)
+    cfg = replace(
+        stack_config(args, out, args.seed, args.team_trials),
+        phase="all",
+        observer=True,
+        tie=default_tie("abstract"),  # as apprentice run does
+        table42_seeds=1,
+    )
     m = run_experiment(cfg)
     team, exp = m["team"], m["expert"]
     return {

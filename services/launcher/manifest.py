@@ -30,7 +30,9 @@ Service fields (defaults in :class:`ServiceSpec`): ``module`` or ``command``,
 ``ready_timeout``, ``after``, ``name_arg`` (append ``--name NAME`` to the
 argv; default true for a module, false for a command), ``stop_sigint_timeout``
 and ``stop_sigterm_timeout`` (seconds before escalating to SIGTERM, then
-SIGKILL, at shutdown).
+SIGKILL, at shutdown), ``nice`` (0..19: the process's scheduling priority is
+lowered by that much from its start, every thread of it included - for a
+service that should yield the CPU, such as a recorder beside a lockstep run).
 
 ``args``, ``command`` and ``env`` values may use ``${log_dir}``, ``${name}``,
 ``${namespace}`` and ``${manifest_dir}``; the launcher fills them in.
@@ -90,6 +92,8 @@ class ServiceSpec:
     """Append ``--name NAME`` (None: only for ``module`` services)."""
     stop_sigint_timeout: float = 5.0
     stop_sigterm_timeout: float = 3.0
+    nice: int = 0
+    """Lower the process's scheduling priority by this much (0..19), from its start."""
 
     @property
     def is_local(self) -> bool:
@@ -287,6 +291,11 @@ def _service(name: str, d: Mapping[str, Any], where: str) -> ServiceSpec:
             kw[f] = _number(d[f], f"{where}.{f}", minimum=0.0)
     if "ready_timeout" in d:
         kw["ready_timeout"] = _number(d["ready_timeout"], f"{where}.ready_timeout", minimum=0.0, strict=True)
+    if "nice" in d:
+        v = d["nice"]
+        if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= 19:
+            raise ManifestError(f"{where}.nice: expected an integer in 0..19, got {v!r}")
+        kw["nice"] = v
     if "respawn_max_retries" in d:
         v = d["respawn_max_retries"]
         if not isinstance(v, int) or isinstance(v, bool) or v < -1:

@@ -579,6 +579,7 @@ class Launcher:
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT,
+                nice=spec.nice,
             )
         except OSError as e:
             self._say(logging.ERROR, f"{spec.name}: cannot start {argv[0]!r}: {e.strerror or e}")

@@ -134,14 +134,8 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
     if cfg.record:
         services["recorder"] = {
             "module": "services.recorder",
-            "args": [
-                "-o",
-                str(cfg.out / cfg.recording),
-                "--metadata",
-                f"apprentice.run={run_metadata(cfg)}",
-                "--nice",  # it queues and writes in the gaps: the lockstep's processes go first
-                "10",
-            ],
+            "args": ["-o", str(cfg.out / cfg.recording), "--metadata", f"apprentice.run={run_metadata(cfg)}"],
+            "nice": 10,  # it queues what it receives and writes in the gaps: the lockstep's processes go first
             "stop_sigint_timeout": 20.0,
         }
     after = ["recorder"] if cfg.record else []

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import threading
 from pathlib import Path
 from typing import Any
@@ -118,15 +117,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         f" (default {MAX_TOTAL_MB:g} MB)",
     )
     p.add_argument("--json", action="store_true", help="print the exit summary as one JSON object")
-    p.add_argument(
-        "--nice",
-        type=int,
-        default=0,
-        choices=range(20),
-        metavar="N",
-        help="lower this process's scheduling priority by N (0..19; default 0): a recorder beside a lockstep run "
-        "queues what it receives and writes it in the gaps, so it need not compete with the clock for the CPU",
-    )
     add_session_arguments(p)
     p.add_argument("--name", help="service name (liveliness token, log prefix)")
     p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default $APPRENTICE_LOG or INFO)")
@@ -172,8 +162,6 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         max_message_bytes=int(args.max_message_mb * 1e6),
         max_total_bytes=int(args.max_total_mb * 1e6),
     )
-    if args.nice:
-        os.nice(args.nice)
     rec.start()
     node.ready()
     node.log.info("recording %s to %s", " ".join(include), sink.files[0])
