@@ -6,6 +6,7 @@ RobotState / World / Clock, and the controller's answers read back.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import subprocess
@@ -268,3 +269,86 @@ def test_learner_acts_by_the_published_best_response(
         assert tuple(goto.state) == (2, 6, 0, 0, 0)
     finally:
         sim.close()
+
+
+class _Pub:
+    def __init__(self) -> None:
+        self.sent: list[object] = []
+
+    def put(self, msg: object) -> None:
+        self.sent.append(msg)
+
+
+class _Node:
+    """What a Controller uses of a Node, in-process: keys, publishers, a log."""
+
+    def __init__(self) -> None:
+        from protocols.keys import Keys
+
+        self.keys = Keys("apprentice")
+        self.pubs: dict[str, _Pub] = {}
+        self.log = logging.getLogger("test.controller")
+
+    def publisher(self, key: str) -> _Pub:
+        return self.pubs.setdefault(key, _Pub())
+
+
+class _Brain:
+    """Records the expert state the learner's behaviour holds at each tick it is asked for."""
+
+    def __init__(self) -> None:
+        from robots.brain import LearnerBehaviour
+
+        self.behaviour = LearnerBehaviour()
+        self.waiting = ""
+        self.step_no = 0
+        self.skill = None
+        self.own = None
+        self.seen: list[tuple[int, tuple[int, ...] | None]] = []
+
+    def tick(self, state: RobotState, world: World, dt: float) -> tuple[object, list[object]]:
+        from robots.skills import HOLD
+
+        self.seen.append((state.tick, self.behaviour.expert))
+        return HOLD, []
+
+
+def test_learner_answers_tick_k_from_the_estimate_of_tick_k_minus_1() -> None:
+    """With the observer in the lockstep the learner acts at tick k on the observer's estimate of
+    tick k - 1 - neither an older one nor a newer one that happened to arrive first - and waits for
+    it (issue 15.3)."""
+    from robots.controller import Controller
+
+    node, brain = _Node(), _Brain()
+    ctl = Controller(node, "learner", "learner", brain, state_wait=0.3)  # type: ignore[arg-type]
+    ctl._on_observer_token("apprentice/alive/observer/expert", True)
+    cmds = node.pubs[node.keys.robot_cmd("learner")].sent
+    h = None
+    world = World(tick=0, sim_time=0.0, debris=(), episode=1)
+
+    def est(tick: int, row: int) -> MdpState:
+        return MdpState(tick=tick, sim_time=0.1 * tick, target="expert", state=(3, row, 0, 0, 0), index=0, episode=1)
+
+    def inputs(tick: int) -> None:
+        t = 0.1 * tick
+        ctl._on_state("k", h, RobotState(tick=tick, sim_time=t, name="learner", x=0.9, y=4.0, yaw=0.0, episode=1))
+        ctl._on_clock("k", h, Clock(tick=tick, sim_time=t, dt=0.1, episode=1, world_tick=0))
+
+    ctl._on_world("k", h, world)
+    inputs(0)  # tick 0: no estimate before it - answered at once
+    assert [c.tick for c in cmds] == [0] and brain.seen == [(0, None)]
+    ctl._on_expert_state("k", h, est(0, 6))
+    ctl._on_expert_state("k", h, est(1, 5))  # the newer estimate arrives early
+    inputs(1)
+    assert brain.seen[-1] == (1, (3, 6, 0, 0, 0)), "tick 1 is answered from the estimate of tick 0"
+    inputs(2)  # the estimate of tick 1 is here already
+    assert brain.seen[-1] == (2, (3, 5, 0, 0, 0))
+    inputs(3)  # the estimate of tick 2 is not: tick 3 waits for it
+    assert [c.tick for c in cmds] == [0, 1, 2]
+    ctl._on_expert_state("k", h, MdpState(tick=2, sim_time=0.2, target="expert", state=(), index=0, episode=1))
+    assert [c.tick for c in cmds] == [0, 1, 2, 3] and brain.seen[-1] == (3, None), "an empty estimate: none"
+    # without a live observer it takes the newest estimate it has
+    ctl._on_observer_token("apprentice/alive/observer/expert", False)
+    ctl._on_expert_state("k", h, est(7, 3))
+    inputs(4)
+    assert brain.seen[-1] == (4, (3, 3, 0, 0, 0))

@@ -218,3 +218,28 @@ def test_an_episode_s_noise_does_not_depend_on_the_ticks_before_it() -> None:
     fresh = Localiser(noise, np.random.default_rng(5))
     fresh.reset(7)
     assert fresh.measure(1.0, 2.0, 0.0) != other.measure(1.0, 2.0, 0.0)
+
+
+def test_an_episode_plans_the_same_whatever_was_planned_before() -> None:
+    """MapPlanner.new_episode empties the cache and reseeds OMPL: the same plans after it, however
+    many were made before (issue 15.2); a free straight segment is planned without OMPL."""
+    smap = static_map(BOXES, BOUNDS)
+    around = ((0.0, 2.0, 0.0), (0.9, 2.0, 0.0))  # the divider stands between: RRTConnect plans it
+
+    def episode(mp: MapPlanner) -> list[np.ndarray]:
+        mp.new_episode(1234)
+        res = [mp(s, g) for s, g in (around, around, ((1.8, 0.0, 1.57), (1.8, 0.8, 1.57)))]
+        assert [r.status for r in res] == ["Exact solution", "cached", "direct"]
+        return [r.path for r in res]
+
+    fresh = MapPlanner(smap.checker(INFLATION), smap.checker(RADIUS * 0.8), BOUNDS)
+    first = episode(fresh)
+    busy = MapPlanner(smap.checker(INFLATION), smap.checker(RADIUS * 0.8), BOUNDS)
+    for k in range(5):
+        busy((0.0, 0.0, 0.0), (0.9 + 0.1 * k, 3.8, 0.0))
+    assert busy.stats["plans"] == 5
+    again = episode(busy)
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+    assert busy.stats["cache_hits"] == 1  # the second ask of an episode is cached, the first asks are not
+    direct = plan_base((1.8, 0.0, 1.57), (1.8, 0.8, 1.57), smap.checker(INFLATION), BOUNDS)
+    assert direct.ok and direct.status == "direct" and np.allclose(direct.path[:, 0], 1.8)
