@@ -180,6 +180,20 @@ class Keys:
     def alive_sandbox_all(self) -> str:
         return f"{self.ns}/alive/sandbox/*"
 
+    # ---- introspection and replay control
+    def node_info(self, name: str) -> str:
+        """Queryable of one ready service: its pid, host, role and tokens (``apprentice node list``)."""
+        return f"{self.ns}/nodes/{check_chunk(name, 'service')}"
+
+    @property
+    def node_info_all(self) -> str:
+        return f"{self.ns}/nodes/*"
+
+    @property
+    def replay_control(self) -> str:
+        """Queryable of a replay: pause, resume, seek, rate, step, status (``apprentice replay-ctl``)."""
+        return f"{self.ns}/replay/control"
+
     # ---- test / benchmark traffic
     def toy(self, name: str) -> str:
         return f"{self.ns}/toy/{check_chunk(name, 'toy')}"
@@ -237,6 +251,8 @@ FIXED_ROLES: dict[str, str] = {
     "planner": "the planner (services.planner): IRL, Bayes-adaptive counts, best response",
     "recorder": "the recorder (services.recorder): every message under the namespace to MCAP",
     "orchestrator": "the run (apprentice run / the launcher's session): phases, resets, the clock's start and stop",
+    "replay": "a replay of a recording (apprentice replay): republishes recorded keys, answers its control",
+    "operator": "a person's tools (apprentice topic, node, replay-ctl): subscribe, list, steer a replay; never put",
     "toy": "toy publishers of tests and benchmarks (services.toy)",
     "bench": "the wire benchmark's workers (services.bench.wire)",
 }
@@ -246,6 +262,7 @@ SERVICE_NAMES: dict[str, tuple[str, ...]] = {
     "observer": ("observer",),
     "planner": ("planner",),
     "recorder": ("recorder",),
+    "replay": ("replay",),
     "toy": ("toy$*",),
 }
 """The service names (``alive/service/<name>``) each role may declare; a robot's controller
@@ -281,7 +298,14 @@ class KeyUse:
 
 
 KEY_TABLE: tuple[KeyUse, ...] = (
-    KeyUse("**", "all", TOPIC, None, subscribe=("recorder",), about="everything: the recorder's one subscription"),
+    KeyUse(
+        "**",
+        "all",
+        TOPIC,
+        None,
+        subscribe=("recorder", "operator"),
+        about="everything: the recorder's (and the operator's tools') one subscription",
+    ),
     KeyUse(
         "sim/clock",
         "clock",
@@ -346,7 +370,7 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         TOKEN,
         "{service}",
         subscribe=("orchestrator",),
-        query=("orchestrator",),
+        query=("orchestrator", "operator"),
         about="a service is ready",
     ),
     KeyUse(
@@ -355,18 +379,51 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         TOKEN,
         "{robot}",
         subscribe=("sim",),
+        query=("operator",),
         about="a controller takes part in lockstep",
     ),
-    KeyUse("alive/clock", "alive_clock", TOKEN, "sim", subscribe=("expert", "learner"), about="the clock runs"),
+    KeyUse(
+        "alive/clock",
+        "alive_clock",
+        TOKEN,
+        "sim",
+        subscribe=("expert", "learner"),
+        query=("operator",),
+        about="the clock runs",
+    ),
     KeyUse(
         "alive/observer/{target}",
         "alive_observer",
         TOKEN,
         "observer",
         subscribe=("sim", "learner@expert"),
+        query=("operator",),
         about="an observer takes part in lockstep",
     ),
-    KeyUse("alive/sandbox/{worker}", "alive_sandbox", TOKEN, "sandbox", query=("planner",), about="a sandbox worker"),
+    KeyUse(
+        "alive/sandbox/{worker}",
+        "alive_sandbox",
+        TOKEN,
+        "sandbox",
+        query=("planner", "operator"),
+        about="a sandbox worker",
+    ),
+    KeyUse(
+        "nodes/{service}",
+        "node_info",
+        QUERYABLE,
+        "{service}",
+        query=("orchestrator", "operator"),
+        about="a ready service's pid, host, role and tokens",
+    ),
+    KeyUse(
+        "replay/control",
+        "replay_control",
+        QUERYABLE,
+        "replay",
+        query=("orchestrator", "operator"),
+        about="pause / resume / seek / rate / step a replay",
+    ),
     KeyUse("toy/{toy}", "toy", TOPIC, "toy", about="test traffic"),
     KeyUse("bench/{bench}", "bench", TOPIC, "bench", subscribe=("bench",), about="benchmark traffic (own hub)"),
 )
@@ -408,6 +465,15 @@ def service_names(robots: tuple[str, ...] = ROBOTS) -> dict[str, tuple[str, ...]
     for r in robots:
         out[r] = (r, f"controller_{r}")
     return out
+
+
+def role_of_service(name: str, robots: tuple[str, ...] = ROBOTS) -> str | None:
+    """The role whose ``alive/service/<name>`` token ``name`` is (:func:`service_names`), else None."""
+    for role, names in service_names(robots).items():
+        for pattern in names:
+            if re.fullmatch(re.escape(pattern).replace(re.escape("$*"), "[^/]*"), name):
+                return role
+    return None
 
 
 def _instances(row: KeyUse, robots: tuple[str, ...]) -> list[tuple[str, str]]:

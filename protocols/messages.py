@@ -450,6 +450,61 @@ class TrialResult(Message):
     metrics: Annotated[dict[Text, Real], Meta(max_length=256)]
 
 
+# ---------------------------------------------------------------- introspection, replay control
+
+
+KeyText = Annotated[str, Meta(max_length=512)]
+
+
+@message("apprentice.NodeInfo", 1)
+class NodeInfo(Message):
+    """A ready service's answer on ``<ns>/nodes/<name>``: who it is, where it runs, what it declared.
+
+    Liveliness tokens say only that a name is alive; ``apprentice node list`` asks this for the
+    process behind it (a service that predates it answers nothing and is listed without them)."""
+
+    name: RobotName
+    role: Annotated[str, Meta(max_length=64, description="the key table's role of the name; '' if none")] = ""
+    pid: Count
+    host: Annotated[str, Meta(max_length=256)]
+    src: Annotated[str, Meta(max_length=128, description="the _src its publishers stamp")] = ""
+    started_ns: Annotated[Count, Meta(description="wall clock when its session opened")] = 0
+    tokens: Annotated[tuple[KeyText, ...], Meta(max_length=64)] = ()
+    publishes: Annotated[tuple[KeyText, ...], Meta(max_length=256)] = ()
+
+
+if TYPE_CHECKING:
+    ReplayOp: TypeAlias = str
+    ReplayState: TypeAlias = str
+else:
+    ReplayOp = Literal["pause", "resume", "seek", "rate", "step", "status"]
+    ReplayState = Literal["waiting", "playing", "paused", "ended"]
+
+
+@message("apprentice.ReplayControl", 1)
+class ReplayControl(Message):
+    """Payload of a replay/control query (``apprentice replay-ctl``); every op answers a ReplayStatus."""
+
+    op: ReplayOp
+    time: Annotated[NonNeg, Meta(description="seek: seconds from the start of the replayed window")] = 0.0
+    rate: Annotated[NonNeg, Meta(description="rate: time scale (2 = twice as fast, 0 = as fast as possible)")] = 1.0
+    count: Annotated[int, Meta(ge=1, le=1_000_000, description="step: messages to send, then pause again")] = 1
+
+
+@message("apprentice.ReplayStatus", 1)
+class ReplayStatus(Message):
+    """Where a replay is: its state, position in the window, rate, and what it has sent."""
+
+    state: ReplayState
+    position_s: Annotated[NonNeg, Meta(description="recording time of the next message, from the window's start")]
+    duration_s: Annotated[NonNeg, Meta(description="length of the replayed window (recording time)")]
+    rate: NonNeg
+    sent: Annotated[Count, Meta(description="messages sent since the replay began (all passes)")]
+    total: Annotated[Count, Meta(description="messages in the window (one pass)")]
+    next_key: Annotated[str, Meta(max_length=512, description="key of the next message; '' at the end")] = ""
+    passes: Count = 0
+
+
 # ---------------------------------------------------------------- test / benchmark
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import threading
 import time
 from collections import Counter
@@ -21,7 +22,8 @@ import zenoh
 
 from .codec import Header, decode, decoder, encode, encoder
 from .errors import ProtocolError
-from .keys import Keys
+from .keys import Keys, role_of_service
+from .messages import NodeInfo
 from .session import Settings, zenoh_config_json
 
 log = logging.getLogger("apprentice.node")
@@ -111,12 +113,15 @@ class Node:
         self.settings = settings
         self.keys = Keys(settings.namespace)
         self.log = logger or logging.getLogger(f"apprentice.{name}")
-        self.src = f"{name}:{os.getpid()}:{time.time_ns() & 0xFFFFFF:06x}"
+        self.started_ns = time.time_ns()
+        self.src = f"{name}:{os.getpid()}:{self.started_ns & 0xFFFFFF:06x}"
         self.bad = BadInputLedger(self.log)
         conf = zenoh.Config.from_json5(zenoh_config_json(settings))
         self.session = zenoh.open(conf)
         self._handles: list[Any] = []
         self._tokens: dict[str, Any] = {}
+        self._publishes: list[str] = []
+        self._info_declared = False
         self._closed = False
 
     # ------------------------------------------------------------ publish
@@ -124,6 +129,7 @@ class Node:
     def publisher(self, key: str, *, express: bool = False, reliable: bool = True) -> Pub:
         p = Pub(self, key, express=express, reliable=reliable)
         self._handles.append(p)
+        self._publishes.append(key)
         return p
 
     # ------------------------------------------------------------ subscribe
@@ -261,8 +267,26 @@ class Node:
             tok.undeclare()
 
     def ready(self) -> None:
-        """Say this service is ready (launcher readiness)."""
+        """Say this service is ready (launcher readiness), and answer ``<ns>/nodes/<name>`` with
+        who is behind the token (:meth:`info`): a token carries only its key, and ``apprentice
+        node list`` wants the pid and host too."""
+        if not self._info_declared:
+            self._info_declared = True
+            self.queryable(self.keys.node_info(self.name), None, lambda _k, _r: self.info())
         self.declare_token(self.keys.alive_service(self.name))
+
+    def info(self) -> NodeInfo:
+        """This process as a :class:`~protocols.messages.NodeInfo`."""
+        return NodeInfo(
+            name=self.name,
+            role=role_of_service(self.name) or "",
+            pid=os.getpid(),
+            host=socket.gethostname()[:256],
+            src=self.src[:128],
+            started_ns=self.started_ns,
+            tokens=tuple(self._tokens)[:64],
+            publishes=tuple(dict.fromkeys(self._publishes))[:256],
+        )
 
     def watch_liveliness(self, key: str, on_change: Callable[[str, bool], None]) -> Any:
         """``on_change(key, alive)`` for tokens matching ``key``, present ones included."""
