@@ -10,6 +10,7 @@ from __future__ import annotations
 import typing
 from typing import TYPE_CHECKING, Annotated, Literal, TypeAlias
 
+import msgspec
 from msgspec import Meta
 
 from . import task
@@ -275,6 +276,46 @@ class ControlRequest(Message):
     ] = -1.0
 
 
+@message("apprentice.SimStatus", 1)
+class SimStatus(Message):
+    """The sim's answer to a sim/control request: its state once the command is applied."""
+
+    ok: bool
+    detail: Annotated[Text, Meta(description="why not, when not ok")] = ""
+    running: bool = False
+    tick: Count = 0
+    sim_time: NonNeg = 0.0
+    episode: Count = 0
+    rtf: NonNeg = 0.0
+    live_controllers: Annotated[tuple[RobotName, ...], Meta(max_length=64)] = ()
+    live_observers: Annotated[tuple[RobotName, ...], Meta(max_length=64)] = ()
+    until: Annotated[NonNeg, Meta(description="the start's stop rule: pause at this sim time (0: none)")] = 0.0
+    settle: Annotated[
+        Real, Meta(description="the start's stop rule: settle time after the last debris (<0: none)")
+    ] = -1.0
+    controller_timeouts: Count = 0
+    outage: Annotated[tuple[RobotName, ...], Meta(max_length=64, description="controllers now held still")] = ()
+    late_cmds: Count = 0
+    bad_input: Count = 0
+    seed: int = 0
+    ticks_run: Count = 0
+    ms_per_tick: Annotated[dict[RobotName, NonNeg], Meta(max_length=64, description="wall ms per tick by stage")] = (
+        msgspec.field(default_factory=dict)
+    )
+
+
+@message("apprentice.ResetReply", 1)
+class ResetReply(Message):
+    """The sim's answer to a sim/reset request: the new episode, or why not."""
+
+    ok: bool
+    detail: Annotated[Text, Meta(description="why not, when not ok")] = ""
+    episode: Count = 0
+    tick: Count = 0
+    seed: int = 0
+    active: Annotated[tuple[RobotName, ...], Meta(max_length=64, description="robots that take part")] = ()
+
+
 @message("apprentice.SandboxRequest", 1)
 class SandboxRequest(Message):
     """One sampled episode in the interaction space, run by a sandbox worker.
@@ -395,6 +436,43 @@ class IrlReply(Message):
     wall_s: NonNeg = 0.0
     n_steps: Count = 0
     n_truncated: Annotated[Count, Meta(description="trajectories that entered IRL as prefixes")] = 0
+
+
+@message("apprentice.PlannerStatus", 1)
+class PlannerStatus(Message):
+    """The planner's answer to a ``status`` request."""
+
+    ok: bool
+    detail: Annotated[Text, Meta(description="why not, when not ok")] = ""
+    trajectories: Annotated[
+        tuple[Count, ...], Meta(max_length=100_000, description="episodes with a complete trajectory")
+    ] = ()
+    reward_episode: Annotated[int, Meta(ge=-1, description="episode of the reward estimate (-1: none)")] = -1
+    has_counts: bool = False
+
+
+@message("apprentice.SampleReply", 1)
+class SampleReply(Message):
+    """The planner's answer to a ``sample`` request: Bayes-adaptive sampling of the interactions."""
+
+    ok: bool
+    detail: Annotated[Text, Meta(description="why not, when not ok")] = ""
+    episodes: Annotated[tuple[Count, ...], Meta(max_length=100_000, description="checkpoints (episodes sampled)")] = ()
+    linf: Annotated[tuple[MaybeNan, ...], Meta(max_length=100_000, description="L-inf error at each checkpoint")] = ()
+    transitions: Count = 0
+    wall_s: NonNeg = 0.0
+
+
+@message("apprentice.BestResponseReply", 1)
+class BestResponseReply(Message):
+    """The planner's answer to a ``best_response`` request (the policy itself is published)."""
+
+    ok: bool
+    detail: Annotated[Text, Meta(description="why not, when not ok")] = ""
+    iterations: Count = 0
+    build_s: NonNeg = 0.0
+    solve_s: NonNeg = 0.0
+    converged: bool = False
 
 
 @message("apprentice.TransitionCounts", 1)

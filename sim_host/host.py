@@ -43,7 +43,6 @@ node's bad-input ledger, and the loop keeps running.
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -58,10 +57,11 @@ from protocols.messages import (
     Event,
     Events,
     MdpState,
-    Reply,
+    ResetReply,
     ResetRequest,
     RobotCmd,
     RobotInfo,
+    SimStatus,
     World,
     WorldInfo,
 )
@@ -118,7 +118,7 @@ class _Pending:
     def __init__(self, request: ResetRequest) -> None:
         self.request = request
         self.done = threading.Event()
-        self.reply: Reply | None = None
+        self.reply: ResetReply | None = None
 
 
 class SimHost:
@@ -257,7 +257,7 @@ class SimHost:
         """A live id that the loop waits for: a robot of this world, or an observer of one."""
         return who in self.names or (who.startswith(OBSERVER) and who[len(OBSERVER) :] in self.names)
 
-    def _on_reset(self, _key: str, req: ResetRequest | None) -> Reply:
+    def _on_reset(self, _key: str, req: ResetRequest | None) -> ResetReply:
         assert req is not None
         pending = _Pending(req)
         with self._lock:
@@ -265,11 +265,13 @@ class SimHost:
         self._wake.set()
         self._all_in.set()
         if not pending.done.wait(30.0):
-            return Reply(ok=False, detail="reset timed out in the simulator loop", tick=self.tick, episode=self.episode)
+            return ResetReply(
+                ok=False, detail="reset timed out in the simulator loop", tick=self.tick, episode=self.episode
+            )
         assert pending.reply is not None
         return pending.reply
 
-    def _on_control(self, _key: str, req: ControlRequest | None) -> Reply:
+    def _on_control(self, _key: str, req: ControlRequest | None) -> SimStatus:
         assert req is not None
         cmd = req.command
         if cmd == "start":
@@ -283,35 +285,38 @@ class SimHost:
                 self._stop.set()
             self._all_in.set()
         self._wake.set()
-        return Reply(ok=True, detail=json.dumps(self.status()), tick=self.tick, episode=self.episode)
+        return self.status()
 
     def _start_running(self) -> None:
         if not self.running:
             self._pace_wall, self._pace_sim = time.perf_counter(), self.world.sim_time
             self.running = True
 
-    def status(self) -> dict[str, object]:
+    def status(self, ok: bool = True, detail: str = "") -> SimStatus:
         with self._lock:
-            live = sorted(r for r in self._live if not r.startswith(OBSERVER))
-            observers = sorted(r[len(OBSERVER) :] for r in self._live if r.startswith(OBSERVER))
-            outage = sorted(self._outage)
-        return {
-            "running": self.running,
-            "tick": self.tick,
-            "sim_time": round(self.world.sim_time, 6),
-            "episode": self.episode,
-            "rtf": round(self.rtf, 3),
-            "live_controllers": live,
-            "live_observers": observers,
-            "stop_rules": {"until": self._until, "settle": self._settle},
-            "controller_timeouts": self.timeouts,
-            "outage": outage,
-            "late_cmds": self.late_cmds,
-            "bad_input": self.node.bad.total,
-            "seed": self.world.seed,
-            "ticks_run": self.ticks_run,
-            "ms_per_tick": {k: round(1000.0 * v / max(1, self.ticks_run), 4) for k, v in self.phase_s.items()},
-        }
+            live = tuple(sorted(r for r in self._live if not r.startswith(OBSERVER)))
+            observers = tuple(sorted(r[len(OBSERVER) :] for r in self._live if r.startswith(OBSERVER)))
+            outage = tuple(sorted(self._outage))
+        return SimStatus(
+            ok=ok,
+            detail=detail,
+            running=self.running,
+            tick=self.tick,
+            sim_time=self.world.sim_time,
+            episode=self.episode,
+            rtf=self.rtf,
+            live_controllers=live,
+            live_observers=observers,
+            until=self._until,
+            settle=self._settle,
+            controller_timeouts=self.timeouts,
+            outage=outage,
+            late_cmds=self.late_cmds,
+            bad_input=self.node.bad.total,
+            seed=self.world.seed,
+            ticks_run=self.ticks_run,
+            ms_per_tick={k: 1000.0 * v / max(1, self.ticks_run) for k, v in self.phase_s.items()},
+        )
 
     # ------------------------------------------------------------ loop
 
@@ -340,7 +345,12 @@ class SimHost:
         self.running = False
         self._clock_liveliness()
         st = self.status()
-        log.info("stopped after %d ticks: rtf %.1f, ms per tick %s", self.ticks_run, self.rtf, st["ms_per_tick"])
+        log.info(
+            "stopped after %d ticks: rtf %.1f, ms per tick %s",
+            self.ticks_run,
+            self.rtf,
+            {k: round(v, 4) for k, v in st.ms_per_tick.items()},
+        )
 
     def _clock_liveliness(self) -> None:
         """Declare ``alive/clock`` while running, undeclare it while paused."""
@@ -366,17 +376,19 @@ class SimHost:
             pending, self._pending = self._pending, []
         for pnd in pending:
             if shutting_down:
-                pnd.reply = Reply(ok=False, detail="simulator is shutting down", tick=self.tick, episode=self.episode)
+                pnd.reply = ResetReply(
+                    ok=False, detail="simulator is shutting down", tick=self.tick, episode=self.episode
+                )
             else:
                 pnd.reply = self._do_reset(pnd.request)
             pnd.done.set()
 
-    def _do_reset(self, req: ResetRequest) -> Reply:
+    def _do_reset(self, req: ResetRequest) -> ResetReply:
         starts = [Start(s.name, s.lane, s.row, s.active) for s in req.robots]
         try:
             self.world.reset(req.seed, req.n_debris, starts)
         except WorldError as e:
-            return Reply(ok=False, detail=f"reset refused: {e}", tick=self.tick, episode=self.episode)
+            return ResetReply(ok=False, detail=f"reset refused: {e}", tick=self.tick, episode=self.episode)
         with self._lock:
             self.tick = 0
             self.episode += 1
@@ -396,7 +408,7 @@ class SimHost:
         log.info("reset: seed %d, %d debris, active %s, episode %d", req.seed, req.n_debris, active, self.episode)
         if not self.running:
             self._publish_static_snapshot()
-        return Reply(ok=True, detail=f"seed {req.seed}; active {','.join(active)}", tick=0, episode=self.episode)
+        return ResetReply(ok=True, tick=0, episode=self.episode, seed=req.seed, active=tuple(active))
 
     def _publish_static_snapshot(self) -> None:
         """States and World without a Clock (paused: lets subscribers see the new episode)."""

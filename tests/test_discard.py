@@ -22,7 +22,17 @@ import pytest
 
 from protocols import task
 from protocols.codec import Header
-from protocols.messages import ControlRequest, Event, Events, Reply, ResetRequest, RobotStart, Skill, World
+from protocols.messages import (
+    ControlRequest,
+    Event,
+    Events,
+    ResetReply,
+    ResetRequest,
+    RobotStart,
+    SimStatus,
+    Skill,
+    World,
+)
 from protocols.node import Node
 from protocols.session import Settings
 from robots.brain import Behaviour, Report
@@ -214,12 +224,12 @@ def test_an_expert_that_discards_green_leaves_it_on_the_floor(
         reply = node.query_one(
             k.reset,
             ResetRequest(seed=SEED, n_debris=2, robots=(RobotStart(name="expert", lane=3, row=6),)),
-            Reply,
+            ResetReply,
             timeout=30,
         )
         assert reply.ok, reply.detail
         episode = reply.episode
-        assert node.query_one(k.control, ControlRequest(command="start"), Reply, timeout=10).ok
+        assert node.query_one(k.control, ControlRequest(command="start"), SimStatus, timeout=10).ok
 
         def idle() -> bool:
             with lock:

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from protocols.codec import Header
-from protocols.messages import ControlRequest, Events, Reply, ResetRequest, RobotStart, Skill
+from protocols.messages import ControlRequest, Events, ResetReply, ResetRequest, RobotStart, SimStatus, Skill
 from protocols.node import Node
 from protocols.session import Settings
 from services import procs
@@ -56,12 +56,12 @@ def test_expert_sorts_two_debris_in_the_simulator(
         reply = node.query_one(
             k.reset,
             ResetRequest(seed=5, n_debris=2, robots=(RobotStart(name="expert", lane=3, row=6),)),
-            Reply,
+            ResetReply,
             timeout=30,
         )
         assert reply.ok, reply.detail
         episode = reply.episode
-        assert node.query_one(k.control, ControlRequest(command="start"), Reply, timeout=10).ok
+        assert node.query_one(k.control, ControlRequest(command="start"), SimStatus, timeout=10).ok
 
         def idle() -> bool:
             with lock:

@@ -6,7 +6,6 @@ sim_host runs as a child process; the test plays a tiny scripted controller
 
 from __future__ import annotations
 
-import json
 import queue
 import sys
 import threading
@@ -22,13 +21,14 @@ from protocols.messages import (
     ControlRequest,
     Events,
     MdpState,
-    Reply,
+    ResetReply,
     ResetRequest,
     RobotCmd,
     RobotStart,
     RobotState,
     SandboxReply,
     SandboxRequest,
+    SimStatus,
     World,
     WorldInfo,
 )
@@ -96,10 +96,10 @@ def start_sim(spawn: Callable[..., Any], hub: Settings, node: Node, *extra: str)
     return proc
 
 
-def control(node: Node, command: str) -> dict[str, Any]:
-    r = node.query_one(node.keys.control, ControlRequest(command=command), Reply, timeout=10)
+def control(node: Node, command: str) -> SimStatus:
+    r = node.query_one(node.keys.control, ControlRequest(command=command), SimStatus, timeout=10)
     assert r.ok
-    return json.loads(r.detail)  # type: ignore[no-any-return]
+    return r
 
 
 def test_info_describes_the_world_for_a_controller(spawn: Callable[..., Any], hub: Settings, node: Node) -> None:
@@ -123,7 +123,7 @@ def test_lockstep_waits_for_the_controller_and_holds_a_silent_one(
     events = Tap(node, node.keys.events, Events)
     cmd = node.publisher(node.keys.robot_cmd("expert"))
     node.declare_token(node.keys.alive_controller("expert"))
-    assert wait_for(lambda: "expert" in control(node, "status")["live_controllers"], timeout=10)
+    assert wait_for(lambda: "expert" in control(node, "status").live_controllers, timeout=10)
     control(node, "start")
 
     # the clock advances only when the controller answers
@@ -152,7 +152,7 @@ def test_lockstep_waits_for_the_controller_and_holds_a_silent_one(
     # answering again, even late, ends the outage: the clock waits for the controller again
     late = clocks.next(lambda m: m.tick > later.tick)
     cmd.put(RobotCmd(tick=late.tick, name="expert", v=0.3, w=0.0))
-    assert wait_for(lambda: control(node, "status")["outage"] == [], timeout=10)
+    assert wait_for(lambda: control(node, "status").outage == (), timeout=10)
     waiting = None
     while True:
         try:
@@ -169,8 +169,8 @@ def test_reset_is_deterministic_by_seed(spawn: Callable[..., Any], hub: Settings
     start_sim(spawn, hub, node)
     worlds = Tap(node, node.keys.world, World)
 
-    def reset(seed: int, **kw: Any) -> tuple[Reply, World]:
-        r = node.query_one(node.keys.reset, ResetRequest(seed=seed, **kw), Reply, timeout=20)
+    def reset(seed: int, **kw: Any) -> tuple[ResetReply, World]:
+        r = node.query_one(node.keys.reset, ResetRequest(seed=seed, **kw), ResetReply, timeout=20)
         w = worlds.next(lambda m: m.episode == r.episode) if r.ok else None
         return r, w  # type: ignore[return-value]
 
@@ -194,7 +194,7 @@ def test_reset_is_deterministic_by_seed(spawn: Callable[..., Any], hub: Settings
     unknown, _ = reset(5, robots=(RobotStart(name="robot9", lane=1, row=1),))
     assert not unknown.ok and "robot9" in unknown.detail
     with pytest.raises(QueryFailed, match="ResetRequest"):
-        node.query_one(node.keys.reset, Clock(tick=1, sim_time=0.0, dt=0.1), Reply, timeout=10)
+        node.query_one(node.keys.reset, Clock(tick=1, sim_time=0.0, dt=0.1), ResetReply, timeout=10)
 
 
 def test_malformed_commands_are_dropped_and_counted(spawn: Callable[..., Any], hub: Settings, node: Node) -> None:
@@ -207,7 +207,7 @@ def test_malformed_commands_are_dropped_and_counted(spawn: Callable[..., Any], h
     raw.put(encode(RobotCmd(tick=0, name="learner")))  # the wrong robot for this key
     raw.put(encode(RobotCmd(tick=0, name="expert", arm=(0.1, 0.2, 0.3))))  # 3 of 4 joints
     node.session.declare_publisher(node.keys.robot_cmd("nobody")).put(encode(RobotCmd(tick=0, name="nobody")))
-    assert wait_for(lambda: control(node, "status")["bad_input"] >= 5, timeout=10)
+    assert wait_for(lambda: control(node, "status").bad_input >= 5, timeout=10)
     first = clocks.next().tick
     assert clocks.next(lambda m: m.tick > first + 5).tick > first, "the simulator keeps ticking"
     control(node, "shutdown")
@@ -305,10 +305,10 @@ def test_lockstep_waits_for_a_live_observer_and_a_stop_rule_pauses_at_a_tick(
     est = node.publisher(node.keys.mdp_state("expert"))
     node.declare_token(node.keys.alive_controller("expert"))
     node.declare_token(node.keys.alive_observer("expert"))
-    assert wait_for(lambda: control(node, "status")["live_observers"] == ["expert"], timeout=10)
+    assert wait_for(lambda: control(node, "status").live_observers == ("expert",), timeout=10)
     assert not node.alive(node.keys.alive_clock, timeout=0.5), "a paused clock declares no token"
-    r = node.query_one(node.keys.control, ControlRequest(command="start", until=0.5), Reply, timeout=10)
-    assert r.ok and json.loads(r.detail)["stop_rules"]["until"] == 0.5
+    r = node.query_one(node.keys.control, ControlRequest(command="start", until=0.5), SimStatus, timeout=10)
+    assert r.ok and r.until == 0.5
 
     def estimate(k: int) -> MdpState:
         return MdpState(tick=k, sim_time=0.1 * k, target="expert", state=(3, 6, 0, 0, 0), index=0, episode=0)
@@ -332,11 +332,11 @@ def test_lockstep_waits_for_a_live_observer_and_a_stop_rule_pauses_at_a_tick(
     with pytest.raises(AssertionError):
         clocks.next(timeout=0.5)
     st = control(node, "status")
-    assert (st["running"], st["tick"], st["sim_time"]) == (False, 5, pytest.approx(0.5))
+    assert (st.running, st.tick, st.sim_time) == (False, 5, pytest.approx(0.5))
     assert wait_for(lambda: not node.alive(node.keys.alive_clock, timeout=0.5), timeout=5)
     # started again, it steps the tick it paused at (not published twice) and runs on without the rule
     node.undeclare_token(node.keys.alive_observer("expert"))  # and no longer waits for a gone observer
-    assert wait_for(lambda: control(node, "status")["live_observers"] == [], timeout=10)
+    assert wait_for(lambda: control(node, "status").live_observers == (), timeout=10)
     control(node, "start")
     c = clocks.next(lambda m: m.tick == 6)
     assert sum(m.tick == 5 for m in clocks.snapshot()) == 1

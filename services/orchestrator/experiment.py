@@ -45,7 +45,7 @@ import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 from tqdm import tqdm
@@ -60,6 +60,18 @@ from ..launcher import Launcher, LaunchFailed, manifest_from_dict
 from ..planner import measures
 from ..planner.mdp import MDP, debris_mdp
 from .monitor import PhaseMonitor, PhaseResult, Sort
+
+
+class _Answer(Protocol):
+    """A typed reply: whether the request was served and, if not, why."""
+
+    @property
+    def ok(self) -> bool: ...
+    @property
+    def detail(self) -> str: ...
+
+
+R = TypeVar("R", bound=_Answer)
 
 log = logging.getLogger("apprentice.run")
 
@@ -211,8 +223,8 @@ class TrialRecord:
     expert: PhaseResult
     irl: dict[str, Any] = field(default_factory=dict)
     irl5: dict[str, Any] = field(default_factory=dict)
-    sampling: dict[str, Any] = field(default_factory=dict)
-    best_response: dict[str, Any] = field(default_factory=dict)
+    sampling: m.SampleReply | None = None
+    best_response: m.BestResponseReply | None = None
     team: PhaseResult | None = None
     wall_s: float = 0.0
     observer_match_pct: float = float("nan")
@@ -242,26 +254,28 @@ class Experiment:
         except QueryFailed as e:
             raise ExperimentError(str(e)) from None
 
-    def control(self, command: str, **rules: float) -> m.Reply:
+    def control(self, command: str, **rules: float) -> m.SimStatus:
         req = m.ControlRequest(command=command, **rules)  # start: the sim's stop rules (until, settle)
-        rep: m.Reply = self._query(self.keys.control, req, m.Reply, timeout=10.0)
+        rep: m.SimStatus = self._query(self.keys.control, req, m.SimStatus, timeout=10.0)
+        if not rep.ok:
+            raise ExperimentError(f"{self.keys.control} {command}: {rep.detail}")
         return rep
 
     def reset(self, seed: int, *, learner_active: bool) -> int:
         req = reset_request(self.params, seed, self.cfg.n_debris, learner_active=learner_active)
-        rep: m.Reply = self._query(self.keys.reset, req, m.Reply, timeout=30.0)
+        rep: m.ResetReply = self._query(self.keys.reset, req, m.ResetReply, timeout=30.0)
         if not rep.ok:
             raise ExperimentError(f"{self.keys.reset}: {rep.detail}")
         return rep.episode
 
-    def planner(self, command: str, **kw: int) -> dict[str, Any]:
-        rep: m.Reply = self._query(
-            self.keys.planner_request, m.PlannerRequest(command=command, **kw), m.Reply, timeout=600.0
+    def planner(self, command: str, reply_cls: type[R], **kw: int) -> R:
+        """The planner's typed answer to ``command``; a refusal (``ok`` false) is an ExperimentError."""
+        rep: R = self._query(
+            self.keys.planner_request, m.PlannerRequest(command=command, **kw), reply_cls, timeout=600.0
         )
-        detail: dict[str, Any] = json.loads(rep.detail) if rep.detail else {}
         if not rep.ok:
-            raise ExperimentError(f"planner {command}: {detail.get('error', rep.detail)}")
-        return detail
+            raise ExperimentError(f"planner {command}: {rep.detail}")
+        return rep
 
     def irl(self, max_debris: int = 0) -> m.IrlReply:
         """The planner's IRL on the latest trajectory (cut to ``max_debris`` sorts if > 0), unscored."""
@@ -371,8 +385,8 @@ class Experiment:
         an earlier phase's must not stand in for it)."""
         deadline = time.monotonic() + timeout
         while True:
-            st = self.planner("status")
-            if episode in st.get("trajectories", []):
+            st = self.planner("status", m.PlannerStatus)
+            if episode in st.trajectories:
                 return
             if time.monotonic() > deadline:
                 raise ExperimentError(f"the trajectory of episode {episode} did not reach the planner in {timeout:g} s")
@@ -393,11 +407,11 @@ class Experiment:
             rec.irl5 = self.score(self.irl(max_debris=5))  # measured only: the planner keeps the full one
             self.phase(trial, "irl", "done")
             self.phase(trial, "sampling", "started")
-            rec.sampling = self.planner("sample", seed=seed)
+            rec.sampling = self.planner("sample", m.SampleReply, seed=seed)
             self.phase(trial, "sampling", "done")
             ep_team = self.reset(seed, learner_active=True)
             self.phase(trial, "best_response", "started", ep_team)
-            rec.best_response = self.planner("best_response", episode=ep_team)
+            rec.best_response = self.planner("best_response", m.BestResponseReply, episode=ep_team)
             self.phase(trial, "best_response", "done", ep_team)
             rec.team = self.run_phase(trial, "team", ep_team, self.cfg.team_limit_s)
         rec.wall_s = time.monotonic() - t0
@@ -575,15 +589,15 @@ def metrics_of(cfg: RunConfig, records: list[TrialRecord], wall_s: float, table4
         out["bayes_adaptive"] = {
             "sampler": cfg.sampler,
             "tie": cfg.tie,
-            "per_trial_linf_final": [r.sampling.get("linf", [None])[-1] for r in records],
-            "per_trial_wall_s": [r.sampling.get("wall_s") for r in records],
+            "per_trial_linf_final": [r.sampling.linf[-1] if r.sampling and r.sampling.linf else None for r in records],
+            "per_trial_wall_s": [r.sampling.wall_s if r.sampling else None for r in records],
             **table42,
         }
         team = _phase_json(teams, cfg.expert_weights)
         team["collisions"] = team.pop("contacts")
         team["disasters"] = sum(1 for t in teams if t.hard_lock)
         team["best_response_s"] = [
-            (r.best_response.get("build_s") or 0.0) + (r.best_response.get("solve_s") or 0.0) for r in records
+            r.best_response.build_s + r.best_response.solve_s if r.best_response else 0.0 for r in records
         ]
         out["team"] = team
     return out

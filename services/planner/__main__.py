@@ -13,8 +13,9 @@
   weights, greedy policy, the visited states, the optimiser's figures);
   ``sample`` (Bayes-adaptive counts with the expert on its IRL-derived policy;
   publishes ``TransitionCounts`` on ``<ns>/planner/counts``), ``best_response``
-  (publishes ``BestResponse`` on ``<ns>/planner/policy``) and ``status`` reply a
-  ``Reply`` whose ``detail`` is a JSON object of the step's figures.
+  (publishes ``BestResponse`` on ``<ns>/planner/policy``) and ``status`` reply each with a
+  message type of its own (``SampleReply``, ``BestResponseReply``, ``PlannerStatus``); a
+  command that fails answers its own type with ``ok`` false and ``detail`` saying why.
 
 The algorithms are the pure functions of :mod:`services.planner.pipeline`;
 this module only wires them to Zenoh.
@@ -24,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -39,12 +39,19 @@ from protocols.node import Node
 from protocols.service import EXIT_OK, EXIT_USAGE, run_service, service_parser
 from protocols.task import FEATURES, N_FEATURES, TaskParams, action_index, state_index
 
-from ..jsonout import finite
 from . import bayes, measures, pipeline, posterior
 from .best_response import InteractionConfig
 from .irl import TrajectoryError
 from .mdp import MDP, cut_to_debris, debris_mdp
 from .pipeline import default_tie
+
+PlannerReply = m.IrlReply | m.PlannerStatus | m.SampleReply | m.BestResponseReply
+
+
+def why(e: Exception) -> str:
+    """A failure as a reply's ``detail``: the exception's type and text, within the field's bound."""
+    text = f"{type(e).__name__}: {e}"
+    return text if len(text) <= 4096 else text[:4093] + "..."
 
 
 def subscription_keys(keys: Keys, target: str) -> list[str]:
@@ -118,37 +125,42 @@ class Planner:
         except TrajectoryError as e:
             self.node.log.warning("IRL on episode %d failed: %s", episode, e)
 
-    def on_request(self, _key: str, req: m.PlannerRequest | None) -> m.Reply | m.IrlReply:
+    def on_request(self, _key: str, req: m.PlannerRequest | None) -> PlannerReply:
+        """Each command answers with its own reply type; a failure is that type with ``ok`` false."""
         assert req is not None
         if req.command == "irl":
             return self.irl_reply(req.max_debris)
-        try:
-            if req.command == "status":
-                return self._reply(True, self.status())
-            if req.command == "sample":
+        if req.command == "status":
+            with self.state.lock:
+                return m.PlannerStatus(
+                    ok=True,
+                    trajectories=tuple(sorted(self.state.trajectories)),
+                    reward_episode=self.state.reward_episode,
+                    has_counts=self.state.sampling is not None,
+                )
+        if req.command == "sample":
+            try:
                 res = self.sample(req.seed)
-                return self._reply(
-                    True,
-                    {"episodes": res.episodes, "linf": res.linf, "transitions": res.transitions, "wall_s": res.wall_s},
-                )
-            if req.command == "best_response":
-                br = self.best_response(req.episode)
-                return self._reply(
-                    True,
-                    {
-                        "iterations": br.iterations,
-                        "build_s": br.build_s,
-                        "solve_s": br.solve_s,
-                        "converged": br.converged,
-                    },
-                )
+            except (TrajectoryError, RuntimeError, ValueError) as e:
+                return m.SampleReply(ok=False, detail=why(e))
+            return m.SampleReply(
+                ok=True,
+                episodes=tuple(int(e) for e in res.episodes),
+                linf=tuple(float(x) for x in res.linf),
+                transitions=int(res.transitions),
+                wall_s=float(res.wall_s),
+            )
+        try:
+            br = self.best_response(req.episode)
         except (TrajectoryError, RuntimeError, ValueError) as e:
-            return self._reply(False, {"error": f"{type(e).__name__}: {e}"})
-        return self._reply(False, {"error": f"unknown command {req.command}"})
-
-    @staticmethod
-    def _reply(ok: bool, detail: dict[str, Any]) -> m.Reply:
-        return m.Reply(ok=ok, detail=json.dumps(finite(detail), allow_nan=False))
+            return m.BestResponseReply(ok=False, detail=why(e))
+        return m.BestResponseReply(
+            ok=True,
+            iterations=int(br.iterations),
+            build_s=float(br.build_s),
+            solve_s=float(br.solve_s),
+            converged=bool(br.converged),
+        )
 
     def irl_reply(self, max_debris: int) -> m.IrlReply:
         """IRL on the latest complete trajectory, as the ``irl`` request's reply (unscored)."""
@@ -159,7 +171,7 @@ class Planner:
         try:
             rep, visited = self.irl(ep, max_debris)
         except (TrajectoryError, RuntimeError, ValueError) as e:
-            return m.IrlReply(ok=False, detail=f"{type(e).__name__}: {e}"[:4096], episode=ep, max_debris=max_debris)
+            return m.IrlReply(ok=False, detail=why(e), episode=ep, max_debris=max_debris)
         return m.IrlReply(
             ok=True,
             episode=ep,
@@ -176,14 +188,6 @@ class Planner:
         )
 
     # ------------------------------------------------------------ steps
-
-    def status(self) -> dict[str, Any]:
-        with self.state.lock:
-            return {
-                "trajectories": sorted(self.state.trajectories),
-                "reward_episode": self.state.reward_episode,
-                "has_counts": self.state.sampling is not None,
-            }
 
     def irl(self, episode: int, max_debris: int) -> tuple[pipeline.RewardReport, np.ndarray]:
         """The learned reward of ``episode``'s trajectory (cut to ``max_debris`` sorts if > 0) and
