@@ -1,14 +1,59 @@
-"""The one error type of the wire.
+"""The error tree, and the one place that turns an error into a command's exit status.
 
-Every decoding failure - random bytes, a wrong type, a missing field, an
-oversized array, an unknown schema or version - raises :class:`ProtocolError`,
-which names the key it arrived on, the message type and the field.
+Every error apprentice raises on purpose derives from :class:`ApprenticeError`. Below it,
+:class:`UsageError` is bad input - an argument, a file, a config, a payload - that the user can
+fix (exit 2), and :class:`Failure` is something that went wrong at run time (exit 1). Each
+command and each service reports an error through :func:`exit_status`: one line, no traceback,
+the error's own exit code.
+
+Every decoding failure on the wire - random bytes, a wrong type, a missing field, an oversized
+array, an unknown schema or version - raises :class:`ProtocolError`, which names the key it
+arrived on, the message type and the field.
 """
 
 from __future__ import annotations
 
+import sys
 
-class ProtocolError(ValueError):
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+
+
+class ApprenticeError(Exception):
+    """The root of every error apprentice raises on purpose; ``exit_code`` is a command's status."""
+
+    exit_code = EXIT_FAILED
+
+
+class UsageError(ApprenticeError):
+    """Bad input from the user (argument, file, config): one line, exit code 2."""
+
+    exit_code = EXIT_USAGE
+
+
+class Failure(ApprenticeError):
+    """Something failed while running (a query unanswered, a service gone): exit code 1."""
+
+    exit_code = EXIT_FAILED
+
+
+def exit_status(prog: str, e: BaseException) -> int:
+    """Print ``e`` as one line for ``prog`` and return the exit status it stands for.
+
+    An :class:`ApprenticeError` says ``error`` (usage) or ``failed`` (failure) and its own text;
+    anything else is a bug or an unexpected failure and also names its type.
+    """
+    if isinstance(e, UsageError):
+        print(f"{prog}: error: {e}", file=sys.stderr)
+    elif isinstance(e, ApprenticeError):
+        print(f"{prog}: failed: {e}", file=sys.stderr)
+    else:
+        print(f"{prog}: failed: {type(e).__name__}: {e}", file=sys.stderr)
+    return e.exit_code if isinstance(e, ApprenticeError) else EXIT_FAILED
+
+
+class ProtocolError(UsageError, ValueError):
     """A payload that does not decode to a valid message.
 
     ``key`` is the Zenoh key it arrived on ("" when unknown), ``schema`` the

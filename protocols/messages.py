@@ -571,8 +571,11 @@ class ReplayControl(Message):
 
 @message("apprentice.ReplayStatus", 1)
 class ReplayStatus(Message):
-    """Where a replay is: its state, position in the window, rate, and what it has sent."""
+    """Where a replay is: its state, position in the window, rate, and what it has sent; with
+    ``ok`` false, the request was refused (``detail`` says why) and nothing changed."""
 
+    ok: bool = True
+    detail: Annotated[Text, Meta(description="why not, when not ok")] = ""
     state: ReplayState
     position_s: Annotated[NonNeg, Meta(description="recording time of the next message, from the window's start")]
     duration_s: Annotated[NonNeg, Meta(description="length of the replayed window (recording time)")]

@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 import zenoh
 
 from .codec import Header, decode, decoder, encode, encoder
-from .errors import ProtocolError
+from .errors import Failure, ProtocolError
 from .keys import Keys, role_of_service
 from .messages import NodeInfo
 from .session import Settings, zenoh_config_json
@@ -335,7 +335,7 @@ class Node:
         self.close()
 
 
-class QueryFailed(RuntimeError):
+class QueryFailed(Failure, RuntimeError):
     """A query got no valid reply; the message names the key and the errors."""
 
     def __init__(self, key: str, errors: list[str]) -> None:

@@ -23,13 +23,21 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 
+from .errors import EXIT_FAILED, EXIT_OK, EXIT_USAGE, ApprenticeError, UsageError, exit_status
 from .node import Node
 from .session import ConfigError, add_arguments, settings_from_args
 
-EXIT_OK = 0
-EXIT_FAILED = 1
-EXIT_USAGE = 2
-
+__all__ = [  # the exit codes and UsageError live in protocols.errors; services take them from here too
+    "EXIT_FAILED",
+    "EXIT_OK",
+    "EXIT_USAGE",
+    "StopEvent",
+    "UsageError",
+    "run_parsed",
+    "run_service",
+    "service_parser",
+    "setup_logging",
+]
 
 class StopEvent(threading.Event):
     """The ``stop`` event handed to ``main``: ``wait()`` wakes at least every quarter second.
@@ -48,10 +56,6 @@ class StopEvent(threading.Event):
                 return self.is_set()
             if super().wait(left):
                 return True
-
-
-class UsageError(Exception):
-    """Bad input from the user (argument, file, config): one line, exit code 2."""
 
 
 def setup_logging(name: str, level: str | None = None) -> logging.Logger:
@@ -96,8 +100,7 @@ def run_parsed(
     try:
         settings = settings_from_args(args)
     except ConfigError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        return exit_status(prog, e)
     stop = StopEvent()
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -113,9 +116,8 @@ def run_parsed(
         return EXIT_FAILED
     try:
         return main(args, node, stop)
-    except UsageError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+    except ApprenticeError as e:
+        return exit_status(prog, e)
     except KeyboardInterrupt:
         return EXIT_OK
     except Exception:

@@ -40,6 +40,7 @@ MODES = ("peer", "client", "router")
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
 ENV_CONFIG = "APPRENTICE_DEPLOY"
 """Environment variable naming a deploy TOML (the launcher sets it for its children)."""
+from .errors import UsageError
 ENV_CONNECT = "APPRENTICE_CONNECT"
 ENV_NAMESPACE = "APPRENTICE_NS"
 ENV_MODE = "APPRENTICE_MODE"
@@ -49,7 +50,7 @@ ENV_ZENOH = "APPRENTICE_ZENOH"
 resolved for its children; it may hold credentials, as the deploy file does."""
 
 
-class ConfigError(ValueError):
+class ConfigError(UsageError, ValueError):
     """A deploy file or an override that cannot be used; the message says which and where."""
 
 

@@ -25,12 +25,13 @@ import numpy as np
 import pybullet as p
 from pybullet_utils import bullet_client
 
+from protocols.errors import UsageError
 from protocols.task import ARM_EXTENDED_LIFT, ARM_JOINTS
 
 GRASP_LINK = "gripper_center"
 
 
-class ArmModelError(ValueError):
+class ArmModelError(UsageError, ValueError):
     """The URDF cannot serve as a kinematic copy (missing joints or links)."""
 
 

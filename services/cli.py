@@ -14,8 +14,7 @@ import os
 import sys
 from collections.abc import Sequence
 
-from protocols.service import EXIT_FAILED, EXIT_USAGE, UsageError
-from protocols.session import ConfigError
+from protocols.errors import EXIT_FAILED, EXIT_USAGE, ApprenticeError, exit_status
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": (
@@ -71,9 +70,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         rc: int = args._run(args)
         return rc
-    except (UsageError, ConfigError) as e:
-        print(f"apprentice {args.command}: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+    except ApprenticeError as e:
+        return exit_status(f"apprentice {args.command}", e)
     except KeyboardInterrupt:
         print(f"apprentice {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from protocols.codec import decode, decode_header
-from protocols.errors import ProtocolError
+from protocols.errors import ProtocolError, UsageError
 from protocols.messages import ResetRequest, RobotCmd
 
 from . import layout as L
@@ -102,7 +102,7 @@ def measure(
     }
 
 
-class ScriptError(ValueError):
+class ScriptError(UsageError, ValueError):
     """A command script that cannot be replayed (the message names the file and the record)."""
 
 

@@ -43,10 +43,12 @@ from typing import Any
 
 import numpy as np
 
+from protocols.errors import UsageError
+
 CONTACT_CLASSES = ("arm_arm", "arm_base", "base_base")
 
 
-class FaultConfigError(ValueError):
+class FaultConfigError(UsageError, ValueError):
     """A fault configuration that cannot be used; the message names the file and key."""
 
 

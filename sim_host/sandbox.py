@@ -96,7 +96,7 @@ GRIP_S = 0.5
 NOOP_S = 0.5
 
 
-class SandboxError(ValueError):
+class SandboxError(UsageError, ValueError):
     """A request that cannot be run (bad start state, policy or action); names the field."""
 
 

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pybullet as p
 
+from protocols.errors import UsageError
 from protocols.messages import DebrisInfo, Event, RobotState
 from protocols.task import ARM_JOINTS
 
@@ -74,7 +75,7 @@ GRASP_FORCE = 40.0
 Pose = tuple[float, float, float]
 
 
-class WorldError(ValueError):
+class WorldError(UsageError, ValueError):
     """A request the world cannot carry out (unknown robot, too many debris...)."""
 
 

@@ -65,6 +65,7 @@ from pathlib import Path
 from string import Template
 from typing import IO, Any
 
+from protocols.errors import Failure
 from protocols.keys import Keys
 from protocols.node import Node
 from protocols.session import ENV_NAMESPACE, Settings, child_environment
@@ -99,11 +100,11 @@ REMOTE = "remote"  # another host's; only its token is watched
 TERMINAL = frozenset({COMPLETED, FAILED, STOPPED, REMOTE})
 
 
-class LaunchError(RuntimeError):
+class LaunchError(Failure, RuntimeError):
     """The launcher itself could not start (e.g. the hub endpoint is taken)."""
 
 
-class LaunchFailed(RuntimeError):
+class LaunchFailed(Failure, RuntimeError):
     """A required service failed; :meth:`Launcher.wait_ready` raises it."""
 
 

@@ -51,6 +51,7 @@ import numpy as np
 from tqdm import tqdm
 
 from protocols import messages as m
+from protocols.errors import Failure
 from protocols.node import Node, QueryFailed
 from protocols.session import Settings
 from protocols.task import FEATURES, N_STATES, TRUE_WEIGHTS, TaskParams, format_weights
@@ -78,7 +79,7 @@ log = logging.getLogger("apprentice.run")
 EXPERT, LEARNER = "expert", "learner"
 
 
-class ExperimentError(RuntimeError):
+class ExperimentError(Failure, RuntimeError):
     """The run cannot go on (a service failed, a query got no answer); the message says which."""
 
 

@@ -55,11 +55,13 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.optimize as so
 
+from protocols.errors import UsageError
+
 from . import posterior, solve
 from .mdp import MDP
 
 
-class TrajectoryError(ValueError):
+class TrajectoryError(UsageError, ValueError):
     """A demonstration that cannot be used: names the trajectory and the step."""
 
     def __init__(self, trajectory: int, step: int | None, reason: str) -> None:

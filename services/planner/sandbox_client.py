@@ -18,13 +18,14 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from protocols import messages as m
+from protocols.errors import Failure
 from protocols.node import Node, QueryFailed
 from protocols.task import ACTIONS, action_index
 
 from .bayes import Step
 
 
-class NoWorkers(RuntimeError):
+class NoWorkers(Failure, RuntimeError):
     """No sandbox worker answered; the message says how to start one."""
 
 
