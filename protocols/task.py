@@ -363,6 +363,29 @@ class Grid:
 
 DEFAULT_GRID = Grid()
 
+# ---------------------------------------------------------------- footprints
+#
+# What a picture of the world needs besides the grid, in one place: sim_host.layout builds the
+# world from these numbers and services (the Foxglove top view) draw it from them, since
+# services may not import sim_host. Metres, world frame, z up.
+
+TABLE_HALF: tuple[float, float] = (0.10, 0.20)
+"""Half extents (X, Y) of the pickup table, centred at the pickup row's station."""
+TABLE_TOP = 0.34
+"""Height of the table top."""
+BIN_HALF: tuple[float, float] = (0.12, 0.16)
+"""Half extents (X, Y) of each bin, centred at its row's station."""
+BIN_RIM = 0.22
+"""Height of a bin's rim."""
+BASE_RADIUS = 0.177
+"""Footprint radius of a robot base (Kobuki: 354 mm diameter)."""
+BALL_RADIUS = 0.02
+"""Radius of a debris ball."""
+WALL_X: tuple[float, float] = (-0.50, 2.30)
+"""Inner faces of the arena's west and east walls."""
+WALL_Y: tuple[float, float] = (-0.50, 4.50)
+"""Inner faces of the arena's south and north walls."""
+
 
 # ---------------------------------------------------------------- arm vocabulary
 

@@ -35,12 +35,24 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from protocols.task import DEFAULT_GRID, DEFAULT_PARAMS, Grid, TaskParams
+# the footprints (table, bins, base, walls) live in protocols, where the Foxglove top view reads them too
+from protocols.task import BALL_RADIUS as BALL_RADIUS
+from protocols.task import BASE_RADIUS as BASE_RADIUS
+from protocols.task import (
+    BIN_HALF,
+    BIN_RIM,
+    DEFAULT_GRID,
+    DEFAULT_PARAMS,
+    TABLE_HALF,
+    TABLE_TOP,
+    WALL_X,
+    WALL_Y,
+    Grid,
+    TaskParams,
+)
 
 # ---------------------------------------------------------------- robot base (TurtleBot 2)
 
-BASE_RADIUS = 0.177
-"""Footprint radius of the base (Kobuki: 354 mm diameter)."""
 BASE_HEIGHT = 0.41
 """Top of the top plate above the floor."""
 GROUND_CLEARANCE = 0.01
@@ -115,7 +127,6 @@ GRIPPER_LINKS = ("arm_wrist_flex_link", "gripper_finger_left_link", "gripper_fin
 
 # ---------------------------------------------------------------- debris
 
-BALL_RADIUS = 0.02
 BALL_MASS = 0.03
 MAX_DEBRIS = 12
 """Table capacity: two columns of six slots."""
@@ -126,17 +137,11 @@ BALL_SPACING = 0.05
 
 # ---------------------------------------------------------------- stations
 
-TABLE_HALF = (0.10, 0.20)
-TABLE_TOP = 0.34
 TABLE_THICKNESS = 0.03
-BIN_HALF = (0.12, 0.16)
-BIN_RIM = 0.22
 BIN_WALL = 0.01
 
 # ---------------------------------------------------------------- arena
 
-WALL_X = (-0.50, 2.30)
-WALL_Y = (-0.50, 4.50)
 WALL_HEIGHT = 0.30
 WALL_THICKNESS = 0.05
 FLOOR_HALF = 6.0

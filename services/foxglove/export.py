@@ -1,0 +1,169 @@
+"""``apprentice export foxglove IN.mcap [IN2 ...] -o OUT.mcap``: a recording Foxglove can read.
+
+The recorder writes msgpack, which Foxglove does not decode. The export writes, through the
+foxglove-sdk's MCAP writer, every recorded key as a ``json`` channel with its JSON Schema, a top
+view (``/scene``, one ``foxglove.SceneUpdate`` per tick), the robots' ``/tf``, the observer's
+inferences and the learner's choices (``/inference``) and every service's log lines (``/log``,
+from the run's ``logs/`` folder) - see :mod:`services.foxglove.sdk`. IN may be a split set by its
+recorded name; several recordings are merged by receive time; a truncated one is read up to its
+last complete record. ``--png FILE`` also draws one scene (:mod:`services.foxglove.render`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from protocols.service import EXIT_OK, UsageError
+
+from ..recorder.reader import iter_merged, metadata, recording_files
+from .scene import Scene
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="format", metavar="FORMAT", required=True)
+    f = sub.add_parser(
+        "foxglove",
+        help="MCAP that Foxglove decodes: JSON channels, a top view, transforms, logs",
+        description=__doc__.split("\n\n")[1] if __doc__ else None,
+    )
+    f.add_argument(
+        "inputs",
+        metavar="IN",
+        nargs="+",
+        help="recording(s): a file, a split set by its recorded name (run.mcap for run_000.mcap, ...), or several",
+    )
+    f.add_argument("-o", "--out", required=True, metavar="OUT", help="the MCAP file to write (replaced if it exists)")
+    f.add_argument(
+        "--logs",
+        metavar="DIR",
+        default=None,
+        help="folder of the run's service logs (*.log) for /log (default: logs/ beside the first IN, if it exists)",
+    )
+    f.add_argument("--no-logs", action="store_true", help="write no /log channel, even if a logs/ folder is found")
+    f.add_argument("--png", metavar="FILE", default=None, help="also draw one scene of the top view to this PNG")
+    f.add_argument(
+        "--png-at",
+        metavar="S",
+        type=float,
+        default=-1.0,
+        help="the scene to draw: the first at or after S seconds from the recording's start (default -1: the last)",
+    )
+    f.add_argument("--json", action="store_true", help="print what was written as one JSON object")
+
+
+def _logs_folder(args: argparse.Namespace) -> Path | None:
+    if args.no_logs:
+        return None
+    if args.logs is not None:
+        folder = Path(args.logs)
+        if not folder.is_dir():
+            raise UsageError(f"--logs {args.logs}: not a folder")
+        return folder
+    guess = Path(args.inputs[0]).parent / "logs"
+    return guess if guess.is_dir() else None
+
+
+def export(
+    inputs: list[str],
+    out: Path,
+    *,
+    logs: Path | None = None,
+    png: Path | None = None,
+    png_at_s: float = -1.0,
+) -> dict[str, Any]:
+    """Write ``out`` from the recordings ``inputs``; returns what was written."""
+    import foxglove
+
+    from .logs import read_logs
+    from .sdk import Bridge
+
+    files = recording_files(inputs)
+    if any(f.resolve() == out.resolve() for f in files if out.exists()):
+        raise UsageError(f"-o {out}: is one of the inputs")
+    if not out.parent.is_dir():
+        raise UsageError(f"-o {out}: folder {out.parent} does not exist")
+    if png is not None and not png.parent.is_dir():
+        raise UsageError(f"--png {png}: folder {png.parent} does not exist")
+    # each file's head, before anything is written: a file that is not MCAP fails here, one line
+    records = [
+        (name, meta) for name in ("apprentice.run", "apprentice.recording") if (meta := metadata(files[0], name))
+    ]
+    for f in files[1:]:
+        metadata(f, "apprentice.recording")
+    ctx = foxglove.Context()
+    chosen: list[tuple[Scene, int]] = []
+    start_ns = -1
+
+    def on_scene(scene: Scene, log_ns: int) -> None:
+        if png_at_s < 0 or (not chosen and log_ns - start_ns >= png_at_s * 1e9):
+            chosen[:] = [(scene, log_ns)]
+
+    with foxglove.open_mcap(out, allow_overwrite=True, context=ctx) as writer:
+        bridge = Bridge(ctx, on_scene=on_scene if png is not None else None)
+        streams = iter_merged(files)
+        pending_logs: list[Any] = []
+        log_i = 0
+        for _, msg in streams:
+            if start_ns < 0:
+                start_ns = msg.log_time
+                if logs is not None:
+                    pending_logs = read_logs(logs, start_ns)
+            while log_i < len(pending_logs) and pending_logs[log_i].stamp_ns <= msg.log_time:
+                ln = pending_logs[log_i]
+                bridge.log_line(ln.stamp_ns, ln.level, ln.name, ln.text)
+                log_i += 1
+            bridge.payload(msg.key, msg.data, msg.log_time)
+        for ln in pending_logs[log_i:]:
+            bridge.log_line(ln.stamp_ns, ln.level, ln.name, ln.text)
+        for name, meta in records:  # the run's own metadata, as the recorder wrote it
+            writer.write_metadata(name, meta)
+        writer.write_metadata("apprentice.export", {"inputs": json.dumps([str(f) for f in files])})
+    if png is not None:
+        if not chosen:
+            raise UsageError(f"--png {png}: the recording has no clock tick, so there is no scene to draw")
+        from .render import render_png
+
+        render_png(chosen[0][0], png)
+    c = bridge.counts
+    return {
+        "out": str(out),
+        "inputs": [str(f) for f in files],
+        "messages": c.messages,
+        "json_channels": len(bridge._json),
+        "scenes": c.scenes,
+        "log_lines": c.logs,
+        "inferences": c.inferences,
+        "refused": c.refused,
+        "logs": str(logs) if logs is not None else None,
+        "png": str(png) if png is not None else None,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.format != "foxglove":  # argparse's choices say so first; kept for direct callers
+        raise UsageError(f"unknown export format {args.format!r}")
+    out = Path(args.out)
+    res = export(
+        args.inputs,
+        out,
+        logs=_logs_folder(args),
+        png=Path(args.png) if args.png else None,
+        png_at_s=args.png_at,
+    )
+    if args.json:
+        print(json.dumps(res))
+    else:
+        refused = sum(res["refused"].values())
+        print(
+            f"wrote {out}: {res['messages']} messages on {res['json_channels']} JSON channels, "
+            f"{res['scenes']} scenes (/scene, /tf), {res['inferences']} inferences (/inference), "
+            f"{res['log_lines']} log lines (/log)" + (f"; {refused} payloads did not decode" if refused else "")
+        )
+        if res["png"]:
+            print(f"drew {res['png']}")
+    sys.stdout.flush()
+    return EXIT_OK
