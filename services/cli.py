@@ -29,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("services.mcapinfo", "channels, schemas, counts, rates, duration and truncation of a recording"),
     "irl": ("services.planner.offline", "learn the expert's reward from a recording (MaxEnt IRL)"),
     "export-mdp": ("services.planner.export", "write the debris MDP and trajectories to .npz"),
+    "export": ("services.foxglove.export", "convert a recording: foxglove (JSON channels, top view, logs)"),
     "bench": ("services.bench.cli", "benchmarks: wire, sim, irl, bayes"),
     "env": ("services.envs.check", "Gymnasium / PettingZoo environments of the task: API checks and speed"),
 }
