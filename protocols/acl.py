@@ -172,7 +172,7 @@ def decide(acl: Mapping[str, Any], username: str | None, flow: str, message: str
     with a policy: the default permission."""
     if flow not in FLOWS or message not in MESSAGES:
         raise ValueError(f"flow {flow!r} / message {message!r}: expected one of {FLOWS} / {MESSAGES}")
-    default_allow = acl.get("default_permission", "deny") == "allow"
+    default_allow = bool(acl.get("default_permission", "deny") == "allow")
     if not acl.get("enabled", False):
         return True
     ke = _ke(key_expr)

@@ -78,7 +78,8 @@ def q_values(T: Transition, R: np.ndarray, gamma: float, V: np.ndarray) -> np.nd
 
 def greedy_policy(Q: np.ndarray) -> np.ndarray:
     """``pi[s] = argmax_a Q[s, a]`` (lowest action index among exact ties), int64."""
-    return np.argmax(Q, axis=1).astype(np.int64)
+    pi: np.ndarray = np.argmax(Q, axis=1).astype(np.int64)
+    return pi
 
 
 def optimal_action_mask(Q: np.ndarray, *, rtol: float = 1e-6, atol: float = 1e-9) -> np.ndarray:

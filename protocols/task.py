@@ -210,7 +210,7 @@ def joint_of(index: int) -> JointState:
         raise ValueError(f"joint state index {index} is out of range 0..{N_JOINT_STATES - 1}")
     rest, empty = divmod(index, len(EMPTY))
     e, lr = divmod(rest, N_ROBOT_PART)
-    return (*robot_part_of(e), *robot_part_of(lr), empty)  # type: ignore[return-value]
+    return (*robot_part_of(e), *robot_part_of(lr), empty)
 
 
 def split_joint(j: Sequence[int]) -> tuple[State, State]:

@@ -131,7 +131,7 @@ def read_script(path: str | Path) -> list[ScriptEpisode]:
         pos += 4 + size
         try:
             schema = decode_header(payload, key=f"record {n}").schema
-            if schema == ResetRequest.SCHEMA:  # type: ignore[attr-defined]
+            if schema == ResetRequest.SCHEMA:
                 out.append(ScriptEpisode(decode(payload, ResetRequest, key=f"record {n}")[1]))
                 continue
             _, cmd = decode(payload, RobotCmd, key=f"record {n}")

@@ -196,7 +196,7 @@ class SimHost:
         self.node.ready()
 
     def _bad(self, key: str, fieldname: str, reason: str) -> None:
-        self.node.bad.record(ProtocolError(reason, key=key, schema=RobotCmd.SCHEMA, field=fieldname))  # type: ignore[attr-defined]
+        self.node.bad.record(ProtocolError(reason, key=key, schema=RobotCmd.SCHEMA, field=fieldname))
 
     def _on_cmd(self, key: str, _header: Header, cmd: RobotCmd) -> None:
         robot = self.keys.robot_of(key)

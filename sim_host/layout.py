@@ -38,18 +38,18 @@ from dataclasses import dataclass
 # the footprints (table, bins, base, walls) live in protocols, where the Foxglove top view reads them too
 from protocols.task import BALL_RADIUS as BALL_RADIUS
 from protocols.task import BASE_RADIUS as BASE_RADIUS
+from protocols.task import BIN_HALF as BIN_HALF
+from protocols.task import BIN_RIM as BIN_RIM
 from protocols.task import (
-    BIN_HALF,
-    BIN_RIM,
     DEFAULT_GRID,
     DEFAULT_PARAMS,
-    TABLE_HALF,
-    TABLE_TOP,
-    WALL_X,
-    WALL_Y,
     Grid,
     TaskParams,
 )
+from protocols.task import TABLE_HALF as TABLE_HALF
+from protocols.task import TABLE_TOP as TABLE_TOP
+from protocols.task import WALL_X as WALL_X
+from protocols.task import WALL_Y as WALL_Y
 
 # ---------------------------------------------------------------- robot base (TurtleBot 2)
 

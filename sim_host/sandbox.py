@@ -401,7 +401,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
             try:
                 reply = sandbox.run(req)
             except SandboxError as e:
-                node.bad.record(ProtocolError(str(e), key=key, schema=SandboxRequest.SCHEMA))  # type: ignore[attr-defined]
+                node.bad.record(ProtocolError(str(e), key=key, schema=SandboxRequest.SCHEMA))
                 q.reply_err(f"{key}: {e}".encode())
             except Exception as e:  # never a dead worker
                 log.exception("episode failed")

@@ -99,7 +99,7 @@ def worker(path: Path, trial: int, variant: str, max_steps: int, lr: float) -> i
     import irl_maxent.optimizer as O
     import irl_maxent.trajectory as TJ
 
-    X.np = _numpy_with_float_alias()  # type: ignore[attr-defined]
+    X.np = _numpy_with_float_alias()
     m, trajs, _ = export.load(path)
     demo = trajs[trial]
     xs, P, F, terminal = post_decision(m, int(demo[0][0]))

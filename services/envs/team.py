@@ -57,7 +57,7 @@ def expert_policy_of(params: task.TaskParams, weights: Sequence[float]) -> np.nd
     return policy.astype(np.int64)
 
 
-class TeamEnv(ParallelEnv):
+class TeamEnv(ParallelEnv):  # type: ignore[misc]  # pettingzoo has no type information: its base is Any
     """Two robots on the joint debris MDP (module docstring).
 
     ``expert="agent"``: both agents act; ``"policy"``: the expert plays ``expert_policy`` (default:

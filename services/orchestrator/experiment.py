@@ -722,7 +722,7 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
     ordered = [records[t] for t in sorted(records)]
     table42 = table_4_2(cfg) if cfg.team and ordered else {}
     metrics = metrics_of(cfg, ordered, time.monotonic() - t0, table42)
-    metrics = finite(metrics)
+    metrics = dict(finite(metrics))
     (cfg.out / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=False))
     render(metrics, cfg.out)
     return metrics

@@ -183,7 +183,7 @@ def problem_arrays(
         "T_indptr": T.indptr.astype(np.int64),
         "phi": m.phi.astype(np.float64),
         "p0": m.p0.astype(np.float64),
-        "gamma": np.float64(m.gamma),  # type: ignore[dict-item]
+        "gamma": np.float64(m.gamma),
         "true_weights": np.asarray(m.true_weights, dtype=np.float64),
         "feature_names": np.array(m.feature_names, dtype=str),
         "action_names": np.array(m.action_names, dtype=str),
@@ -194,7 +194,7 @@ def problem_arrays(
         **extra,
         "weight_low": np.array([-np.inf if lo is None else lo for lo, _ in bounds], dtype=np.float64),
         "weight_high": np.array([np.inf if hi is None else hi for _, hi in bounds], dtype=np.float64),
-        "idle_action": np.int64(-1 if m.idle_action is None else m.idle_action),  # type: ignore[dict-item]
+        "idle_action": np.int64(-1 if m.idle_action is None else m.idle_action),
         "params_json": np.array(json.dumps(dataclasses.asdict(params), sort_keys=True)),
     }
 

@@ -82,7 +82,8 @@ def draw_prior(prior: Prior) -> np.ndarray:
     K = len(prior.signs)
     if prior.kind == "box":
         U0: np.ndarray = rng.uniform(prior.low, prior.high, size=(prior.size, K))
-        return U0 / np.linalg.norm(U0, axis=1, keepdims=True)
+        Ub: np.ndarray = U0 / np.linalg.norm(U0, axis=1, keepdims=True)
+        return Ub
     if prior.kind == "gaussian":
         mag = np.abs(rng.normal(size=(prior.size, K)))
     else:
