@@ -33,6 +33,20 @@ instead (``<rec>/robot/expert/state`` -> ``NS/robot/expert/state``; the
 clock as well); payloads stay byte-for-byte as recorded, and ``--keys`` /
 ``--exclude`` still match the recorded keys.
 
+A replay can be steered while it runs: it answers ``<ns>/replay/control``
+(``<ns>`` = the namespace it publishes into, so ``--to-namespace``'s) with a
+:class:`~protocols.messages.ReplayStatus` for each
+:class:`~protocols.messages.ReplayControl` - ``pause``, ``resume``, ``seek T``
+(to T seconds of recording time after the window's start; paused stays
+paused), ``rate R`` (from the next message on), ``step N`` (while paused: the
+next N messages at once, then paused again; the answer comes once they are
+out) and ``status``; ``apprentice replay-ctl`` asks it. ``--start-paused``
+waits for subscribers, then holds before the first message until resumed or
+stepped; ``--stay`` holds at the end (state ``ended``) instead of exiting, so
+that a seek can play it again. A replay also declares ``alive/service/replay``
+and answers ``<ns>/nodes/replay`` like every service (``apprentice node
+list``).
+
 A truncated recording (``kill -9`` of the recorder) is replayed up to its last
 complete record, with a warning that says so. A file that cannot be read is
 one error line and exit code 2.
@@ -52,7 +66,7 @@ import zenoh
 from tqdm import tqdm
 
 from protocols.keys import Keys, check_namespace
-from protocols.messages import Clock
+from protocols.messages import Clock, ReplayControl, ReplayStatus
 from protocols.node import Node
 from protocols.service import EXIT_OK, UsageError, setup_logging
 from protocols.session import add_arguments as add_session_arguments
@@ -111,6 +125,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--wait", type=_number(0, "--wait"), default=1.0, metavar="S", help="wait for subscribers (default 1 s)"
     )
+    p.add_argument(
+        "--start-paused",
+        action="store_true",
+        help="hold before the first message until resumed or stepped (apprentice replay-ctl; default: play)",
+    )
+    p.add_argument(
+        "--stay",
+        action="store_true",
+        help="at the end, hold (state 'ended') until a seek or Ctrl-C instead of exiting (default: exit)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_session_arguments(p)
     p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default $APPRENTICE_LOG or INFO)")
@@ -162,6 +186,8 @@ class Plan:
         self.t0 = (min(starts) if starts else 0) + int(args.start_offset * 1e9)
         self.t1 = self.t0 + int(args.duration * 1e9) if args.duration is not None else None
         self.clock_period_ns = int(1e9 / args.clock_hz)
+        self.end = self.t0
+        """Recording time of the window's last message (set once the window has been read)."""
 
     def out_key(self, key: str) -> str:
         """The key a recorded key goes out on (``--to-namespace``)."""
@@ -174,16 +200,20 @@ class Plan:
         return t >= self.t0 and (self.t1 is None or t < self.t1)
 
 
-def _events(plan: Plan) -> Iterator[tuple[int, str, bytes]]:
-    """(log_time, key, payload) of the selected messages in receive-time order; key "" = synthetic tick."""
+def _events(plan: Plan, start: int = 0, grid: int | None = None) -> Iterator[tuple[int, str, bytes]]:
+    """(log_time, key, payload) of the selected messages in receive-time order; key "" = synthetic tick.
+
+    From recording time ``start`` on (a seek); synthetic ticks fall on ``grid`` + k periods
+    (the pass's first message; by default the first message from ``start`` on)."""
     next_tick: int | None = None
     for i, m in iter_merged([info.path for info in plan.infos]):
         key = plan.selected[i].get(m.channel.id)
-        if key is None or not plan.in_window(m.log_time):
+        if key is None or m.log_time < start or not plan.in_window(m.log_time):
             continue
         if plan.synth_clock:
             if next_tick is None:
-                next_tick = m.log_time
+                g = m.log_time if grid is None else grid
+                next_tick = g + -(-(m.log_time - g) // plan.clock_period_ns) * plan.clock_period_ns
             while next_tick <= m.log_time:
                 yield next_tick, "", b""
                 next_tick += plan.clock_period_ns
@@ -206,7 +236,13 @@ def run(args: argparse.Namespace) -> int:
         log.info("replaying %d files as one recording: %s", len(infos), ", ".join(i.path for i in infos))
     settings = settings_from_args(args)
     plan = Plan(infos, args, settings.namespace)
-    total = sum(1 for _t, key, _p in _events(plan) if key)
+    total = 0
+    last = plan.t0
+    for t, key, _p in _events(plan):
+        if key:
+            total += 1
+            last = t
+    plan.end = last
     if total == 0:
         recorded = sum(i.message_count for i in infos)
         raise UsageError(
@@ -227,23 +263,223 @@ def run(args: argparse.Namespace) -> int:
         node.close()
 
 
+class Refused(UsageError):
+    """A control request that cannot be done now (the reply error says why)."""
+
+
+class Steering:
+    """What the control queryable sets and the playing loop obeys, under one condition variable.
+
+    Every change of pause, rate or position bumps ``generation``: the loop then takes the next
+    message as its new time origin, so that a resume or a new rate never tries to catch up with
+    the time spent paused or played at the old rate."""
+
+    def __init__(self, plan: Plan, total: int, *, paused: bool, rate: float) -> None:
+        self.cond = threading.Condition()
+        self.plan = plan
+        self.total = total
+        self.paused = paused
+        self.rate = rate
+        self.steps = 0
+        self.seek_to: int | None = None
+        self.generation = 0
+        self.state = "waiting"
+        self.position = plan.t0
+        self.next_key = ""
+        self.sent = 0
+        self.passes = 0
+
+    def status(self, refused: str = "") -> ReplayStatus:
+        with self.cond:
+            return ReplayStatus(
+                ok=not refused,
+                detail=refused[:4096],
+                state=self.state,
+                position_s=max(0.0, (self.position - self.plan.t0) / 1e9),
+                duration_s=max(0.0, (self.plan.end - self.plan.t0) / 1e9),
+                rate=self.rate,
+                sent=self.sent,
+                total=self.total,
+                next_key=self.next_key[:512],
+                passes=self.passes,
+            )
+
+    def handle(self, _key: str, req: ReplayControl | None) -> ReplayStatus:
+        """One control request (the queryable's handler); one that cannot be done now changes
+        nothing and is answered ``ok=False`` with the reason."""
+        try:
+            return self._apply(req)
+        except Refused as e:
+            return self.status(str(e))
+
+    def _apply(self, req: ReplayControl | None) -> ReplayStatus:
+        if req is None:
+            raise Refused("a control request needs a ReplayControl payload")
+        with self.cond:
+            if req.op == "status":
+                return self.status()
+            {"pause": self._pause, "resume": self._resume, "rate": self._rate, "seek": self._seek, "step": self._step}[
+                req.op
+            ](req)
+            self.generation += 1
+            self.cond.notify_all()
+            if req.op in ("step", "seek"):  # answer once the messages are out / the seek is taken
+                self._settle(self.generation)
+        return self.status()
+
+    def _pause(self, _req: ReplayControl) -> None:
+        self.paused = True
+
+    def _resume(self, _req: ReplayControl) -> None:
+        self.paused, self.steps = False, 0
+
+    def _rate(self, req: ReplayControl) -> None:
+        self.rate = req.rate
+
+    def _seek(self, req: ReplayControl) -> None:
+        duration = (self.plan.end - self.plan.t0) / 1e9
+        if req.time > duration:
+            raise Refused(f"seek {req.time:g}: beyond the end of the replayed window ({duration:.3f} s)")
+        self.seek_to = self.position = self.plan.t0 + round(req.time * 1e9)
+        self.next_key = ""
+
+    def _step(self, req: ReplayControl) -> None:
+        if self.state == "ended":
+            raise Refused("step: the replay is at its end (seek first)")
+        if not self.paused:
+            raise Refused(f"step: the replay is {self.state}, not paused (pause it first)")
+        self.steps += req.count
+
+    def _settle(self, gen: int, timeout: float = 5.0) -> None:
+        """Wait (holding the condition) until the steps are sent and the seek taken, or another request."""
+        deadline = time.monotonic() + timeout
+        while (self.steps or self.seek_to is not None) and self.generation == gen:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            self.cond.wait(left)
+
+
+NEXT, SEEK, STOP = 0, 1, 2
+
+
+class Player:
+    """The playing loop: passes over the window, each message held by the :class:`Steering`."""
+
+    def __init__(
+        self, args: argparse.Namespace, node: Node, plan: Plan, steer: Steering, stop: threading.Event
+    ) -> None:
+        self.args, self.plan, self.steer, self.stop = args, plan, steer, stop
+        self.by_topic: dict[str, Any] = {
+            key: node.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            for key in plan.keys
+        }
+        self.clock_pub = node.publisher(plan.clock_key) if plan.synth_clock else None
+        self.tick = 0
+        self.grid: int | None = None
+        self.bar: Any = None
+
+    def wait_for_subscribers(self) -> None:
+        deadline = time.monotonic() + self.args.wait
+        while time.monotonic() < deadline and not self.stop.is_set():
+            if all(p.matching_status for p in self.by_topic.values()) and (
+                self.clock_pub is None or self.clock_pub.matching
+            ):
+                break
+            time.sleep(0.01)
+        self.stop.wait(SETTLE_S)  # a peer that has just joined can lose a first burst to route changes
+
+    def run(self) -> None:
+        """Passes until the end (``--loop``: until a signal; ``--stay``: hold there for a seek)."""
+        steer, cond = self.steer, self.steer.cond
+        start, new_pass = 0, True
+        while not self.stop.is_set():
+            if new_pass:
+                with cond:
+                    steer.passes += 1
+                self.bar.reset(total=steer.total)
+                self.grid = None
+            outcome = self.play(start)
+            if outcome == STOP or self.stop.is_set():
+                return
+            if outcome == SEEK:
+                start, new_pass = self.take_seek(), False
+                continue
+            start, new_pass = 0, True
+            if self.args.loop:
+                continue
+            if not self.args.stay or not self.hold_at_end():
+                return
+            start, new_pass = self.take_seek(), False
+
+    def take_seek(self) -> int:
+        with self.steer.cond:
+            start, self.steer.seek_to = self.steer.seek_to or self.plan.t0, None
+            self.steer.position = start
+            self.steer.cond.notify_all()
+        return start
+
+    def hold_at_end(self) -> bool:
+        """``--stay``: state 'ended' until a seek (True) or a signal (False)."""
+        steer = self.steer
+        with steer.cond:
+            steer.state, steer.position, steer.next_key = "ended", self.plan.end, ""
+            steer.cond.notify_all()
+            while steer.seek_to is None and not self.stop.is_set():
+                steer.cond.wait(0.25)
+            return steer.seek_to is not None and not self.stop.is_set()
+
+    def play(self, start: int) -> int:
+        """One run through the window from recording time ``start``: NEXT at its end, else SEEK or STOP."""
+        steer, cond = self.steer, self.steer.cond
+        wall0, log0, gen0 = -1.0, 0, -1
+        for log_time, key, payload in _events(self.plan, start, self.grid):
+            if self.grid is None:
+                self.grid = log_time
+            outcome, stepping = _gate(steer, self.stop, log_time, key)
+            if outcome != NEXT:
+                return outcome
+            with cond:
+                if steer.generation != gen0 or wall0 < 0:  # a new time origin after any control request
+                    gen0, wall0, log0 = steer.generation, time.monotonic(), log_time
+                rate = steer.rate
+            if not stepping and rate > 0:
+                outcome, changed = _wait_due(steer, self.stop, wall0 + (log_time - log0) / 1e9 / rate, gen0)
+                if outcome == NEXT and changed:  # paused, seeked or a new rate meanwhile: ask the gate again
+                    outcome, stepping = _gate(steer, self.stop, log_time, key)
+                    with cond:
+                        gen0, wall0, log0, rate = steer.generation, time.monotonic(), log_time, steer.rate
+                if outcome != NEXT:
+                    return outcome
+            self.send(log_time, key, payload, rate, stepping)
+        return NEXT
+
+    def send(self, log_time: int, key: str, payload: bytes, rate: float, stepping: bool) -> None:
+        if not key:
+            assert self.clock_pub is not None and self.grid is not None
+            self.tick = round((log_time - self.grid) / self.plan.clock_period_ns)
+            period = self.plan.clock_period_ns / 1e9
+            self.clock_pub.put(Clock(tick=self.tick, sim_time=(log_time - self.grid) / 1e9, dt=period, rtf=rate))
+            self.tick += 1
+            return
+        self.by_topic[key].put(payload)
+        self.bar.update(1)
+        with self.steer.cond:
+            self.steer.sent += 1
+            self.steer.position = log_time
+            if stepping and self.steer.steps > 0:
+                self.steer.steps -= 1
+            self.steer.cond.notify_all()
+
+
 def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: threading.Event) -> int:
-    by_topic: dict[str, Any] = {
-        key: node.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK) for key in plan.keys
-    }
-    clock_pub = node.publisher(plan.clock_key) if plan.synth_clock else None
-    deadline = time.monotonic() + args.wait
-    while time.monotonic() < deadline and not stop.is_set():
-        if all(p.matching_status for p in by_topic.values()) and (clock_pub is None or clock_pub.matching):
-            break
-        time.sleep(0.01)
-    stop.wait(SETTLE_S)  # a peer that has just joined can lose a first burst to route changes
-    rate = args.rate
-    sent = 0
-    passes = 0
-    tick = 0
+    steer = Steering(plan, total, paused=args.start_paused, rate=args.rate)
+    player = Player(args, node, plan, steer, stop)
+    node.queryable(Keys(plan.out_ns).replay_control, ReplayControl, steer.handle)
+    node.ready()
+    player.wait_for_subscribers()
     began = time.monotonic()
-    bar = tqdm(
+    player.bar = tqdm(
         total=total,
         unit="msg",
         file=sys.stderr,
@@ -253,56 +489,59 @@ def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: 
         dynamic_ncols=True,
     )
     try:
-        while not stop.is_set():
-            passes += 1
-            bar.reset(total=total)
-            wall0 = -1.0
-            log0 = 0
-            tick = 0
-            for log_time, key, payload in _events(plan):
-                if stop.is_set():
-                    break
-                if wall0 < 0:
-                    wall0 = time.monotonic()
-                    log0 = log_time
-                if rate > 0:
-                    wait = wall0 + (log_time - log0) / 1e9 / rate - time.monotonic()
-                    if wait > 0.02:
-                        if stop.wait(wait - 0.005):
-                            break
-                        wait = wall0 + (log_time - log0) / 1e9 / rate - time.monotonic()
-                    if wait > 0:
-                        time.sleep(wait)
-                if not key:
-                    assert clock_pub is not None
-                    clock_pub.put(
-                        Clock(
-                            tick=tick,
-                            sim_time=(log_time - log0) / 1e9,
-                            dt=plan.clock_period_ns / 1e9,
-                            rtf=rate,
-                        )
-                    )
-                    tick += 1
-                    continue
-                by_topic[key].put(payload)
-                sent += 1
-                bar.update(1)
-            if not args.loop:
-                break
+        player.run()
     finally:
-        bar.close()
+        player.bar.close()
+        with steer.cond:
+            steer.state = "ended"
+            steer.cond.notify_all()
     stop.wait(0.2)  # let the last batch leave before the session closes
     wall = time.monotonic() - began
+    passes = steer.passes
     print(
-        f"replayed {sent} messages on {len(by_topic)} keys in {wall:.2f} s"
+        f"replayed {steer.sent} messages on {len(player.by_topic)} keys in {wall:.2f} s"
         + (f" ({passes} passes)" if passes > 1 else "")
-        + (f", {tick} synthesized clock ticks" if plan.synth_clock else "")
+        + (f", {player.tick} synthesized clock ticks" if plan.synth_clock else "")
         + _source(plan)
         + (f", {plan.recorded_ns} -> {plan.out_ns}" if plan.out_ns != plan.recorded_ns else ""),
         flush=True,
     )
     return EXIT_OK
+
+
+def _gate(steer: Steering, stop: threading.Event, log_time: int, key: str) -> tuple[int, bool]:
+    """Hold while paused with no step to do; (NEXT, stepping) once the message may go, else SEEK or STOP."""
+    with steer.cond:
+        while True:
+            if stop.is_set():
+                return STOP, False
+            if steer.seek_to is not None:
+                return SEEK, False
+            if not steer.paused:
+                steer.state = "playing"
+                return NEXT, False
+            if steer.steps > 0:  # a step (synthetic ticks before the stepped message go with it)
+                return NEXT, True
+            steer.state, steer.position, steer.next_key = "paused", log_time, key
+            steer.cond.notify_all()
+            steer.cond.wait(0.25)
+
+
+def _wait_due(steer: Steering, stop: threading.Event, due: float, gen0: int) -> tuple[int, bool]:
+    """Wait until wall time ``due``; (NEXT, whether a control request came meanwhile), or STOP."""
+    with steer.cond:
+        while True:
+            if stop.is_set():
+                return STOP, False
+            if steer.generation != gen0:
+                return NEXT, True
+            left = due - time.monotonic()
+            if left <= 0.005:
+                break
+            steer.cond.wait(min(left - 0.004, 0.25))
+    if left > 0:
+        time.sleep(left)
+    return NEXT, False
 
 
 def _source(plan: Plan) -> str:
