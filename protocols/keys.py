@@ -89,6 +89,15 @@ class Keys:
     def robot_skill(self, name: str) -> str:
         return f"{self.ns}/robots/{check_chunk(name, 'robot')}/skill"
 
+    def robot_action(self, name: str) -> str:
+        """The MDP action an outside environment commands a robot of role ``agent`` to take
+        (services.envs.sim_env)."""
+        return f"{self.ns}/robots/{check_chunk(name, 'robot')}/action"
+
+    def robot_decision(self, name: str) -> str:
+        """A robot of role ``agent`` waits for its next MDP action, at this state and tick."""
+        return f"{self.ns}/robots/{check_chunk(name, 'robot')}/decision"
+
     @property
     def robot_cmd_all(self) -> str:
         return f"{self.ns}/robots/*/cmd"
@@ -250,7 +259,8 @@ FIXED_ROLES: dict[str, str] = {
     "observer": "the observer (services.observer): infers the expert's MDP states and trajectories",
     "planner": "the planner (services.planner): IRL, Bayes-adaptive counts, best response",
     "recorder": "the recorder (services.recorder): every message under the namespace to MCAP",
-    "orchestrator": "the run (apprentice run / the launcher's session): phases, resets, the clock's start and stop",
+    "orchestrator": "the run (apprentice run / the launcher's session / an outside env, services.envs.sim_env): "
+    "phases, resets, the clock's start and stop, an agent robot's actions",
     "replay": "a replay of a recording (apprentice replay): republishes recorded keys, answers its control",
     "operator": "a person's tools (apprentice topic, node, replay-ctl): subscribe, list, steer a replay; never put",
     "toy": "toy publishers of tests and benchmarks (services.toy)",
@@ -335,11 +345,27 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "robots/{robot}/skill", "robot_skill", TOPIC, "{robot}", subscribe=("orchestrator",), about="MDP action (log)"
     ),
     KeyUse(
+        "robots/{robot}/action",
+        "robot_action",
+        TOPIC,
+        "orchestrator@learner",
+        subscribe=("learner@learner",),
+        about="the learner's next MDP action when it runs as an agent of an outside env (robots.agent)",
+    ),
+    KeyUse(
+        "robots/{robot}/decision",
+        "robot_decision",
+        TOPIC,
+        "learner@learner",
+        subscribe=("orchestrator@learner",),
+        about="the learner, as an agent, waits for its next action at this MDP state",
+    ),
+    KeyUse(
         "observer/{target}/mdp_state",
         "mdp_state",
         TOPIC,
         "observer",
-        subscribe=("learner@expert", "sim"),
+        subscribe=("learner@expert", "sim", "orchestrator@expert"),
         about="the watched robot's MDP state (the sim waits for it in lockstep)",
     ),
     KeyUse(

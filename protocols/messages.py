@@ -194,6 +194,17 @@ class Skill(Message):
     episode: Count = 0
 
 
+@message("apprentice.AgentAction", 1)
+class AgentAction(Message):
+    """The next MDP action of a robot of role agent (robots.agent), chosen by an outside env for
+    the decision point (``episode``, ``tick``) that robot published on ``robots/<name>/decision``."""
+
+    episode: Count
+    tick: Annotated[Count, Meta(description="the tick of the decision point this action answers")]
+    action: Action
+    step: Annotated[Count, Meta(description="counts the env's actions of this episode (1: the first)")] = 0
+
+
 @message("apprentice.Box", 1)
 class Box(Message):
     """A static box obstacle (centre, half extents, yaw)."""

@@ -236,6 +236,11 @@ def test_what_the_services_declare_is_what_the_table_grants(rules: dict[str, Any
         uses += [(robot, "subscribe", key) for key in controller_subscriptions(k, robot, robot)]
         uses += [(robot, "put", k.robot_cmd(robot)), (robot, "put", k.robot_skill(robot))]
         uses += [(robot, "token", k.alive_controller(robot)), (robot, "query", k.info)]
+    # the learner as an agent of an outside env (robots.agent, services.envs.sim_env)
+    uses += [("learner", "subscribe", key) for key in controller_subscriptions(k, "learner", "agent")]
+    uses += [("learner", "put", k.robot_decision("learner")), ("orchestrator", "put", k.robot_action("learner"))]
+    env_keys = (k.robot_decision("learner"), k.robot_skill("learner"), k.mdp_state("expert"), k.clock, k.events)
+    uses += [("orchestrator", "subscribe", key) for key in env_keys]
     uses += [("planner", "subscribe", key) for key in planner_subscriptions(k, "expert")]
     uses += [("planner", "query", k.sandbox("w1")), ("planner", "liveliness_query", k.alive_sandbox_all)]
     observer_node = FakeNode(NS)
@@ -262,6 +267,7 @@ def test_what_the_services_declare_is_what_the_table_grants(rules: dict[str, Any
         k.mdp_state("expert"): "observer", k.trajectory("expert"): "observer", k.planner_policy: "planner",
         k.run_phase: "orchestrator", k.events: "sim", k.robot_cmd("learner"): "learner",
         k.robot_skill("expert"): "expert", k.toy("toyA"): "toy", k.planner_reward: "planner",
+        k.robot_action("learner"): "orchestrator", k.robot_decision("learner"): "learner",
     }  # fmt: skip
     for sub_role, op, expr in uses:
         if op != "subscribe":
