@@ -263,6 +263,7 @@ FIXED_ROLES: dict[str, str] = {
     "phases, resets, the clock's start and stop, an agent robot's actions",
     "replay": "a replay of a recording (apprentice replay): republishes recorded keys, answers its control",
     "operator": "a person's tools (apprentice topic, node, replay-ctl): subscribe, list, steer a replay; never put",
+    "viewer": "the live Foxglove view (apprentice view): subscribes to every key, never puts or queries one",
     "toy": "toy publishers of tests and benchmarks (services.toy)",
     "bench": "the wire benchmark's workers (services.bench.wire)",
 }
@@ -273,6 +274,7 @@ SERVICE_NAMES: dict[str, tuple[str, ...]] = {
     "planner": ("planner",),
     "recorder": ("recorder",),
     "replay": ("replay",),
+    "viewer": ("viewer",),
     "toy": ("toy$*",),
 }
 """The service names (``alive/service/<name>``) each role may declare; a robot's controller
@@ -313,8 +315,8 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "all",
         TOPIC,
         None,
-        subscribe=("recorder", "operator"),
-        about="everything: the recorder's (and the operator's tools') one subscription",
+        subscribe=("recorder", "operator", "viewer"),
+        about="everything: the recorder's (and the operator's tools', the live view's) one subscription",
     ),
     KeyUse(
         "sim/clock",

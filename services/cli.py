@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "irl": ("services.planner.offline", "learn the expert's reward from a recording (MaxEnt IRL)"),
     "export-mdp": ("services.planner.export", "write the debris MDP and trajectories to .npz"),
     "export": ("services.foxglove.export", "convert a recording: foxglove (JSON channels, top view, logs)"),
+    "view": ("services.foxglove.view", "serve a running system live to Foxglove (WebSocket): top view, every key"),
     "bench": ("services.bench.cli", "benchmarks: wire, sim, irl, bayes"),
     "env": ("services.envs.check", "Gymnasium / PettingZoo environments of the task: API checks and speed"),
 }

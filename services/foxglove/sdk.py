@@ -40,6 +40,8 @@ SCENE_TOPIC = "/scene"
 TF_TOPIC = "/tf"
 LOG_TOPIC = "/log"
 INFERENCE_TOPIC = "/inference"
+SCENE_TYPES = (m.Clock, m.World, m.RobotState, m.Skill, m.MdpState, m.Trajectory)
+"""What the top view and the inference log read."""
 LEVELS = {
     "DEBUG": fm.LogLevel.Debug,
     "INFO": fm.LogLevel.Info,
@@ -222,7 +224,9 @@ class Bridge:
     ``scene_every_s`` > 0 sends at most one scene per that many seconds of ``log_ns`` (the live
     view's rate limit); 0 sends one per tick (the export). ``want_json(channel)``: send a key's
     JSON only when it returns True (the live view: only while a client is subscribed).
-    ``on_scene(scene, log_ns)`` sees every scene sent.
+    ``on_scene(scene, log_ns)`` sees every scene sent. ``lazy``: a payload of a key the top view
+    and the inference log do not use (commands, planner output) is not even decoded while no one
+    subscribes to its JSON channel (its channel is made from the first one, so it is advertised).
     """
 
     def __init__(
@@ -232,9 +236,13 @@ class Bridge:
         scene_every_s: float = 0.0,
         want_json: Callable[[foxglove.Channel], bool] | None = None,
         on_scene: Callable[[Scene, int], None] | None = None,
+        lazy: bool = False,
     ) -> None:
         self.context = context
         self.on_scene = on_scene
+        self.lazy = lazy
+        self._idle: dict[str, foxglove.Channel] = {}
+        """lazy: keys whose payloads the scene does not need, by their JSON channel"""
         self.state = SceneState()
         self.counts = Counts()
         self.scene_every_ns = int(scene_every_s * 1e9)
@@ -261,6 +269,9 @@ class Bridge:
     def payload(self, key: str, payload: bytes, log_ns: int) -> None:
         """One recorded or received payload: its JSON on its key's channel, and whatever of it
         the top view and the inference log need. A payload that does not decode is counted."""
+        idle = self._idle.get(key)
+        if idle is not None and not (self.want_json is not None and self.want_json(idle)):
+            return
         msg: Any
         try:
             header, msg = codec.decode(payload, None, key=key)
@@ -272,6 +283,8 @@ class Bridge:
     def message(self, key: str, header: codec.Header, msg: Any, log_ns: int) -> None:
         spec = codec.spec_of(type(msg))
         ch = self._json_channel(key, spec)
+        if self.lazy and not isinstance(msg, SCENE_TYPES):
+            self._idle[key] = ch
         if self.want_json is None or self.want_json(ch):
             ch.log(json_payload(header, msg), log_time=log_ns)
         self.counts.messages += 1
