@@ -51,6 +51,10 @@ class Behaviour:
     def new_episode(self, episode: int) -> None:
         """The world was reset (the brain calls this before the episode's first tick)."""
 
+    def locked(self, own: task.State) -> None:
+        """The robot is locked by a fault and holds still, its skill ended (each such tick): no
+        action runs again. An agent (robots.agent) reports it as a decision point."""
+
 
 class IdleBehaviour(Behaviour):
     """Answers ticks and holds still (the parked learner during the expert phase)."""
@@ -221,6 +225,8 @@ class Brain:
         if state.fault == "locked":
             if self.skill is not None:
                 reports.append(self._end(obs, FAILED, "robot locked by a fault"))
+            else:  # from the tick after the skill's end: its report has gone out by then
+                self.behaviour.locked(own)
             return (HOLD, reports)
 
         if self.skill is not None:

@@ -5,6 +5,7 @@
     python -m robots.controller --robot expert --role expert [--weights RR,GG,RG,GR,AP] [--noise-xy 0.01] [--seed 1]
     python -m robots.controller --robot learner --role learner --expert expert
     python -m robots.controller --robot learner --role idle
+    python -m robots.controller --robot learner --role agent [--alone]   (robots.agent: an outside env acts)
 
 It asks ``<ns>/sim/info`` for the static world (retrying until sim_host
 answers), builds its own kinematic copy of the robot and its OMPL planner,
@@ -30,7 +31,8 @@ its own state. Without a live observer it takes the newest estimate it has.
 
 Subscriptions by role (:func:`subscription_keys`): every role takes the
 clock, its own ``state`` and ``sim/world``; only the learner adds the
-observer's ``mdp_state`` of the expert and the planner's policy. The expert
+observer's ``mdp_state`` of the expert and the planner's policy; the agent (:mod:`robots.agent`)
+the observer's estimate (unless ``--alone``) and ``robots/<robot>/action``. The expert
 hears nothing of the learner. The expert's reward weights come on its command
 line (``--weights``, from the run's launch manifest) and go on no key.
 """
@@ -73,26 +75,45 @@ from .geometry import static_map
 from .pursuit import Localiser, NoiseConfig
 from .skills import HOLD, Cmd, RobotContext, SkillConfig
 
-ROLES = ("expert", "learner", "idle")
+ROLES = ("expert", "learner", "idle", "agent")
+WATCHING = ("learner", "agent")
+"""Roles that act on the observer's estimate of the expert (the agent unless ``--alone``)."""
 LATE_POLL_S = 0.005
 """How often the loop thread looks for a tick the callbacks could not answer (s)."""
 
 
-def subscription_keys(keys: Keys, robot: str, role: str, expert: str = "expert") -> list[str]:
+def subscription_keys(keys: Keys, robot: str, role: str, expert: str = "expert", *, alone: bool = False) -> list[str]:
     """Every key a controller of ``role`` subscribes to (the expert's list names no learner key)."""
     if role == "idle":
         return []  # a parked robot: nothing to follow, no tick to answer
     out = [keys.clock, keys.robot_state(robot), keys.world]
     if role == "learner":
         out += [keys.mdp_state(expert), keys.planner_policy]
+    if role == "agent":
+        out += ([] if alone else [keys.mdp_state(expert)]) + [keys.robot_action(robot)]
     return out
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser("python -m robots.controller", "The controller process of one robot.")
     p.add_argument("--robot", required=True, help="robot name (as in WorldInfo.robots)")
-    p.add_argument("--role", choices=ROLES, required=True, help="expert | learner | idle")
-    p.add_argument("--expert", default="expert", help="the expert's robot name (learner role: whose mdp_state to read)")
+    p.add_argument(
+        "--role",
+        choices=ROLES,
+        required=True,
+        help="expert | learner | idle | agent (each action from robots/<robot>/action: an outside env, robots.agent)",
+    )
+    p.add_argument(
+        "--expert",
+        default="expert",
+        help="the expert's robot name (learner and agent roles: whose mdp_state to read; default expert)",
+    )
+    p.add_argument(
+        "--alone",
+        action="store_true",
+        help="agent role: decide on the robot's own state, reading nothing of the expert (default: off, the agent "
+        "waits for the observer's estimate of the expert as the learner does)",
+    )
     p.add_argument(
         "--noise-xy", type=float, default=0.01, metavar="M", help="localisation noise sigma, m (default 0.01)"
     )
@@ -173,6 +194,8 @@ def check_args(args: argparse.Namespace) -> None:
         raise UsageError("--clock-timeout must be > 0")
     if args.seed < 0:
         raise UsageError(f"--seed {args.seed}: must be >= 0")
+    if args.alone and args.role != "agent":
+        raise UsageError(f"--alone: only the agent role decides alone, not --role {args.role}")
     try:
         args.weights = task.parse_weights(args.weights, what="--weights")
     except ValueError as e:
@@ -231,6 +254,10 @@ class Controller:
         self._clock_in = 0.0
         self.answer_s = 0.0
         """Total wall time from a tick's clock arriving to its command sent (s)."""
+        self.alone = False
+        """An agent that reads nothing of the expert (robots.agent, ``--alone``)."""
+        self.ticking: Clock | None = None
+        """The tick the brain is computing an answer to (an agent's decision is stamped with it)."""
 
     # ------------------------------------------------------------ wiring
 
@@ -241,21 +268,27 @@ class Controller:
             self.keys.world: (World, self._on_world),
             self.keys.mdp_state(self.expert): (MdpState, self._on_expert_state),
             self.keys.planner_policy: (BestResponse, self._on_policy),
+            **self.extra_handlers(),
         }
-        for key in subscription_keys(self.keys, self.robot, self.role, self.expert):
+        alone = self.alone
+        for key in subscription_keys(self.keys, self.robot, self.role, self.expert, alone=alone):
             cls, cb = handlers[key]
             self.node.subscribe(key, cls, cb)
             self.subscriptions.append(key)
         self.node.log.info("subscriptions: %s", json.dumps(self.subscriptions))
         if self.role != "idle":
             self.node.watch_liveliness(self.keys.alive_clock, self._on_clock_token)
-        if self.role == "learner":
+        if self.role in WATCHING and not alone:
             self.node.watch_liveliness(self.keys.alive_observer(self.expert), self._on_observer_token)
         if self.role != "idle":
             # Only a controller that drives its robot takes part in lockstep; an idle one would
             # only make every tick wait for a "hold still" the simulator applies anyway.
             self.node.declare_token(self.keys.alive_controller(self.robot))
         self.node.ready()
+
+    def extra_handlers(self) -> dict[str, tuple[type, Any]]:
+        """Handlers of keys a subclass's role subscribes to besides the base ones (key -> (type, callback))."""
+        return {}
 
     def _on_clock(self, _key: str, _h: Header, msg: Clock) -> None:
         with self._cv:
@@ -310,7 +343,7 @@ class Controller:
         return self._state_for(clock) and self._estimate_for(clock)
 
     def _estimate_for(self, clock: Clock) -> bool:
-        if self.role != "learner" or not self._observer_live or clock.tick == 0:
+        if self.role not in WATCHING or not self._observer_live or clock.tick == 0:
             return True
         return (clock.episode, clock.tick - 1) in self._estimates
 
@@ -437,7 +470,7 @@ class Controller:
                 clock = newest  # a newer tick came while waiting: answer that one
             state = self._state if self._state_is(clock) else None
             world = self._world
-            expert = self._expert_estimate(clock) if self.role == "learner" else None
+            expert = self._expert_estimate(clock) if self.role in WATCHING else None
         if self._stalled:
             self._stalled = False
             self.node.log.info("clock back at tick %d", clock.tick)
@@ -453,6 +486,7 @@ class Controller:
                         beh.clear_expert()
                     else:
                         beh.set_expert(expert[1], expert[0])
+                self.ticking = clock
                 cmd, reports = self.brain.tick(state, world, clock.dt or 0.1)
             if self.brain.waiting and self.brain.waiting != self._waiting:
                 self.node.log.debug("tick %d: holding, %s", clock.tick, self.brain.waiting)
@@ -581,6 +615,10 @@ def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace
         behaviour = expert_behaviour(params, args.weights)
     elif role == "learner":
         behaviour = LearnerBehaviour()
+    elif role == "agent":
+        from .agent import AgentBehaviour
+
+        behaviour = AgentBehaviour(alone=bool(getattr(args, "alone", False)))
     else:
         behaviour = IdleBehaviour()
     noise = NoiseConfig(sigma_xy=args.noise_xy, sigma_yaw=math.radians(args.noise_yaw))
@@ -590,7 +628,7 @@ def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace
 def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     check_args(args)
     if args.print_subscriptions:
-        print(json.dumps(subscription_keys(node.keys, args.robot, args.role, args.expert)))
+        print(json.dumps(subscription_keys(node.keys, args.robot, args.role, args.expert, alone=args.alone)))
         return EXIT_OK
     node.log.info("controller %s (%s) waiting for %s", args.robot, args.role, node.keys.info)
     info = fetch_info(node, stop, args.info_timeout)
@@ -600,15 +638,29 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         node.log.error("no reply from %s within %g s", node.keys.info, args.info_timeout)
         return 1
     brain = build_brain(info, args.robot, args.role, args)
-    ctl = Controller(
-        node,
-        args.robot,
-        args.role,
-        brain,
-        expert=args.expert,
-        clock_timeout=args.clock_timeout,
-        state_wait=args.state_wait,
-    )
+    ctl: Controller
+    if args.role == "agent":
+        from .agent import AgentController
+
+        ctl = AgentController(
+            node,
+            args.robot,
+            brain,
+            expert=args.expert,
+            alone=args.alone,
+            clock_timeout=args.clock_timeout,
+            state_wait=args.state_wait,
+        )
+    else:
+        ctl = Controller(
+            node,
+            args.robot,
+            args.role,
+            brain,
+            expert=args.expert,
+            clock_timeout=args.clock_timeout,
+            state_wait=args.state_wait,
+        )
     ctl.start()
     cpu0 = time.process_time()
     node.log.info("controller %s ready (lane %d, role %s)", args.robot, brain.ctx.lane, args.role)
