@@ -123,7 +123,7 @@ def test_sampling_converges_and_tying_matters(expert_policy: np.ndarray) -> None
     sam = B.AbstractSampler()
     runs = {
         tie: B.run_sampling(
-            SPACE, sam, expert_policy, np.random.default_rng(1), true_collision=0.95, tie=tie, episodes=1000
+            SPACE, sam, expert_policy, np.random.default_rng(1), true_collision=0.95, config=B.SamplingConfig(tie=tie)
         )
         for tie in ("none", "action", "all")
     }
@@ -142,9 +142,16 @@ def test_active_sampling_spreads_counts(expert_policy: np.ndarray) -> None:
     first steps of episodes spread over all 360 cells, random sampling does not."""
     sam = B.AbstractSampler()
     act = B.run_sampling(
-        SPACE, sam, expert_policy, np.random.default_rng(2), true_collision=0.95, active=True, episodes=720
+        SPACE,
+        sam,
+        expert_policy,
+        np.random.default_rng(2),
+        true_collision=0.95,
+        config=B.SamplingConfig(active=True, episodes=720),
     )
-    rnd = B.run_sampling(SPACE, sam, expert_policy, np.random.default_rng(2), true_collision=0.95, episodes=720)
+    rnd = B.run_sampling(
+        SPACE, sam, expert_policy, np.random.default_rng(2), true_collision=0.95, config=B.SamplingConfig(episodes=720)
+    )
     assert act.counts.counts.sum(axis=1).min() >= 2  # every cell visited at least twice
     assert rnd.counts.counts.sum(axis=1).min() == 0
     # no cell is left at the prior, so the mean per-cell error is smaller (L∞ itself stays

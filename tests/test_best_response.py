@@ -90,7 +90,12 @@ def real() -> tuple[M.MDP, measures.Truth, BR.BestResponse]:
     tr = measures.truth(m)
     space = B.InteractionSpace()
     res = B.run_sampling(
-        space, B.AbstractSampler(), tr.policy, np.random.default_rng(0), true_collision=0.95, tie="all"
+        space,
+        B.AbstractSampler(),
+        tr.policy,
+        np.random.default_rng(0),
+        true_collision=0.95,
+        config=B.SamplingConfig(tie="all"),
     )
     jm = BR.debris_joint_mdp(m, tr.policy, m.true_weights, B.collision_table(res.counts))
     return m, tr, BR.best_response(jm)
@@ -153,7 +158,12 @@ def test_learned_weight_scale_does_not_change_the_best_response(
     assert BR.InteractionConfig(weight_scale=None).scaled(50 * m.true_weights)[0] == 500
     space = B.InteractionSpace()
     res = B.run_sampling(
-        space, B.AbstractSampler(), tr.policy, np.random.default_rng(0), true_collision=0.95, tie="all"
+        space,
+        B.AbstractSampler(),
+        tr.policy,
+        np.random.default_rng(0),
+        true_collision=0.95,
+        config=B.SamplingConfig(tie="all"),
     )
     big = BR.best_response(BR.debris_joint_mdp(m, tr.policy, 50 * m.true_weights, B.collision_table(res.counts)))
     assert (big.policy == br.policy).all()

@@ -206,7 +206,7 @@ def test_a_recorded_episode_is_learned_to_convergence() -> None:
     m = dataclasses.replace(M.debris_mdp(), weight_bounds=penalty_only)
     tr = measures.truth(m)
     demo = [(int(s), int(a)) for s, a in (p.split(":") for p in RECORDED_EPISODE.split())]
-    early = irl.maxent_irl(m, [demo], ftol=2.2e-9)
+    early = irl.maxent_irl(m, [demo], fit=irl.FitConfig(ftol=2.2e-9))
     assert measures.policy_divergence(tr, early.greedy_policy).pct > 0.0
     res = irl.maxent_irl(m, [demo])
     assert res.converged and res.grad_norm < 1e-3

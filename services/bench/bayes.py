@@ -6,7 +6,7 @@ abstract sampler (collision with p = 0.95, the thesis's true model), plus the
 abstract sampler's episodes/s. The expert acts by the optimal policy of the
 true reward.
 
-The physics columns come from the same :func:`services.planner.bayes.linf_columns`: give it a
+The physics columns come from the same :func:`services.planner.tables.linf_columns`: give it a
 ``factory(seed) -> Sampler`` (e.g. a sandbox client) and that sampler's true
 collision probabilities per cell (estimated once from a large sample), and it
 returns the same columns as the abstract ones below.
@@ -23,7 +23,7 @@ import numpy as np
 from protocols import task
 from protocols.service import UsageError
 from services.bench.common import emit
-from services.planner import bayes, measures
+from services.planner import bayes, measures, tables
 from services.planner import mdp as mdp_mod
 
 THESIS_LINF_MEAN = [0.112499, 0.070754, 0.046153, 0.035436, 0.031640, 0.025816, 0.024438, 0.024876, 0.019078, 0.017786]
@@ -102,18 +102,15 @@ def physics_figures(
             "p_collision_mean": float(p_true.mean()),
             "p_collision_max": float(p_true.max()),
         }
-        out["physics"] = bayes.linf_columns(
+        out["physics"] = tables.linf_columns(
             "physics",
             lambda _seed: sampler,
             p_true,
             expert_policy=expert_policy,
             space=space,
             seeds=range(args.physics_seeds),
-            episodes=args.physics_episodes,
-            every=100,
-            depth=args.depth,
+            config=bayes.SamplingConfig(episodes=args.physics_episodes, every=100, depth=args.depth, batch=8),
             ties=("expert_action", "all"),
-            batch=8,
         )
     finally:
         for w in workers:
@@ -165,16 +162,14 @@ def run(args: argparse.Namespace) -> int:
     expert_policy = measures.truth(mdp_mod.debris_mdp()).policy
     space = bayes.InteractionSpace()
     sampler = bayes.AbstractSampler(p_collision=args.p_collision)
-    cols = bayes.linf_columns(
+    cols = tables.linf_columns(
         "abstract",
         lambda _seed: sampler,
         sampler.true_collision(space),
         expert_policy=expert_policy,
         space=space,
         seeds=range(args.seeds),
-        episodes=args.episodes,
-        every=args.every,
-        depth=args.depth,
+        config=bayes.SamplingConfig(episodes=args.episodes, every=args.every, depth=args.depth),
     )
     eps = episodes_per_second(sampler, expert_policy, space, 5000)
     head = cols[HEADLINE_TIE]

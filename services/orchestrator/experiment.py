@@ -610,7 +610,7 @@ def table_4_2(cfg: RunConfig) -> dict[str, Any]:
     Runs in this process (pure functions): it measures the sampling procedure
     itself, with the expert on its optimal policy.
     """
-    from ..planner import bayes
+    from ..planner import bayes, tables
     from ..planner.mdp import debris_mdp
     from ..planner.measures import truth
 
@@ -620,7 +620,7 @@ def table_4_2(cfg: RunConfig) -> dict[str, Any]:
     sampler = bayes.AbstractSampler(p)
     true = sampler.true_collision(space)
     seeds = tuple(range(cfg.table42_seeds))
-    col = bayes.linf_columns(
+    col = tables.linf_columns(
         "abstract",
         lambda _s: sampler,
         true,

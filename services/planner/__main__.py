@@ -262,11 +262,13 @@ class Planner:
                 seed=seed,
                 true_collision=self.true_collision(),
                 params=self.params,
-                episodes=self.args.episodes,
-                depth=self.args.depth,
-                tie=self.args.tie,
-                active=self.args.active,
-                batch=8 if self.args.sampler == "physics" else 1,
+                config=bayes.SamplingConfig(
+                    episodes=self.args.episodes,
+                    depth=self.args.depth,
+                    tie=self.args.tie,
+                    active=self.args.active,
+                    batch=8 if self.args.sampler == "physics" else 1,
+                ),
             )
         with self.state.lock:
             self.state.sampling = res

@@ -42,9 +42,9 @@ and ends at a collision, after the last action, or when the state leaves S_I.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal, NamedTuple, Protocol
+from typing import Literal, NamedTuple, Protocol
 
 import numpy as np
 
@@ -340,6 +340,27 @@ def choose_active(counts: DirichletCounts, rng: np.random.Generator) -> int:
     return int(best[rng.integers(best.size)]) if best.size > 1 else int(best[0])
 
 
+@dataclass(frozen=True)
+class SamplingConfig:
+    """How Bayes-adaptive sampling draws its episodes (the thesis's 3.2 and this code's options).
+
+    ``episodes`` in all, each of ``depth`` learner actions; L∞ measured every ``every`` episodes;
+    ``tie`` pools cells (:data:`TIES`); ``prior`` the Dirichlet prior (collision, none) per cell;
+    ``active`` starts each episode at the cell of largest posterior variance; ``batch`` episodes
+    at a time for a sampler that runs them in parallel."""
+
+    episodes: int = 1000
+    depth: int = 3
+    every: int = 100
+    tie: Tie = "none"
+    prior: tuple[float, float] = (1.0, 1.0)
+    active: bool = False
+    batch: int = 1
+
+
+DEFAULT_SAMPLING = SamplingConfig()
+
+
 def run_sampling(
     space: InteractionSpace,
     sampler: Sampler,
@@ -347,16 +368,10 @@ def run_sampling(
     rng: np.random.Generator,
     *,
     true_collision: np.ndarray | float,
-    episodes: int = 1000,
-    depth: int = 3,
-    every: int = 100,
-    tie: Tie = "none",
-    prior: Sequence[float] = (1.0, 1.0),
-    active: bool = False,
+    config: SamplingConfig = DEFAULT_SAMPLING,
     factor: np.ndarray | None = None,
-    batch: int = 1,
 ) -> SamplingResult:
-    """Bayes-adaptive sampling: each episode starts at a uniformly drawn S_I state with ``depth``
+    """Bayes-adaptive sampling: each episode starts at a uniformly drawn S_I state with ``config.depth``
     learner actions drawn uniformly from A_I (``active``: the start state and first action are
     the cell of largest posterior variance, :func:`choose_active`); every step updates the
     counts; L∞ (and, with ``factor``, L∞ over S′) is measured every ``every`` episodes.
@@ -364,8 +379,10 @@ def run_sampling(
     ``batch`` > 1 with a sampler that has ``sample_batch(episodes, expert_policy, rng)`` (the
     physics sampler: one query in flight per sandbox worker) draws that many episodes at once
     and counts them in order; active choices within a batch see the posterior at its start."""
+    cfg = config
+    episodes, depth, every, active, batch = cfg.episodes, cfg.depth, cfg.every, cfg.active, cfg.batch
     t0 = time.perf_counter()
-    counts = DirichletCounts(space, tie=tie, prior=prior, expert_policy=expert_policy)
+    counts = DirichletCounts(space, tie=cfg.tie, prior=cfg.prior, expert_policy=expert_policy)
     pol = np.asarray(expert_policy, dtype=np.int64)
     acts = np.asarray(space.actions, dtype=np.int64)
     marks: list[int] = []
@@ -399,73 +416,6 @@ def run_sampling(
     return SamplingResult(marks, errs, errs_s, counts, counts.transitions, time.perf_counter() - t0)
 
 
-SamplerFactory = Callable[[int], Sampler]
-"""``factory(seed) -> Sampler``: a fresh sampler for one seed of a table (e.g. a physics client)."""
-
-
-@dataclass(frozen=True)
-class TableColumn:
-    """Mean (over seeds) L∞ at ``episodes``; per-seed rows in ``per_seed[seed][i]``."""
-
-    name: str
-    episodes: list[int]
-    linf_mean: list[float]
-    linf_next_state_mean: list[float]
-    per_seed: list[list[float]]
-    transitions_mean: float
-    wall_s: float
-
-
-def linf_table(
-    name: str,
-    factory: SamplerFactory,
-    space: InteractionSpace,
-    expert_policy: np.ndarray,
-    true_collision: np.ndarray | float,
-    *,
-    seeds: Sequence[int] = (0, 1, 2, 3, 4),
-    episodes: int = 1000,
-    every: int = 100,
-    depth: int = 3,
-    tie: Tie = "none",
-    prior: Sequence[float] = (1.0, 1.0),
-    active: bool = False,
-    factor: np.ndarray | None = None,
-    batch: int = 1,
-) -> TableColumn:
-    """One column of table 4.2: :func:`run_sampling` for each seed (``np.random.default_rng(seed)``
-    and ``factory(seed)``), averaged."""
-    t0 = time.perf_counter()
-    runs = [
-        run_sampling(
-            space,
-            factory(seed),
-            expert_policy,
-            np.random.default_rng(seed),
-            true_collision=true_collision,
-            episodes=episodes,
-            depth=depth,
-            every=every,
-            tie=tie,
-            prior=prior,
-            active=active,
-            factor=factor,
-            batch=batch,
-        )
-        for seed in seeds
-    ]
-    per_seed = [r.linf for r in runs]
-    return TableColumn(
-        name=name,
-        episodes=runs[0].episodes,
-        linf_mean=np.mean(per_seed, axis=0).tolist(),
-        linf_next_state_mean=np.mean([r.linf_next_state for r in runs], axis=0).tolist(),
-        per_seed=per_seed,
-        transitions_mean=float(np.mean([r.transitions for r in runs])),
-        wall_s=time.perf_counter() - t0,
-    )
-
-
 def collision_table(
     counts: DirichletCounts,
     params: task.TaskParams | None = None,
@@ -490,56 +440,4 @@ def collision_table(
             # With the arm extended a goto does nothing (the designer model): it is a noop with
             # the arm over the table, and risks what a noop risks - not a collision-free wait.
             out[j, gotos] = mean[i, noop]
-    return out
-
-
-def linf_columns(
-    name: str,
-    factory: SamplerFactory,
-    true_collision: np.ndarray | float,
-    *,
-    expert_policy: np.ndarray,
-    space: InteractionSpace | None = None,
-    seeds: Sequence[int] = (0, 1, 2, 3, 4),
-    episodes: int = 1000,
-    every: int = 100,
-    depth: int = 3,
-    ties: Sequence[Tie] = TIES,
-    batch: int = 1,
-) -> dict[str, Any]:
-    """``{tie: {"linf_mean", "linf_active_mean", "linf_next_state_mean", "linf_active_next_state_mean",
-    "linf_final_per_seed", "linf_active_final_per_seed", "transitions_mean", "wall_s"}}`` for one sampler."""
-    space = InteractionSpace() if space is None else space
-    factor = no_collision_factor(space, expert_policy)
-    out: dict[str, Any] = {}
-    for tie in ties:
-        cols = {
-            active: linf_table(
-                f"{name}/{tie}/{'active' if active else 'random'}",
-                factory,
-                space,
-                expert_policy,
-                true_collision,
-                seeds=seeds,
-                episodes=episodes,
-                every=every,
-                depth=depth,
-                tie=tie,
-                active=active,
-                factor=factor,
-                batch=batch,
-            )
-            for active in (False, True)
-        }
-        out[tie] = {
-            "episodes": cols[False].episodes,
-            "linf_mean": cols[False].linf_mean,
-            "linf_active_mean": cols[True].linf_mean,
-            "linf_next_state_mean": cols[False].linf_next_state_mean,
-            "linf_active_next_state_mean": cols[True].linf_next_state_mean,
-            "linf_final_per_seed": [row[-1] for row in cols[False].per_seed],
-            "linf_active_final_per_seed": [row[-1] for row in cols[True].per_seed],
-            "transitions_mean": cols[False].transitions_mean,
-            "wall_s": cols[False].wall_s + cols[True].wall_s,
-        }
     return out

@@ -236,18 +236,33 @@ def _prefer_idle(mdp: MDP, best: solve.VIResult) -> np.ndarray:
     return np.where(tied, mdp.idle_action, best.policy).astype(np.int64)
 
 
+@dataclass(frozen=True)
+class FitConfig:
+    """The MaxEnt objective's regulariser and L-BFGS-B's stopping rules (:func:`maxent_irl`).
+
+    ``l2`` weighs |theta|^2 (keeps the weights of never-demonstrated features finite);
+    the optimiser stops at projected gradient ``<= gtol``, a relative reduction of the
+    objective ``<= ftol`` or ``max_iter`` iterations; ``soft_tol`` ends the soft-value
+    backward pass."""
+
+    l2: float = 1e-3
+    gtol: float = 1e-6
+    ftol: float = 1e-13
+    max_iter: int = 200
+    soft_tol: float = 1e-10
+
+
+DEFAULT_FIT = FitConfig()
+
+
 def maxent_irl(
     mdp: MDP,
     trajectories: Sequence[Sequence[tuple[object, object]]],
     *,
     truncated: bool | Sequence[bool] = False,
-    l2: float = 1e-3,
     theta0: np.ndarray | None = None,
-    gtol: float = 1e-6,
-    ftol: float = 1e-13,
-    max_iter: int = 200,
-    soft_tol: float = 1e-10,
     committee: posterior.Committee | None = None,
+    fit: FitConfig = DEFAULT_FIT,
 ) -> IRLResult:
     """MaxEnt IRL on ``mdp`` from ``trajectories`` (lists of (state_index, action_index)).
 
@@ -258,12 +273,12 @@ def maxent_irl(
     kept in ``maxent_weights`` / ``maxent_policy``.
 
     ``truncated`` marks demonstrations that are prefixes of longer ones (one flag for
-    all, or one per trajectory; module docstring). ``l2`` is the L2 weight on theta
+    all, or one per trajectory; module docstring). ``fit.l2`` is the L2 weight on theta
     (keeps the weights of never-demonstrated features, e.g. wrong-bin drops,
     finite); ``mdp.weight_bounds`` constrain the weights; ``theta0`` defaults to
     zeros (clipped into the bounds); L-BFGS-B stops at projected gradient
-    ``<= gtol``, a relative reduction of the objective ``<= ftol`` or ``max_iter``
-    iterations. ``ftol`` is far below scipy's default (2.2e-9): the objective is
+    ``<= fit.gtol``, a relative reduction of the objective ``<= fit.ftol`` or
+    ``fit.max_iter`` iterations. ``ftol`` is far below scipy's default (2.2e-9): the objective is
     flat along the weights' scale (sort weights reach the hundreds), and the
     default stopped some recorded episodes early, at a reward-to-penalty ratio
     that drops a red debris at the table. Raises :class:`TrajectoryError` for a
@@ -272,7 +287,7 @@ def maxent_irl(
     t0 = time.perf_counter()
     trajs = validate_trajectories(mdp, trajectories)
     flags = [truncated] * len(trajs) if isinstance(truncated, bool) else truncated
-    obj = Objective(mdp, empirical_statistics(mdp, trajs, flags), l2=l2, tol=soft_tol)
+    obj = Objective(mdp, empirical_statistics(mdp, trajs, flags), l2=fit.l2, tol=fit.soft_tol)
     bounds = list(mdp.weight_bounds) or None
     x0 = np.zeros(mdp.n_features) if theta0 is None else np.asarray(theta0, dtype=float)
     if bounds is not None:
@@ -280,7 +295,12 @@ def maxent_irl(
         hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
         x0 = np.clip(x0, lo, hi)
     opt = so.minimize(
-        obj, x0, jac=True, method="L-BFGS-B", bounds=bounds, options={"gtol": gtol, "ftol": ftol, "maxiter": max_iter}
+        obj,
+        x0,
+        jac=True,
+        method="L-BFGS-B",
+        bounds=bounds,
+        options={"gtol": fit.gtol, "ftol": fit.ftol, "maxiter": fit.max_iter},
     )
     theta = np.asarray(opt.x, dtype=float)
     soft = obj.soft(theta)

@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,7 +37,7 @@ from ..recorder.reader import metadata
 from . import export
 from .irl import TrajectoryError
 from .mdp import MDP, debris_mdp, pack_trajectories
-from .pipeline import learn_reward
+from .pipeline import RewardReport, learn_reward
 from .recording import trajectories_from_recording
 
 
@@ -114,9 +115,7 @@ def from_recording(args: argparse.Namespace) -> Source:
         except ValueError as e:
             raise UsageError(str(e)) from None
     ends = {ep: rec.ends[ep] for ep in rec.episodes}
-    return Source(
-        dataclasses.replace(mdp, true_weights=None), rec.episodes, ends, truth, "recording", rec.truncated
-    )
+    return Source(dataclasses.replace(mdp, true_weights=None), rec.episodes, ends, truth, "recording", rec.truncated)
 
 
 def from_npz(args: argparse.Namespace) -> Source:
@@ -134,23 +133,29 @@ def from_npz(args: argparse.Namespace) -> Source:
     return Source(dataclasses.replace(mdp, true_weights=None), episodes, ends, d.true_weights, "file", kind="npz")
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.max_debris < 0:
-        raise UsageError("--max-debris must be >= 0")
-    given = None
-    if args.true_weights is not None:
-        try:
-            given = parse_weights(args.true_weights, what="--true-weights")
-        except ValueError as e:
-            raise UsageError(str(e)) from None
-    src = from_npz(args) if args.recording.suffix == ".npz" else from_recording(args)
+def _given_weights(args: argparse.Namespace) -> tuple[float, ...] | None:
+    """``--true-weights``, checked before any file is read."""
+    if args.true_weights is None:
+        return None
+    try:
+        return parse_weights(args.true_weights, what="--true-weights")
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+def _truth(given: Sequence[float] | None, src: Source) -> tuple[Sequence[float] | None, str]:
+    """The weights to score against and where they come from: the argument, the file, or none."""
     truth, truth_from = (given, "argument") if given is not None else (src.truth, src.truth_from)
     if truth is None:
         truth_from = "none"
     if len(truth or ()) not in (0, src.mdp.n_features):
         raise UsageError(f"the true weights have {len(truth or ())} entries; the MDP has {src.mdp.n_features} features")
+    return truth, truth_from
+
+
+def _learn(args: argparse.Namespace, src: Source, truth: Sequence[float] | None) -> tuple[RewardReport, dict[int, Any]]:
+    """The reward from every episode together, and (``--per-episode``) each episode's figures."""
     mdp, trajs = src.mdp, list(src.episodes.values())
-    names = list(mdp.feature_names or FEATURES)
     try:
         ends = [src.ends[e] for e in src.episodes]
         rep = learn_reward(
@@ -170,37 +175,23 @@ def run(args: argparse.Namespace) -> int:
                 per[ep] = {"policy_divergence_pct": _num(r.divergence_pct), "ile": _num(r.ile), "wall_s": r.wall_s}
     except (TrajectoryError, ValueError) as e:
         raise UsageError(f"{args.recording}: {e}") from None
-    if args.save_trajectories is not None:
-        np.savez_compressed(args.save_trajectories, **pack_trajectories(trajs))  # type: ignore[arg-type]
-    out = {
-        "recording": str(args.recording),
-        "source": src.kind,
-        "episodes": sorted(src.episodes),
-        "steps": rep.n_steps,
-        "truncated_trajectories": rep.n_truncated,
-        "truncated": src.truncated,
-        "features": names,
-        "weights": [float(w) for w in rep.weights],
-        "truth": truth_from,
-        "true_weights": None if truth is None else list(truth),
-        "policy_divergence_pct": _num(rep.divergence_pct),
-        "policy_divergence_visited_pct": _num(rep.divergence_visited_pct),
-        "strict_divergence_pct": _num(rep.strict_divergence_pct),
-        "ile": _num(rep.ile),
-        "wall_s": rep.wall_s,
-        "iterations": rep.iterations,
-        "converged": rep.converged,
-    }
-    if per:
-        out["per_episode"] = per
-    if args.json:
-        print(json.dumps(out))
-        return 0
+    return rep, per
+
+
+def _print_text(
+    args: argparse.Namespace,
+    src: Source,
+    rep: RewardReport,
+    truth: Sequence[float] | None,
+    truth_from: str,
+    per: dict[int, Any],
+) -> None:
     note = " (recording truncated: read up to the last complete record)" if src.truncated else ""
     what = "expert episode(s)" if src.kind == "recording" else "trajectory(ies)"
     print(f"{args.recording}: {len(src.episodes)} {what}, {rep.n_steps} steps{note}")
     if rep.n_truncated:
         print(f"  {rep.n_truncated} trajectory(ies) end before the task is done: learned from as prefixes")
+    names = list(src.mdp.feature_names or FEATURES)
     width = max(len(f) for f in names)
     for f, w in zip(names, rep.weights, strict=True):
         print(f"  {f:<{width}}  {w:+.4f}")
@@ -219,4 +210,41 @@ def run(args: argparse.Namespace) -> int:
     print(f"  wall time          {rep.wall_s:.3f} s ({rep.iterations} L-BFGS iterations)")
     for ep, d in per.items():
         print(f"  episode {ep}: divergence {d['policy_divergence_pct']} %, ILE {d['ile']}")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.max_debris < 0:
+        raise UsageError("--max-debris must be >= 0")
+    given = _given_weights(args)
+    src = from_npz(args) if args.recording.suffix == ".npz" else from_recording(args)
+    truth, truth_from = _truth(given, src)
+    rep, per = _learn(args, src, truth)
+    if args.save_trajectories is not None:
+        trajs = list(src.episodes.values())
+        np.savez_compressed(args.save_trajectories, **pack_trajectories(trajs))  # type: ignore[arg-type]
+    out = {
+        "recording": str(args.recording),
+        "source": src.kind,
+        "episodes": sorted(src.episodes),
+        "steps": rep.n_steps,
+        "truncated_trajectories": rep.n_truncated,
+        "truncated": src.truncated,
+        "features": list(src.mdp.feature_names or FEATURES),
+        "weights": [float(w) for w in rep.weights],
+        "truth": truth_from,
+        "true_weights": None if truth is None else list(truth),
+        "policy_divergence_pct": _num(rep.divergence_pct),
+        "policy_divergence_visited_pct": _num(rep.divergence_visited_pct),
+        "strict_divergence_pct": _num(rep.strict_divergence_pct),
+        "ile": _num(rep.ile),
+        "wall_s": rep.wall_s,
+        "iterations": rep.iterations,
+        "converged": rep.converged,
+    }
+    if per:
+        out["per_episode"] = per
+    if args.json:
+        print(json.dumps(out))
+    else:
+        _print_text(args, src, rep, truth, truth_from, per)
     return 0

@@ -67,7 +67,6 @@ def learn_reward(
     ends: Sequence[str] | None = None,
     max_debris: int = 0,
     true_weights: Sequence[float] | np.ndarray | None = None,
-    l2: float = 1e-3,
     truncation: Literal["prefix", "stopped"] = "prefix",
     vote: bool = True,
     committee: posterior.Committee | None = None,
@@ -98,9 +97,7 @@ def learn_reward(
     pairs = [cut_with_end(mdp, t, e, max_debris) for t, e in zip(trajectories, given, strict=True)]
     trajs = [t for t, _ in pairs]
     cut = [truncation == "prefix" and is_prefix(e) for _, e in pairs]
-    res = maxent_irl(
-        mdp, trajs, truncated=cut, l2=l2, committee=(committee or posterior.committee_for(mdp)) if vote else None
-    )
+    res = maxent_irl(mdp, trajs, truncated=cut, committee=(committee or posterior.committee_for(mdp)) if vote else None)
     n_steps = sum(len(t) for t in trajs)
     w = true_weights if true_weights is not None else mdp.true_weights
     if w is None:
@@ -132,6 +129,10 @@ def default_tie(sampler: str) -> bayes.Tie:
     return "all" if sampler == "abstract" else "expert_action"
 
 
+LEARNER_SAMPLING = bayes.SamplingConfig(tie="action")
+"""The learner's default: counts pooled per learner action."""
+
+
 def learn_interactions(
     sampler: bayes.Sampler,
     expert_policy: np.ndarray,
@@ -139,28 +140,13 @@ def learn_interactions(
     seed: int,
     true_collision: np.ndarray | float,
     params: task.TaskParams = task.DEFAULT_PARAMS,
-    episodes: int = 1000,
-    depth: int = 3,
-    tie: bayes.Tie = "action",
-    active: bool = False,
-    prior: Sequence[float] = (1.0, 1.0),
-    batch: int = 1,
+    config: bayes.SamplingConfig = LEARNER_SAMPLING,
 ) -> bayes.SamplingResult:
-    """Bayes-adaptive counts over S_I x A_I from ``episodes`` sampled episodes (seeded);
-    ``batch`` episodes at a time for samplers that run them in parallel."""
+    """Bayes-adaptive counts over S_I x A_I from ``config.episodes`` sampled episodes (seeded);
+    ``config.batch`` episodes at a time for samplers that run them in parallel."""
     space = bayes.InteractionSpace(params)
     return bayes.run_sampling(
-        space,
-        sampler,
-        expert_policy,
-        np.random.default_rng(seed),
-        true_collision=true_collision,
-        episodes=episodes,
-        depth=depth,
-        tie=tie,
-        active=active,
-        prior=prior,
-        batch=batch,
+        space, sampler, expert_policy, np.random.default_rng(seed), true_collision=true_collision, config=config
     )
 
 

@@ -47,6 +47,33 @@ def _iter_records(path: Path, topics: set[str]) -> tuple[list[tuple[int, str, by
     return out, bool(infos) and infos[0].truncated
 
 
+def _watch(
+    watcher: Watcher, records: list[tuple[int, str, bytes]], k_state: str, k_world: str
+) -> tuple[set[int], bool, int]:
+    """Feed the recorded world, states and phases to ``watcher`` in time order, as the live
+    observer gets them; the expert phases' episodes, whether any phase was recorded, and the
+    count of payloads that did not decode."""
+    expert_episodes: set[int] = set()
+    saw_phases = False
+    malformed = 0
+    for _t, topic, payload in records:
+        try:
+            if topic == k_world:
+                watcher.on_world(decode(payload, m.World, key=topic)[1])
+            elif topic == k_state:
+                watcher.on_state(decode(payload, m.RobotState, key=topic)[1])
+            else:
+                ph = decode(payload, m.RunPhase, key=topic)[1]
+                saw_phases = True
+                if ph.phase == "expert" and ph.status == "started":
+                    expert_episodes.add(ph.episode)
+                elif ph.phase == "expert" and ph.status == "done":
+                    watcher.finish()  # as the live observer does when the phase ends
+        except ProtocolError:
+            malformed += 1
+    return expert_episodes, saw_phases, malformed
+
+
 def trajectories_from_recording(
     path: str | Path,
     *,
@@ -72,24 +99,7 @@ def trajectories_from_recording(
         )
     except ValueError as e:
         raise UsageError(str(e)) from None
-    expert_episodes: set[int] = set()
-    saw_phases = False
-    malformed = 0
-    for _t, topic, payload in records:
-        try:
-            if topic == k_world:
-                watcher.on_world(decode(payload, m.World, key=topic)[1])
-            elif topic == k_state:
-                watcher.on_state(decode(payload, m.RobotState, key=topic)[1])
-            else:
-                ph = decode(payload, m.RunPhase, key=topic)[1]
-                saw_phases = True
-                if ph.phase == "expert" and ph.status == "started":
-                    expert_episodes.add(ph.episode)
-                elif ph.phase == "expert" and ph.status == "done":
-                    watcher.finish()  # as the live observer does when the phase ends
-        except ProtocolError:
-            malformed += 1
+    expert_episodes, saw_phases, malformed = _watch(watcher, records, k_state, k_world)
     episodes: dict[int, list[tuple[int, int]]] = {}
     ends: dict[int, str] = {}
     for number, ep in sorted(watcher.episodes.items()):
