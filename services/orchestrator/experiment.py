@@ -627,7 +627,7 @@ def table_4_2(cfg: RunConfig) -> dict[str, Any]:
         expert_policy=pol,
         space=space,
         seeds=seeds,
-        episodes=max(cfg.episodes, 100),
+        config=bayes.SamplingConfig(episodes=max(cfg.episodes, 100)),
         ties=(cfg.tie,),  # type: ignore[arg-type]
     )[cfg.tie]
     return {
