@@ -20,6 +20,7 @@ BENCHES = {
         "Bayes-adaptive sampling: L∞ every 100 episodes; episodes/s, 1 vs 2 workers",
     ),
     "repro": ("services.bench.repro", "same seed, same run: two launches (one beside a CPU hog) and a trial alone"),
+    "view": ("services.bench.view", "the live Foxglove view's cost: RTF of the same episodes with and without it"),
 }
 
 

@@ -21,6 +21,7 @@ from protocols.service import EXIT_OK, UsageError
 
 from ..recorder.reader import iter_merged, metadata, recording_files
 from .scene import Scene
+from .sdk import Bridge
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -67,6 +68,53 @@ def _logs_folder(args: argparse.Namespace) -> Path | None:
     return guess if guess.is_dir() else None
 
 
+def _check(files: list[Path], out: Path, png: Path | None) -> list[tuple[str, dict[str, str]]]:
+    """Refuse what cannot be written, before anything is; the first file's run metadata."""
+    if out.exists() and any(f.resolve() == out.resolve() for f in files):
+        raise UsageError(f"-o {out}: is one of the inputs")
+    if not out.parent.is_dir():
+        raise UsageError(f"-o {out}: folder {out.parent} does not exist")
+    if png is not None and not png.parent.is_dir():
+        raise UsageError(f"--png {png}: folder {png.parent} does not exist")
+    # each file's head: a file that is not MCAP fails here, one line
+    records = [
+        (name, meta) for name in ("apprentice.run", "apprentice.recording") if (meta := metadata(files[0], name))
+    ]
+    for f in files[1:]:
+        metadata(f, "apprentice.recording")
+    return records
+
+
+class _Pick:
+    """The scene ``--png`` draws: the first at or after ``at_s`` from the start, or the last."""
+
+    def __init__(self, at_s: float) -> None:
+        self.at_s, self.start_ns = at_s, -1
+        self.scene: Scene | None = None
+
+    def __call__(self, scene: Scene, log_ns: int) -> None:
+        if self.at_s < 0 or (self.scene is None and log_ns - self.start_ns >= self.at_s * 1e9):
+            self.scene = scene
+
+
+def _stream(bridge: Bridge, files: list[Path], logs: Path | None, pick: _Pick) -> None:
+    """Every message of ``files`` in receive order through ``bridge``, the log lines between."""
+    from .logs import LogLine, read_logs
+
+    pending: list[LogLine] = []
+    i = 0
+    for _, msg in iter_merged(files):
+        if pick.start_ns < 0:
+            pick.start_ns = msg.log_time
+            pending = read_logs(logs, msg.log_time) if logs is not None else []
+        while i < len(pending) and pending[i].stamp_ns <= msg.log_time:
+            bridge.log_line(pending[i].stamp_ns, pending[i].level, pending[i].name, pending[i].text)
+            i += 1
+        bridge.payload(msg.key, msg.data, msg.log_time)
+    for ln in pending[i:]:
+        bridge.log_line(ln.stamp_ns, ln.level, ln.name, ln.text)
+
+
 def export(
     inputs: list[str],
     out: Path,
@@ -78,62 +126,28 @@ def export(
     """Write ``out`` from the recordings ``inputs``; returns what was written."""
     import foxglove
 
-    from .logs import read_logs
-    from .sdk import Bridge
-
     files = recording_files(inputs)
-    if any(f.resolve() == out.resolve() for f in files if out.exists()):
-        raise UsageError(f"-o {out}: is one of the inputs")
-    if not out.parent.is_dir():
-        raise UsageError(f"-o {out}: folder {out.parent} does not exist")
-    if png is not None and not png.parent.is_dir():
-        raise UsageError(f"--png {png}: folder {png.parent} does not exist")
-    # each file's head, before anything is written: a file that is not MCAP fails here, one line
-    records = [
-        (name, meta) for name in ("apprentice.run", "apprentice.recording") if (meta := metadata(files[0], name))
-    ]
-    for f in files[1:]:
-        metadata(f, "apprentice.recording")
+    records = _check(files, out, png)
     ctx = foxglove.Context()
-    chosen: list[tuple[Scene, int]] = []
-    start_ns = -1
-
-    def on_scene(scene: Scene, log_ns: int) -> None:
-        if png_at_s < 0 or (not chosen and log_ns - start_ns >= png_at_s * 1e9):
-            chosen[:] = [(scene, log_ns)]
-
+    pick = _Pick(png_at_s)
     with foxglove.open_mcap(out, allow_overwrite=True, context=ctx) as writer:
-        bridge = Bridge(ctx, on_scene=on_scene if png is not None else None)
-        streams = iter_merged(files)
-        pending_logs: list[Any] = []
-        log_i = 0
-        for _, msg in streams:
-            if start_ns < 0:
-                start_ns = msg.log_time
-                if logs is not None:
-                    pending_logs = read_logs(logs, start_ns)
-            while log_i < len(pending_logs) and pending_logs[log_i].stamp_ns <= msg.log_time:
-                ln = pending_logs[log_i]
-                bridge.log_line(ln.stamp_ns, ln.level, ln.name, ln.text)
-                log_i += 1
-            bridge.payload(msg.key, msg.data, msg.log_time)
-        for ln in pending_logs[log_i:]:
-            bridge.log_line(ln.stamp_ns, ln.level, ln.name, ln.text)
+        bridge = Bridge(ctx, on_scene=pick if png is not None else None)
+        _stream(bridge, files, logs, pick)
         for name, meta in records:  # the run's own metadata, as the recorder wrote it
             writer.write_metadata(name, meta)
         writer.write_metadata("apprentice.export", {"inputs": json.dumps([str(f) for f in files])})
     if png is not None:
-        if not chosen:
+        if pick.scene is None:
             raise UsageError(f"--png {png}: the recording has no clock tick, so there is no scene to draw")
         from .render import render_png
 
-        render_png(chosen[0][0], png)
+        render_png(pick.scene, png)
     c = bridge.counts
     return {
         "out": str(out),
         "inputs": [str(f) for f in files],
         "messages": c.messages,
-        "json_channels": len(bridge._json),
+        "json_channels": c.channels,
         "scenes": c.scenes,
         "log_lines": c.logs,
         "inferences": c.inferences,

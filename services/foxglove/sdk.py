@@ -212,6 +212,7 @@ class Counts:
     """What a bridge has sent and what it could not read."""
 
     messages: int = 0
+    channels: int = 0
     scenes: int = 0
     logs: int = 0
     inferences: int = 0
@@ -264,6 +265,7 @@ class Bridge:
             meta = {"schema_version": str(spec.version), "source": "apprentice msgpack, as JSON"}
             ch = foxglove.Channel(key, schema=schema, message_encoding="json", context=self.context, metadata=meta)
             self._json[(key, spec.schema, spec.version)] = ch
+            self.counts.channels += 1
         return ch
 
     def payload(self, key: str, payload: bytes, log_ns: int) -> None:

@@ -1,0 +1,218 @@
+"""``apprentice bench view``: what the live Foxglove view costs a run's RTF.
+
+One stack - sim_host (lockstep), the expert's controller and the recorder (nice 10, as in a
+run), each its own process on a hub of this benchmark's own - runs the expert's episode of the
+same seeds twice each, interleaved: once alone, once with ``apprentice view`` beside it and a
+Foxglove WebSocket client subscribed to its top view and to the robots' state (what a person
+watching the run has open). RTF is sim time over wall time between the episode's first and last
+clock tick, as this process receives them; ``rtf_ratio_with_view`` is the total RTF with the
+viewer over that without (issue 13's target: >= 0.9). Interleaving puts the machine's other
+load on both sides alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import struct
+import subprocess
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from protocols.codec import Header
+from protocols.messages import Clock, ControlRequest, ResetReply, ResetRequest, RobotStart, SimStatus
+from protocols.node import Node
+from protocols.service import UsageError
+from protocols.session import Settings
+from services import procs
+
+from .common import emit
+
+SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--pairs", type=int, default=3, help="episodes per side, seeds SEED.. (default 3)")
+    p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--n-debris", type=int, default=4, help="debris per episode (default 4)")
+    p.add_argument("--port", type=int, default=18765, help="the viewer's WebSocket port (default 18765)")
+    p.add_argument("--hub", default="tcp/127.0.0.1:7477", help="endpoint the benchmark's services meet at")
+    p.add_argument(
+        "--no-client", dest="client", action="store_false", help="run the viewer with no WebSocket client connected"
+    )
+
+
+class _Client(threading.Thread):
+    """A Foxglove WebSocket client: subscribes to /scene and the robots' state, counts frames."""
+
+    def __init__(self, port: int, topics: tuple[str, ...]) -> None:
+        super().__init__(name="bench-client", daemon=True)
+        self.port, self.topics = port, topics
+        self.frames = 0
+        self.done = threading.Event()
+        self.error = ""
+
+    def run(self) -> None:
+        try:
+            from websockets.sync.client import connect
+        except ImportError:
+            self.error = "websockets is not installed (pip install -e '.[dev]')"
+            return
+        try:
+            with connect(f"ws://127.0.0.1:{self.port}", subprotocols=SUBPROTOCOLS, open_timeout=10) as ws:  # type: ignore[arg-type]
+                subscribed: set[int] = set()
+                while not self.done.is_set():
+                    try:
+                        frame = ws.recv(timeout=0.5)
+                    except TimeoutError:
+                        continue
+                    if isinstance(frame, str):
+                        msg = json.loads(frame)
+                        if msg.get("op") == "advertise":
+                            subs = [
+                                {"id": c["id"], "channelId": c["id"]}
+                                for c in msg["channels"]
+                                if c["topic"] in self.topics and c["id"] not in subscribed
+                            ]
+                            subscribed |= {s["id"] for s in subs}
+                            if subs:
+                                ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    elif struct.unpack_from("<B", frame)[0] == 1:
+                        self.frames += 1
+        except Exception as e:
+            self.error = f"{type(e).__name__}: {e}"
+
+
+def _episode(node: Node, seed: int, n_debris: int, clocks: list[tuple[int, float, int]]) -> tuple[float, float]:
+    """Run one expert episode; (sim s, wall s) between its first and last clock tick."""
+    k = node.keys
+    reset = ResetRequest(seed=seed, n_debris=n_debris, robots=(RobotStart(name="expert", lane=3, row=6),))
+    rep = node.query_one(k.reset, reset, ResetReply, timeout=30)
+    if not rep.ok:
+        raise UsageError(f"reset failed: {rep.detail}")
+    clocks.clear()
+    status = node.query_one(k.control, ControlRequest(command="start", settle=1.0, until=600.0), SimStatus, timeout=10)
+    if not status.ok:
+        raise UsageError(f"start failed: {status.detail}")
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline:
+        time.sleep(0.1)
+        st = node.query_one(k.control, ControlRequest(command="status"), SimStatus, timeout=10)
+        if not st.running and st.episode == rep.episode:
+            break
+    mine = [c for c in clocks if c[2] == rep.episode]
+    if len(mine) < 2:
+        raise UsageError(f"episode {rep.episode}: the sim published {len(mine)} clock ticks")
+    return mine[-1][1] - mine[0][1], (mine[-1][0] - mine[0][0]) / 1e9
+
+
+class _Stack:
+    """The benchmark's processes on its own hub and namespace; each is ended by :meth:`close`."""
+
+    def __init__(self, hub: str) -> None:
+        self.ns = f"benchview{os.getpid()}"
+        try:
+            self.node = Node("bench_view", Settings(namespace=self.ns, connect=(), listen=(hub,)))
+        except Exception as e:
+            raise UsageError(f"--hub {hub}: cannot listen there ({e})") from None
+        root = str(Path(__file__).resolve().parents[2])
+        self.env = {"APPRENTICE_CONNECT": hub, "APPRENTICE_NS": self.ns, "PYTHONPATH": root}
+        self.tmp = Path(tempfile.mkdtemp(prefix="bench_view_"))
+        self.started: list[subprocess.Popen[bytes]] = []
+        self.clocks: list[tuple[int, float, int]] = []
+        self.node.subscribe(self.node.keys.clock, Clock, self._on_clock)
+
+    def _on_clock(self, _k: str, _h: Header, c: Clock) -> None:
+        self.clocks.append((time.time_ns(), c.sim_time, c.episode))
+
+    def start(self, name: str, argv: list[str], nice: int = 0) -> subprocess.Popen[bytes]:
+        with open(self.tmp / f"{name}.log", "ab") as out:
+            p = procs.spawn(argv, env=self.env, stdout=out, stderr=subprocess.STDOUT, nice=nice)
+        self.started.append(p)
+        return p
+
+    def stop(self, p: subprocess.Popen[bytes]) -> None:
+        procs.stop(p)
+        self.started.remove(p)
+
+    def wait_alive(self, key: str, what: str, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while not self.node.alive(key, timeout=0.5):
+            if time.monotonic() > deadline:
+                raise UsageError(f"{what} did not come up; logs in {self.tmp}")
+
+    def close(self) -> None:
+        for p in reversed(self.started):
+            procs.stop(p)
+        self.node.close()
+
+
+def _measure(stack: _Stack, args: argparse.Namespace, seed: int, with_view: bool) -> dict[str, Any]:
+    """One episode of ``seed``, with or without the viewer (and its client)."""
+    k = stack.node.keys
+    viewer, client = None, None
+    if with_view:
+        viewer = stack.start("viewer", procs.python_module("services.foxglove", "--port", str(args.port)))
+        stack.wait_alive(k.alive_service("viewer"), "the viewer", 30)
+        if args.client:
+            client = _Client(args.port, ("/scene", k.robot_state("expert")))
+            client.start()
+            time.sleep(0.5)
+    try:
+        sim_s, wall_s = _episode(stack.node, seed, args.n_debris, stack.clocks)
+    finally:
+        if client is not None:
+            client.done.set()
+            client.join(timeout=5)
+        if viewer is not None:
+            stack.stop(viewer)
+    row: dict[str, Any] = {"seed": seed, "view": with_view, "sim_s": round(sim_s, 3), "wall_s": round(wall_s, 3)}
+    row["rtf"] = round(sim_s / wall_s, 2) if wall_s > 0 else 0.0
+    if client is not None:
+        row["client_frames"] = client.frames
+        if client.error:
+            row["client_error"] = client.error
+    return row
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.pairs < 1:
+        raise UsageError("--pairs must be >= 1")
+    stack = _Stack(args.hub)
+    rows: list[dict[str, Any]] = []
+    try:
+        stack.start("recorder", procs.python_module("services.recorder", "-o", str(stack.tmp / "rec.mcap")), nice=10)
+        stack.start("sim", procs.python_module("sim_host", "--robots", "expert", "--n-debris", str(args.n_debris)))
+        stack.start("expert", procs.python_module("robots.controller", "--robot", "expert", "--role", "expert"))
+        stack.wait_alive(stack.node.keys.alive_controller("expert"), "the expert's controller", 90)
+        for i in range(args.pairs):
+            for with_view in (False, True):
+                rows.append(_measure(stack, args, args.seed + i, with_view))
+    finally:
+        stack.close()
+
+    def total(view: bool) -> float:
+        sim = sum(r["sim_s"] for r in rows if r["view"] == view)
+        wall = sum(r["wall_s"] for r in rows if r["view"] == view)
+        return sim / wall if wall > 0 else 0.0
+
+    without, with_ = total(False), total(True)
+    res: dict[str, Any] = {
+        "rtf_without_view": round(without, 2),
+        "rtf_with_view": round(with_, 2),
+        "rtf_ratio_with_view": round(with_ / without, 3) if without > 0 else 0.0,
+        "target_ratio": 0.9,
+        "client": args.client,
+        "client_frames": sum(r.get("client_frames", 0) for r in rows),
+        "pairs": args.pairs,
+        "n_debris": args.n_debris,
+    }
+    if args.json:
+        res["episodes"] = rows
+    title = "live Foxglove view: the expert's episodes alone and beside apprentice view (target ratio >= 0.9)"
+    emit(res, as_json=args.json, title=title)
+    return 0
