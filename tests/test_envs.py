@@ -278,13 +278,24 @@ def test_policy_mode_plays_the_optimal_expert() -> None:
 
 
 def test_env_check_command_json(capsys: pytest.CaptureFixture[str]) -> None:
-    rc = cli.main(["env", "check", "--json", "--seconds", "0.2"])
+    """The whole command: the sim env's check_env runs against the stack it launches."""
+    rc = cli.main(["env", "check", "--json", "--seconds", "0.2", "--sim-steps", "10"])
     out = capsys.readouterr().out
     assert rc == 0
     fig = json.loads(out)
     for key in ("gymnasium_check_env", "parallel_api_test", "tabular_steps_per_s", "sim_env_check"):
         assert key in fig
     assert fig["gymnasium_check_env"] is True and fig["parallel_api_test"] is True
-    assert fig["sim_env_check"] is False and "not built yet" in fig["sim_env_note"]
+    assert fig["sim_env_check"] is True, (fig["errors"], fig["warnings"])
+    assert fig["sim_env_steps"] == 10 and fig["sim_env_steps_per_s"] > 0 and fig["sim_env_rtf"] > 0
     assert fig["tabular_steps_per_s"] > 10_000
     assert "gymnasium" in fig["versions"] and "cpus" in fig["machine"]
+
+
+def test_env_check_no_sim(capsys: pytest.CaptureFixture[str]) -> None:
+    rc = cli.main(["env", "check", "--json", "--seconds", "0.2", "--no-sim"])
+    fig = json.loads(capsys.readouterr().out)
+    assert rc == 0 and fig["ok"] is True
+    assert fig["sim_env_check"] is False and "--no-sim" in fig["sim_env_note"]
+    assert cli.main(["env", "check", "--sim-steps", "0"]) == 2
+    assert "--sim-steps" in capsys.readouterr().err

@@ -4,6 +4,9 @@
   registered as ``apprentice/Debris-v0``);
 * :class:`services.envs.team.TeamEnv` - the expert and the learner on the joint state space
   (``pettingzoo.ParallelEnv``), with the abstract collision model in S_I;
+* :class:`services.envs.sim_env.SimDebrisEnv` - the learner robot of the real stack (sim_host,
+  the controllers, the observer as processes over Zenoh), one MDP action per step
+  (``gymnasium.Env``, registered as ``apprentice/SimDebris-v0``);
 * :mod:`services.envs.check` - ``apprentice env check``: the libraries' API checkers and a speed test.
 
 Nothing else in the project imports gymnasium or pettingzoo; this package imports them only when
@@ -16,9 +19,10 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from .debris import DebrisEnv
+    from .sim_env import SimDebrisEnv
     from .team import TeamEnv
 
-__all__ = ["DebrisEnv", "TeamEnv"]
+__all__ = ["DebrisEnv", "SimDebrisEnv", "TeamEnv"]
 
 
 def __getattr__(name: str) -> Any:
@@ -26,6 +30,10 @@ def __getattr__(name: str) -> Any:
         from .debris import DebrisEnv
 
         return DebrisEnv
+    if name == "SimDebrisEnv":
+        from .sim_env import SimDebrisEnv
+
+        return SimDebrisEnv
     if name == "TeamEnv":
         from .team import TeamEnv
 

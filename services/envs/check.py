@@ -7,7 +7,13 @@
   :class:`services.envs.team.TeamEnv`, with ``expert="agent"`` and ``expert="policy"``;
 * ``tabular_steps_per_s``: DebrisEnv steps per second over ``--seconds`` of uniformly random
   actions, resets included;
-* ``sim_env_check``: false - the environment backed by the real stack is not built yet.
+* ``sim_env_check``: :func:`gymnasium.utils.env_checker.check_env` on
+  :class:`services.envs.sim_env.SimDebrisEnv` with the expert (2 debris), against the real
+  processes it launches (render checks skipped: each would launch another stack); then
+  ``sim_env_steps_per_s`` and ``sim_env_rtf`` (simulated s per wall s while stepping) over
+  ``--sim-steps`` uniformly random actions, reset at every episode's end, and ``sim_env_start_s``
+  (launch until ready) and ``sim_env_check_s``. ``--no-sim`` skips it (``sim_env_check`` false,
+  ``sim_env_note`` says so; ``ok`` then does not depend on it).
 
 A check passes when it raises nothing and warns nothing (the checkers report most departures from
 the API as warnings; they are listed under ``warnings``). Exit 0 when every check passes, 1 otherwise.
@@ -35,13 +41,25 @@ from protocols.service import EXIT_FAILED, EXIT_OK, UsageError
 if TYPE_CHECKING:
     from .team import ExpertMode
 
-SIM_ENV_NOTE = "not built yet: an environment backed by the real stack (sim_host and the robots) comes in another part"
+SIM_ENV_NOTE = "skipped (--no-sim)"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("what", choices=["check"], help="check: the API checkers and a speed test")
     p.add_argument("--json", action="store_true", help="print one JSON object (figures, machine, versions)")
     p.add_argument("--seconds", type=float, default=1.0, help="duration of the speed test (default 1 s)")
+    p.add_argument(
+        "--no-sim",
+        action="store_true",
+        help="skip sim_env_check, which launches sim_host, the controllers and the observer (about 10-20 s); "
+        "default: run it",
+    )
+    p.add_argument(
+        "--sim-steps",
+        type=int,
+        default=30,
+        help="random actions of the sim env's speed test, after its check (default 30)",
+    )
 
 
 def _run_check(fn: Callable[[], None]) -> tuple[bool, str | None, list[str]]:
@@ -82,6 +100,45 @@ def parallel_check(expert: ExpertMode) -> None:
         env.close()
 
 
+def sim_check(steps: int = 30, *, n_debris: int = 2, seed: int = 0) -> dict[str, float]:
+    """check_env on a SimDebrisEnv with the expert, then ``steps`` uniformly random actions
+    (module docstring); raises what check_env raises. Its figures: start_s, check_s, steps_per_s,
+    rtf, steps, episodes."""
+    from gymnasium.utils.env_checker import check_env
+
+    from .sim_env import SimDebrisEnv
+
+    t0 = time.perf_counter()
+    env = SimDebrisEnv(n_debris=n_debris)
+    try:
+        t1 = time.perf_counter()
+        check_env(env, skip_render_check=True)
+        t2 = time.perf_counter()
+        rng = np.random.default_rng(seed)
+        actions = rng.integers(0, 8, steps).tolist()
+        _, info = env.reset(seed=seed)
+        episodes, sim_s, wall = 0, 0.0, 0.0
+        for a in actions:
+            t = time.perf_counter()
+            _, _, terminated, truncated, nxt = env.step(a)
+            wall += time.perf_counter() - t
+            sim_s += nxt["sim_time"] - info["sim_time"]
+            info = nxt
+            if terminated or truncated:
+                episodes += 1
+                _, info = env.reset()
+    finally:
+        env.close()
+    return {
+        "start_s": t1 - t0,
+        "check_s": t2 - t1,
+        "steps_per_s": steps / wall if wall > 0 else 0.0,
+        "rtf": sim_s / wall if wall > 0 else 0.0,
+        "steps": float(steps),
+        "episodes": float(episodes),
+    }
+
+
 def speed(seconds: float = 1.0, *, seed: int = 0, chunk: int = 20_000) -> dict[str, float]:
     """DebrisEnv under uniformly random actions for about ``seconds``: steps/s (resets included;
     the actions are drawn beforehand, outside the timing), steps and episodes."""
@@ -106,8 +163,8 @@ def speed(seconds: float = 1.0, *, seed: int = 0, chunk: int = 20_000) -> dict[s
     return {"steps_per_s": steps / elapsed, "steps": float(steps), "episodes": float(episodes), "seconds": elapsed}
 
 
-def check(seconds: float = 1.0) -> dict[str, Any]:
-    """Every figure of ``apprentice env check`` (module docstring)."""
+def check(seconds: float = 1.0, *, sim: bool = True, sim_steps: int = 30) -> dict[str, Any]:
+    """Every figure of ``apprentice env check`` (module docstring); ``sim=False`` skips the sim env."""
     gym_ok, gym_err, gym_warn = _run_check(gymnasium_check)
     par: dict[str, tuple[bool, str | None, list[str]]] = {}
     modes: tuple[ExpertMode, ...] = ("agent", "policy")
@@ -119,6 +176,20 @@ def check(seconds: float = 1.0) -> dict[str, Any]:
     warned = {"gymnasium_check_env": gym_warn} if gym_warn else {}
     warned.update({f"parallel_api_test[expert={m}]": r[2] for m, r in par.items() if r[2]})
     par_ok = all(r[0] for r in par.values())
+    sim_figures: dict[str, Any] = {"sim_env_check": False, "sim_env_note": SIM_ENV_NOTE}
+    if sim:
+        got: dict[str, float] = {}
+
+        def run_sim() -> None:
+            got.update(sim_check(sim_steps))
+
+        sim_ok, sim_err, sim_warn = _run_check(run_sim)
+        sim_figures = {"sim_env_check": sim_ok, "sim_env_note": "check_env against the launched stack, 2 debris"}
+        sim_figures.update({f"sim_env_{k}": round(v, 3) for k, v in got.items()})
+        if sim_err:
+            errors["sim_env_check"] = sim_err
+        if sim_warn:
+            warned["sim_env_check"] = sim_warn
     return {
         "gymnasium_check_env": gym_ok,
         "parallel_api_test": par_ok,
@@ -127,9 +198,8 @@ def check(seconds: float = 1.0) -> dict[str, Any]:
         "tabular_steps_per_s": round(sp["steps_per_s"], 1),
         "tabular_steps": int(sp["steps"]),
         "tabular_episodes": int(sp["episodes"]),
-        "sim_env_check": False,
-        "sim_env_note": SIM_ENV_NOTE,
-        "ok": gym_ok and par_ok,
+        **sim_figures,
+        "ok": gym_ok and par_ok and (sim_figures["sim_env_check"] or not sim),
         "errors": errors,
         "warnings": warned,
     }
@@ -157,7 +227,9 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_FAILED
     if not args.seconds > 0:
         raise UsageError(f"--seconds {args.seconds}: must be > 0")
-    figures = check(args.seconds)
+    if not args.sim_steps >= 1:
+        raise UsageError(f"--sim-steps {args.sim_steps}: must be >= 1")
+    figures = check(args.seconds, sim=not args.no_sim, sim_steps=args.sim_steps)
     if args.json:
         from services.bench.common import machine
         from services.jsonout import finite

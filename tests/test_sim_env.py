@@ -1,0 +1,152 @@
+"""SimDebrisEnv (services.envs.sim_env) against the real stack: sim_host, the controllers and the
+observer as separate processes over Zenoh on loopback, PyBullet physics - nothing mocked."""
+
+from __future__ import annotations
+
+import gc
+import os
+import time
+import warnings
+from typing import Any
+
+import pytest
+
+pytest.importorskip("gymnasium")
+
+from gymnasium.utils.env_checker import check_env
+
+from protocols import task
+from services.envs.sim_env import SimDebrisEnv
+
+A = task.A
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _wait_gone(pids: list[int], timeout: float = 30.0) -> list[int]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and any(_alive(p) for p in pids):
+        time.sleep(0.1)
+    return [p for p in pids if _alive(p)]
+
+
+def _joint(info: dict[str, Any]) -> int:
+    e, s = info["expert_state"], info["state"]
+    return task.joint_index((*e[:4], *s[:4], s[4]))
+
+
+def test_check_env_and_an_episode_beside_the_expert(tmp_path: Any) -> None:
+    """check_env passes without a warning; the observation is the joint state the learner acts on
+    and follows its actions (goto_pickup: row 6 -> 5); extending at the pickup row beside the
+    expert's arm is the thesis's disaster, a hard lock that the physics decides and the episode
+    ends on; the same seed and actions give the same episode, step for step."""
+    env = SimDebrisEnv(log_dir=str(tmp_path / "logs"))
+    try:
+        assert env.observation_space.n == task.N_JOINT_STATES and env.action_space.n == task.N_ACTIONS
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            check_env(env, skip_render_check=True)  # one stack: the render checks would launch more
+        assert [str(w.message) for w in caught] == []
+
+        runs = []
+        for _ in range(2):
+            obs, info = env.reset(seed=3)
+            assert info["world_seed"] == 3
+            assert info["state"] == task.start_state(2) and info["expert_state"][:2] == (3, 6)
+            assert obs == _joint(info)
+            run: list[Any] = [(obs, info)]
+            obs1, r1, te1, tr1, info1 = env.step(A["goto_pickup"])
+            assert (info1["action"], info1["status"]) == ("goto_pickup", "succeeded")
+            assert info1["state"][:2] == (2, 5) and info1["tick"] > info["tick"]  # one row toward the table
+            assert obs1 == _joint(info1) and r1 == -0.5 and not (te1 or tr1)
+            run.append((obs1, r1, te1, tr1, info1))
+            obs2, r2, te2, tr2, info2 = env.step(A["extend"])
+            assert info2["hard_lock"] and te2 and not tr2  # both arms over the shared table
+            assert info2["state"][:4] == (2, 5, task.H_NONE, task.ARM_EXTENDED)
+            run.append((obs2, r2, te2, tr2, info2))
+            _, _, te3, _, info3 = env.step(A["goto_green"])  # nothing moves a locked robot
+            assert te3 and info3["status"] == "failed" and info3["state"] == info2["state"]
+            assert info3["tick"] == info2["tick"] + 1
+            runs.append(run)
+        assert runs[0] == runs[1]
+        obs_next, info_next = env.reset()  # the next world, as apprentice run's next trial
+        assert info_next["world_seed"] == 4 and obs_next == _joint(info_next)
+    finally:
+        env.close()
+
+
+def _step(env: SimDebrisEnv, name: str) -> tuple[int, float, bool, dict[str, Any]]:
+    o, r, te, tr, inf = env.step(A[name])
+    assert o == task.state_index(inf["state"]) and not tr
+    return int(o), float(r), te, inf
+
+
+def test_alone_sorts_a_debris_and_the_processes_end_when_collected(tmp_path: Any) -> None:
+    """The learner alone (expert parked), Discrete(216): the designer's sort - goto_pickup,
+    extend, pickup, close, gotos to the bin of the colour it holds, extend, drop - done by the
+    real skills; every observation follows its action, the drop at the right bin earns
+    weights . features = 10 - 0.5, and with the one debris gone the episode terminates. Then the
+    env is dropped without close(): garbage collection ends every process."""
+    env = SimDebrisEnv(expert=False, n_debris=1, log_dir=str(tmp_path / "logs"))
+    assert env.observation_space.n == task.N_STATES
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(0)
+    obs, info = env.reset(seed=1)
+    assert obs == task.state_index(info["state"]) and info["state"] == task.start_state(2)
+    assert "expert_state" not in info
+    with pytest.raises(ValueError, match="action 8"):
+        env.step(8)
+
+    _, r, _, info = _step(env, "goto_pickup")
+    assert info["state"][1] == 5 and r == -0.5
+    _, _, _, info = _step(env, "extend")
+    assert info["state"][3] == task.ARM_EXTENDED
+    for _ in range(3):  # a grasp may slip; the table holds its debris until one holds
+        _, _, _, info = _step(env, "pickup")
+        if info["state"][2] != task.H_NONE:
+            break
+    hand = info["state"][2]
+    assert hand in (task.H_RED, task.H_GREEN) and info["state"][4] == task.IS_EMPTY  # its own view: table empty
+    _, _, _, info = _step(env, "close")
+    assert info["state"][3] == task.ARM_CLOSED
+    p = task.DEFAULT_PARAMS
+    goto, row = ("goto_red", p.red_row) if hand == task.H_RED else ("goto_green", p.green_row)
+    while info["state"][1] != row:
+        before = info["state"][1]
+        _, _, _, info = _step(env, goto)
+        assert info["state"][1] == before - 1  # one row toward the bin, as the MDP says
+    _step(env, "extend")
+    _, r, terminated, info = _step(env, "drop")
+    assert (info["status"], r, terminated) == ("succeeded", 9.5, True)
+    assert info["state"][2] == task.H_NONE
+
+    pids = list(env.pids.values())
+    assert len(pids) == 2 and all(_alive(p) for p in pids)  # sim_host and the learner's controller
+    del env
+    gc.collect()
+    assert _wait_gone(pids) == []
+
+
+def test_bad_arguments_name_the_argument_and_launch_nothing() -> None:
+    cases: list[tuple[dict[str, Any], str]] = [
+        ({"n_debris": 0}, "n_debris"),
+        ({"max_steps": 0}, "max_steps"),
+        ({"step_timeout": float("nan")}, "step_timeout"),
+        ({"physics_dt": 0.5}, "physics_dt"),
+        ({"expert": "yes"}, "expert"),
+        ({"expert_weights": "1,2"}, "expert_weights"),
+        ({"weights": "1,2,3"}, "weights"),
+        ({"render_mode": "human"}, "render_mode"),
+        ({"bogus": 1}, "bogus"),
+    ]
+    for kw, name in cases:
+        t0 = time.monotonic()
+        with pytest.raises(ValueError, match=name):
+            SimDebrisEnv(**kw)
+        assert time.monotonic() - t0 < 1.0, kw  # refused before any process started
