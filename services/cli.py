@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("services.recorder.cli", "record every message under the namespace to MCAP"),
     "replay": ("services.replay", "republish a recording byte-for-byte with its timing"),
     "info": ("services.mcapinfo", "channels, schemas, counts, rates, duration and truncation of a recording"),
+    "topic": ("services.introspect.topic", "the keys of a running system: list, echo, hz (like ros2 topic)"),
+    "node": ("services.introspect.node", "the services of a running system that are alive: role, pid, host"),
     "replay-ctl": ("services.replay_ctl", "steer a running replay: pause, resume, seek, rate, step, status"),
     "irl": ("services.planner.offline", "learn the expert's reward from a recording (MaxEnt IRL)"),
     "export-mdp": ("services.planner.export", "write the debris MDP and trajectories to .npz"),

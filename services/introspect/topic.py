@@ -1,0 +1,345 @@
+"""``apprentice topic list|echo|hz``: the keys of a running system, like ``ros2 topic``.
+
+* ``list`` listens to every key under the namespace for ``--duration`` seconds and prints each key
+  that carried messages - its schema and version (from each payload's header), its rate and its
+  publishers (the header's ``_src``: ``name:pid:id`` of the publishing session) - and the keys
+  that ready services declare publishers on but that were silent in the window (rate 0, from
+  their ``<ns>/nodes/<name>`` answers). ``--json``: a list of ``{key, schema, publishers,
+  rate_hz}`` (plus ``version``, ``messages``, ``malformed``).
+* ``echo KEY`` prints every message on KEY (wildcards allowed) decoded and validated by its
+  schema, one per line; ``--json`` makes each line a JSON object ``{key, schema, version, seq,
+  stamp_ns, src, msg}`` (bytes base64, NaN null). A payload that does not decode is one line on
+  stderr naming key and reason, and echo goes on.
+* ``hz KEY`` prints the rate of KEY once a second over the last ``--window`` messages: mean
+  rate, shortest, longest and the spread of the periods (receive times, in this process).
+
+Each runs until ``--count`` / ``--duration`` says or Ctrl-C (exit 0). A bad KEY or a bad
+``--config``: one error line, exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import statistics
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from protocols.codec import decode, decode_header, to_dict
+from protocols.errors import ProtocolError
+from protocols.messages import NodeInfo
+from protocols.node import Node
+from protocols.service import EXIT_OK
+from protocols.session import add_arguments as add_session_arguments
+
+from . import brief, open_node, plain, positive, resolve_key, stop_on_signals
+
+PROG = "apprentice topic"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="topic_command", metavar="{list,echo,hz}", parser_class=type(p))
+    sub.required = True
+    ls = sub.add_parser("list", help="keys with messages: schema, rate, publishers", description=_doc("list"))
+    ls.add_argument("--json", action="store_true", help="print one JSON list of {key, schema, publishers, rate_hz}")
+    ls.add_argument(
+        "--duration",
+        type=positive("--duration"),
+        default=2.0,
+        metavar="S",
+        help="listen this long before printing (default 2 s)",
+    )
+    echo = sub.add_parser("echo", help="print the messages on KEY, decoded by their schema", description=_doc("echo"))
+    echo.add_argument("key", metavar="KEY", help="key below the namespace (sim/clock, robots/*/state, **) or whole")
+    echo.add_argument("--json", action="store_true", help="one JSON object per message (default: a readable line)")
+    echo.add_argument(
+        "--count", type=positive("--count", integer=True), metavar="N", help="stop after N messages (default: never)"
+    )
+    echo.add_argument(
+        "--duration", type=positive("--duration"), metavar="S", help="stop after S seconds (default: never)"
+    )
+    hz = sub.add_parser("hz", help="the rate of KEY, like ros2 topic hz", description=_doc("hz"))
+    hz.add_argument("key", metavar="KEY", help="key below the namespace or whole; a wildcard gives the rate of all")
+    hz.add_argument(
+        "--window",
+        type=positive("--window", integer=True),
+        default=1000,
+        metavar="N",
+        help="rate over the last N messages (default 1000)",
+    )
+    hz.add_argument("--json", action="store_true", help="each report as a JSON object (default: a readable line)")
+    hz.add_argument(
+        "--duration", type=positive("--duration"), metavar="S", help="stop after S seconds (default: never)"
+    )
+    for sp in (ls, echo, hz):
+        add_session_arguments(sp)
+    p.set_defaults(_sub_run={"list": run_list, "echo": run_echo, "hz": run_hz})
+
+
+def _doc(command: str) -> str:
+    text = __doc__ or ""
+    for para in text.split("\n* "):
+        if para.startswith(f"``{command}"):
+            return " ".join(para.split())
+    return ""
+
+
+def run(args: argparse.Namespace) -> int:
+    rc: int = args._sub_run[args.topic_command](args)
+    return rc
+
+
+# ---------------------------------------------------------------- list
+
+
+@dataclass
+class KeyStats:
+    """What one key carried in the window."""
+
+    messages: int = 0
+    malformed: int = 0
+    first: float = 0.0
+    last: float = 0.0
+    schemas: dict[str, int] = field(default_factory=dict)  # "name/version" -> messages
+    publishers: set[str] = field(default_factory=set)
+
+    def rate_hz(self, window_s: float) -> float:
+        n = self.messages + self.malformed
+        if n > 1 and self.last > self.first:
+            return (n - 1) / (self.last - self.first)
+        return n / window_s
+
+
+def node_infos(node: Node, timeout: float, want: set[str] | None = None) -> list[NodeInfo]:
+    """Every ready service's answer on ``<ns>/nodes/*`` (all queryables, not the best match).
+
+    A session that has just opened reaches the hub first and the other peers as gossip brings
+    them (zenoh's peer-to-peer routing does not forward queries), so this asks again until
+    every name in ``want`` answered or ``timeout`` is up."""
+    found: dict[str, NodeInfo] = {}
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        replies = node.session.get(
+            node.keys.node_info_all, target=zenoh.QueryTarget.ALL, timeout=max(0.1, min(left, 0.5))
+        )
+        for r in replies:
+            if r.ok is None:
+                continue
+            try:
+                info = decode(r.ok.payload.to_bytes(), NodeInfo, key=str(r.ok.key_expr))[1]
+            except ProtocolError as e:
+                print(f"{PROG}: ignored a bad answer on {r.ok.key_expr}: {e}", file=sys.stderr)
+                continue
+            found[info.name] = info
+        if want is None or want <= set(found) or time.monotonic() >= deadline:
+            return list(found.values())
+        time.sleep(0.05)
+
+
+def survey(node: Node, duration: float) -> list[dict[str, Any]]:
+    """Listen to every key for ``duration`` s; one entry per key (see the module docstring)."""
+    stats: dict[str, KeyStats] = {}
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        now = time.monotonic()
+        key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        if not payload and sample.kind != zenoh.SampleKind.PUT:
+            return
+        st = stats.get(key)
+        if st is None:
+            st = stats[key] = KeyStats(first=now)
+        st.last = now
+        try:
+            h = decode_header(payload, key=key)
+        except ProtocolError:
+            st.malformed += 1
+            return
+        st.messages += 1
+        name = f"{h.schema}/{h.version}"
+        st.schemas[name] = st.schemas.get(name, 0) + 1
+        st.publishers.add(h.src)
+
+    node.subscribe_raw(node.keys.all, on_sample)  # callbacks run on one zenoh thread per session
+    began = time.monotonic()
+    time.sleep(duration)
+    window = time.monotonic() - began
+    snapshot = dict(stats)
+    infos = node_infos(node, timeout=0.5)  # after the window: the peer mesh has formed by then
+    out: list[dict[str, Any]] = []
+    for key, st in sorted(snapshot.items()):
+        schemas = sorted(st.schemas, key=lambda s: -st.schemas[s])
+        out.append(
+            {
+                "key": key,
+                "schema": ",".join(s.rsplit("/", 1)[0] for s in schemas),
+                "version": ",".join(s.rsplit("/", 1)[1] for s in schemas),
+                "publishers": sorted(st.publishers),
+                "rate_hz": round(st.rate_hz(window), 3),
+                "messages": st.messages,
+                "malformed": st.malformed,
+            }
+        )
+    silent: dict[str, set[str]] = {}
+    for info in infos:
+        for key in info.publishes:
+            if key not in snapshot:
+                silent.setdefault(key, set()).add(info.src)
+    for key, srcs in silent.items():
+        out.append(
+            {"key": key, "schema": "", "version": "", "publishers": sorted(srcs), "rate_hz": 0.0, "messages": 0,
+             "malformed": 0}
+        )  # fmt: skip
+    out.sort(key=lambda e: e["key"])
+    return out
+
+
+def run_list(args: argparse.Namespace) -> int:
+    node = open_node("topic", args)
+    try:
+        entries = survey(node, args.duration)
+    finally:
+        node.close()
+    if args.json:
+        print(json.dumps(entries))
+        return EXIT_OK
+    if not entries:
+        print(f"no messages under {node.keys.ns}/** in {args.duration:g} s and no ready service declares a publisher")
+        return EXIT_OK
+    width = max(len(e["key"]) for e in entries)
+    swidth = max(len("SCHEMA"), *(len(_schema(e)) for e in entries))
+    print(f"{'KEY':<{width}}  {'SCHEMA':<{swidth}}  {'RATE Hz':>9}  PUBLISHERS")
+    for e in entries:
+        bad = f" ({e['malformed']} malformed)" if e["malformed"] else ""
+        print(f"{e['key']:<{width}}  {_schema(e):<{swidth}}  {e['rate_hz']:>9.2f}  {', '.join(e['publishers'])}{bad}")
+    return EXIT_OK
+
+
+def _schema(e: dict[str, Any]) -> str:
+    if not e["schema"]:
+        return "-"
+    return ",".join(f"{s}/{v}" for s, v in zip(e["schema"].split(","), e["version"].split(","), strict=True))
+
+
+# ---------------------------------------------------------------- echo
+
+
+def run_echo(args: argparse.Namespace) -> int:
+    node = open_node("topic", args)
+    try:
+        key = resolve_key(node.keys.ns, args.key)
+        return _echo(node, key, args)
+    finally:
+        node.close()
+
+
+def _echo(node: Node, key: str, args: argparse.Namespace) -> int:
+    stop = stop_on_signals()
+    inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        if payload or sample.kind == zenoh.SampleKind.PUT:
+            inbox.put((str(sample.key_expr), payload))
+
+    node.subscribe_raw(key, on_sample)
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    shown = bad = 0
+    out = sys.stdout
+    while not stop.is_set() and (args.count is None or shown < args.count):
+        left = 0.1 if deadline is None else min(0.1, deadline - time.monotonic())
+        if left <= 0:
+            break
+        try:
+            k, payload = inbox.get(timeout=left)
+        except queue.Empty:
+            continue
+        try:
+            header, msg = decode(payload, None, key=k)  # type: ignore[var-annotated]
+        except ProtocolError as e:
+            bad += 1
+            print(f"{PROG} echo: malformed payload: {e}", file=sys.stderr, flush=True)
+            continue
+        data = to_dict(msg)
+        if args.json:
+            line = json.dumps(
+                {"key": k, "schema": header.schema, "version": header.version, "seq": header.seq,
+                 "stamp_ns": header.stamp_ns, "src": header.src, "msg": plain(data)},
+                allow_nan=False,
+            )  # fmt: skip
+        else:
+            body = json.dumps(brief(data), allow_nan=False, separators=(", ", ": "))
+            line = f"{k} {header.schema}/{header.version} #{header.seq} from {header.src}: {body}"
+        out.write(line + "\n")
+        out.flush()
+        shown += 1
+    print(f"{PROG} echo: {shown} message(s) on {key}" + (f", {bad} malformed" if bad else ""), file=sys.stderr)
+    return EXIT_OK
+
+
+# ---------------------------------------------------------------- hz
+
+
+def rate_report(times: deque[float]) -> dict[str, float] | None:
+    """Rate and period statistics over receive times (oldest first); None below two messages."""
+    if len(times) < 2:
+        return None
+    periods = [b - a for a, b in zip(times, list(times)[1:], strict=False)]
+    span = times[-1] - times[0]
+    return {
+        "rate_hz": (len(times) - 1) / span if span > 0 else 0.0,
+        "min_s": min(periods),
+        "max_s": max(periods),
+        "std_s": statistics.pstdev(periods),
+        "window": len(periods),
+    }
+
+
+def run_hz(args: argparse.Namespace) -> int:
+    node = open_node("topic", args)
+    try:
+        key = resolve_key(node.keys.ns, args.key)
+        return _hz(node, key, args)
+    finally:
+        node.close()
+
+
+def _hz(node: Node, key: str, args: argparse.Namespace) -> int:
+    stop = stop_on_signals()
+    times: deque[float] = deque(maxlen=args.window + 1)
+    total = 0
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        nonlocal total
+        times.append(time.monotonic())
+        total += 1
+
+    node.subscribe_raw(key, on_sample)
+    began = time.monotonic()
+    deadline = None if args.duration is None else began + args.duration
+    seen = 0
+    while not stop.is_set():
+        wait = 1.0 if deadline is None else min(1.0, deadline - time.monotonic())
+        if wait <= 0 or stop.wait(wait):
+            break
+        rep = rate_report(deque(list(times)))
+        fresh, seen = total - seen, total
+        if rep is None or not fresh:
+            print(f"{key}: no new messages" if total else f"{key}: no messages yet", flush=True)
+            continue
+        if args.json:
+            print(json.dumps({"key": key, **{k: round(v, 6) for k, v in rep.items()}, "messages": total}), flush=True)
+        else:
+            print(
+                f"{key}: average rate {rep['rate_hz']:.3f} Hz  min {rep['min_s']:.4f} s  max {rep['max_s']:.4f} s  "
+                f"std dev {rep['std_s']:.5f} s  window {int(rep['window'])}",
+                flush=True,
+            )
+    return EXIT_OK

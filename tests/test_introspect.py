@@ -1,0 +1,189 @@
+"""Live introspection against a running launch: ``apprentice topic list|echo|hz`` and ``node list``.
+
+A real ``apprentice launch`` (the launcher CLI, its own hub on a free loopback port) runs the
+recorder and two toy publishers as separate OS processes; each tool is the real command line in a
+process of its own that reaches them the way a user's would (``--connect`` to the launch's hub,
+``--namespace``). The target of the issue - ``topic echo`` decodes every key of a full run - is a
+real ``apprentice run`` (expert phase, one debris) echoed whole and compared with its recording.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import ROOT, free_port, wait_for
+from test_launcher import read_pids
+
+from services import procs
+from services.recorder.reader import iter_messages
+
+pytestmark = pytest.mark.integration
+Spawn = Callable[..., subprocess.Popen[bytes]]
+
+MANIFEST = """
+[defaults]
+ready_timeout = 30.0
+
+[services.recorder]
+module = "services.recorder"
+args = ["-o", "${log_dir}/toys.mcap"]
+
+[services.toyA]
+module = "services.toy"
+args = ["--rate", "50", "--count", "0"]
+after = ["recorder"]
+
+[services.toyB]
+module = "services.toy"
+args = ["--rate", "20", "--count", "0"]
+after = ["recorder"]
+"""
+
+
+def tool(hub: str, ns: str, *args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
+    argv = procs.python_module("services.cli", *args, "--connect", hub, "--namespace", ns)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run(argv, env=env, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+@pytest.fixture
+def launch(spawn: Spawn, tmp_path: Path, namespace: str) -> tuple[str, str, dict[str, Any]]:
+    """A running launch of the recorder and two toys; (hub, namespace, pids.json's services)."""
+    manifest = tmp_path / "toys.toml"
+    manifest.write_text(MANIFEST)
+    log_dir = tmp_path / "launch"
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    argv = procs.python_module(
+        "services.launcher", str(manifest), "--log-dir", str(log_dir), "--hub", hub, "--namespace", namespace
+    )
+    spawn(argv, env={"PYTHONPATH": str(ROOT)}, log="launcher.out")
+
+    def ready() -> bool:
+        svcs = read_pids(log_dir).get("services", {})
+        return len(svcs) == 3 and all(s.get("state") == "ready" for s in svcs.values())
+
+    assert wait_for(ready, timeout=60), read_pids(log_dir)
+    return hub, namespace, read_pids(log_dir)["services"]
+
+
+def test_node_and_topic_commands_on_a_running_launch(launch: tuple[str, str, dict[str, Any]]) -> None:
+    hub, ns, services = launch
+    pids = {name: s["pid"] for name, s in services.items()}
+
+    r = tool(hub, ns, "node", "list", "--json")
+    assert r.returncode == 0, r.stderr
+    nodes = {n["name"]: n for n in json.loads(r.stdout)}
+    assert set(nodes) == {"recorder", "toyA", "toyB"}, nodes
+    for name, role in (("recorder", "recorder"), ("toyA", "toy"), ("toyB", "toy")):
+        n = nodes[name]
+        assert (n["role"], n["pid"], n["host"]) == (role, pids[name], socket.gethostname())
+        assert f"{ns}/alive/service/{name}" in n["tokens"]
+        assert n["src"].startswith(f"{name}:{pids[name]}:")
+    r = tool(hub, ns, "node", "list")
+    assert r.returncode == 0 and r.stdout.splitlines()[0].split() == ["NAME", "ROLE", "PID", "HOST", "TOKENS"]
+    assert any(line.split()[:3] == ["toyA", "toy", str(pids["toyA"])] for line in r.stdout.splitlines())
+
+    r = tool(hub, ns, "topic", "list", "--json", "--duration", "2")
+    assert r.returncode == 0, r.stderr
+    topics = {t["key"]: t for t in json.loads(r.stdout)}
+    for name, hz in (("toyA", 50.0), ("toyB", 20.0)):
+        t = topics[f"{ns}/toy/{name}"]
+        assert t["schema"] == "apprentice.Telemetry" and t["malformed"] == 0
+        assert len(t["publishers"]) == 1 and t["publishers"][0].startswith(f"{name}:{pids[name]}:")
+        assert 0.6 * hz < t["rate_hz"] < 1.4 * hz, t
+    assert set(topics) == {f"{ns}/toy/toyA", f"{ns}/toy/toyB"}  # the recorder publishes nothing
+
+    r = tool(hub, ns, "topic", "echo", "toy/toyA", "--json", "--count", "5")
+    assert r.returncode == 0, r.stderr
+    lines = [json.loads(line) for line in r.stdout.splitlines()]
+    assert len(lines) == 5
+    seqs = [m["seq"] for m in lines]
+    assert seqs == list(range(seqs[0], seqs[0] + 5))  # consecutive: nothing lost, nothing twice
+    assert all(m["schema"] == "apprentice.Telemetry" and m["msg"]["tick"] == m["seq"] for m in lines)
+    assert all(m["key"] == f"{ns}/toy/toyA" and m["src"].startswith(f"toyA:{pids['toyA']}:") for m in lines)
+    r = tool(hub, ns, "topic", "echo", f"{ns}/toy/*", "--count", "3")  # a whole key, a wildcard, readable
+    assert r.returncode == 0 and len(r.stdout.splitlines()) == 3
+    assert all(" apprentice.Telemetry/1 #" in line and '"label": "toy' in line for line in r.stdout.splitlines())
+
+    r = tool(hub, ns, "topic", "hz", "toy/toyB", "--window", "20", "--duration", "3.5", "--json")
+    assert r.returncode == 0, r.stderr
+    reports = [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
+    assert reports, r.stdout
+    assert 14.0 < reports[-1]["rate_hz"] < 26.0 and reports[-1]["window"] <= 20, reports
+
+
+@pytest.mark.parametrize(
+    ("args", "word"),
+    [
+        (["topic", "echo", "a//b"], "'a//b'"),
+        (["topic", "hz", "toy/**/**"], "'toy/**/**'"),
+        (["topic", "echo", "x#y"], "'x#y'"),
+        (["topic", "echo", "toy/a", "--count", "0"], "--count"),
+        (["topic", "hz", "toy/a", "--window", "x"], "--window"),
+        (["topic", "list", "--duration", "-1"], "--duration"),
+        (["topic", "list", "--config", "/nonexistent/deploy.toml"], "deploy.toml"),
+        (["node", "list", "--config", "/nonexistent/deploy.toml"], "deploy.toml"),
+        (["topic", "list", "--connect", "nonsense"], "nonsense"),
+        (["topic", "warp"], "warp"),
+    ],
+)
+def test_bad_key_or_config_is_one_line_and_exit_2(args: list[str], word: str, namespace: str) -> None:
+    argv = procs.python_module("services.cli", *args, "--namespace", namespace)
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2, (args, r)
+    errors = [line for line in r.stderr.splitlines() if "error" in line]
+    assert len(errors) == 1 and word in errors[0], (args, r.stderr)
+    assert "Traceback" not in r.stderr
+
+
+def test_topic_echo_decodes_every_key_of_a_full_run(tmp_path: Path, namespace: str) -> None:
+    """Every key the run's recorder wrote, echoed live and decoded by its schema, none malformed."""
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = tmp_path / "run"
+    echo_out = open(tmp_path / "echo.jsonl", "w")  # closed below, after the echo has ended
+    echo_argv = ["topic", "echo", "**", "--json", "--connect", hub, "--namespace", namespace]
+    echo = subprocess.Popen(
+        procs.python_module("services.cli", *echo_argv),
+        env=env, stdout=echo_out, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    )  # fmt: skip
+    try:
+        run = subprocess.run(
+            [sys.executable, "-m", "services.cli", "run", "--hub", hub, "--namespace", namespace, "--no-progress",
+             "--phase", "all", "--trials", "1", "--n-debris", "1", "--episodes", "100", "--out", str(out)],
+            env=env, capture_output=True, text=True, timeout=240, cwd=ROOT,
+        )  # fmt: skip
+        assert run.returncode == 0, run.stderr[-3000:]
+    finally:
+        echo.send_signal(signal.SIGINT)
+        try:
+            _, err = echo.communicate(timeout=20)
+        finally:
+            if echo.poll() is None:
+                echo.kill()
+            echo_out.close()
+    assert echo.returncode == 0, err
+    assert "malformed" not in err, err
+    echoed: dict[str, int] = {}
+    for line in (tmp_path / "echo.jsonl").read_text().splitlines():
+        m = json.loads(line)
+        echoed[m["key"]] = echoed.get(m["key"], 0) + 1
+    recorded: dict[str, int] = {}
+    for msg in iter_messages(out / "recording.mcap"):
+        recorded[msg.key] = recorded.get(msg.key, 0) + 1
+    # both robots' commands and skills, the observer's, the planner's and the run's keys: the whole run
+    for below in ("sim/clock", "sim/world", "sim/events", "robots/learner/cmd", "robots/expert/skill",
+                  "observer/expert/mdp_state", "observer/expert/trajectory", "planner/policy", "run/phase"):
+        assert f"{namespace}/{below}" in recorded, sorted(recorded)  # fmt: skip
+    missing = sorted(set(recorded) - set(echoed))
+    assert not missing, f"recorded but never echoed: {missing}"
+    assert echoed == recorded  # every message, decoded (the echo started before the run's first put)
