@@ -275,6 +275,32 @@ def optimal_solution(
 # ---------------------------------------------------------------- the MDP
 
 
+def _checked_transitions(T: object, S: int, A: int) -> sp.csr_matrix:
+    """``T`` as a CSR matrix (S*A, S) whose rows are distributions; a ValueError names a row that is not."""
+    M = sp.csr_matrix(T, dtype=float)
+    if M.shape != (S * A, S):
+        raise ValueError(f"T must be (S*A, S) = ({S * A}, {S}), got {M.shape}")
+    if M.nnz and M.data.min() < 0.0:
+        raise ValueError("T has negative probabilities")
+    rows = np.asarray(M.sum(axis=1)).ravel()
+    bad = np.flatnonzero(np.abs(rows - 1.0) > 1e-9)
+    if bad.size:
+        s, a = divmod(int(bad[0]), A)
+        raise ValueError(f"T[s={s}, a={a}, :] sums to {rows[bad[0]]:.6g}, not 1")
+    return M
+
+
+def _check_bounds(bounds: tuple[tuple[float | None, float | None], ...], K: int) -> None:
+    """Empty, or one (low, high) pair per feature with low <= high where both are given."""
+    if not bounds:
+        return
+    if len(bounds) != K:
+        raise ValueError(f"weight_bounds must have {K} (low, high) pairs")
+    for k, (lo, hi) in enumerate(bounds):
+        if lo is not None and hi is not None and lo > hi:
+            raise ValueError(f"weight_bounds[{k}] = ({lo}, {hi}): low is above high")
+
+
 @dataclass(frozen=True, eq=False)
 class MDP:
     """A finite discounted MDP with state-action features.
@@ -304,17 +330,8 @@ class MDP:
         phi = np.asarray(self.phi, dtype=float)
         if phi.ndim != 3:
             raise ValueError(f"phi must be (S, A, K), got shape {phi.shape}")
-        S, A, _ = phi.shape
-        T = sp.csr_matrix(self.T, dtype=float)
-        if T.shape != (S * A, S):
-            raise ValueError(f"T must be (S*A, S) = ({S * A}, {S}), got {T.shape}")
-        if T.nnz and T.data.min() < 0.0:
-            raise ValueError("T has negative probabilities")
-        rows = np.asarray(T.sum(axis=1)).ravel()
-        bad = np.flatnonzero(np.abs(rows - 1.0) > 1e-9)
-        if bad.size:
-            s, a = divmod(int(bad[0]), A)
-            raise ValueError(f"T[s={s}, a={a}, :] sums to {rows[bad[0]]:.6g}, not 1")
+        S, A, K = phi.shape
+        T = _checked_transitions(self.T, S, A)
         p0 = np.asarray(self.p0, dtype=float)
         if p0.shape != (S,) or p0.min() < 0.0 or abs(p0.sum() - 1.0) > 1e-9:
             raise ValueError(f"p0 must be a distribution over {S} states")
@@ -325,15 +342,10 @@ class MDP:
         object.__setattr__(self, "p0", p0)
         if self.true_weights is not None:
             w = np.asarray(self.true_weights, dtype=float)
-            if w.shape != (phi.shape[2],):
-                raise ValueError(f"true_weights must have {phi.shape[2]} entries")
+            if w.shape != (K,):
+                raise ValueError(f"true_weights must have {K} entries")
             object.__setattr__(self, "true_weights", w)
-        if self.weight_bounds:
-            if len(self.weight_bounds) != phi.shape[2]:
-                raise ValueError(f"weight_bounds must have {phi.shape[2]} (low, high) pairs")
-            for k, (lo, hi) in enumerate(self.weight_bounds):
-                if lo is not None and hi is not None and lo > hi:
-                    raise ValueError(f"weight_bounds[{k}] = ({lo}, {hi}): low is above high")
+        _check_bounds(self.weight_bounds, K)
         if self.idle_action is not None:
             if not 0 <= self.idle_action < A:
                 raise ValueError(f"idle_action {self.idle_action} is not an action 0..{A - 1}")

@@ -236,6 +236,29 @@ def action_index(name: str) -> int:
 # ---------------------------------------------------------------- designer model
 
 
+def _goto(s: State, row: int, p_move: float) -> list[tuple[float, State]]:
+    """A goto toward ``row``: one row with ``p_move``, else stays; nothing with the arm extended."""
+    x, y, hand, arm, empty = s
+    if arm == ARM_EXTENDED or y == row:
+        return [(1.0, s)]
+    step = 1 if row > y else -1
+    return [(p_move, (x, y + step, hand, arm, empty)), (1.0 - p_move, s)]
+
+
+def _pickup(s: State, params: TaskParams) -> list[tuple[float, State]]:
+    """A pickup: red or green with ``p_pick`` where it can pick (the last debris empties the table)."""
+    x, y, hand, arm, empty = s
+    if not (y == params.pickup_row and arm == ARM_EXTENDED and hand == H_NONE and empty == NOT_EMPTY):
+        return [(1.0, s)]
+    p_last = 1.0 / params.n_debris
+    out: list[tuple[float, State]] = []
+    for colour, pc in ((H_RED, params.p_red), (H_GREEN, 1.0 - params.p_red)):
+        out.append((params.p_pick * pc * (1.0 - p_last), (x, y, colour, arm, NOT_EMPTY)))
+        out.append((params.p_pick * pc * p_last, (x, y, colour, arm, IS_EMPTY)))
+    out.append((1.0 - params.p_pick, s))
+    return out
+
+
 def transitions(s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS) -> list[tuple[float, State]]:
     """The designer model T(s, a, .) as (probability, next state) pairs.
 
@@ -255,26 +278,15 @@ def transitions(s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS) -
 
     same: State = (x, y, hand, arm, empty)
     if a in (GOTO_PICKUP, GOTO_RED, GOTO_GREEN):
-        row = params.station_row(a)
-        if arm == ARM_EXTENDED or y == row:
-            add(1.0, same)
-        else:
-            step = 1 if row > y else -1
-            add(params.p_move, (x, y + step, hand, arm, empty))
-            add(1.0 - params.p_move, same)
+        for p, ns in _goto(same, params.station_row(a), params.p_move):
+            add(p, ns)
     elif a == EXTEND:
         add(1.0, (x, y, hand, ARM_EXTENDED, empty))
     elif a == CLOSE:
         add(1.0, (x, y, hand, ARM_CLOSED, empty))
     elif a == PICKUP:
-        if y == params.pickup_row and arm == ARM_EXTENDED and hand == H_NONE and empty == NOT_EMPTY:
-            p_last = 1.0 / params.n_debris
-            for colour, pc in ((H_RED, params.p_red), (H_GREEN, 1.0 - params.p_red)):
-                add(params.p_pick * pc * (1.0 - p_last), (x, y, colour, arm, NOT_EMPTY))
-                add(params.p_pick * pc * p_last, (x, y, colour, arm, IS_EMPTY))
-            add(1.0 - params.p_pick, same)
-        else:
-            add(1.0, same)
+        for p, ns in _pickup(same, params):
+            add(p, ns)
     elif a == DROP:
         if arm == ARM_EXTENDED and hand != H_NONE:
             add(1.0, (x, y, H_NONE, arm, empty))
