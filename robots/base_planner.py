@@ -155,7 +155,7 @@ def plan_base(
     direct = _direct(sx, sy, syaw, gx, gy, gyaw, is_valid, config)
     if direct is not None:
         return PlanResult(True, "direct", direct, time.perf_counter() - t0, math.hypot(gx - sx, gy - sy))
-    return _solve(sx, sy, syaw, gx, gy, gyaw, is_valid, (xmin, xmax, ymin, ymax), config, t0)
+    return _solve((sx, sy, syaw), (gx, gy, gyaw), is_valid, (xmin, xmax, ymin, ymax), config, t0)
 
 
 def _direct(
@@ -180,18 +180,17 @@ def _direct(
 
 
 def _solve(
-    sx: float,
-    sy: float,
-    syaw: float,
-    gx: float,
-    gy: float,
-    gyaw: float,
+    start_pose: tuple[float, float, float],
+    goal_pose: tuple[float, float, float],
     is_valid: Validity,
     bounds: tuple[float, float, float, float],
     config: PlannerConfig,
     t0: float,
 ) -> PlanResult:
+    """RRTConnect from ``start_pose`` to ``goal_pose`` (x, y, yaw) within ``bounds`` (xmin, xmax,
+    ymin, ymax), its path simplified to convergence and resampled."""
     # Every OMPL object lives in this frame only (nanobind frees them on return).
+    (sx, sy, syaw), (gx, gy, gyaw) = start_pose, goal_pose
     xmin, xmax, ymin, ymax = bounds
     space = ob.SE2StateSpace()
     rb = ob.RealVectorBounds(2)

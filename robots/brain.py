@@ -196,32 +196,11 @@ class Brain:
         """The command for this tick and the skill reports it produced."""
         if state is None:
             return (HOLD, [])
+        seen = self._observe(state, world, dt)
+        if seen is None:
+            return (HOLD, [])
+        obs, own, table_empty = seen
         reports: list[Report] = []
-        if world is None or world.episode != state.episode:
-            self.waiting = "no sim/world of this episode yet"
-            return (HOLD, reports)
-        if state.episode != self.episode:
-            self.reset(state.episode, world.seed)
-            if len(state.joints) >= 4 and task.arm_state(state.joints) == task.ARM_CLOSED:
-                self.ctx.rest_pose = tuple(float(v) for v in state.joints[:4])
-        measured = self.localiser.measure(state.x, state.y, state.yaw)
-        pose = self.localiser.update(measured, state.v, state.w, dt)
-        self.waiting = ""
-        if len(state.joints) < 4:
-            self.waiting = f"state lists {len(state.joints)} arm joints, need 4"
-            return (HOLD, reports)
-        try:
-            colour = held_colour(state.held, world.debris)
-        except KeyError:
-            self.waiting = f"held debris {state.held} not in sim/world yet"
-            return (HOLD, reports)
-        table_empty = not any(d.where == "table" for d in world.debris)
-        own = self.discretiser.discretise(pose[0], pose[1], state.joints, colour, table_empty)
-        self.own = own
-        obs = Obs(
-            state.tick, state.sim_time, pose, tuple(state.joints), state.gripper, state.held, state.fault, world.debris
-        )
-
         if state.fault == "locked":
             if self.skill is not None:
                 reports.append(self._end(obs, FAILED, "robot locked by a fault"))
@@ -236,7 +215,41 @@ class Brain:
             return (cmd, reports)
         if obs.t < self._rest_until:
             return (STOP, reports)
+        return self._start_next(obs, own, table_empty, reports)
 
+    def _observe(self, state: RobotState, world: World | None, dt: float) -> tuple[Obs, task.State, bool] | None:
+        """This tick's observation, the robot's own MDP state and whether the table is empty; None
+        (and ``waiting`` says why) while the inputs of the episode are not all there."""
+        if world is None or world.episode != state.episode:
+            self.waiting = "no sim/world of this episode yet"
+            return None
+        if state.episode != self.episode:
+            self.reset(state.episode, world.seed)
+            if len(state.joints) >= 4 and task.arm_state(state.joints) == task.ARM_CLOSED:
+                self.ctx.rest_pose = tuple(float(v) for v in state.joints[:4])
+        measured = self.localiser.measure(state.x, state.y, state.yaw)
+        pose = self.localiser.update(measured, state.v, state.w, dt)
+        self.waiting = ""
+        if len(state.joints) < 4:
+            self.waiting = f"state lists {len(state.joints)} arm joints, need 4"
+            return None
+        try:
+            colour = held_colour(state.held, world.debris)
+        except KeyError:
+            self.waiting = f"held debris {state.held} not in sim/world yet"
+            return None
+        table_empty = not any(d.where == "table" for d in world.debris)
+        own = self.discretiser.discretise(pose[0], pose[1], state.joints, colour, table_empty)
+        self.own = own
+        obs = Obs(
+            state.tick, state.sim_time, pose, tuple(state.joints), state.gripper, state.held, state.fault, world.debris
+        )
+        return obs, own, table_empty
+
+    def _start_next(
+        self, obs: Obs, own: task.State, table_empty: bool, reports: list[Report]
+    ) -> tuple[Cmd, list[Report]]:
+        """No skill runs: go idle (reported once), or start the behaviour's next action."""
         idle_why = ""
         if self.behaviour.role == "idle":
             idle_why = "role idle"

@@ -233,6 +233,33 @@ class Goto(Skill):
         self._best_t = obs.t
         return True
 
+    def _follow(self, obs: Obs) -> tuple[Cmd, str] | None:
+        """Pure pursuit along the plan; a replan when it strays or stalls; None once at the end
+        and aligning (the phase is then ``align``)."""
+        c = self.ctx.config
+        assert self.pursuit is not None
+        ps = self.pursuit.step(*obs.pose)
+        if ps.done:
+            if not self.align_at_end:
+                return (STOP, SUCCEEDED)
+            self.phase = "align"
+            return None
+        if ps.remaining < self._best - c.progress_eps:
+            self._best, self._best_t = ps.remaining, obs.t
+        why = ""
+        if ps.cross_track > c.max_cross_track:
+            why = f"cross-track error {ps.cross_track:.2f} m"
+        elif obs.t - self._best_t > c.stall_s:
+            why = f"no progress for {c.stall_s:g} s"
+        if why:
+            self.replans += 1
+            self.detail = f"replan: {why}"
+            if self.replans > c.max_replans:
+                return self._fail(f"gave up after {c.max_replans} replans ({why})")
+            self.phase = "plan"
+            return (STOP, RUNNING)
+        return (Cmd(v=ps.v, w=ps.w), RUNNING)
+
     def step(self, obs: Obs) -> tuple[Cmd, str]:
         c = self.ctx.config
         if self.phase == "refused":
@@ -248,28 +275,9 @@ class Goto(Skill):
                 return (STOP, RUNNING)
             self.phase = "follow"
         if self.phase == "follow":
-            assert self.pursuit is not None
-            ps = self.pursuit.step(x, y, yaw)
-            if ps.done:
-                if not self.align_at_end:
-                    return (STOP, SUCCEEDED)
-                self.phase = "align"
-            else:
-                if ps.remaining < self._best - c.progress_eps:
-                    self._best, self._best_t = ps.remaining, obs.t
-                why = ""
-                if ps.cross_track > c.max_cross_track:
-                    why = f"cross-track error {ps.cross_track:.2f} m"
-                elif obs.t - self._best_t > c.stall_s:
-                    why = f"no progress for {c.stall_s:g} s"
-                if why:
-                    self.replans += 1
-                    self.detail = f"replan: {why}"
-                    if self.replans > c.max_replans:
-                        return self._fail(f"gave up after {c.max_replans} replans ({why})")
-                    self.phase = "plan"
-                    return (STOP, RUNNING)
-                return (Cmd(v=ps.v, w=ps.w), RUNNING)
+            out = self._follow(obs)
+            if out is not None:
+                return out
         # fine alignment at the station
         v, w, done = self.aligner.step(x, y, yaw)
         if done:
@@ -576,25 +584,32 @@ class Discard(Skill):
             self.phase = "settle"
         arm = self.traj.at(obs.t + self.ctx.info.control_dt)
         arrived = self.traj.finished(obs.t) and _near(obs.joints, self.target, c.joint_tolerance)
-        v = w = 0.0
         if self.phase == "clear" and arrived:
             self.phase = "turn" if self.turn else "reach"
         if self.phase == "turn":
-            v, w, done = self.aligner.step(*obs.pose)
-            if not done:
-                return (Cmd(v=v, w=w, arm=arm, gripper=0.0), RUNNING)
-            v = w = 0.0
-            rx, ry, rz = to_robot_frame(obs.pose, self.point)
-            ik = self.ctx.arm.ik((rx, ry, rz), min_lift=task.ARM_EXTENDED_LIFT + 0.05, seeds=[self.target])
-            if ik.ok:
-                self._arm(obs, ik.q)
-                arm = self.traj.at(obs.t + self.ctx.info.control_dt)
-            self.phase = "reach"
-            return (Cmd(arm=arm, gripper=0.0), RUNNING)
+            return self._turning(obs, arm)
         if self.phase == "reach" and arrived:
             self.phase, self._t_phase = "open", obs.t
         if self.phase in ("clear", "reach"):
             return (Cmd(arm=arm, gripper=0.0), RUNNING)
+        return self._release(obs, arm)
+
+    def _turning(self, obs: Obs, arm: tuple[float, ...]) -> tuple[Cmd, str]:
+        """Turn in place to the discard heading, then aim the arm at the point again from there."""
+        v, w, done = self.aligner.step(*obs.pose)
+        if not done:
+            return (Cmd(v=v, w=w, arm=arm, gripper=0.0), RUNNING)
+        rx, ry, rz = to_robot_frame(obs.pose, self.point)
+        ik = self.ctx.arm.ik((rx, ry, rz), min_lift=task.ARM_EXTENDED_LIFT + 0.05, seeds=[self.target])
+        if ik.ok:
+            self._arm(obs, ik.q)
+            arm = self.traj.at(obs.t + self.ctx.info.control_dt)
+        self.phase = "reach"
+        return (Cmd(arm=arm, gripper=0.0), RUNNING)
+
+    def _release(self, obs: Obs, arm: tuple[float, ...]) -> tuple[Cmd, str]:
+        """``open`` until the ball is let go, ``settle``, then ``return`` to the home heading."""
+        c = self.ctx.config
         if self.phase == "open":
             if obs.t - self._t_phase > c.release_wait:
                 return self._fail(f"ball {self.ball} not released within {c.release_wait:g} s")

@@ -68,7 +68,16 @@ from typing import IO, Any
 from protocols.errors import Failure
 from protocols.keys import Keys
 from protocols.node import Node
-from protocols.session import ENV_NAMESPACE, Settings, child_environment
+from protocols.session import (
+    ENV_CONFIG,
+    ENV_CONNECT,
+    ENV_MODE,
+    ENV_NAMESPACE,
+    ENV_ZENOH,
+    Settings,
+    role_settings,
+    write_settings,
+)
 from services import procs
 
 from .manifest import Manifest, ManifestError, ServiceSpec
@@ -227,13 +236,15 @@ class Launcher:
 
     ``settings``: the zenoh settings of the deployment (``protocols.session``).
     ``hub``: an endpoint the launcher's own session listens on and every child
-    connects to (``$APPRENTICE_CONNECT``) - the embedded default; ``None``: the
+    connects to (its resolved deploy file says so) - the embedded default; ``None``: the
     launcher and its children connect as ``settings`` say (a router elsewhere).
     ``log_dir``: where ``<name>.log``, ``launcher.log`` and ``pids.json`` go
     (default: a new temporary directory). ``console``: the merged view
     (``None``: log files only). ``skip_remote``: services whose ``host`` is not
     local are skipped (their tokens still count for ``after``) instead of
-    refused with :class:`ManifestError`.
+    refused with :class:`ManifestError`. ``role``: the key-table role of the
+    launcher's own session when ``settings`` name a ``roles`` directory (its
+    deploy is ``<roles>/<role>.toml``; each child gets its manifest role's).
     """
 
     def __init__(
@@ -246,6 +257,7 @@ class Launcher:
         console: IO[str] | None = None,
         skip_remote: bool = False,
         python: str = sys.executable,
+        role: str = "orchestrator",
     ) -> None:
         remote = manifest.remote()
         if remote and not skip_remote:
@@ -259,6 +271,7 @@ class Launcher:
         self.settings = settings
         self.hub = hub
         self.python = python
+        self.role = role
         self.log_dir = Path(log_dir) if log_dir is not None else Path(tempfile.mkdtemp(prefix="apprentice-launch-"))
         self._svcs = {s.name: _Svc(s, s.namespace or settings.namespace) for s in manifest.services}
         self._by_token = {v.token_key: v for v in self._svcs.values()}
@@ -300,12 +313,27 @@ class Launcher:
             return replace(self.settings, connect=(self.hub,), listen=("tcp/127.0.0.1:0",))
         return self.settings
 
-    def child_env(self, spec: ServiceSpec) -> dict[str, str]:
-        """Environment a child gets on top of the launcher's: the session the launcher resolved
-        (hub or connect endpoints, mode, zenoh sections of the deploy file and of ``--cfg``,
-        the deploy file) and the service's namespace; then the manifest's ``env``."""
-        env = child_environment(self.child_settings)
-        env[ENV_NAMESPACE] = spec.namespace or self.settings.namespace
+    def settings_for(self, spec: ServiceSpec) -> Settings:
+        """The session a child opens: :attr:`child_settings` in the service's namespace - or, when
+        the deploy names a ``roles`` directory and the service a ``role``, that role's deploy
+        (its own credentials and certificates)."""
+        ns = spec.namespace or self.settings.namespace
+        if spec.role is not None and self.settings.roles is not None:
+            return role_settings(self.settings, spec.role, namespace=ns)
+        return replace(self.child_settings, namespace=ns, roles=None)
+
+    def child_config(self, spec: ServiceSpec) -> Path:
+        """Write the child's resolved deploy file (``<log_dir>/config/<name>.toml``, mode 600: it
+        may hold credentials) and return its path: one file says the whole session, so a child
+        needs no environment relay and a run's configs can be read afterwards."""
+        return write_settings(self.settings_for(spec), self.log_dir / "config" / f"{spec.name}.toml")
+
+    def child_env(self, spec: ServiceSpec, config: Path | None = None) -> dict[str, str]:
+        """Environment a child gets on top of the launcher's: ``$APPRENTICE_DEPLOY`` naming its
+        resolved deploy file (:meth:`child_config`), the session overrides of the launcher's own
+        environment emptied (the file says it all); then the manifest's ``env``."""
+        env = {ENV_CONNECT: "", ENV_NAMESPACE: "", ENV_MODE: "", ENV_ZENOH: ""}
+        env[ENV_CONFIG] = str(config if config is not None else self.child_config(spec))
         for k, v in spec.env.items():
             env[k] = self._subst(v, spec)
         return env
@@ -320,7 +348,7 @@ class Launcher:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self._launcher_log = open(self.log_dir / LAUNCHER_LOG, "a", buffering=1)
         self._console = _Console(self._console_stream, self._width)
-        node_settings = self.settings
+        node_settings = role_settings(self.settings, self.role) if self.settings.roles else self.settings
         if self.hub is not None:
             node_settings = replace(self.settings, listen=(self.hub,), connect=())
         try:
@@ -570,13 +598,22 @@ class Launcher:
         svc.kill_reason = ""
         svc.spawn_on_token_gone = False
         argv = [self._subst(a, spec) for a in spec.argv(self.python)]
+        try:
+            config = self.child_config(spec)
+        except (OSError, ValueError) as e:  # ConfigError: a role without a deploy
+            self._say(logging.ERROR, f"{spec.name}: cannot write its deploy file: {e}")
+            svc.kill_reason = f"no deploy file ({e})"
+            self._after_exit(svc, None)
+            return
+        if spec.module is not None and "--config" not in argv:
+            argv += ["--config", str(config)]
         if svc.log_file is None:
             svc.log_file = open(self.log_dir / f"{spec.name}.log", "ab")
         what = "starting" if svc.attempt == 1 else f"respawning (respawn {svc.respawns})"
         try:
             proc = procs.spawn(
                 argv,
-                env=self.child_env(spec),
+                env=self.child_env(spec, config),
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.STDOUT,
