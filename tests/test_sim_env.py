@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import gc
 import os
+import signal
 import time
 import warnings
 from typing import Any
@@ -16,7 +17,7 @@ pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env
 
 from protocols import task
-from services.envs.sim_env import SimDebrisEnv
+from services.envs.sim_env import SimDebrisEnv, SimEnvError
 
 A = task.A
 
@@ -150,3 +151,24 @@ def test_bad_arguments_name_the_argument_and_launch_nothing() -> None:
         with pytest.raises(ValueError, match=name):
             SimDebrisEnv(**kw)
         assert time.monotonic() - t0 < 1.0, kw  # refused before any process started
+
+
+def test_a_dead_controller_is_an_error_naming_it_and_close_ends_the_rest(tmp_path: Any) -> None:
+    """The learner's controller killed mid-episode: the next step raises SimEnvError naming the
+    failed service and the logs, not a hang; close() ends every other process, twice is fine, and
+    a closed env refuses to reset."""
+    env = SimDebrisEnv(expert=False, n_debris=1, step_timeout=30.0, log_dir=str(tmp_path / "logs"))
+    try:
+        env.reset(seed=2)
+        pids = env.pids
+        os.kill(pids["learner"], signal.SIGKILL)
+        t0 = time.monotonic()
+        with pytest.raises(SimEnvError, match=r"a service failed: .*learner.*\(logs in"):
+            env.step(A["goto_pickup"])
+        assert time.monotonic() - t0 < 20.0
+    finally:
+        env.close()
+    assert _wait_gone(list(pids.values())) == []
+    env.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        env.reset(seed=0)

@@ -51,7 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--no-sim",
         action="store_true",
-        help="skip sim_env_check, which launches sim_host, the controllers and the observer (about 10-20 s); "
+        help="skip sim_env_check, which launches sim_host, the controllers and the observer (5-15 s on 2 cores); "
         "default: run it",
     )
     p.add_argument(
