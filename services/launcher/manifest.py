@@ -32,7 +32,10 @@ argv; default true for a module, false for a command), ``stop_sigint_timeout``
 and ``stop_sigterm_timeout`` (seconds before escalating to SIGTERM, then
 SIGKILL, at shutdown), ``nice`` (0..19: the process's scheduling priority is
 lowered by that much from its start, every thread of it included - for a
-service that should yield the CPU, such as a recorder beside a lockstep run).
+service that should yield the CPU, such as a recorder beside a lockstep run),
+``role`` (the key-table role it runs as, e.g. ``"sim"``: with a deploy that
+names a ``roles`` directory, the service gets that role's deploy - its own
+credentials - see ``protocols.session.role_settings``).
 
 ``args``, ``command`` and ``env`` values may use ``${log_dir}``, ``${name}``,
 ``${namespace}`` and ``${manifest_dir}``; the launcher fills them in.
@@ -94,6 +97,9 @@ class ServiceSpec:
     stop_sigterm_timeout: float = 3.0
     nice: int = 0
     """Lower the process's scheduling priority by this much (0..19), from its start."""
+    role: str | None = None
+    """The key-table role (``protocols.keys.roles``) whose deploy it gets when the launcher's
+    settings name a ``roles`` directory; None: the launcher's own settings."""
 
     @property
     def is_local(self) -> bool:
@@ -277,6 +283,13 @@ def _service(name: str, d: Mapping[str, Any], where: str) -> ServiceSpec:
         except ValueError as e:
             raise ManifestError(f"{where}.namespace: {e}") from None
         kw["namespace"] = ns
+    if "role" in d:
+        try:
+            kw["role"] = check_chunk(d["role"], "role") if isinstance(d["role"], str) else None
+        except ValueError as e:
+            raise ManifestError(f"{where}.role: {e}") from None
+        if kw["role"] is None:
+            raise ManifestError(f"{where}.role: expected a role name such as \"sim\"")
     if "host" in d:
         if not isinstance(d["host"], str) or not d["host"]:
             raise ManifestError(f'{where}.host: expected a host name such as "localhost"')

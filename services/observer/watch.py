@@ -153,18 +153,7 @@ class Watcher:
             # the noise restarts from the seed and the world's: an episode's does not depend on the ones before
             self.rng = np.random.default_rng([self.seed, self.world_seed & 0xFFFFFFFF])
         self.current = ep
-        x, y, joints = s.x, s.y, s.joints
-        if self.noise_xy > 0:
-            x += float(self.rng.normal(0.0, self.noise_xy))
-            y += float(self.rng.normal(0.0, self.noise_xy))
-        if self.noise_joint > 0:
-            joints = tuple(j + float(self.rng.normal(0.0, self.noise_joint)) for j in joints)
-        held = self.colours.get(s.held) if s.held >= 0 else None
-        state = self.disc.discretise(x, y, joints, held, self.on_table == 0)
-        moving = abs(s.v) > MOVING_V or abs(s.w) > MOVING_W
-        if ep.last_joints and len(ep.last_joints) == len(s.joints):
-            moving = moving or max(abs(a - b) for a, b in zip(ep.last_joints, s.joints, strict=True)) > MOVING_JOINT
-        ep.last_joints = s.joints
+        state, moving = self._seen(ep, s)
         before = ep.inferrer.current
         was_open = not ep.complete
         n_before = len(ep.inferrer.steps)
@@ -183,6 +172,22 @@ class Watcher:
         if ep.complete:
             new_steps = ep.steps[n_before:]
         return Observation(ep, now, now != before, new_steps, ep.complete)
+
+    def _seen(self, ep: Episode, s: m.RobotState) -> tuple[State, bool]:
+        """The state as the camera sees it (with its noise) discretised, and whether the robot moves."""
+        x, y, joints = s.x, s.y, s.joints
+        if self.noise_xy > 0:
+            x += float(self.rng.normal(0.0, self.noise_xy))
+            y += float(self.rng.normal(0.0, self.noise_xy))
+        if self.noise_joint > 0:
+            joints = tuple(j + float(self.rng.normal(0.0, self.noise_joint)) for j in joints)
+        held = self.colours.get(s.held) if s.held >= 0 else None
+        state = self.disc.discretise(x, y, joints, held, self.on_table == 0)
+        moving = abs(s.v) > MOVING_V or abs(s.w) > MOVING_W
+        if ep.last_joints and len(ep.last_joints) == len(s.joints):
+            moving = moving or max(abs(a - b) for a, b in zip(ep.last_joints, s.joints, strict=True)) > MOVING_JOINT
+        ep.last_joints = s.joints
+        return state, moving
 
     def _cut_at_sorts(self, ep: Episode, n_before: int) -> bool:
         """With ``max_sorts``, count the sorts among the steps from index ``n_before``; at the

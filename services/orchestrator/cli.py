@@ -14,8 +14,8 @@ import sys
 from pathlib import Path
 
 from protocols.service import UsageError
+from protocols.session import DEFAULT_HUB, Settings, settings_from_args
 from protocols.session import add_arguments as add_zenoh_arguments
-from protocols.session import settings_from_args
 from protocols.task import FEATURES, TRUE_WEIGHTS, format_weights, parse_weights
 
 from ..observer.watch import IDLE_AFTER
@@ -92,7 +92,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         f"idle time ({IDLE_AFTER:g} s), so the observer ends the expert's trajectory 'idle' (a whole "
         "demonstration) before the phase ends",
     )
-    p.add_argument("--hub", default="tcp/127.0.0.1:7447", help="endpoint the run's services meet at")
+    p.add_argument(
+        "--hub",
+        default=None,
+        help="endpoint the run's services meet at (the launcher listens there), or 'none': every session "
+        "connects as the deploy says (a router). Default tcp/127.0.0.1:7447 for a peer deploy, none for a "
+        "client deploy (e.g. deploy/secure/run.toml)",
+    )
+    p.add_argument(
+        "--manifest",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="the run's services as a launch manifest (default deploy/run.toml)",
+    )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print metrics.json to stdout at the end")
     add_zenoh_arguments(p)
@@ -119,6 +132,8 @@ def run(args: argparse.Namespace) -> int:
         expert_weights = parse_weights(args.expert_weights, what="--expert-weights")
     except ValueError as e:
         raise UsageError(str(e)) from None
+    settings = settings_from_args(args)
+    hub = run_hub(args.hub, settings)
     cfg = RunConfig(
         out=args.out,
         trials=args.trials,
@@ -138,8 +153,9 @@ def run(args: argparse.Namespace) -> int:
         control_dt=args.control_dt,
         physics_dt=args.physics_dt,
         stacks=args.stacks,
-        hub=args.hub,
-        settings=settings_from_args(args),
+        hub=hub,
+        settings=settings,
+        manifest=args.manifest,
         progress=args.progress,
         expert_weights=expert_weights,
     )
@@ -153,6 +169,20 @@ def run(args: argparse.Namespace) -> int:
     else:
         summarise(metrics, args.out)
     return 0
+
+
+def run_hub(choice: str | None, settings: Settings) -> str | None:
+    """The run's hub: ``--hub`` as given ('none': None), else the embedded default's for a peer
+    deploy and none for a client deploy, whose sessions reach a router (a client cannot be a hub)."""
+    if choice is not None and choice.lower() == "none":
+        return None
+    if settings.mode == "client":
+        if choice is not None:
+            raise UsageError(f"--hub {choice}: {settings.source} is a client deploy (it reaches a router); give none")
+        return None
+    if settings.roles is not None:
+        raise UsageError(f"{settings.source}: roles (per-role credentials) need a client deploy (mode = \"client\")")
+    return choice or DEFAULT_HUB
 
 
 def summarise(metrics: dict, out: Path) -> None:  # type: ignore[type-arg]

@@ -61,6 +61,7 @@ from ..launcher import Launcher, LaunchFailed, manifest_from_dict
 from ..planner import measures
 from ..planner.mdp import MDP, debris_mdp
 from .monitor import PhaseMonitor, PhaseResult, Sort
+from .topology import DEFAULT_MANIFEST, read_manifest, run_manifest
 
 
 class _Answer(Protocol):
@@ -115,8 +116,12 @@ class RunConfig:
     reports success 0.3 s after the release) and the skill log and the observer both see it;
     the phase's sim time is still that of the last sort."""
     table42_seeds: int = 5
-    hub: str = "tcp/127.0.0.1:7447"
+    hub: str | None = "tcp/127.0.0.1:7447"
+    """Where the run's sessions meet (the launcher listens there); None: no hub, every session
+    connects as ``settings`` say (a router, e.g. deploy/secure/run.toml)."""
     settings: Settings = field(default_factory=Settings)
+    manifest: Path | None = None
+    """The run's launch manifest (None: ``deploy/run.toml``)."""
     progress: bool = True
     control_dt: float = 0.2
     physics_dt: float = 1.0 / 240.0
@@ -138,66 +143,35 @@ class RunConfig:
 
 
 def build_manifest(cfg: RunConfig) -> dict[str, Any]:
-    """The services of a run, as a launcher manifest dict.
+    """The services of a run, as a launcher manifest dict: ``cfg.manifest`` (``deploy/run.toml``)
+    filled in for this run (:mod:`.topology`).
 
     The expert's weights go to the expert controller (``--weights``) and to the recorder (the
     recording's ``apprentice.run`` metadata), to no other service."""
     p = TaskParams(true_weights=cfg.expert_weights)
-    services: dict[str, Any] = {}
-    if cfg.record:
-        services["recorder"] = {
-            "module": "services.recorder",
-            "args": ["-o", str(cfg.out / cfg.recording), "--metadata", f"apprentice.run={run_metadata(cfg)}"],
-            "nice": 10,  # it queues what it receives and writes in the gaps: the lockstep's processes go first
-            "stop_sigint_timeout": 20.0,
-        }
-    after = ["recorder"] if cfg.record else []
-    services["sim"] = {
-        "module": "sim_host",
-        "args": [
-            "--robots",
-            f"{EXPERT}:{p.expert_lane},{LEARNER}:{p.learner_lane}",
-            "--seed",
-            str(cfg.seed),
-            "--n-debris",
-            str(cfg.n_debris),
-            "--control-dt",
-            repr(cfg.control_dt),
-            "--physics-dt",
-            repr(cfg.physics_dt),
-        ],
-        "after": after,
+    path = cfg.manifest or DEFAULT_MANIFEST
+    variables = {
+        "recording": str(cfg.out / cfg.recording),
+        "run_metadata": run_metadata(cfg),
+        "robots": f"{EXPERT}:{p.expert_lane},{LEARNER}:{p.learner_lane}",
+        "seed": str(cfg.seed),
+        "n_debris": str(cfg.n_debris),
+        "control_dt": repr(cfg.control_dt),
+        "physics_dt": repr(cfg.physics_dt),
+        "expert_weights": format_weights(cfg.expert_weights),
+        "learner_behaviour": "learner" if cfg.team else "idle",
+        "sampler": cfg.sampler,
+        "episodes": str(cfg.episodes),
+        "tie": cfg.tie,
+        "active": "--active" if cfg.active else "",
     }
-    services["expert"] = {
-        "module": "robots.controller",
-        "args": [
-            "--robot",
-            EXPERT,
-            "--role",
-            "expert",  # no --seed: the controllers' noise and plans follow each episode's world seed (issue 15)
-            f"--weights={format_weights(cfg.expert_weights)}",
-        ],
-        "after": ["sim"],
+    conditions = {
+        "record": cfg.record,
+        "observer": cfg.observer or cfg.team,
+        "team": cfg.team,
+        "physics": cfg.sampler == "physics",
     }
-    services["learner"] = {
-        "module": "robots.controller",
-        "args": ["--robot", LEARNER, "--role", "learner" if cfg.team else "idle"],
-        "after": ["sim"],
-    }
-    if cfg.observer or cfg.team:
-        services["observer"] = {"module": "services.observer", "args": ["--target", EXPERT], "after": ["sim"]}
-    if cfg.team:
-        planner_args = ["--sampler", cfg.sampler, "--episodes", str(cfg.episodes), "--tie", cfg.tie, "--no-auto"]
-        if cfg.active:
-            planner_args.append("--active")
-        services["planner"] = {"module": "services.planner", "args": planner_args}
-        if cfg.sampler == "physics":
-            for i in range(cfg.workers):
-                services[f"sandbox{i + 1}"] = {"module": "sim_host.sandbox", "args": ["--worker", f"w{i + 1}"]}
-    return {
-        "defaults": {"required": True, "ready_timeout": 120.0, "stop_sigint_timeout": 5.0},
-        "services": services,
-    }
+    return run_manifest(read_manifest(path), variables, conditions, {"workers": cfg.workers}, source=str(path))
 
 
 def run_metadata(cfg: RunConfig) -> str:
@@ -645,10 +619,13 @@ def stack_config(cfg: RunConfig, k: int) -> RunConfig:
     """Stack ``k`` of a run with ``cfg.stacks`` stacks: its own hub port, namespace, recording, logs."""
     if cfg.stacks == 1:
         return cfg
-    host, _, port = cfg.hub.rpartition(":")
+    hub = None
+    if cfg.hub is not None:
+        host, _, port = cfg.hub.rpartition(":")
+        hub = f"{host}:{int(port) + k}"
     return replace(
         cfg,
-        hub=f"{host}:{int(port) + k}",
+        hub=hub,
         settings=replace(cfg.settings, namespace=f"{cfg.settings.namespace}/s{k}"),
         recording=f"recording_s{k}.mcap",
         logs=f"logs/s{k}",
@@ -661,7 +638,7 @@ def _run_stack(
 ) -> None:
     """Launch one stack and run ``trials`` on it in order."""
     log_dir = cfg.out / cfg.logs
-    manifest = manifest_from_dict(build_manifest(cfg), source="apprentice run")
+    manifest = manifest_from_dict(build_manifest(cfg), source=str(cfg.manifest or DEFAULT_MANIFEST))
     launcher = Launcher(manifest, cfg.settings, log_dir=log_dir, hub=cfg.hub)
     try:
         launcher.start()
