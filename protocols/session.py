@@ -10,6 +10,11 @@ A deploy file looks like this (``deploy/local.toml`` is the embedded default)::
     listen = ["tcp/127.0.0.1:0"]
     multicast_scouting = false
 
+    # optional: a directory of per-role client deploys (<role>.toml, `apprentice acl
+    # --credentials DIR`); a launcher then runs each service as its manifest role
+    # with that role's file (relative to this file)
+    roles = "credentials"
+
     # Any other table under [zenoh] is one of zenoh's own configuration
     # sections and is passed through unchanged, e.g.
     [zenoh.transport.auth.usrpwd]
@@ -29,18 +34,19 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from .errors import UsageError
 from .keys import DEFAULT_NS, check_namespace
 
 MODES = ("peer", "client", "router")
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
 ENV_CONFIG = "APPRENTICE_DEPLOY"
 """Environment variable naming a deploy TOML (the launcher sets it for its children)."""
-from .errors import UsageError
 ENV_CONNECT = "APPRENTICE_CONNECT"
 ENV_NAMESPACE = "APPRENTICE_NS"
 ENV_MODE = "APPRENTICE_MODE"
@@ -65,6 +71,8 @@ class Settings:
     multicast_scouting: bool = False
     passthrough: dict[str, Any] = field(default_factory=dict)
     source: str = "<embedded default>"
+    roles: str | None = None
+    """Directory of per-role deploys (``<role>.toml``); None: every process uses these settings."""
 
     def with_overrides(
         self,
@@ -187,9 +195,14 @@ def _anchor_paths(table: dict[str, Any], base: Path) -> None:
 
 
 def settings_from_dict(raw: dict[str, Any], *, source: str = "<dict>") -> Settings:
-    unknown = set(raw) - {"namespace", "zenoh"}
+    unknown = set(raw) - {"namespace", "zenoh", "roles"}
     if unknown:
-        raise ConfigError(f"{source}: unknown top-level key(s) {sorted(unknown)}; expected namespace, [zenoh]")
+        raise ConfigError(f"{source}: unknown top-level key(s) {sorted(unknown)}; expected namespace, roles, [zenoh]")
+    roles = raw.get("roles")
+    if roles is not None and (not isinstance(roles, str) or not roles):
+        raise ConfigError(f"{source}: roles must be the path of a directory of <role>.toml deploys")
+    if roles is not None and not Path(roles).expanduser().is_absolute() and Path(source).is_file():
+        roles = str(Path(source).resolve().parent / roles)
     ns = raw.get("namespace", DEFAULT_NS)
     if not isinstance(ns, str):
         raise ConfigError(f"{source}: namespace must be a string")
@@ -221,7 +234,82 @@ def settings_from_dict(raw: dict[str, Any], *, source: str = "<dict>") -> Settin
         multicast_scouting=ms,
         passthrough=z,
         source=source,
+        roles=roles,
     )
+
+
+def role_settings(s: Settings, role: str, *, namespace: str | None = None) -> Settings:
+    """The settings a process of ``role`` opens with: ``<s.roles>/<role>.toml`` under ``s``'s
+    namespace (or ``namespace``), or ``s`` itself when ``s`` names no roles directory."""
+    if s.roles is None:
+        return s if namespace is None else replace(s, namespace=namespace)
+    path = Path(s.roles) / f"{role}.toml"
+    if not path.is_file():
+        raise ConfigError(
+            f"{s.source}: roles: no deploy for role {role!r} ({path}); make them with "
+            f"apprentice acl --credentials {s.roles}"
+        )
+    return replace(_from_file(path), namespace=namespace or s.namespace)
+
+
+def _toml_key(k: str) -> str:
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float | str):
+        return json.dumps(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_key(str(k))} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise ConfigError(f"cannot write {type(v).__name__} {v!r} into a deploy file")
+
+
+def settings_toml(s: Settings) -> str:
+    """A deploy TOML that :func:`load_settings` reads back as ``s`` (the zenoh sections as one
+    merged tree, file paths as they are - absolute once read from a file)."""
+    tree: dict[str, Any] = {}
+    for k, v in s.passthrough.items():
+        _merge(tree, k.split("/"), v)
+    lines = [f"# resolved from {s.source}", f"namespace = {_toml_value(s.namespace)}"]
+    if s.roles is not None:
+        lines.append(f"roles = {_toml_value(s.roles)}")
+    lines += [
+        "",
+        "[zenoh]",
+        f"mode = {_toml_value(s.mode)}",
+        f"connect = {_toml_value(list(s.connect))}",
+        f"listen = {_toml_value(list(s.listen))}",
+        f"multicast_scouting = {_toml_value(s.multicast_scouting)}",
+    ]
+
+    def tables(prefix: str, node: dict[str, Any]) -> None:
+        scalars = {k: v for k, v in node.items() if not isinstance(v, dict)}
+        if scalars:
+            lines.extend(["", f"[{prefix}]", *(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in scalars.items())])
+        for k, v in node.items():
+            if isinstance(v, dict):
+                tables(f"{prefix}.{_toml_key(k)}", v)
+
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            tables(f"zenoh.{_toml_key(k)}", v)
+        else:
+            lines.insert(lines.index("[zenoh]") + 5, f"{_toml_key(k)} = {_toml_value(v)}")
+    return "\n".join(lines) + "\n"
+
+
+def write_settings(s: Settings, path: str | os.PathLike[str]) -> Path:
+    """Write :func:`settings_toml` to ``path``, readable by its owner only (it may hold credentials)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(settings_toml(s))
+    return p
 
 
 def zenoh_config_json(s: Settings) -> str:

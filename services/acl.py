@@ -6,6 +6,7 @@
     apprentice acl --markdown                                    # the key table (docs/interfaces.md)
     apprentice acl --update-doc docs/interfaces.md               # rewrite the table there
     apprentice acl --credentials DIR [--connect EP]              # users.txt + one client deploy per role
+    apprentice acl --credentials DIR --certs CERTS               # ... over mutual TLS (apprentice certs)
     apprentice acl --decide USER FLOW MESSAGE KEY                # what the router would do
 
 Everything comes from ``protocols.keys.KEY_TABLE`` (who owns each key, who
@@ -21,11 +22,14 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 from protocols import acl
 from protocols.keys import DEFAULT_NS, ROBOTS, check_chunk, check_namespace, roles
 from protocols.service import EXIT_FAILED, EXIT_OK, UsageError
 from protocols.session import DEFAULT_HUB
+
+DEFAULT_TLS_HUB = "tls/127.0.0.1:7447"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -59,6 +63,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         help=f"--credentials: the router endpoint of the client deploys (default {DEFAULT_HUB})",
     )
+    p.add_argument(
+        "--certs",
+        metavar="DIR",
+        type=Path,
+        help="--credentials: the client deploys use mutual TLS with the certificates of DIR (apprentice certs; "
+        "default endpoint then tls/127.0.0.1:7447)",
+    )
     p.add_argument("--force", action="store_true", help="--credentials: overwrite existing files")
 
 
@@ -85,14 +96,38 @@ def _namespaces(given: list[str] | None) -> tuple[str, ...]:
     return out
 
 
+def tls_table(directory: Path, certs: Path, role: str) -> dict[str, Any]:
+    """A role's ``[zenoh.transport.link.tls]`` for mutual TLS, paths relative to ``directory``
+    (where its deploy goes), so that the two directories can be copied to a host together."""
+    files = {
+        "root_ca_certificate": certs / "ca.pem",
+        "connect_certificate": certs / role / "cert.pem",
+        "connect_private_key": certs / role / "key.pem",
+    }
+    for f in files.values():
+        if not f.is_file():
+            raise UsageError(f"--certs {certs}: {f} is missing; make them with apprentice certs --out {certs}")
+    out: dict[str, Any] = {k: os.path.relpath(v.resolve(), directory.resolve()) for k, v in files.items()}
+    out["enable_mtls"] = True
+    return out
+
+
 def write_credentials(
-    directory: Path, namespace: str, connect: list[str], robots: tuple[str, ...], *, force: bool = False
+    directory: Path,
+    namespace: str,
+    connect: list[str],
+    robots: tuple[str, ...],
+    *,
+    force: bool = False,
+    certs: Path | None = None,
 ) -> list[Path]:
-    """``users.txt`` for the router and ``<role>.toml`` per role, each readable by its owner only."""
+    """``users.txt`` for the router and ``<role>.toml`` per role, each readable by its owner only;
+    with ``certs``, each deploy also presents its role's client certificate (mutual TLS)."""
     creds = acl.new_credentials(robots)
     files = {directory / "users.txt": acl.users_txt(creds)}
     for role, password in creds.items():
-        files[directory / f"{role}.toml"] = acl.client_deploy(role, password, namespace, connect)
+        tls = tls_table(directory, certs, role) if certs is not None else None
+        files[directory / f"{role}.toml"] = acl.client_deploy(role, password, namespace, connect, tls)
     existing = [p for p in files if p.exists()]
     if existing and not force:
         raise UsageError(f"{existing[0]} exists; give --force to replace the credentials in {directory}")
@@ -127,8 +162,11 @@ def run(args: argparse.Namespace) -> int:
     if args.credentials:
         if len(namespaces) != 1:
             raise UsageError("--credentials: give one --namespace (the client deploys' namespace)")
+        connect = args.connect or [DEFAULT_TLS_HUB if args.certs else DEFAULT_HUB]
+        if args.certs is not None and not all(e.startswith("tls/") for e in connect):
+            raise UsageError(f"--certs: the router listens on TLS; give --connect tls/HOST:PORT, not {connect}")
         written = write_credentials(
-            Path(args.credentials), namespaces[0], args.connect or [DEFAULT_HUB], robots, force=args.force
+            Path(args.credentials), namespaces[0], connect, robots, force=args.force, certs=args.certs
         )
         print(f"wrote {len(written)} files to {args.credentials}: users.txt for the router, a client deploy per role")
         return EXIT_OK

@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "launch": ("services.launcher.cli", "launch the services of a manifest as separate processes"),
     "router": ("services.router", "run a zenoh router in this process"),
     "acl": ("services.acl", "the zenoh ACL, key table and per-role credentials of a secure deployment"),
+    "certs": ("services.certs", "TLS certificates of a secure deployment: a CA, the router's, one per role"),
     "record": ("services.recorder.cli", "record every message under the namespace to MCAP"),
     "replay": ("services.replay", "republish a recording byte-for-byte with its timing"),
     "info": ("services.mcapinfo", "channels, schemas, counts, rates, duration and truncation of a recording"),

@@ -87,20 +87,33 @@ def with_generated_acl(s: Settings, namespaces: list[str]) -> Settings:
             f"{s.source}: --acl-namespace identifies sessions by usrpwd user names; the deploy needs "
             "[zenoh.transport.auth.usrpwd] dictionary_file (apprentice acl --credentials DIR writes one)"
         )
-    return replace(s, passthrough={**s.passthrough, "access_control": access_control(namespaces)})
+    mtls = _dig(s, "transport", "link", "tls", "enable_mtls") is True
+    section = access_control(namespaces, cert_common_names=mtls)
+    return replace(s, passthrough={**s.passthrough, "access_control": section})
 
 
 def check_files(s: Settings) -> None:
-    """Refuse (ConfigError) a usrpwd dictionary_file that is not a readable file."""
-    path = _dig(s, "transport", "auth", "usrpwd", "dictionary_file")
-    if isinstance(path, str):
-        where = f"{s.source}: zenoh.transport.auth.usrpwd.dictionary_file {path!r}"
+    """Refuse (ConfigError) a usrpwd dictionary_file or a TLS certificate or key that is not a
+    readable file (zenoh would say only that the configuration is invalid)."""
+    wanted = [("auth", "usrpwd", "dictionary_file")]
+    wanted += [("link", "tls", k) for k in ("root_ca_certificate", "listen_certificate", "listen_private_key")]
+    for where_path in wanted:
+        path = _dig(s, "transport", *where_path)
+        if not isinstance(path, str):
+            continue
+        where = f"{s.source}: zenoh.transport.{'.'.join(where_path)} {path!r}"
         try:
             Path(path).read_bytes()
         except FileNotFoundError:
             raise ConfigError(f"{where}: no such file") from None
         except OSError as e:
             raise ConfigError(f"{where}: {e.strerror}") from None
+    tls = [e for e in s.listen if e.startswith("tls/")]
+    if tls and not isinstance(_dig(s, "transport", "link", "tls", "listen_certificate"), str):
+        raise ConfigError(
+            f"{s.source}: listens on {tls[0]} without [zenoh.transport.link.tls] listen_certificate and "
+            "listen_private_key (apprentice certs --out DIR makes them)"
+        )
 
 
 def _dig(s: Settings, *path: str) -> Any:
@@ -155,6 +168,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         node.ready()
         auth = "credentials required" if _dig(settings, "transport", "auth", "usrpwd", "dictionary_file") else "no auth"
+        if _dig(settings, "transport", "link", "tls", "enable_mtls") is True:
+            auth += ", mutual TLS"
         acl_on = _dig(settings, "access_control", "enabled") is True
         generated = f" generated for {', '.join(args.acl_namespace)}" if args.acl_namespace else ""
         log.info(

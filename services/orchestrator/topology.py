@@ -1,0 +1,93 @@
+"""The run's topology: the launch manifest ``deploy/run.toml``, filled in for one run.
+
+The services of ``apprentice run`` are data (which modules, which roles, who
+starts after whom), not code: :func:`run_manifest` reads the manifest file,
+keeps the services whose ``when`` conditions hold, copies the ``instances``
+ones, fills in the run's ``${...}`` variables and returns the dict that
+``services.launcher.manifest_from_dict`` validates. The launcher's own
+variables (``${log_dir}``, ``${name}``, ...) are left for it.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from string import Template
+from typing import Any
+
+from ..launcher import ManifestError
+
+DEFAULT_MANIFEST = Path(__file__).resolve().parents[2] / "deploy" / "run.toml"
+"""``deploy/run.toml`` of the source tree."""
+
+CONDITIONS = ("record", "observer", "team", "physics")
+INSTANCES = ("workers",)
+
+
+def read_manifest(path: Path) -> dict[str, Any]:
+    """The raw TOML of a run manifest; ManifestError (one line) when it cannot be read."""
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ManifestError(f"{path}: run manifest not found") from None
+    except OSError as e:
+        raise ManifestError(f"{path}: cannot read the run manifest ({e.strerror})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ManifestError(f"{path}: not valid TOML ({e})") from None
+
+
+def run_manifest(
+    raw: Mapping[str, Any],
+    variables: Mapping[str, str],
+    conditions: Mapping[str, bool],
+    counts: Mapping[str, int],
+    *,
+    source: str = "<run manifest>",
+) -> dict[str, Any]:
+    """The manifest dict of one run: services whose ``when`` holds (the others dropped from every
+    ``after``), ``instances`` copies numbered from 1 with ``${worker}`` = ``w1``, ``w2``, ...,
+    ``${...}`` of ``variables`` filled in ``args``/``command``/``env`` and empty arguments left out."""
+    services = raw.get("services")
+    if not isinstance(services, Mapping):
+        raise ManifestError(f"{source}: services: missing; add at least one [services.NAME] table")
+    out: dict[str, Any] = {}
+    dropped: set[str] = set()
+    copies: dict[str, list[str]] = {}
+    for name, body in services.items():
+        if not isinstance(body, Mapping):
+            raise ManifestError(f"{source}: services.{name}: must be a table")
+        body = dict(body)
+        when = body.pop("when", [])
+        when = [when] if isinstance(when, str) else when
+        if not isinstance(when, list) or any(c not in CONDITIONS for c in when):
+            raise ManifestError(f"{source}: services.{name}.when: expected a list of {', '.join(CONDITIONS)}")
+        inst = body.pop("instances", None)
+        if inst is not None and inst not in INSTANCES:
+            raise ManifestError(f"{source}: services.{name}.instances: expected one of {', '.join(INSTANCES)}")
+        if not all(conditions[c] for c in when):
+            dropped.add(name)
+            continue
+        n = counts[inst] if inst is not None else 0
+        names = [f"{name}{i}" for i in range(1, n + 1)] if inst is not None else [name]
+        copies[name] = names
+        for i, copy in enumerate(names, 1):
+            local = {**variables, "worker": f"w{i}"} if inst is not None else dict(variables)
+            out[copy] = _fill(body, local)
+    for body in out.values():
+        if "after" in body:
+            after = [body["after"]] if isinstance(body["after"], str) else list(body["after"])
+            body["after"] = [c for a in after if a not in dropped for c in copies.get(a, [a])]
+    return {**{k: v for k, v in raw.items() if k != "services"}, "services": out}
+
+
+def _fill(body: Mapping[str, Any], variables: Mapping[str, str]) -> dict[str, Any]:
+    out = dict(body)
+    for f in ("args", "command"):
+        if isinstance(out.get(f), list):
+            filled = [Template(a).safe_substitute(variables) if isinstance(a, str) else a for a in out[f]]
+            out[f] = [a for a in filled if a != ""]
+    if isinstance(out.get("env"), Mapping):
+        env = out["env"]
+        out["env"] = {k: Template(v).safe_substitute(variables) if isinstance(v, str) else v for k, v in env.items()}
+    return out
