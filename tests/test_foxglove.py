@@ -291,3 +291,29 @@ def test_a_truncated_recording_exports_up_to_its_last_complete_record(tmp_path: 
     channels, _, msgs = _read(tmp_path / "out.mcap")
     scene_id = next(c.id for c in channels.values() if c.topic == "/scene")
     assert sum(1 for cid, _, _ in msgs if cid == scene_id) == res["scenes"]
+
+
+@pytest.mark.parametrize("every_s", [0.0, 0.05])
+def test_the_live_views_lazy_decoding_draws_the_same_scenes(tmp_path: Path, every_s: float) -> None:
+    """The live view decodes a pose, the world or an estimate only when a scene is due, and a
+    command never; the scenes must be those of decoding everything."""
+    import foxglove
+
+    from services.foxglove.scene import Scene
+    from services.foxglove.sdk import Bridge
+    from services.recorder.reader import iter_merged, recording_files
+
+    rec, _ = _recording(tmp_path)
+    drawn: dict[bool, list[tuple[int, Scene]]] = {False: [], True: []}
+    for lazy in (False, True):
+        bridge = Bridge(
+            foxglove.Context(),
+            scene_every_s=every_s,
+            lazy=lazy,
+            want_json=lambda _ch: False,
+            on_scene=lambda sc, t, lazy=lazy: drawn[lazy].append((t, sc)),
+        )
+        for _, msg in iter_merged(recording_files([rec])):
+            bridge.payload(msg.key, msg.data, msg.log_time)
+    assert drawn[True] == drawn[False]
+    assert len(drawn[True]) == (TICKS if every_s == 0 else -(-TICKS // 3))  # ticks 20 ms apart: every 3rd

@@ -6,7 +6,8 @@ same seeds twice each, interleaved: once alone, once with ``apprentice view`` be
 Foxglove WebSocket client subscribed to its top view and to the robots' state (what a person
 watching the run has open). RTF is sim time over wall time between the episode's first and last
 clock tick, as this process receives them; ``rtf_ratio_with_view`` is the total RTF with the
-viewer over that without (issue 13's target: >= 0.9). Interleaving puts the machine's other
+viewer over that without (issue 13's target: >= 0.9); ``viewer_cpu_s_per_wall_s`` what the
+viewer process itself used (1.0 = one core). Interleaving puts the machine's other
 load on both sides alike.
 """
 
@@ -151,6 +152,17 @@ class _Stack:
         self.node.close()
 
 
+def _cpu_s(p: subprocess.Popen[bytes] | None) -> float:
+    """CPU seconds (user + system) the process has used so far (Linux /proc; 0 elsewhere)."""
+    if p is None:
+        return 0.0
+    try:
+        fields = Path(f"/proc/{p.pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _measure(stack: _Stack, args: argparse.Namespace, seed: int, with_view: bool) -> dict[str, Any]:
     """One episode of ``seed``, with or without the viewer (and its client)."""
     k = stack.node.keys
@@ -162,8 +174,10 @@ def _measure(stack: _Stack, args: argparse.Namespace, seed: int, with_view: bool
             client = _Client(args.port, ("/scene", k.robot_state("expert")))
             client.start()
             time.sleep(0.5)
+    cpu0 = _cpu_s(viewer)
     try:
         sim_s, wall_s = _episode(stack.node, seed, args.n_debris, stack.clocks)
+        cpu = _cpu_s(viewer) - cpu0
     finally:
         if client is not None:
             client.done.set()
@@ -172,6 +186,8 @@ def _measure(stack: _Stack, args: argparse.Namespace, seed: int, with_view: bool
             stack.stop(viewer)
     row: dict[str, Any] = {"seed": seed, "view": with_view, "sim_s": round(sim_s, 3), "wall_s": round(wall_s, 3)}
     row["rtf"] = round(sim_s / wall_s, 2) if wall_s > 0 else 0.0
+    if viewer is not None:
+        row["viewer_cpu_s"] = round(cpu, 3)
     if client is not None:
         row["client_frames"] = client.frames
         if client.error:
@@ -208,6 +224,9 @@ def run(args: argparse.Namespace) -> int:
         "target_ratio": 0.9,
         "client": args.client,
         "client_frames": sum(r.get("client_frames", 0) for r in rows),
+        "viewer_cpu_s_per_wall_s": round(
+            sum(r.get("viewer_cpu_s", 0.0) for r in rows) / max(1e-9, sum(r["wall_s"] for r in rows if r["view"])), 3
+        ),
         "pairs": args.pairs,
         "n_debris": args.n_debris,
     }

@@ -42,6 +42,8 @@ LOG_TOPIC = "/log"
 INFERENCE_TOPIC = "/inference"
 SCENE_TYPES = (m.Clock, m.World, m.RobotState, m.Skill, m.MdpState, m.Trajectory)
 """What the top view and the inference log read."""
+LATEST_ONLY = (m.World, m.RobotState, m.MdpState)
+"""Of these the top view draws only the newest (a live view need not decode the others)."""
 LEVELS = {
     "DEBUG": fm.LogLevel.Debug,
     "INFO": fm.LogLevel.Info,
@@ -225,9 +227,11 @@ class Bridge:
     ``scene_every_s`` > 0 sends at most one scene per that many seconds of ``log_ns`` (the live
     view's rate limit); 0 sends one per tick (the export). ``want_json(channel)``: send a key's
     JSON only when it returns True (the live view: only while a client is subscribed).
-    ``on_scene(scene, log_ns)`` sees every scene sent. ``lazy``: a payload of a key the top view
-    and the inference log do not use (commands, planner output) is not even decoded while no one
-    subscribes to its JSON channel (its channel is made from the first one, so it is advertised).
+    ``on_scene(scene, log_ns)`` sees every scene sent. ``lazy`` (the live view): while no one
+    subscribes to a key's JSON channel its payloads are decoded only as far as the top view
+    needs - not at all for what it never reads (commands, planner output), only the newest when a
+    scene is due for poses, the world and the estimate (each key's channel is made from its first
+    payload, so that it is advertised).
     """
 
     def __init__(
@@ -242,8 +246,10 @@ class Bridge:
         self.context = context
         self.on_scene = on_scene
         self.lazy = lazy
-        self._idle: dict[str, foxglove.Channel] = {}
-        """lazy: keys whose payloads the scene does not need, by their JSON channel"""
+        self._seen: dict[str, tuple[type, foxglove.Channel]] = {}
+        """lazy: each key's message type and JSON channel, from its first payload"""
+        self._latest: dict[str, tuple[bytes, int]] = {}
+        """lazy: the newest undecoded payload of each key of a LATEST_ONLY type"""
         self.state = SceneState()
         self.counts = Counts()
         self.scene_every_ns = int(scene_every_s * 1e9)
@@ -271,9 +277,10 @@ class Bridge:
     def payload(self, key: str, payload: bytes, log_ns: int) -> None:
         """One recorded or received payload: its JSON on its key's channel, and whatever of it
         the top view and the inference log need. A payload that does not decode is counted."""
-        idle = self._idle.get(key)
-        if idle is not None and not (self.want_json is not None and self.want_json(idle)):
-            return
+        seen = self._seen.get(key)
+        if seen is not None and not (self.want_json is not None and self.want_json(seen[1])):
+            if self._skip(key, seen[0], payload, log_ns):
+                return
         msg: Any
         try:
             header, msg = codec.decode(payload, None, key=key)
@@ -285,8 +292,9 @@ class Bridge:
     def message(self, key: str, header: codec.Header, msg: Any, log_ns: int) -> None:
         spec = codec.spec_of(type(msg))
         ch = self._json_channel(key, spec)
-        if self.lazy and not isinstance(msg, SCENE_TYPES):
-            self._idle[key] = ch
+        if self.lazy:
+            self._seen[key] = (type(msg), ch)
+            self._latest.pop(key, None)  # decoded here: what the scene has is newer
         if self.want_json is None or self.want_json(ch):
             ch.log(json_payload(header, msg), log_time=log_ns)
         self.counts.messages += 1
@@ -299,6 +307,27 @@ class Bridge:
             self.counts.scenes += 1
             if self.on_scene is not None:
                 self.on_scene(scene, log_ns)
+
+    def _skip(self, key: str, kind: type, payload: bytes, log_ns: int) -> bool:
+        """lazy, and no one wants the key's JSON: True when ``payload`` need not be decoded now.
+        A pose, a world or an estimate is kept undecoded until a scene is due (only the newest
+        is drawn); a clock tick before then is dropped; what the scene never reads is dropped."""
+        if kind in LATEST_ONLY:
+            self._latest[key] = (payload, log_ns)
+            self.counts.messages += 1
+            return True
+        if kind is m.Clock:
+            if log_ns - self._last_scene_ns < self.scene_every_ns:
+                self.counts.messages += 1
+                return True
+            for k, (data, _t) in self._latest.items():  # a scene is due: the newest of each
+                try:
+                    self.state.feed(codec.decode(data, None, key=k)[1])
+                except ProtocolError:
+                    self.counts.refused[k] = self.counts.refused.get(k, 0) + 1
+            self._latest.clear()
+            return False
+        return not issubclass(kind, SCENE_TYPES)
 
     def _infer(self, msg: Any, log_ns: int) -> None:
         """The observer's newest inferred step and the learner's choices, as log lines."""
