@@ -21,7 +21,7 @@ from collections.abc import Generator, Iterator, Sequence
 from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from mcap import records
 from mcap.data_stream import ReadDataStream
@@ -188,62 +188,82 @@ def iter_messages(path: str | os.PathLike[str], info: list[FileInfo] | None = No
     :class:`McapFileError` for a file that is not a readable MCAP file; a truncated file ends
     early without error (a record the end of the file cut is framed here, never parsed).
     """
+    f, fi = _open(path)
+    with f:
+        if info is not None:
+            info.append(fi)
+        yield from _records(f, fi)
+
+
+def _open(path: str | os.PathLike[str]) -> tuple[BinaryIO, FileInfo]:
+    """The file, read past its magic, and its FileInfo; McapFileError if it is no MCAP file."""
     try:
         f = open(path, "rb")
     except OSError as e:
         what = {FileNotFoundError: "no such file", IsADirectoryError: "is a directory, not an MCAP file"}
         raise McapFileError(path, what.get(type(e), f"cannot read ({e.strerror})")) from None
-    with f:
-        fi = FileInfo(path=str(path), size=(size := os.fstat(f.fileno()).st_size))
-        if size < len(MAGIC):
-            raise McapFileError(path, f"not an MCAP file ({size} bytes, too short for the magic)")
-        if f.read(len(MAGIC)) != MAGIC:
-            raise McapFileError(path, "not an MCAP file (bad magic)")
-        if info is not None:
-            info.append(fi)
-        pos = fi.readable_bytes = len(MAGIC)
-        while (head := f.read(min(9, size - pos))) and len(head) == 9:
-            op, length = _REC.unpack(head)
-            name = _name(op)
-            if pos == len(MAGIC) and op != Opcode.HEADER:
-                raise _bad(fi, f"first record is {name}, not a Header")
-            if op == 0 or 0x10 <= op < 0x80:
-                raise _bad(fi, f"invalid record opcode 0x{op:02x} at offset {pos}")
-            if length > size - pos - 9:
-                fi.truncation = (
-                    f"the file ends inside a {name} record at offset {pos} "
-                    f"({size - pos - 9} of {length} bytes present); no footer"
-                )
-                return
-            if op == Opcode.FOOTER:
-                f.seek(length, io.SEEK_CUR)
-                if f.read(min(len(MAGIC), size - pos - 9 - length)) == MAGIC:
-                    fi.finished, fi.readable_bytes = True, pos + 9 + length + len(MAGIC)
-                else:
-                    fi.truncation = f"footer at offset {pos} is not followed by the closing magic"
-                return
-            if op in _PARSE or op == Opcode.MESSAGE:
-                try:
-                    body = ReadDataStream(_Body(f.read(length)))
-                    rec = records.Message.read(body, length) if op == Opcode.MESSAGE else _PARSE[op].read(body)
-                    if isinstance(rec, records.Chunk):
-                        yield from _chunk(fi, rec, pos)
-                    elif (m := _take(fi, rec)) is not None:
-                        yield m
-                except EndOfFile:
-                    raise _bad(fi, f"{name} record at offset {pos}: a field runs past the end of its record") from None
-                except McapFileError:
-                    raise
-                except Exception as e:  # struct.error, UnicodeDecodeError, an undeclared channel, ...
-                    raise _bad(fi, f"{name} record at offset {pos}: {e}") from None
+    fi = FileInfo(path=str(path), size=(size := os.fstat(f.fileno()).st_size))
+    if size < len(MAGIC):
+        f.close()
+        raise McapFileError(path, f"not an MCAP file ({size} bytes, too short for the magic)")
+    if f.read(len(MAGIC)) != MAGIC:
+        f.close()
+        raise McapFileError(path, "not an MCAP file (bad magic)")
+    return f, fi
+
+
+def _records(f: BinaryIO, fi: FileInfo) -> Generator[Message, None, None]:
+    """Frame every record against the file size; parse those that carry messages or channels."""
+    size = fi.size
+    pos = fi.readable_bytes = len(MAGIC)
+    while (head := f.read(min(9, size - pos))) and len(head) == 9:
+        op, length = _REC.unpack(head)
+        name = _name(op)
+        if pos == len(MAGIC) and op != Opcode.HEADER:
+            raise _bad(fi, f"first record is {name}, not a Header")
+        if op == 0 or 0x10 <= op < 0x80:
+            raise _bad(fi, f"invalid record opcode 0x{op:02x} at offset {pos}")
+        if length > size - pos - 9:
+            fi.truncation = (
+                f"the file ends inside a {name} record at offset {pos} "
+                f"({size - pos - 9} of {length} bytes present); no footer"
+            )
+            return
+        if op == Opcode.FOOTER:
+            f.seek(length, io.SEEK_CUR)
+            if f.read(min(len(MAGIC), size - pos - 9 - length)) == MAGIC:
+                fi.finished, fi.readable_bytes = True, pos + 9 + length + len(MAGIC)
             else:
-                f.seek(length, io.SEEK_CUR)
-            pos = fi.readable_bytes = pos + 9 + length
-        fi.truncation = (
-            f"torn record header at offset {pos} ({len(head)} trailing bytes); no footer"
-            if head
-            else f"no footer: the file ends after {pos} bytes without a summary"
-        )
+                fi.truncation = f"footer at offset {pos} is not followed by the closing magic"
+            return
+        if op in _PARSE or op == Opcode.MESSAGE:
+            yield from _parse(f, fi, op, length, pos)
+        else:
+            f.seek(length, io.SEEK_CUR)
+        pos = fi.readable_bytes = pos + 9 + length
+    fi.truncation = (
+        f"torn record header at offset {pos} ({len(head)} trailing bytes); no footer"
+        if head
+        else f"no footer: the file ends after {pos} bytes without a summary"
+    )
+
+
+def _parse(f: BinaryIO, fi: FileInfo, op: int, length: int, pos: int) -> Generator[Message, None, None]:
+    """One whole record through the mcap library: a chunk's messages, or a message, or what it declares."""
+    name = _name(op)
+    try:
+        body = ReadDataStream(_Body(f.read(length)))
+        rec = records.Message.read(body, length) if op == Opcode.MESSAGE else _PARSE[op].read(body)
+        if isinstance(rec, records.Chunk):
+            yield from _chunk(fi, rec, pos)
+        elif (m := _take(fi, rec)) is not None:
+            yield m
+    except EndOfFile:
+        raise _bad(fi, f"{name} record at offset {pos}: a field runs past the end of its record") from None
+    except McapFileError:
+        raise
+    except Exception as e:  # struct.error, UnicodeDecodeError, an undeclared channel, ...
+        raise _bad(fi, f"{name} record at offset {pos}: {e}") from None
 
 
 def _take(fi: FileInfo, rec: records.McapRecord) -> Message | None:
