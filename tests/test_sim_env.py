@@ -14,10 +14,11 @@ import pytest
 
 pytest.importorskip("gymnasium")
 
+import gymnasium as gym
 from gymnasium.utils.env_checker import check_env
 
 from protocols import task
-from services.envs.sim_env import SimDebrisEnv, SimEnvError
+from services.envs.sim_env import ENV_ID, SimDebrisEnv, SimEnvError
 
 A = task.A
 
@@ -35,6 +36,20 @@ def _wait_gone(pids: list[int], timeout: float = 30.0) -> list[int]:
     while time.monotonic() < deadline and any(_alive(p) for p in pids):
         time.sleep(0.1)
     return [p for p in pids if _alive(p)]
+
+
+def _children() -> list[int]:
+    """Processes whose parent is this one (from /proc)."""
+    me, out = os.getpid(), []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                stat = open(f"/proc/{d}/stat").read()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == me:
+                out.append(int(d))
+    return out
 
 
 def _joint(info: dict[str, Any]) -> int:
@@ -157,18 +172,30 @@ def test_a_dead_controller_is_an_error_naming_it_and_close_ends_the_rest(tmp_pat
     """The learner's controller killed mid-episode: the next step raises SimEnvError naming the
     failed service and the logs, not a hang; close() ends every other process, twice is fine, and
     a closed env refuses to reset."""
-    env = SimDebrisEnv(expert=False, n_debris=1, step_timeout=30.0, log_dir=str(tmp_path / "logs"))
+    made = gym.make(ENV_ID, expert=False, n_debris=1, step_timeout=30.0, log_dir=str(tmp_path / "logs"))
+    env = made.unwrapped
+    assert isinstance(env, SimDebrisEnv) and env.config.n_debris == 1  # the registration passes options on
     try:
-        env.reset(seed=2)
+        made.reset(seed=2)
         pids = env.pids
         os.kill(pids["learner"], signal.SIGKILL)
         t0 = time.monotonic()
         with pytest.raises(SimEnvError, match=r"a service failed: .*learner.*\(logs in"):
-            env.step(A["goto_pickup"])
+            made.step(A["goto_pickup"])
         assert time.monotonic() - t0 < 20.0
     finally:
-        env.close()
+        made.close()
     assert _wait_gone(list(pids.values())) == []
-    env.close()
+    made.close()
     with pytest.raises(RuntimeError, match="closed"):
         env.reset(seed=0)
+
+
+def test_a_start_that_fails_leaves_no_process(tmp_path: Any) -> None:
+    """Not ready in time: SimEnvError says so and where the logs are, and every process it had
+    started has ended by then."""
+    before = set(_children())
+    with pytest.raises(SimEnvError, match=r"did not start: .*logs in"):
+        SimDebrisEnv(expert=False, start_timeout=0.2, log_dir=str(tmp_path / "logs"))
+    assert (tmp_path / "logs" / "sim.log").exists()  # sim_host had been started
+    assert set(_children()) - before == set()
