@@ -498,22 +498,7 @@ class SimWorld:
                     r.v = r.w = 0.0
                     r.slide = None
                 self._drive(r)
-        pair = self._pair
-        step_sim = p.stepSimulation
-        if pair is None:
-            for _ in range(self.substeps):
-                step_sim(physicsClientId=cid)
-        else:
-            a, b = pair[0].body, pair[1].body
-            contacts = p.getContactPoints
-            dt = self.physics_dt
-            for k in range(self.substeps):
-                step_sim(physicsClientId=cid)
-                pts = contacts(a, b, physicsClientId=cid)
-                if pts:
-                    self._on_contact(pair, pts, self.sim_time + (k + 1) * dt)
-                elif self._contact_since >= 0.0 and self.sim_time + (k + 1) * dt - self._contact_last > CONTACT_GAP_S:
-                    self._contact_since = -1.0
+        self._substeps(cid)
         self._steps += self.substeps
         self.sim_time = self._steps * self.physics_dt
         for r in self.robots.values():
@@ -528,6 +513,25 @@ class SimWorld:
         self._update_debris()
         events, self._events = self._events, []
         return events
+
+    def _substeps(self, cid: int) -> None:
+        """The physics steps of one control period; with two robots, their contacts after each."""
+        pair = self._pair
+        step_sim = p.stepSimulation
+        if pair is None:
+            for _ in range(self.substeps):
+                step_sim(physicsClientId=cid)
+            return
+        a, b = pair[0].body, pair[1].body
+        contacts = p.getContactPoints
+        dt = self.physics_dt
+        for k in range(self.substeps):
+            step_sim(physicsClientId=cid)
+            pts = contacts(a, b, physicsClientId=cid)
+            if pts:
+                self._on_contact(pair, pts, self.sim_time + (k + 1) * dt)
+            elif self._contact_since >= 0.0 and self.sim_time + (k + 1) * dt - self._contact_last > CONTACT_GAP_S:
+                self._contact_since = -1.0
 
     def _measure(self, r: _Robot) -> None:
         states = p.getJointStates(r.body, r.measured, physicsClientId=self.cid)
