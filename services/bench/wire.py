@@ -422,97 +422,113 @@ def _role_parser() -> argparse.ArgumentParser:
 
 
 def _role_main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
+    if args.role.startswith("sub-"):
+        return _subscriber(args, node, stop)
+    if args.role.startswith("pub-"):
+        return _publisher(args, node, stop)
+    return _echo(args, node, stop)
+
+
+def _subscriber(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
+    """Count what arrives until stopped, then print the count and the first and last arrival."""
     role = args.role
-    if role.startswith("sub-"):
-        n = [0, 0, 0]  # count, first, last (monotonic ns)
-        clock = time.monotonic_ns
-        # The counting is written out in each callback on purpose: a shared helper would add a
-        # Python call to every message, a visible share of the raw side's ~0.8 us.
+    n = [0, 0, 0]  # count, first, last (monotonic ns)
+    clock = time.monotonic_ns
+    # The counting is written out in each callback on purpose: a shared helper would add a
+    # Python call to every message, a visible share of the raw side's ~0.8 us.
 
-        if role == "sub-proto":
+    if role == "sub-proto":
 
-            def on_msg(_k: str, _h: Header, _m: Telemetry) -> None:
-                t = clock()
-                if n[0] == 0:
-                    n[1] = t
-                n[0] += 1
-                n[2] = t
+        def on_msg(_k: str, _h: Header, _m: Telemetry) -> None:
+            t = clock()
+            if n[0] == 0:
+                n[1] = t
+            n[0] += 1
+            n[2] = t
 
-            node.subscribe(args.key, Telemetry, on_msg)
-        elif role == "sub-parse":
-            parse: Callable[[bytes], Any] = msgspec.msgpack.Decoder(wire_struct()).decode
+        node.subscribe(args.key, Telemetry, on_msg)
+    elif role == "sub-parse":
+        parse: Callable[[bytes], Any] = msgspec.msgpack.Decoder(wire_struct()).decode
 
-            def on_parsed(s: zenoh.Sample) -> None:
-                parse(s.payload.to_bytes())
-                t = clock()
-                if n[0] == 0:
-                    n[1] = t
-                n[0] += 1
-                n[2] = t
+        def on_parsed(s: zenoh.Sample) -> None:
+            parse(s.payload.to_bytes())
+            t = clock()
+            if n[0] == 0:
+                n[1] = t
+            n[0] += 1
+            n[2] = t
 
-            node.subscribe_raw(args.key, on_parsed)
-        elif role == "sub-msgpack":
-            unpackb = msgpack.unpackb
+        node.subscribe_raw(args.key, on_parsed)
+    elif role == "sub-msgpack":
+        unpackb = msgpack.unpackb
 
-            def on_packed(s: zenoh.Sample) -> None:
-                unpackb(s.payload.to_bytes())
-                t = clock()
-                if n[0] == 0:
-                    n[1] = t
-                n[0] += 1
-                n[2] = t
+        def on_packed(s: zenoh.Sample) -> None:
+            unpackb(s.payload.to_bytes())
+            t = clock()
+            if n[0] == 0:
+                n[1] = t
+            n[0] += 1
+            n[2] = t
 
-            node.subscribe_raw(args.key, on_packed)
-        else:
+        node.subscribe_raw(args.key, on_packed)
+    else:
 
-            def on_sample(_s: zenoh.Sample) -> None:
-                t = clock()
-                if n[0] == 0:
-                    n[1] = t
-                n[0] += 1
-                n[2] = t
+        def on_sample(_s: zenoh.Sample) -> None:
+            t = clock()
+            if n[0] == 0:
+                n[1] = t
+            n[0] += 1
+            n[2] = t
 
-            node.subscribe_raw(args.key, on_sample)
-        node.ready()
-        stop.wait()
-        print(json.dumps({"count": n[0], "first_ns": n[1], "last_ns": n[2], "bad": node.bad.total}), flush=True)
-        return EXIT_OK
-    if role.startswith("pub-"):
-        sent = 0
-        if role == "pub-proto":
-            pub = node.publisher(args.key)
-            _wait_match(lambda: pub.matching)
-            put: Any = pub.put
-            item: Any = MESSAGE
-        elif role == "pub-msgpack":
-            plain = node.session.declare_publisher(args.key, congestion_control=zenoh.CongestionControl.BLOCK)
-            _wait_match(lambda: bool(plain.matching_status))
-            packb, now, src, fields = msgpack.packb, time.time_ns, node.src, to_dict(MESSAGE)
-            counter = iter(range(1 << 62))
-            spec = spec_of(Telemetry)
-            head = {"_schema": spec.schema, "_v": spec.version}
+        node.subscribe_raw(args.key, on_sample)
+    node.ready()
+    stop.wait()
+    print(json.dumps({"count": n[0], "first_ns": n[1], "last_ns": n[2], "bad": node.bad.total}), flush=True)
+    return EXIT_OK
 
-            def put_packed(m: dict[str, Any]) -> None:
-                plain.put(packb({**head, "_seq": next(counter), "_stamp": now(), "_src": src, **m}))
 
-            put, item = put_packed, fields
-        else:
-            raw = node.session.declare_publisher(args.key, congestion_control=zenoh.CongestionControl.BLOCK)
-            _wait_match(lambda: bool(raw.matching_status))
-            put = raw.put
-            item = encode(MESSAGE, seq=1, stamp_ns=time.time_ns(), src=node.src)
-        end = time.monotonic() + args.seconds
-        mono = time.monotonic
-        while not stop.is_set():
-            for _ in range(1000):
-                put(item)
-            sent += 1000
-            if mono() >= end:
-                break
-        time.sleep(0.3)
-        print(json.dumps({"sent": sent}), flush=True)
-        return EXIT_OK
-    # echo
+def _publisher(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
+    """Put as fast as the session takes it for ``--seconds``, then print how many went out."""
+    role = args.role
+    sent = 0
+    if role == "pub-proto":
+        pub = node.publisher(args.key)
+        _wait_match(lambda: pub.matching)
+        put: Any = pub.put
+        item: Any = MESSAGE
+    elif role == "pub-msgpack":
+        plain = node.session.declare_publisher(args.key, congestion_control=zenoh.CongestionControl.BLOCK)
+        _wait_match(lambda: bool(plain.matching_status))
+        packb, now, src, fields = msgpack.packb, time.time_ns, node.src, to_dict(MESSAGE)
+        counter = iter(range(1 << 62))
+        spec = spec_of(Telemetry)
+        head = {"_schema": spec.schema, "_v": spec.version}
+
+        def put_packed(m: dict[str, Any]) -> None:
+            plain.put(packb({**head, "_seq": next(counter), "_stamp": now(), "_src": src, **m}))
+
+        put, item = put_packed, fields
+    else:
+        raw = node.session.declare_publisher(args.key, congestion_control=zenoh.CongestionControl.BLOCK)
+        _wait_match(lambda: bool(raw.matching_status))
+        put = raw.put
+        item = encode(MESSAGE, seq=1, stamp_ns=time.time_ns(), src=node.src)
+    end = time.monotonic() + args.seconds
+    mono = time.monotonic
+    while not stop.is_set():
+        for _ in range(1000):
+            put(item)
+        sent += 1000
+        if mono() >= end:
+            break
+    time.sleep(0.3)
+    print(json.dumps({"sent": sent}), flush=True)
+    return EXIT_OK
+
+
+def _echo(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
+    """Send every message on ``--key`` straight back on ``--reply`` (the round-trip's far side)."""
+    role = args.role
     if role == "echo-proto":
         back = node.publisher(args.reply, express=True)
         node.subscribe(args.key, Telemetry, lambda _k, _h, m: _ignore(back.put(m)))
