@@ -287,6 +287,7 @@ def test_env_check_command_json(capsys: pytest.CaptureFixture[str]) -> None:
         assert key in fig
     assert fig["gymnasium_check_env"] is True and fig["parallel_api_test"] is True
     assert fig["sim_env_check"] is True, (fig["errors"], fig["warnings"])
+    assert fig["sim_env_check_expert"] is True and fig["sim_env_check_alone"] is True
     assert fig["sim_env_steps"] == 10 and fig["sim_env_steps_per_s"] > 0 and fig["sim_env_rtf"] > 0
     assert fig["tabular_steps_per_s"] > 10_000
     assert "gymnasium" in fig["versions"] and "cpus" in fig["machine"]

@@ -8,8 +8,9 @@
 * ``tabular_steps_per_s``: DebrisEnv steps per second over ``--seconds`` of uniformly random
   actions, resets included;
 * ``sim_env_check``: :func:`gymnasium.utils.env_checker.check_env` on
-  :class:`services.envs.sim_env.SimDebrisEnv` with the expert (2 debris), against the real
-  processes it launches (render checks skipped: each would launch another stack); then
+  :class:`services.envs.sim_env.SimDebrisEnv` with the expert and alone (2 debris; each also as
+  ``sim_env_check_expert`` / ``sim_env_check_alone``), against the real processes it launches
+  (render checks skipped: each would launch another stack); then, with the expert,
   ``sim_env_steps_per_s`` and ``sim_env_rtf`` (simulated s per wall s while stepping) over
   ``--sim-steps`` uniformly random actions, reset at every episode's end, and ``sim_env_start_s``
   (launch until ready) and ``sim_env_check_s``. ``--no-sim`` skips it (``sim_env_check`` false,
@@ -100,24 +101,24 @@ def parallel_check(expert: ExpertMode) -> None:
         env.close()
 
 
-def sim_check(steps: int = 30, *, n_debris: int = 2, seed: int = 0) -> dict[str, float]:
-    """check_env on a SimDebrisEnv with the expert, then ``steps`` uniformly random actions
-    (module docstring); raises what check_env raises. Its figures: start_s, check_s, steps_per_s,
-    rtf, steps, episodes."""
+def sim_check(steps: int = 30, *, expert: bool = True, n_debris: int = 2, seed: int = 0) -> dict[str, float]:
+    """check_env on a SimDebrisEnv (with the expert or alone), then ``steps`` uniformly random
+    actions (module docstring); raises what check_env raises. Its figures: start_s, check_s,
+    steps_per_s, rtf, steps, episodes."""
     from gymnasium.utils.env_checker import check_env
 
     from .sim_env import SimDebrisEnv
 
     t0 = time.perf_counter()
-    env = SimDebrisEnv(n_debris=n_debris)
+    env = SimDebrisEnv(expert=expert, n_debris=n_debris)
     try:
         t1 = time.perf_counter()
         check_env(env, skip_render_check=True)
         t2 = time.perf_counter()
         rng = np.random.default_rng(seed)
         actions = rng.integers(0, 8, steps).tolist()
-        _, info = env.reset(seed=seed)
         episodes, sim_s, wall = 0, 0.0, 0.0
+        _, info = env.reset(seed=seed) if actions else (0, {})
         for a in actions:
             t = time.perf_counter()
             _, _, terminated, truncated, nxt = env.step(a)
@@ -137,6 +138,13 @@ def sim_check(steps: int = 30, *, n_debris: int = 2, seed: int = 0) -> dict[str,
         "steps": float(steps),
         "episodes": float(episodes),
     }
+
+
+def _sim_into(figures: dict[str, float], steps: int, expert: bool) -> None:
+    """:func:`sim_check`, its speed figures into ``figures`` when it measured any."""
+    got = sim_check(steps, expert=expert)
+    if steps:
+        figures.update(got)
 
 
 def speed(seconds: float = 1.0, *, seed: int = 0, chunk: int = 20_000) -> dict[str, float]:
@@ -179,17 +187,16 @@ def check(seconds: float = 1.0, *, sim: bool = True, sim_steps: int = 30) -> dic
     sim_figures: dict[str, Any] = {"sim_env_check": False, "sim_env_note": SIM_ENV_NOTE}
     if sim:
         got: dict[str, float] = {}
-
-        def run_sim() -> None:
-            got.update(sim_check(sim_steps))
-
-        sim_ok, sim_err, sim_warn = _run_check(run_sim)
-        sim_figures = {"sim_env_check": sim_ok, "sim_env_note": "check_env against the launched stack, 2 debris"}
+        sim_figures = {"sim_env_note": "check_env against the launched stack, with the expert and alone, 2 debris"}
+        for sim_mode, steps in (("expert", sim_steps), ("alone", 0)):
+            sim_ok, sim_err, sim_warn = _run_check(functools.partial(_sim_into, got, steps, sim_mode == "expert"))
+            sim_figures[f"sim_env_check_{sim_mode}"] = sim_ok
+            if sim_err:
+                errors[f"sim_env_check[{sim_mode}]"] = sim_err
+            if sim_warn:
+                warned[f"sim_env_check[{sim_mode}]"] = sim_warn
+        sim_figures["sim_env_check"] = sim_figures["sim_env_check_expert"] and sim_figures["sim_env_check_alone"]
         sim_figures.update({f"sim_env_{k}": round(v, 3) for k, v in got.items()})
-        if sim_err:
-            errors["sim_env_check"] = sim_err
-        if sim_warn:
-            warned["sim_env_check"] = sim_warn
     return {
         "gymnasium_check_env": gym_ok,
         "parallel_api_test": par_ok,
