@@ -28,6 +28,7 @@ from protocols.session import Settings
 from services import procs
 from tests.conftest import child_env, free_port, wait_for
 
+ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.integration
 SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 """foxglove-sdk 0.30's server speaks the Foxglove WebSocket protocol under the name
@@ -140,3 +141,44 @@ def test_a_foxglove_client_sees_the_top_view_while_the_sim_runs(
         assert viewer.role == "viewer" and viewer.publishes == (), viewer
     finally:
         node.close()
+
+
+def test_run_with_view_serves_the_run_live(tmp_path: Path, namespace: str) -> None:
+    """`apprentice run --view`: the viewer is a service of the run's manifest; a client that
+    connects while the expert works receives its top view; the run's results are unchanged."""
+    import sys
+
+    port, out = free_port(), tmp_path / "run"
+    argv = [sys.executable, "-m", "services.cli", "run", "--hub", f"tcp/127.0.0.1:{free_port()}"]
+    argv += ["--namespace", namespace, "--no-progress", "--phase", "expert", "--trials", "1", "--n-debris", "12"]
+    argv += ["--out", str(out), "--json", "--view", "--view-port", str(port)]
+    run = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    scenes: list[Any] = []
+    try:
+        deadline = time.monotonic() + 120
+        ws = None
+        while ws is None and time.monotonic() < deadline and run.poll() is None:
+            try:
+                ws = connect(f"ws://127.0.0.1:{port}", subprotocols=SUBPROTOCOLS, open_timeout=2)  # type: ignore[arg-type]
+            except OSError:
+                time.sleep(0.2)
+        assert ws is not None, "the run's viewer never listened"
+        with ws:
+            while len(scenes) < 5 and time.monotonic() < deadline:
+                frame = ws.recv(timeout=30)
+                if isinstance(frame, str):
+                    msg = json.loads(frame)
+                    for c in msg.get("channels", []) if msg["op"] == "advertise" else []:
+                        if c["topic"] == "/scene":
+                            scene_cls = _protobuf_class("foxglove.SceneUpdate", c["schema"])
+                            sub = [{"id": 7, "channelId": c["id"]}]
+                            ws.send(json.dumps({"op": "subscribe", "subscriptions": sub}))
+                elif struct.unpack_from("<BI", frame) == (1, 7):
+                    scenes.append(scene_cls.FromString(frame[13:]))
+        stdout, stderr = run.communicate(timeout=240)
+    finally:
+        procs.stop(run)  # type: ignore[arg-type]
+    assert run.returncode == 0, stderr[-2000:]
+    assert len(scenes) >= 5 and "robot/expert" in {e.id for e in scenes[-1].entities}
+    assert json.loads(stdout.decode().strip().splitlines()[-1])["expert"]["sorted_correct"] == [12]
+    assert "serving" in (out / "logs" / "viewer.log").read_text()

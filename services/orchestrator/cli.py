@@ -79,6 +79,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control-dt", type=float, default=0.2, help="control period of the lockstep clock (sim s)")
     p.add_argument("--physics-dt", type=float, default=1.0 / 240.0, help="physics step (sim s; default 1/240)")
     p.add_argument("--no-record", dest="record", action="store_false", help="do not write recording.mcap")
+    p.add_argument(
+        "--view",
+        action="store_true",
+        help="also serve the run live to Foxglove (apprentice view, a service of the run) on --view-port",
+    )
+    p.add_argument(
+        "--view-port",
+        type=int,
+        default=8765,
+        metavar="PORT",
+        help="the live view's WebSocket port (default 8765; stack k of --stacks uses PORT+k)",
+    )
     p.add_argument("--expert-limit", type=float, default=1200.0, help="sim-s limit of an expert phase")
     p.add_argument("--team-limit", type=float, default=900.0, help="sim-s limit of a team phase")
     p.add_argument("--wall-limit", type=float, default=600.0, help="wall-s limit of any phase")
@@ -124,6 +136,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--stacks must be in 1..8")
     if args.workers < 1:
         raise UsageError("--workers must be >= 1")
+    if not 1 <= args.view_port <= 65536 - args.stacks:
+        raise UsageError(f"--view-port must be in 1..{65536 - args.stacks}")
     if not args.idle_end > IDLE_AFTER:
         raise UsageError(f"--idle-end must exceed the observer's idle time ({IDLE_AFTER:g} s), got {args.idle_end:g}")
     if args.out.exists() and not args.out.is_dir():
@@ -146,6 +160,8 @@ def run(args: argparse.Namespace) -> int:
         active=args.active,
         workers=args.workers,
         record=args.record,
+        view=args.view,
+        view_port=args.view_port,
         expert_limit_s=args.expert_limit,
         team_limit_s=args.team_limit,
         wall_limit_s=args.wall_limit,

@@ -108,6 +108,9 @@ class RunConfig:
     active: bool = False
     workers: int = 2
     record: bool = True
+    view: bool = False
+    """Run the live Foxglove view (``apprentice run --view``) as a service of the run."""
+    view_port: int = 8765
     expert_limit_s: float = 1200.0
     team_limit_s: float = 900.0
     wall_limit_s: float = 600.0
@@ -164,12 +167,14 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "episodes": str(cfg.episodes),
         "tie": cfg.tie,
         "active": "--active" if cfg.active else "",
+        "view_port": str(cfg.view_port),
     }
     conditions = {
         "record": cfg.record,
         "observer": cfg.observer or cfg.team,
         "team": cfg.team,
         "physics": cfg.sampler == "physics",
+        "view": cfg.view,
     }
     return run_manifest(read_manifest(path), variables, conditions, {"workers": cfg.workers}, source=str(path))
 
@@ -629,6 +634,7 @@ def stack_config(cfg: RunConfig, k: int) -> RunConfig:
         settings=replace(cfg.settings, namespace=f"{cfg.settings.namespace}/s{k}"),
         recording=f"recording_s{k}.mcap",
         logs=f"logs/s{k}",
+        view_port=cfg.view_port + k,  # each stack's live view on a port of its own
         phase_bars=False,
     )
 

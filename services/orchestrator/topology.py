@@ -21,7 +21,7 @@ from ..launcher import ManifestError
 DEFAULT_MANIFEST = Path(__file__).resolve().parents[2] / "deploy" / "run.toml"
 """``deploy/run.toml`` of the source tree."""
 
-CONDITIONS = ("record", "observer", "team", "physics")
+CONDITIONS = ("record", "observer", "team", "physics", "view")
 INSTANCES = ("workers",)
 
 
