@@ -86,7 +86,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--view-port",
-        type=int,
+        type=_view_port,
         default=8765,
         metavar="PORT",
         help="the live view's WebSocket port (default 8765; stack k of --stacks uses PORT+k)",
@@ -123,6 +123,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
 
 
+def _view_port(text: str) -> int:
+    """--view-port: a TCP port (argparse turns the ValueError into one error line, exit 2)."""
+    port = int(text)
+    if not 1 <= port <= 65535:
+        raise ValueError(text)
+    return port
+
+
 def run(args: argparse.Namespace) -> int:
     if args.trials < 1:
         raise UsageError("--trials must be >= 1")
@@ -136,8 +144,6 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--stacks must be in 1..8")
     if args.workers < 1:
         raise UsageError("--workers must be >= 1")
-    if not 1 <= args.view_port <= 65536 - args.stacks:
-        raise UsageError(f"--view-port must be in 1..{65536 - args.stacks}")
     if not args.idle_end > IDLE_AFTER:
         raise UsageError(f"--idle-end must exceed the observer's idle time ({IDLE_AFTER:g} s), got {args.idle_end:g}")
     if args.out.exists() and not args.out.is_dir():
