@@ -61,9 +61,10 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
+from enum import StrEnum
 from pathlib import Path
 from string import Template
-from typing import IO, Any
+from typing import IO, Any, Literal
 
 from protocols.errors import Failure
 from protocols.keys import Keys
@@ -97,16 +98,62 @@ PIDS_FILE = "pids.json"
 LAUNCHER_LOG = "launcher.log"
 
 # states of a service
-WAITING = "waiting"  # for the services it starts after
-STARTING = "starting"  # running, not ready yet
-READY = "ready"
-BACKOFF = "backoff"  # exited, respawn pending
-STOPPING = "stopping"
-COMPLETED = "completed"  # exited 0, no respawn
-FAILED = "failed"
-STOPPED = "stopped"  # ended by the shutdown (or never started because of it)
-REMOTE = "remote"  # another host's; only its token is watched
+class SvcState(StrEnum):
+    """Where a service is in its supervision (a str: pids.json and status() show the value)."""
+
+    WAITING = "waiting"  # for the services it starts after
+    STARTING = "starting"  # running, not ready yet
+    READY = "ready"
+    BACKOFF = "backoff"  # exited, respawn pending
+    STOPPING = "stopping"
+    COMPLETED = "completed"  # exited 0, no respawn
+    FAILED = "failed"
+    STOPPED = "stopped"  # ended by the shutdown (or never started because of it)
+    REMOTE = "remote"  # another host's; only its token is watched
+
+
+WAITING, STARTING, READY, BACKOFF, STOPPING = (
+    SvcState.WAITING,
+    SvcState.STARTING,
+    SvcState.READY,
+    SvcState.BACKOFF,
+    SvcState.STOPPING,
+)
+COMPLETED, FAILED, STOPPED, REMOTE = SvcState.COMPLETED, SvcState.FAILED, SvcState.STOPPED, SvcState.REMOTE
 TERMINAL = frozenset({COMPLETED, FAILED, STOPPED, REMOTE})
+
+
+@dataclass(frozen=True)
+class Exited:
+    """A child process ended (from its watcher thread)."""
+
+    name: str
+    attempt: int
+    rc: int
+
+
+@dataclass(frozen=True)
+class TokenChanged:
+    """A service's liveliness token appeared or went away (from zenoh's callback)."""
+
+    key: str
+    alive: bool
+
+
+@dataclass(frozen=True)
+class StopRequested:
+    """:meth:`Launcher.stop`: an orderly shutdown."""
+
+
+@dataclass(frozen=True)
+class KillRequested:
+    """:meth:`Launcher.kill`: SIGKILL to every child now."""
+
+
+Event = Exited | TokenChanged | StopRequested | KillRequested
+"""What the supervisor thread's queue carries."""
+
+TimerKind = Literal["ready_timeout", "respawn", "respawn_anyway", "escalate_term", "escalate_kill"]
 
 
 class LaunchError(Failure, RuntimeError):
@@ -122,7 +169,7 @@ class ServiceStatus:
     """A snapshot of one service, as :meth:`Launcher.status` and pids.json give it."""
 
     name: str
-    state: str
+    state: SvcState
     required: bool
     ready: bool
     pid: int | None
@@ -279,8 +326,8 @@ class Launcher:
         self._console_stream = console
         self._console: _Console | None = None
         self._width = width
-        self._q: queue.Queue[tuple[Any, ...]] = queue.Queue()
-        self._timers: list[tuple[float, int, str, str, int]] = []
+        self._q: queue.Queue[Event] = queue.Queue()
+        self._timers: list[tuple[float, int, TimerKind, str, int]] = []
         self._seq = itertools.count()
         self._order = itertools.count()
         self._stopping = False
@@ -379,11 +426,11 @@ class Launcher:
 
     def request_stop(self) -> None:
         """Begin the ordered shutdown (any thread, signal handlers included); returns at once."""
-        self._q.put(("stop",))
+        self._q.put(StopRequested())
 
     def kill(self) -> None:
         """SIGKILL every child now (a second Ctrl-C); the supervisor then finishes."""
-        self._q.put(("kill",))
+        self._q.put(KillRequested())
 
     def stop(self, timeout: float | None = None) -> int:
         """Ordered shutdown; waits for it and returns :meth:`exit_code`."""
@@ -468,7 +515,7 @@ class Launcher:
     # ------------------------------------------------------------ callbacks (other threads)
 
     def _on_token(self, key: str, alive: bool) -> None:
-        self._q.put(("token", key, alive))
+        self._q.put(TokenChanged(key, alive))
 
     def _atexit(self) -> None:
         if self._thread is not None and not self._finished.is_set():
@@ -495,7 +542,7 @@ class Launcher:
             self._kill_everything()
             self._finish()
 
-    def _next_event(self) -> tuple[Any, ...] | None:
+    def _next_event(self) -> Event | None:
         timeout = None
         if self._timers:
             timeout = max(0.0, self._timers[0][0] - time.monotonic())
@@ -511,22 +558,21 @@ class Launcher:
         pending = any(v.state not in TERMINAL for v in self._svcs.values())
         return not running and not pending
 
-    def _handle(self, ev: tuple[Any, ...]) -> None:
-        kind = ev[0]
-        if kind == "exit":
-            self._on_exit(ev[1], ev[2], ev[3])
-        elif kind == "token":
-            self._on_token_change(ev[1], ev[2])
-        elif kind == "stop":
+    def _handle(self, ev: Event) -> None:
+        if isinstance(ev, Exited):
+            self._on_exit(ev.name, ev.attempt, ev.rc)
+        elif isinstance(ev, TokenChanged):
+            self._on_token_change(ev.key, ev.alive)
+        elif isinstance(ev, StopRequested):
             self._begin_shutdown("stop requested")
-        elif kind == "kill":
+        else:
             self._say(logging.WARNING, "killing every service now (SIGKILL)")
             self._begin_shutdown("kill requested")
             for v in self._svcs.values():
                 if v.proc is not None:
                     self._signal(v, signal.SIGKILL)
 
-    def _timer(self, delay: float, kind: str, name: str, attempt: int) -> None:
+    def _timer(self, delay: float, kind: TimerKind, name: str, attempt: int) -> None:
         heapq.heappush(self._timers, (time.monotonic() + delay, next(self._seq), kind, name, attempt))
 
     def _fire_timers(self) -> None:
@@ -535,36 +581,50 @@ class Launcher:
             _, _, kind, name, attempt = heapq.heappop(self._timers)
             svc = self._svcs[name]
             if kind == "ready_timeout":
-                fresh = svc.attempt == attempt and svc.ready_attempt != attempt
-                if fresh and svc.proc is not None and svc.state == STARTING and not self._stopping:
-                    why = f"not ready within {svc.spec.ready_timeout:g} s (no token {svc.token_key})"
-                    self._say(logging.ERROR, f"{name}: {why}; stopping it")
-                    svc.kill_reason = why
-                    self._terminate(svc)
-            elif kind == "respawn":
-                if svc.attempt == attempt and svc.state == BACKOFF and not self._stopping:
-                    if svc.token and svc.spec.readiness == "token":
-                        svc.spawn_on_token_gone = True
-                        self._timer(TOKEN_GONE_WAIT_S, "respawn_anyway", name, attempt)
-                    else:
-                        self._spawn(svc)
-            elif kind == "respawn_anyway":
-                if svc.attempt == attempt and svc.state == BACKOFF and svc.spawn_on_token_gone and not self._stopping:
-                    self._say(logging.WARNING, f"{name}: old token {svc.token_key} still there; respawning anyway")
-                    svc.spawn_on_token_gone = False
-                    self._spawn(svc)
-            elif kind.startswith("escalate"):
-                if svc.attempt == attempt and svc.proc is not None:
-                    sig = signal.SIGTERM if kind == "escalate_term" else signal.SIGKILL
-                    wait_s = svc.spec.stop_sigint_timeout if sig == signal.SIGTERM else svc.spec.stop_sigterm_timeout
-                    self._say(
-                        logging.WARNING,
-                        f"{name}: still running {wait_s:g} s after "
-                        f"{'SIGINT' if sig == signal.SIGTERM else 'SIGTERM'}; sending {sig.name}",
-                    )
-                    self._signal(svc, sig)
-                    if sig == signal.SIGTERM:
-                        self._timer(svc.spec.stop_sigterm_timeout, "escalate_kill", name, attempt)
+                self._ready_timeout(svc, attempt)
+            elif kind in ("respawn", "respawn_anyway"):
+                self._respawn_due(svc, attempt, anyway=kind == "respawn_anyway")
+            else:
+                self._escalate(svc, attempt, signal.SIGTERM if kind == "escalate_term" else signal.SIGKILL)
+
+    def _ready_timeout(self, svc: _Svc, attempt: int) -> None:
+        """The readiness deadline of ``attempt``: a service still starting without its token is stopped."""
+        fresh = svc.attempt == attempt and svc.ready_attempt != attempt
+        if fresh and svc.proc is not None and svc.state == STARTING and not self._stopping:
+            why = f"not ready within {svc.spec.ready_timeout:g} s (no token {svc.token_key})"
+            self._say(logging.ERROR, f"{svc.spec.name}: {why}; stopping it")
+            svc.kill_reason = why
+            self._terminate(svc)
+
+    def _respawn_due(self, svc: _Svc, attempt: int, *, anyway: bool) -> None:
+        """A backoff ended: respawn, once the old token is gone (or ``anyway`` after a wait for it)."""
+        if svc.attempt != attempt or svc.state != BACKOFF or self._stopping:
+            return
+        name = svc.spec.name
+        if anyway:
+            if svc.spawn_on_token_gone:
+                self._say(logging.WARNING, f"{name}: old token {svc.token_key} still there; respawning anyway")
+                svc.spawn_on_token_gone = False
+                self._spawn(svc)
+        elif svc.token and svc.spec.readiness == "token":
+            svc.spawn_on_token_gone = True
+            self._timer(TOKEN_GONE_WAIT_S, "respawn_anyway", name, attempt)
+        else:
+            self._spawn(svc)
+
+    def _escalate(self, svc: _Svc, attempt: int, sig: signal.Signals) -> None:
+        """A child still running after SIGINT gets SIGTERM, and after that SIGKILL."""
+        if svc.attempt != attempt or svc.proc is None:
+            return
+        wait_s = svc.spec.stop_sigint_timeout if sig == signal.SIGTERM else svc.spec.stop_sigterm_timeout
+        self._say(
+            logging.WARNING,
+            f"{svc.spec.name}: still running {wait_s:g} s after "
+            f"{'SIGINT' if sig == signal.SIGTERM else 'SIGTERM'}; sending {sig.name}",
+        )
+        self._signal(svc, sig)
+        if sig == signal.SIGTERM:
+            self._timer(svc.spec.stop_sigterm_timeout, "escalate_kill", svc.spec.name, attempt)
 
     # ---- starting
 
@@ -866,7 +926,7 @@ class Launcher:
         # whatever the service left in its process group goes with it
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(proc.pid, signal.SIGKILL)
-        self._q.put(("exit", name, attempt, rc))
+        self._q.put(Exited(name, attempt, rc))
 
     def _write_log(self, svc: _Svc, data: bytes) -> None:
         with svc.log_lock:
