@@ -45,7 +45,7 @@ import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol, TypeVar
+from typing import Any, Literal, Protocol, TypeVar
 
 import numpy as np
 from tqdm import tqdm
@@ -61,6 +61,7 @@ from ..launcher import Launcher, LaunchFailed, manifest_from_dict
 from ..planner import measures
 from ..planner.mdp import MDP, debris_mdp
 from .monitor import PhaseMonitor, PhaseResult, Sort
+from ..planner.bayes import Tie
 from .topology import DEFAULT_MANIFEST, read_manifest, run_manifest
 
 
@@ -100,11 +101,11 @@ class RunConfig:
     out: Path
     trials: int = 3
     seed: int = 0
-    phase: str = "all"  # "all" | "expert"
-    sampler: str = "abstract"
+    phase: Literal["all", "expert"] = "all"
+    sampler: Literal["abstract", "physics"] = "abstract"
     n_debris: int = 12
     episodes: int = 1000
-    tie: str = "action"
+    tie: Tie = "action"
     active: bool = False
     workers: int = 2
     record: bool = True
@@ -607,7 +608,7 @@ def table_4_2(cfg: RunConfig) -> dict[str, Any]:
         space=space,
         seeds=seeds,
         config=bayes.SamplingConfig(episodes=max(cfg.episodes, 100)),
-        ties=(cfg.tie,),  # type: ignore[arg-type]
+        ties=(cfg.tie,),
     )[cfg.tie]
     return {
         "episodes": col["episodes"],
