@@ -199,3 +199,19 @@ def test_a_start_that_fails_leaves_no_process(tmp_path: Any) -> None:
         SimDebrisEnv(expert=False, start_timeout=0.2, log_dir=str(tmp_path / "logs"))
     assert (tmp_path / "logs" / "sim.log").exists()  # sim_host had been started
     assert set(_children()) - before == set()
+
+
+def test_the_agent_role_subscribes_to_its_actions_and_alone_to_nothing_of_the_expert() -> None:
+    from protocols.keys import Keys
+    from protocols.service import UsageError
+    from robots.controller import build_parser, check_args, subscription_keys
+
+    k = Keys("t")
+    agent = subscription_keys(k, "learner", "agent")
+    assert k.robot_action("learner") in agent and k.mdp_state("expert") in agent
+    alone = subscription_keys(k, "learner", "agent", alone=True)
+    assert k.robot_action("learner") in alone and not [key for key in alone if "expert" in key]
+    assert not [key for key in subscription_keys(k, "expert", "expert") if "action" in key or "learner" in key]
+    args = build_parser().parse_args(["--robot", "learner", "--role", "learner", "--alone"])
+    with pytest.raises(UsageError, match="--alone"):
+        check_args(args)
