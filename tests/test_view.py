@@ -182,3 +182,28 @@ def test_run_with_view_serves_the_run_live(tmp_path: Path, namespace: str) -> No
     assert len(scenes) >= 5 and "robot/expert" in {e.id for e in scenes[-1].entities}
     assert json.loads(stdout.decode().strip().splitlines()[-1])["expert"]["sorted_correct"] == [12]
     assert "serving" in (out / "logs" / "viewer.log").read_text()
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path: Path, namespace: str) -> None:
+    import socket
+    import sys
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        zenoh = ["--namespace", namespace, "--connect", f"tcp/127.0.0.1:{free_port()}", "--listen", "tcp/127.0.0.1:0"]
+        for argv, words in (
+            (["--port", str(port), *zenoh], f"--port {port}: cannot listen"),
+            (["--port", "70000"], "--port: must be in 0..65535"),
+            (["--logs", str(tmp_path / "none"), "--port", "0", *zenoh], "--logs"),
+        ):
+            r = subprocess.run(
+                [sys.executable, "-m", "services.cli", "view", *argv],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+            assert r.returncode == 2, r.stderr
+            assert words in r.stderr and "Traceback" not in r.stderr, r.stderr
