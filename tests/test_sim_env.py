@@ -62,7 +62,7 @@ def test_check_env_and_an_episode_beside_the_expert(tmp_path: Any) -> None:
     and follows its actions (goto_pickup: row 6 -> 5); extending at the pickup row beside the
     expert's arm is the thesis's disaster, a hard lock that the physics decides and the episode
     ends on; the same seed and actions give the same episode, step for step."""
-    env = SimDebrisEnv(log_dir=str(tmp_path / "logs"))
+    env = SimDebrisEnv(log_dir=str(tmp_path / "logs"), render_mode="ansi")
     try:
         assert env.observation_space.n == task.N_JOINT_STATES and env.action_space.n == task.N_ACTIONS
         with warnings.catch_warnings(record=True) as caught:
@@ -82,6 +82,8 @@ def test_check_env_and_an_episode_beside_the_expert(tmp_path: Any) -> None:
             assert info1["state"][:2] == (2, 5) and info1["tick"] > info["tick"]  # one row toward the table
             assert obs1 == _joint(info1) and r1 == -0.5 and not (te1 or tr1)
             run.append((obs1, r1, te1, tr1, info1))
+            text = env.render()
+            assert text is not None and "learner x=2 y=5" in text and "last=goto_pickup (succeeded)" in text
             obs2, r2, te2, tr2, info2 = env.step(A["extend"])
             assert info2["hard_lock"] and te2 and not tr2  # both arms over the shared table
             assert info2["state"][:4] == (2, 5, task.H_NONE, task.ARM_EXTENDED)
