@@ -10,6 +10,7 @@ import time
 import warnings
 from typing import Any
 
+import numpy as np
 import pytest
 
 pytest.importorskip("gymnasium")
@@ -217,3 +218,24 @@ def test_the_agent_role_subscribes_to_its_actions_and_alone_to_nothing_of_the_ex
     args = build_parser().parse_args(["--robot", "learner", "--role", "learner", "--alone"])
     with pytest.raises(UsageError, match="--alone"):
         check_args(args)
+
+
+def test_two_launches_give_the_same_episode(tmp_path: Any) -> None:
+    """Reproducible across processes, not only within one stack: two envs launched one after the
+    other, the same seed and the same random actions (locks, failed preconditions and all) give
+    the same observations, rewards, ends and infos."""
+    runs = []
+    for k in range(2):
+        env = SimDebrisEnv(n_debris=3, log_dir=str(tmp_path / f"logs{k}"))
+        try:
+            actions = np.random.default_rng(5).integers(0, 8, 20)
+            run: list[Any] = [env.reset(seed=7)]
+            for a in actions:
+                run.append(env.step(int(a)))
+                if run[-1][2] or run[-1][3]:
+                    run.append(env.reset())
+        finally:
+            env.close()
+        runs.append(run)
+    assert runs[0] == runs[1]
+    assert len({r[4]["tick"] for r in runs[0] if len(r) == 5}) > 10  # the actions did run
