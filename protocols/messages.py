@@ -313,6 +313,13 @@ class SimStatus(Message):
     ms_per_tick: Annotated[dict[RobotName, NonNeg], Meta(max_length=64, description="wall ms per tick by stage")] = (
         msgspec.field(default_factory=dict)
     )
+    foreign_commands: Annotated[
+        dict[RobotName, Count],
+        Meta(max_length=64, description="commands refused per robot: not from its controller's session"),
+    ] = msgspec.field(default_factory=dict)
+    foreign_control_requests: Annotated[
+        Count, Meta(description="sim/control and sim/reset requests refused: not from the orchestrator")
+    ] = 0
 
 
 @message("apprentice.ResetReply", 1)

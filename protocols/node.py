@@ -185,30 +185,35 @@ class Node:
         self,
         key: str,
         req_cls: type[M] | None,
-        handler: Callable[[str, M | None], Any],
+        handler: Callable[..., Any],
         *,
         complete: bool = True,
+        with_source: bool = False,
     ) -> Any:
         """``handler(key, request)`` returns a message to reply with (or raises).
 
         A malformed request payload is refused with a reply error naming the
         field; a handler exception becomes a reply error too. The queryable
-        keeps serving.
+        keeps serving. ``with_source``: ``handler(key, request, src)`` with the
+        request header's source (``""`` without a request payload), for a
+        queryable that serves one session only (sim_host's sim/control).
         """
 
         def on_query(query: zenoh.Query) -> None:
             k = str(query.key_expr)
             req: Any = None
+            src = ""
             try:
                 if req_cls is not None:
                     payload = query.payload.to_bytes() if query.payload is not None else b""
-                    _, req = decode(payload, req_cls, key=k)
+                    hdr, req = decode(payload, req_cls, key=k)
+                    src = hdr.src
             except ProtocolError as e:
                 self.bad.record(e)
                 query.reply_err(str(e).encode())
                 return
             try:
-                reply = handler(k, req)
+                reply = handler(k, req, src) if with_source else handler(k, req)
             except Exception as e:
                 self.log.exception("query handler for %s failed", k)
                 query.reply_err(f"{k}: {type(e).__name__}: {e}".encode())
@@ -227,10 +232,24 @@ class Node:
         reply_cls: type[R],
         *,
         timeout: float = 10.0,
+        every_queryable: bool = False,
     ) -> list[R]:
-        """All valid replies to a query on ``key``; errors in replies raise QueryFailed."""
+        """All valid replies to a query on ``key``; errors in replies raise QueryFailed.
+
+        ``every_queryable``: ask every matching queryable, not zenoh's best match, and keep every
+        reply (a wildcard over one queryable per service, e.g. ``nodes/*``: each answers on the
+        query's key, so zenoh's default consolidation would keep only one)."""
         payload = encode(request, stamp_ns=time.time_ns(), src=self.src) if request is not None else None
-        replies = self.session.get(key, payload=payload, timeout=timeout)
+        if every_queryable:
+            replies = self.session.get(
+                key,
+                payload=payload,
+                timeout=timeout,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+        else:
+            replies = self.session.get(key, payload=payload, timeout=timeout)
         out: list[R] = []
         errors: list[str] = []
         for r in replies:

@@ -93,6 +93,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--control-dt", type=float, default=0.1, help="control period, sim s (default 0.1)")
     g.add_argument("--physics-dt", type=float, default=1.0 / 240.0, help="physics step, sim s (default 1/240)")
     g.add_argument("--world-every", type=int, default=10, help="publish World at least every N ticks (default 10)")
+    g.add_argument(
+        "--orchestrator",
+        default="",
+        metavar="SRC",
+        help="serve sim/control and sim/reset only for the session whose header src is SRC (apprentice run "
+        "passes its own); others are refused and counted as foreign (default: serve anyone)",
+    )
     f = ap.add_argument_group("faults (see sim_host/faults.py)")
     f.add_argument("--faults", metavar="FILE.toml", help="fault consequence model")
     f.add_argument("--fault", action="append", metavar="CLASS.KEY=VALUE", help="override, e.g. arm_arm.lock_p=0")
@@ -144,6 +151,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
             wait_for=wait_for,
             autostart=args.autostart,
             n_debris=args.n_debris,
+            orchestrator=args.orchestrator,
         )
         SimHost(node, world, opts).run(stop)
     finally:

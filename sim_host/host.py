@@ -39,6 +39,24 @@ hand resets to the loop and wait for the answer; ``info`` is built once at
 start-up; ``control`` only flips flags. A malformed or inconsistent command
 (wrong robot name, wrong number of arm joints) is dropped and counted in the
 node's bad-input ledger, and the loop keeps running.
+
+Commands and control in band. A robot's command is applied only when it comes
+from the session of that robot's controller: the one that holds the token
+``alive/controller/<robot>``. Zenoh hands a subscriber no sender identity (a
+sample's ``source_info`` is empty unless the sender sets it, and a token says
+only its key), so a session is named by the ``src`` that its Node stamps into
+every message header (``name:pid:random``). When the token appears, sim_host
+asks every ``nodes/*`` queryable (``Node.ready``'s NodeInfo: src and tokens)
+which session declared it, and binds the robot to that src; a controller
+without a NodeInfo answer (a bare test node) is bound to the first src that
+commands the robot. Any other command on ``robots/<robot>/cmd`` is foreign: it
+is counted per robot (``SimStatus.foreign_commands``), logged once per source,
+and never applied. Likewise, with ``HostOptions.orchestrator`` set (the
+launcher passes its own session's src, ``--orchestrator``), ``sim/control`` and
+``sim/reset`` requests from any other src are refused and counted
+(``foreign_control_requests``). This stops a client that commands or pauses
+the run with its own session; a client that forges a header src is the
+router's ACL's to stop (protocols/acl.py): in band, any identity can be copied.
 """
 
 from __future__ import annotations
@@ -46,6 +64,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass
 
 from protocols.codec import Header
@@ -57,6 +76,7 @@ from protocols.messages import (
     Event,
     Events,
     MdpState,
+    NodeInfo,
     ResetReply,
     ResetRequest,
     RobotCmd,
@@ -86,6 +106,10 @@ class HostOptions:
     wait_for: tuple[str, ...] = ()
     autostart: bool = False
     n_debris: int = L.MAX_DEBRIS
+    orchestrator: str = ""
+    """The src of the one session whose sim/control and sim/reset requests are served ('': anyone's)."""
+    bind_timeout: float = 5.0
+    """Wall s to look for the NodeInfo of a new controller token's holder before trusting its first commander."""
 
 
 def world_info(world: SimWorld) -> WorldInfo:
@@ -172,6 +196,13 @@ class SimHost:
         self._held_tick: tuple[int, int] | None = None
         """(episode, tick) published and answered but not stepped: a stop rule paused there."""
         self._clock_token = False
+        self._owner: dict[str, str] = {}
+        """robot -> src of the session whose commands are applied (module docstring)."""
+        self._claimed: set[str] = set()
+        """Robots whose owner came from the token holder's NodeInfo (not from a first command)."""
+        self.foreign_cmds: Counter[str] = Counter()
+        self.foreign_control = 0
+        self._foreign_seen: set[tuple[str, str]] = set()
 
         # not express: a put queues the message for zenoh's transmit thread (about 1 us instead
         # of 30 us for an immediate send from this thread); measured the same round trip on
@@ -191,14 +222,14 @@ class SimHost:
         self.node.watch_liveliness(k.alive_controller_all, self._on_live)
         self.node.watch_liveliness(k.alive_observer_all, self._on_live_observer)
         self.node.queryable(k.info, None, lambda _k, _r: self._info)
-        self.node.queryable(k.reset, ResetRequest, self._on_reset)
-        self.node.queryable(k.control, ControlRequest, self._on_control)
+        self.node.queryable(k.reset, ResetRequest, self._on_reset_from, with_source=True)
+        self.node.queryable(k.control, ControlRequest, self._on_control_from, with_source=True)
         self.node.ready()
 
     def _bad(self, key: str, fieldname: str, reason: str) -> None:
         self.node.bad.record(ProtocolError(reason, key=key, schema=RobotCmd.SCHEMA, field=fieldname))
 
-    def _on_cmd(self, key: str, _header: Header, cmd: RobotCmd) -> None:
+    def _on_cmd(self, key: str, header: Header, cmd: RobotCmd) -> None:
         robot = self.keys.robot_of(key)
         if robot not in self.names:
             self._bad(key, "", f"no robot named {robot!r} in this world")
@@ -208,6 +239,8 @@ class SimHost:
             return
         if cmd.arm and len(cmd.arm) != 4:
             self._bad(key, "arm", f"{len(cmd.arm)} arm targets, expected 0 or 4")
+            return
+        if not self._from_controller(robot, header.src):  # malformed first, then foreign
             return
         self._take_answer(robot, cmd, cmd.tick, None)
 
@@ -233,8 +266,91 @@ class SimHost:
             if self._expected and self._expected.issubset(self._answered):
                 self._all_in.set()
 
+    # ---- who may command, who may control (module docstring)
+
+    def _from_controller(self, robot: str, src: str) -> bool:
+        """Whether a command of ``robot`` from ``src`` comes from its controller's session; counts it if not."""
+        with self._lock:
+            owner = self._owner.get(robot)
+            if owner is None and robot in self._live:
+                self._owner[robot] = owner = src  # no NodeInfo claim (yet): the first commander
+                log.info("controller of %s: session %s (its first command; no NodeInfo names the token)", robot, src)
+            if owner == src:
+                return True
+            self.foreign_cmds[robot] += 1
+            first = (robot, src) not in self._foreign_seen
+            self._foreign_seen.add((robot, src))
+        if first:
+            log.warning(
+                "foreign command on robots/%s/cmd from %s (not the controller's session %s): not applied; "
+                "counted, logged once per source",
+                robot,
+                src,
+                owner or "(no controller live)",
+            )
+        return False
+
+    def _bind(self, robot: str) -> None:
+        """Find the session that declared ``robot``'s controller token (its NodeInfo) and bind the robot to it."""
+        token = self.keys.alive_controller(robot)
+        deadline = time.monotonic() + self.opts.bind_timeout
+        while time.monotonic() < deadline and not (self._stop is not None and self._stop.is_set()):
+            try:
+                infos = self.node.query(self.keys.node_info_all, None, NodeInfo, timeout=1.0, every_queryable=True)
+            except Exception:  # QueryFailed, or the session is closing
+                infos = []
+            holders = sorted({i.src for i in infos if token in i.tokens and i.src})
+            if holders:
+                with self._lock:
+                    if robot not in self._live:
+                        return  # gone again meanwhile
+                    before = self._owner.get(robot)
+                    self._owner[robot] = holders[0]
+                    self._claimed.add(robot)
+                if len(holders) > 1:
+                    log.warning("%d sessions claim %s; the controller is %s", len(holders), token, holders[0])
+                if before not in (None, holders[0]):
+                    log.warning("controller of %s: %s, not %s (its first commander)", robot, holders[0], before)
+                log.info("controller of %s: session %s (it holds %s)", robot, holders[0], token)
+                return
+            time.sleep(0.1)
+        log.warning("no NodeInfo names the holder of %s: its first commander is taken as the controller", token)
+
+    def _from_orchestrator(self, what: str, src: str) -> bool:
+        """Whether a sim/control or sim/reset request from ``src`` may be served; counts it if not."""
+        orch = self.opts.orchestrator
+        if not orch or src == orch:
+            return True
+        with self._lock:
+            self.foreign_control += 1
+            first = ("", src) not in self._foreign_seen
+            self._foreign_seen.add(("", src))
+        if first:
+            log.warning(
+                "refused %s from %s (not the orchestrator's session); counted, logged once per source",
+                what,
+                src,
+            )
+        return False
+
+    def _on_reset_from(self, key: str, req: ResetRequest | None, src: str) -> ResetReply:
+        if not self._from_orchestrator("sim/reset", src):
+            return ResetReply(ok=False, detail="refused: not the orchestrator", tick=self.tick, episode=self.episode)
+        return self._on_reset(key, req)
+
+    def _on_control_from(self, key: str, req: ControlRequest | None, src: str) -> SimStatus:
+        if not self._from_orchestrator(f"sim/control {req.command if req else ''}".strip(), src):
+            return self.status(ok=False, detail="refused: not the orchestrator")
+        return self._on_control(key, req)
+
     def _on_live(self, key: str, alive: bool) -> None:
-        self._participant(self.keys.last_chunk(key), alive)
+        robot = self.keys.last_chunk(key)
+        with self._lock:
+            self._owner.pop(robot, None)  # a new token is a new controller: bound anew
+            self._claimed.discard(robot)
+        self._participant(robot, alive)
+        if alive and robot in self.names:
+            threading.Thread(target=self._bind, args=(robot,), name=f"bind-{robot}", daemon=True).start()
 
     def _on_live_observer(self, key: str, alive: bool) -> None:
         self._participant(OBSERVER + self.keys.last_chunk(key), alive)
@@ -316,6 +432,8 @@ class SimHost:
             seed=self.world.seed,
             ticks_run=self.ticks_run,
             ms_per_tick={k: 1000.0 * v / max(1, self.ticks_run) for k, v in self.phase_s.items()},
+            foreign_commands={n: self.foreign_cmds[n] for n in self.names},
+            foreign_control_requests=self.foreign_control,
         )
 
     # ------------------------------------------------------------ loop

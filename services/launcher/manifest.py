@@ -38,7 +38,9 @@ names a ``roles`` directory, the service gets that role's deploy - its own
 credentials - see ``protocols.session.role_settings``).
 
 ``args``, ``command`` and ``env`` values may use ``${log_dir}``, ``${name}``,
-``${namespace}`` and ``${manifest_dir}``; the launcher fills them in.
+``${namespace}``, ``${manifest_dir}`` and ``${launcher_src}`` (the header src of
+the launcher's own session: the one a run's orchestrator talks through, which
+sim_host's ``--orchestrator`` serves alone); the launcher fills them in.
 
 Every error is one :class:`ManifestError` whose message says the file, the
 service and the field, e.g. ``deploy/x.toml: services.toyA.respawn_delay:

@@ -650,6 +650,7 @@ class Launcher:
             name=spec.name,
             namespace=spec.namespace or self.settings.namespace,
             manifest_dir=str(self.manifest.base_dir),
+            launcher_src=self._node.src if self._node is not None else "",
         )
 
     def _spawn(self, svc: _Svc) -> None:
