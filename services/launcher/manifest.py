@@ -23,7 +23,11 @@ A manifest is a TOML file (or a dict, for the orchestrator) of services::
     readiness = "none"              # ready once started (default "token")
 
 Service fields (defaults in :class:`ServiceSpec`): ``module`` or ``command``,
-``args``, ``env``, ``namespace``, ``host``, ``required``, ``respawn``,
+``args``, ``env``, ``namespace``, ``host``, ``required``, ``restart``
+(``"never"``: an exit is final - a required service that exits non-zero fails
+the launch; ``"on-failure"``: respawned after a non-zero exit or a signal, for
+a service that can resume, final after exit 0; ``"always"``: respawned after
+any exit, the same as ``respawn = true``), ``respawn``,
 ``respawn_delay``, ``respawn_delay_max``, ``respawn_max_retries``,
 ``readiness`` (``"token"``: the service declares the liveliness token
 ``<ns>/alive/service/<name>``, see ``protocols.node.Node.ready``; ``"none"``),
@@ -64,6 +68,7 @@ LOCAL_HOSTS = frozenset({"localhost", "local", "127.0.0.1", "::1"})
 """``host`` values that this launcher starts; any other host is remote."""
 
 READINESS = ("token", "none")
+RESTART = ("never", "on-failure", "always")
 
 
 class ManifestError(UsageError):
@@ -84,6 +89,9 @@ class ServiceSpec:
     host: str = "localhost"
     required: bool = True
     respawn: bool = False
+    """Respawn after any exit (``restart = "always"``)."""
+    restart: str = "never"
+    """``never``, ``on-failure`` or ``always`` (module docstring); ``respawn`` true is ``always``."""
     respawn_delay: float = 1.0
     """Seconds before the first respawn; doubled after each one."""
     respawn_delay_max: float = 30.0
@@ -118,6 +126,10 @@ class ServiceSpec:
         if self.passes_name and "--name" not in self.args:
             argv += ["--name", self.name]
         return argv
+
+    def respawns_after(self, failed: bool) -> bool:
+        """Whether an exit (``failed``: non-zero or a signal) is followed by a respawn."""
+        return self.respawn or self.restart == "always" or (failed and self.restart == "on-failure")
 
     def respawn_wait(self, respawns_done: int) -> float:
         """Seconds to wait before respawn number ``respawns_done + 1`` (doubling, capped)."""
@@ -299,6 +311,13 @@ def _service(name: str, d: Mapping[str, Any], where: str) -> ServiceSpec:
     for b in ("required", "respawn"):
         if b in d:
             kw[b] = _bool(d[b], f"{where}.{b}")
+    if "restart" in d:
+        r = d["restart"]
+        if r not in RESTART:
+            raise ManifestError(f"{where}.restart: expected one of {', '.join(map(repr, RESTART))}, got {r!r}")
+        if kw.get("respawn") and r != "always":
+            raise ManifestError(f'{where}.restart: {r!r} contradicts respawn = true (which is restart = "always")')
+        kw["restart"] = r
     if "name_arg" in d:
         kw["name_arg"] = _bool(d["name_arg"], f"{where}.name_arg")
     for f in ("respawn_delay", "respawn_delay_max", "stop_sigint_timeout", "stop_sigterm_timeout"):

@@ -333,6 +333,7 @@ class Launcher:
         self._stopping = False
         self._stop_queue: list[_Svc] = []
         self._failure = ""
+        self._failed_service = ""
         self._cond = threading.Condition()
         self._statuses: dict[str, ServiceStatus] = {n: v.snapshot() for n, v in self._svcs.items()}
         self._thread: threading.Thread | None = None
@@ -503,6 +504,11 @@ class Launcher:
     def failure(self) -> str:
         """Why the launch failed ("" if it did not)."""
         return self._failure or self._crashed
+
+    @property
+    def failed_service(self) -> str:
+        """The required service whose failure ended the launch ("" if none did)."""
+        return self._failed_service
 
     def __enter__(self) -> Launcher:
         if self._thread is None:
@@ -777,7 +783,7 @@ class Launcher:
             failed, why = False, "exited 0"
         else:
             failed, why = True, _describe_rc(rc)
-        if spec.respawn:
+        if spec.respawns_after(failed):  # restart = "always" (respawn), or "on-failure" after a failure
             if spec.respawn_max_retries < 0 or svc.respawns < spec.respawn_max_retries:
                 delay = spec.respawn_wait(svc.respawns)
                 svc.respawns += 1
@@ -804,6 +810,7 @@ class Launcher:
         if svc.spec.required:
             self._say(logging.ERROR, f"{svc.spec.name}: failed: {why}; it is required, stopping the launch")
             if not self._failure:
+                self._failed_service = svc.spec.name
                 self._failure = f"required service {svc.spec.name} failed: {why}"
             self._begin_shutdown(self._failure)
         else:

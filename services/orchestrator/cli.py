@@ -12,6 +12,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from protocols.service import UsageError
 from protocols.session import DEFAULT_HUB, Settings, settings_from_args
@@ -20,7 +21,7 @@ from protocols.task import FEATURES, TRUE_WEIGHTS, format_weights, parse_weights
 
 from ..observer.watch import IDLE_AFTER
 from ..planner.pipeline import default_tie
-from .experiment import ExperimentError, RunConfig, run_experiment
+from .experiment import EXIT_FOREIGN, ExperimentError, RunAborted, RunConfig, run_experiment
 
 
 class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -181,15 +182,46 @@ def run(args: argparse.Namespace) -> int:
         progress=args.progress,
         expert_weights=expert_weights,
     )
+    return run_and_report(cfg, as_json=args.json)
+
+
+def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
+    """Run, print the summary (or metrics.json with ``as_json``) and return the exit status: 0 done,
+    1 failed (a service died, a phase did not complete), 3 foreign input refused, 130 Ctrl-C."""
     try:
         metrics = run_experiment(cfg)
+    except RunAborted as e:
+        where = f" in trial {e.trial}" if e.trial is not None else ""
+        what = "interrupted" if e.signalled else "failed"
+        print(f"apprentice run: {what}{where}: {e}; metrics.json of the finished trials in {cfg.out}/", file=sys.stderr)
+        return e.exit_code
     except ExperimentError as e:
         print(f"apprentice run: failed: {e}", file=sys.stderr)
         return 1
-    if args.json:
+    if as_json:
         print(json.dumps(metrics))
     else:
-        summarise(metrics, args.out)
+        summarise(metrics, cfg.out)
+    return outcome_status(metrics)
+
+
+def outcome_status(metrics: dict[str, Any]) -> int:
+    """The exit status of a run whose trials all ran: 1 when a phase did not complete (e.g. the sim was
+    paused until the wall-time limit), 3 when the sim refused foreign commands or control requests
+    (none was applied, but someone tried), else 0; one line on stderr says why."""
+    if metrics.get("incomplete_phases"):
+        print(f"apprentice run: failed: {'; '.join(metrics['incomplete_phases'])}", file=sys.stderr)
+        return 1
+    foreign = {r: n for r, n in metrics.get("foreign_commands", {}).items() if n}
+    control = metrics.get("foreign_control_requests", 0)
+    if foreign or control:
+        print(
+            f"apprentice run: foreign input: the sim refused {sum(foreign.values())} command(s) not from the "
+            f"robot's controller ({', '.join(f'{r}: {n}' for r, n in foreign.items()) or 'none'}) and {control} "
+            "sim/control or sim/reset request(s) not from this run; none was applied (exit status 3)",
+            file=sys.stderr,
+        )
+        return EXIT_FOREIGN
     return 0
 
 

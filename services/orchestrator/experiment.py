@@ -40,9 +40,11 @@ from __future__ import annotations
 import json
 import logging
 import math
+import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, Protocol, TypeVar
@@ -59,9 +61,9 @@ from protocols.task import FEATURES, N_STATES, TRUE_WEIGHTS, TaskParams, format_
 from ..jsonout import finite
 from ..launcher import Launcher, LaunchFailed, manifest_from_dict
 from ..planner import measures
+from ..planner.bayes import Tie
 from ..planner.mdp import MDP, debris_mdp
 from .monitor import PhaseMonitor, PhaseResult, Sort
-from ..planner.bayes import Tie
 from .topology import DEFAULT_MANIFEST, read_manifest, run_manifest
 
 
@@ -83,6 +85,38 @@ EXPERT, LEARNER = "expert", "learner"
 
 class ExperimentError(Failure, RuntimeError):
     """The run cannot go on (a service failed, a query got no answer); the message says which."""
+
+
+EXIT_FOREIGN = 3
+"""``apprentice run``'s status when every trial ran but the sim refused foreign commands or control requests."""
+EXIT_INTERRUPTED = 130
+"""``apprentice run``'s status after a Ctrl-C (SIGINT): 128 + the signal's number, as a shell says."""
+
+
+class RunAborted(ExperimentError):
+    """The run ended before its trials did: a required service failed, or a Ctrl-C.
+
+    ``failed_service`` names the service (None for a Ctrl-C), ``trial`` the trial it cut short
+    (None between trials); metrics.json says both (``failed_service``, ``interrupted``)."""
+
+    def __init__(self, message: str, *, failed_service: str | None = None, signalled: bool = False) -> None:
+        super().__init__(message)
+        self.failed_service = failed_service
+        self.signalled = signalled
+        self.trial: int | None = None
+        self.exit_code = EXIT_INTERRUPTED if signalled else Failure.exit_code
+
+
+@dataclass
+class RunState:
+    """What the stacks of one run share with the run: the Ctrl-C, their launchers, what the sim said."""
+
+    interrupt: threading.Event = field(default_factory=threading.Event)
+    launchers: list[Launcher] = field(default_factory=list)
+    sim_status: dict[int, m.SimStatus] = field(default_factory=dict)
+    """Per stack, the sim's last status (its foreign counters are cumulative)."""
+    incomplete: list[str] = field(default_factory=list)
+    """Phases that ended at the wall-time limit, not at a stop rule of the simulation: a failure."""
 
 
 def reset_request(p: TaskParams, seed: int, n_debris: int, *, learner_active: bool) -> m.ResetRequest:
@@ -217,9 +251,15 @@ class TrialRecord:
 class Experiment:
     """Drives the trials of a run through a launched stack."""
 
-    def __init__(self, cfg: RunConfig, node: Node) -> None:
+    def __init__(self, cfg: RunConfig, node: Node, check: Callable[[], None] | None = None) -> None:
         self.cfg = cfg
         self.node = node
+        self.check = check or (lambda: None)
+        """Raises :class:`RunAborted` when the run must end now (a service failed, a Ctrl-C); every wait
+        calls it at least every 0.2 s, so that a run ends within 2 s of either."""
+        self.sim_status: m.SimStatus | None = None
+        """The sim's answer to the last sim/control request (its foreign counters)."""
+        self.incomplete: list[str] = []
         self.keys = node.keys
         self.monitor = PhaseMonitor(node, (EXPERT, LEARNER))
         self.pub_phase = node.publisher(self.keys.run_phase)
@@ -230,14 +270,52 @@ class Experiment:
     # ------------------------------------------------------------ zenoh helpers
 
     def _query(self, key: str, req: Any, reply_cls: type, *, timeout: float = 60.0) -> Any:
-        try:
-            return self.node.query_one(key, req, reply_cls, timeout=timeout)
-        except QueryFailed as e:
-            raise ExperimentError(str(e)) from None
+        """``node.query_one`` in a helper thread, while this one calls :attr:`check`: a query to a
+        service that died, or one in flight at a Ctrl-C, must not hold the run for its timeout."""
+        box: dict[str, Any] = {}
+        done = threading.Event()
+
+        def ask() -> None:
+            try:
+                box["reply"] = self.node.query_one(key, req, reply_cls, timeout=timeout)
+            except BaseException as e:  # handed to the caller's thread
+                box["error"] = e
+            finally:
+                done.set()
+
+        threading.Thread(target=ask, name="query", daemon=True).start()
+        while not done.wait(0.1):
+            self.check()
+        if "error" in box:
+            self._settle_check()  # a failed query is often a dead service: name it, not the query
+            e = box["error"]
+            if isinstance(e, QueryFailed):
+                raise ExperimentError(str(e)) from None
+            raise ExperimentError(f"query {key}: {type(e).__name__}: {e}") from None
+        return box["reply"]
+
+    def _settle_check(self, s: float = 0.5) -> None:
+        """:attr:`check` for ``s`` wall s: the launcher hears of a child's exit a moment after its peers."""
+        deadline = time.monotonic() + s
+        while time.monotonic() < deadline:
+            self.check()
+            time.sleep(0.05)
+
+    def _wait(self, predicate: Callable[[PhaseResult], bool], timeout: float) -> bool:
+        """``monitor.wait`` in 0.2 s slices with :attr:`check` between them."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if self.monitor.wait(predicate, timeout=max(0.0, min(0.2, left))):
+                return True
+            self.check()
+            if left <= 0:
+                return False
 
     def control(self, command: str, **rules: float) -> m.SimStatus:
         req = m.ControlRequest(command=command, **rules)  # start: the sim's stop rules (until, settle)
         rep: m.SimStatus = self._query(self.keys.control, req, m.SimStatus, timeout=10.0)
+        self.sim_status = rep
         if not rep.ok:
             raise ExperimentError(f"{self.keys.control} {command}: {rep.detail}")
         return rep
@@ -309,7 +387,7 @@ class Experiment:
             return bool(why[0])
 
         while True:
-            finished = self.monitor.wait(done, timeout=0.5)
+            finished = self._wait(done, timeout=0.5)
             r = self.monitor.snapshot()
             if r.accounted > last:
                 bar.update(r.accounted - last)
@@ -320,11 +398,17 @@ class Experiment:
             if time.monotonic() > deadline:
                 r.timed_out = True
                 log.warning("trial %d %s: wall-time limit %.0f s reached", trial, name, self.cfg.wall_limit_s)
+                st = self.control("status")
+                self.incomplete.append(
+                    f"trial {trial} {name}: did not complete: wall-time limit {self.cfg.wall_limit_s:g} s reached at "
+                    f"sim time {st.sim_time:.1f} s"
+                    + ("" if st.running else " with the sim paused (a sim/control pause this run did not send?)")
+                )
                 break
         ended = why[0] if finished else "limit"
         if ended == "done" and self.cfg.settle_s > 0:
             settle_until = r.last_accounted_s + self.cfg.settle_s
-            self.monitor.wait(lambda x: x.clock_s >= settle_until or x.hard_lock, timeout=10.0)
+            self._wait(lambda x: x.clock_s >= settle_until or x.hard_lock, timeout=10.0)
         self.control("pause")
         bar.close()
         r = self.monitor.snapshot()
@@ -351,11 +435,14 @@ class Experiment:
         deadline = time.monotonic() + timeout
         while True:
             try:
-                traj = self.node.query_one(self.keys.trajectory(EXPERT), None, m.Trajectory, timeout=5.0)
-            except QueryFailed:
+                traj: m.Trajectory = self._query(self.keys.trajectory(EXPERT), None, m.Trajectory, timeout=5.0)
+            except RunAborted:
+                raise
+            except ExperimentError:
                 return float("nan")
             if (traj.complete and traj.episode == expert.episode) or time.monotonic() > deadline:
                 break
+            self.check()
             time.sleep(0.1)
         inferred = [st.action for st in traj.steps if st.action != "noop"]
         same = sum(a == b for a, b in zip(inferred, log, strict=False))
@@ -641,21 +728,43 @@ def stack_config(cfg: RunConfig, k: int) -> RunConfig:
 
 
 def _run_stack(
-    cfg: RunConfig, trials: list[int], records: dict[int, TrialRecord], bar: Any, lock: threading.Lock
+    cfg: RunConfig,
+    trials: list[int],
+    records: dict[int, TrialRecord],
+    bar: Any,
+    lock: threading.Lock,
+    state: RunState | None = None,
+    k: int = 0,
 ) -> None:
-    """Launch one stack and run ``trials`` on it in order."""
+    """Launch one stack and run ``trials`` on it in order.
+
+    A required service that fails (the launcher stops the rest) or a Ctrl-C (``state.interrupt``)
+    raises :class:`RunAborted` from whatever the stack waits for, naming the service and the trial."""
+    state = state or RunState()
     log_dir = cfg.out / cfg.logs
     manifest = manifest_from_dict(build_manifest(cfg), source=str(cfg.manifest or DEFAULT_MANIFEST))
     launcher = Launcher(manifest, cfg.settings, log_dir=log_dir, hub=cfg.hub)
+    with lock:
+        state.launchers.append(launcher)
+
+    def check() -> None:
+        if state.interrupt.is_set():
+            raise RunAborted("interrupted (SIGINT)", signalled=True)
+        if launcher.failure:
+            raise RunAborted(
+                f"{launcher.failure} (logs in {log_dir})", failed_service=launcher.failed_service or None
+            )
+
+    current: int | None = None
+    exp: Experiment | None = None
     try:
         launcher.start()
-        try:
-            launcher.wait_ready(timeout=180.0)
-        except (LaunchFailed, TimeoutError) as e:
-            raise ExperimentError(f"the services did not start: {e} (logs in {log_dir})") from None
-        exp = Experiment(cfg, launcher.node)
+        _wait_ready(launcher, check, log_dir)
+        exp = Experiment(cfg, launcher.node, check)
         for t in trials:
-            rec = exp.trial(t)
+            current = t
+            rec = _trial(exp, t)
+            current = None
             with lock:
                 records[t] = rec
                 post = {"expert": f"{rec.expert.sorted_correct}/{cfg.n_debris}"}
@@ -663,14 +772,53 @@ def _run_stack(
                     post["team"] = f"{rec.team.sorted_correct}/{cfg.n_debris}"
                 bar.set_postfix(post, refresh=False)
                 bar.update(1)
-            if launcher.failure:
-                raise ExperimentError(f"a service failed: {launcher.failure} (logs in {log_dir})")
+            check()
         try:
+            exp.control("status")  # the foreign counters after the last phase
             exp.control("shutdown")
         except ExperimentError:
             pass
+    except RunAborted as e:
+        e.trial = current
+        raise
     finally:
+        if exp is not None:
+            with lock:
+                if exp.sim_status is not None:
+                    state.sim_status[k] = exp.sim_status
+                state.incomplete.extend(exp.incomplete)
         launcher.stop(timeout=60.0)
+
+
+def _wait_ready(launcher: Launcher, check: Callable[[], None], log_dir: Path, timeout: float = 180.0) -> None:
+    """``launcher.wait_ready`` in slices, so that a Ctrl-C while the services start ends the run too."""
+    ready_by = time.monotonic() + timeout
+    while True:
+        check()
+        try:
+            launcher.wait_ready(timeout=0.2)
+            return
+        except TimeoutError:
+            if time.monotonic() > ready_by:
+                raise ExperimentError(f"the services did not start within {timeout:g} s (logs in {log_dir})") from None
+        except LaunchFailed as e:
+            raise RunAborted(
+                f"the services did not start: {e} (logs in {log_dir})", failed_service=launcher.failed_service or None
+            ) from None
+
+
+def _trial(exp: Experiment, t: int) -> TrialRecord:
+    """``exp.trial(t)``; an error that a dead service caused (a query or a put on a closed session)
+    becomes that service's :class:`RunAborted`."""
+    try:
+        return exp.trial(t)
+    except RunAborted:
+        raise
+    except Exception as e:
+        exp._settle_check()  # raises RunAborted when a service failed
+        if isinstance(e, ExperimentError):
+            raise
+        raise ExperimentError(f"trial {t}: {type(e).__name__}: {e}") from None
 
 
 def run_experiment(cfg: RunConfig) -> dict[str, Any]:
@@ -687,26 +835,92 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
     records: dict[int, TrialRecord] = {}
     lock = threading.Lock()
     errors: list[BaseException] = []
+    state = RunState()
     bar = tqdm(total=cfg.trials, desc="trials", unit="trial", disable=not cfg.progress, file=sys.stderr)
 
     def work(k: int) -> None:
         try:
-            _run_stack(stack_config(cfg, k), list(range(k, cfg.trials, cfg.stacks)), records, bar, lock)
+            _run_stack(stack_config(cfg, k), list(range(k, cfg.trials, cfg.stacks)), records, bar, lock, state, k)
         except BaseException as e:  # reported below, after every stack has stopped
             errors.append(e)
 
     threads = [threading.Thread(target=work, args=(k,), name=f"stack{k}") for k in range(min(cfg.stacks, cfg.trials))]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join()
+    with _interruptible(state):
+        for th in threads:
+            th.start()
+        for th in threads:
+            while th.is_alive():  # in slices: the main thread must run the SIGINT handler
+                th.join(0.2)
     bar.close()
-    if errors:
-        raise errors[0]
     ordered = [records[t] for t in sorted(records)]
-    table42 = table_4_2(cfg) if cfg.team and ordered else {}
+    error = _first_error(errors)
+    table42 = table_4_2(cfg) if cfg.team and ordered and error is None else {}  # seconds of compute: not on the way out
     metrics = metrics_of(cfg, ordered, time.monotonic() - t0, table42)
+    metrics.update(run_outcome(cfg, state, error))
     metrics = dict(finite(metrics))
-    (cfg.out / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=False))
+    if ordered or error is not None:
+        (cfg.out / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=False))
+    if error is not None:
+        raise error  # metrics.json of the finished trials is written; report.md is for complete runs
     render(metrics, cfg.out)
     return metrics
+
+
+def _first_error(errors: list[BaseException]) -> BaseException | None:
+    """The error a run reports: a failed service before a Ctrl-C before anything else."""
+    for want in (lambda e: isinstance(e, RunAborted) and e.failed_service, lambda e: isinstance(e, RunAborted)):
+        for e in errors:
+            if want(e):
+                return e
+    return errors[0] if errors else None
+
+
+def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) -> dict[str, Any]:
+    """metrics.json's fields on how the run ended: ``interrupted`` (the trial a Ctrl-C or a failure cut
+    short, or null), ``failed_service`` (or null), ``failure`` (the message, or null), the phases that did
+    not complete, and what the sim refused as foreign (summed over stacks)."""
+    foreign: dict[str, int] = {EXPERT: 0, LEARNER: 0}
+    control = 0
+    for st in state.sim_status.values():
+        for robot, n in st.foreign_commands.items():
+            foreign[robot] = foreign.get(robot, 0) + n
+        control += st.foreign_control_requests
+    aborted = error if isinstance(error, RunAborted) else None
+    return {
+        "trials_requested": cfg.trials,
+        "interrupted": aborted.trial if aborted is not None else None,
+        "failed_service": aborted.failed_service if aborted is not None else None,
+        "failure": str(error) if error is not None else ("; ".join(state.incomplete) or None),
+        "incomplete_phases": list(state.incomplete),
+        "foreign_commands": foreign,
+        "foreign_control_requests": control,
+    }
+
+
+class _interruptible:
+    """SIGINT and SIGTERM set ``state.interrupt`` (the stacks then end within 2 s); a repeated one
+    also SIGKILLs every service. Neither raises KeyboardInterrupt, so neither prints a traceback.
+    Only in the main thread (signal handlers can be set nowhere else)."""
+
+    def __init__(self, state: RunState) -> None:
+        self.state = state
+        self.old: dict[int, Any] = {}
+
+    def _handler(self, signum: int, _frame: object) -> None:
+        name = signal.Signals(signum).name
+        if not self.state.interrupt.is_set():
+            self.state.interrupt.set()
+            print(f"apprentice run: {name}: stopping (metrics.json of the finished trials is kept)", file=sys.stderr)
+            return
+        print(f"apprentice run: {name} again: killing every service", file=sys.stderr)
+        for la in list(self.state.launchers):
+            la.kill()
+
+    def __enter__(self) -> _interruptible:
+        if threading.current_thread() is threading.main_thread():
+            self.old = {s: signal.signal(s, self._handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, h in self.old.items():
+            signal.signal(s, h)

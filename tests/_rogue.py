@@ -1,0 +1,72 @@
+"""A rogue client for tests/test_foreign.py: its own process and zenoh session on a run's hub.
+
+It answers every clock tick with its own ``robots/<robot>/cmd`` (hold the robot still: the
+commands that, applied, would stop the expert from sorting), and every ``--control-every`` wall s
+asks ``sim/control pause`` and ``sim/reset``; it prints one JSON line per second with what it sent
+and what the sim answered, so the test can see that it really took part.
+
+    python tests/_rogue.py --connect tcp/127.0.0.1:PORT --namespace NS [--robot expert]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from protocols import messages as m
+from protocols.node import Node, QueryFailed
+from protocols.session import Settings
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--connect", required=True)
+    ap.add_argument("--namespace", required=True)
+    ap.add_argument("--robot", default="expert")
+    ap.add_argument("--control-every", type=float, default=0.5)
+    args = ap.parse_args()
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    node = Node("rogue", Settings(namespace=args.namespace, connect=(args.connect,)))
+    keys = node.keys
+    pub = node.publisher(keys.robot_cmd(args.robot))
+    sent = {"cmds": 0, "control": 0, "refused": 0, "served": 0, "ticks": 0}
+
+    def on_clock(_k: str, _h: object, clock: m.Clock) -> None:
+        sent["ticks"] += 1
+        pub.put(m.RobotCmd(tick=clock.tick, name=args.robot, hold=True))
+        sent["cmds"] += 1
+
+    node.subscribe(keys.clock, m.Clock, on_clock)
+    last_report = time.monotonic()
+    try:
+        while not stop.wait(args.control_every):
+            for key, req, cls in (
+                (keys.control, m.ControlRequest(command="pause"), m.SimStatus),
+                (keys.reset, m.ResetRequest(seed=99, n_debris=1, robots=()), m.ResetReply),
+            ):
+                try:
+                    rep = node.query_one(key, req, cls, timeout=2.0)
+                except QueryFailed:
+                    continue
+                sent["control"] += 1
+                sent["served" if rep.ok else "refused"] += 1
+            if time.monotonic() - last_report >= 1.0:
+                last_report = time.monotonic()
+                print(json.dumps(sent), flush=True)
+    finally:
+        print(json.dumps(sent), flush=True)
+        node.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
