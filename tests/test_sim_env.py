@@ -20,6 +20,7 @@ from gymnasium.utils.env_checker import check_env
 
 from protocols import task
 from services.envs.sim_env import ENV_ID, SimDebrisEnv, SimEnvError
+from services.launcher import ManifestError
 
 A = task.A
 
@@ -169,6 +170,8 @@ def test_bad_arguments_name_the_argument_and_launch_nothing() -> None:
         with pytest.raises(ValueError, match=name):
             SimDebrisEnv(**kw)
         assert time.monotonic() - t0 < 1.0, kw  # refused before any process started
+    with pytest.raises(ManifestError, match=r"nowhere\.toml: run manifest not found"):
+        SimDebrisEnv(manifest="/nowhere.toml")
 
 
 def test_a_dead_controller_is_an_error_naming_it_and_close_ends_the_rest(tmp_path: Any) -> None:

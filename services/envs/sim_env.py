@@ -2,10 +2,10 @@
 the controllers, over Zenoh, one MDP action per ``step``.
 
 :class:`SimDebrisEnv` launches, through :class:`services.launcher.Launcher` on a loopback hub of
-its own, the processes ``apprentice run`` uses - ``sim_host``, the expert's controller (its own
-policy, from ``expert_weights``), the observer of the expert, and the learner's controller in the
-``agent`` role (:mod:`robots.agent`) - and drives them as the orchestrator does, with ``sim/reset``
-and ``sim/control``. The environment's agent is the learner robot:
+its own, the services of ``deploy/sim_env.toml`` - those ``apprentice run`` uses: ``sim_host``, the
+expert's controller (its own policy, from ``expert_weights``), the observer of the expert, and the
+learner's controller, here in the ``agent`` role (:mod:`robots.agent`) - and drives them as the
+orchestrator does, with ``sim/reset`` and ``sim/control``. The environment's agent is the learner robot:
 
 * ``reset(seed=s)`` resets the world with seed ``s`` (the world of ``apprentice run --seed s``'s
   first trial); each later ``reset()`` without a seed takes the next seed, as the run's next trial
@@ -60,9 +60,12 @@ from protocols.node import Node, QueryFailed
 from protocols.session import Settings
 
 from ..launcher import Launcher, LaunchError, LaunchFailed, manifest_from_dict
+from ..orchestrator.topology import read_manifest, run_manifest
 from .debris import Index, check_action, state_text
 
 ENV_ID = "apprentice/SimDebris-v0"
+DEFAULT_MANIFEST = Path(__file__).resolve().parents[2] / "deploy" / "sim_env.toml"
+"""``deploy/sim_env.toml`` of the source tree: the env's services."""
 EXPERT, LEARNER = "expert", "learner"
 WAIT_FOREVER_S = 7 * 86_400.0
 """sim_host's ``--tick-timeout`` and the expert's ``--clock-timeout``: the lockstep waits for the
@@ -81,61 +84,27 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def build_manifest(
-    *,
-    expert: bool,
-    expert_weights: Sequence[float],
-    n_debris: int,
-    control_dt: float,
-    physics_dt: float,
-    record: Path | None = None,
-) -> dict[str, Any]:
-    """The services of the environment, as a launcher manifest dict (the run's, with the learner
-    as an ``agent`` and the lockstep's timeouts at :data:`WAIT_FOREVER_S`)."""
+def build_manifest(cfg: SimEnvConfig) -> dict[str, Any]:
+    """The services of the environment, as a launcher manifest dict: ``cfg.manifest``
+    (:data:`DEFAULT_MANIFEST`) filled in as apprentice run fills in its own
+    (:func:`services.orchestrator.topology.run_manifest`): the expert's controller and the observer
+    only with the expert, the recorder only with ``record``, the lockstep's waits at
+    :data:`WAIT_FOREVER_S`."""
     p = task.DEFAULT_PARAMS
-    forever = repr(WAIT_FOREVER_S)
-    services: dict[str, Any] = {}
-    if record is not None:
-        services["recorder"] = {"module": "services.recorder", "args": ["-o", str(record)], "nice": 10}
-    services["sim"] = {
-        "module": "sim_host",
-        "args": [
-            "--robots",
-            f"{EXPERT}:{p.expert_lane},{LEARNER}:{p.learner_lane}",
-            "--n-debris",
-            str(n_debris),
-            "--control-dt",
-            repr(control_dt),
-            "--physics-dt",
-            repr(physics_dt),
-            "--tick-timeout",
-            forever,
-        ],
-        "after": ["recorder"] if record is not None else [],
+    path = Path(cfg.manifest) if cfg.manifest is not None else DEFAULT_MANIFEST
+    variables = {
+        "robots": f"{EXPERT}:{p.expert_lane},{LEARNER}:{p.learner_lane}",
+        "n_debris": str(cfg.n_debris),
+        "control_dt": repr(float(cfg.control_dt)),
+        "physics_dt": repr(float(cfg.physics_dt)),
+        "expert_weights": task.format_weights(cfg.expert_weights),
+        "recording": str(cfg.record or ""),
+        "alone": "" if cfg.expert else "--alone",
+        "wait_s": repr(WAIT_FOREVER_S),
     }
-    agent_args = ["--robot", LEARNER, "--role", "agent", "--clock-timeout", forever]
-    if expert:
-        services["expert"] = {
-            "module": "robots.controller",
-            "args": [
-                "--robot",
-                EXPERT,
-                "--role",
-                "expert",
-                f"--weights={task.format_weights(expert_weights)}",
-                "--clock-timeout",
-                forever,
-            ],
-            "after": ["sim"],
-        }
-        services["observer"] = {"module": "services.observer", "args": ["--target", EXPERT], "after": ["sim"]}
-    else:
-        agent_args.append("--alone")
-    services[LEARNER] = {"module": "robots.controller", "args": agent_args, "after": ["sim"]}
-    return {
-        "defaults": {"required": True, "ready_timeout": 120.0, "stop_sigint_timeout": 5.0},
-        "services": services,
-    }
+    conditions = {"record": cfg.record is not None, "observer": cfg.expert}
+    conditions.update(team=False, physics=False, view=False)  # the run's others: none of them here
+    return run_manifest(read_manifest(path), variables, conditions, {"workers": 0}, source=str(path))
 
 
 class _Inbox:
@@ -218,7 +187,8 @@ class SimEnvConfig:
     ``physics_dt``: the sim's periods (``apprentice run``'s defaults); ``step_timeout``: wall
     seconds a step, or a reset, may take before :class:`SimEnvError`; ``start_timeout``: wall
     seconds for the processes to be ready; ``log_dir``: the services' logs (default a new temporary
-    directory); ``record``: an MCAP file to record every message to (default none).
+    directory); ``record``: an MCAP file to record every message to (default none); ``manifest``:
+    the services' launch manifest (default :data:`DEFAULT_MANIFEST`, ``deploy/sim_env.toml``).
     """
 
     expert: bool = True
@@ -232,6 +202,7 @@ class SimEnvConfig:
     start_timeout: float = 180.0
     log_dir: str | None = None
     record: str | None = None
+    manifest: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.expert, bool):
@@ -287,17 +258,10 @@ class SimDebrisEnv(gym.Env[Index, Index]):
         self._steps = 0
         self._last: tuple[str, str] | None = None
         self._expert_state: tuple[int, ...] = ()
-        manifest = build_manifest(
-            expert=cfg.expert,
-            expert_weights=cfg.expert_weights,
-            n_debris=cfg.n_debris,
-            control_dt=float(cfg.control_dt),
-            physics_dt=float(cfg.physics_dt),
-            record=Path(cfg.record) if cfg.record is not None else None,
-        )
+        manifest = build_manifest(cfg)
         ns = f"simenv{os.getpid()}x{next(_COUNT)}"
         self._launcher = Launcher(
-            manifest_from_dict(manifest, source="SimDebrisEnv"),
+            manifest_from_dict(manifest, source=str(cfg.manifest or DEFAULT_MANIFEST)),
             Settings(namespace=ns),
             log_dir=cfg.log_dir,
             hub=free_endpoint(),
