@@ -21,7 +21,8 @@ from protocols.task import FEATURES, TRUE_WEIGHTS, format_weights, parse_weights
 
 from ..observer.watch import IDLE_AFTER
 from ..planner.pipeline import default_tie
-from .experiment import EXIT_FOREIGN, ExperimentError, RunAborted, RunConfig, run_experiment
+from .experiment import EXIT_FOREIGN, ExperimentError, RunAborted, RunConfig, build_manifest, run_experiment
+from .topology import manifest_toml, place, read_hosts
 
 
 class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -119,6 +120,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="the run's services as a launch manifest (default deploy/run.toml)",
     )
+    p.add_argument(
+        "--hosts",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help='which host runs which services: [hosts] NAME = ["sim", "expert"], ... (default: all here); '
+        "the run starts only the rest and waits for the others' readiness tokens (deploy/hosts.example.toml)",
+    )
+    p.add_argument(
+        "--print-manifest",
+        metavar="HOST",
+        default=None,
+        help="print the run's manifest for HOST's launcher (apprentice launch FILE --skip-remote there; the same "
+        "run options) and exit; 'orchestrator': this host's",
+    )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print metrics.json to stdout at the end")
     add_zenoh_arguments(p)
@@ -179,9 +195,13 @@ def run(args: argparse.Namespace) -> int:
         hub=hub,
         settings=settings,
         manifest=args.manifest,
+        hosts=read_hosts(args.hosts) if args.hosts else {},
         progress=args.progress,
         expert_weights=expert_weights,
     )
+    if args.print_manifest:
+        print(manifest_toml(place(build_manifest(cfg), cfg.hosts, here=args.print_manifest)), end="")
+        return 0
     return run_and_report(cfg, as_json=args.json)
 
 

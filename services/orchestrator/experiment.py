@@ -64,7 +64,7 @@ from ..planner import measures
 from ..planner.bayes import Tie
 from ..planner.mdp import MDP, debris_mdp
 from .monitor import PhaseMonitor, PhaseResult, Sort
-from .topology import DEFAULT_MANIFEST, read_manifest, run_manifest
+from .topology import DEFAULT_MANIFEST, place, read_manifest, run_manifest
 
 
 class _Answer(Protocol):
@@ -160,6 +160,8 @@ class RunConfig:
     settings: Settings = field(default_factory=Settings)
     manifest: Path | None = None
     """The run's launch manifest (None: ``deploy/run.toml``)."""
+    hosts: dict[str, str] = field(default_factory=dict)
+    """Service -> the host that runs it (its own ``apprentice launch``); the rest run here."""
     progress: bool = True
     control_dt: float = 0.2
     physics_dt: float = 1.0 / 240.0
@@ -211,7 +213,8 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "physics": cfg.sampler == "physics",
         "view": cfg.view,
     }
-    return run_manifest(read_manifest(path), variables, conditions, {"workers": cfg.workers}, source=str(path))
+    filled = run_manifest(read_manifest(path), variables, conditions, {"workers": cfg.workers}, source=str(path))
+    return place(filled, cfg.hosts) if cfg.hosts else filled
 
 
 def run_metadata(cfg: RunConfig) -> str:
@@ -743,7 +746,7 @@ def _run_stack(
     state = state or RunState()
     log_dir = cfg.out / cfg.logs
     manifest = manifest_from_dict(build_manifest(cfg), source=str(cfg.manifest or DEFAULT_MANIFEST))
-    launcher = Launcher(manifest, cfg.settings, log_dir=log_dir, hub=cfg.hub)
+    launcher = Launcher(manifest, cfg.settings, log_dir=log_dir, hub=cfg.hub, skip_remote=bool(cfg.hosts))
     with lock:
         state.launchers.append(launcher)
 
@@ -797,6 +800,9 @@ def _wait_ready(launcher: Launcher, check: Callable[[], None], log_dir: Path, ti
         check()
         try:
             launcher.wait_ready(timeout=0.2)
+            remote = [s.name for s in launcher.manifest.remote()]  # other hosts' services: their tokens
+            if remote:
+                launcher.wait_ready(timeout=0.2, names=remote)
             return
         except TimeoutError:
             if time.monotonic() > ready_by:

@@ -10,6 +10,7 @@ variables (``${log_dir}``, ``${name}``, ...) are left for it.
 
 from __future__ import annotations
 
+import json
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
@@ -91,3 +92,84 @@ def _fill(body: Mapping[str, Any], variables: Mapping[str, str]) -> dict[str, An
         env = out["env"]
         out["env"] = {k: Template(v).safe_substitute(variables) if isinstance(v, str) else v for k, v in env.items()}
     return out
+
+
+# ------------------------------------------------------------------ several hosts
+
+ORCHESTRATOR_HOST = "orchestrator"
+"""The ``host`` a per-host manifest gives the services of the orchestrator's own host."""
+
+
+def read_hosts(path: Path) -> dict[str, str]:
+    """``{service: host}`` from a hosts file: ``[hosts]`` tables of ``NAME = ["service", ...]``;
+    the services it does not name run on the orchestrator's host. ManifestError when it is bad."""
+    raw = read_manifest(path)
+    hosts = raw.get("hosts")
+    if set(raw) != {"hosts"} or not isinstance(hosts, Mapping) or not hosts:
+        raise ManifestError(f'{path}: expected one [hosts] table of NAME = ["service", ...]')
+    out: dict[str, str] = {}
+    for host, services in hosts.items():
+        if host in (ORCHESTRATOR_HOST, "localhost", "local") or not isinstance(services, list):
+            raise ManifestError(f"{path}: hosts.{host}: expected a host name (not {ORCHESTRATOR_HOST!r}, localhost) "
+                                "= a list of service names")  # fmt: skip
+        for svc in services:
+            if not isinstance(svc, str) or svc in out:
+                raise ManifestError(f"{path}: hosts.{host}: {svc!r} is not a service name or is placed twice")
+            out[svc] = host
+    return out
+
+
+def place(manifest: dict[str, Any], hosts: Mapping[str, str], *, here: str | None = None) -> dict[str, Any]:
+    """``manifest`` with each service's ``host``: from ``hosts`` (service -> host), the others on the
+    orchestrator's host. ``here``: the launcher that reads it runs on that host (its services
+    ``localhost``, the orchestrator's ``ORCHESTRATOR_HOST``); None: the orchestrator's own."""
+    services = manifest["services"]
+    unknown = sorted(set(hosts) - set(services))
+    if unknown:
+        raise ManifestError(f"hosts: {unknown[0]!r} is not a service of this run ({', '.join(services)})")
+    out = {}
+    for name, body in services.items():
+        host = hosts.get(name, ORCHESTRATOR_HOST)
+        body = {**body, "host": "localhost" if host == (here or ORCHESTRATOR_HOST) else host}
+        if host != ORCHESTRATOR_HOST and "args" in body:
+            body["args"] = _without_launcher_src(body["args"])
+        out[name] = body
+    return {**manifest, "services": out}
+
+
+def _without_launcher_src(args: list[str]) -> list[str]:
+    """``args`` without an option whose value is ``${launcher_src}`` (sim_host's ``--orchestrator``):
+    on another host the launcher that fills it in is not the orchestrator's, so the sim would refuse
+    the run's own requests. There the router's ACL is the check: only the orchestrator role may
+    query sim/control and sim/reset."""
+    out: list[str] = []
+    for a in args:
+        if a == "${launcher_src}":
+            if out and out[-1].startswith("--"):
+                out.pop()
+            continue
+        out.append(a.split("=", 1)[0] if a.endswith("=${launcher_src}") else a)
+    return [a for a in out if a != "--orchestrator"]
+
+
+def manifest_toml(manifest: Mapping[str, Any]) -> str:
+    """A manifest dict as TOML (``apprentice launch`` reads it back)."""
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int | float | str):
+            return json.dumps(v)
+        if isinstance(v, list | tuple):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, Mapping):
+            return "{" + ", ".join(f"{json.dumps(str(k))} = {value(x)}" for k, x in v.items()) + "}"
+        raise ManifestError(f"cannot write {type(v).__name__} into a manifest")
+
+    lines = []
+    for table in ("defaults",):
+        if manifest.get(table):
+            lines += [f"[{table}]", *(f"{k} = {value(v)}" for k, v in manifest[table].items()), ""]
+    for name, body in manifest["services"].items():
+        lines += [f"[services.{name}]", *(f"{k} = {value(v)}" for k, v in body.items()), ""]
+    return "\n".join(lines)
