@@ -226,14 +226,17 @@ def test_the_agent_role_subscribes_to_its_actions_and_alone_to_nothing_of_the_ex
 def test_two_launches_give_the_same_episode(tmp_path: Any) -> None:
     """Reproducible across processes, not only within one stack: two envs launched one after the
     other, the same seed and the same random actions (locks, failed preconditions and all) give
-    the same observations, rewards, ends and infos."""
+    the same observations, rewards, ends and infos - though the second caller stops to think for
+    longer than any of the stack's default timeouts (2 s) in the middle: the world waits."""
     runs = []
     for k in range(2):
         env = SimDebrisEnv(n_debris=3, log_dir=str(tmp_path / f"logs{k}"))
         try:
             actions = np.random.default_rng(5).integers(0, 8, 20)
             run: list[Any] = [env.reset(seed=7)]
-            for a in actions:
+            for i, a in enumerate(actions):
+                if k == 1 and i == 3:
+                    time.sleep(2.5)
                 run.append(env.step(int(a)))
                 if run[-1][2] or run[-1][3]:
                     run.append(env.reset())
