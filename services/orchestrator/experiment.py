@@ -112,6 +112,8 @@ class RunState:
     """What the stacks of one run share with the run: the Ctrl-C, their launchers, what the sim said."""
 
     interrupt: threading.Event = field(default_factory=threading.Event)
+    ended: threading.Event = field(default_factory=threading.Event)
+    """A stack ended on an error: the others stop too (a run's metrics are of one outcome)."""
     launchers: list[Launcher] = field(default_factory=list)
     sim_status: dict[int, m.SimStatus] = field(default_factory=dict)
     """Per stack, the sim's last status (its foreign counters are cumulative)."""
@@ -757,6 +759,8 @@ def _run_stack(
             raise RunAborted(
                 f"{launcher.failure} (logs in {log_dir})", failed_service=launcher.failed_service or None
             )
+        if state.ended.is_set():
+            raise RunAborted("stopped: another stack of the run failed")
 
     current: int | None = None
     exp: Experiment | None = None
@@ -849,6 +853,7 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
             _run_stack(stack_config(cfg, k), list(range(k, cfg.trials, cfg.stacks)), records, bar, lock, state, k)
         except BaseException as e:  # reported below, after every stack has stopped
             errors.append(e)
+            state.ended.set()
 
     threads = [threading.Thread(target=work, args=(k,), name=f"stack{k}") for k in range(min(cfg.stacks, cfg.trials))]
     with _interruptible(state):
@@ -860,7 +865,12 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
     bar.close()
     ordered = [records[t] for t in sorted(records)]
     error = _first_error(errors)
-    table42 = table_4_2(cfg) if cfg.team and ordered and error is None else {}  # seconds of compute: not on the way out
+    table42: dict[str, Any] = {}
+    try:
+        if cfg.team and ordered and error is None:  # seconds of compute: not on the way out of a failure
+            table42 = table_4_2(cfg)
+    except KeyboardInterrupt:  # the handlers are restored by now: a Ctrl-C here still keeps the trials
+        error = RunAborted("interrupted (SIGINT) while computing table 4.2", signalled=True)
     metrics = metrics_of(cfg, ordered, time.monotonic() - t0, table42)
     metrics.update(run_outcome(cfg, state, error))
     metrics = dict(finite(metrics))
