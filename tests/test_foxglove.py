@@ -158,8 +158,9 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, subp
     rec, _ = _recording(tmp)
     assert len(recording_parts(rec)) > 1, "the test recording should be a split set"
     out = tmp / "out.mcap"
+    extra = ["--png", str(tmp / "top.png"), "--layout", str(tmp / "layout.json")]
     r = subprocess.run(
-        [*APPRENTICE, "export", "foxglove", str(rec), "-o", str(out), "--json", "--png", str(tmp / "top.png")],
+        [*APPRENTICE, "export", "foxglove", str(rec), "-o", str(out), "--json", *extra],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -241,6 +242,8 @@ def test_scene_updates_validate_against_the_sdk_schema_and_show_the_run(exported
     assert "expert did extend in (3,5,none,closed,debris left) (step 1)" in inf
     assert "policy chose goto_red in (2,5,red,closed,debris left)" in inf
     assert (tmp / "top.png").stat().st_size > 10_000
+    panels = json.dumps(json.loads((tmp / "layout.json").read_text()))
+    assert '"panelType": "ThreeDee"' in panels and '"topicToRender": "/inference"' in panels
 
 
 def test_json_schema_of_every_message_type_is_valid() -> None:

@@ -1,14 +1,20 @@
 """``apprentice bench view``: what the live Foxglove view costs a run's RTF.
 
-One stack - sim_host (lockstep), the expert's controller and the recorder (nice 10, as in a
-run), each its own process on a hub of this benchmark's own - runs the expert's episode of the
-same seeds twice each, interleaved: once alone, once with ``apprentice view`` beside it and a
-Foxglove WebSocket client subscribed to its top view and to the robots' state (what a person
-watching the run has open). RTF is sim time over wall time between the episode's first and last
-clock tick, as this process receives them; ``rtf_ratio_with_view`` is the total RTF with the
-viewer over that without (issue 13's target: >= 0.9); ``viewer_cpu_s_per_wall_s`` what the
-viewer process itself used (1.0 = one core). Interleaving puts the machine's other
-load on both sides alike.
+``--mode run`` (the default) runs ``apprentice run --phase expert --trials 1`` of the same seeds
+twice each, interleaved: once as it is, once with ``--view`` and a Foxglove WebSocket client
+subscribed to the view's top view and to the expert's state (what a person watching the run has
+open); the RTF is the run's own (metrics.json ``expert.rtf``: the observer in the lockstep, the
+recorder, both controllers).
+
+``--mode episodes``: one stack - sim_host (lockstep), the expert's controller and the recorder
+(nice 10, as in a run), each its own process on a hub of this benchmark's own - runs the
+expert's episode of the same seeds twice each, interleaved, alone and beside ``apprentice view``
+and the same client. RTF is sim time over wall time between the episode's first and last clock
+tick, as this process receives them; ``viewer_cpu_s_per_wall_s`` is what the viewer process
+itself used (1.0 = one core).
+
+``rtf_ratio_with_view`` is the total RTF with the viewer over that without (issue 13's target:
+>= 0.9). Interleaving puts the machine's other load on both sides alike.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import json
 import os
 import struct
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -37,9 +44,16 @@ SUBPROTOCOLS = ["foxglove.sdk.v1", "foxglove.websocket.v1"]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--pairs", type=int, default=3, help="episodes per side, seeds SEED.. (default 3)")
+    p.add_argument(
+        "--mode",
+        choices=("run", "episodes"),
+        default="run",
+        help="run: whole 'apprentice run --phase expert' runs with and without --view; episodes: expert episodes "
+        "on one stack of sim, controller and recorder, with and without the viewer (default run)",
+    )
+    p.add_argument("--pairs", type=int, default=3, help="runs (episodes) per side, seeds SEED.. (default 3)")
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
-    p.add_argument("--n-debris", type=int, default=4, help="debris per episode (default 4)")
+    p.add_argument("--n-debris", type=int, default=6, help="debris per episode (default 6)")
     p.add_argument("--port", type=int, default=18765, help="the viewer's WebSocket port (default 18765)")
     p.add_argument("--hub", default="tcp/127.0.0.1:7477", help="endpoint the benchmark's services meet at")
     p.add_argument(
@@ -63,8 +77,16 @@ class _Client(threading.Thread):
         except ImportError:
             self.error = "websockets is not installed (pip install -e '.[dev]')"
             return
+        ws = None
+        while ws is None and not self.done.is_set():  # the viewer may not listen yet
+            try:
+                ws = connect(f"ws://127.0.0.1:{self.port}", subprotocols=SUBPROTOCOLS, open_timeout=2)  # type: ignore[arg-type]
+            except OSError:
+                time.sleep(0.1)
+        if ws is None:
+            return
         try:
-            with connect(f"ws://127.0.0.1:{self.port}", subprotocols=SUBPROTOCOLS, open_timeout=10) as ws:  # type: ignore[arg-type]
+            with ws:
                 subscribed: set[int] = set()
                 while not self.done.is_set():
                     try:
@@ -195,9 +217,39 @@ def _measure(stack: _Stack, args: argparse.Namespace, seed: int, with_view: bool
     return row
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.pairs < 1:
-        raise UsageError("--pairs must be >= 1")
+def _run_once(args: argparse.Namespace, seed: int, with_view: bool, tmp: Path) -> dict[str, Any]:
+    """One ``apprentice run --phase expert --trials 1`` (with ``--view`` and a client, or not)."""
+    ns = f"benchview{os.getpid()}"
+    out = tmp / f"run_s{seed}_{'view' if with_view else 'alone'}"
+    argv = [sys.executable, "-m", "services.cli", "run", "--phase", "expert", "--trials", "1", "--seed", str(seed)]
+    argv += ["--n-debris", str(args.n_debris), "--out", str(out), "--json", "--no-progress"]
+    argv += ["--hub", args.hub, "--namespace", ns]
+    client = None
+    if with_view:
+        argv += ["--view", "--view-port", str(args.port)]
+        if args.client:
+            client = _Client(args.port, ("/scene", f"{ns}/robots/expert/state"))
+            client.start()
+    try:
+        r = subprocess.run(argv, capture_output=True, text=True, timeout=900)
+    finally:
+        if client is not None:
+            client.done.set()
+            client.join(timeout=5)
+    if r.returncode != 0:
+        raise UsageError(f"apprentice run (seed {seed}, view {with_view}) failed: {r.stderr.strip()[-500:]}")
+    expert = json.loads(r.stdout.strip().splitlines()[-1])["expert"]
+    sim_s, rtf = float(expert["sim_time_s"][0]), float(expert["rtf"][0])
+    row: dict[str, Any] = {"seed": seed, "view": with_view, "sim_s": sim_s, "wall_s": round(sim_s / rtf, 3)}
+    row["rtf"] = round(rtf, 2)
+    if client is not None:
+        row["client_frames"] = client.frames
+        if client.error:
+            row["client_error"] = client.error
+    return row
+
+
+def _episodes(args: argparse.Namespace) -> list[dict[str, Any]]:
     stack = _Stack(args.hub)
     rows: list[dict[str, Any]] = []
     try:
@@ -210,6 +262,17 @@ def run(args: argparse.Namespace) -> int:
                 rows.append(_measure(stack, args, args.seed + i, with_view))
     finally:
         stack.close()
+    return rows
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.pairs < 1:
+        raise UsageError("--pairs must be >= 1")
+    if args.mode == "episodes":
+        rows = _episodes(args)
+    else:
+        tmp = Path(tempfile.mkdtemp(prefix="bench_view_"))
+        rows = [_run_once(args, args.seed + i, v, tmp) for i in range(args.pairs) for v in (False, True)]
 
     def total(view: bool) -> float:
         sim = sum(r["sim_s"] for r in rows if r["view"] == view)
@@ -222,6 +285,7 @@ def run(args: argparse.Namespace) -> int:
         "rtf_with_view": round(with_, 2),
         "rtf_ratio_with_view": round(with_ / without, 3) if without > 0 else 0.0,
         "target_ratio": 0.9,
+        "mode": args.mode,
         "client": args.client,
         "client_frames": sum(r.get("client_frames", 0) for r in rows),
         "viewer_cpu_s_per_wall_s": round(
@@ -232,6 +296,6 @@ def run(args: argparse.Namespace) -> int:
     }
     if args.json:
         res["episodes"] = rows
-    title = "live Foxglove view: the expert's episodes alone and beside apprentice view (target ratio >= 0.9)"
+    title = f"live Foxglove view ({args.mode}): RTF alone and beside apprentice view (target ratio >= 0.9)"
     emit(res, as_json=args.json, title=title)
     return 0

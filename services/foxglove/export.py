@@ -53,6 +53,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=-1.0,
         help="the scene to draw: the first at or after S seconds from the recording's start (default -1: the last)",
     )
+    f.add_argument(
+        "--layout",
+        metavar="FILE",
+        default=None,
+        help="also write a Foxglove layout (JSON: a top-down 3D panel on /scene, Log panels on /inference and /log)",
+    )
     f.add_argument("--json", action="store_true", help="print what was written as one JSON object")
 
 
@@ -161,6 +167,8 @@ def run(args: argparse.Namespace) -> int:
     if args.format != "foxglove":  # argparse's choices say so first; kept for direct callers
         raise UsageError(f"unknown export format {args.format!r}")
     out = Path(args.out)
+    if args.layout and not Path(args.layout).parent.is_dir():
+        raise UsageError(f"--layout {args.layout}: folder {Path(args.layout).parent} does not exist")
     res = export(
         args.inputs,
         out,
@@ -168,6 +176,12 @@ def run(args: argparse.Namespace) -> int:
         png=Path(args.png) if args.png else None,
         png_at_s=args.png_at,
     )
+    if args.layout:
+        from .layout import layout
+
+        path = Path(args.layout)
+        path.write_text(layout().to_json() + "\n")
+        res["layout"] = str(path)
     if args.json:
         print(json.dumps(res))
     else:
@@ -179,5 +193,7 @@ def run(args: argparse.Namespace) -> int:
         )
         if res["png"]:
             print(f"drew {res['png']}")
+        if res.get("layout"):
+            print(f"wrote the layout {res['layout']} (Foxglove: Layouts -> Import from file)")
     sys.stdout.flush()
     return EXIT_OK
