@@ -441,8 +441,8 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "node_info",
         QUERYABLE,
         "{service}",
-        query=("orchestrator", "operator"),
-        about="a ready service's pid, host, role and tokens",
+        query=("orchestrator", "operator", "sim"),
+        about="a ready service's pid, host, role and tokens (the sim: who holds a controller token)",
     ),
     KeyUse(
         "replay/control",

@@ -252,6 +252,7 @@ def test_what_the_services_declare_is_what_the_table_grants(rules: dict[str, Any
     uses += [("orchestrator", "query", key) for key in (k.control, k.reset, k.planner_request, k.trajectory("expert"))]
     uses += [("orchestrator", "watch", k.alive_service_all), ("orchestrator", "put", k.run_phase)]
     uses += [("sim", "subscribe", k.robot_cmd_all), ("sim", "watch", k.alive_controller_all)]
+    uses += [("sim", "query", k.node_info_all)]  # who holds a controller token (sim_host's command check)
     uses += [("sim", op, key) for op, key in (("answer", k.info), ("answer", k.reset), ("answer", k.control))]
     uses += [("sandbox", "answer", k.sandbox("w1")), ("sandbox", "token", k.alive_sandbox("w1"))]
     uses += [("recorder", "subscribe", k.all), ("toy", "put", k.toy("toyA"))]
