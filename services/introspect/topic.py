@@ -119,15 +119,19 @@ class KeyStats:
 def node_infos(node: Node, timeout: float, want: set[str] | None = None) -> list[NodeInfo]:
     """Every ready service's answer on ``<ns>/nodes/*`` (all queryables, not the best match).
 
-    A session that has just opened reaches the hub first and the other peers as gossip brings
-    them (zenoh's peer-to-peer routing does not forward queries), so this asks again until
-    every name in ``want`` answered or ``timeout`` is up."""
+    Each service replies on the query's key (``nodes/*``), so zenoh's default consolidation
+    would keep one of them: none is asked for. A session that has just opened reaches the hub
+    first and the other peers as gossip brings them, so this asks again until every name in
+    ``want`` answered or ``timeout`` is up."""
     found: dict[str, NodeInfo] = {}
     deadline = time.monotonic() + timeout
     while True:
         left = deadline - time.monotonic()
-        replies = node.session.get(
-            node.keys.node_info_all, target=zenoh.QueryTarget.ALL, timeout=max(0.1, min(left, 0.5))
+        replies = node.session.get(  # every answer: each service replies on the query's own key
+            node.keys.node_info_all,
+            target=zenoh.QueryTarget.ALL,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=max(0.1, min(left, 0.5)),
         )
         for r in replies:
             if r.ok is None:
