@@ -73,6 +73,7 @@ class _Client(threading.Thread):
 
     def run(self) -> None:
         try:
+            from websockets.exceptions import ConnectionClosed
             from websockets.sync.client import connect
         except ImportError:
             self.error = "websockets is not installed (pip install -e '.[dev]')"
@@ -106,6 +107,8 @@ class _Client(threading.Thread):
                                 ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
                     elif struct.unpack_from("<B", frame)[0] == 1:
                         self.frames += 1
+        except ConnectionClosed:
+            pass  # the run ended and its viewer with it
         except Exception as e:
             self.error = f"{type(e).__name__}: {e}"
 
