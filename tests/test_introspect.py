@@ -15,6 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -146,7 +147,8 @@ def test_bad_key_or_config_is_one_line_and_exit_2(args: list[str], word: str, na
 
 
 def test_topic_echo_decodes_every_key_of_a_full_run(tmp_path: Path, namespace: str) -> None:
-    """Every key the run's recorder wrote, echoed live and decoded by its schema, none malformed."""
+    """Every key the run's recorder wrote, echoed live and decoded by its schema, none malformed; and
+    node list, asked over and over while the run goes on, finds each of its services with pid and host."""
     hub = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = tmp_path / "run"
@@ -156,6 +158,18 @@ def test_topic_echo_decodes_every_key_of_a_full_run(tmp_path: Path, namespace: s
         procs.python_module("services.cli", *echo_argv),
         env=env, stdout=echo_out, stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )  # fmt: skip
+    seen: dict[str, dict[str, Any]] = {}
+    done = threading.Event()
+
+    def poll_nodes() -> None:
+        while not done.is_set():
+            r = tool(hub, namespace, "node", "list", "--json", "--timeout", "1")
+            for n in json.loads(r.stdout) if r.returncode == 0 else []:
+                if n["name"] and n["pid"]:
+                    seen.setdefault(n["name"], n)
+
+    poller = threading.Thread(target=poll_nodes, daemon=True)
+    poller.start()
     try:
         run = subprocess.run(
             [sys.executable, "-m", "services.cli", "run", "--hub", hub, "--namespace", namespace, "--no-progress",
@@ -164,6 +178,8 @@ def test_topic_echo_decodes_every_key_of_a_full_run(tmp_path: Path, namespace: s
         )  # fmt: skip
         assert run.returncode == 0, run.stderr[-3000:]
     finally:
+        done.set()
+        poller.join(timeout=30)
         echo.send_signal(signal.SIGINT)
         try:
             _, err = echo.communicate(timeout=20)
@@ -187,3 +203,11 @@ def test_topic_echo_decodes_every_key_of_a_full_run(tmp_path: Path, namespace: s
     missing = sorted(set(recorded) - set(echoed))
     assert not missing, f"recorded but never echoed: {missing}"
     assert echoed == recorded  # every message, decoded (the echo started before the run's first put)
+    roles = {"sim": "sim", "expert": "expert", "learner": "learner", "observer": "observer", "planner": "planner",
+             "recorder": "recorder"}  # fmt: skip
+    assert set(roles) <= set(seen), sorted(seen)
+    for name, role in roles.items():
+        n = seen[name]
+        assert n["role"] == role and n["host"] == socket.gethostname() and n["src"].startswith(f"{name}:{n['pid']}:")
+        assert f"{namespace}/alive/service/{name}" in n["tokens"]
+    assert len({seen[name]["pid"] for name in roles}) == len(roles)  # six processes
