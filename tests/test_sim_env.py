@@ -19,7 +19,7 @@ import gymnasium as gym
 from gymnasium.utils.env_checker import check_env
 
 from protocols import task
-from services.envs.sim_env import ENV_ID, SimDebrisEnv, SimEnvError
+from services.envs.sim_env import ENV_ID, FORK_NOTE, SimDebrisEnv, SimEnvError
 from services.launcher import ManifestError
 
 A = task.A
@@ -245,3 +245,36 @@ def test_two_launches_give_the_same_episode(tmp_path: Any) -> None:
         runs.append(run)
     assert runs[0] == runs[1]
     assert len({r[4]["tick"] for r in runs[0] if len(r) == 5}) > 10  # the actions did run
+
+
+def _construct(q: Any) -> None:
+    try:
+        SimDebrisEnv(expert=False, n_debris=1).close()
+        q.put("constructed")
+    except SimEnvError as e:
+        q.put(str(e))
+
+
+def test_vector_envs_in_spawned_workers_and_a_fork_says_why_not(tmp_path: Any) -> None:
+    """gymnasium's AsyncVectorEnv with spawned workers: one stack per worker, the same seed the
+    same observations. Zenoh does not survive fork, so a worker forked from a process that had an
+    env says so at once (and how to start it instead) rather than waiting 120 s for its services."""
+    import multiprocessing
+
+    SimDebrisEnv(expert=False, n_debris=1, log_dir=str(tmp_path / "parent")).close()
+    ctx = multiprocessing.get_context("fork")
+    q = ctx.Queue()
+    child = ctx.Process(target=_construct, args=(q,))
+    child.start()
+    child.join(30.0)
+    assert child.exitcode == 0
+    assert "does not survive fork" in q.get(timeout=5.0) and "spawn" in FORK_NOTE
+
+    vec = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="async", vector_kwargs={"context": "spawn"}, expert=False)
+    try:
+        obs, _ = vec.reset(seed=[4, 4])
+        assert obs.tolist() == [task.state_index(task.start_state(2))] * 2
+        obs, rew, _, _, _ = vec.step(np.array([A["goto_pickup"], A["extend"]]))
+        assert [task.state_of(int(o))[1] for o in obs] == [5, 6] and rew.tolist() == [-0.5, -0.5]
+    finally:
+        vec.close()

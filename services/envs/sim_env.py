@@ -71,6 +71,13 @@ WAIT_FOREVER_S = 7 * 86_400.0
 """sim_host's ``--tick-timeout`` and the expert's ``--clock-timeout``: the lockstep waits for the
 agent's next action as long as the caller takes (a week; the processes end with the env)."""
 _COUNT = itertools.count(1)
+_SESSION_PID: dict[str, int] = {}
+"""``{"pid": p}``: the process that opened an env's Zenoh session (a fork inherits this, not a working runtime)."""
+FORK_NOTE = (
+    "this process was forked from one that had opened a Zenoh session (an earlier SimDebrisEnv), and "
+    "Zenoh does not survive fork: start workers with the spawn or forkserver method, e.g. "
+    "gymnasium.make_vec(..., vectorization_mode='async', vector_kwargs={'context': 'spawn'})"
+)
 
 
 class SimEnvError(RuntimeError):
@@ -258,6 +265,8 @@ class SimDebrisEnv(gym.Env[Index, Index]):
         self._steps = 0
         self._last: tuple[str, str] | None = None
         self._expert_state: tuple[int, ...] = ()
+        if _SESSION_PID.get("pid", os.getpid()) != os.getpid():
+            raise SimEnvError(FORK_NOTE)  # the launcher's session would hear nothing: fail now, not after 120 s
         manifest = build_manifest(cfg)
         ns = f"simenv{os.getpid()}x{next(_COUNT)}"
         self._launcher = Launcher(
@@ -268,6 +277,7 @@ class SimDebrisEnv(gym.Env[Index, Index]):
         )
         self.log_dir = self._launcher.log_dir
         self._finalizer = weakref.finalize(self, _shutdown, self._launcher)
+        _SESSION_PID["pid"] = os.getpid()
         try:
             self._launcher.start()
             self._launcher.wait_ready(timeout=float(cfg.start_timeout))
