@@ -397,9 +397,9 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "alive_service",
         TOKEN,
         "{service}",
-        subscribe=("orchestrator",),
+        subscribe=("orchestrator", "operator"),
         query=("orchestrator", "operator"),
-        about="a service is ready",
+        about="a service is ready (a host's launcher watches them as operator)",
     ),
     KeyUse(
         "alive/controller/{robot}",

@@ -145,7 +145,8 @@ def test_a_secure_run_across_hosts_survives_a_cut_of_the_learner_hosts_link(host
             assert r.returncode == 0, r.stderr
             manifest.write_text(r.stdout)
             ps.start(host, in_ns(netns, *cli, "launch", str(manifest), "--config", str(tmp_path / "run.toml"),
-                                 "--skip-remote", "--log-dir", str(tmp_path / f"logs_{host}"), "--quiet"))  # fmt: skip
+                                 "--skip-remote", "--role", "operator", "--log-dir", str(tmp_path / f"logs_{host}"),
+                                 "--quiet"))  # fmt: skip
         # a watcher on the router's host (the operator role may subscribe to everything): when
         # does the team phase start
         watch = ps.start("watch", in_ns(hosts.r, *cli, "topic", "echo", "run/phase", "--json", "--config",

@@ -23,6 +23,10 @@ In one run:
   planner with the abstract sampler, the learner) from the same first seed; ``team_rtf`` is
   total sim time over total wall time of their team phases, ``expert_rtf_with_observer`` the
   same of their expert phases, with the observer in the lockstep;
+* **through the secure router**: ``--secure-trials`` expert phases (with the observer), each on
+  the embedded default and the same seed through the shipped secure router (mutual TLS,
+  per-role credentials, the generated ACL), interleaved: ``secure_rtf_ratio`` (target >= 0.7)
+  and ``secure_results_equal`` (services/bench/secure.py);
 * **determinism**: a second stack, launched anew, repeats the first two seeds; the
   debris order, the sorted count and the sim times of the sorts must be equal.
 
@@ -68,6 +72,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--team-trials", type=int, default=3, help="whole trials run for the team phase's RTF (default 3; 0: none)"
+    )
+    p.add_argument(
+        "--secure-trials",
+        type=int,
+        default=2,
+        help="expert phases run both on the embedded default and through the secure router, for "
+        "secure_rtf_ratio (default 2; 0: none; needs openssl)",
     )
 
 
@@ -156,6 +167,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--replay-seeds must be >= 1 (the bare reference replays that many episodes)")
     if args.team_trials < 0:
         raise UsageError("--team-trials must be >= 0")
+    if args.secure_trials < 0:
+        raise UsageError("--secure-trials must be >= 0")
     with tempfile.TemporaryDirectory(prefix="apprentice-bench-sim-") as tmp:
         base = args.out or Path(tmp)
         canned = bare_rtf(args)
@@ -201,6 +214,10 @@ def run(args: argparse.Namespace) -> int:
         }
         if args.team_trials > 0:
             figures.update(team_rtf(args, base / "team"))
+        if args.secure_trials > 0:
+            from .secure import compare
+
+            figures.update(compare(stack_config(args, base, args.seed, 1), base / "secure", args.secure_trials))
         if args.determinism:
             # the first two seeds again in a fresh launch: the second episode also checks that
             # nothing of the first one's tail (ticks run while the phase was being stopped) leaks in

@@ -4,12 +4,15 @@ Starts every local service of the manifest as its own process and supervises
 it until SIGINT/SIGTERM (a second signal kills everything at once) or until
 no service is left running. In the embedded default the launcher is the hub:
 its session listens on the deploy's connect endpoint (``tcp/127.0.0.1:7447``)
-and every child connects there ($APPRENTICE_CONNECT, $APPRENTICE_NS,
-$APPRENTICE_DEPLOY). With a router elsewhere (a client-mode deploy, or
-``--hub none``) the launcher and its children connect as the deploy says.
-Either way a child gets the session the launcher resolved from its deploy
-file and its own options: ``--mode`` ($APPRENTICE_MODE) and ``--cfg``
-entries such as credentials ($APPRENTICE_ZENOH) as well.
+and every child connects there. With a router elsewhere (a client-mode
+deploy, or ``--hub none``) the launcher and its children connect as the
+deploy says; a deploy with ``roles = DIR`` gives each service with a manifest
+``role`` that role's deploy (``DIR/<role>.toml``: its own credentials and
+certificate) and the launcher's own session ``DIR/orchestrator.toml``.
+Either way a child gets one resolved deploy file,
+``<log-dir>/config/<service>.toml`` (mode 600; ``--config`` for a module
+service, $APPRENTICE_DEPLOY for any): the session the launcher resolved from
+its deploy file and its own options (``--mode``, ``--cfg``).
 
 Output: ``<log-dir>/<service>.log`` per service, ``launcher.log``,
 ``pids.json`` (the launcher's and every child's pids), and a merged console
@@ -53,6 +56,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="skip services whose host is not local (their readiness tokens still count for 'after')",
     )
     p.add_argument("--quiet", "-q", action="store_true", help="no merged console view (log files only)")
+    p.add_argument(
+        "--role",
+        default="orchestrator",
+        help="with a deploy of roles = DIR: the role of the launcher's own session (DIR/ROLE.toml); a host's "
+        "launcher beside apprentice run's needs only to watch tokens: operator",
+    )
     add_session_arguments(p)
 
 
@@ -87,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
             hub=hub,
             console=None if args.quiet else sys.stdout,
             skip_remote=args.skip_remote,
+            role=args.role,
         )
     except (ManifestError, ConfigError, ValueError) as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
