@@ -18,7 +18,10 @@ pytest.importorskip("gymnasium")
 import gymnasium as gym
 from gymnasium.utils.env_checker import check_env
 
+from protocols import messages as m
 from protocols import task
+from protocols.node import Node
+from protocols.session import Settings
 from services.envs.sim_env import ENV_ID, FORK_NOTE, SimDebrisEnv, SimEnvError
 from services.launcher import ManifestError
 
@@ -145,6 +148,13 @@ def test_alone_sorts_a_debris_and_the_processes_end_when_collected(tmp_path: Any
     _, r, terminated, info = _step(env, "drop")
     assert (info["status"], r, terminated) == ("succeeded", 9.5, True)
     assert info["state"][2] == task.H_NONE
+
+    intruder = Node("intruder", Settings(namespace=env.node.keys.ns, connect=(env.hub,), listen=("tcp/127.0.0.1:0",)))
+    try:  # on the env's hub, only the env's session resets the sim
+        rep = intruder.query_one(intruder.keys.reset, m.ResetRequest(seed=0), m.ResetReply, timeout=10.0)
+        assert (rep.ok, rep.detail) == (False, "refused: not the orchestrator")
+    finally:
+        intruder.close()
 
     pids = list(env.pids.values())
     assert len(pids) == 2 and all(_alive(p) for p in pids)  # sim_host and the learner's controller

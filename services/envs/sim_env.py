@@ -309,6 +309,15 @@ class SimDebrisEnv(gym.Env[Index, Index]):
         return self._launcher.node
 
     @property
+    def hub(self) -> str:
+        """The loopback endpoint of the env's own hub: another session may connect to it to watch
+        (``apprentice topic echo --connect HUB --namespace NS``, ``apprentice view``); only the env's
+        session may reset or start the sim."""
+        hub = self._launcher.hub
+        assert hub is not None
+        return hub
+
+    @property
     def pids(self) -> dict[str, int]:
         """Process id of each service (while it runs)."""
         return {n: s.pid for n, s in self._launcher.status().items() if s.pid is not None}
