@@ -288,3 +288,29 @@ def test_vector_envs_in_spawned_workers_and_a_fork_says_why_not(tmp_path: Any) -
         assert [task.state_of(int(o))[1] for o in obs] == [5, 6] and rew.tolist() == [-0.5, -0.5]
     finally:
         vec.close()
+
+
+def test_a_hub_port_taken_in_between_is_replaced(monkeypatch: pytest.MonkeyPatch, tmp_path: Any) -> None:
+    """The hub's port is free when chosen, but another process may take it before the launcher
+    listens there: the env then starts on another one."""
+    import socket
+
+    from services.envs import sim_env
+
+    taken = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    endpoints = iter([f"tcp/127.0.0.1:{taken.getsockname()[1]}"])
+    real = sim_env.free_endpoint
+    monkeypatch.setattr(sim_env, "free_endpoint", lambda: next(endpoints, None) or real())
+    try:
+        env = SimDebrisEnv(expert=False, n_debris=1, log_dir=str(tmp_path / "logs"))
+        try:
+            assert env.hub != f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+            assert "cannot open the launcher's zenoh session" in (tmp_path / "logs" / "launcher.log").read_text()
+            obs, _ = env.reset(seed=0)
+            assert obs == task.state_index(task.start_state(2))
+        finally:
+            env.close()
+    finally:
+        taken.close()

@@ -59,7 +59,7 @@ from protocols.codec import Header
 from protocols.node import Node, QueryFailed
 from protocols.session import Settings
 
-from ..launcher import Launcher, LaunchError, LaunchFailed, manifest_from_dict
+from ..launcher import Launcher, LaunchError, LaunchFailed, Manifest, manifest_from_dict
 from ..orchestrator.topology import read_manifest, run_manifest
 from .debris import Index, check_action, state_text
 
@@ -269,17 +269,13 @@ class SimDebrisEnv(gym.Env[Index, Index]):
             raise SimEnvError(FORK_NOTE)  # the launcher's session would hear nothing: fail now, not after 120 s
         manifest = build_manifest(cfg)
         ns = f"simenv{os.getpid()}x{next(_COUNT)}"
-        self._launcher = Launcher(
-            manifest_from_dict(manifest, source=str(cfg.manifest or DEFAULT_MANIFEST)),
-            Settings(namespace=ns),
-            log_dir=cfg.log_dir,
-            hub=free_endpoint(),
-        )
+        spec = manifest_from_dict(manifest, source=str(cfg.manifest or DEFAULT_MANIFEST))
+        self._launcher = Launcher(spec, Settings(namespace=ns), log_dir=cfg.log_dir, hub=free_endpoint())
         self.log_dir = self._launcher.log_dir
         self._finalizer = weakref.finalize(self, _shutdown, self._launcher)
         _SESSION_PID["pid"] = os.getpid()
         try:
-            self._launcher.start()
+            self._start_launcher(spec, ns, cfg.log_dir)
             self._launcher.wait_ready(timeout=float(cfg.start_timeout))
             self._subscribe()
         except (LaunchError, LaunchFailed, TimeoutError) as e:
@@ -288,6 +284,22 @@ class SimDebrisEnv(gym.Env[Index, Index]):
         except BaseException:
             self.close()
             raise
+
+    def _start_launcher(self, spec: Manifest, ns: str, log_dir: str | None, attempts: int = 3) -> None:
+        """Start the launcher; its hub's port was free a moment ago, and when another process took
+        it in between (the launcher's session cannot listen there) try another, nothing having
+        started yet."""
+        for attempt in range(attempts):
+            try:
+                self._launcher.start()
+                return
+            except LaunchError:
+                if attempt == attempts - 1:
+                    raise
+            self._finalizer.detach()
+            self._launcher = Launcher(spec, Settings(namespace=ns), log_dir=log_dir, hub=free_endpoint())
+            self.log_dir = self._launcher.log_dir
+            self._finalizer = weakref.finalize(self, _shutdown, self._launcher)
 
     def _subscribe(self) -> None:
         node = self._launcher.node
