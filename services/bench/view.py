@@ -14,7 +14,8 @@ tick, as this process receives them; ``viewer_cpu_s_per_wall_s`` is what the vie
 itself used (1.0 = one core).
 
 ``rtf_ratio_with_view`` is the total RTF with the viewer over that without (issue 13's target:
->= 0.9). Interleaving puts the machine's other load on both sides alike.
+>= 0.9), ``rtf_ratio_median_of_pairs`` the median of the same seed's ratios (less swayed by one
+run that the machine's other load slowed). Interleaving puts that load on both sides alike.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import struct
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -88,29 +89,33 @@ class _Client(threading.Thread):
             return
         try:
             with ws:
-                subscribed: set[int] = set()
-                while not self.done.is_set():
-                    try:
-                        frame = ws.recv(timeout=0.5)
-                    except TimeoutError:
-                        continue
-                    if isinstance(frame, str):
-                        msg = json.loads(frame)
-                        if msg.get("op") == "advertise":
-                            subs = [
-                                {"id": c["id"], "channelId": c["id"]}
-                                for c in msg["channels"]
-                                if c["topic"] in self.topics and c["id"] not in subscribed
-                            ]
-                            subscribed |= {s["id"] for s in subs}
-                            if subs:
-                                ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-                    elif struct.unpack_from("<B", frame)[0] == 1:
-                        self.frames += 1
+                self._receive(ws)
         except ConnectionClosed:
             pass  # the run ended and its viewer with it
         except Exception as e:
             self.error = f"{type(e).__name__}: {e}"
+
+    def _receive(self, ws: Any) -> None:
+        subscribed: set[int] = set()
+        while not self.done.is_set():
+            try:
+                frame = ws.recv(timeout=0.5)
+            except TimeoutError:
+                continue
+            if isinstance(frame, bytes):
+                self.frames += frame[:1] == b"\x01"  # MessageData
+                continue
+            msg = json.loads(frame)
+            if msg.get("op") != "advertise":
+                continue
+            subs = [
+                {"id": c["id"], "channelId": c["id"]}
+                for c in msg["channels"]
+                if c["topic"] in self.topics and c["id"] not in subscribed
+            ]
+            subscribed |= {sub["id"] for sub in subs}
+            if subs:
+                ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
 
 
 def _episode(node: Node, seed: int, n_debris: int, clocks: list[tuple[int, float, int]]) -> tuple[float, float]:
@@ -193,7 +198,7 @@ def _measure(stack: _Stack, args: argparse.Namespace, seed: int, with_view: bool
     k = stack.node.keys
     viewer, client = None, None
     if with_view:
-        viewer = stack.start("viewer", procs.python_module("services.foxglove", "--port", str(args.port)))
+        viewer = stack.start("viewer", procs.python_module("services.foxglove", "--port", str(args.port)), nice=10)
         stack.wait_alive(k.alive_service("viewer"), "the viewer", 30)
         if args.client:
             client = _Client(args.port, ("/scene", k.robot_state("expert")))
@@ -283,10 +288,13 @@ def run(args: argparse.Namespace) -> int:
         return sim / wall if wall > 0 else 0.0
 
     without, with_ = total(False), total(True)
+    alone = {r["seed"]: r["rtf"] for r in rows if not r["view"]}
+    pair_ratios = [r["rtf"] / alone[r["seed"]] for r in rows if r["view"] and alone.get(r["seed"])]
     res: dict[str, Any] = {
         "rtf_without_view": round(without, 2),
         "rtf_with_view": round(with_, 2),
         "rtf_ratio_with_view": round(with_ / without, 3) if without > 0 else 0.0,
+        "rtf_ratio_median_of_pairs": round(statistics.median(pair_ratios), 3),
         "target_ratio": 0.9,
         "mode": args.mode,
         "client": args.client,
