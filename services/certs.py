@@ -102,6 +102,7 @@ def make_certs(out: Path, role_names: list[str], hosts: list[str], days: int = 3
     """Write the CA, the router's certificate and one client certificate per role into ``out``
     (built in a temporary directory beside it, then moved in: a failure leaves no half set)."""
     san = _san(hosts)
+    out = out.resolve()  # openssl runs in each certificate's directory
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".certs-", dir=out.parent))
     try:

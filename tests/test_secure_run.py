@@ -123,6 +123,12 @@ def test_certs_are_per_role_private_and_bad_input_is_one_line(tmp_path: Path) ->
         r = subprocess.run([*APPRENTICE, "certs", *argv], cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert r.returncode == 2, (argv, r.stderr)
         assert r.stderr.count("\n") == 1 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+    # a relative --out (openssl runs in each certificate's directory): a whole set, as documented
+    r = subprocess.run([*APPRENTICE, "certs", "--out", "rel/certs"], cwd=tmp_path, env={**os.environ, **ENV},
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "rel" / "certs" / "learner" / "cert.pem").is_file()
+    assert [p.name for p in (tmp_path / "rel").iterdir()] == ["certs"]  # no half-made set left beside it
     r = subprocess.run(
         [*APPRENTICE, "acl", "--credentials", str(tmp_path / "c"), "--certs", str(out), "--connect", "tcp/h:1"],
         cwd=ROOT,
