@@ -197,7 +197,12 @@ class Node:
         keeps serving. ``with_source``: ``handler(key, request, src)`` with the
         request header's source (``""`` without a request payload), for a
         queryable that serves one session only (sim_host's sim/control).
+
+        A reply goes out on the queryable's own key when it has no wildcard, not on the query's:
+        answers to a wildcard query (``nodes/*``) then keep their keys apart (zenoh consolidates
+        replies by key) and stay inside what an ACL lets the owner reply on.
         """
+        own = key if not any(c in key for c in "*$") else ""
 
         def on_query(query: zenoh.Query) -> None:
             k = str(query.key_expr)
@@ -219,7 +224,7 @@ class Node:
                 query.reply_err(f"{k}: {type(e).__name__}: {e}".encode())
                 return
             if reply is not None:
-                query.reply(k, encode(reply, stamp_ns=time.time_ns(), src=self.src))
+                query.reply(own or k, encode(reply, stamp_ns=time.time_ns(), src=self.src))
 
         q = self.session.declare_queryable(key, on_query, complete=complete)
         self._handles.append(q)

@@ -23,7 +23,9 @@ from typing import Any
 import pytest
 from conftest import ROOT, free_port, wait_for
 from test_launcher import read_pids
+from test_replay_info import synthetic
 
+from services import acl as acl_cli
 from services import procs
 from services.recorder.reader import iter_messages
 
@@ -211,3 +213,63 @@ def test_topic_echo_decodes_every_key_of_a_full_run(tmp_path: Path, namespace: s
         assert n["role"] == role and n["host"] == socket.gethostname() and n["src"].startswith(f"{name}:{n['pid']}:")
         assert f"{namespace}/alive/service/{name}" in n["tokens"]
     assert len({seen[name]["pid"] for name in roles}) == len(roles)  # six processes
+
+
+def test_the_tools_in_a_secure_deployment_as_the_operator(spawn: Spawn, tmp_path: Path) -> None:
+    """A router that requires credentials and applies the generated ACL; a toy and a replay run as
+    their own roles; the tools, given the operator's client deploy (``--config``), see the toy's key,
+    rate and pid and steer the replay, while the same commands as the expert see nothing."""
+    ns = f"sec{os.getpid()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    creds = tmp_path / "creds"
+    assert acl_cli.main(["--credentials", str(creds), "--namespace", ns, "--connect", endpoint]) == 0
+    (tmp_path / "router.toml").write_text(
+        f'namespace = "{ns}"\n[zenoh]\nmode = "router"\nlisten = ["{endpoint}"]\nconnect = []\n'
+        '[zenoh.transport.auth.usrpwd]\ndictionary_file = "creds/users.txt"\n'
+    )
+    env = {"PYTHONPATH": str(ROOT)}
+    argv = procs.python_module("services.router", "--config", str(tmp_path / "router.toml"), "--acl-namespace", ns)
+    spawn(argv, env=env, log="router.log")
+    assert wait_for(lambda: "listening on" in (tmp_path / "router.log").read_text(), 60)
+    toy_argv = procs.python_module(
+        "services.toy", "--config", str(creds / "toy.toml"), "--name", "toyA", "--rate", "20", "--count", "0"
+    )
+    toy = spawn(toy_argv, env=env, log="toy.log")
+    recording = tmp_path / "syn.mcap"
+    synthetic(recording, ns)
+    rp_argv = procs.python_module(
+        "services.cli", "replay", str(recording), "--config", str(creds / "replay.toml"), "--start-paused",
+        "--no-progress", "--wait", "0",
+    )  # fmt: skip
+    spawn(rp_argv, env=env, log="replay.log")
+
+    def as_role(role: str, *args: str) -> subprocess.CompletedProcess[str]:
+        argv = procs.python_module("services.cli", *args, "--config", str(creds / f"{role}.toml"))
+        return subprocess.run(argv, env={**os.environ, **env}, capture_output=True, text=True, timeout=60, cwd=ROOT)
+
+    def nodes() -> dict[str, Any]:
+        r = as_role("operator", "node", "list", "--json")
+        return {n["name"]: n for n in json.loads(r.stdout)} if r.returncode == 0 else {}
+
+    assert wait_for(lambda: {"toyA", "replay"} <= set(nodes()), timeout=30), nodes()
+    found = nodes()
+    assert (found["toyA"]["role"], found["toyA"]["pid"]) == ("toy", toy.pid)
+    assert found["replay"]["role"] == "replay" and found["replay"]["pid"]
+    r = as_role("operator", "topic", "list", "--json", "--duration", "1.5")
+    assert r.returncode == 0, r.stderr
+    topics = {t["key"]: t for t in json.loads(r.stdout)}
+    toy_key = f"{ns}/toy/toyA"
+    assert topics[toy_key]["schema"] == "apprentice.Telemetry" and 10 < topics[toy_key]["rate_hz"] < 30
+    assert topics[toy_key]["publishers"][0].startswith(f"toyA:{toy.pid}:")
+    r = as_role("operator", "topic", "echo", "toy/toyA", "--count", "2", "--json")
+    assert r.returncode == 0 and len(r.stdout.splitlines()) == 2, r.stderr
+    r = as_role("operator", "replay-ctl", "step", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["sent"] == 1
+    # the expert's role may subscribe to the clock, the world and its own state only; it asks no tokens
+    r = as_role("expert", "topic", "list", "--json", "--duration", "1")
+    assert r.returncode == 0 and json.loads(r.stdout) == [], r.stdout
+    r = as_role("expert", "node", "list", "--json", "--timeout", "0.5")
+    assert r.returncode == 0 and json.loads(r.stdout) == [], r.stdout
+    r = as_role("expert", "replay-ctl", "status", "--timeout", "1")
+    assert r.returncode == 1 and "no replay answers" in r.stderr

@@ -2,7 +2,7 @@
 
 Each command opens its own zenoh session with the options every process takes (``--config FILE``,
 ``--connect``, ``--namespace``, ...; default the embedded local deployment) and only listens and
-asks: it subscribes, asks which liveliness tokens are alive and queries ``<ns>/nodes/*``; it
+asks: it subscribes, asks which liveliness tokens are alive and queries ``<ns>/nodes/<name>``; it
 never puts and never declares a token, so it is not a service of the run and takes no part in
 lockstep. In a secure deployment it runs as the key table's ``operator`` role.
 

@@ -92,7 +92,7 @@ def alive_nodes(node: Node, timeout: float) -> list[dict[str, Any]]:
     tokens = alive_tokens(node, timeout)
     service_prefix = node.keys.alive_service_all[:-1]
     names = {t[len(service_prefix) :] for t in tokens if t.startswith(service_prefix)}
-    infos = {i.name: i for i in node_infos(node, timeout, want=names)}
+    infos = {i.name: i for i in node_infos(node, names, timeout)}
     claimed: set[str] = set()
     out: list[dict[str, Any]] = []
     for name in sorted(names | set(infos)):
