@@ -31,8 +31,9 @@ pytestmark = pytest.mark.integration
 
 SLACK_S = 5.0
 """The target is 2 s; a machine shared by six test runs gets this much."""
-FAST = ("expert", "planner")
-"""Killed in make test: a lockstep participant and a query-serving service; the rest are expensive."""
+FAST = ("expert",)
+"""Killed in make test (a lockstep participant); the rest are expensive (``apprentice bench failures``
+or ``pytest -m expensive tests/test_failures.py`` runs them all), to keep make test's share near 60 s."""
 
 
 def _assert_clean_end(c: Case, target: str) -> None:

@@ -122,7 +122,8 @@ def run_case(
                         break
                 time.sleep(0.05)
             if pid is None:
-                raise RuntimeError(f"{target}: trial {trial} never got under way (rc {proc.poll()}); see {err_path}")
+                last = err_path.read_text(errors="replace").strip().splitlines()[-1:] or [""]
+                raise RuntimeError(f"{target}: trial {trial} never got under way (status {proc.poll()}): {last[0]}")
             time.sleep(0.5)  # into the trial's expert phase
             t0 = time.monotonic()
             os.kill(pid, signal.SIGINT if target in SIGNALS else signal.SIGKILL)
@@ -164,8 +165,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=",".join((*SERVICES, *SIGNALS)),
         help="comma-separated services to kill, and/or 'sigint' (one Ctrl-C to the run), 'sigint2' (two)",
     )
-    p.add_argument("--n-debris", type=int, default=2, help="debris per trial (a small world keeps it fast)")
-    p.add_argument("--episodes", type=int, default=200, help="sampled episodes per trial")
+    p.add_argument(
+        "--n-debris", type=int, default=2, help="debris per trial, 1..64 (a small world keeps it fast; default 2)"
+    )
+    p.add_argument("--episodes", type=int, default=200, help="sampled episodes per trial, >= 100 (default 200)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -174,16 +177,18 @@ def run(args: argparse.Namespace) -> int:
         if t not in (*SERVICES, *SIGNALS):
             print(f"apprentice bench failures: error: --services: unknown {t!r}", file=sys.stderr)
             return 2
+    if not 1 <= args.n_debris <= 64 or args.episodes < 100:
+        print("apprentice bench failures: error: --n-debris must be in 1..64 and --episodes >= 100", file=sys.stderr)
+        return 2
     cases: list[Case] = []
     with TemporaryDirectory(prefix="bench-failures-") as tmp:
         for t in targets:
-            c = run_case(
-                t,
-                Path(tmp) / t,
-                namespace=f"benchfail{os.getpid()}_{t}",
-                n_debris=args.n_debris,
-                episodes=args.episodes,
-            )
+            ns = f"benchfail{os.getpid()}_{t}"
+            try:
+                c = run_case(t, Path(tmp) / t, namespace=ns, n_debris=args.n_debris, episodes=args.episodes)
+            except RuntimeError as e:  # the run never got under way; its stderr says why
+                print(f"apprentice bench failures: failed: {e}", file=sys.stderr)
+                return 1
             cases.append(c)
             if not args.json:
                 print(f"  {t:<9} ended in {c.end_s:.2f} s, status {c.status}, ok {c.ok}", flush=True)

@@ -89,8 +89,9 @@ class ExperimentError(Failure, RuntimeError):
 
 EXIT_FOREIGN = 3
 """``apprentice run``'s status when every trial ran but the sim refused foreign commands or control requests."""
-EXIT_INTERRUPTED = 130
-"""``apprentice run``'s status after a Ctrl-C (SIGINT): 128 + the signal's number, as a shell says."""
+EXIT_INTERRUPTED = 128 + signal.SIGINT
+"""``apprentice run``'s status after a Ctrl-C (SIGINT): 128 + the signal's number, as a shell says
+(143 after a SIGTERM)."""
 
 
 class RunAborted(ExperimentError):
@@ -99,12 +100,12 @@ class RunAborted(ExperimentError):
     ``failed_service`` names the service (None for a Ctrl-C), ``trial`` the trial it cut short
     (None between trials); metrics.json says both (``failed_service``, ``interrupted``)."""
 
-    def __init__(self, message: str, *, failed_service: str | None = None, signalled: bool = False) -> None:
+    def __init__(self, message: str, *, failed_service: str | None = None, signum: int = 0) -> None:
         super().__init__(message)
         self.failed_service = failed_service
-        self.signalled = signalled
+        self.signalled = bool(signum)
         self.trial: int | None = None
-        self.exit_code = EXIT_INTERRUPTED if signalled else Failure.exit_code
+        self.exit_code = 128 + signum if signum else Failure.exit_code
 
 
 @dataclass
@@ -112,6 +113,8 @@ class RunState:
     """What the stacks of one run share with the run: the Ctrl-C, their launchers, what the sim said."""
 
     interrupt: threading.Event = field(default_factory=threading.Event)
+    signum: int = signal.SIGINT
+    """The signal that set ``interrupt``."""
     ended: threading.Event = field(default_factory=threading.Event)
     """A stack ended on an error: the others stop too (a run's metrics are of one outcome)."""
     launchers: list[Launcher] = field(default_factory=list)
@@ -754,7 +757,8 @@ def _run_stack(
 
     def check() -> None:
         if state.interrupt.is_set():
-            raise RunAborted("interrupted (SIGINT)", signalled=True)
+            name = signal.Signals(state.signum).name
+            raise RunAborted(f"interrupted ({name})", signum=state.signum)
         if launcher.failure:
             raise RunAborted(
                 f"{launcher.failure} (logs in {log_dir})", failed_service=launcher.failed_service or None
@@ -870,7 +874,7 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
         if cfg.team and ordered and error is None:  # seconds of compute: not on the way out of a failure
             table42 = table_4_2(cfg)
     except KeyboardInterrupt:  # the handlers are restored by now: a Ctrl-C here still keeps the trials
-        error = RunAborted("interrupted (SIGINT) while computing table 4.2", signalled=True)
+        error = RunAborted("interrupted (SIGINT) while computing table 4.2", signum=signal.SIGINT)
     metrics = metrics_of(cfg, ordered, time.monotonic() - t0, table42)
     metrics.update(run_outcome(cfg, state, error))
     metrics = dict(finite(metrics))
@@ -925,6 +929,7 @@ class _interruptible:
     def _handler(self, signum: int, _frame: object) -> None:
         name = signal.Signals(signum).name
         if not self.state.interrupt.is_set():
+            self.state.signum = signum
             self.state.interrupt.set()
             print(f"apprentice run: {name}: stopping (metrics.json of the finished trials is kept)", file=sys.stderr)
             return
