@@ -201,6 +201,10 @@ class SimHost:
         self._claimed: set[str] = set()
         """Robots whose owner came from the token holder's NodeInfo (not from a first command)."""
         self.foreign_cmds: Counter[str] = Counter()
+        self.foreign_applied: Counter[str] = Counter()
+        """Commands applied from a first commander that its robot's NodeInfo later disowned (target: 0)."""
+        self._accepted: Counter[tuple[str, str]] = Counter()
+        """(robot, src) -> commands accepted from it, so that a disowned first commander's are counted."""
         self.foreign_control = 0
         self._foreign_seen: set[tuple[str, str]] = set()
 
@@ -276,6 +280,7 @@ class SimHost:
                 self._owner[robot] = owner = src  # no NodeInfo claim (yet): the first commander
                 log.info("controller of %s: session %s (its first command; no NodeInfo names the token)", robot, src)
             if owner == src:
+                self._accepted[(robot, src)] += 1
                 return True
             self.foreign_cmds[robot] += 1
             first = (robot, src) not in self._foreign_seen
@@ -307,10 +312,18 @@ class SimHost:
                     before = self._owner.get(robot)
                     self._owner[robot] = holders[0]
                     self._claimed.add(robot)
+                    if before not in (None, holders[0]):
+                        self.foreign_applied[robot] += self._accepted[(robot, before)]
                 if len(holders) > 1:
                     log.warning("%d sessions claim %s; the controller is %s", len(holders), token, holders[0])
                 if before not in (None, holders[0]):
-                    log.warning("controller of %s: %s, not %s (its first commander)", robot, holders[0], before)
+                    log.warning(
+                        "controller of %s: %s, not %s (its first commander, %d of whose commands were applied)",
+                        robot,
+                        holders[0],
+                        before,
+                        self._accepted[(robot, before)],
+                    )
                 log.info("controller of %s: session %s (it holds %s)", robot, holders[0], token)
                 return
             time.sleep(0.1)
@@ -434,6 +447,7 @@ class SimHost:
             ms_per_tick={k: 1000.0 * v / max(1, self.ticks_run) for k, v in self.phase_s.items()},
             foreign_commands={n: self.foreign_cmds[n] for n in self.names},
             foreign_control_requests=self.foreign_control,
+            foreign_applied={n: self.foreign_applied[n] for n in self.names},
         )
 
     # ------------------------------------------------------------ loop
@@ -600,14 +614,7 @@ class SimHost:
         self._held_tick = None
         t_pub = time.perf_counter()
         if not done:
-            if realtime:
-                until = self._pace_wall + (w.sim_time - self._pace_sim) + w.control_dt
-            else:
-                until = t_start + self.opts.tick_timeout
-            while not stop.is_set():
-                left = until - time.perf_counter()
-                if left <= 0 or self._all_in.wait(min(left, 0.1)):
-                    break
+            self._wait_answers(stop, t_start)
         t_wait = time.perf_counter()
         with self._lock:
             if self._pending or stop.is_set():
@@ -626,6 +633,40 @@ class SimHost:
                 self._outage.discard(r)
                 self._last_answer_wall[r] = now
             self.tick += 1
+        self._apply(answered, expected, now)
+        t_apply = time.perf_counter()
+        self._events.extend(w.step())
+        t_step = time.perf_counter()
+        ph = self.phase_s
+        ph["publish"] += t_pub - t_start
+        ph["wait"] += t_wait - t_pub
+        ph["apply"] += t_apply - t_wait
+        ph["step"] += t_step - t_apply
+        self.ticks_run += 1
+        if realtime:
+            self._pace(stop)
+        self._run_wall += time.perf_counter() - t_start
+        self._run_sim += w.control_dt
+        self.rtf = self._run_sim / self._run_wall if self._run_wall > 0 else 0.0
+
+
+    def _wait_answers(self, stop: threading.Event, t_start: float) -> None:
+        """Until every expected participant answered the tick, or its time is up: the tick timeout
+        in lockstep, the tick's wall-clock slot with ``--realtime``."""
+        w = self.world
+        if self.opts.realtime:
+            until = self._pace_wall + (w.sim_time - self._pace_sim) + w.control_dt
+        else:
+            until = t_start + self.opts.tick_timeout
+        while not stop.is_set():
+            left = until - time.perf_counter()
+            if left <= 0 or self._all_in.wait(min(left, 0.1)):
+                break
+
+    def _apply(self, answered: dict[str, RobotCmd | MdpState], expected: frozenset[str], now: float) -> None:
+        """Each robot's answer to the tick on its robot; a silent participant is reported
+        (``controller_timeout``) and its robot held still."""
+        w = self.world
         for obs in sorted(r for r in expected - set(answered) if r.startswith(OBSERVER)):
             with self._lock:
                 self._outage.add(obs)
@@ -637,7 +678,7 @@ class SimHost:
             cmd = ans if isinstance(ans, RobotCmd) else None
             if cmd is None and n in expected:
                 silent = now - self._last_answer_wall.get(n, self._live_since.get(n, now))
-                if realtime and silent < self.opts.tick_timeout:
+                if self.opts.realtime and silent < self.opts.tick_timeout:
                     cmd = self._last_cmd.get(n)  # late in real time: keep its last command for now
                 else:
                     with self._lock:
@@ -652,24 +693,15 @@ class SimHost:
             else:
                 self._last_cmd[n] = cmd
                 w.command(n, cmd.v, cmd.w, cmd.arm, cmd.gripper, cmd.hold)
-        t_apply = time.perf_counter()
-        self._events.extend(w.step())
-        t_step = time.perf_counter()
-        ph = self.phase_s
-        ph["publish"] += t_pub - t_start
-        ph["wait"] += t_wait - t_pub
-        ph["apply"] += t_apply - t_wait
-        ph["step"] += t_step - t_apply
-        self.ticks_run += 1
-        if realtime:
-            ahead = self._pace_wall + (w.sim_time - self._pace_sim) - time.perf_counter()
-            if ahead > 0:
-                stop.wait(ahead)
-            elif ahead < -w.control_dt:  # fell behind: do not burst to catch up
-                self._pace_wall, self._pace_sim = time.perf_counter(), w.sim_time
-        self._run_wall += time.perf_counter() - t_start
-        self._run_sim += w.control_dt
-        self.rtf = self._run_sim / self._run_wall if self._run_wall > 0 else 0.0
+
+    def _pace(self, stop: threading.Event) -> None:
+        """``--realtime``: sleep until the wall clock catches up with sim time (never burst to catch up)."""
+        w = self.world
+        ahead = self._pace_wall + (w.sim_time - self._pace_sim) - time.perf_counter()
+        if ahead > 0:
+            stop.wait(ahead)
+        elif ahead < -w.control_dt:
+            self._pace_wall, self._pace_sim = time.perf_counter(), w.sim_time
 
 
 def serve(node: Node, world: SimWorld, options: HostOptions, stop: threading.Event) -> SimHost:
