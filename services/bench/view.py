@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -270,6 +271,7 @@ def _episodes(args: argparse.Namespace) -> list[dict[str, Any]]:
                 rows.append(_measure(stack, args, args.seed + i, with_view))
     finally:
         stack.close()
+    shutil.rmtree(stack.tmp, ignore_errors=True)  # kept when something failed: the error names it
     return rows
 
 
@@ -281,6 +283,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         tmp = Path(tempfile.mkdtemp(prefix="bench_view_"))
         rows = [_run_once(args, args.seed + i, v, tmp) for i in range(args.pairs) for v in (False, True)]
+        shutil.rmtree(tmp, ignore_errors=True)  # kept when a run failed: the error names it
 
     def total(view: bool) -> float:
         sim = sum(r["sim_s"] for r in rows if r["view"] == view)
