@@ -320,6 +320,14 @@ class SimStatus(Message):
     foreign_control_requests: Annotated[
         Count, Meta(description="sim/control and sim/reset requests refused: not from the orchestrator")
     ] = 0
+    foreign_applied: Annotated[
+        dict[RobotName, Count],
+        Meta(
+            max_length=64,
+            description="commands applied per robot from a session later found not to hold its controller token "
+            "(taken as its first commander before its NodeInfo named the holder)",
+        ),
+    ] = msgspec.field(default_factory=dict)
 
 
 @message("apprentice.ResetReply", 1)

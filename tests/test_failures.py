@@ -18,11 +18,16 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
-from conftest import ROOT, free_port
+from conftest import ROOT, free_port, wait_for
+from test_sim_host import control, start_sim
 
+from protocols.messages import ControlRequest, ResetReply, ResetRequest, RobotCmd, SimStatus
+from protocols.node import Node
 from protocols.session import Settings
 from services.bench.failures import SERVICES, Case, run_case
 from services.launcher import Launcher, manifest_from_dict
@@ -143,6 +148,7 @@ def test_rogue_client_commands_and_control_are_refused(tmp_path: Path, namespace
     assert metrics["foreign_commands"]["expert"] > 0
     assert metrics["foreign_commands"]["learner"] == 0
     assert metrics["foreign_control_requests"] > 0
+    assert metrics["foreign_commands_applied"] == {"expert": 0, "learner": 0}  # the target: none applied
     sim_log = (out / "logs" / "sim.log").read_text()
     assert sim_log.count("foreign command on robots/expert/cmd from rogue:") == 1  # once per source
     assert sim_log.count("refused sim/control pause from rogue:") == 1
@@ -195,3 +201,40 @@ def test_restart_policy_is_validated() -> None:
         manifest_from_dict({"services": {"x": {"command": ["true"], "restart": "sometimes"}}})
     with pytest.raises(ManifestError, match="contradicts respawn = true"):
         manifest_from_dict({"services": {"x": {"command": ["true"], "restart": "never", "respawn": True}}})
+
+
+def test_the_sim_binds_a_robot_to_its_token_holder_and_disowns_a_first_commander(
+    spawn: Callable[..., Any], hub: Settings
+) -> None:
+    """sim_host as its own process; the controller, a rogue and the orchestrator are sessions of
+    their own. The rogue commands the expert before the controller's NodeInfo says who holds the
+    token: it is taken as the first commander, then disowned - what it got applied is counted as
+    ``foreign_applied``, everything after as foreign. Only ``--orchestrator``'s session is served."""
+    node = Node("orchestrator", hub)
+    controller = Node("expert", hub)
+    rogue = Node("rogue", hub)
+    k = node.keys
+    try:
+        start_sim(spawn, hub, node, "--orchestrator", node.src)
+        controller.declare_token(k.alive_controller("expert"))  # no NodeInfo yet (ready() answers it)
+        assert wait_for(lambda: "expert" in control(node, "status").live_controllers, timeout=10)
+        forged = rogue.publisher(k.robot_cmd("expert"))
+        for _ in range(3):
+            forged.put(RobotCmd(tick=0, name="expert", hold=True))
+        assert wait_for(lambda: control(node, "status").late_cmds == 0, timeout=2)
+        controller.ready()  # now nodes/expert names the token's holder
+        assert wait_for(lambda: control(node, "status").foreign_applied.get("expert") == 3, timeout=10)
+        forged.put(RobotCmd(tick=0, name="expert", hold=True))
+        controller.publisher(k.robot_cmd("expert")).put(RobotCmd(tick=0, name="expert"))
+        assert wait_for(lambda: control(node, "status").foreign_commands.get("expert") == 1, timeout=10)
+        st = control(node, "status")
+        assert st.foreign_commands == {"expert": 1, "learner": 0} and st.foreign_control_requests == 0
+
+        refused = rogue.query_one(k.control, ControlRequest(command="pause"), SimStatus, timeout=10)
+        assert not refused.ok and "not the orchestrator" in refused.detail
+        reset = rogue.query_one(k.reset, ResetRequest(seed=1, n_debris=1), ResetReply, timeout=10)
+        assert not reset.ok and "not the orchestrator" in reset.detail
+        assert control(node, "status").foreign_control_requests == 2
+    finally:
+        for n in (rogue, controller, node):
+            n.close()

@@ -233,12 +233,15 @@ def outcome_status(metrics: dict[str, Any]) -> int:
         print(f"apprentice run: failed: {'; '.join(metrics['incomplete_phases'])}", file=sys.stderr)
         return 1
     foreign = {r: n for r, n in metrics.get("foreign_commands", {}).items() if n}
+    applied = sum(metrics.get("foreign_commands_applied", {}).values())
     control = metrics.get("foreign_control_requests", 0)
-    if foreign or control:
+    if foreign or control or applied:
         print(
             f"apprentice run: foreign input: the sim refused {sum(foreign.values())} command(s) not from the "
             f"robot's controller ({', '.join(f'{r}: {n}' for r, n in foreign.items()) or 'none'}) and {control} "
-            "sim/control or sim/reset request(s) not from this run; none was applied (exit status 3)",
+            "sim/control or sim/reset request(s) not from this run; "
+            + (f"{applied} were applied before the controller was known" if applied else "none was applied")
+            + " (exit status 3)",
             file=sys.stderr,
         )
         return EXIT_FOREIGN

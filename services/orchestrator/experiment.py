@@ -898,12 +898,16 @@ def _first_error(errors: list[BaseException]) -> BaseException | None:
 def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) -> dict[str, Any]:
     """metrics.json's fields on how the run ended: ``interrupted`` (the trial a Ctrl-C or a failure cut
     short, or null), ``failed_service`` (or null), ``failure`` (the message, or null), the phases that did
-    not complete, and what the sim refused as foreign (summed over stacks)."""
+    not complete, and what the sim refused as foreign (summed over stacks) - and applied as foreign
+    (``foreign_commands_applied``: a first commander its robot's NodeInfo later disowned; target 0)."""
     foreign: dict[str, int] = {EXPERT: 0, LEARNER: 0}
+    applied: dict[str, int] = {EXPERT: 0, LEARNER: 0}
     control = 0
     for st in state.sim_status.values():
         for robot, n in st.foreign_commands.items():
             foreign[robot] = foreign.get(robot, 0) + n
+        for robot, n in st.foreign_applied.items():
+            applied[robot] = applied.get(robot, 0) + n
         control += st.foreign_control_requests
     aborted = error if isinstance(error, RunAborted) else None
     return {
@@ -913,6 +917,7 @@ def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) ->
         "failure": str(error) if error is not None else ("; ".join(state.incomplete) or None),
         "incomplete_phases": list(state.incomplete),
         "foreign_commands": foreign,
+        "foreign_commands_applied": applied,
         "foreign_control_requests": control,
     }
 
