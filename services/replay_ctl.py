@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         time.sleep(0.2)  # a session that has just connected learns the replay's queryable within this
         try:
-            answers = node.query(key, req, ReplayStatus, timeout=args.timeout)
+            answers = node.query(key, req, ReplayStatus, timeout=args.timeout, every_queryable=True)  # each replay
         except QueryFailed as e:  # an answer that is not a ReplayStatus, or a failure in the replay
             raise UsageError(f"{key}: {'; '.join(e.errors)}") from None
     finally:

@@ -26,7 +26,7 @@ from test_launcher import read_pids
 from test_replay_info import synthetic
 
 from services import acl as acl_cli
-from services import procs
+from services import cli, procs
 from services.recorder.reader import iter_messages
 
 pytestmark = pytest.mark.integration
@@ -100,7 +100,9 @@ def test_node_and_topic_commands_on_a_running_launch(launch: tuple[str, str, dic
     topics = {t["key"]: t for t in json.loads(r.stdout)}
     for name, hz in (("toyA", 50.0), ("toyB", 20.0)):
         t = topics[f"{ns}/toy/{name}"]
-        assert t["schema"] == "apprentice.Telemetry" and t["malformed"] == 0
+        assert (t["schema"], t["version"], t["schemas"], t["malformed"]) == (
+            "apprentice.Telemetry", 1, ["apprentice.Telemetry/1"], 0
+        )  # fmt: skip
         assert len(t["publishers"]) == 1 and t["publishers"][0].startswith(f"{name}:{pids[name]}:")
         assert 0.6 * hz < t["rate_hz"] < 1.4 * hz, t
     assert set(topics) == {f"{ns}/toy/toyA", f"{ns}/toy/toyB"}  # the recorder publishes nothing
@@ -135,17 +137,36 @@ def test_node_and_topic_commands_on_a_running_launch(launch: tuple[str, str, dic
         (["topic", "list", "--duration", "-1"], "--duration"),
         (["topic", "list", "--config", "/nonexistent/deploy.toml"], "deploy.toml"),
         (["node", "list", "--config", "/nonexistent/deploy.toml"], "deploy.toml"),
+        (["node", "list", "--timeout", "0"], "--timeout"),
         (["topic", "list", "--connect", "nonsense"], "nonsense"),
         (["topic", "warp"], "warp"),
+        (["node", "lst"], "lst"),
     ],
 )
-def test_bad_key_or_config_is_one_line_and_exit_2(args: list[str], word: str, namespace: str) -> None:
-    argv = procs.python_module("services.cli", *args, "--namespace", namespace)
-    r = subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=ROOT)
-    assert r.returncode == 2, (args, r)
-    errors = [line for line in r.stderr.splitlines() if "error" in line]
-    assert len(errors) == 1 and word in errors[0], (args, r.stderr)
-    assert "Traceback" not in r.stderr
+def test_bad_key_or_config_is_one_line_and_exit_2(
+    args: list[str], word: str, namespace: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    try:
+        rc = cli.main([*args, "--namespace", namespace])
+    except SystemExit as e:  # argparse
+        rc = e.code  # type: ignore[assignment]
+    err = capsys.readouterr().err
+    assert rc == 2, (args, err)
+    errors = [line for line in err.splitlines() if "error" in line]
+    assert len(errors) == 1 and word in errors[0], (args, err)
+    assert "Traceback" not in err
+
+
+def test_the_command_line_says_so_too(namespace: str) -> None:
+    """The same, through the console command in a process of its own (no session is opened)."""
+    for args, line in (
+        (["topic", "echo", "a//b"], "apprentice topic: error: KEY 'a//b': not a zenoh key expression (empty chunks"),
+        (["node", "list", "--config", "/nonexistent/deploy.toml"], "apprentice node: error: /nonexistent/deploy.toml:"),
+    ):
+        argv = procs.python_module("services.cli", *args, "--namespace", namespace)
+        r = subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert r.returncode == 2 and not r.stdout, (args, r)
+        assert len(r.stderr.splitlines()) == 1 and r.stderr.startswith(line), (args, r.stderr)
 
 
 def test_topic_echo_decodes_every_key_of_a_full_run(tmp_path: Path, namespace: str) -> None:

@@ -26,7 +26,7 @@ from test_replay_info import synthetic
 
 from protocols.node import Node
 from protocols.session import Settings
-from services import procs
+from services import cli, procs
 
 pytestmark = pytest.mark.integration
 Spawn = Callable[..., subprocess.Popen[bytes]]
@@ -144,22 +144,42 @@ def test_pause_step_seek_rate_resume_on_a_real_replay(spawn: Spawn, hub: Setting
     assert "replayed 54 messages on 2 keys" in log
 
 
-def test_replay_ctl_bad_input_and_no_replay(hub: Settings, tmp_path: Path) -> None:
-    for args, word in (
+@pytest.mark.parametrize(
+    ("args", "word"),
+    [
         (["seek", "-1"], "T"),
         (["seek", "x"], "T"),
+        (["seek", "inf"], "T"),
         (["rate", "-0.5"], "R"),
         (["step", "0"], "N"),
+        (["status", "--timeout", "0"], "--timeout"),
         (["warp"], "warp"),
-        (["status", "--config", str(tmp_path / "nope.toml")], "nope.toml"),
-    ):
-        r = ctl(hub, *args)
-        assert r.returncode == 2, (args, r)
-        err = [line for line in r.stderr.strip().splitlines() if "error" in line]
-        assert len(err) == 1 and word in err[0], (args, r.stderr)
-        assert "Traceback" not in r.stderr
+        (["status", "--config", "/nonexistent/deploy.toml"], "deploy.toml"),
+    ],
+)
+def test_replay_ctl_bad_input_is_one_line_and_exit_2(
+    args: list[str], word: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    try:
+        rc = cli.main(["replay-ctl", *args])
+    except SystemExit as e:  # argparse
+        rc = e.code  # type: ignore[assignment]
+    err = capsys.readouterr().err
+    assert rc == 2, (args, err)
+    errors = [line for line in err.splitlines() if "error" in line]
+    assert len(errors) == 1 and word in errors[0], (args, err)
+    assert "Traceback" not in err
+
+
+def test_replay_ctl_without_a_replay_fails_in_one_line(hub: Settings) -> None:
     r = ctl(hub, "status", "--timeout", "0.5")  # nobody answers in this namespace
-    assert r.returncode == 1 and "no replay answers" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 1 and not r.stdout and "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines() == [
+        f"apprentice replay-ctl: no replay answers on {hub.namespace}/replay/control within 0.5 s "
+        "(is one running in this namespace?)"
+    ]
+    r = ctl(hub, "seek", "-1")
+    assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith("apprentice replay-ctl seek: error:")
 
 
 def test_a_seek_past_the_end_is_refused(spawn: Spawn, hub: Settings, tmp_path: Path) -> None:

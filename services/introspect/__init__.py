@@ -26,9 +26,10 @@ from protocols.service import UsageError
 from protocols.session import Settings, settings_from_args
 
 
-def open_node(name: str, args: argparse.Namespace) -> Node:
+def open_node(name: str, args: argparse.Namespace, settings: Settings | None = None) -> Node:
     """A session for the tool (``--config`` and the other session options); bad config: UsageError."""
-    settings: Settings = settings_from_args(args)  # ConfigError: one line, exit 2
+    if settings is None:
+        settings = settings_from_args(args)  # ConfigError: one line, exit 2
     try:
         return Node(name, settings)
     except Exception as e:  # zenoh refuses the configuration (an endpoint it cannot parse, ...)

@@ -5,7 +5,8 @@
   publishers (the header's ``_src``: ``name:pid:id`` of the publishing session) - and the keys
   that ready services declare publishers on but that were silent in the window (rate 0, from
   their ``<ns>/nodes/<name>`` answers). ``--json``: a list of ``{key, schema, publishers,
-  rate_hz}`` (plus ``version``, ``messages``, ``malformed``).
+  rate_hz}`` (plus ``version``, ``schemas`` - every ``name/version`` seen, most frequent first -,
+  ``messages`` and ``malformed``).
 * ``echo KEY`` prints every message on KEY (wildcards allowed) decoded and validated by its
   schema, one per line; ``--json`` makes each line a JSON object ``{key, schema, version, seq,
   stamp_ns, src, msg}`` (bytes base64, NaN null). A payload that does not decode is one line on
@@ -37,6 +38,7 @@ from protocols.messages import NodeInfo
 from protocols.node import Node
 from protocols.service import EXIT_OK
 from protocols.session import add_arguments as add_session_arguments
+from protocols.session import settings_from_args
 
 from . import brief, open_node, plain, positive, resolve_key, stop_on_signals
 
@@ -187,11 +189,13 @@ def survey(node: Node, duration: float) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
     for key, st in sorted(snapshot.items()):
         schemas = sorted(st.schemas, key=lambda s: -st.schemas[s])
+        name, _, version = schemas[0].rpartition("/") if schemas else ("", "", "0")
         out.append(
             {
                 "key": key,
-                "schema": ",".join(s.rsplit("/", 1)[0] for s in schemas),
-                "version": ",".join(s.rsplit("/", 1)[1] for s in schemas),
+                "schema": name,  # the most frequent; every one seen is in "schemas"
+                "version": int(version),
+                "schemas": schemas,
                 "publishers": sorted(st.publishers),
                 "rate_hz": round(st.rate_hz(window), 3),
                 "messages": st.messages,
@@ -205,8 +209,8 @@ def survey(node: Node, duration: float) -> list[dict[str, Any]]:
                 silent.setdefault(key, set()).add(info.src)
     for key, srcs in silent.items():
         out.append(
-            {"key": key, "schema": "", "version": "", "publishers": sorted(srcs), "rate_hz": 0.0, "messages": 0,
-             "malformed": 0}
+            {"key": key, "schema": "", "version": 0, "schemas": [], "publishers": sorted(srcs), "rate_hz": 0.0,
+             "messages": 0, "malformed": 0}
         )  # fmt: skip
     out.sort(key=lambda e: e["key"])
     return out
@@ -234,18 +238,17 @@ def run_list(args: argparse.Namespace) -> int:
 
 
 def _schema(e: dict[str, Any]) -> str:
-    if not e["schema"]:
-        return "-"
-    return ",".join(f"{s}/{v}" for s, v in zip(e["schema"].split(","), e["version"].split(","), strict=True))
+    return ",".join(e["schemas"]) or "-"
 
 
 # ---------------------------------------------------------------- echo
 
 
 def run_echo(args: argparse.Namespace) -> int:
-    node = open_node("topic", args)
+    settings = settings_from_args(args)
+    key = resolve_key(settings.namespace, args.key)  # a bad KEY is refused before a session opens
+    node = open_node("topic", args, settings)
     try:
-        key = resolve_key(node.keys.ns, args.key)
         return _echo(node, key, args)
     finally:
         node.close()
@@ -314,9 +317,10 @@ def rate_report(times: deque[float]) -> dict[str, float] | None:
 
 
 def run_hz(args: argparse.Namespace) -> int:
-    node = open_node("topic", args)
+    settings = settings_from_args(args)
+    key = resolve_key(settings.namespace, args.key)  # a bad KEY is refused before a session opens
+    node = open_node("topic", args, settings)
     try:
-        key = resolve_key(node.keys.ns, args.key)
         return _hz(node, key, args)
     finally:
         node.close()
