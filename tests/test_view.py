@@ -207,3 +207,30 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path: Path, namespace: str) -> Non
             )
             assert r.returncode == 2, r.stderr
             assert words in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_the_log_follower_sends_lines_appended_after_it_started(tmp_path: Path) -> None:
+    from services.foxglove.view import _LogFollower
+
+    (tmp_path / "sim.log").write_text("12:00:00 sim[1] INFO before the viewer\n")
+    got: list[tuple[str, str, str]] = []
+    stop = threading.Event()
+    follower = _LogFollower(tmp_path, lambda _t, level, name, text: got.append((level, name, text)), stop)
+    follower.start()
+    try:
+        with open(tmp_path / "sim.log", "a") as f:
+            f.write("12:00:01 sim[1] WARNING slow tick\npybullet build time: today\n12:00:02 sim[1] INFO half a li")
+        (tmp_path / "observer.log").write_text("12:00:03 observer[2] ERROR lost the expert\n")
+        assert wait_for(lambda: len(got) >= 3, 10), got
+        time.sleep(0.7)  # the torn last line stays out until it is whole
+        assert sorted(got) == [
+            ("ERROR", "observer", "lost the expert"),
+            ("INFO", "sim", "pybullet build time: today"),
+            ("WARNING", "sim", "slow tick"),
+        ]
+        with open(tmp_path / "sim.log", "a") as f:
+            f.write("ne\n")
+        assert wait_for(lambda: ("INFO", "sim", "half a line") in got, 10), got
+    finally:
+        stop.set()
+        follower.join(timeout=5)
