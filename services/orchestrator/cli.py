@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -74,9 +75,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--stacks",
-        type=int,
+        type=_stacks,
         default=1,
-        help="independent service stacks run side by side (trial t on stack t %% stacks); 2 uses both cores",
+        help="independent service stacks run side by side (trial t on stack t %% stacks); 2 uses both cores. "
+        "'remote': launch none, farm the trials to the stacks that join under <ns>/stacks/ through the router "
+        "(--print-manifest stack gives a stack's manifest; services/orchestrator/remote.py)",
     )
     p.add_argument("--control-dt", type=float, default=0.2, help="control period of the lockstep clock (sim s)")
     p.add_argument("--physics-dt", type=float, default=1.0 / 240.0, help="physics step (sim s; default 1/240)")
@@ -140,6 +143,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(p)
 
 
+REMOTE = "remote"
+
+
+def _stacks(text: str) -> int | str:
+    """--stacks: a number, or 'remote' (argparse turns the ValueError into one error line, exit 2)."""
+    return REMOTE if text == REMOTE else int(text)
+
+
 def _view_port(text: str) -> int:
     """--view-port: a TCP port (argparse turns the ValueError into one error line, exit 2)."""
     port = int(text)
@@ -157,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--episodes must be >= 100 (L∞ is measured every 100 episodes)")
     if not 0.0 < args.physics_dt <= args.control_dt:
         raise UsageError("--physics-dt must be > 0 and <= --control-dt")
-    if not 1 <= args.stacks <= 8:
+    if args.stacks != REMOTE and not 1 <= args.stacks <= 8:
         raise UsageError("--stacks must be in 1..8")
     if args.workers < 1:
         raise UsageError("--workers must be >= 1")
@@ -191,7 +202,8 @@ def run(args: argparse.Namespace) -> int:
         idle_end_s=args.idle_end,
         control_dt=args.control_dt,
         physics_dt=args.physics_dt,
-        stacks=args.stacks,
+        stacks=1 if args.stacks == REMOTE else args.stacks,
+        remote_stacks=args.stacks == REMOTE,
         hub=hub,
         settings=settings,
         manifest=args.manifest,
@@ -200,7 +212,10 @@ def run(args: argparse.Namespace) -> int:
         expert_weights=expert_weights,
     )
     if args.print_manifest:
-        print(manifest_toml(place(build_manifest(cfg), cfg.hosts, here=args.print_manifest)), end="")
+        hosts = cfg.hosts
+        if args.print_manifest == "stack":  # a whole stack on its own launcher: every service there
+            hosts = {name: "stack" for name in build_manifest(replace(cfg, hosts={}))["services"]}
+        print(manifest_toml(place(build_manifest(replace(cfg, hosts={})), hosts, here=args.print_manifest)), end="")
         return 0
     return run_and_report(cfg, as_json=args.json)
 

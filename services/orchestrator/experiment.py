@@ -167,6 +167,8 @@ class RunConfig:
     """The run's launch manifest (None: ``deploy/run.toml``)."""
     hosts: dict[str, str] = field(default_factory=dict)
     """Service -> the host that runs it (its own ``apprentice launch``); the rest run here."""
+    remote_stacks: bool = False
+    """Farm the trials to the stacks that join under ``<ns>/stacks/`` (:mod:`.remote`), launch none."""
     progress: bool = True
     control_dt: float = 0.2
     physics_dt: float = 1.0 / 240.0
@@ -840,8 +842,13 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
 
     Trial ``t`` runs on stack ``t % stacks`` (a fixed assignment, so a run is
     repeatable for a given number of stacks); each stack is a complete set of
-    services with its own hub and namespace.
+    services with its own hub and namespace. With ``cfg.remote_stacks`` the trials go to the
+    stacks that join through the router instead (:mod:`.remote`).
     """
+    if cfg.remote_stacks:
+        from .remote import run_remote_experiment
+
+        return run_remote_experiment(cfg)
     from .report import render
 
     cfg.out.mkdir(parents=True, exist_ok=True)
