@@ -67,7 +67,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     parsers += [seek, rate, step, sub.add_parser("status", help="where the replay is; nothing changes")]
     for sp in parsers:
-        sp.add_argument("--json", action="store_true", help="print each answer as one JSON object")
+        sp.add_argument(
+            "--json", action="store_true", help="each answer as one JSON object (default: a readable line per replay)"
+        )
         sp.add_argument(
             "--timeout",
             type=positive("--timeout"),

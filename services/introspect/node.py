@@ -35,7 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="node_command", metavar="{list}", parser_class=type(p))
     sub.required = True
     ls = sub.add_parser("list", help="services that are alive: role, pid, host", description=__doc__)
-    ls.add_argument("--json", action="store_true", help="print one JSON list of {name, role, pid, host, ...}")
+    ls.add_argument(
+        "--json", action="store_true", help="print one JSON list of {name, role, pid, host, ...} (default: a table)"
+    )
     ls.add_argument(
         "--timeout",
         type=positive("--timeout"),

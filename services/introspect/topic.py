@@ -49,7 +49,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="topic_command", metavar="{list,echo,hz}", parser_class=type(p))
     sub.required = True
     ls = sub.add_parser("list", help="keys with messages: schema, rate, publishers", description=_doc("list"))
-    ls.add_argument("--json", action="store_true", help="print one JSON list of {key, schema, publishers, rate_hz}")
+    ls.add_argument(
+        "--json", action="store_true", help="one JSON list of {key, schema, publishers, rate_hz} (default: a table)"
+    )
     ls.add_argument(
         "--duration",
         type=positive("--duration"),
@@ -75,7 +77,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="rate over the last N messages (default 1000)",
     )
-    hz.add_argument("--json", action="store_true", help="each report as a JSON object (default: a readable line)")
+    hz.add_argument(
+        "--json", action="store_true", help="each report as a JSON object (default: a readable line a second)"
+    )
     hz.add_argument(
         "--duration", type=positive("--duration"), metavar="S", help="stop after S seconds (default: never)"
     )
