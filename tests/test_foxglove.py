@@ -320,3 +320,24 @@ def test_the_live_views_lazy_decoding_draws_the_same_scenes(tmp_path: Path, ever
             bridge.payload(msg.key, msg.data, msg.log_time)
     assert drawn[True] == drawn[False]
     assert len(drawn[True]) == (TICKS if every_s == 0 else -(-TICKS // 3))  # ticks 20 ms apart: every 3rd
+
+
+def test_a_damaged_recording_is_one_error_line_and_leaves_no_output(tmp_path: Path) -> None:
+    rec, _ = _recording(tmp_path, chunk_bytes=2_000)
+    data = bytearray(rec.read_bytes())
+    pos = 8  # after the magic: walk the records to one in the middle and give it opcode 0
+    while pos < len(data) // 2:
+        pos += 9 + int.from_bytes(data[pos + 1 : pos + 9], "little")
+    data[pos] = 0x00
+    rec.write_bytes(bytes(data))
+    out = tmp_path / "out.mcap"
+    r = subprocess.run(
+        [*APPRENTICE, "export", "foxglove", str(rec), "-o", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2, r.stderr
+    assert str(rec) in r.stderr and "corrupted" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not out.exists()

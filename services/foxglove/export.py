@@ -136,12 +136,16 @@ def export(
     records = _check(files, out, png)
     ctx = foxglove.Context()
     pick = _Pick(png_at_s)
-    with foxglove.open_mcap(out, allow_overwrite=True, context=ctx) as writer:
-        bridge = Bridge(ctx, on_scene=pick if png is not None else None)
-        _stream(bridge, files, logs, pick)
-        for name, meta in records:  # the run's own metadata, as the recorder wrote it
-            writer.write_metadata(name, meta)
-        writer.write_metadata("apprentice.export", {"inputs": json.dumps([str(f) for f in files])})
+    try:
+        with foxglove.open_mcap(out, allow_overwrite=True, context=ctx) as writer:
+            bridge = Bridge(ctx, on_scene=pick if png is not None else None)
+            _stream(bridge, files, logs, pick)
+            for name, meta in records:  # the run's own metadata, as the recorder wrote it
+                writer.write_metadata(name, meta)
+            writer.write_metadata("apprentice.export", {"inputs": json.dumps([str(f) for f in files])})
+    except BaseException:
+        out.unlink(missing_ok=True)  # a damaged input (or Ctrl-C): no half a file under the name asked for
+        raise
     if png is not None:
         if pick.scene is None:
             raise UsageError(f"--png {png}: the recording has no clock tick, so there is no scene to draw")
