@@ -64,7 +64,8 @@ def _recording(tmp_path: Path, **sink_args: int) -> tuple[Path, int]:
     """A two-robot run of TICKS ticks, written by the recorder's MCAP sink (in parts of ~8 KiB)."""
     k = Keys(NS)
     sink_args = sink_args or {"split_bytes": 8_000}
-    sink = McapSink(tmp_path / "rec.mcap", metadata={"namespace": NS}, ledger=Ledger(), **sink_args)
+    run = {"apprentice.run": {"seed": "0", "namespace": NS}}
+    sink = McapSink(tmp_path / "rec.mcap", metadata={"namespace": NS}, records=run, ledger=Ledger(), **sink_args)
     t0 = time.time_ns()
     seq = 0
 
@@ -202,6 +203,9 @@ def test_every_channel_decodes_and_json_matches_its_schema(exported: Any) -> Non
     row = json.loads(per_channel[reward.id][0])
     assert base64.b64decode(row["policy"]) == bytes(range(216)) and row["ile"] is None
     assert row["_schema"] == "apprentice.RewardEstimate" and row["_seq"] > 0
+    with open(out, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    assert meta["apprentice.run"] == {"seed": "0", "namespace": NS} and "apprentice.export" in meta
 
 
 def test_scene_updates_validate_against_the_sdk_schema_and_show_the_run(exported: Any) -> None:

@@ -14,12 +14,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from contextlib import closing
 from pathlib import Path
 from typing import Any
 
 from protocols.service import EXIT_OK, UsageError
 
-from ..recorder.reader import iter_merged, metadata, recording_files
+from ..recorder.reader import FileInfo, iter_merged, iter_messages, recording_files
 from .scene import Scene
 from .sdk import Bridge
 
@@ -82,13 +83,17 @@ def _check(files: list[Path], out: Path, png: Path | None) -> list[tuple[str, di
         raise UsageError(f"-o {out}: folder {out.parent} does not exist")
     if png is not None and not png.parent.is_dir():
         raise UsageError(f"--png {png}: folder {png.parent} does not exist")
-    # each file's head: a file that is not MCAP fails here, one line
-    records = [
-        (name, meta) for name in ("apprentice.run", "apprentice.recording") if (meta := metadata(files[0], name))
-    ]
-    for f in files[1:]:
-        metadata(f, "apprentice.recording")
-    return records
+    heads = [_head(f) for f in files]  # a file that is not MCAP fails here, one line, before any is read
+    return [(name, heads[0][name]) for name in ("apprentice.run", "apprentice.recording") if name in heads[0]]
+
+
+def _head(path: Path) -> dict[str, dict[str, str]]:
+    """The metadata records before a recording's first message (the recorder writes its own
+    there); reading stops at the first message."""
+    info: list[FileInfo] = []
+    with closing(iter_messages(path, info)) as it:
+        next(it, None)
+    return info[0].metadata
 
 
 class _Pick:
