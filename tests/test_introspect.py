@@ -176,7 +176,10 @@ def test_topic_echo_decodes_every_key_of_a_full_run(tmp_path: Path, namespace: s
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = tmp_path / "run"
     echo_out = open(tmp_path / "echo.jsonl", "w")  # closed below, after the echo has ended
-    echo_argv = ["topic", "echo", "**", "--json", "--connect", hub, "--namespace", namespace]
+    # started before the run's hub exists: it retries the connection every 0.1-0.2 s (zenoh: 1-4 s), so
+    # it is connected and subscribed long before the run's services are ready and its first put
+    retry = '--cfg=connect/retry:{"period_init_ms": 100, "period_max_ms": 200}'
+    echo_argv = ["topic", "echo", "**", "--json", "--connect", hub, "--namespace", namespace, retry]
     echo = subprocess.Popen(
         procs.python_module("services.cli", *echo_argv),
         env=env, stdout=echo_out, stderr=subprocess.PIPE, text=True, cwd=ROOT,

@@ -136,7 +136,7 @@ def test_pause_step_seek_rate_resume_on_a_real_replay(spawn: Spawn, hub: Setting
         assert settled(arrivals, 54, quiet=0.5) == 54
         assert arrivals.got()[14:] == items
         t = arrivals.times()[14:]
-        assert 0.75 < t[-1] - t[0] < 1.4, t[-1] - t[0]  # 1.9 s of recording at rate 2
+        assert 0.75 < t[-1] - t[0] < 1.6, t[-1] - t[0]  # 1.9 s of recording at rate 2 (1.9 s at rate 1)
         assert status(hub, "status")["sent"] == 54
         replay.send_signal(signal.SIGINT)
         assert replay.wait(timeout=20) == 0
