@@ -53,13 +53,17 @@ expected a number >= 0, got 'soon'``.
 
 from __future__ import annotations
 
-import math
+import re
 import shlex
 import tomllib
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
+
+import msgspec
+from msgspec import Meta
 
 from protocols.keys import check_chunk, check_namespace
 from protocols.service import UsageError
@@ -67,8 +71,6 @@ from protocols.service import UsageError
 LOCAL_HOSTS = frozenset({"localhost", "local", "127.0.0.1", "::1"})
 """``host`` values that this launcher starts; any other host is remote."""
 
-READINESS = ("token", "none")
-RESTART = ("never", "on-failure", "always")
 
 
 class ManifestError(UsageError):
@@ -202,6 +204,20 @@ def load_manifest(path: str | Path) -> Manifest:
     return manifest_from_dict(raw, source=str(p), base_dir=p.resolve().parent)
 
 
+def _defaults(raw: Mapping[str, Any], source: str) -> Mapping[str, Any]:
+    """The ``[defaults]`` table: any service field but what names the program and its order."""
+    defaults = raw.get("defaults", {})
+    if not isinstance(defaults, Mapping):
+        raise ManifestError(f"{source}: defaults: must be a table")
+    bad_defaults = set(defaults) - (_SPEC_FIELDS - _NOT_DEFAULTS)
+    if bad_defaults:
+        raise ManifestError(
+            f"{source}: defaults.{sorted(bad_defaults)[0]}: not allowed in [defaults] "
+            f"(allowed: {', '.join(sorted(_SPEC_FIELDS - _NOT_DEFAULTS))})"
+        )
+    return defaults
+
+
 def manifest_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", base_dir: Path | None = None) -> Manifest:
     """Validate a manifest given as a dict (the TOML layout); raises :class:`ManifestError`.
 
@@ -214,15 +230,7 @@ def manifest_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", base_d
         raise ManifestError(
             f"{source}: unknown top-level key(s) {sorted(unknown)}; expected [services.NAME], [defaults]"
         )
-    defaults = raw.get("defaults", {})
-    if not isinstance(defaults, Mapping):
-        raise ManifestError(f"{source}: defaults: must be a table")
-    bad_defaults = set(defaults) - (_SPEC_FIELDS - _NOT_DEFAULTS)
-    if bad_defaults:
-        raise ManifestError(
-            f"{source}: defaults.{sorted(bad_defaults)[0]}: not allowed in [defaults] "
-            f"(allowed: {', '.join(sorted(_SPEC_FIELDS - _NOT_DEFAULTS))})"
-        )
+    defaults = _defaults(raw, source)
     services = raw.get("services")
     if services is None:
         raise ManifestError(f"{source}: services: missing; add at least one [services.NAME] table")
@@ -251,101 +259,110 @@ def manifest_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", base_d
     return m
 
 
+_FINITE = 1.7976931348623157e308
+_Seconds = Annotated[float, Meta(ge=0.0, le=_FINITE)]
+_Scalar = str | int | float
+
+
+class _Fields(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """A ``[services.NAME]`` table as TOML gives it: msgspec checks every type, range and choice
+    in one pass (the defaults are :class:`ServiceSpec`'s: only the fields given are used)."""
+
+    module: str | None = None
+    command: str | list[_Scalar] | None = None
+    args: list[_Scalar] = []
+    env: dict[str, Any] = {}
+    namespace: str | None = None
+    host: Annotated[str, Meta(min_length=1)] = "localhost"
+    required: bool = True
+    respawn: bool = False
+    restart: Literal["never", "on-failure", "always"] = "never"
+    respawn_delay: _Seconds = 1.0
+    respawn_delay_max: _Seconds = 30.0
+    respawn_max_retries: Annotated[int, Meta(ge=-1)] = 3
+    readiness: Literal["token", "none"] = "token"
+    ready_timeout: Annotated[float, Meta(gt=0.0, le=_FINITE)] = 30.0
+    after: str | list[str] = []
+    name_arg: bool | None = None
+    stop_sigint_timeout: _Seconds = 5.0
+    stop_sigterm_timeout: _Seconds = 3.0
+    nice: Annotated[int, Meta(ge=0, le=19)] = 0
+    role: str | None = None
+
+
+def _decode_fields(d: Mapping[str, Any], where: str) -> _Fields:
+    """``d`` as :class:`_Fields`; a ManifestError names the field (``services.NAME.FIELD[i]``)."""
+    try:
+        return msgspec.convert(d, _Fields, strict=True)
+    except msgspec.ValidationError as e:
+        text = str(e)
+        unknown = re.match(r"Object contains unknown field `(.+)`", text)
+        if unknown:
+            known = ", ".join(sorted(_SPEC_FIELDS))
+            raise ManifestError(f"{where}.{unknown.group(1)}: unknown field (known: {known})") from None
+        reason, _, path = text.partition(" - at `$")
+        path = path.rstrip("`")
+        field = path.lstrip(".").split("[")[0]
+        choices = typing.get_args(typing.get_type_hints(_Fields).get(field))
+        if reason.startswith("Invalid enum value") and choices:
+            got = reason.removeprefix("Invalid enum value ")
+            reason = f"expected one of {', '.join(map(repr, choices))}, got {got}"
+        raise ManifestError(f"{where}{path}: {reason[0].lower()}{reason[1:]}") from None
+
+
 def _service(name: str, d: Mapping[str, Any], where: str) -> ServiceSpec:
-    unknown = set(d) - _SPEC_FIELDS
-    if unknown:
-        k = sorted(unknown)[0]
-        raise ManifestError(f"{where}.{k}: unknown field (known: {', '.join(sorted(_SPEC_FIELDS))})")
-    module = d.get("module")
-    command = d.get("command")
-    if module is None and command is None:
-        raise ManifestError(f'{where}: needs module = "pkg.mod" or command = ["prog", ...]')
-    if module is not None and command is not None:
-        raise ManifestError(f"{where}: give module or command, not both")
-    kw: dict[str, Any] = {"name": name}
-    if module is not None:
-        if not isinstance(module, str) or not all(p.isidentifier() for p in module.split(".")):
-            raise ManifestError(f"{where}.module: expected a dotted module name, got {module!r}")
-        kw["module"] = module
-    else:
-        if isinstance(command, str):
-            try:
-                command = shlex.split(command)
-            except ValueError as e:
-                raise ManifestError(f"{where}.command: {e}") from None
-        kw["command"] = _strings(command, f"{where}.command")
-        if not kw["command"]:
-            raise ManifestError(f"{where}.command: must not be empty")
+    f = _decode_fields(d, where)
+    kw: dict[str, Any] = {"name": name, **{k: getattr(f, k) for k in d if k not in ("command", "args", "env", "after")}}
+    kw.update(_program(f, where))
     if "args" in d:
-        kw["args"] = _strings(d["args"], f"{where}.args")
+        kw["args"] = tuple(str(x) for x in f.args)
     if "env" in d:
-        env = d["env"]
-        if not isinstance(env, Mapping):
-            raise ManifestError(f'{where}.env: expected a table of NAME = "value"')
-        out = {}
-        for k, v in env.items():
-            if not isinstance(v, str | int | float) or isinstance(v, bool):
-                raise ManifestError(f"{where}.env.{k}: expected a string or number, got {type(v).__name__}")
-            out[str(k)] = str(v)
-        kw["env"] = out
-    if "namespace" in d:
-        ns = d["namespace"]
-        if not isinstance(ns, str):
-            raise ManifestError(f"{where}.namespace: expected a string")
-        try:
-            check_namespace(ns)
-        except ValueError as e:
-            raise ManifestError(f"{where}.namespace: {e}") from None
-        kw["namespace"] = ns
-    if "role" in d:
-        try:
-            kw["role"] = check_chunk(d["role"], "role") if isinstance(d["role"], str) else None
-        except ValueError as e:
-            raise ManifestError(f"{where}.role: {e}") from None
-        if kw["role"] is None:
-            raise ManifestError(f"{where}.role: expected a role name such as \"sim\"")
-    if "host" in d:
-        if not isinstance(d["host"], str) or not d["host"]:
-            raise ManifestError(f'{where}.host: expected a host name such as "localhost"')
-        kw["host"] = d["host"]
-    for b in ("required", "respawn"):
-        if b in d:
-            kw[b] = _bool(d[b], f"{where}.{b}")
-    if "restart" in d:
-        r = d["restart"]
-        if r not in RESTART:
-            raise ManifestError(f"{where}.restart: expected one of {', '.join(map(repr, RESTART))}, got {r!r}")
-        if kw.get("respawn") and r != "always":
-            raise ManifestError(f'{where}.restart: {r!r} contradicts respawn = true (which is restart = "always")')
-        kw["restart"] = r
-    if "name_arg" in d:
-        kw["name_arg"] = _bool(d["name_arg"], f"{where}.name_arg")
-    for f in ("respawn_delay", "respawn_delay_max", "stop_sigint_timeout", "stop_sigterm_timeout"):
-        if f in d:
-            kw[f] = _number(d[f], f"{where}.{f}", minimum=0.0)
-    if "ready_timeout" in d:
-        kw["ready_timeout"] = _number(d["ready_timeout"], f"{where}.ready_timeout", minimum=0.0, strict=True)
-    if "nice" in d:
-        v = d["nice"]
-        if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= 19:
-            raise ManifestError(f"{where}.nice: expected an integer in 0..19, got {v!r}")
-        kw["nice"] = v
-    if "respawn_max_retries" in d:
-        v = d["respawn_max_retries"]
-        if not isinstance(v, int) or isinstance(v, bool) or v < -1:
-            raise ManifestError(f"{where}.respawn_max_retries: expected an integer >= 0 (or -1: unlimited), got {v!r}")
-        kw["respawn_max_retries"] = v
-    if "readiness" in d:
-        r = d["readiness"]
-        if r not in READINESS:
-            raise ManifestError(f"{where}.readiness: expected one of {', '.join(map(repr, READINESS))}, got {r!r}")
-        kw["readiness"] = r
+        kw["env"] = _env(f.env, where)
+    try:
+        if f.namespace is not None:
+            check_namespace(f.namespace)
+    except ValueError as e:
+        raise ManifestError(f"{where}.namespace: {e}") from None
+    try:
+        if f.role is not None:
+            check_chunk(f.role, "role")
+    except ValueError as e:
+        raise ManifestError(f"{where}.role: {e}") from None
+    if "restart" in d and f.respawn and f.restart != "always":
+        raise ManifestError(f'{where}.restart: {f.restart!r} contradicts respawn = true (which is restart = "always")')
     if "after" in d:
-        after = d["after"]
-        if isinstance(after, str):
-            after = [after]
-        kw["after"] = _strings(after, f"{where}.after", numbers=False)
+        kw["after"] = (f.after,) if isinstance(f.after, str) else tuple(f.after)
     return ServiceSpec(**kw)
+
+
+def _program(f: _Fields, where: str) -> dict[str, Any]:
+    """What to run: a dotted ``module``, or a ``command`` (a list, or a string split like a shell)."""
+    if f.module is None and f.command is None:
+        raise ManifestError(f'{where}: needs module = "pkg.mod" or command = ["prog", ...]')
+    if f.module is not None and f.command is not None:
+        raise ManifestError(f"{where}: give module or command, not both")
+    if f.module is not None:
+        if not all(p.isidentifier() for p in f.module.split(".")):
+            raise ManifestError(f"{where}.module: expected a dotted module name, got {f.module!r}")
+        return {"module": f.module}
+    words: list[_Scalar] | list[str] = f.command if isinstance(f.command, list) else []
+    if isinstance(f.command, str):
+        try:
+            words = shlex.split(f.command)
+        except ValueError as e:
+            raise ManifestError(f"{where}.command: {e}") from None
+    if not words:
+        raise ManifestError(f"{where}.command: must not be empty")
+    return {"command": tuple(str(x) for x in words)}
+
+
+def _env(env: Mapping[str, Any], where: str) -> dict[str, str]:
+    out = {}
+    for k, v in env.items():
+        if not isinstance(v, str | int | float) or isinstance(v, bool):
+            raise ManifestError(f"{where}.env.{k}: expected a string or number, got {type(v).__name__}")
+        out[str(k)] = str(v)
+    return out
 
 
 def _check_after(m: Manifest) -> None:
@@ -373,31 +390,3 @@ def _check_after(m: Manifest) -> None:
     for s in m.services:
         if s.name not in state:
             visit(s.name, [s.name])
-
-
-def _strings(v: Any, where: str, *, numbers: bool = True) -> tuple[str, ...]:
-    if not isinstance(v, list | tuple):
-        raise ManifestError(f"{where}: expected a list of strings, got {type(v).__name__}")
-    out = []
-    for i, x in enumerate(v):
-        if isinstance(x, str):
-            out.append(x)
-        elif numbers and isinstance(x, int | float) and not isinstance(x, bool):
-            out.append(str(x))
-        else:
-            raise ManifestError(f"{where}[{i}]: expected a string, got {type(x).__name__} {x!r}")
-    return tuple(out)
-
-
-def _bool(v: Any, where: str) -> bool:
-    if not isinstance(v, bool):
-        raise ManifestError(f"{where}: expected true or false, got {v!r}")
-    return v
-
-
-def _number(v: Any, where: str, *, minimum: float, strict: bool = False) -> float:
-    ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-    if ok and (v > minimum if strict else v >= minimum):
-        return float(v)
-    rel = ">" if strict else ">="
-    raise ManifestError(f"{where}: expected a number {rel} {minimum:g}, got {v!r}")
