@@ -194,3 +194,27 @@ def test_a_seek_past_the_end_is_refused(spawn: Spawn, hub: Settings, tmp_path: P
         "apprentice replay-ctl: error: seek refused: seek 99: beyond the end of the replayed window (1.900 s)"
     ]
     assert status(hub, "status")["state"] in ("waiting", "paused")  # and nothing changed
+
+
+def test_the_control_messages_round_trip_and_refuse_what_they_must() -> None:
+    """ReplayControl / ReplayStatus / NodeInfo (not in ALL_TYPES, whose wire_v1 file predates them)."""
+    import msgpack
+
+    from protocols.codec import decode, encode, json_schema
+    from protocols.errors import ProtocolError
+    from protocols.messages import NodeInfo, ReplayControl, ReplayStatus
+
+    samples = [
+        ReplayControl(op="seek", time=1.5),
+        ReplayControl(op="step", count=3),
+        ReplayStatus(state="paused", position_s=1.5, duration_s=1.9, rate=0.0, sent=4, total=40, next_key="a/b"),
+        ReplayStatus(ok=False, detail="no", state="ended", position_s=0.0, duration_s=0.0, rate=1.0, sent=0, total=0),
+        NodeInfo(name="toyA", role="toy", pid=12, host="vm", src="toyA:12:abc", tokens=("ns/alive/service/toyA",)),
+    ]
+    for msg in samples:
+        assert decode(encode(msg, seq=1, src="t"), type(msg))[1] == msg
+        assert json_schema(type(msg))["title"] == type(msg).SCHEMA
+    good = msgpack.unpackb(encode(ReplayControl(op="rate", rate=2.0)))
+    for field, bad in (("op", "warp"), ("rate", -1.0), ("count", 0), ("time", float("inf"))):
+        with pytest.raises(ProtocolError, match=field):
+            decode(msgpack.packb({**good, field: bad}), ReplayControl, key="k")
