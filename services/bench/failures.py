@@ -163,7 +163,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--services",
         default=",".join((*SERVICES, *SIGNALS)),
-        help="comma-separated services to kill, and/or 'sigint' (one Ctrl-C to the run), 'sigint2' (two)",
+        help="comma-separated services to kill, and/or 'sigint' (one Ctrl-C to the run), 'sigint2' (two); "
+        "default: all six services, sigint and sigint2",
     )
     p.add_argument(
         "--n-debris", type=int, default=2, help="debris per trial, 1..64 (a small world keeps it fast; default 2)"
