@@ -288,6 +288,8 @@ class Steering:
         self.next_key = ""
         self.sent = 0
         self.passes = 0
+        self.finished = False
+        """The replay is over (a signal, or the end without --stay/--loop): no request waits any more."""
 
     def status(self, refused: str = "") -> ReplayStatus:
         with self.cond:
@@ -353,7 +355,7 @@ class Steering:
     def _settle(self, gen: int, timeout: float = 5.0) -> None:
         """Wait (holding the condition) until the steps are sent and the seek taken, or another request."""
         deadline = time.monotonic() + timeout
-        while (self.steps or self.seek_to is not None) and self.generation == gen:
+        while (self.steps or self.seek_to is not None) and self.generation == gen and not self.finished:
             left = deadline - time.monotonic()
             if left <= 0:
                 return
@@ -493,7 +495,7 @@ def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: 
     finally:
         player.bar.close()
         with steer.cond:
-            steer.state = "ended"
+            steer.state, steer.finished = "ended", True
             steer.cond.notify_all()
     stop.wait(0.2)  # let the last batch leave before the session closes
     wall = time.monotonic() - began
