@@ -315,3 +315,27 @@ def test_the_secure_runs_results_equal_the_embedded_defaults(deploy: Deploy, tmp
     embedded = json.loads(r.stdout.strip().splitlines()[-1])
     for t in range(2):
         assert trial_metrics(secure, t) == trial_metrics(embedded, t), t
+
+
+@pytestmark_openssl
+def test_under_a_roles_deploy_a_service_without_a_role_fails_saying_so(deploy: Deploy, tmp_path: Path) -> None:
+    """It would get the launcher's deploy, which holds no one's credentials: refused before it starts."""
+    from services.launcher import Launcher, manifest_from_dict
+    from services.launcher.runtime import FAILED
+
+    manifest = manifest_from_dict({"services": {
+        "ok": {"command": [sys.executable, "-c", "pass"], "readiness": "none", "role": "toy", "required": False},
+        "nameless": {"command": [sys.executable, "-c", "pass"], "readiness": "none"},
+    }})  # fmt: skip
+    la = Launcher(manifest, load_settings(deploy.run_toml), log_dir=tmp_path / "logs")
+    la.start()
+    try:
+        assert la.wait(timeout=60) == 1
+    finally:
+        la.stop(timeout=30)
+    st = la.status()
+    assert st["nameless"].state == FAILED and "no role" in st["nameless"].reason, st["nameless"]
+    assert st["ok"].pids  # it ran, on its role's deploy resolved into a file of its own
+    assert load_settings(tmp_path / "logs" / "config" / "ok.toml").passthrough["transport"]["auth"]["usrpwd"][
+        "user"
+    ] == "toy"

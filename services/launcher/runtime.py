@@ -75,6 +75,7 @@ from protocols.session import (
     ENV_MODE,
     ENV_NAMESPACE,
     ENV_ZENOH,
+    ConfigError,
     Settings,
     role_settings,
     write_settings,
@@ -366,7 +367,12 @@ class Launcher:
         the deploy names a ``roles`` directory and the service a ``role``, that role's deploy
         (its own credentials and certificates)."""
         ns = spec.namespace or self.settings.namespace
-        if spec.role is not None and self.settings.roles is not None:
+        if self.settings.roles is not None:
+            if spec.role is None:  # it would open the launcher's deploy, which holds no one's credentials
+                raise ConfigError(
+                    f"{self.manifest.source}: services.{spec.name}: no role, and {self.settings.source} gives "
+                    f'every session by role (roles = ...); add role = "..." to the service'
+                )
             return role_settings(self.settings, spec.role, namespace=ns)
         return replace(self.child_settings, namespace=ns, roles=None)
 
