@@ -473,7 +473,9 @@ class PlannerStatus(Message):
     trajectories: Annotated[
         tuple[Count, ...], Meta(max_length=100_000, description="episodes with a complete trajectory")
     ] = ()
-    reward_episode: Annotated[int, Meta(ge=-1, description="episode of the reward estimate (-1: none)")] = -1
+    learned_episode: Annotated[
+        int, Meta(ge=-1, description="episode the reward estimate was learned from (-1: none)")
+    ] = -1
     has_counts: bool = False
 
 
@@ -661,4 +663,13 @@ ALL_TYPES: tuple[type[Message], ...] = (
     RunPhase,
     TrialResult,
     Telemetry,
+    SimStatus,
+    ResetReply,
+    PlannerStatus,
+    SampleReply,
+    BestResponseReply,
+    AgentAction,
+    NodeInfo,
+    ReplayControl,
+    ReplayStatus,
 )

@@ -526,6 +526,16 @@ def _plain(a: Any) -> Any:
     return a
 
 
+WIRE_V1_TYPES = {
+    *("BestResponse", "Box", "Clock", "ControlRequest", "DebrisInfo", "Event", "Events", "IrlReply", "MdpState"),
+    *("PlannerRequest", "Reply", "ResetRequest", "RewardEstimate", "RobotCmd", "RobotInfo", "RobotStart"),
+    *("RobotState", "RunPhase", "SandboxReply", "SandboxRequest", "SandboxStep", "Skill", "Telemetry"),
+    *("Trajectory", "TrajectoryStep", "TransitionCounts", "TrialResult", "World", "WorldInfo"),
+}
+"""The message types of tests/data/wire_v1 (every type there was when it was made; a type declared
+since is covered by the property tests over ALL_TYPES, not by the recording)."""
+
+
 def test_wire_v1_recording_decodes() -> None:
     """Payloads written by the codec before it became one msgspec declaration per type (one
     message of every type, and the older shape without defaulted fields; see
@@ -549,7 +559,7 @@ def test_wire_v1_recording_decodes() -> None:
         assert values(typed_header) == values(header)
         assert _plain(msgspec.to_builtins(typed, builtin_types=(bytes,))) == _plain(got)
         assert decode_header(payload) == header
-    assert seen == set(ALL_TYPES)
+    assert {c.__name__ for c in seen} == WIRE_V1_TYPES  # every type there was then, each decoded above
 
 
 def test_subscription_counts_a_header_that_does_not_validate_when_read(hub: Settings) -> None:

@@ -135,7 +135,7 @@ class Planner:
                 return m.PlannerStatus(
                     ok=True,
                     trajectories=tuple(sorted(self.state.trajectories)),
-                    reward_episode=self.state.reward_episode,
+                    learned_episode=self.state.reward_episode,
                     has_counts=self.state.sampling is not None,
                 )
         if req.command == "sample":
