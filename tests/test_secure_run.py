@@ -339,3 +339,18 @@ def test_under_a_roles_deploy_a_service_without_a_role_fails_saying_so(deploy: D
     assert load_settings(tmp_path / "logs" / "config" / "ok.toml").passthrough["transport"]["auth"]["usrpwd"][
         "user"
     ] == "toy"
+
+
+def test_under_mutual_tls_the_generated_subjects_want_the_roles_certificate_and_password() -> None:
+    """protocols.acl.decide, as the real router above decides: a subject listing both a user name and
+    a certificate common name matches a session only when both are the role's."""
+    from protocols import acl
+
+    rules = acl.access_control(["lab"], cert_common_names=True)
+    assert all(s["cert_common_names"] == s["usernames"] == [s["id"]] for s in rules["subjects"])
+    put = ("ingress", "put", "lab/robots/learner/cmd")
+    assert acl.decide(rules, "learner", *put, cert_common_name="learner")
+    for user, cn in (("learner", None), ("learner", "expert"), ("expert", "learner"), (None, "learner")):
+        assert not acl.decide(rules, user, *put, cert_common_name=cn), (user, cn)
+    plain = acl.access_control(["lab"])
+    assert "cert_common_names" not in plain["subjects"][0] and acl.decide(plain, "learner", *put)
