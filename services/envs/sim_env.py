@@ -56,6 +56,7 @@ from gymnasium import spaces
 from protocols import messages as m
 from protocols import task
 from protocols.codec import Header
+from protocols.errors import Failure
 from protocols.node import Node, QueryFailed
 from protocols.session import Settings
 
@@ -80,7 +81,7 @@ FORK_NOTE = (
 )
 
 
-class SimEnvError(RuntimeError):
+class SimEnvError(Failure, RuntimeError):
     """The stack did not start or stopped answering; the message says what and where the logs are."""
 
 
