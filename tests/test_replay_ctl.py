@@ -197,7 +197,9 @@ def test_a_seek_past_the_end_is_refused(spawn: Spawn, hub: Settings, tmp_path: P
 
 
 def test_the_control_messages_round_trip_and_refuse_what_they_must() -> None:
-    """ReplayControl / ReplayStatus / NodeInfo (not in ALL_TYPES, whose wire_v1 file predates them)."""
+    """ReplayControl / ReplayStatus / NodeInfo: the values replay-ctl and node list rely on travel, and
+    the ones the replay must never act on (an unknown op, a negative rate, no step, an endless seek)
+    are refused on decode (the codec's own tests cover every type of ALL_TYPES in general)."""
     import msgpack
 
     from protocols.codec import decode, encode, json_schema
