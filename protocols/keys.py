@@ -161,6 +161,11 @@ class Keys:
     def alive_service_all(self) -> str:
         return f"{self.ns}/alive/service/*"
 
+    @property
+    def stack_services_all(self) -> str:
+        """The readiness tokens of every stack under ``<ns>/stacks/`` (``apprentice run --stacks remote``)."""
+        return f"{self.ns}/stacks/*/alive/service/*"
+
     def alive_controller(self, robot: str) -> str:
         """Declared by a robot controller that takes part in lockstep."""
         return f"{self.ns}/alive/controller/{check_chunk(robot, 'robot')}"
@@ -400,6 +405,14 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         subscribe=("orchestrator", "operator"),
         query=("orchestrator", "operator"),
         about="a service is ready (a host's launcher watches them as operator)",
+    ),
+    KeyUse(
+        "stacks/*/alive/service/*",
+        "stack_services_all",
+        TOKEN,
+        None,
+        subscribe=("orchestrator",),
+        about="every stack's services (run --stacks remote); each stack's namespace has its own rules",
     ),
     KeyUse(
         "alive/controller/{robot}",

@@ -16,9 +16,11 @@ The run ends when every trial is done, or fails when no stack is left and none
 joins within ``join_timeout`` seconds. The per-stack lockstep makes a trial's
 results those of its seed, on whichever stack it ran.
 
-Discovery watches a wildcard, so the router must let the orchestrator's session
-watch ``<ns>/stacks/*/alive/service/*`` - a router without the generated ACL
-(deploy/router.toml); the generated ACL covers named namespaces only.
+Discovery watches ``<ns>/stacks/*/alive/service/*`` (``Keys.stack_services_all``;
+the key table lets the orchestrator role watch it), so it works through a plain
+router and through the secure one alike - the latter must guard every stack's
+namespace too (``apprentice router --acl-namespace <ns> --acl-namespace
+<ns>/stacks/NAME ...``), each stack's services running on their roles' deploys.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from protocols.keys import Keys
 from protocols.node import Node
 from protocols.session import role_settings
 
@@ -145,7 +148,7 @@ def run_remote(cfg: RunConfig, join_timeout: float = JOIN_TIMEOUT_S) -> tuple[di
     farm = _Farm(cfg)
     node = Node("launcher", role_settings(cfg.settings, "orchestrator"), logger=log)
     try:
-        node.watch_liveliness(f"{farm.prefix}/*/alive/service/*", farm.on_token)
+        node.watch_liveliness(Keys(cfg.settings.namespace).stack_services_all, farm.on_token)
         farm.wait_done(join_timeout)
     finally:
         node.close()
