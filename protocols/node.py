@@ -282,8 +282,17 @@ class Node:
     # ------------------------------------------------------------ liveliness
 
     def declare_token(self, key: str) -> None:
+        """Declare a liveliness token; ``<ns>/nodes/<name>`` (:meth:`info`) lists it before anyone can
+        see it, so that whoever sees a token can ask who holds it (sim_host binds a robot to the
+        session of its controller token's holder before that session's first command)."""
         if key not in self._tokens:
-            self._tokens[key] = self.session.liveliness().declare_token(key)
+            self._answer_info()
+            self._tokens[key] = None  # listed by info() from now on
+            try:
+                self._tokens[key] = self.session.liveliness().declare_token(key)
+            except BaseException:
+                del self._tokens[key]
+                raise
 
     def undeclare_token(self, key: str) -> None:
         tok = self._tokens.pop(key, None)
@@ -294,10 +303,18 @@ class Node:
         """Say this service is ready (launcher readiness), and answer ``<ns>/nodes/<name>`` with
         who is behind the token (:meth:`info`): a token carries only its key, and ``apprentice
         node list`` wants the pid and host too."""
-        if not self._info_declared:
-            self._info_declared = True
-            self.queryable(self.keys.node_info(self.name), None, lambda _k, _r: self.info())
         self.declare_token(self.keys.alive_service(self.name))
+
+    def _answer_info(self) -> None:
+        """Answer ``<ns>/nodes/<name>`` from now on (once; not for a name that is no key chunk)."""
+        if self._info_declared:
+            return
+        self._info_declared = True
+        try:
+            key = self.keys.node_info(self.name)
+        except ValueError:
+            return
+        self.queryable(key, None, lambda _k, _r: self.info())
 
     def info(self) -> NodeInfo:
         """This process as a :class:`~protocols.messages.NodeInfo`."""
