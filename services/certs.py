@@ -51,7 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="NAME|IP",
         help="a name or address clients reach the router at (repeatable; localhost and 127.0.0.1 always)",
     )
-    p.add_argument("--days", type=int, default=365, help="validity of every certificate in days")
+    p.add_argument("--days", type=int, default=365, help="validity of every certificate in days (default 365)")
     p.add_argument(
         "--robots",
         default=",".join(ROBOTS),

@@ -136,7 +136,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="HOST",
         default=None,
         help="print the run's manifest for HOST's launcher (apprentice launch FILE --skip-remote there; the same "
-        "run options) and exit; 'orchestrator': this host's",
+        "run options) and exit; 'orchestrator': this host's; 'stack': a whole stack for --stacks remote",
     )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print metrics.json to stdout at the end")
@@ -147,8 +147,13 @@ REMOTE = "remote"
 
 
 def _stacks(text: str) -> int | str:
-    """--stacks: a number, or 'remote' (argparse turns the ValueError into one error line, exit 2)."""
-    return REMOTE if text == REMOTE else int(text)
+    """--stacks: a number, or 'remote' (argparse makes the error one line, exit 2)."""
+    if text == REMOTE:
+        return REMOTE
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of stacks or 'remote', got {text!r}") from None
 
 
 def _view_port(text: str) -> int:
