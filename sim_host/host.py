@@ -46,17 +46,19 @@ from the session of that robot's controller: the one that holds the token
 sample's ``source_info`` is empty unless the sender sets it, and a token says
 only its key), so a session is named by the ``src`` that its Node stamps into
 every message header (``name:pid:random``). When the token appears, sim_host
-asks every ``nodes/*`` queryable (``Node.ready``'s NodeInfo: src and tokens)
-which session declared it, and binds the robot to that src; a controller
-without a NodeInfo answer (a bare test node) is bound to the first src that
-commands the robot. Any other command on ``robots/<robot>/cmd`` is foreign: it
-is counted per robot (``SimStatus.foreign_commands``), logged once per source,
-and never applied. Likewise, with ``HostOptions.orchestrator`` set (the
-launcher passes its own session's src, ``--orchestrator``), ``sim/control`` and
-``sim/reset`` requests from any other src are refused and counted
-(``foreign_control_requests``). This stops a client that commands or pauses
-the run with its own session; a client that forges a header src is the
-router's ACL's to stop (protocols/acl.py): in band, any identity can be copied.
+asks every ``nodes/*`` queryable (the NodeInfo a Node answers, listing its
+tokens, before it declares its first one) which session declared it, and binds
+the robot to that src; a holder without a NodeInfo answer (a raw zenoh token)
+is bound to the first src that commands the robot, until a NodeInfo names
+another (what it got applied is then ``SimStatus.foreign_applied``). Any other
+command on ``robots/<robot>/cmd`` is foreign: it is counted per robot
+(``SimStatus.foreign_commands``), logged once per source, and never applied.
+Likewise, with ``HostOptions.orchestrator`` set (the launcher passes its own
+session's src, ``--orchestrator``), ``sim/control`` and ``sim/reset`` requests
+from any other src are refused and counted (``foreign_control_requests``).
+This stops a client that commands or pauses the run with its own session; a
+client that forges a header src is the router's ACL's to stop
+(protocols/acl.py): in band, any identity can be copied.
 """
 
 from __future__ import annotations
