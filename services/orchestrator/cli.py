@@ -232,8 +232,8 @@ def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
         metrics = run_experiment(cfg)
     except RunAborted as e:
         where = f" in trial {e.trial}" if e.trial is not None else ""
-        what = "interrupted" if e.signalled else "failed"
-        print(f"apprentice run: {what}{where}: {e}; metrics.json of the finished trials in {cfg.out}/", file=sys.stderr)
+        what = f"{e}{where}" if e.signalled else f"failed{where}: {e}"  # "interrupted (SIGINT) in trial 1"
+        print(f"apprentice run: {what}; metrics.json of the finished trials in {cfg.out}/", file=sys.stderr)
         return e.exit_code
     except ExperimentError as e:
         print(f"apprentice run: failed: {e}", file=sys.stderr)
