@@ -29,7 +29,7 @@ from test_sim_host import control, start_sim
 from protocols.messages import ControlRequest, ResetReply, ResetRequest, RobotCmd, SimStatus
 from protocols.node import Node
 from protocols.session import Settings
-from services.bench.failures import SERVICES, Case, run_case
+from services.bench.failures import SANDBOX, SERVICES, Case, run_case
 from services.launcher import Launcher, manifest_from_dict
 
 pytestmark = pytest.mark.integration
@@ -64,6 +64,15 @@ def test_kill_9_of_a_service_ends_the_run_and_names_it(service: str, tmp_path: P
     pids = json.loads((tmp_path / "run" / "logs" / "pids.json").read_text())
     assert set(SERVICES) <= set(pids["services"])  # pids.json names each service's pid by its name
     assert all(pids["services"][s]["pids"] for s in SERVICES)
+
+
+@pytest.mark.expensive
+def test_kill_9_of_a_sandbox_worker_ends_a_physics_sampler_run(tmp_path: Path, namespace: str) -> None:
+    """deploy/run.toml keeps sandbox workers at restart = "never" (the planner's batch sampling does
+    not survive a worker that dies mid-query): the run ends, naming the worker."""
+    c = run_case(SANDBOX, tmp_path / "run", namespace=namespace)
+    _assert_clean_end(c, SANDBOX)
+    assert c.status == 1 and c.failed_service == SANDBOX and c.interrupted == 0
 
 
 @pytest.mark.parametrize("target", ["sigint", pytest.param("sigint2", marks=pytest.mark.expensive)])

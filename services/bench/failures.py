@@ -5,7 +5,9 @@ it starts ``apprentice run --trials 2`` on a small world as a subprocess,
 waits until trial 0 is under way (the sim's log says the trial's reset), sends
 the service's pid from ``logs/pids.json`` SIGKILL, and measures the wall time
 until ``apprentice run`` has exited. ``sigint`` instead sends the run itself
-one SIGINT while trial 1 is under way, ``sigint2`` two of them 0.2 s apart. Each case passes when the run ended
+one SIGINT while trial 1 is under way, ``sigint2`` two of them 0.2 s apart;
+``sandbox1`` kills the sandbox worker of a physics-sampler run. ``--repeat N``
+does each N times (fresh runs) and reports the slowest. Each case passes when the run ended
 within the target (2 s), with a non-zero status, stderr naming the service
 (or the interrupt), no traceback, and metrics.json saying ``failed_service``
 and ``interrupted``. tests/test_failures.py runs the same function.
@@ -30,6 +32,8 @@ from typing import Any
 from .common import emit
 
 SERVICES = ("sim", "expert", "learner", "observer", "planner", "recorder")
+SANDBOX = "sandbox1"
+"""A physics sampler's sandbox worker (its run gets ``--sampler physics --workers 1``)."""
 SIGNALS = ("sigint", "sigint2")
 """One Ctrl-C to the run, or two 0.2 s apart."""
 TARGET_S = 2.0
@@ -94,17 +98,19 @@ def run_case(
     out: Path,
     *,
     namespace: str,
-    trials: int = 2,
-    n_debris: int = 2,
-    episodes: int = 200,
+    run_args: tuple[str, ...] = ("--n-debris", "2", "--episodes", "200"),
     start_timeout: float = 120.0,
     end_timeout: float = 60.0,
 ) -> Case:
-    """Start a run in ``out``, kill ``target`` (a service name, or ``sigint``) mid-trial, measure its end."""
-    seed = 0
+    """Start ``apprentice run --trials 2 RUN_ARGS`` in ``out``, kill ``target`` (a service name, or
+    ``sigint``/``sigint2``) mid-trial, and measure the time to its end (``sandbox1``: with the
+    physics sampler, one worker)."""
+    seed, trials = 0, 2
+    if target == SANDBOX:
+        run_args = (*run_args, "--sampler", "physics", "--workers", "1")
     argv = [sys.executable, "-m", "services.cli", "run", "--hub", f"tcp/127.0.0.1:{_free_port()}"]
     argv += ["--namespace", namespace, "--no-progress", "--trials", str(trials), "--seed", str(seed)]
-    argv += ["--n-debris", str(n_debris), "--episodes", str(episodes), "--out", str(out)]
+    argv += [*run_args, "--out", str(out)]
     err_path = out.parent / f"{out.name}.stderr"
     out.mkdir(parents=True, exist_ok=True)
     with open(err_path, "w") as err:
@@ -163,9 +169,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--services",
         default=",".join((*SERVICES, *SIGNALS)),
-        help="comma-separated services to kill, and/or 'sigint' (one Ctrl-C to the run), 'sigint2' (two); "
-        "default: all six services, sigint and sigint2",
+        help="comma-separated services to kill, and/or 'sigint' (one Ctrl-C to the run), 'sigint2' (two), "
+        f"'{SANDBOX}' (a sandbox worker of a physics-sampler run); default: the six services, sigint and sigint2",
     )
+    p.add_argument("--repeat", type=int, default=1, help="kill each so many times, in fresh runs (default 1)")
     p.add_argument(
         "--n-debris", type=int, default=2, help="debris per trial, 1..64 (a small world keeps it fast; default 2)"
     )
@@ -175,27 +182,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     targets = [t.strip() for t in args.services.split(",") if t.strip()]
     for t in targets:
-        if t not in (*SERVICES, *SIGNALS):
+        if t not in (*SERVICES, *SIGNALS, SANDBOX):
             print(f"apprentice bench failures: error: --services: unknown {t!r}", file=sys.stderr)
             return 2
-    if not 1 <= args.n_debris <= 64 or args.episodes < 100:
-        print("apprentice bench failures: error: --n-debris must be in 1..64 and --episodes >= 100", file=sys.stderr)
+    if not 1 <= args.n_debris <= 64 or args.episodes < 100 or args.repeat < 1:
+        print(
+            "apprentice bench failures: error: --n-debris must be in 1..64, --episodes >= 100, --repeat >= 1",
+            file=sys.stderr,
+        )
         return 2
+    run_args = ("--n-debris", str(args.n_debris), "--episodes", str(args.episodes))
     cases: list[Case] = []
     with TemporaryDirectory(prefix="bench-failures-") as tmp:
-        for t in targets:
-            ns = f"benchfail{os.getpid()}_{t}"
-            try:
-                c = run_case(t, Path(tmp) / t, namespace=ns, n_debris=args.n_debris, episodes=args.episodes)
-            except RuntimeError as e:  # the run never got under way; its stderr says why
-                print(f"apprentice bench failures: failed: {e}", file=sys.stderr)
-                return 1
-            cases.append(c)
-            if not args.json:
-                print(f"  {t:<9} ended in {c.end_s:.2f} s, status {c.status}, ok {c.ok}", flush=True)
+        for i in range(args.repeat):
+            for t in targets:
+                ns = f"benchfail{os.getpid()}_{t}_{i}"
+                try:
+                    c = run_case(t, Path(tmp) / f"{t}_{i}", namespace=ns, run_args=run_args)
+                except RuntimeError as e:  # the run never got under way; its stderr says why
+                    print(f"apprentice bench failures: failed: {e}", file=sys.stderr)
+                    return 1
+                cases.append(c)
+                if not args.json:
+                    print(f"  {t:<9} ended in {c.end_s:.2f} s, status {c.status}, ok {c.ok}", flush=True)
     figures: dict[str, Any] = {
         "target_s": TARGET_S,
-        "end_s": {c.target: c.end_s for c in cases},
+        "end_s": {t: max(c.end_s for c in cases if c.target == t) for t in targets},
+        "end_s_each": {t: [c.end_s for c in cases if c.target == t] for t in targets},
         "max_end_s": max((c.end_s for c in cases), default=0.0),
         "all_ok": all(c.ok for c in cases),
         "cases": [{**asdict(c), "ok": c.ok, "stderr_tail": c.stderr_tail[-300:]} for c in cases],
