@@ -13,7 +13,11 @@ arrived on, the message type and the field.
 
 from __future__ import annotations
 
+import re
 import sys
+import typing
+
+import msgspec
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -84,3 +88,21 @@ class ProtocolError(UsageError, ValueError):
         """A short, stable label for counting: schema.field: first words of the reason."""
         head = self.reason.split(":", 1)[0]
         return f"{self.schema or '?'}.{self.field or '*'}: {head}"
+
+
+def field_error(e: msgspec.ValidationError, cls: type) -> tuple[str, str]:
+    """msgspec's error decoding ``cls`` as (path, reason): the path dotted from the top
+    (``zenoh.mode``, ``args[1]``; "" for the whole value), the reason in lower case, with the
+    choices named where a Literal refused a value and "unknown field" for a field ``cls`` lacks.
+    Config files (deploys, manifests) report their bad field with it."""
+    text = str(e)
+    unknown = re.match(r"Object contains unknown field `(.+)`( - at `\$(.*)`)?", text)
+    if unknown:
+        return f"{(unknown.group(3) or '').lstrip('.')}.{unknown.group(1)}".lstrip("."), "unknown field"
+    reason, _, path = text.partition(" - at `$")
+    path = path.rstrip("`").lstrip(".")
+    hints = typing.get_type_hints(cls) if not path.startswith("[") else {}
+    choices = typing.get_args(hints.get(path.split("[")[0].split(".")[0]))
+    if reason.startswith("Invalid enum value") and choices and "." not in path:
+        reason = f"expected one of {', '.join(map(repr, choices))}, got {reason.removeprefix('Invalid enum value ')}"
+    return path, reason[:1].lower() + reason[1:]

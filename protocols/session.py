@@ -38,12 +38,16 @@ import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal, TypeVar
 
-from .errors import UsageError
+import msgspec
+from msgspec import Meta
+
+from .errors import UsageError, field_error
 from .keys import DEFAULT_NS, check_namespace
 
 MODES = ("peer", "client", "router")
+_S = TypeVar("_S", bound=msgspec.Struct)
 DEFAULT_HUB = "tcp/127.0.0.1:7447"
 ENV_CONFIG = "APPRENTICE_DEPLOY"
 """Environment variable naming a deploy TOML (the launcher sets it for its children)."""
@@ -194,45 +198,55 @@ def _anchor_paths(table: dict[str, Any], base: Path) -> None:
             table[k] = str(base / v)
 
 
+class _ZenohTable(msgspec.Struct, frozen=True):
+    """The ``[zenoh]`` keys this code reads; any other key passes through to zenoh as it is."""
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    connect: list[str] = msgspec.field(default_factory=lambda: [DEFAULT_HUB])
+    listen: list[str] = msgspec.field(default_factory=lambda: ["tcp/127.0.0.1:0"])
+    multicast_scouting: bool = False
+
+
+class _DeployFile(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """A deploy file's top level, decoded and checked by msgspec in one pass."""
+
+    namespace: str = DEFAULT_NS
+    roles: Annotated[str, Meta(min_length=1)] | None = None
+    zenoh: dict[str, Any] = {}
+
+
+def _decode(raw: Any, cls: type[_S], source: str, prefix: str = "") -> _S:
+    """``raw`` as ``cls``; a ConfigError names the file and the field (``zenoh.mode``)."""
+    try:
+        return msgspec.convert(raw, cls, strict=True)
+    except msgspec.ValidationError as e:
+        path, reason = field_error(e, cls)
+        if reason == "unknown field" and not prefix:
+            raise ConfigError(f"{source}: unknown top-level key {path!r}; expected namespace, roles, [zenoh]") from None
+        where = ".".join(p for p in (prefix, path) if p) or "the file"
+        raise ConfigError(f"{source}: {where}: {reason}") from None
+
+
 def settings_from_dict(raw: dict[str, Any], *, source: str = "<dict>") -> Settings:
-    unknown = set(raw) - {"namespace", "zenoh", "roles"}
-    if unknown:
-        raise ConfigError(f"{source}: unknown top-level key(s) {sorted(unknown)}; expected namespace, roles, [zenoh]")
-    roles = raw.get("roles")
-    if roles is not None and (not isinstance(roles, str) or not roles):
-        raise ConfigError(f"{source}: roles must be the path of a directory of <role>.toml deploys")
+    """A deploy file's settings: ``namespace``, ``roles`` and ``[zenoh]`` (its mode, endpoints and
+    scouting are checked here; the rest goes to zenoh, which checks it when the session opens)."""
+    top = _decode(raw, _DeployFile, source)
+    z = _decode(top.zenoh, _ZenohTable, source, prefix="zenoh")
+    roles = top.roles
     if roles is not None and not Path(roles).expanduser().is_absolute() and Path(source).is_file():
         roles = str(Path(source).resolve().parent / roles)
-    ns = raw.get("namespace", DEFAULT_NS)
-    if not isinstance(ns, str):
-        raise ConfigError(f"{source}: namespace must be a string")
     try:
-        check_namespace(ns)
+        check_namespace(top.namespace)
     except ValueError as e:
         raise ConfigError(f"{source}: namespace: {e}") from None
-    z = raw.get("zenoh", {})
-    if not isinstance(z, dict):
-        raise ConfigError(f"{source}: [zenoh] must be a table")
-    z = dict(z)
-    mode = z.pop("mode", "peer")
-    if mode not in MODES:
-        raise ConfigError(f"{source}: zenoh.mode {mode!r}: expected one of {', '.join(MODES)}")
-    out: dict[str, Any] = {}
-    for name, default in (("connect", (DEFAULT_HUB,)), ("listen", ("tcp/127.0.0.1:0",))):
-        val = z.pop(name, list(default))
-        if not isinstance(val, list) or not all(isinstance(e, str) for e in val):
-            raise ConfigError(f"{source}: zenoh.{name} must be a list of endpoint strings")
-        out[name] = tuple(val)
-    ms = z.pop("multicast_scouting", False)
-    if not isinstance(ms, bool):
-        raise ConfigError(f"{source}: zenoh.multicast_scouting must be true or false")
+    known = {f.name for f in msgspec.structs.fields(_ZenohTable)}
     return Settings(
-        namespace=ns,
-        mode=mode,
-        connect=out["connect"],
-        listen=out["listen"],
-        multicast_scouting=ms,
-        passthrough=z,
+        namespace=top.namespace,
+        mode=z.mode,
+        connect=tuple(z.connect),
+        listen=tuple(z.listen),
+        multicast_scouting=z.multicast_scouting,
+        passthrough={k: v for k, v in top.zenoh.items() if k not in known},
         source=source,
         roles=roles,
     )

@@ -53,10 +53,8 @@ expected a number >= 0, got 'soon'``.
 
 from __future__ import annotations
 
-import re
 import shlex
 import tomllib
-import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -65,12 +63,12 @@ from typing import Annotated, Any, Literal
 import msgspec
 from msgspec import Meta
 
+from protocols.errors import field_error
 from protocols.keys import check_chunk, check_namespace
 from protocols.service import UsageError
 
 LOCAL_HOSTS = frozenset({"localhost", "local", "127.0.0.1", "::1"})
 """``host`` values that this launcher starts; any other host is remote."""
-
 
 
 class ManifestError(UsageError):
@@ -295,19 +293,12 @@ def _decode_fields(d: Mapping[str, Any], where: str) -> _Fields:
     try:
         return msgspec.convert(d, _Fields, strict=True)
     except msgspec.ValidationError as e:
-        text = str(e)
-        unknown = re.match(r"Object contains unknown field `(.+)`", text)
-        if unknown:
-            known = ", ".join(sorted(_SPEC_FIELDS))
-            raise ManifestError(f"{where}.{unknown.group(1)}: unknown field (known: {known})") from None
-        reason, _, path = text.partition(" - at `$")
-        path = path.rstrip("`")
-        field = path.lstrip(".").split("[")[0]
-        choices = typing.get_args(typing.get_type_hints(_Fields).get(field))
-        if reason.startswith("Invalid enum value") and choices:
-            got = reason.removeprefix("Invalid enum value ")
-            reason = f"expected one of {', '.join(map(repr, choices))}, got {got}"
-        raise ManifestError(f"{where}{path}: {reason[0].lower()}{reason[1:]}") from None
+        path, reason = field_error(e, _Fields)
+        if reason == "unknown field":
+            reason = f"unknown field (known: {', '.join(sorted(_SPEC_FIELDS))})"
+        raise ManifestError(
+            f"{where}.{path}: {reason}" if not path.startswith("[") else f"{where}{path}: {reason}"
+        ) from None
 
 
 def _service(name: str, d: Mapping[str, Any], where: str) -> ServiceSpec:
