@@ -43,7 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.epilog = (
         "Each trial: (1) the expert sorts alone while the observer watches, (2) MaxEnt IRL, "
         "(3) Bayes-adaptive sampling, (4) best response, (5) expert and learner together, (6) metrics. "
-        "'--phase expert' runs only (1), for recordings that 'apprentice irl --from' learns from."
+        "'--phase expert' runs only (1), for recordings that 'apprentice irl --from' learns from. "
+        "Exit status: 0 done; 1 failed (a service died - named, with its exit status -, a query got no answer, "
+        "or a phase reached --wall-limit); 2 bad input; 3 every trial ran but the sim refused foreign commands "
+        "or control requests; 130 Ctrl-C (143 SIGTERM). A dead service or a Ctrl-C ends the run within 2 s; "
+        "metrics.json of the finished trials is written whatever the end (interrupted, failed_service)."
     )
     p.add_argument("--trials", type=int, default=3, help="number of trials")
     p.add_argument("--seed", type=int, default=0, help="seed of trial 0 (trial t uses seed + t)")
