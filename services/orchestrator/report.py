@@ -104,7 +104,10 @@ def figure_sort_times(metrics: dict[str, Any], out: Path) -> Path:
         "thesis figs. 4.4 / 4.8: the team is 'statistically' faster"
     )
     ax.grid(alpha=0.3)
-    ax.legend()
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend()
+    else:  # no phase sorted anything (an expert that never delivers): say so instead of an empty legend
+        ax.text(0.5, 0.5, "no debris sorted", transform=ax.transAxes, ha="center", va="center")
     fig.tight_layout()
     path = out / "fig_sim_time_vs_sorted.png"
     fig.savefig(path, dpi=110)
