@@ -302,10 +302,12 @@ class SimHost:
         token = self.keys.alive_controller(robot)
         deadline = time.monotonic() + self.opts.bind_timeout
         while time.monotonic() < deadline and not (self._stop is not None and self._stop.is_set()):
-            try:
-                infos = self.node.query(self.keys.node_info_all, None, NodeInfo, timeout=1.0, every_queryable=True)
-            except Exception:  # QueryFailed, or the session is closing
-                infos = []
+            infos = self._node_infos(self.keys.node_info_all)
+            if not any(token in i.tokens for i in infos):
+                # Behind a router with the generated ACL a wildcard query reaches no one (zenoh
+                # forwards it only to a session allowed to answer every key it covers): ask the
+                # service named after the robot, as a run names its controllers, by its own key.
+                infos = self._node_infos(self.keys.node_info(robot))
             holders = sorted({i.src for i in infos if token in i.tokens and i.src})
             if holders:
                 with self._lock:
@@ -330,6 +332,12 @@ class SimHost:
                 return
             time.sleep(0.1)
         log.warning("no NodeInfo names the holder of %s: its first commander is taken as the controller", token)
+
+    def _node_infos(self, key: str) -> list[NodeInfo]:
+        try:
+            return self.node.query(key, None, NodeInfo, timeout=1.0, every_queryable=True)
+        except Exception:  # QueryFailed, or the session is closing
+            return []
 
     def _from_orchestrator(self, what: str, src: str) -> bool:
         """Whether a sim/control or sim/reset request from ``src`` may be served; counts it if not."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import stat
 import subprocess
 import sys
@@ -297,6 +298,14 @@ def test_a_run_through_the_secure_router_survives_a_rogue_learner(deploy: Deploy
         assert resolved.passthrough["transport"]["auth"]["usrpwd"]["user"] == svc
         assert resolved.passthrough["transport"]["link"]["tls"]["connect_certificate"].endswith(f"{svc}/cert.pem")
         assert stat.S_IMODE((configs / f"{svc}.toml").stat().st_mode) == 0o600
+    # the sim bound each robot to the session that holds its controller token (by that session's
+    # NodeInfo, through the ACL), not to whichever session commanded it first
+    sim_log = (tmp_path / "run" / "logs" / "sim.log").read_text()
+    for robot in ("expert", "learner"):
+        assert re.search(
+            rf"controller of {robot}: session {robot}:\S+ \(it holds \S+/alive/controller/{robot}\)", sim_log
+        )
+    assert "no NodeInfo names" not in sim_log
 
 
 @pytestmark_openssl
@@ -336,9 +345,10 @@ def test_under_a_roles_deploy_a_service_without_a_role_fails_saying_so(deploy: D
     st = la.status()
     assert st["nameless"].state == FAILED and "no role" in st["nameless"].reason, st["nameless"]
     assert st["ok"].pids  # it ran, on its role's deploy resolved into a file of its own
-    assert load_settings(tmp_path / "logs" / "config" / "ok.toml").passthrough["transport"]["auth"]["usrpwd"][
-        "user"
-    ] == "toy"
+    assert (
+        load_settings(tmp_path / "logs" / "config" / "ok.toml").passthrough["transport"]["auth"]["usrpwd"]["user"]
+        == "toy"
+    )
 
 
 def test_under_mutual_tls_the_generated_subjects_want_the_roles_certificate_and_password() -> None:
