@@ -36,6 +36,7 @@ import json
 import os
 import re
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
@@ -266,8 +267,8 @@ def role_settings(s: Settings, role: str, *, namespace: str | None = None) -> Se
     return replace(_from_file(path), namespace=namespace or s.namespace)
 
 
-def _toml_key(k: str) -> str:
-    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
+def _toml_key(k: object) -> str:
+    return str(k) if re.fullmatch(r"[A-Za-z0-9_-]+", str(k)) else json.dumps(str(k))
 
 
 def _toml_value(v: Any) -> str:
@@ -277,43 +278,54 @@ def _toml_value(v: Any) -> str:
         return json.dumps(v)
     if isinstance(v, list | tuple):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{_toml_key(str(k))} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise ConfigError(f"cannot write {type(v).__name__} {v!r} into a deploy file")
+    if isinstance(v, Mapping):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise ConfigError(f"cannot write {type(v).__name__} {v!r} as TOML")
+
+
+def _tables_of(v: Any) -> bool:
+    return isinstance(v, list | tuple) and bool(v) and all(isinstance(x, Mapping) for x in v)
+
+
+def toml_document(doc: Mapping[str, Any], *, comment: str = "") -> str:
+    """``doc`` as a TOML document (the stdlib reads TOML but cannot write it): scalars and lists
+    inline, a mapping as a ``[table]``, a list of mappings as ``[[tables]]``. Deploy files, manifests
+    and the generated ACL are written with it; ``tomllib`` reads each back as ``doc``."""
+    key, value, tables_of = _toml_key, _toml_value, _tables_of
+    lines = [f"# {comment}"] if comment else []
+
+    def table(name: str, node: Mapping[str, Any], header: str) -> None:
+        scalars = [(k, v) for k, v in node.items() if not isinstance(v, Mapping) and not tables_of(v)]
+        if header and (scalars or not node):
+            lines.extend(["", header])
+        lines.extend(f"{key(k)} = {value(v)}" for k, v in scalars)
+        for k, v in node.items():
+            sub = f"{name}.{key(k)}" if name else key(k)
+            if isinstance(v, Mapping):
+                table(sub, v, f"[{sub}]")
+            elif tables_of(v):
+                for entry in v:
+                    table(sub, entry, f"[[{sub}]]")
+
+    table("", doc, "")
+    return "\n".join(lines).lstrip("\n") + "\n"
 
 
 def settings_toml(s: Settings) -> str:
     """A deploy TOML that :func:`load_settings` reads back as ``s`` (the zenoh sections as one
     merged tree, file paths as they are - absolute once read from a file)."""
-    tree: dict[str, Any] = {}
+    zenoh: dict[str, Any] = {
+        "mode": s.mode,
+        "connect": list(s.connect),
+        "listen": list(s.listen),
+        "multicast_scouting": s.multicast_scouting,
+    }
     for k, v in s.passthrough.items():
-        _merge(tree, k.split("/"), v)
-    lines = [f"# resolved from {s.source}", f"namespace = {_toml_value(s.namespace)}"]
+        _merge(zenoh, k.split("/"), v)
+    doc: dict[str, Any] = {"namespace": s.namespace}
     if s.roles is not None:
-        lines.append(f"roles = {_toml_value(s.roles)}")
-    lines += [
-        "",
-        "[zenoh]",
-        f"mode = {_toml_value(s.mode)}",
-        f"connect = {_toml_value(list(s.connect))}",
-        f"listen = {_toml_value(list(s.listen))}",
-        f"multicast_scouting = {_toml_value(s.multicast_scouting)}",
-    ]
-
-    def tables(prefix: str, node: dict[str, Any]) -> None:
-        scalars = {k: v for k, v in node.items() if not isinstance(v, dict)}
-        if scalars:
-            lines.extend(["", f"[{prefix}]", *(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in scalars.items())])
-        for k, v in node.items():
-            if isinstance(v, dict):
-                tables(f"{prefix}.{_toml_key(k)}", v)
-
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            tables(f"zenoh.{_toml_key(k)}", v)
-        else:
-            lines.insert(lines.index("[zenoh]") + 5, f"{_toml_key(k)} = {_toml_value(v)}")
-    return "\n".join(lines) + "\n"
+        doc["roles"] = s.roles
+    return toml_document({**doc, "zenoh": zenoh}, comment=f"resolved from {s.source}")
 
 
 def write_settings(s: Settings, path: str | os.PathLike[str]) -> Path:

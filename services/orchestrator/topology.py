@@ -10,12 +10,13 @@ variables (``${log_dir}``, ``${name}``, ...) are left for it.
 
 from __future__ import annotations
 
-import json
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from string import Template
 from typing import Any
+
+from protocols.session import toml_document
 
 from ..launcher import ManifestError
 
@@ -154,22 +155,5 @@ def _without_launcher_src(args: list[str]) -> list[str]:
 
 def manifest_toml(manifest: Mapping[str, Any]) -> str:
     """A manifest dict as TOML (``apprentice launch`` reads it back)."""
-
-    def value(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, int | float | str):
-            return json.dumps(v)
-        if isinstance(v, list | tuple):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        if isinstance(v, Mapping):
-            return "{" + ", ".join(f"{json.dumps(str(k))} = {value(x)}" for k, x in v.items()) + "}"
-        raise ManifestError(f"cannot write {type(v).__name__} into a manifest")
-
-    lines = []
-    for table in ("defaults",):
-        if manifest.get(table):
-            lines += [f"[{table}]", *(f"{k} = {value(v)}" for k, v in manifest[table].items()), ""]
-    for name, body in manifest["services"].items():
-        lines += [f"[services.{name}]", *(f"{k} = {value(v)}" for k, v in body.items()), ""]
-    return "\n".join(lines)
+    doc = {k: manifest[k] for k in ("defaults",) if manifest.get(k)}
+    return toml_document({**doc, "services": manifest["services"]})
