@@ -172,15 +172,25 @@ def child_environment(s: Settings) -> dict[str, str]:
     return env
 
 
-def _from_file(path: Path) -> Settings:
+def read_toml(path: Path, what: str, error: type[UsageError]) -> dict[str, Any]:
+    """The TOML document at ``path``, or ``error`` in one line saying why not (``what`` names the
+    kind of file: "deploy file", "manifest", ...). Every config file is read through here."""
     try:
-        raw = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise ConfigError(f"{path}: deploy file not found") from None
+        raise error(f"{path}: {what} not found") from None
+    except IsADirectoryError:
+        raise error(f"{path}: is a directory, not a {what}") from None
     except OSError as e:
-        raise ConfigError(f"{path}: cannot read deploy file ({e.strerror})") from None
+        raise error(f"{path}: cannot read {what} ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise error(f"{path}: not a text file") from None
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{path}: not valid TOML ({e})") from None
+        raise error(f"{path}: not valid TOML ({e})") from None
+
+
+def _from_file(path: Path) -> Settings:
+    raw = read_toml(path, "deploy file", ConfigError)
     if isinstance(raw.get("zenoh"), dict) and isinstance(raw["zenoh"].get("transport"), dict):
         _anchor_paths(raw["zenoh"]["transport"], path.resolve().parent)
     return settings_from_dict(raw, source=str(path))

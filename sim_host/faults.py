@@ -36,7 +36,6 @@ top level to switch it off) and ``--fault CLASS.KEY=VALUE`` overrides, e.g.
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -44,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from protocols.errors import UsageError
+from protocols.session import read_toml
 
 CONTACT_CLASSES = ("arm_arm", "arm_base", "base_base")
 
@@ -123,14 +123,7 @@ class FaultModel:
     @classmethod
     def from_toml(cls, path: str | Path) -> FaultModel:
         p = Path(path)
-        try:
-            raw = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise FaultConfigError(f"{p}: fault file not found") from None
-        except OSError as e:
-            raise FaultConfigError(f"{p}: cannot read fault file ({e.strerror})") from None
-        except tomllib.TOMLDecodeError as e:
-            raise FaultConfigError(f"{p}: not valid TOML ({e})") from None
+        raw = read_toml(p, "fault file", FaultConfigError)
         return cls.from_dict(raw, source=str(p))
 
     def with_value(self, dotted: str, value: Any, *, source: str = "--fault") -> FaultModel:

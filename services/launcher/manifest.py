@@ -54,7 +54,6 @@ expected a number >= 0, got 'soon'``.
 from __future__ import annotations
 
 import shlex
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -66,6 +65,7 @@ from msgspec import Meta
 from protocols.errors import field_error
 from protocols.keys import check_chunk, check_namespace
 from protocols.service import UsageError
+from protocols.session import read_toml
 
 LOCAL_HOSTS = frozenset({"localhost", "local", "127.0.0.1", "::1"})
 """``host`` values that this launcher starts; any other host is remote."""
@@ -185,20 +185,7 @@ _NOT_DEFAULTS = {"module", "command", "args", "after"}
 def load_manifest(path: str | Path) -> Manifest:
     """Read and validate a manifest file; raises :class:`ManifestError`."""
     p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise ManifestError(f"{p}: manifest not found") from None
-    except IsADirectoryError:
-        raise ManifestError(f"{p}: is a directory, not a manifest file") from None
-    except OSError as e:
-        raise ManifestError(f"{p}: cannot read manifest ({e.strerror})") from None
-    except UnicodeDecodeError:
-        raise ManifestError(f"{p}: not a text file") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ManifestError(f"{p}: not valid TOML ({e})") from None
+    raw = read_toml(p, "manifest", ManifestError)
     return manifest_from_dict(raw, source=str(p), base_dir=p.resolve().parent)
 
 

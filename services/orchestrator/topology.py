@@ -10,13 +10,12 @@ variables (``${log_dir}``, ``${name}``, ...) are left for it.
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Mapping
 from pathlib import Path
 from string import Template
 from typing import Any
 
-from protocols.session import toml_document
+from protocols.session import read_toml, toml_document
 
 from ..launcher import ManifestError
 
@@ -29,14 +28,7 @@ INSTANCES = ("workers",)
 
 def read_manifest(path: Path) -> dict[str, Any]:
     """The raw TOML of a run manifest; ManifestError (one line) when it cannot be read."""
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ManifestError(f"{path}: run manifest not found") from None
-    except OSError as e:
-        raise ManifestError(f"{path}: cannot read the run manifest ({e.strerror})") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ManifestError(f"{path}: not valid TOML ({e})") from None
+    return read_toml(path, "run manifest", ManifestError)
 
 
 def run_manifest(
