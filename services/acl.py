@@ -184,13 +184,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="apprentice acl", description=__doc__.split("\n\n")[0])
-    add_arguments(p)
-    try:
-        return run(p.parse_args(argv))
-    except UsageError as e:
-        print(f"apprentice acl: error: {e}", file=sys.stderr)
-        return 2
+    from services.cli import main as apprentice
+
+    return apprentice(["acl", *(sys.argv[1:] if argv is None else argv)])  # one place maps errors to exits
 
 
 if __name__ == "__main__":

@@ -34,8 +34,9 @@ import sys
 import tempfile
 from pathlib import Path
 
+from protocols.errors import Failure
 from protocols.keys import ROBOTS, check_chunk, roles
-from protocols.service import EXIT_FAILED, EXIT_OK, UsageError
+from protocols.service import EXIT_OK, UsageError
 
 ROUTER = "router"
 """The directory (and CN) of the router's own certificate."""
@@ -77,7 +78,7 @@ def _openssl(*args: str, cwd: Path) -> None:
     r = subprocess.run(["openssl", *args], cwd=cwd, capture_output=True, text=True)
     if r.returncode != 0:
         last = (r.stderr.strip().splitlines() or ["no message"])[-1]
-        raise RuntimeError(f"openssl {args[0]} failed: {last}")
+        raise Failure(f"openssl {args[0]} failed: {last}")
 
 
 def _key_and_csr(d: Path, cn: str) -> None:
@@ -146,11 +147,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out.is_dir() and any(args.out.iterdir()) and not args.force:
         raise UsageError(f"--out {args.out}: not empty; give --force to replace its certificates")
     _san(args.host)  # bad --host: exit 2 before anything is written
-    try:
-        written = make_certs(args.out, role_names, args.host, args.days)
-    except RuntimeError as e:
-        print(f"apprentice certs: failed: {e}", file=sys.stderr)
-        return EXIT_FAILED
+    written = make_certs(args.out, role_names, args.host, args.days)
     print(
         f"wrote {len(written)} PEM files to {args.out}: ca.pem, the router's and one per role "
         f"({', '.join(role_names)}); router SAN {_san(args.host)}"
@@ -159,13 +156,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="apprentice certs", description=__doc__.split("\n\n")[0])
-    add_arguments(p)
-    try:
-        return run(p.parse_args(argv))
-    except UsageError as e:
-        print(f"apprentice certs: error: {e}", file=sys.stderr)
-        return 2
+    from services.cli import main as apprentice
+
+    return apprentice(["certs", *(sys.argv[1:] if argv is None else argv)])  # one place maps errors to exits
 
 
 if __name__ == "__main__":

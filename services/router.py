@@ -42,6 +42,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from protocols.errors import exit_status
 from protocols.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, StopEvent, setup_logging
 from protocols.session import ConfigError, Settings, settings_from_args, zenoh_config_json
 from protocols.session import add_arguments as add_session_arguments
@@ -140,8 +141,7 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"{settings.source}: nothing to listen on; give --listen ENDPOINT")
         check_files(settings)
     except ConfigError as e:
-        print(f"{PROG}: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+        return exit_status(PROG, e)
 
     import zenoh
 

@@ -29,7 +29,8 @@ import sys
 import time
 from pathlib import Path
 
-from protocols.service import EXIT_FAILED, EXIT_USAGE, setup_logging
+from protocols.errors import exit_status
+from protocols.service import EXIT_USAGE, setup_logging
 from protocols.session import ConfigError, Settings, settings_from_args
 from protocols.session import add_arguments as add_session_arguments
 
@@ -109,8 +110,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         launcher.start()
     except LaunchError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return EXIT_FAILED
+        return exit_status(prog, e)
     return run_until_signalled(launcher)
 
 

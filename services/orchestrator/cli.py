@@ -15,6 +15,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from protocols.errors import exit_status
 from protocols.service import UsageError
 from protocols.session import DEFAULT_HUB, Settings, settings_from_args
 from protocols.session import add_arguments as add_zenoh_arguments
@@ -240,8 +241,7 @@ def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
         print(f"apprentice run: {what}; metrics.json of the finished trials in {cfg.out}/", file=sys.stderr)
         return e.exit_code
     except ExperimentError as e:
-        print(f"apprentice run: failed: {e}", file=sys.stderr)
-        return 1
+        return exit_status("apprentice run", e)
     if as_json:
         print(json.dumps(metrics))
     else:
