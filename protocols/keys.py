@@ -403,8 +403,8 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         TOKEN,
         "{service}",
         subscribe=("orchestrator", "operator"),
-        query=("orchestrator", "operator"),
-        about="a service is ready (a host's launcher watches them as operator)",
+        query=("orchestrator", "operator", "sim"),
+        about="a service is ready (a host's launcher watches them as operator; the sim asks who is there)",
     ),
     KeyUse(
         "stacks/*/alive/service/*",

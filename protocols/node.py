@@ -343,6 +343,44 @@ class Node:
         """Keys of the liveliness tokens present now that match ``key``."""
         return [str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout) if r.ok is not None]
 
+    def service_names(self, timeout: float) -> set[str]:
+        """The names of the ``alive/service/<name>`` tokens present now (the ready services)."""
+        prefix = self.keys.alive_service_all[:-1]
+        return {
+            k[len(prefix) :] for k in self.alive(self.keys.alive_service_all, timeout=timeout) if k.startswith(prefix)
+        }
+
+    def node_infos(self, names: set[str], timeout: float) -> list[NodeInfo]:
+        """The answers of the services ``names`` on ``<ns>/nodes/<name>``, one query each.
+
+        One query of ``nodes/*`` would be simpler, but a router with the generated ACL forwards a
+        query to a service only where the service may answer every key it covers (zenoh matches by
+        inclusion), and a service answers its own name only. A session that has just opened reaches
+        the hub first and the other peers as gossip brings them, so a name that has not answered is
+        asked again until ``timeout`` is up; one that never does (a service older than this
+        queryable) is left out, and an answer that does not decode is counted as bad input."""
+        found: dict[str, NodeInfo] = {}
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            pending = [
+                self.session.get(self.keys.node_info(name), timeout=max(0.1, min(left, 0.5)))
+                for name in sorted(names - set(found))
+            ]
+            for replies in pending:
+                for r in replies:
+                    if r.ok is None:
+                        continue
+                    try:
+                        info = decode(r.ok.payload.to_bytes(), NodeInfo, key=str(r.ok.key_expr))[1]
+                    except ProtocolError as e:
+                        self.bad.record(e)
+                        continue
+                    found[info.name] = info
+            if names <= set(found) or time.monotonic() >= deadline:
+                return list(found.values())
+            time.sleep(0.05)
+
     # ------------------------------------------------------------ end
 
     def close(self) -> None:

@@ -46,8 +46,10 @@ from the session of that robot's controller: the one that holds the token
 sample's ``source_info`` is empty unless the sender sets it, and a token says
 only its key), so a session is named by the ``src`` that its Node stamps into
 every message header (``name:pid:random``). When the token appears, sim_host
-asks every ``nodes/*`` queryable (the NodeInfo a Node answers, listing its
-tokens, before it declares its first one) which session declared it, and binds
+asks every ``nodes/*`` queryable, and each ready service (``alive/service/*``)
+on its own ``nodes/<name>`` as well (a wildcard query passes no router with the
+generated ACL), for the NodeInfo a Node answers - listing its tokens before it
+declares its first one - to learn which session declared it, and binds
 the robot to that src; a holder without a NodeInfo answer (a raw zenoh token)
 is bound to the first src that commands the robot, until a NodeInfo names
 another (what it got applied is then ``SimStatus.foreign_applied``). Any other
@@ -302,12 +304,13 @@ class SimHost:
         token = self.keys.alive_controller(robot)
         deadline = time.monotonic() + self.opts.bind_timeout
         while time.monotonic() < deadline and not (self._stop is not None and self._stop.is_set()):
-            infos = self._node_infos(self.keys.node_info_all)
-            if not any(token in i.tokens for i in infos):
-                # Behind a router with the generated ACL a wildcard query reaches no one (zenoh
-                # forwards it only to a session allowed to answer every key it covers): ask the
-                # service named after the robot, as a run names its controllers, by its own key.
-                infos = self._node_infos(self.keys.node_info(robot))
+            try:
+                # every Node's nodes/<name> at once, and each ready service's by its own key: behind
+                # a router with the generated ACL the wildcard query reaches no one
+                infos = self.node.query(self.keys.node_info_all, None, NodeInfo, timeout=1.0, every_queryable=True)
+                infos += self.node.node_infos(self.node.service_names(timeout=1.0), timeout=1.0)
+            except Exception:  # QueryFailed, or the session is closing
+                infos = []
             holders = sorted({i.src for i in infos if token in i.tokens and i.src})
             if holders:
                 with self._lock:
@@ -332,12 +335,6 @@ class SimHost:
                 return
             time.sleep(0.1)
         log.warning("no NodeInfo names the holder of %s: its first commander is taken as the controller", token)
-
-    def _node_infos(self, key: str) -> list[NodeInfo]:
-        try:
-            return self.node.query(key, None, NodeInfo, timeout=1.0, every_queryable=True)
-        except Exception:  # QueryFailed, or the session is closing
-            return []
 
     def _from_orchestrator(self, what: str, src: str) -> bool:
         """Whether a sim/control or sim/reset request from ``src`` may be served; counts it if not."""

@@ -25,7 +25,6 @@ from protocols.service import EXIT_OK
 from protocols.session import add_arguments as add_session_arguments
 
 from . import open_node, positive
-from .topic import node_infos
 
 SETTLE_S = 0.3
 """A session that has just connected learns the others' declarations within this (loopback)."""
@@ -94,7 +93,7 @@ def alive_nodes(node: Node, timeout: float) -> list[dict[str, Any]]:
     tokens = alive_tokens(node, timeout)
     service_prefix = node.keys.alive_service_all[:-1]
     names = {t[len(service_prefix) :] for t in tokens if t.startswith(service_prefix)}
-    infos = {i.name: i for i in node_infos(node, names, timeout)}
+    infos = {i.name: i for i in node.node_infos(names, timeout)}
     claimed: set[str] = set()
     out: list[dict[str, Any]] = []
     for name in sorted(names | set(infos)):

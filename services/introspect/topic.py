@@ -34,7 +34,6 @@ import zenoh
 
 from protocols.codec import decode, decode_header, to_dict
 from protocols.errors import ProtocolError
-from protocols.messages import NodeInfo
 from protocols.node import Node
 from protocols.service import EXIT_OK
 from protocols.session import add_arguments as add_session_arguments
@@ -122,44 +121,6 @@ class KeyStats:
         return n / window_s
 
 
-def service_names(node: Node, timeout: float) -> set[str]:
-    """The names of the ``alive/service/<name>`` tokens present now."""
-    prefix = node.keys.alive_service_all[:-1]
-    return {k[len(prefix) :] for k in node.alive(node.keys.alive_service_all, timeout=timeout) if k.startswith(prefix)}
-
-
-def node_infos(node: Node, names: set[str], timeout: float) -> list[NodeInfo]:
-    """The answers of the services ``names`` on ``<ns>/nodes/<name>``, one query each.
-
-    One query of ``nodes/*`` would be simpler, but a router with the generated ACL forwards a
-    query to a service only where the service may answer every key it covers (zenoh matches by
-    inclusion), and a service answers its own name only. A session that has just opened reaches
-    the hub first and the other peers as gossip brings them, so a name that has not answered is
-    asked again until ``timeout`` is up; one that never does (a service older than this
-    queryable) is left out."""
-    found: dict[str, NodeInfo] = {}
-    deadline = time.monotonic() + timeout
-    while True:
-        left = deadline - time.monotonic()
-        pending = [
-            node.session.get(node.keys.node_info(name), timeout=max(0.1, min(left, 0.5)))
-            for name in sorted(names - set(found))
-        ]
-        for replies in pending:
-            for r in replies:
-                if r.ok is None:
-                    continue
-                try:
-                    info = decode(r.ok.payload.to_bytes(), NodeInfo, key=str(r.ok.key_expr))[1]
-                except ProtocolError as e:
-                    print(f"{PROG}: ignored a bad answer on {r.ok.key_expr}: {e}", file=sys.stderr)
-                    continue
-                found[info.name] = info
-        if names <= set(found) or time.monotonic() >= deadline:
-            return list(found.values())
-        time.sleep(0.05)
-
-
 def survey(node: Node, duration: float) -> list[dict[str, Any]]:
     """Listen to every key for ``duration`` s; one entry per key (see the module docstring)."""
     stats: dict[str, KeyStats] = {}
@@ -189,7 +150,7 @@ def survey(node: Node, duration: float) -> list[dict[str, Any]]:
     time.sleep(duration)
     window = time.monotonic() - began
     snapshot = dict(stats)
-    infos = node_infos(node, service_names(node, 0.5), timeout=0.5)  # after the window: the mesh has formed
+    infos = node.node_infos(node.service_names(0.5), timeout=0.5)  # after the window: the mesh has formed
     out: list[dict[str, Any]] = []
     for key, st in sorted(snapshot.items()):
         schemas = sorted(st.schemas, key=lambda s: -st.schemas[s])
