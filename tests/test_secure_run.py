@@ -310,9 +310,11 @@ def test_a_run_through_the_secure_router_survives_a_rogue_learner(deploy: Deploy
 
 @pytestmark_openssl
 @pytest.mark.expensive
-def test_the_secure_runs_results_equal_the_embedded_defaults(deploy: Deploy, tmp_path: Path) -> None:
-    """Same seed, same trials: through the router and on the embedded default (peers on loopback)."""
-    args = ["--trials", "2", "--n-debris", "3", "--episodes", "200", "--seed", "3"]
+@pytest.mark.parametrize("weights", ["10,10,-10,-10,-0.5", "8,2,-9.6,-9.8,-0.41"], ids=["default", "discarding"])
+def test_the_secure_runs_results_equal_the_embedded_defaults(deploy: Deploy, tmp_path: Path, weights: str) -> None:
+    """Same seed, same trials: through the router and on the embedded default (peers on loopback),
+    for DESIGN's expert and for one that discards its greens (the README's other expert)."""
+    args = ["--trials", "2", "--n-debris", "3", "--episodes", "200", "--seed", "3", f"--expert-weights={weights}"]
     secure = secure_run(deploy, tmp_path / "secure", *args, timeout=900)
     hub = f"tcp/127.0.0.1:{free_port()}"
     r = subprocess.run(
@@ -323,7 +325,16 @@ def test_the_secure_runs_results_equal_the_embedded_defaults(deploy: Deploy, tmp
     assert r.returncode == 0, r.stderr[-3000:]
     embedded = json.loads(r.stdout.strip().splitlines()[-1])
     for t in range(2):
-        assert trial_metrics(secure, t) == trial_metrics(embedded, t), t
+        a, b = trial_metrics(secure, t), trial_metrics(embedded, t)
+        for phase in ("expert", "team"):
+            if a[f"{phase}.ended"] == b[f"{phase}.ended"] == "idle":
+                # A phase that ends idle (this expert stops with greens left) ends when the
+                # orchestrator's pause reaches the sim, not at a tick a stop rule fixes (README,
+                # Determinism): its end, and the skill reports up to it, may differ by a tick or two.
+                ends = a.pop(f"{phase}.ended_at_s"), b.pop(f"{phase}.ended_at_s")
+                assert abs(ends[0] - ends[1]) <= 1.0, (t, phase, ends)
+                a.pop(f"{phase}.skills"), b.pop(f"{phase}.skills")
+        assert a == b, t
 
 
 @pytestmark_openssl
