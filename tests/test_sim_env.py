@@ -151,8 +151,11 @@ def test_alone_sorts_a_debris_and_the_processes_end_when_collected(tmp_path: Any
 
     intruder = Node("intruder", Settings(namespace=env.node.keys.ns, connect=(env.hub,), listen=("tcp/127.0.0.1:0",)))
     try:  # on the env's hub, only the env's session resets the sim
-        rep = intruder.query_one(intruder.keys.reset, m.ResetRequest(seed=0), m.ResetReply, timeout=10.0)
-        assert (rep.ok, rep.detail) == (False, "refused: not the orchestrator")
+        # a session that has just opened reaches the sim once gossip brings its route: ask until it answers
+        deadline, reps = time.monotonic() + 10.0, []
+        while not reps and time.monotonic() < deadline:
+            reps = intruder.query(intruder.keys.reset, m.ResetRequest(seed=0), m.ResetReply, timeout=2.0)
+        assert [(r.ok, r.detail) for r in reps] == [(False, "refused: not the orchestrator")]
     finally:
         intruder.close()
 
