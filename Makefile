@@ -1,28 +1,45 @@
 # Two commands do all set-up on a fresh machine with python3:
-#   make run   - create .venv, install, run the main job on the embedded default
+#   make run   - create .venv, install from the lock, run the main job on the embedded default
 #   make test  - same set-up, then lint, type check and the whole test suite
+# The lock (requirements.lock: every dependency, transitive, pinned with hashes, for CPython 3.11 on
+# linux x86_64) is what these commands install; pyproject.toml keeps the ranges a library user needs.
+#   make lock         - re-resolve the lock from pyproject.toml against today's index (on purpose)
+#   make test-latest  - lint, types and tests in .venv-latest against the newest releases (no lock)
 PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
+LOCK    := requirements.lock
+EXTRAS  := dev bench env tools
+comma   := ,
+empty   :=
+space   := $(empty) $(empty)
 RUN_ARGS ?= --trials 3 --out runs/default
+LATEST  := .venv-latest
+CHECK_PATHS := protocols sim_host robots services
 
-.PHONY: run test lint typecheck unit bench clean
+.PHONY: run test lint typecheck unit bench clean lock test-latest
 
-$(STAMP): pyproject.toml
-	$(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[dev,bench,env]'
+# The stamp is remade only when the lock or pyproject changes, so a second `make test` installs nothing.
+# uv comes first, by pip, with its own hashes from the lock; then uv installs the whole lock (--no-deps:
+# the lock is the whole tree, every file checked against its hash) and the project itself, editable, with
+# the locked setuptools (no build isolation, so nothing unpinned is fetched to build it).
+$(STAMP): $(LOCK) pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	awk '/^uv==/{p=1;print;next} p&&/^ +--hash/{print;next} p&&/^[^ ]/{exit}' $(LOCK) > $(VENV)/uv.lock.txt
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps --require-hashes -r $(VENV)/uv.lock.txt
+	$(BIN)/uv pip install --quiet --python $(BIN)/python --no-deps --require-hashes -r $(LOCK)
+	$(BIN)/uv pip install --quiet --python $(BIN)/python --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
 run: $(STAMP)
 	$(BIN)/apprentice run $(RUN_ARGS)
 
 lint: $(STAMP)
-	$(BIN)/ruff check protocols sim_host robots services tests
+	$(BIN)/ruff check $(CHECK_PATHS) tests
 
 typecheck: $(STAMP)
-	$(BIN)/mypy protocols sim_host robots services
+	$(BIN)/mypy $(CHECK_PATHS)
 
 unit: $(STAMP)
 	$(BIN)/python -m pytest -q
@@ -32,5 +49,22 @@ test: lint typecheck unit
 bench: $(STAMP)
 	$(BIN)/apprentice bench all
 
+lock: $(STAMP)
+	$(BIN)/uv pip compile pyproject.toml $(addprefix --extra ,$(EXTRAS)) \
+	  --generate-hashes --python-version 3.11 --python-platform x86_64-unknown-linux-gnu \
+	  --no-header --quiet --upgrade -o $(LOCK)
+	@echo "$(LOCK) re-resolved; run make test, then commit it"
+
+# Against the newest releases, in a venv of its own, so that drift is seen on purpose.
+test-latest:
+	rm -rf $(LATEST)
+	$(PY) -m venv $(LATEST)
+	$(LATEST)/bin/python -m pip install --quiet --disable-pip-version-check --upgrade pip
+	$(LATEST)/bin/python -m pip install --quiet --disable-pip-version-check --upgrade -e '.[$(subst $(space),$(comma),$(EXTRAS))]'
+	@echo "newest releases used:"; $(LATEST)/bin/python -m pip freeze --exclude-editable | sed 's/^/  /'
+	$(LATEST)/bin/ruff check $(CHECK_PATHS) tests
+	$(LATEST)/bin/mypy $(CHECK_PATHS)
+	$(LATEST)/bin/python -m pytest -q
+
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(LATEST) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

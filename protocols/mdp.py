@@ -73,7 +73,8 @@ def q_values(T: Transition, R: np.ndarray, gamma: float, V: np.ndarray) -> np.nd
     check_arrays(T, R, gamma)
     if gamma == 0.0:
         return R.copy()
-    return R + gamma * expected_next(T, V, R.shape[1])
+    Q: np.ndarray = R + gamma * expected_next(T, V, R.shape[1])
+    return Q
 
 
 def greedy_policy(Q: np.ndarray) -> np.ndarray:
