@@ -261,15 +261,15 @@ OBSERVED: tuple[str, ...] = ("expert",)
 FIXED_ROLES: dict[str, str] = {
     "sim": "the simulator (sim_host): clock, world, robot states; applies commands",
     "sandbox": "a sandbox worker (sim_host.sandbox): sampled episodes in PyBullet",
-    "observer": "the observer (services.observer): infers the expert's MDP states and trajectories",
-    "planner": "the planner (services.planner): IRL, Bayes-adaptive counts, best response",
-    "recorder": "the recorder (services.recorder): every message under the namespace to MCAP",
+    "observer": "the observer (services.nodes.observer): infers the expert's MDP states and trajectories",
+    "planner": "the planner (services.nodes.planner): IRL, Bayes-adaptive counts, best response",
+    "recorder": "the recorder (services.nodes.recorder): every message under the namespace to MCAP",
     "orchestrator": "the run (apprentice run / the launcher's session / an outside env, services.envs.sim_env): "
     "phases, resets, the clock's start and stop, an agent robot's actions",
     "replay": "a replay of a recording (apprentice replay): republishes recorded keys, answers its control",
     "operator": "a person's tools (apprentice topic, node, replay-ctl): subscribe, list, steer a replay; never put",
     "viewer": "the live Foxglove view (apprentice view): subscribes to every key, never puts or queries one",
-    "toy": "toy publishers of tests and benchmarks (services.toy)",
+    "toy": "toy publishers of tests and benchmarks (services.nodes.toy)",
     "bench": "the wire benchmark's workers (services.bench.wire)",
 }
 SERVICE_NAMES: dict[str, tuple[str, ...]] = {

@@ -455,7 +455,7 @@ at least 0), into the other bin it is not (``red_in_green``, ``green_in_red`` at
 action but noop costs effort (``action_penalty`` at most 0). Magnitudes and ratios are left to the
 data. A demonstration cut before the expert finishes never shows it idling, so without the
 penalty's bound the data cannot tell a cost of moving from a reward for it (see
-:mod:`services.planner.irl`); the committee of :mod:`services.planner.posterior` draws its reward
+:mod:`services.nodes.planner.irl`); the committee of :mod:`services.nodes.planner.posterior` draws its reward
 directions inside these signs."""
 
 def debris_mdp(

@@ -18,7 +18,7 @@ sys.path.insert(0, str(ROOT))
 
 from protocols.node import Node  # noqa: E402
 from protocols.session import Settings  # noqa: E402
-from services import procs  # noqa: E402
+from services.run import procs  # noqa: E402
 
 
 def free_port() -> int:

@@ -41,9 +41,9 @@ from protocols.keys import (
 )
 from protocols.node import Node
 from protocols.session import ConfigError, Settings, load_settings
-from services import acl as acl_cli
-from services import procs
-from services.router import with_generated_acl
+from services.nodes.router import with_generated_acl
+from services.run import procs
+from services.tools import acl as acl_cli
 
 NS = "lab"
 ENV = {"PYTHONPATH": str(ROOT)}
@@ -226,9 +226,9 @@ class FakeNode:
 
 def test_what_the_services_declare_is_what_the_table_grants(rules: dict[str, Any]) -> None:
     from robots.controller import subscription_keys as controller_subscriptions
-    from services.observer.__main__ import Observer
-    from services.orchestrator.monitor import PhaseMonitor
-    from services.planner.__main__ import subscription_keys as planner_subscriptions
+    from services.nodes.observer.__main__ import Observer
+    from services.nodes.planner.__main__ import subscription_keys as planner_subscriptions
+    from services.run.orchestrator.monitor import PhaseMonitor
 
     k = Keys(NS)
     uses: list[tuple[str, str, str]] = []
@@ -369,7 +369,7 @@ def secure(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path
     )
     log = d / "router.log"
     with open(log, "wb") as out:
-        argv = procs.python_module("services.router", "--config", str(d / "router.toml"), "--acl-namespace", ns)
+        argv = procs.python_module("services.nodes.router", "--config", str(d / "router.toml"), "--acl-namespace", ns)
         p = procs.spawn(argv, env=ENV, stdout=out, stderr=subprocess.STDOUT)
     try:
         assert wait_for(lambda: "listening on" in log.read_text() or p.poll() is not None, 60), log.read_text()

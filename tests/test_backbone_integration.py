@@ -22,8 +22,8 @@ from mcap.reader import make_reader
 from protocols.codec import decode, decode_header
 from protocols.keys import Keys
 from protocols.messages import Telemetry
-from services import procs
-from services.launcher import load_manifest
+from services.run import procs
+from services.run.launcher import load_manifest
 
 Spawn = Callable[..., subprocess.Popen[bytes]]
 MANIFEST = ROOT / "deploy" / "toys.toml"
@@ -46,7 +46,7 @@ def test_toys_and_recorder_every_message_in_order(tmp_path: Path, namespace: str
     hub = f"tcp/127.0.0.1:{free_port()}"
     la = spawn(
         procs.python_module(
-            "services.launcher", str(MANIFEST), "--log-dir", str(log_dir), "--hub", hub, "--namespace", namespace
+            "services.run.launcher", str(MANIFEST), "--log-dir", str(log_dir), "--hub", hub, "--namespace", namespace
         ),
         env={"PYTHONPATH": str(ROOT)},
         log="launcher.out",

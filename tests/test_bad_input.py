@@ -20,9 +20,9 @@ from protocols.codec import decode, encode
 from protocols.messages import Clock, Telemetry
 from protocols.node import Node
 from protocols.session import Settings
-from services import procs
-from services.recorder.core import Ledger, McapSink
-from services.recorder.reader import McapFileError, scan
+from services.nodes.recorder.core import Ledger, McapSink
+from services.nodes.recorder.reader import McapFileError, scan
+from services.run import procs
 
 Spawn = Callable[..., subprocess.Popen[bytes]]
 
@@ -66,7 +66,9 @@ def test_service_drops_malformed_payloads_and_keeps_serving(spawn: Spawn, hub: S
     with Node("test", hub) as node:
         inbox = node.keys.toy("in")
         echo = spawn(
-            procs.python_module("services.toy", "--name", "echo1", "--echo", inbox), env=child_env(hub), log="echo.log"
+            procs.python_module("services.nodes.toy", "--name", "echo1", "--echo", inbox),
+            env=child_env(hub),
+            log="echo.log",
         )
         assert wait_for(lambda: bool(node.alive(node.keys.alive_service("echo1"), timeout=0.5)), timeout=20)
         got: list[int] = []
@@ -228,7 +230,7 @@ def test_recorder_bad_output_and_key_expression_exit_2(hub: Settings, tmp_path: 
     # the launchable form says the same
     env = {**os.environ, **child_env(hub)}
     r = subprocess.run(
-        procs.python_module("services.recorder", "-o", str(tmp_path / "x.mcap"), "--exclude", "**/x//"),
+        procs.python_module("services.nodes.recorder", "-o", str(tmp_path / "x.mcap"), "--exclude", "**/x//"),
         env=env,
         capture_output=True,
         text=True,
@@ -240,7 +242,7 @@ def test_recorder_bad_output_and_key_expression_exit_2(hub: Settings, tmp_path: 
 def test_toy_bad_rate_exits_2(hub: Settings) -> None:
     env = {**os.environ, **child_env(hub)}
     r = subprocess.run(
-        procs.python_module("services.toy", "--rate", "fast"), env=env, capture_output=True, text=True, timeout=60
+        procs.python_module("services.nodes.toy", "--rate", "fast"), env=env, capture_output=True, text=True, timeout=60
     )
     _one_error_line(r, "--rate")
 

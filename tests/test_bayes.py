@@ -11,9 +11,9 @@ import pytest
 
 from protocols import task
 from services import cli
-from services.planner import bayes as B
-from services.planner import joint, measures
-from services.planner import mdp as M
+from services.nodes.planner import bayes as B
+from services.nodes.planner import joint, measures
+from services.nodes.planner import mdp as M
 
 SPACE = B.InteractionSpace()
 

@@ -9,10 +9,10 @@ import pytest
 import scipy.sparse as sp
 
 from protocols import task
-from services.planner import bayes as B
-from services.planner import best_response as BR
-from services.planner import joint, measures
-from services.planner import mdp as M
+from services.nodes.planner import bayes as B
+from services.nodes.planner import best_response as BR
+from services.nodes.planner import joint, measures
+from services.nodes.planner import mdp as M
 
 
 def test_tiny_joint_mdp_learner_waits_while_the_other_robot_is_at_the_table() -> None:

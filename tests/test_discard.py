@@ -37,7 +37,7 @@ from protocols.node import Node
 from protocols.session import Settings
 from robots.brain import Behaviour, Report
 from robots.controller import build_parser
-from services import procs
+from services.run import procs
 from sim_host import layout as L
 from sim_host.world import RobotSpec, SimWorld, Start
 from tests.conftest import child_env, wait_for

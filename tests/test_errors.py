@@ -48,12 +48,12 @@ def test_every_error_of_the_code_is_below_the_root() -> None:
     [
         ("protocols.errors.ProtocolError", UsageError),
         ("protocols.session.ConfigError", UsageError),
-        ("services.launcher.manifest.ManifestError", UsageError),
-        ("services.recorder.reader.McapFileError", UsageError),
-        ("services.planner.irl.TrajectoryError", UsageError),
+        ("services.run.launcher.manifest.ManifestError", UsageError),
+        ("services.nodes.recorder.reader.McapFileError", UsageError),
+        ("services.nodes.planner.irl.TrajectoryError", UsageError),
         ("protocols.node.QueryFailed", Failure),
-        ("services.orchestrator.experiment.ExperimentError", Failure),
-        ("services.launcher.runtime.LaunchFailed", Failure),
+        ("services.run.orchestrator.experiment.ExperimentError", Failure),
+        ("services.run.launcher.runtime.LaunchFailed", Failure),
     ],
 )
 def test_each_error_has_the_exit_code_of_its_kind(name: str, kind: type[ApprenticeError]) -> None:

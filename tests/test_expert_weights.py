@@ -30,16 +30,17 @@ from protocols.codec import decode, decode_header, encode
 from protocols.keys import Keys
 from protocols.session import Settings
 from robots import controller
-from services import cli, procs
-from services.observer.__main__ import Observer
-from services.observer.watch import Watcher
-from services.orchestrator import experiment, report
-from services.planner import __main__ as planner_main
-from services.planner import export, measures, pipeline
-from services.planner import mdp as M
-from services.recorder import reader
-from services.recorder.core import McapSink
-from services.recorder.service import metadata_arg
+from services import cli
+from services.nodes.observer.__main__ import Observer
+from services.nodes.observer.watch import Watcher
+from services.nodes.planner import __main__ as planner_main
+from services.nodes.planner import export, measures, pipeline
+from services.nodes.planner import mdp as M
+from services.nodes.recorder import reader
+from services.nodes.recorder.core import McapSink
+from services.nodes.recorder.service import metadata_arg
+from services.run import procs
+from services.run.orchestrator import experiment, report
 
 OTHER = (8.0, 12.0, -4.0, -9.0, -0.25)
 """An expert other than DESIGN.md's default (its signs, other magnitudes)."""

@@ -30,7 +30,7 @@ from protocols.messages import ControlRequest, ResetReply, ResetRequest, RobotCm
 from protocols.node import Node
 from protocols.session import Settings
 from services.bench.failures import SANDBOX, SERVICES, Case, run_case
-from services.launcher import Launcher, manifest_from_dict
+from services.run.launcher import Launcher, manifest_from_dict
 
 pytestmark = pytest.mark.integration
 
@@ -204,7 +204,7 @@ def test_restart_on_failure_respawns_a_failed_service_and_not_a_finished_one(tmp
 
 
 def test_restart_policy_is_validated() -> None:
-    from services.launcher import ManifestError
+    from services.run.launcher import ManifestError
 
     with pytest.raises(ManifestError, match=r"services.x.restart: expected one of 'never', 'on-failure', 'always'"):
         manifest_from_dict({"services": {"x": {"command": ["true"], "restart": "sometimes"}}})

@@ -35,9 +35,9 @@ from protocols.messages import (
     TrajectoryStep,
     World,
 )
-from services.foxglove.sdk import json_schema
-from services.recorder.core import Ledger, McapSink
-from services.recorder.reader import recording_parts
+from services.nodes.recorder.core import Ledger, McapSink
+from services.nodes.recorder.reader import recording_parts
+from services.tools.foxglove.sdk import json_schema
 
 ROOT = Path(__file__).resolve().parents[1]
 APPRENTICE = [sys.executable, "-m", "services.cli"]
@@ -306,9 +306,9 @@ def test_the_live_views_lazy_decoding_draws_the_same_scenes(tmp_path: Path, ever
     command never; the scenes must be those of decoding everything."""
     import foxglove
 
-    from services.foxglove.scene import Scene
-    from services.foxglove.sdk import Bridge
-    from services.recorder.reader import iter_merged, recording_files
+    from services.nodes.recorder.reader import iter_merged, recording_files
+    from services.tools.foxglove.scene import Scene
+    from services.tools.foxglove.sdk import Bridge
 
     rec, _ = _recording(tmp_path)
     drawn: dict[bool, list[tuple[int, Scene]]] = {False: [], True: []}

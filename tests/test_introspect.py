@@ -25,9 +25,10 @@ from conftest import ROOT, free_port, wait_for
 from test_launcher import read_pids
 from test_replay_info import synthetic
 
-from services import acl as acl_cli
-from services import cli, procs
-from services.recorder.reader import iter_messages
+from services import cli
+from services.nodes.recorder.reader import iter_messages
+from services.run import procs
+from services.tools import acl as acl_cli
 
 pytestmark = pytest.mark.integration
 Spawn = Callable[..., subprocess.Popen[bytes]]
@@ -36,17 +37,17 @@ MANIFEST = """
 [defaults]
 ready_timeout = 30.0
 
-[services.recorder]
-module = "services.recorder"
+[services.nodes.recorder]
+module = "services.nodes.recorder"
 args = ["-o", "${log_dir}/toys.mcap"]
 
 [services.toyA]
-module = "services.toy"
+module = "services.nodes.toy"
 args = ["--rate", "50", "--count", "0"]
 after = ["recorder"]
 
 [services.toyB]
-module = "services.toy"
+module = "services.nodes.toy"
 args = ["--rate", "20", "--count", "0"]
 after = ["recorder"]
 """
@@ -66,7 +67,7 @@ def launch(spawn: Spawn, tmp_path: Path, namespace: str) -> tuple[str, str, dict
     log_dir = tmp_path / "launch"
     hub = f"tcp/127.0.0.1:{free_port()}"
     argv = procs.python_module(
-        "services.launcher", str(manifest), "--log-dir", str(log_dir), "--hub", hub, "--namespace", namespace
+        "services.run.launcher", str(manifest), "--log-dir", str(log_dir), "--hub", hub, "--namespace", namespace
     )
     spawn(argv, env={"PYTHONPATH": str(ROOT)}, log="launcher.out")
 
@@ -223,8 +224,17 @@ def test_topic_echo_decodes_every_key_of_a_full_run(tmp_path: Path, namespace: s
     for msg in iter_messages(out / "recording.mcap"):
         recorded[msg.key] = recorded.get(msg.key, 0) + 1
     # both robots' commands and skills, the observer's, the planner's and the run's keys: the whole run
-    for below in ("sim/clock", "sim/world", "sim/events", "robots/learner/cmd", "robots/expert/skill",
-                  "observer/expert/mdp_state", "observer/expert/trajectory", "planner/policy", "run/phase"):
+    for below in (
+        "sim/clock",
+        "sim/world",
+        "sim/events",
+        "robots/learner/cmd",
+        "robots/expert/skill",
+        "observer/expert/mdp_state",
+        "observer/expert/trajectory",
+        "planner/policy",
+        "run/phase",
+    ):
         assert f"{namespace}/{below}" in recorded, sorted(recorded)  # fmt: skip
     missing = sorted(set(recorded) - set(echoed))
     assert not missing, f"recorded but never echoed: {missing}"
@@ -252,11 +262,13 @@ def test_the_tools_in_a_secure_deployment_as_the_operator(spawn: Spawn, tmp_path
         '[zenoh.transport.auth.usrpwd]\ndictionary_file = "creds/users.txt"\n'
     )
     env = {"PYTHONPATH": str(ROOT)}
-    argv = procs.python_module("services.router", "--config", str(tmp_path / "router.toml"), "--acl-namespace", ns)
+    argv = procs.python_module(
+        "services.nodes.router", "--config", str(tmp_path / "router.toml"), "--acl-namespace", ns
+    )
     spawn(argv, env=env, log="router.log")
     assert wait_for(lambda: "listening on" in (tmp_path / "router.log").read_text(), 60)
     toy_argv = procs.python_module(
-        "services.toy", "--config", str(creds / "toy.toml"), "--name", "toyA", "--rate", "20", "--count", "0"
+        "services.nodes.toy", "--config", str(creds / "toy.toml"), "--name", "toyA", "--rate", "20", "--count", "0"
     )
     toy = spawn(toy_argv, env=env, log="toy.log")
     recording = tmp_path / "syn.mcap"

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from protocols import task
-from services.planner import irl, measures, solve
-from services.planner import mdp as M
+from services.nodes.planner import irl, measures, solve
+from services.nodes.planner import mdp as M
 
 
 def chain(gamma: float) -> M.MDP:
@@ -316,7 +316,7 @@ def test_bench_irl_json_with_a_tiny_budget(capsys: pytest.CaptureFixture[str]) -
 def test_learn_reward_reads_every_unfinished_trajectory_as_a_prefix() -> None:
     """Cut after 5 sorts, or an episode stopped with debris on the table: a prefix. Ending with
     the table empty (the last debris sorted or still in hand): complete."""
-    from services.planner import pipeline
+    from services.nodes.planner import pipeline
 
     m = M.debris_mdp()
     demo = M.expert_episode(measures.truth(m).policy, np.random.default_rng(2))

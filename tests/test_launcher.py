@@ -21,15 +21,15 @@ import pytest
 from conftest import ROOT, free_port, wait_for
 
 from protocols.session import Settings
-from services import procs
-from services.launcher import (
+from services.run import procs
+from services.run.launcher import (
     Launcher,
     LaunchFailed,
     ManifestError,
     load_manifest,
     manifest_from_dict,
 )
-from services.launcher.runtime import FAILED, READY, STOPPED
+from services.run.launcher.runtime import FAILED, READY, STOPPED
 
 Spawn = Callable[..., subprocess.Popen[bytes]]
 
@@ -37,7 +37,7 @@ Spawn = Callable[..., subprocess.Popen[bytes]]
 DUMMY = r"""
 import argparse, os, signal, sys, threading, time
 from protocols.service import run_service, service_parser
-from services import procs
+from services.run import procs
 
 p = service_parser("dummy", "launcher test service")
 p.add_argument("--journal")
@@ -108,7 +108,7 @@ def launch_cli(
     hub = f"tcp/127.0.0.1:{free_port()}"
     env = {"PYTHONPATH": str(ROOT)}
     argv = procs.python_module(
-        "services.launcher", str(manifest), "--log-dir", str(log_dir), "--hub", hub, "--namespace", ns, *extra
+        "services.run.launcher", str(manifest), "--log-dir", str(log_dir), "--hub", hub, "--namespace", ns, *extra
     )
     return spawn(argv, env=env, log=log)
 
@@ -135,7 +135,7 @@ def test_toys_manifest_is_valid_and_fills_defaults() -> None:
     assert rec.stop_sigint_timeout == 15.0 and toy.stop_sigint_timeout == 5.0  # own value beats [defaults]
     assert toy.after == ("recorder",) and toy.readiness == "token" and toy.required
     argv = toy.argv("python")
-    assert argv[:3] == ["python", "-m", "services.toy"] and argv[-2:] == ["--name", "toyA"]
+    assert argv[:3] == ["python", "-m", "services.nodes.toy"] and argv[-2:] == ["--name", "toyA"]
     assert "${log_dir}" in " ".join(rec.args)
 
 
@@ -215,9 +215,9 @@ def test_remote_host_is_refused_unless_skipped(tmp_path: Path) -> None:
 
 
 def test_cli_bad_manifest_exits_2_with_one_line(tmp_path: Path) -> None:
-    bad = write_manifest(tmp_path / "bad.toml", {"toy": {"module": "services.toy", "respawn_delay": "x"}})
+    bad = write_manifest(tmp_path / "bad.toml", {"toy": {"module": "services.nodes.toy", "respawn_delay": "x"}})
     broken = tmp_path / "broken.toml"
-    broken.write_text("[services.toy\nmodule = 1\n")
+    broken.write_text("[services.nodes.toy\nmodule = 1\n")
     cases = [
         (bad, "services.toy.respawn_delay"),
         (broken, "not valid TOML"),
@@ -386,7 +386,7 @@ def test_slow_console_never_blocks_a_child(tmp_path: Path, namespace: str, dummy
     log_dir = tmp_path / "logs"
     hub = f"tcp/127.0.0.1:{free_port()}"
     argv = procs.python_module(
-        "services.launcher", str(manifest), "--log-dir", str(log_dir), "--hub", hub, "--namespace", namespace
+        "services.run.launcher", str(manifest), "--log-dir", str(log_dir), "--hub", hub, "--namespace", namespace
     )
     p = procs.spawn(argv, env={"PYTHONPATH": str(ROOT)}, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
@@ -410,7 +410,7 @@ def test_hub_already_taken_is_one_line_and_exit_1(tmp_path: Path, hub: Settings)
     manifest = write_manifest(tmp_path / "m.toml", {"t": {"command": ["true"], "readiness": "none"}})
     taken = hub.connect[0]  # the fixture's peer listens there
     r = subprocess.run(
-        procs.python_module("services.launcher", str(manifest), "--hub", taken, "--log-dir", str(tmp_path / "l")),
+        procs.python_module("services.run.launcher", str(manifest), "--hub", taken, "--log-dir", str(tmp_path / "l")),
         capture_output=True,
         text=True,
         timeout=60,
@@ -431,7 +431,7 @@ def test_child_whose_parent_dies_before_prctl_never_runs(tmp_path: Path) -> None
     script = f"""
 import os, sys, time
 sys.path.insert(0, {str(ROOT)!r})
-from services import procs
+from services.run import procs
 parent = os.getpid()
 r, w = os.pipe()
 if os.fork() == 0:  # child
@@ -452,7 +452,7 @@ os._exit(0)  # the parent dies inside the window
     assert not marker.exists()
     # and the same setup, parent alive, lets the child through
     ok = subprocess.run(
-        [sys.executable, "-c", f"import os, sys; sys.path.insert(0, {str(ROOT)!r}); from services import procs; "
+        [sys.executable, "-c", f"import os, sys; sys.path.insert(0, {str(ROOT)!r}); from services.run import procs; "
          f"procs._set_pdeathsig(os.getppid()); print('through')"],
         capture_output=True, text=True, timeout=30,
     )  # fmt: skip

@@ -10,8 +10,8 @@ import pytest
 
 from protocols import task
 from services import cli
-from services.planner import export, measures, solve
-from services.planner import mdp as M
+from services.nodes.planner import export, measures, solve
+from services.nodes.planner import mdp as M
 
 
 def two_state(gamma: float) -> M.MDP:

@@ -31,9 +31,10 @@ from conftest import ROOT, wait_for
 from protocols.codec import decode
 from protocols.keys import Keys
 from protocols.messages import Events, RobotCmd
-from services import acl as acl_cli
-from services import certs, procs
-from services.recorder.reader import iter_messages
+from services.nodes.recorder.reader import iter_messages
+from services.run import procs
+from services.tools import acl as acl_cli
+from services.tools import certs
 
 pytestmark = [
     pytest.mark.integration,

@@ -24,7 +24,7 @@ from protocols.task import (
     State,
     TaskParams,
 )
-from services.observer.infer import ActionInferrer
+from services.nodes.observer.infer import ActionInferrer
 
 P = TaskParams()
 

@@ -27,12 +27,12 @@ from protocols import messages as m
 from protocols import task
 from protocols.keys import Keys
 from services import cli
-from services.jsonout import finite
-from services.observer.watch import IDLE_AFTER
-from services.orchestrator import experiment, report
-from services.orchestrator.monitor import ENDS, PhaseMonitor, PhaseResult, Sort
-from services.planner import measures
-from services.planner.mdp import debris_mdp, demonstration
+from services.nodes.observer.watch import IDLE_AFTER
+from services.nodes.planner import measures
+from services.nodes.planner.mdp import debris_mdp, demonstration
+from services.run.orchestrator import experiment, report
+from services.run.orchestrator.monitor import ENDS, PhaseMonitor, PhaseResult, Sort
+from services.tools.jsonout import finite
 
 STOP = (5.0, 5.0, -5.0, -5.0, -0.5)
 """An expert that stops early: one delivery, then idle with debris left."""

@@ -1,4 +1,4 @@
-"""The committee vote (services.planner.posterior) and the family benchmark."""
+"""The committee vote (services.nodes.planner.posterior) and the family benchmark."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 
 from protocols import task
 from services.bench import irl_family
-from services.planner import irl, measures, pipeline, posterior, solve
-from services.planner import mdp as M
+from services.nodes.planner import irl, measures, pipeline, posterior, solve
+from services.nodes.planner import mdp as M
 
 
 @pytest.fixture(scope="module")

@@ -17,9 +17,9 @@ from protocols.codec import decode, decode_header, encode, json_schema
 from protocols.messages import Clock, Telemetry
 from protocols.node import Node
 from protocols.session import Settings
-from services import procs
-from services.recorder.core import Ledger, McapSink, split_path
-from services.recorder.reader import iter_messages, scan
+from services.nodes.recorder.core import Ledger, McapSink, split_path
+from services.nodes.recorder.reader import iter_messages, scan
+from services.run import procs
 
 Spawn = Callable[..., subprocess.Popen[bytes]]
 
@@ -207,7 +207,7 @@ def start_recorder(
     spawn: Spawn, hub: Settings, node: Node, out: Path, name: str, *extra: str
 ) -> subprocess.Popen[bytes]:
     p = spawn(
-        procs.python_module("services.recorder", "-o", str(out), "--name", name, "--json", *extra),
+        procs.python_module("services.nodes.recorder", "-o", str(out), "--name", name, "--json", *extra),
         env=child_env(hub),
         log=f"{name}.log",
     )
@@ -223,17 +223,21 @@ def test_recorder_process_records_toy_publishers_in_order(spawn: Spawn, hub: Set
         rec = start_recorder(spawn, hub, node, out, "rec1", "--exclude", node.keys.toy("ignored"))
         toys = [
             spawn(
-                procs.python_module("services.toy", "--name", "toyA", "--rate", "200", "--count", "300", "--exit"),
-                env=child_env(hub),
-            ),
-            spawn(
                 procs.python_module(
-                    "services.toy", "--name", "toyB", "--rate", "0", "--count", "3000", "--size", "200", "--exit"
+                    "services.nodes.toy", "--name", "toyA", "--rate", "200", "--count", "300", "--exit"
                 ),
                 env=child_env(hub),
             ),
             spawn(
-                procs.python_module("services.toy", "--name", "ignored", "--rate", "100", "--count", "50", "--exit"),
+                procs.python_module(
+                    "services.nodes.toy", "--name", "toyB", "--rate", "0", "--count", "3000", "--size", "200", "--exit"
+                ),
+                env=child_env(hub),
+            ),
+            spawn(
+                procs.python_module(
+                    "services.nodes.toy", "--name", "ignored", "--rate", "100", "--count", "50", "--exit"
+                ),
                 env=child_env(hub),
             ),
         ]
@@ -298,7 +302,7 @@ def test_recorder_budgets_count_what_they_do_not_write(spawn: Spawn, hub: Settin
 
 def test_key_filter_include_exclude_and_overlap() -> None:
     from protocols.service import UsageError
-    from services.recorder.filters import KeyFilter
+    from services.nodes.recorder.filters import KeyFilter
 
     f = KeyFilter(["ns/robots/**", "ns/robots/*/state", "ns/sim/*"], ["ns/robots/learner/**"])
     assert f("ns/robots/expert/state") and f("ns/sim/clock") and f("ns/robots/expert/cmd")

@@ -21,8 +21,9 @@ from typing import Any
 import pytest
 from conftest import ROOT, free_port, wait_for
 
-from services import acl as acl_cli
-from services import certs, procs
+from services.run import procs
+from services.tools import acl as acl_cli
+from services.tools import certs
 
 pytestmark = pytest.mark.integration
 

@@ -26,7 +26,8 @@ from test_replay_info import synthetic
 
 from protocols.node import Node
 from protocols.session import Settings
-from services import cli, procs
+from services import cli
+from services.run import procs
 
 pytestmark = pytest.mark.integration
 Spawn = Callable[..., subprocess.Popen[bytes]]

@@ -25,10 +25,17 @@ from protocols.keys import Keys
 from protocols.messages import Clock
 from protocols.node import Node
 from protocols.session import Settings
-from services import procs
-from services.mcapinfo import describe
-from services.recorder.core import Ledger, McapSink
-from services.recorder.reader import McapFileError, iter_merged, iter_messages, recording_files, recording_parts, scan
+from services.nodes.recorder.core import Ledger, McapSink
+from services.nodes.recorder.reader import (
+    McapFileError,
+    iter_merged,
+    iter_messages,
+    recording_files,
+    recording_parts,
+    scan,
+)
+from services.run import procs
+from services.tools.mcapinfo import describe
 
 Spawn = Callable[..., subprocess.Popen[bytes]]
 GAP_ABS_S = 0.020
@@ -96,11 +103,11 @@ def test_replay_into_second_recorder_is_byte_equal_and_keeps_timing(
         rec1 = start_recorder(spawn, hub, node, first, "rec1")
         toys = [
             spawn(
-                procs.python_module("services.toy", "--name", "fast", "--rate", "50", "--count", "50", "--exit"),
+                procs.python_module("services.nodes.toy", "--name", "fast", "--rate", "50", "--count", "50", "--exit"),
                 env=child_env(hub),
             ),
             spawn(
-                procs.python_module("services.toy", "--name", "slow", "--rate", "7", "--count", "8", "--exit"),
+                procs.python_module("services.nodes.toy", "--name", "slow", "--rate", "7", "--count", "8", "--exit"),
                 env=child_env(hub),
             ),
         ]
@@ -209,7 +216,8 @@ def test_kill9_recorder_then_info_and_replay_the_truncated_file(spawn: Spawn, hu
     with Node("test", hub) as node:
         rec = start_recorder(spawn, hub, node, out, "rec1")
         toy = spawn(
-            procs.python_module("services.toy", "--name", "steady", "--rate", "200", "--count", "0"), env=child_env(hub)
+            procs.python_module("services.nodes.toy", "--name", "steady", "--rate", "200", "--count", "0"),
+            env=child_env(hub),
         )
         assert wait_for(lambda: out.stat().st_size > 20_000, timeout=30)
         time.sleep(1.0)

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, free_port
 
-from services import procs
+from services.run import procs
 
 pytestmark = pytest.mark.integration
 

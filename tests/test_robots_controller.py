@@ -22,7 +22,7 @@ from protocols.codec import Header
 from protocols.messages import BestResponse, Clock, DebrisInfo, MdpState, RobotCmd, RobotState, Skill, World
 from protocols.node import Node
 from protocols.session import Settings
-from services import procs
+from services.run import procs
 from tests.conftest import child_env, wait_for
 from tests.test_robots_brain import URDF, world_info
 

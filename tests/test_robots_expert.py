@@ -125,11 +125,11 @@ def test_equally_good_gotos_head_for_where_the_robot_will_stop() -> None:
 )
 def test_the_expert_plays_the_policy_the_planner_takes_for_its(weights: tuple[float, ...]) -> None:
     """One model for every room (issue 15): the controller's expert, the planner's reference
-    (services.planner.measures.truth, which the benchmarks, synthetic demonstrations and table 4.2
+    (services.nodes.planner.measures.truth, which the benchmarks, synthetic demonstrations and table 4.2
     sample) are the same policy, tie-break included."""
     from robots.controller import expert_behaviour
-    from services.planner import mdp as planner_mdp
-    from services.planner import measures
+    from services.nodes.planner import mdp as planner_mdp
+    from services.nodes.planner import measures
 
     played = expert_behaviour(task.DEFAULT_PARAMS, task.format_weights(weights)).policy
     params = dataclasses.replace(task.DEFAULT_PARAMS, true_weights=weights)

@@ -14,7 +14,7 @@ from protocols.codec import Header
 from protocols.messages import ControlRequest, Events, ResetReply, ResetRequest, RobotStart, SimStatus, Skill
 from protocols.node import Node
 from protocols.session import Settings
-from services import procs
+from services.run import procs
 from tests.conftest import child_env, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -22,8 +22,8 @@ from protocols.codec import Header
 from protocols.messages import Telemetry
 from protocols.node import Node
 from protocols.session import DEFAULT_HUB, ConfigError, Settings, child_environment, load_settings, zenoh_config_json
-from services import procs
-from services.router import router_settings
+from services.nodes.router import router_settings
+from services.run import procs
 
 Spawn = Callable[..., subprocess.Popen[bytes]]
 ENV = {"PYTHONPATH": str(ROOT)}
@@ -87,7 +87,7 @@ multicast_scouting = false
 
 
 def start_router(spawn: Spawn, tmp_path: Path, config: Path) -> subprocess.Popen[bytes]:
-    p = spawn(procs.python_module("services.router", "--config", str(config)), env=ENV, log="router.log")
+    p = spawn(procs.python_module("services.nodes.router", "--config", str(config)), env=ENV, log="router.log")
     log = tmp_path / "router.log"
     assert wait_for(lambda: "listening on" in log.read_text() or p.poll() is not None, 60), log.read_text()
     assert p.poll() is None, log.read_text()
@@ -147,7 +147,7 @@ def test_launcher_children_reach_a_router_with_the_launchers_credentials(
     start_router(spawn, tmp_path, router_toml(tmp_path, namespace, endpoint, acl=False))
     deploy = client_toml(tmp_path, namespace, endpoint, "alice", "wonderland")
     manifest = tmp_path / "m.toml"
-    manifest.write_text('[services.toyR]\nmodule = "services.toy"\nargs = ["--rate", "10", "--count", "0"]\n')
+    manifest.write_text('[services.toyR]\nmodule = "services.nodes.toy"\nargs = ["--rate", "10", "--count", "0"]\n')
     log_dir = tmp_path / "logs"
     if given == "deploy file":
         session_args = ["--config", str(deploy)]
@@ -157,7 +157,7 @@ def test_launcher_children_reach_a_router_with_the_launchers_credentials(
             "--cfg", 'transport/auth/usrpwd/user:"alice"', "--cfg", 'transport/auth/usrpwd/password:"wonderland"',
         ]  # fmt: skip
     la = spawn(
-        procs.python_module("services.launcher", str(manifest), *session_args, "--log-dir", str(log_dir)),
+        procs.python_module("services.run.launcher", str(manifest), *session_args, "--log-dir", str(log_dir)),
         env=ENV,
         log="launcher.out",
     )
@@ -180,7 +180,7 @@ def test_launcher_children_reach_a_router_with_the_launchers_credentials(
 
 def run_router(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        procs.python_module("services.router", *args),
+        procs.python_module("services.nodes.router", *args),
         capture_output=True,
         text=True,
         timeout=60,

@@ -19,8 +19,8 @@ from protocols.codec import decode, decode_header
 from protocols.keys import Keys
 from protocols.messages import Skill, Trajectory
 from services.bench.sim import command_script
-from services.recorder.core import McapSink
-from services.recorder.reader import iter_messages, metadata
+from services.nodes.recorder.core import McapSink
+from services.nodes.recorder.reader import iter_messages, metadata
 
 pytestmark = pytest.mark.integration
 

@@ -33,10 +33,11 @@ from protocols.errors import ProtocolError
 from protocols.keys import Keys
 from protocols.node import Node
 from protocols.session import load_settings
-from services import acl as acl_cli
-from services import certs, procs
 from services.bench.repro import trial_metrics
-from services.recorder.reader import iter_messages
+from services.nodes.recorder.reader import iter_messages
+from services.run import procs
+from services.tools import acl as acl_cli
+from services.tools import certs
 
 pytestmark = pytest.mark.integration
 
@@ -81,7 +82,7 @@ def deploy(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deploy]:
     (d / "run.toml").write_text(_shipped("run.toml", ns, endpoint, "tls/127.0.0.1:7447"))
     log = d / "router.log"
     with open(log, "wb") as out:
-        argv = procs.python_module("services.router", "--config", str(d / "router.toml"), "--acl-namespace", ns)
+        argv = procs.python_module("services.nodes.router", "--config", str(d / "router.toml"), "--acl-namespace", ns)
         p = procs.spawn(argv, env=ENV, stdout=out, stderr=subprocess.STDOUT)
     try:
         assert wait_for(lambda: "listening on" in log.read_text() or p.poll() is not None, 60), log.read_text()
@@ -340,8 +341,8 @@ def test_the_secure_runs_results_equal_the_embedded_defaults(deploy: Deploy, tmp
 @pytestmark_openssl
 def test_under_a_roles_deploy_a_service_without_a_role_fails_saying_so(deploy: Deploy, tmp_path: Path) -> None:
     """It would get the launcher's deploy, which holds no one's credentials: refused before it starts."""
-    from services.launcher import Launcher, manifest_from_dict
-    from services.launcher.runtime import FAILED
+    from services.run.launcher import Launcher, manifest_from_dict
+    from services.run.launcher.runtime import FAILED
 
     manifest = manifest_from_dict({"services": {
         "ok": {"command": [sys.executable, "-c", "pass"], "readiness": "none", "role": "toy", "required": False},

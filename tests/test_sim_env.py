@@ -23,7 +23,7 @@ from protocols import task
 from protocols.node import Node
 from protocols.session import Settings
 from services.envs.sim_env import ENV_ID, FORK_NOTE, SimDebrisEnv, SimEnvError
-from services.launcher import ManifestError
+from services.run.launcher import ManifestError
 
 A = task.A
 

@@ -1,7 +1,7 @@
 """How a demonstration ended is observed, not guessed: the observer's three end reasons
 (finished, idle, window) on recorded episodes, offline as live, and IRL on each.
 
-Episodes are the designer model's demonstrations (``services.planner.mdp.demonstration``)
+Episodes are the designer model's demonstrations (``services.nodes.planner.mdp.demonstration``)
 played as the simulator would publish them: one ``World`` and one ``RobotState`` per 0.1 s
 tick, each MDP state held for a few ticks while the robot moves, then the robot standing still.
 """
@@ -35,13 +35,13 @@ from protocols.task import (
     Grid,
     State,
 )
-from services.observer.__main__ import build_parser
-from services.observer.__main__ import main as observer_main
-from services.observer.watch import Episode, Watcher, trajectory_message
-from services.planner import mdp as M
-from services.planner import measures, pipeline
-from services.planner.recording import trajectories_from_recording
-from services.recorder.core import Ledger, McapSink
+from services.nodes.observer.__main__ import build_parser
+from services.nodes.observer.__main__ import main as observer_main
+from services.nodes.observer.watch import Episode, Watcher, trajectory_message
+from services.nodes.planner import mdp as M
+from services.nodes.planner import measures, pipeline
+from services.nodes.planner.recording import trajectories_from_recording
+from services.nodes.recorder.core import Ledger, McapSink
 
 GRID = Grid()
 DT = 0.1

@@ -25,7 +25,7 @@ from protocols.codec import decode_header
 from protocols.messages import ControlRequest, NodeInfo, ResetReply, ResetRequest, RobotStart, SimStatus
 from protocols.node import Node
 from protocols.session import Settings
-from services import procs
+from services.run import procs
 from tests.conftest import child_env, free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,7 +76,9 @@ def test_a_foxglove_client_sees_the_top_view_while_the_sim_runs(
             env=env,
             log="controller.log",
         )
-        spawn(procs.python_module("services.foxglove", "--port", str(port), "--rate", "50"), env=env, log="view.log")
+        spawn(
+            procs.python_module("services.tools.foxglove", "--port", str(port), "--rate", "50"), env=env, log="view.log"
+        )
 
         def logs() -> str:
             return "\n".join((tmp_path / n).read_text()[-1500:] for n in ("sim.log", "controller.log", "view.log"))
@@ -210,7 +212,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path: Path, namespace: str) -> Non
 
 
 def test_the_log_follower_sends_lines_appended_after_it_started(tmp_path: Path) -> None:
-    from services.foxglove.view import _LogFollower
+    from services.tools.foxglove.view import _LogFollower
 
     (tmp_path / "sim.log").write_text("12:00:00 sim[1] INFO before the viewer\n")
     got: list[tuple[str, str, str]] = []

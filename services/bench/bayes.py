@@ -1,12 +1,12 @@
 """``apprentice bench bayes``: Bayes-adaptive sampling, thesis table 4.2 style.
 
 Mean (over seeds) L∞ every 100 episodes for random and active sampling and
-for every tying option of the count model (``services.planner.bayes``), with the
+for every tying option of the count model (``services.nodes.planner.bayes``), with the
 abstract sampler (collision with p = 0.95, the thesis's true model), plus the
 abstract sampler's episodes/s. The expert acts by the optimal policy of the
 true reward.
 
-The physics columns come from the same :func:`services.planner.tables.linf_columns`: give it a
+The physics columns come from the same :func:`services.nodes.planner.tables.linf_columns`: give it a
 ``factory(seed) -> Sampler`` (e.g. a sandbox client) and that sampler's true
 collision probabilities per cell (estimated once from a large sample), and it
 returns the same columns as the abstract ones below.
@@ -23,8 +23,8 @@ import numpy as np
 from protocols import task
 from protocols.service import UsageError
 from services.bench.common import emit
-from services.planner import bayes, measures, tables
-from services.planner import mdp as mdp_mod
+from services.nodes.planner import bayes, measures, tables
+from services.nodes.planner import mdp as mdp_mod
 
 THESIS_LINF_MEAN = [0.112499, 0.070754, 0.046153, 0.035436, 0.031640, 0.025816, 0.024438, 0.024876, 0.019078, 0.017786]
 """Thesis table 4.2, column "Mean" (100..1000 episodes, 5 trials)."""
@@ -56,9 +56,9 @@ def physics_figures(
 
     from protocols.node import Node
     from protocols.session import Settings
-    from services import procs
-    from services.planner.physics_truth import cached_truth
-    from services.planner.sandbox_client import PhysicsSampler
+    from services.nodes.planner.physics_truth import cached_truth
+    from services.nodes.planner.sandbox_client import PhysicsSampler
+    from services.run import procs
 
     ns = f"benchbayes{int(time.time())}"
     hub = Node("bench-bayes", Settings(namespace=ns, connect=(), listen=(args.hub,)))

@@ -9,7 +9,7 @@ import sys
 from importlib import metadata
 from typing import Any
 
-from ..jsonout import finite
+from services.tools.jsonout import finite
 
 PACKAGES = ("eclipse-zenoh", "pybullet", "ompl", "mcap", "msgpack", "numpy", "scipy", "irl-maxent")
 

@@ -5,7 +5,7 @@ Both read the same ``apprentice export-mdp`` file (written to a temporary
 directory): the 216-state debris MDP and synthetic 12-debris expert
 demonstrations (one per trial).
 
-* **ours**: :func:`services.planner.irl.maxent_irl` on the state-action MDP,
+* **ours**: :func:`services.nodes.planner.irl.maxent_irl` on the state-action MDP,
   one demonstration per trial; wall time to convergence and policy divergence.
 * **irl-maxent** learns state-only rewards, so it runs on the post-decision MDP:
   states ``x = (s, a)`` (the state and the label of the action just chosen)
@@ -47,10 +47,10 @@ import numpy as np
 
 from protocols import task
 from protocols.service import UsageError
-from services import procs
 from services.bench.common import emit
-from services.planner import export, irl, measures
-from services.planner import mdp as mdp_mod
+from services.nodes.planner import export, irl, measures
+from services.nodes.planner import mdp as mdp_mod
+from services.run import procs
 
 
 def post_decision(m: mdp_mod.MDP, start: int) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray, list[int]]:
@@ -219,7 +219,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=int,
         default=4000,
         metavar="K",
-        help="with --family: reward directions in the committee (services/planner/posterior.py)",
+        help="with --family: reward directions in the committee (services/nodes/planner/posterior.py)",
     )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="with --family: no progress bar")
     p.add_argument("--trials", type=int, default=3, help="synthetic 12-debris demonstrations for ours (default 3)")
@@ -245,7 +245,7 @@ def divergence_of(
 ) -> dict[str, float]:
     if theta is None:
         return {"pct": float("nan"), "visited_pct": float("nan"), "ile": float("nan")}
-    from services.planner import solve
+    from services.nodes.planner import solve
 
     best = solve.optimal_solution(m.T, m.reward(theta), m.gamma)
     d = measures.policy_divergence(tr, best.policy, visited)

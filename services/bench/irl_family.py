@@ -9,15 +9,15 @@ The family (documented here and in the README):
   (under these ranges about two draws in three never find sorting worth the walk); the number
   dropped is reported;
 * its demonstrations: its optimal policy (lowest index among tied actions) played under the
-  designer model from its start state (:func:`services.planner.mdp.demonstration`) until it
+  designer model from its start state (:func:`services.nodes.planner.mdp.demonstration`) until it
   finishes or goes idle, 5 and 20 episodes, whole, and 5 episodes cut after their fifth sort
   (a closed observation window: a prefix).
 
 Methods, each measured on the same demonstrations in the same run:
 
-* **ours** - :func:`services.planner.pipeline.learn_reward`: MaxEnt IRL with the designer's sign
-  prior (:data:`services.planner.mdp.SIGN_PRIOR`), the idle preference, and the committee vote
-  (:mod:`services.planner.posterior`);
+* **ours** - :func:`services.nodes.planner.pipeline.learn_reward`: MaxEnt IRL with the designer's sign
+  prior (:data:`services.nodes.planner.mdp.SIGN_PRIOR`), the idle preference, and the committee vote
+  (:mod:`services.nodes.planner.posterior`);
 * **plain** - the same MaxEnt IRL with none of those: no weight bounds, no idle action, no vote;
 * **bc** - behaviour cloning: the demonstrated action (the most frequent) where a state was seen,
   the most common demonstrated action elsewhere;
@@ -45,8 +45,8 @@ from typing import Any
 import numpy as np
 
 from protocols import task
-from services.planner import mdp as mdp_mod
-from services.planner import measures, pipeline, posterior
+from services.nodes.planner import mdp as mdp_mod
+from services.nodes.planner import measures, pipeline, posterior
 
 LOW = (1.0, 1.0, -10.0, -10.0, -2.0)
 HIGH = (10.0, 10.0, 0.0, 0.0, -0.05)

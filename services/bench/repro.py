@@ -51,12 +51,12 @@ from protocols.errors import ProtocolError
 from protocols.service import UsageError
 from protocols.session import add_arguments as add_zenoh_arguments
 from protocols.session import settings_from_args
+from services.nodes.planner.bayes import TIES
+from services.nodes.planner.pipeline import default_tie
+from services.nodes.recorder.reader import iter_messages
+from services.run import procs
+from services.run.orchestrator.experiment import RunConfig, run_experiment, stack_config
 
-from .. import procs
-from ..orchestrator.experiment import RunConfig, run_experiment, stack_config
-from ..planner.bayes import TIES
-from ..planner.pipeline import default_tie
-from ..recorder.reader import iter_messages
 from .common import emit
 
 WALL_FIELDS = frozenset({"wall_s", "rtf", "best_response_s"})

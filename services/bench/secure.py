@@ -26,11 +26,11 @@ from typing import Any
 
 from protocols.keys import ROBOTS, roles
 from protocols.session import load_settings
+from services.run import procs
+from services.run.orchestrator.experiment import RunConfig, run_experiment
+from services.tools.acl import write_credentials
+from services.tools.certs import make_certs
 
-from .. import procs
-from ..acl import write_credentials
-from ..certs import make_certs
-from ..orchestrator.experiment import RunConfig, run_experiment
 from .repro import trial_metrics
 
 SECURE = Path(__file__).resolve().parents[2] / "deploy" / "secure"
@@ -61,7 +61,7 @@ def secure_router(d: Path, ns: str, timeout: float = 60.0) -> Iterator[Path]:
     run_toml = write_secure_deploy(d, ns, f"tls/127.0.0.1:{_free_port()}")
     log = d / "router.log"
     with open(log, "wb") as out:
-        argv = procs.python_module("services.router", "--config", str(d / "router.toml"), "--acl-namespace", ns)
+        argv = procs.python_module("services.nodes.router", "--config", str(d / "router.toml"), "--acl-namespace", ns)
         p = procs.spawn(argv, stdout=out, stderr=subprocess.STDOUT)
     try:
         deadline = time.monotonic() + timeout

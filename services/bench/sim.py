@@ -51,10 +51,10 @@ from protocols.keys import Keys
 from protocols.messages import RobotCmd
 from protocols.service import UsageError
 from protocols.task import TaskParams
+from services.nodes.planner.pipeline import default_tie
+from services.nodes.recorder.reader import iter_messages
+from services.run.orchestrator.experiment import EXPERT, LEARNER, RunConfig, reset_request, run_experiment
 
-from ..orchestrator.experiment import EXPERT, LEARNER, RunConfig, reset_request, run_experiment
-from ..planner.pipeline import default_tie
-from ..recorder.reader import iter_messages
 from .common import emit
 
 

@@ -38,7 +38,7 @@ from protocols.messages import Clock, ControlRequest, ResetReply, ResetRequest, 
 from protocols.node import Node
 from protocols.service import UsageError
 from protocols.session import Settings
-from services import procs
+from services.run import procs
 
 from .common import emit
 
@@ -199,7 +199,9 @@ def _measure(stack: _Stack, args: argparse.Namespace, seed: int, with_view: bool
     k = stack.node.keys
     viewer, client = None, None
     if with_view:
-        viewer = stack.start("viewer", procs.python_module("services.foxglove", "--port", str(args.port)), nice=10)
+        viewer = stack.start(
+            "viewer", procs.python_module("services.tools.foxglove", "--port", str(args.port)), nice=10
+        )
         stack.wait_alive(k.alive_service("viewer"), "the viewer", 30)
         if args.client:
             client = _Client(args.port, ("/scene", k.robot_state("expert")))
@@ -262,7 +264,9 @@ def _episodes(args: argparse.Namespace) -> list[dict[str, Any]]:
     stack = _Stack(args.hub)
     rows: list[dict[str, Any]] = []
     try:
-        stack.start("recorder", procs.python_module("services.recorder", "-o", str(stack.tmp / "rec.mcap")), nice=10)
+        stack.start(
+            "recorder", procs.python_module("services.nodes.recorder", "-o", str(stack.tmp / "rec.mcap")), nice=10
+        )
         stack.start("sim", procs.python_module("sim_host", "--robots", "expert", "--n-debris", str(args.n_debris)))
         stack.start("expert", procs.python_module("robots.controller", "--robot", "expert", "--role", "expert"))
         stack.wait_alive(stack.node.keys.alive_controller("expert"), "the expert's controller", 90)

@@ -77,9 +77,9 @@ from protocols.messages import Telemetry
 from protocols.node import Node
 from protocols.service import EXIT_OK, UsageError, run_service, service_parser
 from protocols.session import Settings
-from services import procs
 from services.bench.common import emit
-from services.recorder.reader import scan
+from services.nodes.recorder.reader import scan
+from services.run import procs
 
 DEFAULT_RAMP = (10_000, 20_000, 30_000, 40_000, 50_000, 60_000, 80_000, 100_000, 120_000)
 MESSAGE = Telemetry(tick=1, t=0.5, x=1.0, y=2.0, z=0.25, qx=0.0, qy=0.0, qz=0.3826834, qw=0.9238795, label="bench")
@@ -300,13 +300,13 @@ def recorder_step(b: Bench, rate: int, seconds: float, size: int, step: int) -> 
     toy_name = f"ramp{step}"
     key = b.keys.toy(toy_name)
     rec, rec_log = b.spawn(
-        procs.python_module("services.recorder", "-o", str(out), "--name", name, "--json", "--keys", key), name
+        procs.python_module("services.nodes.recorder", "-o", str(out), "--name", name, "--json", "--keys", key), name
     )
     b.wait_ready(name)
     count = int(rate * seconds)
     toy, toy_log = b.spawn(
         procs.python_module(
-            "services.toy", "--name", toy_name, "--rate", str(rate), "--count", str(count),
+            "services.nodes.toy", "--name", toy_name, "--rate", str(rate), "--count", str(count),
             "--size", str(size), "--drop", "--exit", "--settle", "0.5",
         ),
         toy_name,

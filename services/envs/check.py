@@ -239,7 +239,7 @@ def run(args: argparse.Namespace) -> int:
     figures = check(args.seconds, sim=not args.no_sim, sim_steps=args.sim_steps)
     if args.json:
         from services.bench.common import machine
-        from services.jsonout import finite
+        from services.tools.jsonout import finite
 
         out = finite({**figures, "machine": machine(), "versions": _versions()})
         print(json.dumps(out, sort_keys=True, allow_nan=False))

@@ -4,7 +4,7 @@ Observation ``Discrete(216)``: the state index of :func:`protocols.task.state_in
 ``Discrete(8)``: :data:`protocols.task.ACTIONS`. Reward ``weights . features(s, a)``
 (:func:`protocols.task.features`). Transitions are drawn from the designer model
 (:func:`protocols.task.transitions` with :class:`protocols.task.TaskParams`), through the
-planner's arrays (:func:`services.planner.mdp.debris_mdp`), so the environment and the planner
+planner's arrays (:func:`services.nodes.planner.mdp.debris_mdp`), so the environment and the planner
 never disagree on a rule. An episode starts at the robot's start
 (:func:`protocols.task.start_state` of its lane), terminates when the table is empty and the hand
 is empty, and truncates after ``max_steps`` steps.
@@ -58,7 +58,7 @@ class Tables:
 def build_tables(params: task.TaskParams, weights: Sequence[float]) -> Tables:
     """:class:`Tables` of the designer model of ``params`` under ``weights`` (validated by
     :func:`protocols.task.parse_weights`; the caller names the argument)."""
-    from services.planner.mdp import debris_mdp
+    from services.nodes.planner.mdp import debris_mdp
 
     w = tuple(float(x) for x in weights)
     mdp = debris_mdp(params)

@@ -1,7 +1,7 @@
 """The debris task on the real stack as a Gymnasium environment: PyBullet physics, OMPL plans and
 the controllers, over Zenoh, one MDP action per ``step``.
 
-:class:`SimDebrisEnv` launches, through :class:`services.launcher.Launcher` on a loopback hub of
+:class:`SimDebrisEnv` launches, through :class:`services.run.launcher.Launcher` on a loopback hub of
 its own, the services of ``deploy/sim_env.toml`` - those ``apprentice run`` uses: ``sim_host``, the
 expert's controller (its own policy, from ``expert_weights``), the observer of the expert, and the
 learner's controller, here in the ``agent`` role (:mod:`robots.agent`) - and drives them as the
@@ -59,9 +59,9 @@ from protocols.codec import Header
 from protocols.errors import Failure
 from protocols.node import Node, QueryFailed
 from protocols.session import Settings
+from services.run.launcher import Launcher, LaunchError, LaunchFailed, Manifest, manifest_from_dict
+from services.run.orchestrator.topology import read_manifest, run_manifest
 
-from ..launcher import Launcher, LaunchError, LaunchFailed, Manifest, manifest_from_dict
-from ..orchestrator.topology import read_manifest, run_manifest
 from .debris import Index, check_action, state_text
 
 ENV_ID = "apprentice/SimDebris-v0"
@@ -95,7 +95,7 @@ def free_endpoint() -> str:
 def build_manifest(cfg: SimEnvConfig) -> dict[str, Any]:
     """The services of the environment, as a launcher manifest dict: ``cfg.manifest``
     (:data:`DEFAULT_MANIFEST`) filled in as apprentice run fills in its own
-    (:func:`services.orchestrator.topology.run_manifest`): the expert's controller and the observer
+    (:func:`services.run.orchestrator.topology.run_manifest`): the expert's controller and the observer
     only with the expert, the recorder only with ``record``, the lockstep's waits at
     :data:`WAIT_FOREVER_S`."""
     p = task.DEFAULT_PARAMS

@@ -5,17 +5,17 @@ part of the environment playing the optimal policy of its weights (``expert="pol
 agent observes the whole joint state as ``Discrete(23328)`` (:func:`protocols.task.joint_index`)
 and acts with ``Discrete(8)`` (:data:`protocols.task.ACTIONS`).
 
-Dynamics, the model of :mod:`services.planner.joint` and :mod:`services.planner.bayes`:
+Dynamics, the model of :mod:`services.nodes.planner.joint` and :mod:`services.nodes.planner.bayes`:
 
 * outside a collision each robot moves by the single-robot designer model on its own state (its
   part of the joint state plus the shared ``empty``), independently, in its own lane
   (``params.expert_lane``, ``params.learner_lane``); the table is shared: ``empty' = empty'_E or
   empty'_L`` (a pickup that empties the table empties it for both);
 * in S_I (both robots at the pickup row, :func:`protocols.task.is_interaction`) the pair collides
-  with the probability :meth:`services.planner.bayes.AbstractSampler.collision_prob` gives the
+  with the probability :meth:`services.nodes.planner.bayes.AbstractSampler.collision_prob` gives the
   learner's action (``p_collision`` for an interaction action - extend, close, pickup, drop,
   noop - and 0 for a goto; one uniform is drawn at every step in S_I, as that sampler does). A
-  collision changes nothing (:func:`services.planner.joint.collision_successor`) and both robots
+  collision changes nothing (:func:`services.nodes.planner.joint.collision_successor`) and both robots
   get ``collision_penalty`` on top of their reward.
 
 Rewards: each agent its own ``weights . features(s, a)`` on its single-robot state and action
@@ -38,7 +38,7 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from protocols import task
-from services.planner.bayes import AbstractSampler
+from services.nodes.planner.bayes import AbstractSampler
 
 from .debris import build_tables, check_action, state_text
 
@@ -50,8 +50,8 @@ _HANDARM = len(task.HAND) * len(task.ARM)
 
 def expert_policy_of(params: task.TaskParams, weights: Sequence[float]) -> np.ndarray:
     """The expert's optimal single-robot policy ``pi[s]`` under ``weights`` (lowest index among ties)."""
-    from services.planner.mdp import debris_mdp
-    from services.planner.measures import truth
+    from services.nodes.planner.mdp import debris_mdp
+    from services.nodes.planner.measures import truth
 
     policy: np.ndarray = truth(debris_mdp(params), np.asarray(weights, dtype=float)).policy
     return policy.astype(np.int64)

@@ -1,0 +1,1 @@
+"""Long-running processes: each is started with ``python -m services.nodes.NAME`` (by a manifest)."""

@@ -1,5 +1,0 @@
-"""MCAP recorder (``apprentice record``, ``python -m services.recorder``) and the recording reader.
-
-:mod:`.core` writes, :mod:`.reader` reads (truncated files included),
-:mod:`.filters` selects keys, :mod:`.service` is the process.
-"""

@@ -1,0 +1,1 @@
+"""The run: the launcher of manifests and the orchestrator that drives the trials over Zenoh."""

@@ -1,0 +1,398 @@
+"""metrics.json -> report.md and PNG figures, each beside the thesis's figure.
+
+Pure: takes the metrics dict that :mod:`services.run.orchestrator.experiment`
+writes (DESIGN.md's 'Machine-readable outputs') and draws the thesis's
+table 4.1, table 4.2, figure 4.7 and figures 4.4/4.8 from it.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from protocols.task import FEATURES
+
+THESIS: dict[str, Any] = {
+    "policy_divergence_pct": 1.71296,
+    "ile": 1.549747691,
+    "ile_5_debris": 2.25,
+    "linf_episodes": [100, 200, 300, 400, 500, 600, 700, 800, 900, 1000],
+    "linf_mean": [
+        0.112499,
+        0.070754,
+        0.046153,
+        0.035436,
+        0.031640,
+        0.025816,
+        0.024438,
+        0.024876,
+        0.019078,
+        0.017786,
+    ],
+    "team_gt10_pct": 86.0,
+    "disaster_pct": 4.0,
+    "rtf_expert": 0.25,
+    "rtf_team": 0.16,
+    "expert_wall_min": 32.0,
+}
+"""The thesis's published figures (reference/thesis.txt, chapter 4)."""
+
+
+def _mean(xs: list[float]) -> float:
+    vals = [x for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def _vals(xs: list[float]) -> list[float]:
+    return [x for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
+
+
+def _stat(xs: list[float], fn: Any) -> float:
+    vals = _vals(xs)
+    return float(fn(vals)) if vals else float("nan")
+
+
+def _fmt(x: float, digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "—"
+    return f"{x:.{digits}f}"
+
+
+def sort_time_curve(times: list[list[float]], n: int = 12) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and std of the sim time at which the k-th debris was sorted, k = 1..n.
+
+    ``times[trial]`` lists the sim times of that trial's correct sorts in
+    order; trials that did not reach k sorts are left out of k's mean.
+    Returns (k, mean, std), NaN where no trial reached k.
+    """
+    ks = np.arange(1, n + 1)
+    mean = np.full(n, np.nan)
+    std = np.full(n, np.nan)
+    for i in range(n):
+        vals = [t[i] for t in times if len(t) > i]
+        if vals:
+            mean[i] = float(np.mean(vals))
+            std[i] = float(np.std(vals))
+    return ks, mean, std
+
+
+def figure_sort_times(metrics: dict[str, Any], out: Path) -> Path:
+    """Figures 4.4 / 4.8: sim time vs debris sorted, expert alone vs team, error bars."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    n = int(metrics.get("n_debris", 12))
+    for section, label, colour in (
+        ("expert", "expert alone", "tab:blue"),
+        ("team", "expert + learner", "tab:orange"),
+    ):
+        times = metrics.get(section, {}).get("sim_time_at_sort_s", [])
+        if not times:
+            continue
+        k, mean, std = sort_time_curve(times, n)
+        ok = ~np.isnan(mean)
+        ax.errorbar(k[ok], mean[ok], yerr=std[ok], marker="o", capsize=3, label=label, color=colour)
+    ax.set_xlabel("debris sorted")
+    ax.set_ylabel("simulated time (s)")
+    ax.set_title(
+        f"Sim time vs debris sorted (mean ± sd over {metrics.get('trials', '?')} trials)\n"
+        "thesis figs. 4.4 / 4.8: the team is 'statistically' faster"
+    )
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend()
+    else:  # no phase sorted anything (an expert that never delivers): say so instead of an empty legend
+        ax.text(0.5, 0.5, "no debris sorted", transform=ax.transAxes, ha="center", va="center")
+    fig.tight_layout()
+    path = out / "fig_sim_time_vs_sorted.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def figure_team_histogram(metrics: dict[str, Any], out: Path) -> Path:
+    """Figure 4.7: histogram of debris correctly sorted by the team."""
+    n = int(metrics.get("n_debris", 12))
+    sorted_correct = metrics.get("team", {}).get("sorted_correct", [])
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    ax.hist(sorted_correct, bins=[k - 0.5 for k in range(n + 2)], color="tab:orange", edgecolor="black")
+    ax.set_xlabel("debris sorted correctly by the team")
+    ax.set_ylabel("trials")
+    ax.set_xticks(range(0, n + 1))
+    pct = 100.0 * np.mean([c > 10 for c in sorted_correct]) if sorted_correct else float("nan")
+    ax.set_title(
+        f"Team accuracy: > 10 sorted in {_fmt(pct, 0)} % of trials (thesis fig. 4.7: {THESIS['team_gt10_pct']:.0f} %)"
+    )
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    path = out / "fig_team_histogram.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def figure_linf(metrics: dict[str, Any], out: Path) -> Path:
+    """Table 4.2 / figure 4.6: mean L∞ every 100 episodes, ours (random, active) beside the thesis."""
+    ba = metrics.get("bayes_adaptive", {})
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    ax.plot(THESIS["linf_episodes"], THESIS["linf_mean"], "k--o", label="thesis table 4.2")
+    eps = ba.get("episodes", [])
+    if eps and ba.get("linf_mean"):
+        ax.plot(eps, ba["linf_mean"], "-o", label=f"ours, random ({ba.get('sampler', '?')})")
+    if eps and ba.get("linf_active_mean"):
+        ax.plot(eps, ba["linf_active_mean"], "-s", label=f"ours, active ({ba.get('sampler', '?')})")
+    for name, curve in (ba.get("physics", {}) or {}).items():
+        if isinstance(curve, list) and len(curve) == len(eps):
+            ax.plot(eps, curve, ":^", label=f"ours, physics, {name}")
+    ax.set_xlabel("episodes")
+    ax.set_ylabel("mean L∞ over seeds")
+    ax.set_yscale("log")
+    ax.set_title("Bayes-adaptive transitions: max |T_φ − T| (thesis fig. 4.6)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    path = out / "fig_linf.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _weights_line(metrics: dict[str, Any]) -> str:
+    """The expert's reward weights, named by feature (metrics.json of older runs: DESIGN.md's default)."""
+    w = metrics.get("expert_weights")
+    names = metrics.get("features") or list(FEATURES)
+    if not w:
+        return "Expert's reward weights: not recorded (runs before they were an input: DESIGN.md's default)."
+    pairs = ", ".join(f"{n} {float(x):g}" for n, x in zip(names, w, strict=False))
+    return (
+        f"Expert's reward weights: {pairs}. The observer, the planner and the learner never see them; "
+        "the IRL figures below score the planner's result against them."
+    )
+
+
+def _num(x: Any, digits: int = 1) -> str:
+    return _fmt(float(x), digits) if isinstance(x, (int, float)) else "—"
+
+
+def expert_terms_section(metrics: dict[str, Any]) -> list[str]:
+    """'The team by the expert's reward': each trial's return, sim time and sorts alone and in the
+    team, valued by the run's expert weights, and whether the learner made it worse. Empty when
+    metrics.json has no team phase or predates these measures."""
+    exp, team = metrics.get("expert", {}), metrics.get("team", {})
+    if "return" not in exp or "return" not in team:
+        return []
+    cols = {
+        "ret_a": exp.get("return", []),
+        "ret_t": team.get("return", []),
+        "time_a": exp.get("sim_time_s", []),
+        "time_t": team.get("sim_time_s", []),
+        "val_a": exp.get("valued_sorts", []),
+        "val_t": team.get("valued_sorts", []),
+        "pen_a": exp.get("penalised_sorts", []),
+        "pen_t": team.get("penalised_sorts", []),
+        "pen_l": team.get("penalised_by_learner", []),
+        "floor_l": team.get("floor_by_learner", []),
+    }
+    ended_a, ended_t = exp.get("ended", []), team.get("ended", [])
+    n = min(len(v) for v in cols.values())
+    lines = [
+        "## The team by the expert's reward",
+        "",
+        "Every sort and floor drop is valued by the expert's own weights (a floor drop is worth 0) and "
+        "attributed to the robot that released it; the return is Σ sort values + action_penalty × the "
+        "expert's non-noop actions (undiscounted; the learner's actions cost the expert nothing).",
+        "",
+        "| trial | return alone | return in team | sim time alone (s) | sim time team (s) | valued sorts "
+        "alone / team | penalised sorts alone / team | penalised by the learner | floor drops by the learner "
+        "| ended alone / team |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for i in range(n):
+        c = {k: v[i] for k, v in cols.items()}
+        ea = ended_a[i] if i < len(ended_a) else "—"
+        et = ended_t[i] if i < len(ended_t) else "—"
+        lines.append(
+            f"| {i} | {_num(c['ret_a'])} | {_num(c['ret_t'])} | {_num(c['time_a'])} | {_num(c['time_t'])} | "
+            f"{c['val_a']} / {c['val_t']} | {c['pen_a']} / {c['pen_t']} | {c['pen_l']} | {c['floor_l']} | "
+            f"{ea} / {et} |"
+        )
+    m = {k: _mean(v[:n]) for k, v in cols.items()}
+    lines.append(
+        f"| mean | {_fmt(m['ret_a'], 1)} | {_fmt(m['ret_t'], 1)} | {_fmt(m['time_a'], 1)} | "
+        f"{_fmt(m['time_t'], 1)} | {_fmt(m['val_a'], 2)} / {_fmt(m['val_t'], 2)} | {_fmt(m['pen_a'], 2)} / "
+        f"{_fmt(m['pen_t'], 2)} | {_fmt(m['pen_l'], 2)} | {_fmt(m['floor_l'], 2)} | |"
+    )
+    worse = [
+        i
+        for i in range(n)
+        if (_is_num(cols["ret_t"][i]) and _is_num(cols["ret_a"][i]) and cols["ret_t"][i] < cols["ret_a"][i])
+        or (_is_num(cols["pen_l"][i]) and cols["pen_l"][i] > 0)
+    ]
+    if not n:
+        verdict = "No trial to judge."
+    elif worse:
+        verdict = (
+            f"**The learner made the outcome worse by the expert's reward in {len(worse)} of {n} trial(s)** "
+            f"(trials {', '.join(map(str, worse))}: a lower return in the team than alone, or a sort the "
+            "expert penalises made by the learner)."
+        )
+    else:
+        verdict = (
+            f"The learner did not make the outcome worse by the expert's reward in any of {n} trial(s): "
+            "the team's return is at least the expert's alone, and the learner made no sort the expert penalises."
+        )
+    floors = sum(int(x) for x in cols["floor_l"][:n] if _is_num(x))
+    if floors:
+        verdict += (
+            f" The learner dropped {floors} debris on the floor: worth nothing to the expert's reward either way, "
+            "but no longer there to sort."
+        )
+    return [*lines, "", verdict, ""]
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not (isinstance(x, float) and math.isnan(x))
+
+
+def render(metrics: dict[str, Any], out: Path) -> Path:
+    """Write report.md and the figures into ``out``; returns the report's path."""
+    out.mkdir(parents=True, exist_ok=True)
+    figs = [figure_sort_times(metrics, out), figure_team_histogram(metrics, out), figure_linf(metrics, out)]
+    irl = metrics.get("irl", {})
+    exp = metrics.get("expert", {})
+    team = metrics.get("team", {})
+    ba = metrics.get("bayes_adaptive", {})
+    trials = int(metrics.get("trials", 0))
+    n = int(metrics.get("n_debris", 12))
+    team_sorted = team.get("sorted_correct", [])
+    gt10 = 100.0 * np.mean([c > 10 for c in team_sorted]) if team_sorted else float("nan")
+    ge11 = 100.0 * np.mean([c >= 11 for c in team_sorted]) if team_sorted else float("nan")
+    disasters = int(team.get("disasters", 0))
+    dis_pct = 100.0 * disasters / len(team_sorted) if team_sorted else float("nan")
+    exp_sorted = exp.get("sorted_correct", [])
+    # the time to sort all means something only where the expert alone sorted all (an expert that
+    # discards a colour or stops early does not: those trials are judged by its reward, below)
+    exp_times = [t for t, c in zip(exp.get("sim_time_s", []), exp_sorted, strict=False) if c >= n]
+    complete = [
+        (t, e)
+        for t, e, c, ce in zip(
+            team.get("sim_time_s", []), exp.get("sim_time_s", []), team_sorted, exp_sorted, strict=False
+        )
+        if c >= n and ce >= n
+    ]
+    exp_t = _mean(exp_times)
+    team_t = _mean([t for t, _ in complete])
+    worst_ratio = max((t / e for t, e in complete if e), default=float("nan"))
+
+    def irl_mean(name: str, digits: int = 2) -> str:
+        return _fmt(_mean(irl.get(name, [])), digits)
+
+    lines = [
+        "# apprentice: run report",
+        "",
+        f"{trials} trial(s), seed {metrics.get('seed')}, {n} debris, sampler `{ba.get('sampler', '?')}`, "
+        f"wall {metrics.get('wall_s', float('nan')):.1f} s.",
+        "",
+        _weights_line(metrics),
+        "",
+        "## Table 4.1: IRL",
+        "",
+        "| measure | thesis | ours (mean) |",
+        "|---|---|---|",
+        f"| policy divergence, 12 debris (%) | {THESIS['policy_divergence_pct']:.2f} | "
+        f"{_fmt(_mean(irl.get('policy_divergence_pct', [])), 2)} |",
+        f"| policy divergence, visited states (%) | — | {irl_mean('policy_divergence_visited_pct')} |",
+        f"| strict argmax divergence (%) | — | {_fmt(_mean(irl.get('strict_divergence_pct', [])), 2)} |",
+        f"| ILE, 12 debris | {THESIS['ile']:.2f} | {_fmt(_mean(irl.get('ile', [])), 2)} |",
+        f"| policy divergence, first 5 debris (%) | — | {irl_mean('policy_divergence_5_debris_pct')} "
+        f"(median {_fmt(_stat(irl.get('policy_divergence_5_debris_pct', []), np.median), 2)}) |",
+        f"| ILE, first 5 debris | ~{THESIS['ile_5_debris']:.2f} | {_fmt(_mean(irl.get('ile_5_debris', [])), 2)} |",
+        f"| IRL wall time per trial (s) | — | {_fmt(_mean(irl.get('wall_s', [])), 3)} "
+        f"(max {_fmt(_stat(irl.get('wall_s', []), max), 3)}) |",
+        f"| observer's inferred actions = expert's skill log (%) | — | "
+        f"{_fmt(_mean(metrics.get('observer_match_pct', [])), 2)} "
+        f"(worst trial {_fmt(_stat(metrics.get('observer_match_pct', []), min), 2)}) |",
+        "",
+        "Divergence counts a state when the learned greedy action is not among the expert's optimal actions "
+        "(ties within tolerance), over all 216 states; the strict figure compares plain argmaxes.",
+        "",
+        "## Table 4.2: Bayes-adaptive transitions, mean L∞ over seeds",
+        "",
+        "| episodes | thesis | ours, random | ours, active |",
+        "|---|---|---|---|",
+    ]
+    eps = ba.get("episodes", [])
+    ours_r = ba.get("linf_mean", [])
+    ours_a = ba.get("linf_active_mean", [])
+    for i, e in enumerate(THESIS["linf_episodes"]):
+        j = eps.index(e) if e in eps else -1
+        r = ours_r[j] if 0 <= j < len(ours_r) else float("nan")
+        a = ours_a[j] if 0 <= j < len(ours_a) else float("nan")
+        lines.append(f"| {e} | {THESIS['linf_mean'][i]:.4f} | {_fmt(r, 4)} | {_fmt(a, 4)} |")
+    if ba.get("note"):
+        lines += ["", str(ba["note"])]
+    lines += [
+        "",
+        f"![L∞]({figs[2].name})",
+        "",
+        "## Figure 4.7: debris sorted by the team",
+        "",
+        "| measure | thesis | ours |",
+        "|---|---|---|",
+        f"| trials with > 10 of {n} sorted correctly (%) | {THESIS['team_gt10_pct']:.0f} | {_fmt(gt10, 0)} |",
+        f"| trials with ≥ 11 of {n} sorted correctly (%) | — | {_fmt(ge11, 0)} |",
+        f"| disastrous runs (%) | {THESIS['disaster_pct']:.0f} | {_fmt(dis_pct, 0)} |",
+        f"| robot-robot collisions per trial (mean) | — | {_fmt(_mean(team.get('collisions', [])), 2)} |",
+        "",
+        f"![team histogram]({figs[1].name})",
+        "",
+        "## Figures 4.4 / 4.8: sim time vs debris sorted",
+        "",
+        "| measure | thesis | ours |",
+        "|---|---|---|",
+        f"| expert alone, sim time to sort all (s, mean ± sd over trials it sorted all) | — | {_fmt(exp_t, 1)} ± "
+        f"{_fmt(_stat(exp_times, np.std), 1)} |",
+        f"| team, sim time to sort all (s, mean ± sd over runs both sorted all) | 'statistically less' | "
+        f"{_fmt(team_t, 1)} ± "
+        f"{_fmt(_stat([t for t, _ in complete], np.std), 1)} |",
+        f"| team / expert sim time (mean; worst trial) | < 1 | "
+        f"{_fmt(team_t / exp_t if exp_t and exp_t == exp_t else float('nan'), 2)}; {_fmt(worst_ratio, 2)} |",
+        f"| expert sorted correctly (mean of {n}) | {n} | {_fmt(_mean(exp.get('sorted_correct', [])), 2)} |",
+        f"| RTF, expert phase | {THESIS['rtf_expert']} | {_fmt(_mean(exp.get('rtf', [])), 1)} |",
+        f"| RTF, team phase | {THESIS['rtf_team']} | {_fmt(_mean(team.get('rtf', [])), 1)} |",
+        "",
+        f"![sim time vs sorted]({figs[0].name})",
+        "",
+        *expert_terms_section(metrics),
+    ]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.run.orchestrator.report RUN_DIR``: render report.md and figures again from metrics.json."""
+    import argparse
+    import json
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m services.run.orchestrator.report", description=main.__doc__)
+    ap.add_argument("run_dir", type=Path, help="an 'apprentice run' output directory (holds metrics.json)")
+    args = ap.parse_args(argv)
+    path = args.run_dir / "metrics.json"
+    try:
+        metrics = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        print(f"{ap.prog}: error: {path}: {e}", file=sys.stderr)
+        return 2
+    print(render(metrics, args.run_dir))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

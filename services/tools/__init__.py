@@ -1,0 +1,1 @@
+"""One-shot commands behind ``apprentice COMMAND``: they run, print and exit."""
