@@ -18,7 +18,7 @@ from typing import Any
 from protocols.session import read_toml, toml_document
 from services.run.launcher import ManifestError
 
-DEFAULT_MANIFEST = Path(__file__).resolve().parents[2] / "deploy" / "run.toml"
+DEFAULT_MANIFEST = Path(__file__).resolve().parents[3] / "deploy" / "run.toml"
 """``deploy/run.toml`` of the source tree."""
 
 CONDITIONS = ("record", "observer", "team", "physics", "view")
