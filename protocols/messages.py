@@ -50,6 +50,7 @@ if TYPE_CHECKING:
     PlannerCommand: TypeAlias = str
     Phase: TypeAlias = str
     PhaseStatus: TypeAlias = str
+    StopRule: TypeAlias = str
 else:
     Colour = Literal["red", "green"]
     Action = Literal["goto_pickup", "goto_red", "goto_green", "extend", "close", "pickup", "drop", "noop"]
@@ -75,6 +76,7 @@ else:
     PlannerCommand = Literal["irl", "sample", "best_response", "status"]
     Phase = Literal["expert", "irl", "sampling", "best_response", "team", "metrics", "trial", "run"]
     PhaseStatus = Literal["started", "done", "failed"]
+    StopRule = Literal["", "until", "settle", "lock", "idle"]
 
     for _choice, _words in ((Colour, task.COLOURS), (Action, task.ACTIONS), (TrajectoryEnd, task.TRAJECTORY_ENDS)):
         if typing.get_args(_choice) != _words:  # the wire's choices are the task's vocabulary
@@ -285,6 +287,10 @@ class ControlRequest(Message):
     settle: Annotated[
         Real, Meta(description="start: pause so long (sim s) after all debris are accounted for, or at a lock (<0: no)")
     ] = -1.0
+    idle_end: Annotated[
+        NonNeg,
+        Meta(description="start: pause when no robot has moved and no debris has changed for so long (sim s; 0: no)"),
+    ] = 0.0
 
 
 @message("apprentice.SimStatus", 1)
@@ -304,6 +310,20 @@ class SimStatus(Message):
     settle: Annotated[
         Real, Meta(description="the start's stop rule: settle time after the last debris (<0: none)")
     ] = -1.0
+    idle_end: Annotated[
+        NonNeg, Meta(description="the start's stop rule: pause after so long without motion (sim s; 0: none)")
+    ] = 0.0
+    stopped_by: Annotated[
+        StopRule, Meta(description="the stop rule the clock paused at ('': none; a pause request, or running)")
+    ] = ""
+    profile: Annotated[
+        dict[Detail, NonNeg],
+        Meta(
+            max_length=64,
+            description="this episode's wall ms per tick by part (publish, wait, apply, physics), per participant "
+            "(wait:<who>, Clock put to its answer) and ticks (sim_host/profile.py)",
+        ),
+    ] = msgspec.field(default_factory=dict)
     controller_timeouts: Count = 0
     outage: Annotated[tuple[RobotName, ...], Meta(max_length=64, description="controllers now held still")] = ()
     late_cmds: Count = 0

@@ -92,6 +92,8 @@ from protocols.messages import (
 from protocols.node import Node
 
 from . import layout as L
+from .idle import IdleRule
+from .profile import TickProfile
 from .urdfgen import robot_urdf
 from .world import SimWorld, Start, WorldError
 
@@ -198,6 +200,13 @@ class SimHost:
         self._locked = False
         """This episode's sorted + floor events, the sim time of the last, and whether a lock was reported."""
         self._held_tick: tuple[int, int] | None = None
+        self._idle = IdleRule()
+        """The idle_end stop rule (sim_host/idle.py): its setting and when the world last moved."""
+        self._stopped_by = ""
+        """The stop rule the clock last paused at (SimStatus.stopped_by); cleared at a start or reset."""
+        self.profile = TickProfile()
+        """This episode's wall time per tick by part (sim_host/profile.py)."""
+        self._t_clock = 0.0
         """(episode, tick) published and answered but not stepped: a stop rule paused there."""
         self._clock_token = False
         self._owner: dict[str, str] = {}
@@ -271,6 +280,7 @@ class SimHost:
                     log.info("%s is back (answered tick %d late)", who, tick)
                 return
             self._answered[who] = answer
+            self.profile.answer(who, time.perf_counter() - self._t_clock)
             if self._expected and self._expected.issubset(self._answered):
                 self._all_in.set()
 
@@ -413,6 +423,7 @@ class SimHost:
         if cmd == "start":
             with self._lock:
                 self._until, self._settle = req.until, req.settle
+                self._idle.idle_end, self._stopped_by = req.idle_end, ""
             self._start_running()
         elif cmd == "pause":
             self.running = False
@@ -445,6 +456,9 @@ class SimHost:
             live_observers=observers,
             until=self._until,
             settle=self._settle,
+            idle_end=self._idle.idle_end,
+            stopped_by=self._stopped_by,
+            profile=self.profile.ms(),
             controller_timeouts=self.timeouts,
             outage=outage,
             late_cmds=self.late_cmds,
@@ -536,6 +550,9 @@ class SimHost:
             self._last_cmd = {}
             self._last_answer_wall = {}
             self._until, self._settle = 0.0, -1.0
+            self._idle.idle_end, self._stopped_by = 0.0, ""
+        self._idle.reset()
+        self.profile.reset()
         self._accounted, self._last_accounted, self._locked = 0, 0.0, False
         self._held_tick = None
         self._events = [Event(kind="reset", detail=f"seed {req.seed}")]
@@ -580,6 +597,7 @@ class SimHost:
                     self._locked = True
             self.pub_events.put(Events(tick=tick, sim_time=w.sim_time, events=tuple(self._events), episode=ep))
             self._events = []
+        self._t_clock = time.perf_counter()  # (just before the put: an answer cannot come before it)
         self.pub_clock.put(
             Clock(
                 tick=tick,
@@ -594,18 +612,24 @@ class SimHost:
     def _stop_rule(self) -> str:
         """Which stop rule of the last start holds at this tick ('' for none; module docstring)."""
         w = self.world
+        self._idle.observe(w)  # once per tick (a held tick's second look sees the same world)
         if self._until > 0 and w.sim_time >= self._until:
+            self._stopped_by = "until"
             return f"sim time {w.sim_time:g} s reached {self._until:g} s"
-        if self._settle < 0:
-            return ""
-        if self._locked:
+        if self._settle >= 0 and self._locked:
+            self._stopped_by = "lock"
             return "a hard lock"
         if (
-            self._accounted >= len(w.debris)
+            self._settle >= 0
+            and self._accounted >= len(w.debris)
             and w.sim_time >= self._last_accounted + self._settle
             and not any(d.where in ("table", "held") for d in w.debris)
         ):
+            self._stopped_by = "settle"
             return f"every debris accounted for, {self._settle:g} s after the last"
+        if self._idle.holds(w.sim_time):
+            self._stopped_by = "idle"
+            return f"nothing moved for {self._idle.idle_end:g} s (since sim time {self._idle.last_change:g} s)"
         return ""
 
     def _one_tick(self, stop: threading.Event) -> None:
@@ -630,6 +654,7 @@ class SimHost:
             if why:
                 self._held_tick = (self.episode, self.tick)
                 self._until, self._settle = 0.0, -1.0  # spent: a new start runs on without them
+                self._idle.idle_end = 0.0
                 self.running = False
                 log.info("paused at tick %d (sim time %g s): %s", self.tick, w.sim_time, why)
                 return
@@ -649,6 +674,7 @@ class SimHost:
         ph["wait"] += t_wait - t_pub
         ph["apply"] += t_apply - t_wait
         ph["step"] += t_step - t_apply
+        self.profile.tick(t_pub - t_start, t_wait - t_pub, t_apply - t_wait, t_step - t_apply)
         self.ticks_run += 1
         if realtime:
             self._pace(stop)
