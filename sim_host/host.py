@@ -495,6 +495,7 @@ class SimHost:
                 continue
             self._one_tick(stop)
         self._serve_pending(shutting_down=True)
+        self._log_profile()
         self.running = False
         self._clock_liveliness()
         st = self.status()
@@ -504,6 +505,16 @@ class SimHost:
             self.rtf,
             {k: round(v, 4) for k, v in st.ms_per_tick.items()},
         )
+
+    def _active(self) -> list[str]:
+        return [n for n in self.names if self.world.robots[n].active]
+
+    def _log_profile(self, episode: int | None = None, active: list[str] | None = None) -> None:
+        """Log the ending episode's time per tick by part (sim_host/profile.py), and start anew."""
+        if self.profile.ticks:
+            ep = self.episode if episode is None else episode
+            log.info("%s", self.profile.log_line(ep, self._active() if active is None else active))
+        self.profile.reset()
 
     def _clock_liveliness(self) -> None:
         """Declare ``alive/clock`` while running, undeclare it while paused."""
@@ -538,6 +549,7 @@ class SimHost:
 
     def _do_reset(self, req: ResetRequest) -> ResetReply:
         starts = [Start(s.name, s.lane, s.row, s.active) for s in req.robots]
+        ending = (self.episode, self._active())
         try:
             self.world.reset(req.seed, req.n_debris, starts)
         except WorldError as e:
@@ -552,7 +564,7 @@ class SimHost:
             self._until, self._settle = 0.0, -1.0
             self._idle.idle_end, self._stopped_by = 0.0, ""
         self._idle.reset()
-        self.profile.reset()
+        self._log_profile(*ending)
         self._accounted, self._last_accounted, self._locked = 0, 0.0, False
         self._held_tick = None
         self._events = [Event(kind="reset", detail=f"seed {req.seed}")]
@@ -681,7 +693,6 @@ class SimHost:
         self._run_wall += time.perf_counter() - t_start
         self._run_sim += w.control_dt
         self.rtf = self._run_sim / self._run_wall if self._run_wall > 0 else 0.0
-
 
     def _wait_answers(self, stop: threading.Event, t_start: float) -> None:
         """Until every expected participant answered the tick, or its time is up: the tick timeout

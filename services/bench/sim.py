@@ -27,6 +27,14 @@ In one run:
   the embedded default and the same seed through the shipped secure router (mutual TLS,
   per-role credentials, the generated ACL), interleaved: ``secure_rtf_ratio`` (target >= 0.7)
   and ``secure_results_equal`` (services/bench/secure.py);
+* **bare physics of the team phase**: likewise the commands of both robots in the team phases of
+  those whole trials, replayed with the learner active: ``team_bare_physics_rtf``,
+  ``team_rtf_ratio_vs_bare_physics`` (team RTF / that) and ``team_replay_reproduces_stack``;
+* **profile** (``--profile``, services/bench/profile.py): a tick's wall time by part from the
+  sim's own counters - ``tick_ms_physics``, ``tick_ms_wait`` (and per participant),
+  ``tick_ms_publish``, ``tick_ms_apply``, ``physics_share_of_tick`` - for the expert alone and,
+  prefixed ``team_``, for the team phase; and every service's CPU ms per tick, the recorder's
+  share among them;
 * **determinism**: a second stack, launched anew, repeats the first two seeds; the
   debris order, the sorted count and the sim times of the sorts must be equal.
 
@@ -55,6 +63,7 @@ from services.nodes.planner.pipeline import default_tie
 from services.nodes.recorder.reader import iter_messages
 from services.run.orchestrator.experiment import EXPERT, LEARNER, RunConfig, reset_request, run_experiment
 
+from . import profile as prof
 from .common import emit
 
 
@@ -72,6 +81,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--team-trials", type=int, default=3, help="whole trials run for the team phase's RTF (default 3; 0: none)"
+    )
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="add a tick's time by part (physics, the wait for each participant, publishing) for both phases, "
+        "and every service's CPU per tick (the recorder's share)",
     )
     p.add_argument(
         "--secure-trials",
@@ -97,26 +112,34 @@ def bare_rtf(args: argparse.Namespace) -> dict[str, Any]:
     return _bare(args, "--seconds", repr(args.bare_seconds), "--active", "expert")
 
 
-def command_script(recording: Path, namespace: str, n_debris: int, seeds: list[int], script: Path) -> int:
+def command_script(
+    recording: Path, namespace: str, n_debris: int, seeds: list[int], script: Path, *, team: bool = False
+) -> int:
     """Write the first episodes' commands from ``recording`` as a sim_host.bare command script.
 
-    An episode's commands start at the expert's answer to tick 0. Returns the
-    number of episodes written.
+    An episode's commands start at the expert's answer to tick 0. With ``team``, the recording is
+    of whole trials (an expert phase, then a team phase, per seed) and only the team phases are
+    written, with the learner active. Returns the number of episodes written.
     """
     keys = Keys(namespace)
     cmd_keys = {keys.robot_cmd(EXPERT): EXPERT, keys.robot_cmd(LEARNER): LEARNER}
     episodes: list[tuple[bytes, list[bytes]]] = []
+    seen = 0
+    keep = False
     for msg in iter_messages(recording):
         robot = cmd_keys.get(msg.key)
         if robot is None:
             continue
         _, cmd = decode(msg.data, RobotCmd, key=msg.key)
         if robot == EXPERT and cmd.tick == 0:
-            if len(episodes) == len(seeds):
+            trial, keep = (seen // 2, seen % 2 == 1) if team else (seen, True)
+            seen += 1
+            if trial == len(seeds):
                 break
-            req = reset_request(TaskParams(), seeds[len(episodes)], n_debris, learner_active=False)
-            episodes.append((encode(req), []))
-        if episodes:
+            if keep:
+                req = reset_request(TaskParams(), seeds[trial], n_debris, learner_active=team)
+                episodes.append((encode(req), []))
+        if episodes and keep:
             episodes[-1][1].append(msg.data)
     with open(script, "wb") as f:  # the format sim_host.bare --replay reads: length-prefixed payloads
         for reset, cmds in episodes:
@@ -141,7 +164,8 @@ def stack_config(args: argparse.Namespace, out: Path, seed: int, trials: int) ->
 
 
 def team_rtf(args: argparse.Namespace, out: Path) -> dict[str, Any]:
-    """The team phase's speed: ``--team-trials`` whole trials (module docstring)."""
+    """The team phase's speed: ``--team-trials`` whole trials, and the bare physics of their
+    team phases' commands (module docstring)."""
     cfg = replace(
         stack_config(args, out, args.seed, args.team_trials),
         phase="all",
@@ -149,15 +173,44 @@ def team_rtf(args: argparse.Namespace, out: Path) -> dict[str, Any]:
         tie=default_tie("abstract"),  # as apprentice run does
         table42_seeds=1,
     )
-    m = run_experiment(cfg)
+    with prof.CpuSampler(cfg.out / cfg.logs) as cpu:
+        m = run_experiment(cfg)
     team, exp = m["team"], m["expert"]
-    return {
-        "team_rtf": sum(team["sim_time_s"]) / max(sum(team["wall_s"]), 1e-9),
+    rtf = sum(team["sim_time_s"]) / max(sum(team["wall_s"]), 1e-9)
+    seeds = [args.seed + i for i in range(args.team_trials)]
+    script = out / "team_commands.bin"
+    command_script(cfg.out / cfg.recording, cfg.settings.namespace, cfg.n_debris, seeds, script, team=True)
+    rep = _bare(args, "--replay", str(script))
+    same = _reproduces(rep["episodes"], team)
+    figures: dict[str, Any] = {
+        "team_rtf": rtf,
         "team_rtf_min": min(team["rtf"]),
         "team_trials": args.team_trials,
         "team_sorted_correct_mean": sum(team["sorted_correct"]) / len(team["sorted_correct"]),
         "expert_rtf_with_observer": sum(exp["sim_time_s"]) / max(sum(exp["wall_s"]), 1e-9),
+        "team_bare_physics_rtf": rep["replay_physics_rtf"],
+        "team_rtf_ratio_vs_bare_physics": rtf / rep["replay_physics_rtf"],
+        "team_replay_reproduces_stack": len(same) == args.team_trials and all(same),
     }
+    if args.profile:
+        sim_log = cfg.out / cfg.logs / "sim.log"
+        tp = prof.tick_profile(sim_log, team=True)
+        figures.update(prof.figures(tp, "team_"))
+        figures.update(prof.figures(prof.tick_profile(sim_log, team=False), "team_run_expert_"))
+        ticks = sum(p.get("ticks", 0) for p in (tp, prof.tick_profile(sim_log, team=False)))
+        figures.update(prof.cpu_figures(cpu.cpu_s(), ticks, "team_run_"))
+        if tp:
+            figures["team_bare_tick_ms"] = rep["ms_per_tick"]
+    return figures
+
+
+def _reproduces(episodes: list[dict[str, Any]], phase: dict[str, Any]) -> list[bool]:
+    """Per replayed episode: the same debris sorted, in the same order, at the same sim times as the stack's."""
+    return [
+        e["sorted_order"] == phase["sorted_order"][i]
+        and _close(e["sim_time_at_sort_s"], phase["sim_time_at_sort_s"][i])
+        for i, e in enumerate(episodes)
+    ]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -173,7 +226,8 @@ def run(args: argparse.Namespace) -> int:
         base = args.out or Path(tmp)
         canned = bare_rtf(args)
         cfg = stack_config(args, base / "seeds", args.seed, args.seeds)
-        m = run_experiment(cfg)
+        with prof.CpuSampler(cfg.out / cfg.logs) as cpu:
+            m = run_experiment(cfg)
         exp = m["expert"]
         n = m["n_debris"]
         ok = [c == n and w == 0 for c, w in zip(exp["sorted_correct"], exp["sorted_wrong"], strict=True)]
@@ -185,11 +239,7 @@ def run(args: argparse.Namespace) -> int:
         seeds = [args.seed + i for i in range(n_replay)]
         command_script(cfg.out / cfg.recording, cfg.settings.namespace, cfg.n_debris, seeds, script)
         rep = _bare(args, "--replay", str(script))
-        replay_same = [
-            e["sorted_order"] == exp["sorted_order"][i]
-            and _close(e["sim_time_at_sort_s"], exp["sim_time_at_sort_s"][i])
-            for i, e in enumerate(rep["episodes"])
-        ]
+        replay_same = _reproduces(rep["episodes"], exp)
         figures: dict[str, Any] = {
             "seeds": args.seeds,
             "first_seed": args.seed,
@@ -212,6 +262,11 @@ def run(args: argparse.Namespace) -> int:
             "stack": "sim_host + expert + learner (idle) controllers + recorder, one process each",
             "failed_seeds": [args.seed + i for i, good in enumerate(ok) if not good],
         }
+        if args.profile:
+            tp = prof.tick_profile(cfg.out / cfg.logs / "sim.log", team=False)
+            figures.update(prof.figures(tp))
+            figures.update(prof.cpu_figures(cpu.cpu_s(), tp.get("ticks", 0)))
+            figures["bare_tick_ms"] = rep["ms_per_tick"]
         if args.team_trials > 0:
             figures.update(team_rtf(args, base / "team"))
         if args.secure_trials > 0:
