@@ -52,7 +52,7 @@ def test_every_error_of_the_code_is_below_the_root() -> None:
         ("services.nodes.recorder.reader.McapFileError", UsageError),
         ("services.nodes.planner.irl.TrajectoryError", UsageError),
         ("protocols.node.QueryFailed", Failure),
-        ("services.run.orchestrator.experiment.ExperimentError", Failure),
+        ("services.run.orchestrator.errors.ExperimentError", Failure),
         ("services.run.launcher.runtime.LaunchFailed", Failure),
     ],
 )

@@ -55,7 +55,8 @@ from services.nodes.planner.bayes import TIES
 from services.nodes.planner.pipeline import default_tie
 from services.nodes.recorder.reader import iter_messages
 from services.run import procs
-from services.run.orchestrator.experiment import RunConfig, run_experiment, stack_config
+from services.run.orchestrator.config import RunConfig, stack_config
+from services.run.orchestrator.experiment import run_experiment
 
 from .common import emit
 

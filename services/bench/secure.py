@@ -27,7 +27,8 @@ from typing import Any
 from protocols.keys import ROBOTS, roles
 from protocols.session import load_settings
 from services.run import procs
-from services.run.orchestrator.experiment import RunConfig, run_experiment
+from services.run.orchestrator.config import RunConfig
+from services.run.orchestrator.experiment import run_experiment
 from services.tools.acl import write_credentials
 from services.tools.certs import make_certs
 

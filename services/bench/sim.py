@@ -53,7 +53,8 @@ from protocols.service import UsageError
 from protocols.task import TaskParams
 from services.nodes.planner.pipeline import default_tie
 from services.nodes.recorder.reader import iter_messages
-from services.run.orchestrator.experiment import EXPERT, LEARNER, RunConfig, reset_request, run_experiment
+from services.run.orchestrator.config import EXPERT, LEARNER, RunConfig, reset_request
+from services.run.orchestrator.experiment import run_experiment
 
 from .common import emit
 

@@ -23,7 +23,10 @@ from protocols.task import FEATURES, TRUE_WEIGHTS, format_weights, parse_weights
 from services.nodes.observer.watch import IDLE_AFTER
 from services.nodes.planner.pipeline import default_tie
 
-from .experiment import EXIT_FOREIGN, ExperimentError, RunAborted, RunConfig, build_manifest, run_experiment
+from .config import RunConfig
+from .errors import EXIT_FOREIGN, ExperimentError, RunAborted
+from .experiment import run_experiment
+from .manifest import build_manifest
 from .topology import manifest_toml, place, read_hosts
 
 

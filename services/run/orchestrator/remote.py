@@ -35,7 +35,11 @@ from protocols.keys import Keys
 from protocols.node import Node
 from protocols.session import role_settings
 
-from .experiment import Experiment, RunAborted, RunConfig, TrialRecord, build_manifest
+from .config import RunConfig
+from .errors import RunAborted
+from .manifest import build_manifest
+from .metrics import TrialRecord
+from .trial import Experiment
 
 log = logging.getLogger("apprentice.run")
 
@@ -164,8 +168,9 @@ def run_remote_experiment(cfg: RunConfig) -> dict[str, Any]:
 
     from services.tools.jsonout import finite
 
-    from .experiment import metrics_of, table_4_2
+    from .metrics import metrics_of
     from .report import render
+    from .scoring import table_4_2
 
     cfg.out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()

@@ -1,0 +1,98 @@
+"""What ``apprentice run`` was asked to do (:class:`RunConfig`), per stack, and the reset a trial starts with."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+from protocols import messages as m
+from protocols.session import Settings
+from protocols.task import TRUE_WEIGHTS, TaskParams
+from services.nodes.planner.bayes import Tie
+
+EXPERT, LEARNER = "expert", "learner"
+
+
+def reset_request(p: TaskParams, seed: int, n_debris: int, *, learner_active: bool) -> m.ResetRequest:
+    """The sim/reset a trial starts with: both robots at their lanes' start row, the learner parked unless active."""
+    robots = (
+        m.RobotStart(name=EXPERT, lane=p.expert_lane, row=p.start_row, active=True),
+        m.RobotStart(name=LEARNER, lane=p.learner_lane, row=p.start_row, active=learner_active),
+    )
+    return m.ResetRequest(seed=seed, n_debris=n_debris, robots=robots)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What ``apprentice run`` was asked to do."""
+
+    out: Path
+    trials: int = 3
+    seed: int = 0
+    phase: Literal["all", "expert"] = "all"
+    sampler: Literal["abstract", "physics"] = "abstract"
+    n_debris: int = 12
+    episodes: int = 1000
+    tie: Tie = "action"
+    active: bool = False
+    workers: int = 2
+    record: bool = True
+    view: bool = False
+    """Run the live Foxglove view (``apprentice run --view``) as a service of the run."""
+    view_port: int = 8765
+    expert_limit_s: float = 1200.0
+    team_limit_s: float = 900.0
+    wall_limit_s: float = 600.0
+    settle_s: float = 1.0
+    """Sim seconds the clock runs on after the last sort, so that the skill in hand ends (a drop
+    reports success 0.3 s after the release) and the skill log and the observer both see it;
+    the phase's sim time is still that of the last sort."""
+    table42_seeds: int = 5
+    hub: str | None = "tcp/127.0.0.1:7447"
+    """Where the run's sessions meet (the launcher listens there); None: no hub, every session
+    connects as ``settings`` say (a router, e.g. deploy/secure/run.toml)."""
+    settings: Settings = field(default_factory=Settings)
+    manifest: Path | None = None
+    """The run's launch manifest (None: ``deploy/run.toml``)."""
+    hosts: dict[str, str] = field(default_factory=dict)
+    """Service -> the host that runs it (its own ``apprentice launch``); the rest run here."""
+    remote_stacks: bool = False
+    """Farm the trials to the stacks that join under ``<ns>/stacks/`` (:mod:`.remote`), launch none."""
+    progress: bool = True
+    control_dt: float = 0.2
+    physics_dt: float = 1.0 / 240.0
+    stacks: int = 1
+    observer: bool = True
+    recording: str = "recording.mcap"
+    logs: str = "logs"
+    phase_bars: bool = True
+    expert_weights: tuple[float, ...] = TRUE_WEIGHTS
+    """The expert's reward weights over protocols.task.FEATURES (only the expert and the evaluation know them)."""
+    idle_end_s: float = 30.0
+    """A phase ends ``idle`` when no robot has started a non-noop skill for this many sim s with debris
+    left. Must exceed the observer's ``--idle-after`` (20 s), so that the observer ends the expert's
+    trajectory ``idle`` (a whole demonstration) before the phase's end would close it as a window."""
+
+    @property
+    def team(self) -> bool:
+        return self.phase == "all"
+
+
+def stack_config(cfg: RunConfig, k: int) -> RunConfig:
+    """Stack ``k`` of a run with ``cfg.stacks`` stacks: its own hub port, namespace, recording, logs."""
+    if cfg.stacks == 1:
+        return cfg
+    hub = None
+    if cfg.hub is not None:
+        host, _, port = cfg.hub.rpartition(":")
+        hub = f"{host}:{int(port) + k}"
+    return replace(
+        cfg,
+        hub=hub,
+        settings=replace(cfg.settings, namespace=f"{cfg.settings.namespace}/s{k}"),
+        recording=f"recording_s{k}.mcap",
+        logs=f"logs/s{k}",
+        view_port=cfg.view_port + k,  # each stack's live view on a port of its own
+        phase_bars=False,
+    )
