@@ -7,12 +7,15 @@ state fixes, the same tick for the same seed and commands, and says which rule s
 
 from __future__ import annotations
 
+import json
+import subprocess
 import sys
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import child_env, wait_for
+from conftest import ROOT, child_env, free_port, wait_for
 
 from protocols.messages import (
     Clock,
@@ -25,6 +28,7 @@ from protocols.messages import (
 )
 from protocols.node import Node
 from protocols.session import Settings
+from services.bench.repro import IDLE_EXPERT
 from sim_host.idle import MOVE_TOL, IdleRule, moved, world_pose
 from sim_host.world import RobotSpec, SimWorld, Start
 
@@ -143,3 +147,35 @@ def test_the_sim_pauses_idle_at_a_tick_of_the_world_the_same_twice(
     assert wait_for(lambda: status().tick > ends[1][0] + 5, timeout=60)
     st = node.query_one(node.keys.control, ControlRequest(command="pause"), SimStatus, timeout=10)
     assert st.stopped_by == ""
+
+
+# ---------------------------------------------------------------- the whole run: bench repro --idle-expert
+
+
+@pytest_integration
+def test_an_expert_that_stops_early_repeats_its_run_to_the_tick(tmp_path: Path, namespace: str) -> None:
+    """``bench repro --idle-expert`` in short: the stopping expert's phases end idle at a tick the
+    sim's rule fixes, so two launches (the second beside a hog) and the trial alone are identical,
+    recording and metrics, its end included."""
+    out = tmp_path / "repro"
+    argv = [
+        *(sys.executable, "-m", "services.cli", "bench", "repro", "--json", "--idle-expert"),
+        *("--trials", "1", "--n-debris", "2", "--episodes", "100", "--hog-limit", "300", "--no-progress"),
+        *("--hub", f"tcp/127.0.0.1:{free_port()}", "--namespace", namespace, "--out", str(out)),
+    ]
+    r = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["expert_weights"] == list(IDLE_EXPERT)
+    for c in res["comparisons"]:
+        assert c["identical"], c["first_difference"]
+    assert res["identical"] is True
+    ends = []
+    for launch in ("first", "second", "alone"):
+        exp = json.loads((out / launch / "metrics.json").read_text())["expert"]
+        assert exp["ended"] == ["idle"] and exp["valued_sorts"] == [1], exp["ended"]  # one delivery, then still
+        ends.append((exp["ended_at_s"], exp["sim_time_s"], exp["skills"]))
+    assert ends[0] == ends[1] == ends[2]
+    # the end is the sim's rule: idle_end (30 s) after the last motion, which follows the last skill
+    (end,), (worked,) = ends[0][0], ends[0][1]
+    assert worked + 30.0 <= end < worked + 35.0

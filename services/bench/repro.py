@@ -8,6 +8,10 @@ a launch of its own:
   processes, each bounded in time and ended on every exit path) and ``--stacks-second`` stacks;
 * **alone**: trial ``--alone`` by itself (``--trials 1 --seed S+alone``).
 
+With ``--idle-expert`` the expert is one that stops early (weights :data:`IDLE_EXPERT`: one
+delivery, then it stands still with debris left), so that its phases end ``idle``: by the sim's
+``idle_end`` rule, at a tick of the simulation (sim_host/idle.py), which this compares too.
+
 and compares digests of what they produced:
 
 * ``first_vs_second``: every trial of the two launches;
@@ -64,6 +68,10 @@ WALL_FIELDS = frozenset({"wall_s", "rtf", "best_response_s"})
 """Fields (of messages and of metrics.json) that measure wall time, not the simulation."""
 RUN_LISTS = frozenset({"seeds", "trial_wall_s", "observer_match_pct"})
 """Top-level per-trial lists of metrics.json."""
+
+
+IDLE_EXPERT = (5.0, 5.0, -5.0, -5.0, -0.5)
+"""An expert that stops early: one delivery, then idle with debris left (tests/test_other_experts.py's STOP)."""
 
 
 def is_wall(name: str) -> bool:
@@ -356,6 +364,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hub", default="tcp/127.0.0.1:7487", help="endpoint the launches' services meet at")
     p.add_argument("--out", type=Path, default=None, help="keep the launches' outputs here (default: a temp dir)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
+    p.add_argument(
+        "--idle-expert",
+        action="store_true",
+        help=f"an expert that stops early (weights {','.join(f'{w:g}' for w in IDLE_EXPERT)}): its phases end idle",
+    )
     add_zenoh_arguments(p)
 
 
@@ -392,6 +405,8 @@ def run(args: argparse.Namespace) -> int:
             table42_seeds=args.table42_seeds,
             settings=settings_from_args(args),
         )
+        if args.idle_expert:
+            cfg = replace(cfg, expert_weights=IDLE_EXPERT)
         first = launch("first", cfg)
         with cpu_hogs(args.hogs, args.hog_limit) as hogs:
             second = launch("second", replace(cfg, out=base / "second", stacks=args.stacks_second))
@@ -414,6 +429,7 @@ def run(args: argparse.Namespace) -> int:
         "tie": args.tie or default_tie(args.sampler),
         "n_debris": args.n_debris,
         "episodes": args.episodes,
+        "expert_weights": list(cfg.expert_weights),
         "second": {"hogs": len(hogs), "hog_pids": hogs, "stacks": args.stacks_second},
         "wall_s": {"first": first.wall_s, "second": second.wall_s, "alone": alone.wall_s},
     }

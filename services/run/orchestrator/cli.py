@@ -112,10 +112,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=30.0,
         metavar="S",
-        help="a phase ends 'idle' when no robot has started a non-noop skill for S sim s while debris are left "
-        "(an expert that stops early); metrics.json says how each phase ended. Must exceed the observer's "
+        help="a phase ends 'idle' when no robot has moved and no debris has changed for S sim s (an expert "
+        "that stops early): the sim pauses at that tick by itself, so the end is the same on every run of the "
+        "seed; metrics.json says how each phase ended. Must exceed the observer's "
         f"idle time ({IDLE_AFTER:g} s), so the observer ends the expert's trajectory 'idle' (a whole "
-        "demonstration) before the phase ends",
+        f"demonstration) before the phase ends, and be at most {IDLE_END_MAX:g} s",
     )
     p.add_argument(
         "--hub",
@@ -152,6 +153,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 REMOTE = "remote"
+IDLE_END_MAX = 3600.0
+"""The largest ``--idle-end`` (sim s): a finite range, well beyond any phase's work."""
+
+
+def check_idle_end(s: float) -> None:
+    """``--idle-end``: beyond the observer's idle time, and finite (the sim's rule takes a finite time)."""
+    if not s > IDLE_AFTER:
+        raise UsageError(f"--idle-end must exceed the observer's idle time ({IDLE_AFTER:g} s), got {s:g}")
+    if not s <= IDLE_END_MAX:
+        raise UsageError(f"--idle-end must be at most {IDLE_END_MAX:g} s, got {s:g}")
 
 
 def _stacks(text: str) -> int | str:
@@ -185,8 +196,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--stacks must be in 1..8")
     if args.workers < 1:
         raise UsageError("--workers must be >= 1")
-    if not args.idle_end > IDLE_AFTER:
-        raise UsageError(f"--idle-end must exceed the observer's idle time ({IDLE_AFTER:g} s), got {args.idle_end:g}")
+    check_idle_end(args.idle_end)
     if args.out.exists() and not args.out.is_dir():
         raise UsageError(f"--out {args.out}: exists and is not a directory")
     try:
@@ -285,7 +295,7 @@ def run_hub(choice: str | None, settings: Settings) -> str | None:
             raise UsageError(f"--hub {choice}: {settings.source} is a client deploy (it reaches a router); give none")
         return None
     if settings.roles is not None:
-        raise UsageError(f"{settings.source}: roles (per-role credentials) need a client deploy (mode = \"client\")")
+        raise UsageError(f'{settings.source}: roles (per-role credentials) need a client deploy (mode = "client")')
     return choice or DEFAULT_HUB
 
 

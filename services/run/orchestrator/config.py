@@ -70,9 +70,10 @@ class RunConfig:
     expert_weights: tuple[float, ...] = TRUE_WEIGHTS
     """The expert's reward weights over protocols.task.FEATURES (only the expert and the evaluation know them)."""
     idle_end_s: float = 30.0
-    """A phase ends ``idle`` when no robot has started a non-noop skill for this many sim s with debris
-    left. Must exceed the observer's ``--idle-after`` (20 s), so that the observer ends the expert's
-    trajectory ``idle`` (a whole demonstration) before the phase's end would close it as a window."""
+    """A phase ends ``idle`` when no robot has moved and no debris has changed for this many sim s: the
+    sim's ``idle_end`` stop rule, so at a tick the world's state fixes (sim_host/idle.py). Must exceed
+    the observer's ``--idle-after`` (20 s), so that the observer ends the expert's trajectory ``idle``
+    (a whole demonstration) before the phase's end would close it as a window."""
 
     @property
     def team(self) -> bool:

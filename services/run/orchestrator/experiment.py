@@ -8,8 +8,8 @@ drives every trial over Zenoh only:
 1. reset (seed + trial) with the expert active and the learner parked; the
    expert sorts while the observer watches; the phase ends when every debris
    is accounted for (bin or floor) with table and hands clear (``done``), when
-   no robot has started a non-noop skill for ``idle_end_s`` sim s with debris
-   left (``idle``: an expert that stops early; the observer, idle after 20 s,
+   no robot has moved and no debris has changed for ``idle_end_s`` sim s (``idle``, the sim's
+   stop rule, at a tick: stoprules.py: an expert that stops early; the observer, idle after 20 s,
    has ended its trajectory ``idle`` by then), at a hard lock, or at the
    sim-time limit;
 2. IRL on the observer's trajectory (and again cut to 5 debris, for table 4.1),
@@ -133,9 +133,7 @@ def _run_stack(
             name = signal.Signals(state.signum).name
             raise RunAborted(f"interrupted ({name})", signum=state.signum)
         if launcher.failure:
-            raise RunAborted(
-                f"{launcher.failure} (logs in {log_dir})", failed_service=launcher.failed_service or None
-            )
+            raise RunAborted(f"{launcher.failure} (logs in {log_dir})", failed_service=launcher.failed_service or None)
         if state.ended.is_set():
             raise RunAborted("stopped: another stack of the run failed")
 

@@ -5,6 +5,7 @@ reset, the expert's phase, IRL, sampling, the best response, the team's phase; a
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import threading
 import time
@@ -24,6 +25,7 @@ from .errors import ExperimentError, RunAborted
 from .metrics import TrialRecord, trial_summary
 from .monitor import PhaseMonitor, PhaseResult
 from .scoring import score_irl
+from .stoprules import sim_end, start_rules
 
 
 class _Answer(Protocol):
@@ -167,11 +169,13 @@ class Experiment:
             disable=not (self.cfg.progress and self.cfg.phase_bars),
             file=sys.stderr,
         )
-        self.control("start", until=limit_s, settle=self.cfg.settle_s)  # the phase ends at a tick, not a wall time
+        # the phase ends at a tick, not a wall time (stoprules.py)
+        self.control("start", **start_rules(limit_s, self.cfg.settle_s, self.cfg.idle_end_s))
         deadline = time.monotonic() + self.cfg.wall_limit_s
         last = 0
+        seen_clock = -1.0
 
-        idle_s = self.cfg.idle_end_s
+        idle_s = math.inf  # an idle end is the sim's idle_end rule, at a tick: not read from skill reports
         why = [""]
 
         def done(r: PhaseResult) -> bool:  # under the monitor's lock: why it ended is what held then
@@ -187,6 +191,14 @@ class Experiment:
             bar.set_postfix(sim_s=f"{r.clock_s:.0f}", rtf=f"{r.rtf:.1f}", refresh=False)
             if finished:
                 break
+            if r.clock_s == seen_clock:  # the clock stood still for a while: did a stop rule pause it?
+                end = sim_end(self.control("status"))
+                if end:
+                    r = self.monitor.snapshot()
+                    why[0] = phase_end(r, n, idle_s, limit_s) or end  # (a lock or done seen meanwhile: that)
+                    finished = True
+                    break
+            seen_clock = r.clock_s
             if time.monotonic() > deadline:
                 r.timed_out = True
                 log.warning("trial %d %s: wall-time limit %.0f s reached", trial, name, self.cfg.wall_limit_s)
