@@ -647,7 +647,7 @@ class SimHost:
     def _one_tick(self, stop: threading.Event) -> None:
         w = self.world
         realtime = self.opts.realtime
-        t_start = time.perf_counter()
+        t_start, c_start = time.perf_counter(), time.thread_time()
         with self._lock:
             self._expected = frozenset(r for r in self._live if self._participates(r) and r not in self._outage)
             self._all_in.clear()
@@ -655,7 +655,7 @@ class SimHost:
         if self._held_tick != (self.episode, self.tick):
             self._publish_tick()  # (a tick a stop rule paused at was published already)
         self._held_tick = None
-        t_pub = time.perf_counter()
+        t_pub, c_pub = time.perf_counter(), time.thread_time()
         if not done:
             self._wait_answers(stop, t_start)
         t_wait = time.perf_counter()
@@ -678,15 +678,16 @@ class SimHost:
                 self._last_answer_wall[r] = now
             self.tick += 1
         self._apply(answered, expected, now)
-        t_apply = time.perf_counter()
+        t_apply, c_apply = time.perf_counter(), time.thread_time()
         self._events.extend(w.step())
-        t_step = time.perf_counter()
+        t_step, c_step = time.perf_counter(), time.thread_time()
         ph = self.phase_s
         ph["publish"] += t_pub - t_start
         ph["wait"] += t_wait - t_pub
         ph["apply"] += t_apply - t_wait
         ph["step"] += t_step - t_apply
         self.profile.tick(t_pub - t_start, t_wait - t_pub, t_apply - t_wait, t_step - t_apply)
+        self.profile.cpu(c_pub - c_start, c_step - c_apply)
         self.ticks_run += 1
         if realtime:
             self._pace(stop)

@@ -9,7 +9,9 @@ Per tick the loop adds the wall time of its parts:
 * ``apply``: the answers' commands on the robots;
 * ``physics``: ``SimWorld.step`` (the substeps, contacts, grasps and debris bookkeeping).
 
-and, per participant (a robot's name, ``observer:<target>``), the wall time from the Clock's
+the loop thread's CPU time in ``publish`` and ``physics`` (``publish_cpu``, ``physics_cpu``: on a
+loaded machine the wall time of a part exceeds its CPU time by the time the thread waited for a
+core), and, per participant (a robot's name, ``observer:<target>``), the wall time from the Clock's
 put to the moment its answer reached the sim (``wait:<who>``, averaged over the ticks it
 answered). :meth:`TickProfile.ms` gives each as ms per tick; ``ticks`` is the count. The
 counters restart at every reset, so that the status a phase's pause returns holds that phase's
@@ -27,6 +29,7 @@ import threading
 from pathlib import Path
 
 PARTS = ("publish", "wait", "apply", "physics")
+CPU_PARTS = ("publish_cpu", "physics_cpu")
 
 
 class TickProfile:
@@ -36,6 +39,7 @@ class TickProfile:
         self._lock = threading.Lock()
         self.ticks = 0
         self.seconds = dict.fromkeys(PARTS, 0.0)
+        self.cpu_s = dict.fromkeys(CPU_PARTS, 0.0)
         self._answer_s: dict[str, float] = {}
         self._answers: dict[str, int] = {}
 
@@ -43,6 +47,7 @@ class TickProfile:
         with self._lock:
             self.ticks = 0
             self.seconds = dict.fromkeys(PARTS, 0.0)
+            self.cpu_s = dict.fromkeys(CPU_PARTS, 0.0)
             self._answer_s = {}
             self._answers = {}
 
@@ -56,6 +61,12 @@ class TickProfile:
             s["physics"] += physics
             self.ticks += 1
 
+    def cpu(self, publish: float, physics: float) -> None:
+        """Add the loop thread's CPU seconds in the tick's publish and physics."""
+        with self._lock:
+            self.cpu_s["publish_cpu"] += publish
+            self.cpu_s["physics_cpu"] += physics
+
     def answer(self, who: str, seconds: float) -> None:
         """``who``'s answer reached the sim ``seconds`` after the tick's Clock was put."""
         with self._lock:
@@ -66,7 +77,7 @@ class TickProfile:
         """Wall ms per tick by part, ``wait:<who>`` per participant, and ``ticks``."""
         with self._lock:
             n = max(1, self.ticks)
-            out = {k: 1000.0 * v / n for k, v in self.seconds.items()}
+            out = {k: 1000.0 * v / n for k, v in (*self.seconds.items(), *self.cpu_s.items())}
             for who, s in sorted(self._answer_s.items()):
                 out[f"wait:{who}"] = 1000.0 * s / max(1, self._answers[who])
             out["ticks"] = float(self.ticks)

@@ -25,7 +25,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from sim_host.profile import PARTS, read_log
+from sim_host.profile import CPU_PARTS, PARTS, read_log
 
 EXPERT = "expert"
 LEARNER = "learner"
@@ -41,7 +41,7 @@ def tick_profile(sim_log: Path, *, team: bool) -> dict[str, Any]:
     if ticks <= 0:
         return {}
     out: dict[str, Any] = {"ticks": int(ticks), "episodes": len(rows)}
-    for part in PARTS:
+    for part in (*PARTS, *CPU_PARTS):
         out[part] = sum(ms.get(part, 0.0) * ms.get("ticks", 0.0) for _, _, ms in rows) / ticks
     waits: dict[str, float] = {}
     for _, _, ms in rows:
@@ -59,7 +59,7 @@ def figures(profile: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     """The bench's keys of one phase's profile (``tick_ms_physics``, ``tick_ms_wait``, ...)."""
     if not profile:
         return {}
-    out: dict[str, Any] = {f"{prefix}tick_ms_{p}": profile[p] for p in PARTS}
+    out: dict[str, Any] = {f"{prefix}tick_ms_{p}": profile[p] for p in (*PARTS, *CPU_PARTS)}
     out[f"{prefix}tick_ms_total"] = profile["total"]
     out[f"{prefix}tick_ms_wait_by_participant"] = profile["wait_by_participant"]
     out[f"{prefix}physics_share_of_tick"] = profile["physics_share_of_tick"]
