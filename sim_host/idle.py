@@ -16,6 +16,7 @@ position control counts as still.
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Sequence
 
 from .world import SimWorld
@@ -27,16 +28,20 @@ MOVE_TOL = 1e-3
 def world_pose(world: SimWorld) -> tuple[tuple[float, ...], tuple[str, ...]]:
     """The numbers the rule compares (robots' base, arm and gripper; debris positions) and the debris' regions."""
     nums: list[float] = []
+    add = nums.extend
     for r in world.robots.values():
-        nums += (r.x, r.y, r.yaw, *r.q[3:7], r.opening)
+        add((r.x, r.y, r.yaw, r.opening))
+        add(r.q[3:7])
     for d in world.debris:
-        nums += d.pos
+        add(d.pos)
     return tuple(nums), tuple(d.where for d in world.debris)
 
 
 def moved(a: Sequence[float], b: Sequence[float], tol: float = MOVE_TOL) -> bool:
     """Whether any number differs by more than ``tol`` (or the two differ in length)."""
-    return len(a) != len(b) or any(abs(x - y) > tol for x, y in zip(a, b, strict=True))
+    if len(a) != len(b):
+        return True
+    return bool(a) and max(map(abs, map(operator.sub, a, b))) > tol  # (C-level loops: a tick's cost is ~us)
 
 
 class IdleRule:
