@@ -188,31 +188,54 @@ def trial_logs(paths: Iterable[Path], namespace: str, first_trial: int = 0) -> d
         first_ep[t] = min(ep, first_ep.get(t, ep))
     logs: dict[int, TrialLog] = {}
     current: int | None = None
+    deferred: list[tuple[str, Any]] = []
     for key, obj in _decoded(paths):
-        trial: int | None = None
-        if obj is not None:
-            if hasattr(obj, "trial"):
-                trial = int(obj.trial)
-            elif getattr(obj, "episode", 0) in episode_trial:
-                trial = episode_trial[obj.episode]
+        trial = _named_trial(obj, episode_trial)
+        if trial is None and type(obj).__name__ == "RobotCmd" and obj.tick == 0:
+            # an answer to an episode's first tick: the recorder may log it just before that tick's
+            # Clock (another subscription's thread), so it is of the trial of the next message that names one
+            deferred.append((key, obj))
+            continue
+        if trial is not None:
+            for dkey, dobj in deferred:
+                _add(logs, trial + first_trial, first_ep.get(trial, 0), dkey, dobj, prefix)
+            deferred = []
         if trial is None:
             trial = current
         if trial is None:
             continue  # before the first trial (the simulator's start-up snapshot)
         current = trial
-        log = logs.setdefault(trial + first_trial, TrialLog(first_episode=first_ep.get(trial, 0)))
-        k = key[len(prefix) :] if key.startswith(prefix) else key
-        kl = log.keys.setdefault(k, KeyLog())
-        if obj is None:
-            log.malformed += 1
-            kl.messages.append("<malformed>")
-            kl.where.append((-1, -1, -1.0))
-            continue
-        d = normalise(plain(obj), log.first_episode)
-        d["_type"] = type(obj).__name__
-        kl.messages.append(json.dumps(d, sort_keys=True, separators=(",", ":")))
-        kl.where.append((int(d.get("episode", -1)), int(d.get("tick", -1)), float(d.get("sim_time", -1.0))))
+        _add(logs, trial + first_trial, first_ep.get(trial, 0), key, obj, prefix)
+    if current is not None:
+        for dkey, dobj in deferred:
+            _add(logs, current + first_trial, first_ep.get(current, 0), dkey, dobj, prefix)
     return logs
+
+
+def _named_trial(obj: Any, episode_trial: dict[int, int]) -> int | None:
+    """The trial a message names: its ``trial`` field, else that of its sim ``episode``."""
+    if obj is None:
+        return None
+    if hasattr(obj, "trial"):
+        return int(obj.trial)
+    ep = getattr(obj, "episode", 0)
+    return episode_trial[ep] if ep in episode_trial else None
+
+
+def _add(logs: dict[int, TrialLog], index: int, first_episode: int, key: str, obj: Any, prefix: str) -> None:
+    """Append one recorded message to trial ``index``'s log of its key."""
+    log = logs.setdefault(index, TrialLog(first_episode=first_episode))
+    k = key[len(prefix) :] if key.startswith(prefix) else key
+    kl = log.keys.setdefault(k, KeyLog())
+    if obj is None:
+        log.malformed += 1
+        kl.messages.append("<malformed>")
+        kl.where.append((-1, -1, -1.0))
+        return
+    d = normalise(plain(obj), log.first_episode)
+    d["_type"] = type(obj).__name__
+    kl.messages.append(json.dumps(d, sort_keys=True, separators=(",", ":")))
+    kl.where.append((int(d.get("episode", -1)), int(d.get("tick", -1)), float(d.get("sim_time", -1.0))))
 
 
 # ---------------------------------------------------------------- comparing
