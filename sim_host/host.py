@@ -24,8 +24,10 @@ tick of the simulation rather than the moment a pause request arrives:
 ``until`` (pause at the first tick at or after that sim time) and ``settle``
 (pause ``settle`` sim s after every debris is accounted for - as many
 ``sorted`` and ``floor`` events as debris, none on the table or held - and at
-the tick that reports a hard lock). Such a tick is published and answered, not
-stepped; the next ``start`` steps it. While the clock runs, sim_host declares
+the tick that reports a hard lock) and ``idle_end`` (pause when no robot has moved and no
+debris has changed for ``idle_end`` sim s: sim_host/idle.py). Such a tick is published and
+answered, not stepped; the next ``start`` steps it; ``SimStatus.stopped_by`` names the rule.
+Each episode's wall time per tick by part is counted in sim_host/profile.py. While the clock runs, sim_host declares
 the token ``alive/clock``, so that a controller told nothing for a while can
 tell a paused clock from a stalled one.
 
