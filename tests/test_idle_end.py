@@ -179,3 +179,56 @@ def test_an_expert_that_stops_early_repeats_its_run_to_the_tick(tmp_path: Path, 
     # the end is the sim's rule: idle_end (30 s) after the last motion, which follows the last skill
     (end,), (worked,) = ends[0][0], ends[0][1]
     assert worked + 30.0 <= end < worked + 35.0
+
+
+# ---------------------------------------------------------------- the orchestrator's side, the profile
+
+
+@pytest.mark.parametrize("value", ["inf", "nan", "5000", "20"])
+def test_idle_end_has_a_finite_range(value: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from services import cli
+
+    assert cli.main(["run", f"--idle-end={value}", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    assert [line for line in err.splitlines() if "error:" in line and "--idle-end" in line], err
+
+
+def test_a_phase_ends_as_the_rule_that_paused_the_sim_says() -> None:
+    from services.run.orchestrator.stoprules import sim_end, start_rules
+
+    assert start_rules(1200.0, 1.0, 30.0) == {"until": 1200.0, "settle": 1.0, "idle_end": 30.0}
+    assert sim_end(SimStatus(ok=True, running=False, stopped_by="idle")) == "idle"
+    assert sim_end(SimStatus(ok=True, running=False, stopped_by="until")) == "limit"
+    assert sim_end(SimStatus(ok=True, running=False, stopped_by="lock")) == "hard_lock"
+    assert sim_end(SimStatus(ok=True, running=False, stopped_by="settle")) == "done"
+    assert sim_end(SimStatus(ok=True, running=False)) == ""  # paused by a request: not an end
+    assert sim_end(SimStatus(ok=True, running=True, stopped_by="idle")) == ""  # started again since
+
+
+def test_the_bench_reads_each_phases_profile_back_from_the_sim_log(tmp_path: Path) -> None:
+    from services.bench import profile as bp
+    from sim_host.profile import TickProfile
+
+    tp = TickProfile()
+    lines = ["12:00:00 sim[1] INFO reset: seed 0, 12 debris, active ['expert'], episode 1"]
+    for episode, active, physics, n in ((1, ["expert"], 0.003, 10), (2, ["expert", "learner"], 0.005, 30)):
+        for _ in range(n):
+            tp.tick(0.0001, 0.001, 0.00001, physics)
+            tp.answer("expert", 0.0008)
+        if "learner" in active:
+            tp.answer("learner", 0.0009)
+        lines.append(f"12:00:01 sim[1] INFO {tp.log_line(episode, active)}")
+        tp.reset()
+    (tmp_path / "sim.log").write_text("\n".join(lines) + "\n")
+    alone = bp.tick_profile(tmp_path / "sim.log", team=False)
+    team = bp.tick_profile(tmp_path / "sim.log", team=True)
+    assert alone["ticks"] == 10 and team["ticks"] == 30
+    assert alone["physics"] == pytest.approx(3.0) and team["physics"] == pytest.approx(5.0)
+    assert alone["wait_by_participant"] == {"expert": pytest.approx(0.8)}
+    assert set(team["wait_by_participant"]) == {"expert", "learner"}
+    assert alone["physics_share_of_tick"] == pytest.approx(3.0 / (3.0 + 0.1 + 1.0 + 0.01))
+    fig = bp.figures(alone)
+    assert {"tick_ms_physics", "tick_ms_wait", "tick_ms_publish"} <= set(fig)
+    (tmp_path / "empty.log").write_text("no profile lines\n")
+    assert bp.tick_profile(tmp_path / "empty.log", team=True) == {}
