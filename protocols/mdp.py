@@ -401,31 +401,35 @@ def from_dense(
 # ---------------------------------------------------------------- the debris MDP
 
 
-def state_table() -> np.ndarray:
-    """``states[s] = (x, y, hand, arm, empty)`` for every single-robot state index, (216, 5) int."""
-    return np.array([task.state_of(i) for i in range(task.N_STATES)], dtype=np.int64)
+def state_table(lanes: int = task.LANES) -> np.ndarray:
+    """``states[s] = (x, y, hand, arm, empty)`` for every single-robot state index, (216, 5) int
+    (``W * 72`` rows for a world of ``lanes = W``)."""
+    return np.array([task.state_of(i, lanes) for i in range(task.n_states(lanes))], dtype=np.int64)
 
 
-def transition_matrix(params: task.TaskParams = task.DEFAULT_PARAMS) -> sp.csr_matrix:
-    """The designer model as CSR (S*A, S): row ``s*A + a`` = ``task.transitions(s, a)``."""
-    S, A = task.N_STATES, task.N_ACTIONS
+def transition_matrix(params: task.TaskParams = task.DEFAULT_PARAMS, lanes: int = task.LANES) -> sp.csr_matrix:
+    """The designer model as CSR (S*A, S): row ``s*A + a`` = ``task.transitions(s, a)``; ``S = W * 72``."""
+    S, A = task.n_states(lanes), task.N_ACTIONS
     rows: list[int] = []
     cols: list[int] = []
     vals: list[float] = []
     for s in range(S):
-        st = task.state_of(s)
+        st = task.state_of(s, lanes)
         for a in range(A):
-            for p, ns in task.transitions(st, a, params):
+            for p, ns in task.transitions(st, a, params, lanes):
                 rows.append(s * A + a)
-                cols.append(task.state_index(ns))
+                cols.append(task.state_index(ns, lanes))
                 vals.append(p)
     return sp.csr_matrix((vals, (rows, cols)), shape=(S * A, S))
 
 
-def feature_array(params: task.TaskParams = task.DEFAULT_PARAMS) -> np.ndarray:
-    """``phi[s, a, k] = task.features(state_of(s), a)[k]``, (216, 8, 5) float."""
+def feature_array(params: task.TaskParams = task.DEFAULT_PARAMS, lanes: int = task.LANES) -> np.ndarray:
+    """``phi[s, a, k] = task.features(state_of(s), a)[k]``, (216, 8, 5) float (``W * 72`` states)."""
     return np.array(
-        [[task.features(task.state_of(s), a, params) for a in range(task.N_ACTIONS)] for s in range(task.N_STATES)],
+        [
+            [task.features(task.state_of(s, lanes), a, params, lanes) for a in range(task.N_ACTIONS)]
+            for s in range(task.n_states(lanes))
+        ],
         dtype=float,
     )
 
@@ -435,14 +439,16 @@ def start_distribution(
     *,
     start: Literal["robot", "uniform"] = "robot",
     lane: int | None = None,
+    lanes: int = task.LANES,
 ) -> np.ndarray:
     """``p0[s]``: a point mass on ``task.start_state(lane)`` (lane default: the expert's), or uniform."""
+    n = task.n_states(lanes)
     if start == "uniform":
-        return np.full(task.N_STATES, 1.0 / task.N_STATES)
+        return np.full(n, 1.0 / n)
     if start != "robot":
         raise ValueError(f"start={start!r}: expected 'robot' or 'uniform'")
-    p0 = np.zeros(task.N_STATES)
-    p0[task.state_index(task.start_state(params.expert_lane if lane is None else lane, params))] = 1.0
+    p0 = np.zeros(n)
+    p0[task.state_index(task.start_state(params.expert_lane if lane is None else lane, params), lanes)] = 1.0
     return p0
 
 
@@ -464,20 +470,22 @@ def debris_mdp(
     start: Literal["robot", "uniform"] = "robot",
     lane: int | None = None,
     sign_prior: bool = True,
+    lanes: int = task.LANES,
 ) -> MDP:
-    """The single-robot debris MDP of DESIGN.md (216 states, 8 actions, 5 features).
+    """The single-robot debris MDP of DESIGN.md (216 states, 8 actions, 5 features) on a world of
+    ``lanes`` lanes (``W * 72`` states; W = 3 is today's model exactly).
 
     ``sign_prior``: IRL may assume what the designer knows of the reward's signs
     (:data:`SIGN_PRIOR`); noop is the idle action."""
     return MDP(
-        T=transition_matrix(params),
-        phi=feature_array(params),
-        p0=start_distribution(params, start=start, lane=lane),
+        T=transition_matrix(params, lanes),
+        phi=feature_array(params, lanes),
+        p0=start_distribution(params, start=start, lane=lane, lanes=lanes),
         gamma=params.gamma,
         action_names=task.ACTIONS,
         feature_names=task.FEATURES,
         true_weights=np.asarray(params.true_weights, dtype=float),
-        states=state_table(),
+        states=state_table(lanes),
         weight_bounds=SIGN_PRIOR if sign_prior else (),
         idle_action=task.NOOP,
     )

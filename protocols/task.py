@@ -9,13 +9,18 @@ DESIGN.md's default.
 
 Single-robot state ``(x, y, hand, arm, empty)``:
 
-* ``x`` lane 1..3, ``y`` row 1..6;
+* ``x`` lane 1..W (``W = lanes``, default :data:`LANES` = 3: today's world), ``y`` row 1..6;
 * ``hand`` index into :data:`HAND` (none, red, green);
 * ``arm`` index into :data:`ARM` (closed, extended);
 * ``empty`` index into :data:`EMPTY` (no, yes) - whether the table is empty.
 
 :func:`state_index` is row-major in that order, so
 ``index = ((((x-1)*6 + (y-1))*3 + hand)*2 + arm)*2 + empty``.
+
+The lane count W is a parameter (``lanes=``) of the indexing and of the MDP
+(:func:`protocols.mdp.debris_mdp`): lanes are the slowest index, so a world of
+W lanes numbers its first three lanes exactly as today's, and no action
+changes a robot's lane - the model of W = 3 is today's, state for state.
 """
 
 from __future__ import annotations
@@ -46,6 +51,24 @@ N_ACTIONS = len(ACTIONS)
 N_FEATURES = len(FEATURES)
 N_ROBOT_PART = LANES * ROWS * len(HAND) * len(ARM)  # 108: a robot's part of the joint state
 N_JOINT_STATES = N_ROBOT_PART * N_ROBOT_PART * len(EMPTY)  # 23,328
+N_LANE_PART = ROWS * len(HAND) * len(ARM)  # 36: a robot's (y, hand, arm) within its lane
+
+
+def n_states(lanes: int = LANES) -> int:
+    """Single-robot states of a world of ``lanes`` lanes (216 for today's 3)."""
+    _check_lanes(lanes)
+    return lanes * ROWS * len(HAND) * len(ARM) * len(EMPTY)
+
+
+def n_robot_parts(lanes: int = LANES) -> int:
+    """A robot's (x, y, hand, arm) parts in a world of ``lanes`` lanes (108 for today's 3)."""
+    _check_lanes(lanes)
+    return lanes * N_LANE_PART
+
+
+def _check_lanes(lanes: int) -> None:
+    if int(lanes) != lanes or lanes < 1:
+        raise ValueError(f"lanes={lanes} must be a whole number >= 1")
 
 TRUE_WEIGHTS = (10.0, 10.0, -10.0, -10.0, -0.5)
 """DESIGN.md's default expert: the weights of its reward over :data:`FEATURES`. A run's expert may
@@ -145,13 +168,13 @@ def format_weights(weights: Sequence[float]) -> str:
 # ---------------------------------------------------------------- indexing
 
 
-def check_state(s: Sequence[int]) -> State:
-    """``s`` as a validated state tuple, or ValueError naming the variable."""
+def check_state(s: Sequence[int], lanes: int = LANES) -> State:
+    """``s`` as a validated state tuple (``x`` in 1..``lanes``), or ValueError naming the variable."""
     if len(s) != 5:
         raise ValueError(f"state needs 5 variables (x, y, hand, arm, empty), got {len(s)}")
     x, y, hand, arm, empty = (int(v) for v in s)
     for name, v, lo, hi in (
-        ("x", x, 1, LANES),
+        ("x", x, 1, lanes),
         ("y", y, 1, ROWS),
         ("hand", hand, 0, len(HAND) - 1),
         ("arm", arm, 0, len(ARM) - 1),
@@ -162,14 +185,15 @@ def check_state(s: Sequence[int]) -> State:
     return (x, y, hand, arm, empty)
 
 
-def state_index(s: Sequence[int]) -> int:
-    x, y, hand, arm, empty = check_state(s)
+def state_index(s: Sequence[int], lanes: int = LANES) -> int:
+    x, y, hand, arm, empty = check_state(s, lanes)
     return ((((x - 1) * ROWS + (y - 1)) * len(HAND) + hand) * len(ARM) + arm) * len(EMPTY) + empty
 
 
-def state_of(index: int) -> State:
-    if not 0 <= index < N_STATES:
-        raise ValueError(f"state index {index} is out of range 0..{N_STATES - 1}")
+def state_of(index: int, lanes: int = LANES) -> State:
+    n = N_STATES if lanes == LANES else n_states(lanes)
+    if not 0 <= index < n:
+        raise ValueError(f"state index {index} is out of range 0..{n - 1}")
     index, empty = divmod(index, len(EMPTY))
     index, arm = divmod(index, len(ARM))
     index, hand = divmod(index, len(HAND))
@@ -177,18 +201,18 @@ def state_of(index: int) -> State:
     return (x0 + 1, y0 + 1, hand, arm, empty)
 
 
-def all_states() -> Iterator[State]:
-    for i in range(N_STATES):
-        yield state_of(i)
+def all_states(lanes: int = LANES) -> Iterator[State]:
+    for i in range(n_states(lanes)):
+        yield state_of(i, lanes)
 
 
-def robot_part_index(x: int, y: int, hand: int, arm: int) -> int:
-    """Index 0..107 of one robot's (x, y, hand, arm)."""
-    return state_index((x, y, hand, arm, 0)) // len(EMPTY)
+def robot_part_index(x: int, y: int, hand: int, arm: int, lanes: int = LANES) -> int:
+    """Index 0..107 (0..W*36-1) of one robot's (x, y, hand, arm)."""
+    return state_index((x, y, hand, arm, 0), lanes) // len(EMPTY)
 
 
-def robot_part_of(index: int) -> tuple[int, int, int, int]:
-    x, y, hand, arm, _ = state_of(index * len(EMPTY))
+def robot_part_of(index: int, lanes: int = LANES) -> tuple[int, int, int, int]:
+    x, y, hand, arm, _ = state_of(index * len(EMPTY), lanes)
     return (x, y, hand, arm)
 
 
@@ -259,7 +283,9 @@ def _pickup(s: State, params: TaskParams) -> list[tuple[float, State]]:
     return out
 
 
-def transitions(s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS) -> list[tuple[float, State]]:
+def transitions(
+    s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS, lanes: int = LANES
+) -> list[tuple[float, State]]:
     """The designer model T(s, a, .) as (probability, next state) pairs.
 
     A goto moves one row toward its station with ``p_move``, else stays, and
@@ -269,7 +295,7 @@ def transitions(s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS) -
     empty with probability ``1 / n_debris``; drop with the arm extended empties
     the hand; noop changes nothing. Outcomes with the same next state are merged.
     """
-    x, y, hand, arm, empty = check_state(s)
+    x, y, hand, arm, empty = check_state(s, lanes)
     out: dict[State, float] = {}
 
     def add(p: float, ns: State) -> None:
@@ -299,9 +325,11 @@ def transitions(s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS) -
     return [(p, ns) for ns, p in out.items()]
 
 
-def features(s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS) -> tuple[float, ...]:
+def features(
+    s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS, lanes: int = LANES
+) -> tuple[float, ...]:
     """φ(s, a): binary (red_in_red, green_in_green, red_in_green, green_in_red, action_penalty)."""
-    _, y, hand, arm, _ = check_state(s)
+    _, y, hand, arm, _ = check_state(s, lanes)
     rr = gg = rg = gr = 0.0
     if a == DROP and arm == ARM_EXTENDED and hand != H_NONE:
         if y == params.red_row:

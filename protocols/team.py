@@ -1,0 +1,190 @@
+"""A team: which robots run, their roles and their lanes, and who interacts with whom.
+
+A team is written in lane order, ``"expert,learner,learner"``, one role per robot. Robots take
+consecutive lanes from the top: robot ``i`` (0-based) of ``N`` is in lane ``W - i`` of a world of
+``W`` lanes, so the default ``"expert,learner"`` on ``W = 3`` puts the expert in lane 3 and the
+learner in lane 2 - today's world (:data:`protocols.task.DEFAULT_PARAMS`). ``W`` defaults to
+``max(3, N)``: the smallest world that holds the team, never fewer lanes than today's.
+
+Interaction (the MDP's view; the world's geometry follows it): **robots in adjacent lanes share
+the stations between them**, and that sharing is the only place they interact - the
+Bayes-adaptive collision model is kept per adjacent pair (:meth:`TeamSpec.pairs`). Robots two or
+more lanes apart never meet. The debris pool is the team's: one table flag ``empty`` for
+everyone (any robot's pickup of the last debris empties it for all).
+
+Validation (one :class:`TeamError` each, naming what is wrong):
+
+* an unknown role (roles are :data:`ROLES`);
+* an empty team, or more than :data:`MAX_ROBOTS` robots (the supported team size);
+* more robots than lanes (``W < N``), or a world of more than :data:`MAX_LANES` lanes;
+* **a learner with no expert to learn from**: a team with learners must have at least one
+  expert *somewhere* - a learner learns the experts' rewards from the observer, which watches
+  every expert, so it need not stand next to one (``expert,learner,learner`` is valid: the second
+  learner works beside the first). A team of experts alone is valid (the baseline a learner
+  joining them is measured against).
+
+Pure Python, no numpy: every room parses the same spec.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+from .errors import UsageError
+from .task import LANES
+
+Role = Literal["expert", "learner"]
+EXPERT: Role = "expert"
+LEARNER: Role = "learner"
+ROLES: tuple[Role, ...] = (EXPERT, LEARNER)
+MAX_ROBOTS = 6
+"""The largest supported team: the decomposed best response grows linearly with it, the arena and
+the run's processes are what bound it."""
+MAX_LANES = 6
+DEFAULT_TEAM = "expert,learner"
+
+
+class TeamError(UsageError):
+    """A team spec that cannot run: one line that says which robot or number is wrong (exit 2)."""
+
+
+@dataclass(frozen=True, slots=True)
+class TeamRobot:
+    """One robot of a team: its name (a key chunk), role and lane (1..W)."""
+
+    name: str
+    role: Role
+    lane: int
+
+    @property
+    def is_expert(self) -> bool:
+        return self.role == EXPERT
+
+    @property
+    def is_learner(self) -> bool:
+        return self.role == LEARNER
+
+
+@dataclass(frozen=True, slots=True)
+class TeamSpec:
+    """The robots in lane order (lanes ``W, W-1, ...``) and the world's lane count ``W``.
+
+    Build it with :func:`parse_team` (or :func:`team_of`), which validates it."""
+
+    robots: tuple[TeamRobot, ...]
+    lanes: int
+
+    def __post_init__(self) -> None:
+        _validate(self.robots, self.lanes)
+
+    @property
+    def n(self) -> int:
+        return len(self.robots)
+
+    @property
+    def roles(self) -> tuple[Role, ...]:
+        return tuple(r.role for r in self.robots)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(r.name for r in self.robots)
+
+    @property
+    def experts(self) -> tuple[int, ...]:
+        """Indices (lane order) of the experts."""
+        return tuple(i for i, r in enumerate(self.robots) if r.is_expert)
+
+    @property
+    def learners(self) -> tuple[int, ...]:
+        """Indices (lane order) of the learners."""
+        return tuple(i for i, r in enumerate(self.robots) if r.is_learner)
+
+    def text(self) -> str:
+        """The spec as :func:`parse_team` reads it back (``"expert,learner"``); metrics' ``team_spec``."""
+        return ",".join(self.roles)
+
+    def index(self, name: str) -> int:
+        for i, r in enumerate(self.robots):
+            if r.name == name:
+                return i
+        raise TeamError(f"team {self.text()!r} has no robot {name!r}; robots: {', '.join(self.names)}")
+
+    def adjacent(self, i: int, k: int) -> bool:
+        """Robots ``i`` and ``k`` share stations: their lanes differ by one."""
+        return abs(self.robots[i].lane - self.robots[k].lane) == 1
+
+    def pairs(self) -> tuple[tuple[int, int], ...]:
+        """Every pair ``(i, k)``, ``i < k``, of robots that share stations (the interaction graph's edges)."""
+        return tuple((i, k) for i in range(self.n) for k in range(i + 1, self.n) if self.adjacent(i, k))
+
+    def neighbours(self, i: int) -> tuple[int, ...]:
+        """The robots robot ``i`` can interact with, in lane order."""
+        return tuple(k for k in range(self.n) if k != i and self.adjacent(i, k))
+
+    def lane_of(self, name: str) -> int:
+        return self.robots[self.index(name)].lane
+
+
+def _validate(robots: Sequence[TeamRobot], lanes: int) -> None:
+    n = len(robots)
+    if n == 0:
+        raise TeamError("team: no robots; name them in lane order, e.g. 'expert,learner'")
+    if n > MAX_ROBOTS:
+        raise TeamError(f"team: {n} robots, more than the supported team size {MAX_ROBOTS}")
+    if not 1 <= lanes <= MAX_LANES:
+        raise TeamError(f"team: a world of {lanes} lanes; lanes must be in 1..{MAX_LANES}")
+    if n > lanes:
+        raise TeamError(f"team: {n} robots do not fit in {lanes} lanes (one robot per lane)")
+    for i, r in enumerate(robots):
+        if r.role not in ROLES:
+            raise TeamError(f"team: robot {i + 1} has unknown role {r.role!r}; roles are {', '.join(ROLES)}")
+        if not 1 <= r.lane <= lanes:
+            raise TeamError(f"team: robot {r.name!r} is in lane {r.lane}, outside 1..{lanes}")
+    if len({r.name for r in robots}) != n:
+        raise TeamError(f"team: robot names repeat: {', '.join(r.name for r in robots)}")
+    if len({r.lane for r in robots}) != n:
+        raise TeamError("team: two robots in one lane")
+    if any(r.role == LEARNER for r in robots) and not any(r.role == EXPERT for r in robots):
+        raise TeamError("team: a learner has no expert to learn from; add an expert (e.g. 'expert,learner')")
+
+
+def robot_names(roles: Sequence[str]) -> tuple[str, ...]:
+    """A role that appears once is the robot's name (``expert``, ``learner``: today's names); a
+    repeated one is numbered in lane order (``learner1``, ``learner2``)."""
+    count = {r: sum(1 for q in roles if q == r) for r in roles}
+    seen: dict[str, int] = {}
+    out: list[str] = []
+    for r in roles:
+        seen[r] = seen.get(r, 0) + 1
+        out.append(r if count[r] == 1 else f"{r}{seen[r]}")
+    return tuple(out)
+
+
+def team_of(roles: Sequence[str], lanes: int | None = None) -> TeamSpec:
+    """The team of ``roles`` in lane order, robot ``i`` in lane ``W - i``; ``W`` default ``max(3, N)``."""
+    roles = [str(r) for r in roles]
+    for i, r in enumerate(roles):
+        if r not in ROLES:
+            raise TeamError(f"team: robot {i + 1} has unknown role {r!r}; roles are {', '.join(ROLES)}")
+    w = max(LANES, len(roles)) if lanes is None else int(lanes)
+    names = robot_names(roles)
+    robots = tuple(TeamRobot(name=nm, role=r, lane=w - i) for i, (nm, r) in enumerate(zip(names, roles, strict=True)))  # type: ignore[arg-type]
+    return TeamSpec(robots=robots, lanes=w)
+
+
+def parse_team(text: str, lanes: int | None = None) -> TeamSpec:
+    """``"expert,learner,learner"`` (roles in lane order, spaces ignored) as a validated team."""
+    if not isinstance(text, str):
+        raise TeamError(f"team: expected roles separated by commas, got {text!r}")
+    parts = [p.strip().lower() for p in text.split(",")]
+    if parts == [""]:
+        parts = []
+    if any(p == "" for p in parts):
+        raise TeamError(f"team {text!r}: an empty role between commas")
+    return team_of(parts, lanes)
+
+
+DEFAULT = parse_team(DEFAULT_TEAM)
+"""Today's team: the expert in lane 3, the learner in lane 2, on 3 lanes."""
