@@ -125,9 +125,12 @@ def factored_joint(
     n_shared: int = N_SHARED,
     collision_prob: np.ndarray | None = None,
     collision_succ: np.ndarray | None = None,
+    per_joint: bool = False,
 ) -> sp.csr_matrix:
     """The joint transition matrix ``T[j * A_L + a_L, j']`` (CSR) of an expert fixed to
-    ``expert_policy[s_E]`` and a learner choosing ``a_L``.
+    ``expert_policy[s_E]`` and a learner choosing ``a_L``; with ``per_joint`` the fixed robot's
+    action is ``expert_policy[j]``, one per joint state (a neighbour whose policy sees both robots:
+    the other learner of a pair of learners, :mod:`services.nodes.planner.decompose`).
 
     Single-robot states are ``part * G + g`` with ``g`` a shared variable of ``G =
     n_shared`` values (the table: G = 2); joint states ``(e * n_L + l) * G + g``. The
@@ -147,9 +150,10 @@ def factored_joint(
         raise ValueError(f"state counts {S_E}, {S_L} are not multiples of n_shared={G}")
     P_E, P_L = S_E // G, S_L // G
     pol = np.asarray(expert_policy, dtype=np.int64)
-    if pol.shape != (S_E,) or pol.min(initial=0) < 0 or pol.max(initial=0) >= A_E:
-        raise ValueError(f"expert_policy must give one action in 0..{A_E - 1} for each of {S_E} states")
     NJ = P_E * P_L * G
+    n_pol = NJ if per_joint else S_E
+    if pol.shape != (n_pol,) or pol.min(initial=0) < 0 or pol.max(initial=0) >= A_E:
+        raise ValueError(f"expert_policy must give one action in 0..{A_E - 1} for each of {n_pol} states")
     _, _, _, s_e, s_l = joint_parts(P_E, P_L, G)
     if collision_prob is not None:
         collision_prob = np.asarray(collision_prob, dtype=float)
@@ -163,7 +167,7 @@ def factored_joint(
 
     e_succ, e_prob = padded_outcomes(T_expert)
     l_succ, l_prob = padded_outcomes(T_learner)
-    erow = s_e * A_E + pol[s_e]
+    erow = s_e * A_E + (pol if per_joint else pol[s_e])
     eN, eP = e_succ[erow], e_prob[erow]  # (NJ, K_E)
     e_part_n, e_g_n = np.divmod(eN, G)
     rows_all: list[np.ndarray] = []

@@ -1,0 +1,657 @@
+"""The best response of N robots by decomposition, and the exact team solve it is measured against.
+
+**Lane-local states.** No action changes a robot's lane, so a robot's state in a team is its
+lane-local single-robot state ``(y, hand, arm, empty)``: ``s = part * 2 + empty`` with ``part =
+((y-1)*3 + hand)*2 + arm`` (36 parts, 72 states: the first lane's block of the 216-state model, the
+same model in every lane). A world of fewer rows (``rows``, every station row and the start row
+within it) is the prefix ``y <= rows`` of that block, closed under every action
+(:func:`local_model`).
+
+**Pairs.** Robots in adjacent lanes share stations (:meth:`protocols.team.TeamSpec.pairs`). For a
+learner ``i`` and a neighbour ``k`` the *pair model* is today's joint model on lane-local parts:
+state ``j = (k_part * P + i_part) * 2 + empty`` (P = 36 parts: 2,592 states), the neighbour on a
+fixed policy - an expert's ``pi_k[s_k]``, a learner's current pair policy ``pi_{k|i}[j]`` - and
+``i`` choosing; the team's one table (``empty``), the designer interaction penalties and the
+expected collision cost in S_I (both at the pickup row), as in
+:mod:`services.nodes.planner.best_response`. An expert + learner team's pair model *is* today's
+23,328-state joint model restricted to the lanes the robots are in (the other eight lane pairs
+never occur): same values, same policy (tests/test_decompose.py).
+
+**Decomposition.** Each learner's policy ranges over its own state and its neighbours'. It is
+built from its pair models: ``Q_i(s_i, s_nbrs, a) = Q_solo(s_i, a) + sum_k [Q_{i|k}(s_k, s_i, a) -
+Q_solo(s_i, a)]`` - what working alone is worth plus what each neighbour adds or costs (a factored
+value function over the interaction graph's edges; with one neighbour it is that pair's best
+response, exactly). Learners next to each other coordinate by **iterated best response**
+(Gauss-Seidel): learners in order of their distance to the nearest expert each solve their pairs
+against their neighbours' current pair policies (an expert's fixed policy; a learner's solo policy
+before its first solve), until no pair policy changes or ``max_rounds``. The assumption: what one
+neighbour does to a learner does not depend on what the other neighbour does (interactions are
+pairwise, and the table's ``empty`` flag - the team's one coupling beyond pairs - is modelled in
+each pair as if only that pair picked). docs/decomposition.md has the measurements.
+
+**Exact reference** (:func:`team_mdp`): the whole team's MDP - every robot's lane-local part,
+the table, the experts on their policies, the learners choosing a joint action - with each
+adjacent pair in S_I colliding independently (a collided pair is frozen for the step, both
+robots; the others move). It fits in memory on small worlds (fewer rows) for N = 3.
+
+Pure numpy/scipy, no I/O.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from protocols import task
+from protocols.mdp import MDP, debris_mdp, expert_policy
+from protocols.team import TeamSpec
+
+from . import bayes, joint, solve
+from .best_response import BestResponse, InteractionConfig, JointMDP, best_response
+
+G = len(task.EMPTY)
+DEFAULT_INTERACTION = InteractionConfig()
+LANE_STATES = task.N_LANE_PART * G  # 72
+
+
+# ---------------------------------------------------------------- the lane-local model
+
+
+@dataclass(frozen=True, eq=False)
+class LocalModel:
+    """One robot's lane-local MDP (``S = P * 2`` states, rows ``1..rows``) and what a team needs of it."""
+
+    mdp: MDP
+    rows: int
+    params: task.TaskParams
+
+    @property
+    def n_parts(self) -> int:
+        return self.rows * len(task.HAND) * len(task.ARM)
+
+    @property
+    def n_states(self) -> int:
+        return self.mdp.n_states
+
+    @property
+    def at_pickup(self) -> np.ndarray:
+        """``at_pickup[part]``: the part is at the pickup row."""
+        y = np.arange(self.n_parts) // (len(task.HAND) * len(task.ARM)) + 1
+        out: np.ndarray = y == self.params.pickup_row
+        return out
+
+    @property
+    def start(self) -> int:
+        """The lane-local start state (start row, empty hand, arm closed, table full)."""
+        return task.state_index(task.start_state(1, self.params))
+
+
+def local_model(params: task.TaskParams = task.DEFAULT_PARAMS, rows: int | None = None) -> LocalModel:
+    """The lane-local model of ``params`` on rows ``1..rows`` (default all 6; fewer rows make a
+    small world: every station row and the start row must lie within them)."""
+    r = task.ROWS if rows is None else int(rows)
+    need = max(params.pickup_row, params.green_row, params.red_row, params.start_row)
+    if not need <= r <= task.ROWS:
+        raise ValueError(f"rows={r}: a world needs rows {need}..{task.ROWS} for its stations and start row")
+    full = debris_mdp(params, lane=1, lanes=1)
+    S, A = r * len(task.HAND) * len(task.ARM) * G, task.N_ACTIONS
+    T = sp.csr_matrix(full.T[: S * A, :S])
+    p0 = np.zeros(S)
+    p0[task.state_index(task.start_state(1, params))] = 1.0
+    assert full.states is not None
+    mdp = MDP(
+        T=T,
+        phi=full.phi[:S],
+        p0=p0,
+        gamma=full.gamma,
+        action_names=full.action_names,
+        feature_names=full.feature_names,
+        true_weights=full.true_weights,
+        states=full.states[:S],
+        weight_bounds=full.weight_bounds,
+        idle_action=full.idle_action,
+    )
+    return LocalModel(mdp, r, params)
+
+
+def lane_block(policy: np.ndarray, lane: int, loc: LocalModel) -> np.ndarray:
+    """A single-robot policy over a world's states (``W * 72``) as the lane-local policy of ``lane``."""
+    pol = np.asarray(policy)
+    lo = (lane - 1) * LANE_STATES
+    out: np.ndarray = pol[lo : lo + loc.n_states].astype(np.int64)
+    return out
+
+
+def solo_policy(loc: LocalModel, weights: np.ndarray) -> np.ndarray:
+    """The lane-local policy a robot plays alone under ``weights`` (an expert's: its tie-break)."""
+    return expert_policy(loc.mdp, weights).policy.astype(np.int64)
+
+
+# ---------------------------------------------------------------- pairs
+
+
+@functools.lru_cache(maxsize=8)
+def pair_parts(loc: LocalModel) -> tuple[np.ndarray, ...]:
+    """``(k_part, i_part, g, s_k, s_i)`` for every pair state ``j = (k_part * P + i_part) * 2 + g``."""
+    return joint.joint_parts(loc.n_parts, loc.n_parts, G)
+
+
+@functools.lru_cache(maxsize=8)
+def pair_mask(loc: LocalModel) -> np.ndarray:
+    """S_I of a pair: both at the pickup row."""
+    k, i, _, _, _ = pair_parts(loc)
+    at = loc.at_pickup
+    out: np.ndarray = at[k] & at[i]
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def swap_pair(loc: LocalModel) -> np.ndarray:
+    """``perm[j]``: the index of pair state ``j`` with the two robots' roles swapped."""
+    P = loc.n_parts
+    k, i, g, _, _ = pair_parts(loc)
+    out: np.ndarray = (i * P + k) * G + g
+    return out
+
+
+def embed_pair(loc: LocalModel, lane_k: int, lane_i: int, lanes: int = task.LANES) -> np.ndarray:
+    """``j_full[j]``: each pair state as today's joint index (``task.joint_index``, the first robot
+    the expert) with the robots in lanes ``lane_k`` and ``lane_i`` of a ``lanes``-lane world."""
+    k, i, g, _, _ = pair_parts(loc)
+    n = task.n_robot_parts(lanes)
+    out: np.ndarray = (((lane_k - 1) * task.N_LANE_PART + k) * n + (lane_i - 1) * task.N_LANE_PART + i) * G + g
+    return out
+
+
+def action_collision(p_collision: float | Sequence[float]) -> np.ndarray:
+    """``p[a]``: the abstract model's P(collision) of a robot's action in S_I (0 for a goto)."""
+    sampler = bayes.AbstractSampler(p_collision=p_collision if isinstance(p_collision, float) else tuple(p_collision))
+    return np.array([sampler.collision_prob(a) for a in range(task.N_ACTIONS)])
+
+
+def pair_collision(loc: LocalModel, p_action: np.ndarray, nb_actions: np.ndarray | None) -> np.ndarray:
+    """``cp[j, a_i]`` of a pair in S_I under the abstract model: the learner's ``p[a_i]``; against
+    a learner neighbour (``nb_actions[j]``, its action) either one's interaction action may
+    collide: ``max(p[a_i], p[a_k])``. Experts never cause a collision themselves (they are
+    unaware of everyone: the thesis's model)."""
+    mask = pair_mask(loc)
+    NJ = mask.size
+    cp = np.zeros((NJ, task.N_ACTIONS))
+    cp[mask] = p_action[None, :]
+    if nb_actions is not None:
+        cp[mask] = np.maximum(cp[mask], p_action[np.asarray(nb_actions)[mask]][:, None])
+    return cp
+
+
+def pair_mdp(
+    loc: LocalModel,
+    nb_actions: np.ndarray,
+    R_nb: np.ndarray,
+    R_i: np.ndarray,
+    cp: np.ndarray,
+    config: InteractionConfig,
+) -> JointMDP:
+    """The pair model (module docstring): neighbour on ``nb_actions[j]``, ``i`` choosing, ``cp[j, a_i]``."""
+    t0 = time.perf_counter()
+    mask = pair_mask(loc)
+    if np.any(cp[~mask] != 0.0):
+        raise ValueError("collision_prob must be 0 outside S_I")
+    T = joint.factored_joint(loc.mdp.T, nb_actions, loc.mdp.T, collision_prob=cp, per_joint=True)
+    _, _, _, s_k, s_i = pair_parts(loc)
+    R = R_nb[s_k, nb_actions][:, None] + R_i[s_i]
+    R[mask, task.PICKUP] += config.pickup_penalty
+    R[mask] += config.collision_penalty * cp[mask]
+    return JointMDP(T, R, loc.mdp.gamma, mask, time.perf_counter() - t0)
+
+
+def lift(policy: np.ndarray, loc: LocalModel) -> np.ndarray:
+    """A neighbour's single-robot policy as its action in every pair state (``policy[s_k]``)."""
+    _, _, _, s_k, _ = pair_parts(loc)
+    out: np.ndarray = np.asarray(policy, dtype=np.int64)[s_k]
+    return out
+
+
+# ---------------------------------------------------------------- the decomposition
+
+
+@dataclass(frozen=True, eq=False)
+class TeamProblem:
+    """What a team's best response needs: the team, the lane-local model, each robot's (scaled)
+    reward weights, each expert's lane-local policy, and each adjacent pair's collision model.
+
+    ``collision[(i, k)]`` (optional, lane order ``i < k``): ``cp[j, a]`` for the *learner's* view of
+    the pair (an expert-learner pair: the learner's action; ``j`` with the other robot's part first).
+    Pairs without an entry use the abstract model of ``p_collision``."""
+
+    team: TeamSpec
+    loc: LocalModel
+    weights: Mapping[int, np.ndarray]
+    expert_policies: Mapping[int, np.ndarray]
+    config: InteractionConfig = DEFAULT_INTERACTION
+    p_collision: float | tuple[float, ...] = 0.95
+    collision: Mapping[tuple[int, int], np.ndarray] = field(default_factory=dict)
+
+    def reward(self, r: int) -> np.ndarray:
+        out: np.ndarray = self.loc.mdp.reward(self.weights[r])
+        return out
+
+
+def problem(
+    team: TeamSpec,
+    expert_weights: Mapping[int, Sequence[float]] | Sequence[float],
+    *,
+    loc: LocalModel | None = None,
+    config: InteractionConfig = DEFAULT_INTERACTION,
+    p_collision: float | tuple[float, ...] = 0.95,
+    learner_weights: Mapping[int, Sequence[float]] | None = None,
+    expert_policies: Mapping[int, np.ndarray] | None = None,
+    collision: Mapping[tuple[int, int], np.ndarray] | None = None,
+) -> TeamProblem:
+    """A :class:`TeamProblem` from the experts' (learned) weights - one vector for every expert,
+    or one per expert index. Weights are rescaled by ``config``. A learner's reward is, unless
+    ``learner_weights`` says otherwise, the mean of the experts' scaled weights (it works for all
+    of them); an expert's policy is, unless given, its solo policy under its weights."""
+    loc = local_model() if loc is None else loc
+    if isinstance(expert_weights, Mapping):
+        ew = {int(i): config.scaled(np.asarray(w, dtype=float)) for i, w in expert_weights.items()}
+    else:
+        ew = {i: config.scaled(np.asarray(expert_weights, dtype=float)) for i in team.experts}
+    missing = [team.names[i] for i in team.experts if i not in ew]
+    if missing:
+        raise ValueError(f"no weights for expert(s) {', '.join(missing)}")
+    weights: dict[int, np.ndarray] = dict(ew)
+    mean = np.mean([ew[i] for i in team.experts], axis=0) if team.experts else None
+    for i in team.learners:
+        if learner_weights is not None and i in learner_weights:
+            weights[i] = config.scaled(np.asarray(learner_weights[i], dtype=float))
+        else:
+            assert mean is not None  # a TeamSpec with learners has an expert
+            weights[i] = mean
+    pols = {i: solo_policy(loc, weights[i]) for i in team.experts}
+    if expert_policies is not None:
+        pols.update({int(i): np.asarray(p, dtype=np.int64) for i, p in expert_policies.items()})
+    return TeamProblem(team, loc, weights, pols, config, p_collision, dict(collision or {}))
+
+
+@dataclass(frozen=True, eq=False)
+class PairSolution:
+    """Learner ``i``'s best response in its pair with ``k``: ``policy[j]``, ``Q[j, a]`` (``j`` with
+    ``k``'s part first), build and solve time."""
+
+    i: int
+    k: int
+    br: BestResponse
+
+
+@dataclass(frozen=True, eq=False)
+class TeamResponse:
+    """The decomposed best response: every learner's pair solutions, its solo Q, and the
+    iterations it took. :meth:`table` gives a learner's policy over its neighbourhood."""
+
+    problem: TeamProblem
+    pairs: dict[tuple[int, int], PairSolution]
+    solo_Q: dict[int, np.ndarray]
+    rounds: int
+    converged: bool
+    build_s: float
+    solve_s: float
+    pair_solves: int
+
+    @property
+    def per_learner_s(self) -> float:
+        n = max(1, len(self.problem.team.learners))
+        return (self.build_s + self.solve_s) / n
+
+    def neighbourhood(self, i: int) -> tuple[int, ...]:
+        """Learner ``i``'s neighbourhood in table order: its neighbours in lane order, then itself."""
+        return (*self.problem.team.neighbours(i), i)
+
+    def actions(self, i: int, parts: Mapping[int, np.ndarray], g: np.ndarray) -> np.ndarray:
+        """Learner ``i``'s action at many states: ``parts[r][n]`` the part of robot ``r`` (``i`` and
+        each neighbour) and ``g[n]`` the table flag of state ``n``."""
+        loc = self.problem.loc
+        P = loc.n_parts
+        nbrs = self.problem.team.neighbours(i)
+        s_i = parts[i] * G + g
+        if len(nbrs) == 1:
+            k = nbrs[0]
+            j = (parts[k] * P + parts[i]) * G + g
+            out: np.ndarray = self.pairs[(i, k)].br.policy[j].astype(np.int64)
+            return out
+        q_solo = self.solo_Q[i][s_i]
+        q = q_solo.copy()
+        for k in nbrs:
+            j = (parts[k] * P + parts[i]) * G + g
+            q += self.pairs[(i, k)].br.Q[j] - q_solo
+        best: np.ndarray = np.argmax(q, axis=1).astype(np.int64)
+        return best
+
+    def table(self, i: int) -> np.ndarray:
+        """Learner ``i``'s policy as a uint8 table over its neighbourhood: index
+        ``((part_nb1 * P + part_nb2) * P + ... + part_i) * 2 + empty`` (neighbours in lane order,
+        then ``i``). With one expert neighbour that is today's joint layout on lane-local parts."""
+        P = self.problem.loc.n_parts
+        hood = self.neighbourhood(i)
+        n = P ** len(hood) * G
+        idx = np.arange(n)
+        rest, g = np.divmod(idx, G)
+        parts: dict[int, np.ndarray] = {}
+        for r in reversed(hood):
+            rest, parts[r] = np.divmod(rest, P)
+        return self.actions(i, parts, g).astype(np.uint8)
+
+
+def _warm(jm: JointMDP, prev: BestResponse) -> BestResponse:
+    """Policy iteration from the pair's previous policy (an iterated best response changes it
+    little between rounds: one or two sparse solves instead of the value-iteration warm-up)."""
+    t0 = time.perf_counter()
+    res = solve.policy_iteration(jm.T, jm.R, jm.gamma, policy0=prev.policy.astype(np.int64))
+    return BestResponse(
+        policy=res.policy.astype(np.uint8),
+        V=res.V,
+        Q=res.Q,
+        iterations=res.iterations,
+        warmup_sweeps=0,
+        converged=res.converged,
+        build_s=jm.build_s,
+        solve_s=time.perf_counter() - t0,
+    )
+
+
+def _learner_order(team: TeamSpec) -> list[int]:
+    """Learners by their lane distance to the nearest expert, then lane order."""
+
+    def dist(i: int) -> int:
+        return min(abs(team.robots[i].lane - team.robots[e].lane) for e in team.experts)
+
+    return sorted(team.learners, key=lambda i: (dist(i), i))
+
+
+def decomposed_best_response(
+    prob: TeamProblem, *, max_rounds: int = 8, warmup_tol: float = 100.0
+) -> TeamResponse:
+    """Every learner's best response by decomposition (module docstring): pair models solved
+    exactly, learners next to each other by iterated best response to convergence."""
+    team, loc, cfg = prob.team, prob.loc, prob.config
+    t_build = t_solve = 0.0
+    t0 = time.perf_counter()
+    p_act = action_collision(prob.p_collision)
+    rewards = {r: prob.reward(r) for r in range(team.n)}
+    solo_Q: dict[int, np.ndarray] = {}
+    current: dict[tuple[int, int], np.ndarray] = {}  # (i, k) -> i's action in pair states j (k first)
+    for i in team.learners:
+        best = expert_policy(loc.mdp, prob.weights[i])
+        solo_Q[i] = best.Q
+        for k in team.neighbours(i):
+            current[(i, k)] = lift(best.policy, loc).take(swap_pair(loc))  # i's solo action, k-first index
+    t_build += time.perf_counter() - t0
+    swap = swap_pair(loc)
+    pairs: dict[tuple[int, int], PairSolution] = {}
+    order = _learner_order(team)
+    used: dict[tuple[int, int], np.ndarray] = {}  # the neighbour's actions each pair was last solved against
+    rounds = 0
+    converged = False
+    n_solves = 0
+    while rounds < max_rounds:
+        rounds += 1
+        changed = False
+        for i in order:
+            for k in team.neighbours(i):
+                if team.robots[k].is_expert and (i, k) in pairs:
+                    continue  # against a fixed expert a pair's response never changes
+                t1 = time.perf_counter()
+                if team.robots[k].is_expert:
+                    nb = lift(prob.expert_policies[k], loc)
+                    cp = prob.collision.get((min(i, k), max(i, k)))
+                    cp = pair_collision(loc, p_act, None) if cp is None else cp
+                else:
+                    nb = current[(k, i)][swap]  # k's current action, re-indexed with k's part first
+                    if (i, k) in pairs and np.array_equal(used[(i, k)], nb):
+                        continue  # the neighbour has not changed: neither has the response
+                    cp = pair_collision(loc, p_act, nb)
+                used[(i, k)] = nb
+                jm = pair_mdp(loc, nb, rewards[k], rewards[i], cp, cfg)
+                t2 = time.perf_counter()
+                prev = pairs.get((i, k))
+                br = best_response(jm, warmup_tol=warmup_tol) if prev is None else _warm(jm, prev.br)
+                t3 = time.perf_counter()
+                t_build += t2 - t1
+                t_solve += t3 - t2
+                n_solves += 1
+                new = br.policy.astype(np.int64)
+                if (i, k) not in pairs or not np.array_equal(current[(i, k)], new):
+                    changed = True
+                current[(i, k)] = new
+                pairs[(i, k)] = PairSolution(i, k, br)
+        if not changed:
+            converged = True
+            break
+    return TeamResponse(prob, pairs, solo_Q, rounds, converged, t_build, t_solve, n_solves)
+
+
+# ---------------------------------------------------------------- the exact team model
+
+
+@dataclass(frozen=True, eq=False)
+class TeamMDP:
+    """The whole team's MDP: state ``t = ((part_0 * P + part_1) * P + ...) * 2 + empty`` (robots in
+    lane order), joint learner action ``b`` (first learner slowest), ``T`` (NT * A^L, NT), ``R``."""
+
+    T: sp.csr_matrix
+    R: np.ndarray
+    gamma: float
+    n_parts: int
+    n_robots: int
+    learners: tuple[int, ...]
+    build_s: float
+
+    @property
+    def n_states(self) -> int:
+        return int(self.R.shape[0])
+
+    def parts(self) -> tuple[dict[int, np.ndarray], np.ndarray]:
+        """``parts[r][t]``, ``g[t]`` of every team state."""
+        rest, g = np.divmod(np.arange(self.n_states), G)
+        out: dict[int, np.ndarray] = {}
+        for r in reversed(range(self.n_robots)):
+            rest, out[r] = np.divmod(rest, self.n_parts)
+        return out, g
+
+    def state(self, parts: Sequence[int], g: int) -> int:
+        t = 0
+        for p in parts:
+            t = t * self.n_parts + int(p)
+        return t * G + int(g)
+
+
+@dataclass(frozen=True, eq=False)
+class _Team:
+    """Per team state: each robot's part and single-robot state, the table, each pair's S_I."""
+
+    P: int
+    N: int
+    g: np.ndarray
+    part: dict[int, np.ndarray]
+    s: dict[int, np.ndarray]
+    in_I: dict[tuple[int, int], np.ndarray]
+
+
+def _team_states(prob: TeamProblem) -> _Team:
+    P, N = prob.loc.n_parts, prob.team.n
+    rest, g = np.divmod(np.arange(P**N * G), G)
+    part: dict[int, np.ndarray] = {}
+    for r in reversed(range(N)):
+        rest, part[r] = np.divmod(rest, P)
+    at = prob.loc.at_pickup
+    in_I = {pq: at[part[pq[0]]] & at[part[pq[1]]] for pq in prob.team.pairs()}
+    return _Team(P, N, g, part, {r: part[r] * G + g for r in range(N)}, in_I)
+
+
+def _step_reward(
+    prob: TeamProblem, ts: _Team, act: dict[int, np.ndarray], rewards: dict[int, np.ndarray], p_act: np.ndarray
+) -> tuple[np.ndarray, dict[tuple[int, int], np.ndarray]]:
+    """``R[t]`` of one joint action and each pair's P(collision)[t]: every robot's own reward, the
+    expected collision cost of each pair in S_I, a learner's pickup penalty inside any interaction."""
+    team, cfg = prob.team, prob.config
+    rb = np.zeros(ts.g.size)
+    for r in range(ts.N):
+        rb += rewards[r][ts.s[r], act[r]]
+    cprob: dict[tuple[int, int], np.ndarray] = {}
+    for pq, inside in ts.in_I.items():
+        i, k = pq
+        li, lk = team.robots[i].is_learner, team.robots[k].is_learner
+        c = np.zeros(ts.g.size)
+        if li and lk:
+            c = np.maximum(p_act[act[i]], p_act[act[k]])
+        elif li or lk:
+            c = p_act[act[i] if li else act[k]]
+        cprob[pq] = np.where(inside, c, 0.0)
+        rb += cfg.collision_penalty * cprob[pq]
+    for r in team.learners:
+        inter = np.zeros(ts.g.size, dtype=bool)
+        for pq, inside in ts.in_I.items():
+            if r in pq:
+                inter |= inside
+        rb += np.where(inter & (act[r] == task.PICKUP), cfg.pickup_penalty, 0.0)
+    return rb, cprob
+
+
+def _step_transitions(
+    ts: _Team,
+    act: dict[int, np.ndarray],
+    cprob: dict[tuple[int, int], np.ndarray],
+    succ: np.ndarray,
+    probs: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(t, t', p)`` of one joint action: every subset of the pairs collides (independently),
+    the robots of a collided pair stay as they are, the others move by the designer model."""
+    A = task.N_ACTIONS
+    pairs = list(cprob)
+    rows: list[np.ndarray] = []
+    cols: list[np.ndarray] = []
+    vals: list[np.ndarray] = []
+    for hit in itertools.product((False, True), repeat=len(pairs)):
+        w = np.ones(ts.g.size)
+        frozen = np.zeros((ts.N, ts.g.size), dtype=bool)
+        for pq, h in zip(pairs, hit, strict=True):
+            w = w * (cprob[pq] if h else 1.0 - cprob[pq])
+            if h:
+                frozen[list(pq)] = True
+        e_row = np.flatnonzero(w > 0.0)
+        if e_row.size == 0:
+            continue
+        e_nxt = np.zeros(e_row.size, dtype=np.int64)
+        e_g = ts.g[e_row].copy()
+        e_p = w[e_row]
+        for r in range(ts.N):
+            fr = frozen[r, e_row]
+            row = ts.s[r][e_row] * A + act[r][e_row]
+            sn = np.where(fr[:, None], ts.s[r][e_row][:, None], succ[row])
+            pn = probs[row].copy()
+            pn[fr] = 0.0
+            pn[fr, 0] = 1.0
+            pn = pn * e_p[:, None]
+            keep = pn > 0.0
+            src = np.broadcast_to(np.arange(e_row.size)[:, None], pn.shape)[keep]
+            np_, ng = np.divmod(sn[keep], G)
+            e_row = e_row[src]
+            e_nxt = e_nxt[src] + np_ * ts.P ** (ts.N - 1 - r)
+            e_g = np.maximum(e_g[src], ng)
+            e_p = pn[keep]
+        rows.append(e_row)
+        cols.append(e_nxt * G + e_g)
+        vals.append(e_p)
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+
+
+def team_mdp(prob: TeamProblem, *, max_states: int = 2_000_000) -> TeamMDP:
+    """The exact team MDP of ``prob`` (module docstring); ValueError when ``NT * A^L`` rows exceed
+    ``max_states`` (it does not fit: use a world of fewer rows)."""
+    t0 = time.perf_counter()
+    team, loc = prob.team, prob.loc
+    P, A, N = loc.n_parts, task.N_ACTIONS, team.n
+    learners = team.learners
+    AL = A ** len(learners)
+    NT = P**N * G
+    if NT * AL > max_states:
+        raise ValueError(f"the exact team model: {NT} states x {AL} joint actions is too large (max {max_states} rows)")
+    p_act = action_collision(prob.p_collision)
+    succ, probs = joint.padded_outcomes(loc.mdp.T)
+    ts = _team_states(prob)
+    rewards = {r: prob.reward(r) for r in range(N)}
+    rows_all: list[np.ndarray] = []
+    cols_all: list[np.ndarray] = []
+    vals_all: list[np.ndarray] = []
+    R = np.zeros((NT, AL))
+    for b, combo in enumerate(itertools.product(range(A), repeat=len(learners))):
+        act = {r: np.asarray(prob.expert_policies[r])[ts.s[r]] for r in team.experts}
+        for r, a in zip(learners, combo, strict=True):
+            act[r] = np.full(NT, a, dtype=np.int64)
+        R[:, b], cprob = _step_reward(prob, ts, act, rewards, p_act)
+        rr, cc, vv = _step_transitions(ts, act, cprob, succ, probs)
+        rows_all.append(rr * AL + b)
+        cols_all.append(cc)
+        vals_all.append(vv)
+    T = sp.csr_matrix(
+        (np.concatenate(vals_all), (np.concatenate(rows_all), np.concatenate(cols_all))), shape=(NT * AL, NT)
+    )
+    T.sum_duplicates()
+    return TeamMDP(T, R, loc.mdp.gamma, P, N, learners, time.perf_counter() - t0)
+
+
+def exact_best_response(tm: TeamMDP, *, warmup_tol: float = 100.0) -> BestResponse:
+    """The team-optimal joint learner policy of the exact team model (the reference)."""
+    jm = JointMDP(tm.T, tm.R, tm.gamma, np.zeros(tm.n_states, dtype=bool), tm.build_s)
+    return best_response(jm, warmup_tol=warmup_tol)
+
+
+def joint_policy(resp: TeamResponse, tm: TeamMDP) -> np.ndarray:
+    """The decomposed learners' joint action index at every state of the exact team model."""
+    parts, g = tm.parts()
+    b = np.zeros(tm.n_states, dtype=np.int64)
+    for i in tm.learners:
+        b = b * task.N_ACTIONS + resp.actions(i, parts, g)
+    return b
+
+
+def start_state(tm: TeamMDP, loc: LocalModel) -> int:
+    """Every robot at its start, the table full."""
+    return tm.state([loc.start // G] * tm.n_robots, task.NOT_EMPTY)
+
+
+@dataclass(frozen=True)
+class ValueLoss:
+    """The decomposition against the exact solve at the team's start state: the exact optimum,
+    the decomposed policy's value in the exact model, the loss in percent of ``|V*|``, and over all
+    states the largest loss relative to ``max |V*|``."""
+
+    exact: float
+    decomposed: float
+    loss_pct: float
+    max_loss_pct: float
+    exact_s: float
+
+
+def value_loss(resp: TeamResponse, tm: TeamMDP, exact: BestResponse | None = None) -> ValueLoss:
+    """How much value the decomposition loses against the exact team solve (``exact`` if solved)."""
+    t0 = time.perf_counter()
+    ex = exact_best_response(tm) if exact is None else exact
+    exact_s = time.perf_counter() - t0 + tm.build_s if exact is None else ex.solve_s + tm.build_s
+    pol = joint_policy(resp, tm)
+    V = solve.policy_evaluation(tm.T, tm.R, tm.gamma, pol)
+    s0 = start_state(tm, resp.problem.loc)
+    v_star, v_d = float(ex.V[s0]), float(V[s0])
+    scale = float(np.max(np.abs(ex.V))) or 1.0
+    return ValueLoss(
+        exact=v_star,
+        decomposed=v_d,
+        loss_pct=100.0 * (v_star - v_d) / max(abs(v_star), 1e-12),
+        max_loss_pct=100.0 * float(np.max(ex.V - V)) / scale,
+        exact_s=exact_s,
+    )

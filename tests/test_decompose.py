@@ -1,0 +1,121 @@
+"""The best response by decomposition (services.nodes.planner.decompose) against today's joint
+best response and against the exact team solve."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from protocols import task
+from protocols.team import parse_team
+from services.nodes.planner import bayes
+from services.nodes.planner import best_response as B
+from services.nodes.planner import decompose as D
+from services.nodes.planner.mdp import debris_mdp
+from services.nodes.planner.measures import truth
+
+W = np.array(task.TRUE_WEIGHTS)
+
+
+def small(rows: int, **kw: float) -> D.LocalModel:
+    """A world of ``rows`` rows: the pickup table on the top row, the bins below it."""
+    p = task.TaskParams(pickup_row=rows, green_row=2, red_row=1, start_row=rows, **kw)  # type: ignore[arg-type]
+    return D.local_model(p, rows=rows)
+
+
+def test_two_robot_default_equals_todays_joint_best_response() -> None:
+    """expert + learner: the pair model on lane-local parts is today's 23,328-state joint model on
+    the lanes the robots are in - same values and the same policy, state for state."""
+    p = task.DEFAULT_PARAMS
+    mdp = debris_mdp(p)
+    pol = truth(mdp, W).policy
+    space = bayes.InteractionSpace(p)
+    res = bayes.run_sampling(
+        space,
+        bayes.AbstractSampler(p),
+        pol,
+        np.random.default_rng(3),
+        true_collision=0.95,
+        config=bayes.SamplingConfig(episodes=100, every=100, tie="action"),
+    )
+    cp = bayes.collision_table(res.counts, p)
+    today = B.best_response(B.debris_joint_mdp(mdp, pol, W, cp))
+
+    team = parse_team("expert,learner")
+    loc = D.local_model(p)
+    e, lr = team.robots
+    j = D.embed_pair(loc, e.lane, lr.lane)
+    prob = D.problem(team, W, loc=loc, expert_policies={0: D.lane_block(pol, e.lane, loc)}, collision={(0, 1): cp[j]})
+    resp = D.decomposed_best_response(prob)
+    pair = resp.pairs[(1, 0)].br
+    assert resp.converged and resp.pair_solves == 1
+    assert np.array_equal(pair.V, today.V[j])
+    assert np.array_equal(resp.table(1), today.policy[j])
+    # and the learned counts are what it planned with: the abstract truth instead gives other values
+    truth_pair = D.decomposed_best_response(D.problem(team, W, loc=loc)).pairs[(1, 0)].br
+    assert not np.allclose(truth_pair.V, today.V[j])
+
+
+@pytest.mark.parametrize("lanes", [3, 5])
+def test_two_robots_decomposition_is_the_exact_team_solve(lanes: int) -> None:
+    """One learner whose only neighbour is an expert: its neighbourhood is the whole team, so the
+    decomposition is exact - checked against the exact team model, built independently."""
+    loc = small(3)
+    for spec in ("expert,learner", "learner,expert"):
+        prob = D.problem(parse_team(spec, lanes=lanes), W, loc=loc)
+        resp = D.decomposed_best_response(prob)
+        tm = D.team_mdp(prob)
+        ex = D.exact_best_response(tm)
+        vl = D.value_loss(resp, tm, ex)
+        assert vl.loss_pct == pytest.approx(0.0, abs=1e-9) and vl.max_loss_pct == pytest.approx(0.0, abs=1e-9)
+        assert vl.exact > 0.0
+
+
+def test_three_robots_within_the_bound_of_the_exact_solve() -> None:
+    """Learners on both sides of an expert (each one's neighbourhood misses the other, who still
+    shares the table), and a learner between two experts (two pair models combined): the
+    decomposed policy, evaluated in the exact team model, loses under 1 % of the exact optimum."""
+    loc = small(3)
+    for spec, bound in (("learner,expert,learner", 1.0), ("expert,learner,expert", 2.0)):
+        prob = D.problem(parse_team(spec), W, loc=loc)
+        resp = D.decomposed_best_response(prob)
+        vl = D.value_loss(resp, D.team_mdp(prob))
+        assert resp.converged
+        assert 0.0 <= vl.loss_pct <= bound, (spec, vl)
+
+
+def test_iterated_best_response_between_learners_converges_and_helps() -> None:
+    """expert,learner,learner: the learners next to each other coordinate by iterated best
+    response; it converges, and each round does better than stopping after the first."""
+    loc = small(3)
+    prob = D.problem(parse_team("expert,learner,learner"), W, loc=loc)
+    tm = D.team_mdp(prob)
+    ex = D.exact_best_response(tm)
+    once = D.value_loss(D.decomposed_best_response(prob, max_rounds=1), tm, ex)
+    full = D.decomposed_best_response(prob)
+    done = D.value_loss(full, tm, ex)
+    assert full.converged and full.rounds > 1
+    assert done.loss_pct < once.loss_pct / 3
+    assert 0.0 <= done.loss_pct <= 2.0
+
+
+def test_tables_over_the_neighbourhood() -> None:
+    loc = small(3)
+    team = parse_team("expert,learner,learner")
+    resp = D.decomposed_best_response(D.problem(team, W, loc=loc))
+    P = loc.n_parts
+    tab = resp.table(1)  # neighbours expert (0) and learner2 (2), then itself
+    assert resp.neighbourhood(1) == (0, 2, 1) and tab.shape == (P**3 * 2,) and tab.dtype == np.uint8
+    rng = np.random.default_rng(0)
+    parts = {r: rng.integers(P, size=50) for r in (0, 1, 2)}
+    g = rng.integers(2, size=50)
+    idx = ((parts[0] * P + parts[2]) * P + parts[1]) * 2 + g
+    assert np.array_equal(tab[idx], resp.actions(1, parts, g))
+    tab2 = resp.table(2)  # one neighbour: its pair policy
+    assert tab2.shape == (P * P * 2,) and np.array_equal(tab2, resp.pairs[(2, 1)].br.policy)
+
+
+def test_exact_model_refuses_what_does_not_fit() -> None:
+    prob = D.problem(parse_team("expert,learner,learner,learner"), W, loc=D.local_model())
+    with pytest.raises(ValueError, match="too large"):
+        D.team_mdp(prob)
