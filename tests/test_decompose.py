@@ -3,6 +3,8 @@ best response and against the exact team solve."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -45,7 +47,8 @@ def test_two_robot_default_equals_todays_joint_best_response() -> None:
     loc = D.local_model(p)
     e, lr = team.robots
     j = D.embed_pair(loc, e.lane, lr.lane)
-    prob = D.problem(team, W, loc=loc, expert_policies={0: D.lane_block(pol, e.lane, loc)}, collision={(0, 1): cp[j]})
+    prob = D.problem(team, W, loc=loc, expert_policies={0: D.lane_block(pol, e.lane, loc)})
+    prob = dataclasses.replace(prob, collision={(1, 0): cp[j]})
     resp = D.decomposed_best_response(prob)
     pair = resp.pairs[(1, 0)].br
     assert resp.converged and resp.pair_solves == 1

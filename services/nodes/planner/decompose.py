@@ -44,6 +44,7 @@ import itertools
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 import scipy.sparse as sp
@@ -220,14 +221,22 @@ def lift(policy: np.ndarray, loc: LocalModel) -> np.ndarray:
 # ---------------------------------------------------------------- the decomposition
 
 
+class CollisionCounts(Protocol):
+    """Learned collision probabilities of a team's pairs (:class:`services.nodes.planner.team_bayes.TeamCounts`)."""
+
+    def table(self, pair: tuple[int, int], nb_actions: np.ndarray) -> np.ndarray: ...
+
+
 @dataclass(frozen=True, eq=False)
 class TeamProblem:
     """What a team's best response needs: the team, the lane-local model, each robot's (scaled)
     reward weights, each expert's lane-local policy, and each adjacent pair's collision model.
 
-    ``collision[(i, k)]`` (optional, lane order ``i < k``): ``cp[j, a]`` for the *learner's* view of
-    the pair (an expert-learner pair: the learner's action; ``j`` with the other robot's part first).
-    Pairs without an entry use the abstract model of ``p_collision``."""
+    ``collision[(i, k)]`` (optional; ``i`` the learner, ``k`` its neighbour): a fixed ``cp[j, a_i]``
+    (``j`` with ``k``'s part first), e.g. today's :func:`bayes.collision_table` for an expert
+    neighbour. Else ``counts`` (:class:`services.nodes.planner.team_bayes.TeamCounts`, anything with
+    ``table((i, k), nb_actions)``) gives it from the learned counts and the neighbour's current
+    actions; else the abstract model of ``p_collision``."""
 
     team: TeamSpec
     loc: LocalModel
@@ -236,6 +245,16 @@ class TeamProblem:
     config: InteractionConfig = DEFAULT_INTERACTION
     p_collision: float | tuple[float, ...] = 0.95
     collision: Mapping[tuple[int, int], np.ndarray] = field(default_factory=dict)
+    counts: CollisionCounts | None = None
+
+    def collision_table(self, i: int, k: int, nb_actions: np.ndarray, p_act: np.ndarray) -> np.ndarray:
+        """``cp[j, a_i]`` of learner ``i``'s pair with ``k`` playing ``nb_actions[j]`` (class docstring)."""
+        fixed = self.collision.get((i, k))
+        if fixed is not None:
+            return np.asarray(fixed, dtype=float)
+        if self.counts is not None:
+            return self.counts.table((i, k), nb_actions)
+        return pair_collision(self.loc, p_act, None if self.team.robots[k].is_expert else nb_actions)
 
     def reward(self, r: int) -> np.ndarray:
         out: np.ndarray = self.loc.mdp.reward(self.weights[r])
@@ -251,12 +270,13 @@ def problem(
     p_collision: float | tuple[float, ...] = 0.95,
     learner_weights: Mapping[int, Sequence[float]] | None = None,
     expert_policies: Mapping[int, np.ndarray] | None = None,
-    collision: Mapping[tuple[int, int], np.ndarray] | None = None,
+    counts: CollisionCounts | None = None,
 ) -> TeamProblem:
     """A :class:`TeamProblem` from the experts' (learned) weights - one vector for every expert,
     or one per expert index. Weights are rescaled by ``config``. A learner's reward is, unless
     ``learner_weights`` says otherwise, the mean of the experts' scaled weights (it works for all
-    of them); an expert's policy is, unless given, its solo policy under its weights."""
+    of them); an expert's policy is, unless given, its solo policy under its weights. Fixed
+    collision tables (:attr:`TeamProblem.collision`): ``dataclasses.replace(problem, collision=...)``."""
     loc = local_model() if loc is None else loc
     if isinstance(expert_weights, Mapping):
         ew = {int(i): config.scaled(np.asarray(w, dtype=float)) for i, w in expert_weights.items()}
@@ -276,7 +296,7 @@ def problem(
     pols = {i: solo_policy(loc, weights[i]) for i in team.experts}
     if expert_policies is not None:
         pols.update({int(i): np.asarray(p, dtype=np.int64) for i, p in expert_policies.items()})
-    return TeamProblem(team, loc, weights, pols, config, p_collision, dict(collision or {}))
+    return TeamProblem(team, loc, weights, pols, config, p_collision, {}, counts)
 
 
 @dataclass(frozen=True, eq=False)
@@ -408,13 +428,11 @@ def decomposed_best_response(
                 t1 = time.perf_counter()
                 if team.robots[k].is_expert:
                     nb = lift(prob.expert_policies[k], loc)
-                    cp = prob.collision.get((min(i, k), max(i, k)))
-                    cp = pair_collision(loc, p_act, None) if cp is None else cp
                 else:
                     nb = current[(k, i)][swap]  # k's current action, re-indexed with k's part first
                     if (i, k) in pairs and np.array_equal(used[(i, k)], nb):
                         continue  # the neighbour has not changed: neither has the response
-                    cp = pair_collision(loc, p_act, nb)
+                cp = prob.collision_table(i, k, nb, p_act)
                 used[(i, k)] = nb
                 jm = pair_mdp(loc, nb, rewards[k], rewards[i], cp, cfg)
                 t2 = time.perf_counter()
