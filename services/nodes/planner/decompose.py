@@ -263,12 +263,12 @@ class TeamProblem:
 
 def problem(
     team: TeamSpec,
-    expert_weights: Mapping[int, Sequence[float]] | Sequence[float],
+    expert_weights: Mapping[int, Sequence[float] | np.ndarray] | Sequence[float] | np.ndarray,
     *,
     loc: LocalModel | None = None,
     config: InteractionConfig = DEFAULT_INTERACTION,
     p_collision: float | tuple[float, ...] = 0.95,
-    learner_weights: Mapping[int, Sequence[float]] | None = None,
+    learner_weights: Mapping[int, Sequence[float] | np.ndarray] | None = None,
     expert_policies: Mapping[int, np.ndarray] | None = None,
     counts: CollisionCounts | None = None,
 ) -> TeamProblem:
