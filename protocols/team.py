@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from .errors import UsageError
-from .task import LANES
+from .task import ARM, HAND, LANES, N_LANE_PART, ROWS, State
 
 Role = Literal["expert", "learner"]
 EXPERT: Role = "expert"
@@ -126,6 +126,27 @@ class TeamSpec:
     def lane_of(self, name: str) -> int:
         return self.robots[self.index(name)].lane
 
+    def neighbourhood(self, i: int) -> tuple[int, ...]:
+        """What learner ``i``'s policy ranges over: its neighbours in lane order, then itself."""
+        return (*self.neighbours(i), i)
+
+    def policy_size(self, i: int) -> int:
+        """Entries of robot ``i``'s neighbourhood policy table: ``36 ** len(neighbourhood) * 2``."""
+        return int(N_LANE_PART ** len(self.neighbourhood(i)) * 2)
+
+    def policy_index(self, i: int, states: Sequence[State]) -> int:
+        """Where robot ``i``'s action is in its neighbourhood policy table (the planner's
+        ``TeamResponse.table``), given every robot's single-robot state ``(x, y, hand, arm,
+        empty)`` in lane order: ``((part_nb1 * 36 + part_nb2) * 36 + ... + part_i) * 2 + empty``
+        with each ``part = lane_part(state)`` and ``empty`` robot ``i``'s (the team's table). With
+        one neighbour, an expert, this is today's joint layout on lane-local parts."""
+        if len(states) != self.n:
+            raise ValueError(f"policy_index needs {self.n} robot states, got {len(states)}")
+        idx = 0
+        for r in self.neighbourhood(i):
+            idx = idx * N_LANE_PART + lane_part(states[r])
+        return idx * 2 + int(states[i][4])
+
 
 def _validate(robots: Sequence[TeamRobot], lanes: int) -> None:
     n = len(robots)
@@ -148,6 +169,16 @@ def _validate(robots: Sequence[TeamRobot], lanes: int) -> None:
         raise TeamError("team: two robots in one lane")
     if any(r.role == LEARNER for r in robots) and not any(r.role == EXPERT for r in robots):
         raise TeamError("team: a learner has no expert to learn from; add an expert (e.g. 'expert,learner')")
+
+
+def lane_part(s: Sequence[int]) -> int:
+    """A robot's ``(y, hand, arm)`` within its lane, 0..35 (:data:`protocols.task.N_LANE_PART`):
+    ``((y-1)*3 + hand)*2 + arm``. No action changes a robot's lane, so this is all a team's policy
+    needs of it."""
+    y, hand, arm = int(s[1]), int(s[2]), int(s[3])
+    if not (1 <= y <= ROWS and 0 <= hand < len(HAND) and 0 <= arm < len(ARM)):
+        raise ValueError(f"state {tuple(s)} is not a robot state")
+    return ((y - 1) * len(HAND) + hand) * len(ARM) + arm
 
 
 def robot_names(roles: Sequence[str]) -> tuple[str, ...]:

@@ -118,6 +118,23 @@ def test_tables_over_the_neighbourhood() -> None:
     assert tab2.shape == (P * P * 2,) and np.array_equal(tab2, resp.pairs[(2, 1)].br.policy)
 
 
+def test_policy_index_from_the_robots_states() -> None:
+    """The index a controller computes from the robots' states (protocols.team) finds the
+    decomposition's action, on the full world."""
+    team = parse_team("expert,learner,learner")
+    resp = D.decomposed_best_response(D.problem(team, W))
+    rng = np.random.default_rng(1)
+    for i in team.learners:
+        tab = resp.table(i)
+        assert tab.size == team.policy_size(i)
+        for _ in range(20):
+            g = int(rng.integers(2))
+            parts = {r: int(rng.integers(task.N_LANE_PART)) for r in range(team.n)}
+            states = [(team.robots[r].lane, *task.robot_part_of(parts[r])[1:], g) for r in range(team.n)]
+            want = resp.actions(i, {r: np.array([parts[r]]) for r in range(team.n)}, np.array([g]))[0]
+            assert tab[team.policy_index(i, states)] == want
+
+
 def test_exact_model_refuses_what_does_not_fit() -> None:
     prob = D.problem(parse_team("expert,learner,learner,learner"), W, loc=D.local_model())
     with pytest.raises(ValueError, match="too large"):

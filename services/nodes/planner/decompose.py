@@ -329,8 +329,8 @@ class TeamResponse:
         return (self.build_s + self.solve_s) / n
 
     def neighbourhood(self, i: int) -> tuple[int, ...]:
-        """Learner ``i``'s neighbourhood in table order: its neighbours in lane order, then itself."""
-        return (*self.problem.team.neighbours(i), i)
+        """Learner ``i``'s neighbourhood in table order (:meth:`protocols.team.TeamSpec.neighbourhood`)."""
+        return self.problem.team.neighbourhood(i)
 
     def actions(self, i: int, parts: Mapping[int, np.ndarray], g: np.ndarray) -> np.ndarray:
         """Learner ``i``'s action at many states: ``parts[r][n]`` the part of robot ``r`` (``i`` and
@@ -355,7 +355,8 @@ class TeamResponse:
     def table(self, i: int) -> np.ndarray:
         """Learner ``i``'s policy as a uint8 table over its neighbourhood: index
         ``((part_nb1 * P + part_nb2) * P + ... + part_i) * 2 + empty`` (neighbours in lane order,
-        then ``i``). With one expert neighbour that is today's joint layout on lane-local parts."""
+        then ``i``: :meth:`protocols.team.TeamSpec.policy_index` finds an entry from the robots'
+        states). With one expert neighbour that is today's joint layout on lane-local parts."""
         P = self.problem.loc.n_parts
         hood = self.neighbourhood(i)
         n = P ** len(hood) * G
