@@ -119,23 +119,91 @@ def _pair_collision(team: TeamSpec, i: int, k: int, acts: Mapping[int, int], p_a
     return 0.0
 
 
-@dataclass
-class _Tally:
-    correct: int = 0
-    wrong: int = 0
-    lost: int = 0
+@dataclass(frozen=True)
+class StepResult:
+    """What one step did: the pairs that collided, the robots that stayed (collided), each
+    robot's sort (``"correct"``, ``"wrong"``, ``"lost"``) if it dropped a debris."""
 
-    def drop(self, y: int, hand: int, p: task.TaskParams) -> None:
-        if y == p.red_row:
-            self.correct, self.wrong = (
-                (self.correct + 1, self.wrong) if hand == task.H_RED else (self.correct, self.wrong + 1)
-            )
-        elif y == p.green_row:
-            self.correct, self.wrong = (
-                (self.correct + 1, self.wrong) if hand == task.H_GREEN else (self.correct, self.wrong + 1)
-            )
-        else:
-            self.lost += 1
+    collided: tuple[tuple[int, int], ...]
+    frozen: frozenset[int]
+    sorts: dict[int, str]
+
+
+class TeamWorld:
+    """The abstract model of a team (module docstring) as a stepper: ``parts[r]`` each robot's
+    lane-local (y, hand, arm), ``g`` the table, ``deck`` the debris left (colours, dealt from the
+    end). ``robots`` the robots taking part (default all)."""
+
+    def __init__(
+        self,
+        team: TeamSpec,
+        loc: D.LocalModel,
+        rng: np.random.Generator,
+        *,
+        robots: Sequence[int] | None = None,
+        p_collision: float | tuple[float, ...] = 0.95,
+    ) -> None:
+        self.team, self.loc, self.params, self.rng = team, loc, loc.params, rng
+        self.live = list(range(team.n)) if robots is None else sorted(int(r) for r in robots)
+        self.p_act = D.action_collision(p_collision)
+        self._succ, prob = joint.padded_outcomes(loc.mdp.T)
+        self._cum = np.cumsum(prob, axis=1)
+        self.pairs = [(i, k) for i, k in team.pairs() if i in self.live and k in self.live]
+        n = self.params.n_debris
+        self.deck = [task.H_GREEN] * (n // 2) + [task.H_RED] * (n - n // 2)
+        rng.shuffle(self.deck)
+        self.parts = [loc.start // 2] * team.n
+        self.g = task.NOT_EMPTY
+
+    def state(self, r: int) -> int:
+        """Robot ``r``'s lane-local single-robot state index."""
+        return self.parts[r] * 2 + self.g
+
+    @property
+    def finished(self) -> bool:
+        """The table is empty and every hand is empty."""
+        return self.g == task.IS_EMPTY and all((self.parts[r] // 2) % 3 == task.H_NONE for r in self.live)
+
+    def in_interaction(self, i: int, k: int) -> bool:
+        row = self.params.pickup_row
+        return self.parts[i] // _HA + 1 == row and self.parts[k] // _HA + 1 == row
+
+    def step(self, acts: Mapping[int, int]) -> StepResult:
+        """Every live robot's action at once."""
+        p, rng = self.params, self.rng
+        collided = tuple(
+            (i, k)
+            for i, k in self.pairs
+            if self.in_interaction(i, k) and rng.random() < _pair_collision(self.team, i, k, acts, self.p_act)
+        )
+        frozen = frozenset(r for pq in collided for r in pq)
+        order = [r for r in self.live if r not in frozen]
+        rng.shuffle(order)
+        sorts: dict[int, str] = {}
+        for r in order:
+            a, part = int(acts[r]), self.parts[r]
+            y, hand, arm = part // _HA + 1, (part // 2) % 3, part % 2
+            if a == task.PICKUP:  # the table's exact deck instead of the designer model's coin
+                can = y == p.pickup_row and arm == task.ARM_EXTENDED and hand == task.H_NONE and bool(self.deck)
+                if can and rng.random() < p.p_pick:
+                    self.parts[r] = task.robot_part_index(1, y, self.deck.pop(), arm)
+                continue
+            if a == task.DROP and arm == task.ARM_EXTENDED and hand != task.H_NONE:
+                sorts[r] = _sort(y, hand, p)
+            row = (part * 2 + self.g) * task.N_ACTIONS + a
+            k = min(int(np.searchsorted(self._cum[row], rng.random(), side="right")), self._succ.shape[1] - 1)
+            self.parts[r] = int(self._succ[row][k]) // 2
+        if not self.deck:
+            self.g = task.IS_EMPTY
+        return StepResult(collided, frozen, sorts)
+
+
+def _sort(y: int, hand: int, p: task.TaskParams) -> str:
+    if y == p.red_row:
+        return "correct" if hand == task.H_RED else "wrong"
+    if y == p.green_row:
+        return "correct" if hand == task.H_GREEN else "wrong"
+    return "lost"
 
 
 def simulate(
@@ -148,55 +216,29 @@ def simulate(
 ) -> Episode:
     """One episode of the team (module docstring); ``robots`` the robots taking part (default all:
     the experts alone are ``team.experts``, in their same lanes)."""
-    team, loc, p = pol.team, pol.loc, pol.loc.params
-    live = list(range(team.n)) if robots is None else sorted(int(r) for r in robots)
-    if any(team.robots[r].is_learner and r not in pol.learners for r in live):
+    world = TeamWorld(pol.team, pol.loc, rng, robots=robots, p_collision=p_collision)
+    live = world.live
+    if any(pol.team.robots[r].is_learner and r not in pol.learners for r in live):
         raise ValueError("a learner without a policy table")
-    p_act = D.action_collision(p_collision)
-    succ, prob = joint.padded_outcomes(loc.mdp.T)
-    cum = np.cumsum(prob, axis=1)
-    deck = [task.H_GREEN] * (p.n_debris // 2) + [task.H_RED] * (p.n_debris - p.n_debris // 2)
-    rng.shuffle(deck)
-    parts = [loc.start // 2] * team.n
-    g = task.NOT_EMPTY
-    pairs = [(i, k) for i, k in team.pairs() if i in live and k in live]
     states: list[list[int]] = []
     actions: list[list[int]] = []
     collisions = 0
-    tally = _Tally()
+    tally = {"correct": 0, "wrong": 0, "lost": 0}
     finished = False
     for _ in range(max_steps):
-        if g == task.IS_EMPTY and all((parts[r] // 2) % 3 == task.H_NONE for r in live):
+        if world.finished:
             finished = True
             break
-        acts = {r: pol.act(r, parts, g) for r in live}
-        states.append([parts[r] * 2 + g for r in live])
+        acts = {r: pol.act(r, world.parts, world.g) for r in live}
+        states.append([world.state(r) for r in live])
         actions.append([acts[r] for r in live])
-        frozen: set[int] = set()
-        for i, k in pairs:
-            at = parts[i] // _HA + 1 == p.pickup_row and parts[k] // _HA + 1 == p.pickup_row
-            if at and rng.random() < _pair_collision(team, i, k, acts, p_act):
-                frozen.update((i, k))
-                collisions += 1
-        order = [r for r in live if r not in frozen]
-        rng.shuffle(order)
-        for r in order:
-            a, y, hand, arm = acts[r], parts[r] // _HA + 1, (parts[r] // 2) % 3, parts[r] % 2
-            if a == task.PICKUP:  # the table's exact deck instead of the designer model's coin
-                can = y == p.pickup_row and arm == task.ARM_EXTENDED and hand == task.H_NONE and bool(deck)
-                if can and rng.random() < p.p_pick:
-                    parts[r] = task.robot_part_index(1, y, deck.pop(), arm)
-                continue
-            if a == task.DROP and arm == task.ARM_EXTENDED and hand != task.H_NONE:
-                tally.drop(y, hand, p)
-            row = (parts[r] * 2 + g) * task.N_ACTIONS + a
-            k = min(int(np.searchsorted(cum[row], rng.random(), side="right")), succ.shape[1] - 1)
-            parts[r] = int(succ[row][k]) // 2
-        if not deck:
-            g = task.IS_EMPTY
+        res = world.step(acts)
+        collisions += len(res.collided)
+        for kind in res.sorts.values():
+            tally[kind] += 1
     st = np.array(states, dtype=np.int64).reshape(-1, len(live))
     ac = np.array(actions, dtype=np.int64).reshape(-1, len(live))
-    return Episode(st, ac, collisions, tally.correct, tally.wrong, tally.lost, finished, len(states))
+    return Episode(st, ac, collisions, tally["correct"], tally["wrong"], tally["lost"], finished, len(states))
 
 
 # ---------------------------------------------------------------- the abstract reference
