@@ -300,3 +300,64 @@ def test_env_check_no_sim(capsys: pytest.CaptureFixture[str]) -> None:
     assert fig["sim_env_check"] is False and "--no-sim" in fig["sim_env_note"]
     assert cli.main(["env", "check", "--sim-steps", "0"]) == 2
     assert "--sim-steps" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- a team of any size
+
+
+@pytest.mark.parametrize(
+    ("team", "expert"), [("expert,learner,learner", "policy"), ("learner,expert,learner", "agent")]
+)
+def test_team_spec_env_passes_the_parallel_api_test(team: str, expert: str) -> None:
+    from pettingzoo.test import parallel_api_test
+
+    from services.envs.team import TeamSpecEnv
+
+    env = TeamSpecEnv(team, expert=expert)  # type: ignore[arg-type]
+    ok, err, warned = check._run_check(lambda: parallel_api_test(env, num_cycles=300))
+    assert err is None and warned == [] and ok
+
+
+def test_team_spec_env_plays_the_decomposed_best_response() -> None:
+    """The learners of a team of four play their decomposition tables on their observations (the
+    neighbourhood index): the team sorts every debris, never collides, and finishes sooner than
+    the expert alone in the same env."""
+    from protocols.team import parse_team
+    from services.envs.team import TeamSpecEnv
+    from services.nodes.planner import decompose as D
+
+    team = parse_team("expert,learner,learner,learner")
+    resp = D.decomposed_best_response(D.problem(team, W))
+    tables = {team.names[i]: resp.table(i) for i in team.learners}
+    env = TeamSpecEnv(team, render_mode="ansi")
+    assert env.possible_agents == ["learner1", "learner2", "learner3"]
+    assert env.observation_space("learner1").n == 36**3 * 2 and env.observation_space("learner3").n == 36**2 * 2
+    obs, _ = env.reset(seed=4)
+    steps = collisions = 0
+    while env.agents:
+        obs, _, term, trunc, info = env.step({a: int(tables[a][o]) for a, o in obs.items()})
+        steps += 1
+        first = next(iter(info.values()))
+        collisions += len(first["collisions"])
+    assert any(term.values()) and not any(trunc.values()) and collisions == 0
+    assert env.state()[-1] == task.IS_EMPTY and isinstance(env.render(), str)
+    alone = TeamSpecEnv("expert", expert="agent")
+    alone_obs, _ = alone.reset(seed=4)
+    pol = D.solo_policy(D.local_model(), W)
+    n_alone = 0
+    while alone.agents:
+        alone_obs, *_ = alone.step({"expert": int(pol[alone_obs["expert"]])})
+        n_alone += 1
+    assert steps < 0.6 * n_alone
+
+
+def test_team_spec_env_bad_input() -> None:
+    from protocols.team import TeamError
+    from services.envs.team import TeamSpecEnv
+
+    with pytest.raises(TeamError, match="unknown role"):
+        TeamSpecEnv("expert,boss")
+    env = TeamSpecEnv("expert,learner")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="no action for agent"):
+        env.step({})

@@ -270,3 +270,177 @@ class TeamEnv(ParallelEnv):  # type: ignore[misc]  # pettingzoo has no type info
 
     def close(self) -> None:
         pass
+
+
+# ---------------------------------------------------------------- a team of any size
+
+
+class TeamSpecEnv(ParallelEnv):  # type: ignore[misc]  # pettingzoo has no type information: its base is Any
+    """A team of any size (:class:`protocols.team.TeamSpec`, ``"expert,learner,learner"``) on the
+    abstract model of :class:`services.nodes.planner.team_sim.TeamWorld`: every robot in its lane,
+    the team's one table of exactly ``n_debris`` debris, each adjacent pair in S_I colliding with
+    the abstract model's probability (a learner's interaction action; either one's between
+    learners; never between experts), a collided pair staying where it is.
+
+    Agents are the robots' names (``expert="agent"``), or the learners alone with every expert
+    playing its optimal policy (``expert="policy"``). Each agent observes its neighbourhood - its
+    neighbours' and its own lane-local state - as ``Discrete(team.policy_size(r))``, the index
+    :meth:`protocols.team.TeamSpec.policy_index` gives and the decomposed best response's tables
+    use, and acts with ``Discrete(8)``. Rewards: the agent's ``weights . features`` of its own
+    state and action, plus ``collision_penalty`` for each collision of a pair it is in. The
+    episode terminates when the table and every hand are empty and truncates after ``max_steps``.
+    ``state()`` is every robot's ``(lane, y, hand, arm)`` and the table flag. The two-robot
+    :class:`TeamEnv` (the thesis's joint state space) is unchanged."""
+
+    metadata: dict[str, Any] = {  # noqa: RUF012 - pettingzoo's convention
+        "name": "apprentice_team_spec_v0",
+        "render_modes": ["ansi"],
+        "render_fps": 4,
+        "is_parallelizable": True,
+    }
+
+    def __init__(
+        self,
+        team: str | Any = "expert,learner",
+        *,
+        expert: ExpertMode = "policy",
+        weights: Sequence[float] | str = task.TRUE_WEIGHTS,
+        p_collision: float = 0.95,
+        collision_penalty: float = -20.0,
+        max_steps: int = 500,
+        params: task.TaskParams = task.DEFAULT_PARAMS,
+        render_mode: str | None = None,
+    ) -> None:
+        from protocols.team import TeamSpec, parse_team
+        from services.nodes.planner import decompose
+
+        spec = parse_team(team) if isinstance(team, str) else team
+        if not isinstance(spec, TeamSpec):
+            raise ValueError(f"team must be a TeamSpec or roles like 'expert,learner', got {team!r}")
+        if expert not in EXPERT_MODES:
+            raise ValueError(f"expert={expert!r}: expected one of {list(EXPERT_MODES)}")
+        if max_steps < 1:
+            raise ValueError(f"max_steps={max_steps} must be >= 1")
+        if not 0.0 <= p_collision <= 1.0:
+            raise ValueError(f"p_collision={p_collision!r} is not a probability")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}")
+        self.team = spec
+        self.weights = np.asarray(task.parse_weights(weights, what="weights"), dtype=float)
+        self.loc = decompose.local_model(params)
+        self.R = self.loc.mdp.reward(self.weights)
+        self.expert_mode: ExpertMode = expert
+        self.p_collision = float(p_collision)
+        self.collision_penalty = float(collision_penalty)
+        self.max_steps = int(max_steps)
+        self.render_mode = render_mode
+        self._expert_policy = decompose.solo_policy(self.loc, self.weights)
+        acting = range(spec.n) if expert == "agent" else spec.learners
+        self.possible_agents: list[str] = [spec.names[r] for r in acting]
+        self._index = {spec.names[r]: r for r in acting}
+        self.agents: list[str] = []
+        self.observation_spaces = {a: spaces.Discrete(spec.policy_size(r)) for a, r in self._index.items()}
+        self.action_spaces = {a: spaces.Discrete(task.N_ACTIONS) for a in self.possible_agents}
+        self._world: Any = None
+        self._rng: np.random.Generator | None = None
+        self._t = 0
+        self._collided: tuple[tuple[int, int], ...] = ()
+
+    def observation_space(self, agent: str) -> gymnasium.spaces.Space[Any]:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Space[Any]:
+        return self.action_spaces[agent]
+
+    def _robot_states(self) -> list[tuple[int, int, int, int, int]]:
+        w = self._world
+        out = []
+        for r, robot in enumerate(self.team.robots):
+            _, y, hand, arm = task.robot_part_of(w.parts[r])
+            out.append((robot.lane, y, hand, arm, w.g))
+        return out
+
+    def _observe(self) -> dict[str, int]:
+        states = self._robot_states()
+        return {a: self.team.policy_index(self._index[a], states) for a in self.agents}
+
+    def state(self) -> np.ndarray:
+        if self._world is None:
+            raise RuntimeError("call reset() first")
+        flat = [v for s in self._robot_states() for v in s[:4]]
+        return np.array([*flat, self._world.g], dtype=np.int64)
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, int], dict[str, dict[str, Any]]]:
+        from services.nodes.planner.team_sim import TeamWorld
+
+        if seed is not None or self._rng is None:
+            self._rng, _ = seeding.np_random(seed)
+        self._world = TeamWorld(self.team, self.loc, self._rng, p_collision=self.p_collision)
+        self._t = 0
+        self._collided = ()
+        self.agents = list(self.possible_agents)
+        info = {"state": tuple(self._robot_states()), "collisions": ()}
+        return self._observe(), {a: dict(info) for a in self.agents}
+
+    def step(
+        self, actions: dict[str, Any]
+    ) -> tuple[
+        dict[str, int], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]
+    ]:
+        if not self.agents:
+            raise RuntimeError("no live agents: call reset() first")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"no action for agent(s) {missing}")
+        w = self._world
+        acts: dict[int, int] = {}
+        for r in range(self.team.n):
+            name = self.team.names[r]
+            if name in self._index:
+                acts[r] = check_action(actions[name], f"{name} action")
+            else:
+                acts[r] = int(self._expert_policy[w.state(r)])
+        rewards = {a: float(self.R[w.state(self._index[a]), acts[self._index[a]]]) for a in self.agents}
+        res = w.step(acts)
+        for a in self.agents:
+            rewards[a] += self.collision_penalty * sum(1 for pq in res.collided if self._index[a] in pq)
+        self._t += 1
+        self._collided = res.collided
+        terminated = bool(w.finished)
+        truncated = not terminated and self._t >= self.max_steps
+        live = self.agents
+        obs = self._observe()
+        names = self.team.names
+        info = {
+            "state": tuple(self._robot_states()),
+            "collisions": tuple((names[i], names[k]) for i, k in res.collided),
+            "actions": {names[r]: task.ACTIONS[a] for r, a in acts.items()},
+        }
+        out = (
+            obs,
+            rewards,
+            dict.fromkeys(live, terminated),
+            dict.fromkeys(live, truncated),
+            {a: dict(info) for a in live},
+        )
+        if terminated or truncated:
+            self.agents = []
+        return out
+
+    def render(self) -> str | None:
+        if self.render_mode != "ansi":
+            return None
+        if self._world is None:
+            return "not reset"
+        parts = " ".join(
+            f"{n}[x={s[0]} y={s[1]} hand={task.HAND[s[2]]} arm={task.ARM[s[3]]}]"
+            for n, s in zip(self.team.names, self._robot_states(), strict=True)
+        )
+        table = "empty" if self._world.g == task.IS_EMPTY else "full"
+        hit = f" COLLISION {self._collided}" if self._collided else ""
+        return f"t={self._t} {parts} table={table}{hit}"
+
+    def close(self) -> None:
+        pass
