@@ -70,6 +70,7 @@ def _check_lanes(lanes: int) -> None:
     if int(lanes) != lanes or lanes < 1:
         raise ValueError(f"lanes={lanes} must be a whole number >= 1")
 
+
 TRUE_WEIGHTS = (10.0, 10.0, -10.0, -10.0, -0.5)
 """DESIGN.md's default expert: the weights of its reward over :data:`FEATURES`. A run's expert may
 have others (``apprentice run --expert-weights``); only the expert and the evaluation know them."""
@@ -325,9 +326,7 @@ def transitions(
     return [(p, ns) for ns, p in out.items()]
 
 
-def features(
-    s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS, lanes: int = LANES
-) -> tuple[float, ...]:
+def features(s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS, lanes: int = LANES) -> tuple[float, ...]:
     """φ(s, a): binary (red_in_red, green_in_green, red_in_green, green_in_red, action_penalty)."""
     _, y, hand, arm, _ = check_state(s, lanes)
     rr = gg = rg = gr = 0.0

@@ -394,9 +394,7 @@ def _learner_order(team: TeamSpec) -> list[int]:
     return sorted(team.learners, key=lambda i: (dist(i), i))
 
 
-def decomposed_best_response(
-    prob: TeamProblem, *, max_rounds: int = 8, warmup_tol: float = 100.0
-) -> TeamResponse:
+def decomposed_best_response(prob: TeamProblem, *, max_rounds: int = 8, warmup_tol: float = 100.0) -> TeamResponse:
     """Every learner's best response by decomposition (module docstring): pair models solved
     exactly, learners next to each other by iterated best response to convergence."""
     team, loc, cfg = prob.team, prob.loc, prob.config
