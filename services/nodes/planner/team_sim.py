@@ -287,20 +287,24 @@ def evaluate(
     seed: int,
     weights: Sequence[float] = task.TRUE_WEIGHTS,
     loc: D.LocalModel | None = None,
-    config: InteractionConfig = D.DEFAULT_INTERACTION,
     p_collision: float = 0.95,
-    exact_rows: int | None = 3,
+    exact_rows: int | None = 4,
+    repeats: int = 3,
 ) -> CompositionResult:
     """One composition in the abstract model: the decomposed best response (timed), ``trials``
     episodes of the team and of its experts alone on the same seeds, each expert's return in its
     own terms in both, and - where the exact team model fits on a world of ``exact_rows`` rows
-    (None: skip) - the value the decomposition loses against it there."""
+    (None: skip) - the value the decomposition loses against it there. The best response's time is
+    the fastest of ``repeats`` solves (they are identical)."""
     loc = D.local_model() if loc is None else loc
     w = np.asarray(weights, dtype=float)
+    config = D.DEFAULT_INTERACTION
     prob = D.problem(team, w, loc=loc, config=config, p_collision=p_collision)
-    t0 = time.perf_counter()
-    resp = D.decomposed_best_response(prob)
-    br_s = time.perf_counter() - t0
+    br_s = float("inf")
+    for _ in range(max(1, repeats)):  # deterministic: the fastest of a few is the least loaded
+        t0 = time.perf_counter()
+        resp = D.decomposed_best_response(prob)
+        br_s = min(br_s, time.perf_counter() - t0)
     pol = TeamPolicies.of(resp)
     full = [simulate(pol, np.random.default_rng([seed, t]), p_collision=p_collision) for t in range(trials)]
     alone = [
@@ -371,14 +375,16 @@ def reference(
     trials: int = 20,
     seed: int = 0,
     two_experts: bool = True,
-    exact_rows: int | None = 3,
+    exact_rows: int | None = 4,
 ) -> tuple[dict[str, float], dict[str, CompositionResult]]:
     """The abstract reference of ``apprentice bench team``: for each team size N (one expert and
     N - 1 learners) and, with ``two_experts``, two experts with a learner between them, the figures
     ``team_N_sorted_12_pct``, ``team_N_time_ratio`` (the team's steps over its experts' alone,
     same seeds), ``team_N_disasters``, ``team_N_br_s`` (decomposed best response, build + solve
     per learner, on the full world) and ``team_N_br_value_loss_pct`` where the exact team solve
-    fits (on a world of ``exact_rows`` rows). Also ``team_br_today_s``: today's 23,328-state joint
+    fits (on a world of ``exact_rows`` rows: 4 by default, the largest on which the exact solve of
+    1 expert + 2 learners stays near half a minute and a third of a GB; the 6-row world's, measured
+    once in ~2 minutes and 1 GB, is in docs/decomposition.md). Also ``team_br_today_s``: today's 23,328-state joint
     best response timed in the same run, the reference the ``br_s`` figures are a ratio to."""
     results: dict[str, CompositionResult] = {}
     figures: dict[str, float] = {}
@@ -389,7 +395,7 @@ def reference(
         res = evaluate(team, trials=trials, seed=seed, exact_rows=exact_rows)
         results[key] = res
         figures.update(res.figures(key))
-    today = today_br_s()
+    today = min(today_br_s() for _ in range(3))
     figures["team_br_today_s"] = today
     for key, res in results.items():
         figures[f"{key}_br_ratio_vs_today"] = res.br_per_learner_s / today
