@@ -139,3 +139,16 @@ def test_exact_model_refuses_what_does_not_fit() -> None:
     prob = D.problem(parse_team("expert,learner,learner,learner"), W, loc=D.local_model())
     with pytest.raises(ValueError, match="too large"):
         D.team_mdp(prob)
+
+
+@pytest.mark.expensive
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize(("spec", "rows"), [("expert,learner,learner", 4), ("expert,learner,expert", 6)])
+def test_within_one_percent_on_larger_worlds(spec: str, rows: int) -> None:
+    """The target: under 1 % of the exact joint value where the exact solve fits - the 4-row world
+    for two learners (1.8 M rows, ~30 s), the real 6-row world for a learner between two experts
+    (0.75 M rows, ~1 min). docs/decomposition.md has the 6-row figure for two learners too."""
+    loc = small(rows) if rows < task.ROWS else D.local_model()
+    prob = D.problem(parse_team(spec), W, loc=loc)
+    vl = D.value_loss(D.decomposed_best_response(prob), D.team_mdp(prob, max_states=10**7))
+    assert 0.0 <= vl.loss_pct < 1.0, vl
