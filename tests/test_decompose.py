@@ -74,6 +74,22 @@ def test_two_robots_decomposition_is_the_exact_team_solve(lanes: int) -> None:
         assert vl.exact > 0.0
 
 
+def test_exact_team_model_of_two_is_the_pair_model() -> None:
+    """The exact team model (built robot by robot, collisions per pair) of an expert and a learner
+    is the pair model (today's factored joint builder) entry for entry; a team of three's rows are
+    distributions."""
+    loc = small(3)
+    prob = D.problem(parse_team("expert,learner"), W, loc=loc)
+    tm = D.team_mdp(prob)
+    nb = D.lift(prob.expert_policies[0], loc)
+    jm = D.pair_mdp(
+        loc, nb, prob.reward(0), prob.reward(1), D.pair_collision(loc, D.action_collision(0.95), None), prob.config
+    )
+    assert abs(tm.T - jm.T).max() < 1e-12 and np.allclose(tm.R, jm.R, atol=1e-12)
+    three = D.team_mdp(D.problem(parse_team("learner,expert,learner"), W, loc=loc))
+    assert np.allclose(np.asarray(three.T.sum(axis=1)).ravel(), 1.0, atol=1e-12)
+
+
 def test_three_robots_within_the_bound_of_the_exact_solve() -> None:
     """Learners on both sides of an expert (each one's neighbourhood misses the other, who still
     shares the table), and a learner between two experts (two pair models combined): the
