@@ -36,7 +36,7 @@ from protocols.messages import AgentAction, MdpState
 from protocols.node import Node
 
 from .brain import Brain, LearnerBehaviour
-from .controller import Controller
+from .tick_loop import Controller
 
 KEEP_ACTIONS = 16
 """Actions kept that no decision has taken yet (a resent or stale one is dropped after these)."""
@@ -74,7 +74,7 @@ class AgentBehaviour(LearnerBehaviour):
 
 
 class AgentController(Controller):
-    """A :class:`~robots.controller.Controller` whose brain waits for the environment's actions
+    """A :class:`~robots.tick_loop.Controller` whose brain waits for the environment's actions
     (module docstring)."""
 
     def __init__(
