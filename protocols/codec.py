@@ -15,7 +15,9 @@ validates every field; whatever it refuses becomes exactly one
 :class:`~protocols.errors.ProtocolError` naming key, type, field and reason. :func:`decode`
 validates the header too; a subscription (:func:`decoder`) reads the message alone and hands
 over a :class:`PendingHeader`, decoded when read. The JSON Schemas the recorder stores are
-generated from the same declarations.
+generated from the same declarations. Types of other packages are registered the same way, from
+a module named in entry-point group ``apprentice.messages``, imported the first time a process
+meets a schema it does not know (:func:`load_message_extensions`; docs/extending.md).
 """
 
 from __future__ import annotations
@@ -25,12 +27,13 @@ import numbers
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
+from importlib.metadata import entry_points
 from typing import Annotated, Any, ClassVar, Protocol, TypeVar, dataclass_transform
 
 import msgspec
 import msgspec.inspect as mi
 
-from .errors import ProtocolError
+from .errors import ProtocolError, UsageError
 
 MAX_PAYLOAD = 8 * 1024 * 1024
 """Largest payload accepted by :func:`decode` (bytes)."""
@@ -320,7 +323,7 @@ def _header(payload: Any, key: str, hint: str) -> tuple[DecodedHeader, Spec]:
         raise _refusal(e, key, hint) from None
     versions = REGISTRY.get(h.schema)
     if versions is None:
-        raise ProtocolError("unknown schema", key=key, schema=h.schema[:80], field="_schema")
+        versions = _from_extensions(h.schema, key)
     spec = versions.get(h.version)
     if spec is None:
         why = f"unknown schema version {h.version} (supported: {sorted(versions)})"
@@ -375,3 +378,55 @@ def decoder(expected: type[T] | None) -> Callable[[Any, str], tuple[Header, T]]:
         return decode(payload, expected, key=key)
 
     return typed
+
+
+# ---------------------------------------------------------------- message types of other packages
+
+MESSAGES_GROUP = "apprentice.messages"
+"""Entry-point group of outside message types: each entry names a module that declares its
+types with :func:`message` when imported (docs/extending.md)."""
+
+
+@dataclass(slots=True)
+class _Extensions:
+    loaded: bool = False
+    error: str = ""
+    modules: tuple[str, ...] = ()
+
+
+_EXTENSIONS = _Extensions()
+
+
+def load_message_extensions() -> tuple[str, ...]:
+    """Import, once per process, every module named in entry-point group ``apprentice.messages``
+    (:func:`importlib.metadata.entry_points`), so that their types are registered; returns the
+    modules' names. A module that fails to import is a :class:`~protocols.errors.UsageError`
+    naming the entry point (and stays one on every later call)."""
+    ext = _EXTENSIONS
+    if not ext.loaded:
+        ext.loaded = True
+        names: list[str] = []
+        for ep in sorted(entry_points(group=MESSAGES_GROUP), key=lambda e: (e.name, e.value)):
+            try:
+                ep.load()
+            except Exception as e:  # an outside module: any error it raises is its own
+                ext.error = f"entry point {MESSAGES_GROUP} {ep.name} = {ep.value}: {type(e).__name__}: {e}"
+                break
+            names.append(ep.value)
+        ext.modules = tuple(names)
+    if ext.error:
+        raise UsageError(ext.error)
+    return ext.modules
+
+
+def _from_extensions(schema: str, key: str) -> dict[int, Spec]:
+    """The versions of ``schema`` once outside types are loaded (the first unknown schema loads
+    them); a schema no package declares is refused as unknown."""
+    try:
+        load_message_extensions()
+    except UsageError as e:
+        raise ProtocolError(f"unknown schema ({e})", key=key, schema=schema[:80], field="_schema") from None
+    versions = REGISTRY.get(schema)
+    if versions is None:
+        raise ProtocolError("unknown schema", key=key, schema=schema[:80], field="_schema")
+    return versions

@@ -1,13 +1,19 @@
 """Key expressions of DESIGN.md's key table, built in one place.
 
 Every service builds its keys from a :class:`Keys` for its namespace; no
-service writes a key as a string literal.
+service writes a key as a string literal. Other packages add roles and rows to the table through
+entry-point group ``apprentice.keys`` (:class:`KeyExtension`, at the end; docs/extending.md).
 """
 
 from __future__ import annotations
 
+import functools
 import re
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+
+from .errors import UsageError
 
 DEFAULT_NS = "apprentice"
 _CHUNK = re.compile(r"^[A-Za-z0-9_\-.]+$")
@@ -497,6 +503,7 @@ def roles(robots: tuple[str, ...] = ROBOTS) -> dict[str, str]:
     for r in robots:
         out[check_chunk(r, "robot")] = f"the controller of robot {r} (robots.controller --robot {r})"
     out.update(fixed[2:])
+    out.update(extension_roles(robots))
     return out
 
 
@@ -505,6 +512,7 @@ def service_names(robots: tuple[str, ...] = ROBOTS) -> dict[str, tuple[str, ...]
     out = dict(SERVICE_NAMES)
     for r in robots:
         out[r] = (r, f"controller_{r}")
+    out.update(extension_service_names())
     return out
 
 
@@ -544,7 +552,7 @@ def key_grants(namespaces: tuple[str, ...] = (DEFAULT_NS,), robots: tuple[str, .
     out: set[Grant] = set()
     for ns in namespaces:
         check_namespace(ns)
-        for row in KEY_TABLE:
+        for row in (*KEY_TABLE, *extension_rows()):
             uses: list[tuple[str, tuple[str, ...]]] = []
             if row.owner is not None:
                 uses.append((OWNER_OP[row.kind], (row.owner,)))
@@ -559,3 +567,105 @@ def key_grants(namespaces: tuple[str, ...] = (DEFAULT_NS,), robots: tuple[str, .
                             raise ValueError(f"{row.key}: unknown role {role!r}")
                         out.add(Grant(role, op, key))
     return tuple(sorted(out))
+
+
+# ---------------------------------------------------------------- key-table rows of other packages
+
+KEYS_GROUP = "apprentice.keys"
+"""Entry-point group of outside key-table rows: each entry names a :class:`KeyExtension` (or a
+function returning one), ``pkg.module:NAME`` (docs/extending.md)."""
+
+
+class KeyExtensionError(UsageError, ValueError):
+    """An outside package's key-table rows do not load or would change what the table grants."""
+
+
+@dataclass(frozen=True, slots=True)
+class KeyExtension:
+    """What an outside package adds to the key table: its roles, its keys, its services' names.
+
+    Its rows are checked so that it can only add: a row on a key of its own (a first chunk no
+    row of :data:`KEY_TABLE` uses, no wildcard) may be owned by one of its roles and read by any
+    role; a row on a key of the table (``sim/clock``) owns nothing and names only its own roles,
+    so that it lets them read what the table has, and takes nothing from any other role."""
+
+    roles: Mapping[str, str]
+    """Role name -> what runs as it (one zenoh user each, as :data:`FIXED_ROLES`)."""
+    rows: tuple[KeyUse, ...]
+    services: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    """Role -> the ``alive/service/<name>`` names it may declare; default: the role's own name."""
+
+
+def check_extension(where: str, ext: KeyExtension, core_roles: set[str], taken: set[str]) -> None:
+    """Refuse (:class:`KeyExtensionError`, naming ``where``) rows that would change what the table grants."""
+    own = set(ext.roles)
+    for role in own:
+        try:
+            check_chunk(role, f"{where}: role")
+        except ValueError as e:
+            raise KeyExtensionError(str(e)) from None
+        if role in core_roles or role in taken:
+            raise KeyExtensionError(f"{where}: role {role!r} exists already")
+    firsts = {row.key.split("/")[0] for row in KEY_TABLE}
+    table_keys = {row.key for row in KEY_TABLE}
+    for row in ext.rows:
+        if row.kind not in KINDS:
+            raise KeyExtensionError(f"{where}: {row.key}: kind {row.kind!r} is not one of {', '.join(KINDS)}")
+        named = {e.partition("@")[0] for e in (*row.subscribe, *row.query, *([row.owner] if row.owner else []))}
+        if row.key in table_keys:
+            if row.owner is not None or not named <= own:
+                why = "a row on it owns nothing and names only the package's own roles"
+                raise KeyExtensionError(f"{where}: {row.key} is the table's key: {why}")
+            continue
+        if "*" in row.key or row.key.split("/")[0] in firsts:
+            why = f"a new key starts with a chunk of its own (not {', '.join(sorted(firsts))}) and has no wildcard"
+            raise KeyExtensionError(f"{where}: {row.key}: {why}")
+        if row.owner is not None and row.owner.partition("@")[0] not in own:
+            raise KeyExtensionError(f"{where}: {row.key}: owner {row.owner!r} is not one of the package's roles")
+    for role in ext.services:
+        if role not in own:
+            raise KeyExtensionError(f"{where}: services of {role!r}, not one of the package's roles")
+
+
+@functools.cache
+def key_extensions() -> tuple[KeyExtension, ...]:
+    """Every :class:`KeyExtension` named in entry-point group ``apprentice.keys``, loaded once per
+    process and checked (:class:`KeyExtension`); one that does not load or check is a :class:`KeyExtensionError`
+    naming its entry point."""
+    out: list[KeyExtension] = []
+    taken: set[str] = set()
+    core_roles = set(FIXED_ROLES) | set(ROBOTS)
+    for ep in sorted(entry_points(group=KEYS_GROUP), key=lambda e: (e.name, e.value)):
+        where = f"entry point {KEYS_GROUP} {ep.name} = {ep.value}"
+        try:
+            obj = ep.load()
+            ext = obj() if callable(obj) else obj
+        except Exception as e:  # an outside module: any error it raises is its own
+            raise KeyExtensionError(f"{where}: {type(e).__name__}: {e}") from None
+        if not isinstance(ext, KeyExtension):
+            raise KeyExtensionError(f"{where}: a {type(ext).__name__}, not a protocols.keys.KeyExtension")
+        check_extension(where, ext, core_roles, taken)
+        taken |= set(ext.roles)
+        out.append(ext)
+    return tuple(out)
+
+
+def extension_rows() -> tuple[KeyUse, ...]:
+    """The rows outside packages add to :data:`KEY_TABLE`."""
+    return tuple(row for ext in key_extensions() for row in ext.rows)
+
+
+def extension_roles(robots: tuple[str, ...] = ROBOTS) -> dict[str, str]:
+    """The roles outside packages add (a robot of the same name is refused)."""
+    out: dict[str, str] = {}
+    for ext in key_extensions():
+        for role, what in ext.roles.items():
+            if role in robots:
+                raise KeyExtensionError(f"robot name {role!r} is also the name of a role; choose another")
+            out[role] = what
+    return out
+
+
+def extension_service_names() -> dict[str, tuple[str, ...]]:
+    """The ``alive/service/<name>`` names of the roles outside packages add."""
+    return {role: tuple(ext.services.get(role, (role,))) for ext in key_extensions() for role in ext.roles}
