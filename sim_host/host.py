@@ -61,6 +61,13 @@ from any other src are refused and counted (``foreign_control_requests``).
 This stops a client that commands or pauses the run with its own session; a
 client that forges a header src is the router's ACL's to stop
 (protocols/acl.py): in band, any identity can be copied.
+
+Why one module of ~720 lines: :class:`SimHost` is one loop, and its state - the tick, the
+answers pending, the robots bound to their controllers' sessions, the stop rules, the outages -
+is shared by the loop thread and the query handlers under one lock; the numbered rules above are
+its methods. The parts that stand alone are modules of their own: the physics
+(:mod:`sim_host.world`), the faults (:mod:`sim_host.faults`), the sandbox
+(:mod:`sim_host.sandbox`) and the command line (:mod:`sim_host.__main__`).
 """
 
 from __future__ import annotations

@@ -34,6 +34,14 @@ once, when it reaches the floor.
 Collision groups: static bodies, robot bodies and arms, grippers (wrist and
 fingers) and balls. Grippers never collide with balls (a grasp is a fixed
 constraint, not finger friction) and a held ball collides with no robot.
+
+Why one module of ~750 lines: :class:`SimWorld` is one PyBullet client and the state that only
+makes sense against it - body and constraint ids, the active robot pair, grasps, the debris
+bookkeeping, the fault timers - read and written by nearly every method, on one thread. Split
+across modules, that state would travel as a shared handle between them. What stands on its
+own is elsewhere already: the geometry (:mod:`sim_host.layout`), the fault model
+(:mod:`sim_host.faults`), the arm's kinematics (:mod:`sim_host.kinematics`) and the URDFs
+(:mod:`sim_host.urdfgen`).
 """
 
 from __future__ import annotations
