@@ -1,6 +1,6 @@
 """``apprentice bench irl --family N --seed S``: IRL on a family of experts of other rewards.
 
-The family (documented here and in the README):
+The family (documented here and in docs/experts.md):
 
 * each sorting reward ``red_in_red``, ``green_in_green`` uniform in [1, 10], each wrong-bin
   weight ``red_in_green``, ``green_in_red`` uniform in [-10, 0], ``action_penalty`` uniform in

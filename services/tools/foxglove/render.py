@@ -1,7 +1,7 @@
 """A :class:`~services.tools.foxglove.scene.Scene` drawn from above with matplotlib (a PNG).
 
 What Foxglove's 3-D panel shows in top-down mode, for places where Foxglove cannot run (the
-README's picture, a report): the same shapes, the same colours, the text beside them.
+picture in docs/foxglove.md, a report): the same shapes, the same colours, the text beside them.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ clock tick: the floor grid and arena, the table, the bins, each debris in its co
 both robots with base, heading, arm and gripper, and text for what each robot does, what the
 observer infers and what the learner's policy chose. The same :class:`Scene` becomes a
 ``foxglove.SceneUpdate`` (:mod:`services.tools.foxglove.sdk`) and a PNG (:mod:`services.tools.foxglove.render`),
-so the picture in the README is the data in the file.
+so the picture in docs/foxglove.md is the data in the file.
 
 Geometry comes from what is recorded (robot poses and joints, debris poses) and from
 :mod:`protocols.task` (grid, station rows, footprints) - never from sim_host, which services may
