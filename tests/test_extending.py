@@ -163,7 +163,8 @@ def test_launched_beside_the_recorder_echoed_recorded_and_replayed(
     assert schema["title"] == SCHEMA and schema["properties"]["wind_ms"]["maximum"] == 100.0
     assert len(messages) >= 3 and all(m["_schema"] == SCHEMA for m in messages)
     assert [m["n"] for m in messages] == list(range(messages[0]["n"], messages[0]["n"] + len(messages)))
-    r = apprentice(package, "info", str(rec))
+    without = Package(package.src, {"PYTHONPATH": str(ROOT)})  # the schema is in the file
+    r = apprentice(without, "info", str(rec))
     assert r.returncode == 0 and f"{namespace}/{KEY}" in r.stdout and SCHEMA in r.stdout, r.stdout + r.stderr
 
     # the replay, on a hub of its own now that the launch is gone, heard by a new echo
