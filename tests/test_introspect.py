@@ -37,7 +37,7 @@ MANIFEST = """
 [defaults]
 ready_timeout = 30.0
 
-[services.nodes.recorder]
+[services.recorder]
 module = "services.nodes.recorder"
 args = ["-o", "${log_dir}/toys.mcap"]
 
