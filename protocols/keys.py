@@ -512,21 +512,27 @@ def roles(robots: tuple[str, ...] = ROBOTS) -> dict[str, str]:
     return out
 
 
-def service_names(robots: tuple[str, ...] = ROBOTS) -> dict[str, tuple[str, ...]]:
-    """The ``alive/service/<name>`` names each role may declare."""
+def service_names(robots: tuple[str, ...] = ROBOTS, *, extensions: bool = True) -> dict[str, tuple[str, ...]]:
+    """The ``alive/service/<name>`` names each role may declare (``extensions``: with those of
+    outside packages' roles)."""
     out = dict(SERVICE_NAMES)
     for r in robots:
         out[r] = (r, f"controller_{r}")
-    out.update(extension_service_names())
+    if extensions:
+        out.update(extension_service_names())
     return out
 
 
 def role_of_service(name: str, robots: tuple[str, ...] = ROBOTS) -> str | None:
-    """The role whose ``alive/service/<name>`` token ``name`` is (:func:`service_names`), else None."""
-    for role, names in service_names(robots).items():
-        for pattern in names:
-            if re.fullmatch(re.escape(pattern).replace(re.escape("$*"), "[^/]*"), name):
-                return role
+    """The role whose ``alive/service/<name>`` token ``name`` is (:func:`service_names`), else None.
+    The tree's own names are matched first, so that a broken outside package fails only its own
+    services' lookups."""
+    for own in (True, False):
+        table = service_names(robots, extensions=False) if own else extension_service_names()
+        for role, names in table.items():
+            for pattern in names:
+                if re.fullmatch(re.escape(pattern).replace(re.escape("$*"), "[^/]*"), name):
+                    return role
     return None
 
 
@@ -581,7 +587,7 @@ KEYS_GROUP = "apprentice.keys"
 function returning one), ``pkg.module:NAME`` (docs/extending.md)."""
 
 
-class KeyExtensionError(UsageError, ValueError):
+class KeyExtensionError(UsageError):
     """An outside package's key-table rows do not load or would change what the table grants."""
 
 

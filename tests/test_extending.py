@@ -269,3 +269,35 @@ def test_an_extension_may_let_its_own_roles_read_the_tables_keys() -> None:
     check_extension("entry point x", KeyExtension(roles=OWN, rows=rows), {"sim", "expert", "learner"}, set())
     with pytest.raises(KeyExtensionError, match="exists already"):  # a second package's role of the same name
         check_extension("entry point y", KeyExtension(roles=OWN, rows=()), {"sim"}, {"weather"})
+
+
+def test_a_broken_package_is_one_error_line_naming_its_entry_point(tmp_path: Path) -> None:
+    """An installed package whose entry points do not import: the commands that need its rows
+    refuse in one line naming the entry point; the tree's own services keep their roles."""
+    dist = tmp_path / "site" / "broken-0.1.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: broken\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text(
+        "[apprentice.keys]\nbroken = broken_missing.keys:EXTENSION\n"
+        "[apprentice.messages]\nbroken = broken_missing.messages\n"
+    )
+    broken = Package(tmp_path, {"PYTHONPATH": f"{tmp_path / 'site'}{os.pathsep}{ROOT}"})
+    r = apprentice(broken, "acl")
+    assert r.returncode == 2 and r.stdout == "", r.stdout
+    assert r.stderr.splitlines() == [
+        "apprentice acl: error: entry point apprentice.keys broken = broken_missing.keys:EXTENSION: "
+        "ModuleNotFoundError: No module named 'broken_missing'"
+    ]
+    script = (
+        "from protocols.codec import encode, decode; from protocols.errors import ProtocolError;"
+        "from protocols.keys import role_of_service; from protocols.messages import Clock;"
+        "p = encode(Clock(tick=1, sim_time=0.2, dt=0.2)).replace(b'apprentice.Clock', b'broken.Reading00');"
+        "print(role_of_service('sim'), role_of_service('toyA'))\n"
+        "try: decode(p, key='k')\nexcept ProtocolError as e: print(e)"
+    )
+    env = {**os.environ, **broken.env}
+    r2 = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=60)
+    assert r2.returncode == 0, r2.stderr
+    roles, refusal = r2.stdout.splitlines()
+    assert roles == "sim toy"
+    assert "unknown schema" in refusal and "entry point apprentice.messages broken = broken_missing.messages" in refusal
