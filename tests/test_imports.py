@@ -34,16 +34,10 @@ MAY_IMPORT: dict[str, frozenset[str]] = {
     "robots": frozenset({"protocols"}),
     "services": frozenset({"protocols"}),
 }
-KNOWN_CYCLES: frozenset[frozenset[str]] = frozenset(
-    {
-        # issue 24: the integrator is splitting experiment.py and removing this pair's circle
-        # (remote.py drives trials on remote stacks with experiment's trial code, which starts it);
-        # delete this entry once main has the split.
-        frozenset({"services.run.orchestrator.experiment", "services.run.orchestrator.remote"}),
-    }
-)
-"""Cycles tolerated for now, each with the reason (and the test fails once one is gone, so
-that the entry goes too)."""
+KNOWN_CYCLES: frozenset[frozenset[str]] = frozenset()
+"""Cycles tolerated for now, each with a comment saying why; the test fails once one is gone, so
+that its entry goes too. Empty: the last one (experiment <-> remote) went with the split of
+experiment.py."""
 
 
 def module_name(path: Path) -> str:
