@@ -4,7 +4,7 @@ Every service builds its keys from a :class:`Keys` for its namespace; no
 service writes a key as a string literal. Other packages add roles and rows to the table through
 entry-point group ``apprentice.keys`` (:class:`KeyExtension`, at the end; docs/extending.md).
 
-Why one module of ~670 lines: it is one table - the :class:`Keys` builders, the ownership rows of
+Why one module, over 600 lines: it is one table - the :class:`Keys` builders, the ownership rows of
 :data:`KEY_TABLE` that name them, the grants computed from the rows, and the rows other packages
 add - and each part is checked against the others (every row's builder exists, every role it
 names is known). The ACL generated from the grants is :mod:`protocols.acl`'s.

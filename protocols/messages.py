@@ -4,7 +4,7 @@ Each is a frozen msgspec Struct with a schema name and version, its fields decla
 with their constraints (ranges, lengths, choices as ``Literal``); :mod:`protocols.codec` derives
 the decoder that validates them and the JSON Schema the recorder stores from these declarations.
 
-Why one module of ~680 lines: it is the wire's one declaration (DESIGN: every message type in
+Why one module, over 600 lines: it is the wire's one declaration (DESIGN: every message type in
 ``protocols/messages.py``), in sections by the room that publishes each type. One module lets
 the import-time check hold every choice against :mod:`protocols.task`'s vocabulary and
 :data:`ALL_TYPES` list every type in one place; the codec and the JSON Schemas are

@@ -21,7 +21,7 @@ the ball lands on the floor clear of the table, the islands and the lanes. A
 base facing the islands (the pickup row) turns in place to face along its
 lane for it and back after it (:class:`Discard`).
 
-Why one module of ~730 lines: it is the list of the MDP's actions as motions, one small class
+Why one module, over 600 lines: it is the list of the MDP's actions as motions, one small class
 and factory each, over the shared :class:`Obs`, :class:`Cmd`, :class:`SkillConfig` and
 :class:`RobotContext`, with :func:`make_skill` the one dispatch. The preconditions above are
 stated once for all of them; a module per action would scatter them. Planning, pursuit and IK,

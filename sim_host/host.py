@@ -62,7 +62,7 @@ This stops a client that commands or pauses the run with its own session; a
 client that forges a header src is the router's ACL's to stop
 (protocols/acl.py): in band, any identity can be copied.
 
-Why one module of ~720 lines: :class:`SimHost` is one loop, and its state - the tick, the
+Why one module, over 600 lines: :class:`SimHost` is one loop, and its state - the tick, the
 answers pending, the robots bound to their controllers' sessions, the stop rules, the outages -
 is shared by the loop thread and the query handlers under one lock; the numbered rules above are
 its methods. The parts that stand alone are modules of their own: the physics

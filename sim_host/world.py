@@ -35,7 +35,7 @@ Collision groups: static bodies, robot bodies and arms, grippers (wrist and
 fingers) and balls. Grippers never collide with balls (a grasp is a fixed
 constraint, not finger friction) and a held ball collides with no robot.
 
-Why one module of ~750 lines: :class:`SimWorld` is one PyBullet client and the state that only
+Why one module, over 600 lines: :class:`SimWorld` is one PyBullet client and the state that only
 makes sense against it - body and constraint ids, the active robot pair, grasps, the debris
 bookkeeping, the fault timers - read and written by nearly every method, on one thread. Split
 across modules, that state would travel as a shared handle between them. What stands on its
