@@ -1,4 +1,5 @@
-"""The package's imports: no circles, and DESIGN's rooms keep to what they may import.
+"""The package's shape: no import circles, DESIGN's rooms keep to what they may import, and a
+module over 600 lines says in its docstring why it is one piece (a paragraph "Why one module").
 
 Every ``.py`` file of protocols/, sim_host/, robots/ and services/ is parsed (ast, not imported)
 and every import in it - at module level, inside a function, under ``TYPE_CHECKING`` - becomes an
@@ -184,3 +185,24 @@ def test_rooms_import_only_what_design_allows() -> None:
         if (room := mod.split(".")[0]) != (other := target.split(".")[0]) and other not in MAY_IMPORT[room]
     )
     assert not wrong, "imports across DESIGN's rooms: " + "; ".join(wrong)
+
+
+LONG = 600
+"""A module over this many lines splits, or says why it is one piece (issue 24)."""
+LONG_PENDING = frozenset({"services.run.launcher.runtime"})
+"""Long modules whose split or reason another branch of issue 24 brings; once it has (the module
+is short, or says why), the test asks for the entry to go."""
+
+
+def _says_why(path: Path) -> bool:
+    doc = ast.get_docstring(ast.parse(path.read_text())) or ""
+    return any(p.startswith("Why one module") for p in doc.split("\n\n"))
+
+
+def test_long_modules_split_or_say_why_they_are_one_piece() -> None:
+    modules = all_modules()
+    long = {m: p for m, p in modules.items() if len(p.read_text().splitlines()) > LONG}
+    silent = sorted(m for m, p in long.items() if not _says_why(p) and m not in LONG_PENDING)
+    assert not silent, f"over {LONG} lines with no 'Why one module' paragraph in the docstring: {silent}"
+    done = sorted(m for m in LONG_PENDING if m not in long or _says_why(long[m]))
+    assert not done, f"split or explained now (remove them from LONG_PENDING): {done}"
