@@ -39,7 +39,6 @@ __all__ = [  # the exit codes and UsageError live in protocols.errors; services 
     "setup_logging",
 ]
 
-
 class StopEvent(threading.Event):
     """The ``stop`` event handed to ``main``: ``wait()`` wakes at least every quarter second.
 
