@@ -203,30 +203,44 @@ def router(package: Package, spawn: Spawn, tmp_path: Path) -> Iterator[tuple[str
     yield ns, creds
 
 
-def test_the_generated_acl_lets_only_the_packages_role_put_on_its_key(router: tuple[str, Path]) -> None:
+def test_the_generated_acl_lets_only_the_packages_role_put_on_its_key(
+    package: Package, spawn: Spawn, router: tuple[str, Path]
+) -> None:
+    """The package's node on its role's generated deploy: it declares its service token and its
+    readings reach the operator through the router; a learner's session that puts on the same key
+    is dropped by the router."""
     ns, creds = router
     key = f"{ns}/{KEY}"
-    opened = [Node(f"{role}-x", load_settings(creds / f"{role}.toml")) for role in ("operator", "weather", "learner")]
+    opened = [Node(f"{role}-x", load_settings(creds / f"{role}.toml")) for role in ("operator", "learner")]
     try:
-        operator, weather, learner = opened
+        operator, learner = opened
         got: list[bytes] = []
         operator.subscribe_raw(f"{ns}/weather/**", lambda s: got.append(s.payload.to_bytes()))
-        own = weather.session.declare_publisher(key)
-        forged = learner.session.declare_publisher(key)
-        # both sessions know of the operator's subscriber: what the learner puts goes to the
-        # router, and the router must drop it
-        assert wait_for(lambda: own.matching_status.matching and forged.matching_status.matching, 20)
-        forged.put(b"forged")
-        time.sleep(0.2)
-        own.put(b"own")
-        assert wait_for(lambda: b"own" in got, 10), got
+        node = procs.python_module(
+            "weather_station.node", "--config", str(creds / "weather.toml"), "--name", "weather", "--rate", "20"
+        )
+        spawn(node, env=package.env, log="weather.log")
+        assert wait_for(lambda: operator.alive(f"{ns}/alive/service/weather") != [], 60)
+        assert wait_for(lambda: len(got) >= 3, 30), got
+        assert all(b"weather_station.Reading" in p for p in got)  # the node's own, through the router
+        own_key = f"{ns}/robots/learner/cmd"
+        own_got: list[bytes] = []
+        operator.subscribe_raw(own_key, lambda s: own_got.append(s.payload.to_bytes()))
+        forged, own = learner.session.declare_publisher(key), learner.session.declare_publisher(own_key)
+        # the learner's session knows of the operator's subscribers: what it puts goes to the
+        # router, and the router must drop the put on the package's key
+        assert wait_for(lambda: forged.matching_status.matching and own.matching_status.matching, 20)
+        for _ in range(5):
+            forged.put(b"forged")
+        own.put(b"own")  # same session and link, sent last: arrives after anything sent before it
+        assert wait_for(lambda: own_got == [b"own"], 20), own_got
         time.sleep(0.3)
-        assert got == [b"own"]
-        for pub in (own, forged):
+        assert b"forged" not in got
+        for pub in (forged, own):
             pub.undeclare()
     finally:
-        for node in reversed(opened):
-            node.close()
+        for n in reversed(opened):
+            n.close()
 
 
 def test_the_key_is_the_packages_in_the_generated_rules(package: Package) -> None:
