@@ -617,25 +617,31 @@ def check_extension(where: str, ext: KeyExtension, core_roles: set[str], taken: 
             raise KeyExtensionError(str(e)) from None
         if role in core_roles or role in taken:
             raise KeyExtensionError(f"{where}: role {role!r} exists already")
-    firsts = {row.key.split("/")[0] for row in KEY_TABLE}
-    table_keys = {row.key for row in KEY_TABLE}
     for row in ext.rows:
-        if row.kind not in KINDS:
-            raise KeyExtensionError(f"{where}: {row.key}: kind {row.kind!r} is not one of {', '.join(KINDS)}")
-        named = {e.partition("@")[0] for e in (*row.subscribe, *row.query, *([row.owner] if row.owner else []))}
-        if row.key in table_keys:
-            if row.owner is not None or not named <= own:
-                why = "a row on it owns nothing and names only the package's own roles"
-                raise KeyExtensionError(f"{where}: {row.key} is the table's key: {why}")
-            continue
-        if "*" in row.key or row.key.split("/")[0] in firsts:
-            why = f"a new key starts with a chunk of its own (not {', '.join(sorted(firsts))}) and has no wildcard"
-            raise KeyExtensionError(f"{where}: {row.key}: {why}")
-        if row.owner is not None and row.owner.partition("@")[0] not in own:
-            raise KeyExtensionError(f"{where}: {row.key}: owner {row.owner!r} is not one of the package's roles")
+        _check_extension_row(f"{where}: {row.key}", row, own)
     for role in ext.services:
         if role not in own:
             raise KeyExtensionError(f"{where}: services of {role!r}, not one of the package's roles")
+
+
+def _check_extension_row(where: str, row: KeyUse, own: set[str]) -> None:
+    if row.kind not in KINDS:
+        raise KeyExtensionError(f"{where}: kind {row.kind!r} is not one of {', '.join(KINDS)}")
+    kinds = {r.kind for r in KEY_TABLE if r.key == row.key}
+    if kinds:
+        named = {e.partition("@")[0] for e in (*row.subscribe, *row.query, *([row.owner] if row.owner else []))}
+        if row.kind not in kinds:
+            raise KeyExtensionError(f"{where}: the table's key is of another kind than {row.kind!r}")
+        if row.owner is not None or not named <= own:
+            why = "a row on the table's key owns nothing and names only the package's roles"
+            raise KeyExtensionError(f"{where}: {why}")
+        return
+    firsts = {r.key.split("/")[0] for r in KEY_TABLE}
+    if "*" in row.key or row.key.split("/")[0] in firsts:
+        why = f"a new key starts with a chunk of its own (not {', '.join(sorted(firsts))}) and has no wildcard"
+        raise KeyExtensionError(f"{where}: {why}")
+    if row.owner is not None and row.owner.partition("@")[0] not in own:
+        raise KeyExtensionError(f"{where}: owner {row.owner!r} is not one of the package's roles")
 
 
 @functools.cache

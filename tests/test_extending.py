@@ -264,6 +264,7 @@ OWN = {"weather": "a weather station"}
         ((KeyUse("weather/*", "x", TOPIC, "weather"),), OWN, "no wildcard"),
         ((KeyUse("weather/a", "x", TOPIC, "sim"),), OWN, "not one of the package's roles"),  # owned by a core role
         ((KeyUse("weather/a", "x", "stream", "weather"),), OWN, "kind 'stream'"),
+        ((KeyUse("sim/clock", "x", QUERYABLE, None, query=("weather",)),), OWN, "another kind"),
         ((), {"sim": "a second sim"}, "exists already"),
         ((), {"learner": "a robot"}, "exists already"),
         ((), {"a/b": "two chunks"}, "not a valid key chunk"),
