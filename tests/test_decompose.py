@@ -13,6 +13,7 @@ from protocols.team import parse_team
 from services.nodes.planner import bayes
 from services.nodes.planner import best_response as B
 from services.nodes.planner import decompose as D
+from services.nodes.planner import team_exact as X
 from services.nodes.planner.mdp import debris_mdp
 from services.nodes.planner.measures import truth
 
@@ -67,9 +68,9 @@ def test_two_robots_decomposition_is_the_exact_team_solve(lanes: int) -> None:
     for spec in ("expert,learner", "learner,expert"):
         prob = D.problem(parse_team(spec, lanes=lanes), W, loc=loc)
         resp = D.decomposed_best_response(prob)
-        tm = D.team_mdp(prob)
-        ex = D.exact_best_response(tm)
-        vl = D.value_loss(resp, tm, ex)
+        tm = X.team_mdp(prob)
+        ex = X.exact_best_response(tm)
+        vl = X.value_loss(resp, tm, ex)
         assert vl.loss_pct == pytest.approx(0.0, abs=1e-9) and vl.max_loss_pct == pytest.approx(0.0, abs=1e-9)
         assert vl.exact > 0.0
 
@@ -80,13 +81,13 @@ def test_exact_team_model_of_two_is_the_pair_model() -> None:
     distributions."""
     loc = small(3)
     prob = D.problem(parse_team("expert,learner"), W, loc=loc)
-    tm = D.team_mdp(prob)
+    tm = X.team_mdp(prob)
     nb = D.lift(prob.expert_policies[0], loc)
     jm = D.pair_mdp(
         loc, nb, prob.reward(0), prob.reward(1), D.pair_collision(loc, D.action_collision(0.95), None), prob.config
     )
     assert abs(tm.T - jm.T).max() < 1e-12 and np.allclose(tm.R, jm.R, atol=1e-12)
-    three = D.team_mdp(D.problem(parse_team("learner,expert,learner"), W, loc=loc))
+    three = X.team_mdp(D.problem(parse_team("learner,expert,learner"), W, loc=loc))
     assert np.allclose(np.asarray(three.T.sum(axis=1)).ravel(), 1.0, atol=1e-12)
 
 
@@ -98,7 +99,7 @@ def test_three_robots_within_the_bound_of_the_exact_solve() -> None:
     for spec, bound in (("learner,expert,learner", 1.0), ("expert,learner,expert", 2.0)):
         prob = D.problem(parse_team(spec), W, loc=loc)
         resp = D.decomposed_best_response(prob)
-        vl = D.value_loss(resp, D.team_mdp(prob))
+        vl = X.value_loss(resp, X.team_mdp(prob))
         assert resp.converged
         assert 0.0 <= vl.loss_pct <= bound, (spec, vl)
 
@@ -108,11 +109,11 @@ def test_iterated_best_response_between_learners_converges_and_helps() -> None:
     response; it converges, and each round does better than stopping after the first."""
     loc = small(3)
     prob = D.problem(parse_team("expert,learner,learner"), W, loc=loc)
-    tm = D.team_mdp(prob)
-    ex = D.exact_best_response(tm)
-    once = D.value_loss(D.decomposed_best_response(prob, max_rounds=1), tm, ex)
+    tm = X.team_mdp(prob)
+    ex = X.exact_best_response(tm)
+    once = X.value_loss(D.decomposed_best_response(prob, max_rounds=1), tm, ex)
     full = D.decomposed_best_response(prob)
-    done = D.value_loss(full, tm, ex)
+    done = X.value_loss(full, tm, ex)
     assert full.converged and full.rounds > 1
     assert done.loss_pct < once.loss_pct / 3
     assert 0.0 <= done.loss_pct <= 2.0
@@ -154,7 +155,7 @@ def test_policy_index_from_the_robots_states() -> None:
 def test_exact_model_refuses_what_does_not_fit() -> None:
     prob = D.problem(parse_team("expert,learner,learner,learner"), W, loc=D.local_model())
     with pytest.raises(ValueError, match="too large"):
-        D.team_mdp(prob)
+        X.team_mdp(prob)
 
 
 @pytest.mark.expensive
@@ -166,5 +167,5 @@ def test_within_one_percent_on_larger_worlds(spec: str, rows: int) -> None:
     (0.75 M rows, ~1 min). docs/decomposition.md has the 6-row figure for two learners too."""
     loc = small(rows) if rows < task.ROWS else D.local_model()
     prob = D.problem(parse_team(spec), W, loc=loc)
-    vl = D.value_loss(D.decomposed_best_response(prob), D.team_mdp(prob, max_states=10**7))
+    vl = X.value_loss(D.decomposed_best_response(prob), X.team_mdp(prob, max_states=10**7))
     assert 0.0 <= vl.loss_pct < 1.0, vl

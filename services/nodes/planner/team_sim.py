@@ -34,6 +34,7 @@ from protocols.team import TeamSpec, parse_team
 
 from . import bayes, joint
 from . import decompose as D
+from . import team_exact as X
 from .best_response import InteractionConfig
 
 COMPOSITIONS: dict[str, str] = {
@@ -363,10 +364,10 @@ def exact_value_loss(
     loc = small_world(rows)
     prob = D.problem(team, np.asarray(weights, dtype=float), loc=loc, config=config, p_collision=p_collision)
     try:
-        tm = D.team_mdp(prob, max_states=max_states)
+        tm = X.team_mdp(prob, max_states=max_states)
     except ValueError:
         return None
-    return D.value_loss(D.decomposed_best_response(prob), tm).loss_pct
+    return X.value_loss(D.decomposed_best_response(prob), tm).loss_pct
 
 
 def reference(
