@@ -324,8 +324,8 @@ class SimStatus(Message):
         dict[RobotName, Count],
         Meta(
             max_length=64,
-            description="commands applied per robot from a session later found not to hold its controller token "
-            "(taken as its first commander before its NodeInfo named the holder)",
+            description="commands applied per robot from a session not its controller's (0: a robot is bound "
+            "only to the session whose NodeInfo names its token on its own key, sim_host.binding)",
         ),
     ] = msgspec.field(default_factory=dict)
 

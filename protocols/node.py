@@ -273,6 +273,28 @@ class Node:
             raise QueryFailed(key, errors)
         return out
 
+    def query_keyed(self, keys: list[str], reply_cls: type[R], *, timeout: float = 10.0) -> list[tuple[str, R]]:
+        """(reply key, reply) of every matching queryable's valid answer to queries on ``keys`` (all
+        sent at once, no request), each with the key it came on: sim_host.binding believes a claim
+        only on the key that the key table gives its role. Undecodable answers count as bad input."""
+        pending = [
+            self.session.get(
+                k, timeout=timeout, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE
+            )
+            for k in keys
+        ]
+        out: list[tuple[str, R]] = []
+        for replies in pending:
+            for r in replies:
+                if r.ok is None:
+                    continue
+                k = str(r.ok.key_expr)
+                try:
+                    out.append((k, decode(r.ok.payload.to_bytes(), reply_cls, key=k)[1]))
+                except ProtocolError as e:
+                    self.bad.record(e)
+        return out
+
     def query_one(self, key: str, request: Any | None, reply_cls: type[R], *, timeout: float = 10.0) -> R:
         out = self.query(key, request, reply_cls, timeout=timeout)
         if not out:

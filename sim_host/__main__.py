@@ -28,6 +28,9 @@ from protocols.task import DEFAULT_PARAMS
 from . import layout as L
 from .faults import FaultConfigError, FaultModel
 
+EXIT_CONFLICT = 3
+"""Two sessions claimed one robot's controller (sim_host.binding): the run ends, naming both."""
+
 # PyBullet (sim_host.world, sim_host.host) is imported only once the arguments are
 # checked: its import prints a banner on stderr, and bad input gets one line only.
 
@@ -142,6 +145,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         )
     except WorldError as e:
         raise UsageError(str(e)) from None
+    host: SimHost | None = None
     try:
         world.reset(args.seed, args.n_debris)
         opts = HostOptions(
@@ -153,9 +157,13 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
             n_debris=args.n_debris,
             orchestrator=args.orchestrator,
         )
-        SimHost(node, world, opts).run(stop)
+        host = SimHost(node, world, opts)
+        host.run(stop)
     finally:
         world.close()
+    if host is not None and host.conflict:
+        print(f"sim_host: {host.conflict}", file=sys.stderr)
+        return EXIT_CONFLICT
     return EXIT_OK
 
 

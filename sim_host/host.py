@@ -41,26 +41,17 @@ start-up; ``control`` only flips flags. A malformed or inconsistent command
 node's bad-input ledger, and the loop keeps running.
 
 Commands and control in band. A robot's command is applied only when it comes
-from the session of that robot's controller: the one that holds the token
-``alive/controller/<robot>``. Zenoh hands a subscriber no sender identity (a
-sample's ``source_info`` is empty unless the sender sets it, and a token says
-only its key), so a session is named by the ``src`` that its Node stamps into
-every message header (``name:pid:random``). When the token appears, sim_host
-asks every ``nodes/*`` queryable, and each ready service (``alive/service/*``)
-on its own ``nodes/<name>`` as well (a wildcard query passes no router with the
-generated ACL), for the NodeInfo a Node answers - listing its tokens before it
-declares its first one - to learn which session declared it, and binds
-the robot to that src; a holder without a NodeInfo answer (a raw zenoh token)
-is bound to the first src that commands the robot, until a NodeInfo names
-another (what it got applied is then ``SimStatus.foreign_applied``). Any other
-command on ``robots/<robot>/cmd`` is foreign: it is counted per robot
-(``SimStatus.foreign_commands``), logged once per source, and never applied.
-Likewise, with ``HostOptions.orchestrator`` set (the launcher passes its own
-session's src, ``--orchestrator``), ``sim/control`` and ``sim/reset`` requests
-from any other src are refused and counted (``foreign_control_requests``).
-This stops a client that commands or pauses the run with its own session; a
-client that forges a header src is the router's ACL's to stop
-(protocols/acl.py): in band, any identity can be copied.
+from the session its controller token's NodeInfo names on the robot's own ``nodes/<robot>`` key
+(sim_host.binding: one claimant binds, none leaves the robot unbound and its commands refused,
+two are a conflict that ends the run naming both; there is no first-commander fallback). Zenoh
+hands a subscriber no sender identity, so a session is named by the ``src`` that its Node stamps
+into every header (``name:pid:random``). Any other command on ``robots/<robot>/cmd`` is foreign:
+counted per robot (``SimStatus.foreign_commands``), logged once per source, and never applied.
+With ``HostOptions.orchestrator`` set, ``sim/control`` and ``sim/reset`` requests from any other
+src are refused, counted (``foreign_control_requests``) and answered "refused" and nothing else.
+In band any identity can be copied: behind the run's own router (the default ``apprentice run``,
+docs/threat-model.md) the generated ACL lets only the robot's role put its command, answer its
+``nodes/`` keys and query ``sim/control``.
 """
 
 from __future__ import annotations
@@ -80,7 +71,6 @@ from protocols.messages import (
     Event,
     Events,
     MdpState,
-    NodeInfo,
     ResetReply,
     ResetRequest,
     RobotCmd,
@@ -92,6 +82,7 @@ from protocols.messages import (
 from protocols.node import Node
 
 from . import layout as L
+from .binding import Binder
 from .urdfgen import robot_urdf
 from .world import SimWorld, Start, WorldError
 
@@ -112,8 +103,6 @@ class HostOptions:
     n_debris: int = L.MAX_DEBRIS
     orchestrator: str = ""
     """The src of the one session whose sim/control and sim/reset requests are served ('': anyone's)."""
-    bind_timeout: float = 5.0
-    """Wall s to look for the NodeInfo of a new controller token's holder before trusting its first commander."""
 
 
 def world_info(world: SimWorld) -> WorldInfo:
@@ -200,15 +189,16 @@ class SimHost:
         self._held_tick: tuple[int, int] | None = None
         """(episode, tick) published and answered but not stepped: a stop rule paused there."""
         self._clock_token = False
-        self._owner: dict[str, str] = {}
+        self.binder = Binder(node, self.names, on_conflict=self._on_conflict, on_bound=self._on_bound)
         """robot -> src of the session whose commands are applied (module docstring)."""
-        self._claimed: set[str] = set()
-        """Robots whose owner came from the token holder's NodeInfo (not from a first command)."""
+        self.conflict = ""
+        """Why the run must end: two sessions claim one robot's controller ('' while none do)."""
+        self._unbound_cmd: dict[tuple[str, str], RobotCmd] = {}
+        """(robot, src) -> the last command refused while the robot was unbound: the controller's own,
+        once the bind names src, answers the tick it was sent for."""
         self.foreign_cmds: Counter[str] = Counter()
         self.foreign_applied: Counter[str] = Counter()
-        """Commands applied from a first commander that its robot's NodeInfo later disowned (target: 0)."""
-        self._accepted: Counter[tuple[str, str]] = Counter()
-        """(robot, src) -> commands accepted from it, so that a disowned first commander's are counted."""
+        """Commands applied from a session not the robot's controller (no fallback binds one: 0)."""
         self.foreign_control = 0
         self._foreign_seen: set[tuple[str, str]] = set()
 
@@ -229,6 +219,8 @@ class SimHost:
         self.node.subscribe(k.mdp_state_all, MdpState, self._on_estimate)
         self.node.watch_liveliness(k.alive_controller_all, self._on_live)
         self.node.watch_liveliness(k.alive_observer_all, self._on_live_observer)
+        self.node.watch_liveliness(k.alive_service_all, lambda _k, _alive: self.binder.trigger())
+        self.binder.start()
         self.node.queryable(k.info, None, lambda _k, _r: self._info)
         self.node.queryable(k.reset, ResetRequest, self._on_reset_from, with_source=True)
         self.node.queryable(k.control, ControlRequest, self._on_control_from, with_source=True)
@@ -248,7 +240,7 @@ class SimHost:
         if cmd.arm and len(cmd.arm) != 4:
             self._bad(key, "arm", f"{len(cmd.arm)} arm targets, expected 0 or 4")
             return
-        if not self._from_controller(robot, header.src):  # malformed first, then foreign
+        if not self._from_controller(robot, header.src, cmd):  # malformed first, then foreign
             return
         self._take_answer(robot, cmd, cmd.tick, None)
 
@@ -276,65 +268,55 @@ class SimHost:
 
     # ---- who may command, who may control (module docstring)
 
-    def _from_controller(self, robot: str, src: str) -> bool:
+    def _from_controller(self, robot: str, src: str, cmd: RobotCmd | None = None) -> bool:
         """Whether a command of ``robot`` from ``src`` comes from its controller's session; counts it if not."""
+        owner = self.binder.owner(robot)
+        if owner == src:
+            return True
         with self._lock:
-            owner = self._owner.get(robot)
-            if owner is None and robot in self._live:
-                self._owner[robot] = owner = src  # no NodeInfo claim (yet): the first commander
-                log.info("controller of %s: session %s (its first command; no NodeInfo names the token)", robot, src)
-            if owner == src:
-                self._accepted[(robot, src)] += 1
-                return True
             self.foreign_cmds[robot] += 1
             first = (robot, src) not in self._foreign_seen
             self._foreign_seen.add((robot, src))
-        if first:
+            if owner is None and cmd is not None and robot in self._live:
+                # maybe the controller's own, before the bind: kept (the newest, a few srcs) for its tick
+                if len(self._unbound_cmd) < 8 * len(self.names) or (robot, src) in self._unbound_cmd:
+                    self._unbound_cmd[(robot, src)] = cmd
+        if owner is None:
+            self.binder.refused(robot, src)
+            self.binder.trigger()
+        if first and owner is not None:
             log.warning(
                 "foreign command on robots/%s/cmd from %s (not the controller's session %s): not applied; "
                 "counted, logged once per source",
                 robot,
                 src,
-                owner or "(no controller live)",
+                owner,
             )
         return False
 
-    def _bind(self, robot: str) -> None:
-        """Find the session that declared ``robot``'s controller token (its NodeInfo) and bind the robot to it."""
-        token = self.keys.alive_controller(robot)
-        deadline = time.monotonic() + self.opts.bind_timeout
-        while time.monotonic() < deadline and not (self._stop is not None and self._stop.is_set()):
-            try:
-                # every Node's nodes/<name> at once, and each ready service's by its own key: behind
-                # a router with the generated ACL the wildcard query reaches no one
-                infos = self.node.query(self.keys.node_info_all, None, NodeInfo, timeout=1.0, every_queryable=True)
-                infos += self.node.node_infos(self.node.service_names(timeout=1.0), timeout=1.0)
-            except Exception:  # QueryFailed, or the session is closing
-                infos = []
-            holders = sorted({i.src for i in infos if token in i.tokens and i.src})
-            if holders:
-                with self._lock:
-                    if robot not in self._live:
-                        return  # gone again meanwhile
-                    before = self._owner.get(robot)
-                    self._owner[robot] = holders[0]
-                    self._claimed.add(robot)
-                    if before not in (None, holders[0]):
-                        self.foreign_applied[robot] += self._accepted[(robot, before)]
-                if len(holders) > 1:
-                    log.warning("%d sessions claim %s; the controller is %s", len(holders), token, holders[0])
-                if before not in (None, holders[0]):
-                    log.warning(
-                        "controller of %s: %s, not %s (its first commander, %d of whose commands were applied)",
-                        robot,
-                        holders[0],
-                        before,
-                        self._accepted[(robot, before)],
-                    )
-                log.info("controller of %s: session %s (it holds %s)", robot, holders[0], token)
-                return
-            time.sleep(0.1)
-        log.warning("no NodeInfo names the holder of %s: its first commander is taken as the controller", token)
+    def _on_bound(self, robot: str, src: str) -> None:
+        """The binder named ``src`` the controller of ``robot``: what it sent before is not foreign, and its
+        command for the current tick, if one waits, is its answer."""
+        credit = self.binder.bind_credit(robot)
+        with self._lock:
+            self.foreign_cmds[robot] = max(0, self.foreign_cmds[robot] - credit)
+            cmd = self._unbound_cmd.pop((robot, src), None)
+            for k in [k for k in self._unbound_cmd if k[0] == robot]:
+                del self._unbound_cmd[k]
+        if cmd is not None:
+            self._take_answer(robot, cmd, cmd.tick, None)
+
+    def _on_conflict(self, robot: str, srcs: tuple[str, ...]) -> None:
+        """Two sessions claim ``robot``'s controller: end the run, naming both (sim_host.binding)."""
+        self.conflict = (
+            f"conflict: sessions {' and '.join(srcs)} both claim the controller of robot {robot} on its own "
+            f"{self.keys.node_info(robot)} keys; the run cannot tell which is real"
+        )
+        log.error("%s: ending the run", self.conflict)
+        if self._stop is not None:
+            self._stop.set()
+        self._all_in.set()
+        self._wake.set()
 
     def _from_orchestrator(self, what: str, src: str) -> bool:
         """Whether a sim/control or sim/reset request from ``src`` may be served; counts it if not."""
@@ -355,22 +337,19 @@ class SimHost:
 
     def _on_reset_from(self, key: str, req: ResetRequest | None, src: str) -> ResetReply:
         if not self._from_orchestrator("sim/reset", src):
-            return ResetReply(ok=False, detail="refused: not the orchestrator", tick=self.tick, episode=self.episode)
+            return ResetReply(ok=False, detail="refused")
         return self._on_reset(key, req)
 
     def _on_control_from(self, key: str, req: ControlRequest | None, src: str) -> SimStatus:
         if not self._from_orchestrator(f"sim/control {req.command if req else ''}".strip(), src):
-            return self.status(ok=False, detail="refused: not the orchestrator")
+            return SimStatus(ok=False, detail="refused")  # nothing else: no tick, no counters, no one's names
         return self._on_control(key, req)
 
     def _on_live(self, key: str, alive: bool) -> None:
         robot = self.keys.last_chunk(key)
-        with self._lock:
-            self._owner.pop(robot, None)  # a new token is a new controller: bound anew
-            self._claimed.discard(robot)
         self._participant(robot, alive)
-        if alive and robot in self.names:
-            threading.Thread(target=self._bind, args=(robot,), name=f"bind-{robot}", daemon=True).start()
+        if robot in self.names:
+            self.binder.token(robot, alive)  # checked anew: bound to the one session that claims it
 
     def _on_live_observer(self, key: str, alive: bool) -> None:
         self._participant(OBSERVER + self.keys.last_chunk(key), alive)
@@ -480,6 +459,7 @@ class SimHost:
                 self._wake.clear()
                 continue
             self._one_tick(stop)
+        self.binder.stop()
         self._serve_pending(shutting_down=True)
         self.running = False
         self._clock_liveliness()
@@ -655,7 +635,6 @@ class SimHost:
         self._run_wall += time.perf_counter() - t_start
         self._run_sim += w.control_dt
         self.rtf = self._run_sim / self._run_wall if self._run_wall > 0 else 0.0
-
 
     def _wait_answers(self, stop: threading.Event, t_start: float) -> None:
         """Until every expected participant answered the tick, or its time is up: the tick timeout

@@ -18,16 +18,11 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import pytest
-from conftest import ROOT, free_port, wait_for
-from test_sim_host import control, start_sim
+from conftest import ROOT, free_port
 
-from protocols.messages import ControlRequest, ResetReply, ResetRequest, RobotCmd, SimStatus
-from protocols.node import Node
 from protocols.session import Settings
 from services.bench.failures import SANDBOX, SERVICES, Case, run_case
 from services.run.launcher import Launcher, manifest_from_dict
@@ -212,41 +207,5 @@ def test_restart_policy_is_validated() -> None:
         manifest_from_dict({"services": {"x": {"command": ["true"], "restart": "never", "respawn": True}}})
 
 
-def test_the_sim_binds_a_robot_to_its_token_holder_and_disowns_a_first_commander(
-    spawn: Callable[..., Any], hub: Settings
-) -> None:
-    """sim_host as its own process; the controller, a rogue and the orchestrator are sessions of
-    their own. The rogue commands the expert before any NodeInfo says who holds the token (the
-    controller declared it raw): it is taken as the first commander, then disowned once the
-    controller's NodeInfo lists the token - what it got applied is counted as ``foreign_applied``,
-    everything after as foreign. Only ``--orchestrator``'s session is served."""
-    node = Node("orchestrator", hub)
-    controller = Node("expert", hub)
-    rogue = Node("rogue", hub)
-    k = node.keys
-    try:
-        start_sim(spawn, hub, node, "--orchestrator", node.src)
-        # a raw token: its holder answers no NodeInfo yet (a Node lists its tokens there before declaring them)
-        raw = controller.session.liveliness().declare_token(k.alive_controller("expert"))
-        assert wait_for(lambda: "expert" in control(node, "status").live_controllers, timeout=10)
-        forged = rogue.publisher(k.robot_cmd("expert"))
-        for _ in range(3):
-            forged.put(RobotCmd(tick=0, name="expert", hold=True))
-        assert wait_for(lambda: control(node, "status").late_cmds == 0, timeout=2)
-        controller.declare_token(k.alive_controller("expert"))  # now nodes/expert names the token's holder
-        assert wait_for(lambda: control(node, "status").foreign_applied.get("expert") == 3, timeout=10)
-        forged.put(RobotCmd(tick=0, name="expert", hold=True))
-        controller.publisher(k.robot_cmd("expert")).put(RobotCmd(tick=0, name="expert"))
-        assert wait_for(lambda: control(node, "status").foreign_commands.get("expert") == 1, timeout=10)
-        st = control(node, "status")
-        assert st.foreign_commands == {"expert": 1, "learner": 0} and st.foreign_control_requests == 0
-
-        refused = rogue.query_one(k.control, ControlRequest(command="pause"), SimStatus, timeout=10)
-        assert not refused.ok and "not the orchestrator" in refused.detail
-        reset = rogue.query_one(k.reset, ResetRequest(seed=1, n_debris=1), ResetReply, timeout=10)
-        assert not reset.ok and "not the orchestrator" in reset.detail
-        assert control(node, "status").foreign_control_requests == 2
-        raw.undeclare()
-    finally:
-        for n in (rogue, controller, node):
-            n.close()
+# The binding of a robot to its controller's session (impostor NodeInfo, squatter with a late
+# controller, two claimants): tests/test_binding.py.
