@@ -402,9 +402,10 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "alive_service",
         TOKEN,
         "{service}",
-        subscribe=("orchestrator", "operator"),
+        subscribe=("orchestrator", "operator", "sim"),
         query=("orchestrator", "operator", "sim"),
-        about="a service is ready (a host's launcher watches them as operator; the sim asks who is there)",
+        about="a service is ready (a host's launcher watches them as operator; the sim asks who is there, and "
+        "checks a robot's binding when one appears)",
     ),
     KeyUse(
         "stacks/*/alive/service/*",

@@ -23,7 +23,16 @@ from protocols.task import FEATURES, TRUE_WEIGHTS, format_weights, parse_weights
 from services.nodes.observer.watch import IDLE_AFTER
 from services.nodes.planner.pipeline import default_tie
 
-from .experiment import EXIT_FOREIGN, ExperimentError, RunAborted, RunConfig, build_manifest, run_experiment
+from .experiment import (
+    EXIT_FOREIGN,
+    ExperimentError,
+    RunAborted,
+    RunConfig,
+    build_manifest,
+    run_experiment,
+    stack_config,
+)
+from .own_router import RouterFailed, own_router
 from .topology import manifest_toml, place, read_hosts
 
 
@@ -143,6 +152,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="print the run's manifest for HOST's launcher (apprentice launch FILE --skip-remote there; the same "
         "run options) and exit; 'orchestrator': this host's; 'stack': a whole stack for --stacks remote",
     )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="today's embedded hub instead of the run's own router: no credentials, no ACL, so any process that "
+        "reaches the hub may publish and query any key; only the sim's in-band checks (commands, control) remain "
+        "(docs/threat-model.md)",
+    )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print metrics.json to stdout at the end")
     add_zenoh_arguments(p)
@@ -222,12 +238,45 @@ def run(args: argparse.Namespace) -> int:
         expert_weights=expert_weights,
     )
     if args.print_manifest:
-        hosts = cfg.hosts
-        if args.print_manifest == "stack":  # a whole stack on its own launcher: every service there
-            hosts = {name: "stack" for name in build_manifest(replace(cfg, hosts={}))["services"]}
-        print(manifest_toml(place(build_manifest(replace(cfg, hosts={})), hosts, here=args.print_manifest)), end="")
-        return 0
-    return run_and_report(cfg, as_json=args.json)
+        return print_manifest(cfg, args.print_manifest)
+    if args.insecure or not own_router_applies(cfg, settings):
+        return run_and_report(cfg, as_json=args.json)
+    return run_with_own_router(cfg, as_json=args.json)
+
+
+def print_manifest(cfg: RunConfig, here: str) -> int:
+    """``--print-manifest HOST``: the run's manifest for HOST's launcher."""
+    hosts = cfg.hosts
+    if here == "stack":  # a whole stack on its own launcher: every service there
+        hosts = {name: "stack" for name in build_manifest(replace(cfg, hosts={}))["services"]}
+    print(manifest_toml(place(build_manifest(replace(cfg, hosts={})), hosts, here=here)), end="")
+    return 0
+
+
+def own_router_applies(cfg: RunConfig, settings: Settings) -> bool:
+    """Whether the run starts its own router (services/run/orchestrator/own_router.py): a run on this
+    machine alone on a peer deploy; a deploy of its own (a client of some router, per-role
+    credentials), other hosts or remote stacks bring their own security."""
+    return (
+        cfg.hub is not None
+        and settings.mode != "client"
+        and settings.roles is None
+        and not cfg.hosts
+        and not (cfg.remote_stacks)
+    )
+
+
+def run_with_own_router(cfg: RunConfig, *, as_json: bool) -> int:
+    """:func:`run_and_report` with every session a client of the run's own router on the hub's endpoint,
+    each on its role's credentials made for this run, under the ACL generated from the key table."""
+    assert cfg.hub is not None
+    namespaces = [stack_config(cfg, k).settings.namespace for k in range(cfg.stacks)]
+    try:
+        with own_router(cfg.out, namespaces, cfg.hub) as secure:
+            settings = replace(secure, namespace=cfg.settings.namespace)
+            return run_and_report(replace(cfg, hub=None, settings=settings), as_json=as_json)
+    except RouterFailed as e:
+        return exit_status("apprentice run", e)
 
 
 def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
@@ -282,7 +331,7 @@ def run_hub(choice: str | None, settings: Settings) -> str | None:
             raise UsageError(f"--hub {choice}: {settings.source} is a client deploy (it reaches a router); give none")
         return None
     if settings.roles is not None:
-        raise UsageError(f"{settings.source}: roles (per-role credentials) need a client deploy (mode = \"client\")")
+        raise UsageError(f'{settings.source}: roles (per-role credentials) need a client deploy (mode = "client")')
     return choice or DEFAULT_HUB
 
 
