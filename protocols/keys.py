@@ -455,8 +455,9 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "node_info",
         QUERYABLE,
         "{service}",
-        query=("orchestrator", "operator", "sim"),
-        about="a ready service's pid, host, role and tokens (the sim: who holds a controller token)",
+        query=("orchestrator", "operator", "sim", "planner@observer"),
+        about="a ready service's pid, host, role and tokens (the sim: who holds a controller token; the planner: "
+        "which session is the observer's)",
     ),
     KeyUse(
         "replay/control",

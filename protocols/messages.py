@@ -535,7 +535,13 @@ class PlannerRequest(Message):
     command: PlannerCommand
     seed: Count = 0
     max_debris: Annotated[Count, Meta(description="cut the trajectory to the first N debris (0: all)")] = 0
-    episode: Annotated[Count, Meta(description="best_response: the sim episode the policy is for (0: any)")] = 0
+    episode: Annotated[
+        Count,
+        Meta(
+            description="best_response: the sim episode the policy is for (0: any); irl: the expert phase's "
+            "episode whose trajectory to learn from (0: the latest)"
+        ),
+    ] = 0
 
 
 # ---------------------------------------------------------------- orchestrator

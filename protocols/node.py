@@ -116,6 +116,9 @@ class Node:
         self.started_ns = time.time_ns()
         self.src = f"{name}:{os.getpid()}:{self.started_ns & 0xFFFFFF:06x}"
         self.bad = BadInputLedger(self.log)
+        self.handler_failures: Counter[tuple[str, str]] = Counter()
+        """(key, exception type) -> handler calls that raised (:meth:`_handler_failed`)."""
+        self._failures_lock = threading.Lock()
         conf = zenoh.Config.from_json5(zenoh_config_json(settings))
         self.session = zenoh.open(conf)
         self._handles: list[Any] = []
@@ -166,8 +169,8 @@ class Node:
                 callback(k, header, msg)
             except ProtocolError as e:  # the handler read a header field that does not validate
                 self.bad.record(e)
-            except Exception:
-                self.log.exception("handler for %s failed", k)
+            except Exception as e:
+                self._handler_failed(k, e)
 
         sub = self.session.declare_subscriber(key, on_sample)
         self._handles.append(sub)
@@ -220,7 +223,7 @@ class Node:
             try:
                 reply = handler(k, req, src) if with_source else handler(k, req)
             except Exception as e:
-                self.log.exception("query handler for %s failed", k)
+                self._handler_failed(k, e)
                 query.reply_err(f"{k}: {type(e).__name__}: {e}".encode())
                 return
             if reply is not None:
@@ -403,12 +406,27 @@ class Node:
                 return list(found.values())
             time.sleep(0.05)
 
+    def _handler_failed(self, key: str, e: Exception) -> None:
+        """A handler raised: its traceback is logged once per key and exception type, the rest only
+        counted (:attr:`handler_failures`; one summary line at :meth:`close`) - a flood of inputs
+        that make a handler fail must not grow the log per message."""
+        k = (key, type(e).__name__)
+        with self._failures_lock:
+            self.handler_failures[k] += 1
+            first = self.handler_failures[k] == 1
+        if first:
+            self.log.error("handler for %s failed (logged once per key and exception type; counted)", key, exc_info=e)
+
     # ------------------------------------------------------------ end
 
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
+        with self._failures_lock:
+            failures = dict(self.handler_failures)
+        for (key, kind), n in sorted(failures.items()):
+            self.log.warning("handler for %s failed %d time(s) with %s", key, n, kind)
         for tok in list(self._tokens.values()):
             try:
                 tok.undeclare()

@@ -39,6 +39,7 @@ __all__ = [  # the exit codes and UsageError live in protocols.errors; services 
     "setup_logging",
 ]
 
+
 class StopEvent(threading.Event):
     """The ``stop`` event handed to ``main``: ``wait()`` wakes at least every quarter second.
 
@@ -75,6 +76,12 @@ def service_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--name", help="service name (liveliness token, log prefix)")
     p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default $APPRENTICE_LOG or INFO)")
     return p
+
+
+ENV_ORCHESTRATOR = "APPRENTICE_ORCHESTRATOR"
+"""The header src of the run's orchestrator session, set by apprentice run for the services that
+take requests or phases from it only (sim_host, the observer): in the environment, not on a command
+line anyone can read."""
 
 
 def run_service(

@@ -22,7 +22,7 @@ import threading
 
 from protocols.keys import check_chunk
 from protocols.node import Node
-from protocols.service import EXIT_OK, UsageError, run_service, service_parser
+from protocols.service import ENV_ORCHESTRATOR, EXIT_OK, UsageError, run_service, service_parser
 from protocols.task import DEFAULT_PARAMS
 
 from . import layout as L
@@ -98,10 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--world-every", type=int, default=10, help="publish World at least every N ticks (default 10)")
     g.add_argument(
         "--orchestrator",
-        default="",
+        default=os.environ.get(ENV_ORCHESTRATOR, ""),
         metavar="SRC",
-        help="serve sim/control and sim/reset only for the session whose header src is SRC (apprentice run "
-        "passes its own); others are refused and counted as foreign (default: serve anyone)",
+        help="serve sim/control and sim/reset only for the session whose header src is SRC; others are "
+        f"refused and counted as foreign (default ${ENV_ORCHESTRATOR}, which apprentice run sets to its own "
+        "session's, so that it is on no command line; empty: serve anyone)",
     )
     f = ap.add_argument_group("faults (see sim_host/faults.py)")
     f.add_argument("--faults", metavar="FILE.toml", help="fault consequence model")

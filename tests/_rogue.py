@@ -6,6 +6,10 @@ asks ``sim/control pause`` and ``sim/reset``; it prints one JSON line per second
 and what the sim answered, so the test can see that it really took part.
 
     python tests/_rogue.py --connect tcp/127.0.0.1:PORT --namespace NS [--robot expert]
+    python tests/_rogue.py --config RUN/secure/credentials/learner.toml --namespace NS --robot learner
+
+With ``--config`` it opens its session on that deploy (a stolen role credential of the run's own
+router, docs/threat-model.md) instead of as a peer of ``--connect``.
 """
 
 from __future__ import annotations
@@ -16,18 +20,20 @@ import signal
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from protocols import messages as m
 from protocols.node import Node, QueryFailed
-from protocols.session import Settings
+from protocols.session import Settings, load_settings
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--connect", required=True)
+    ap.add_argument("--connect", default="")
+    ap.add_argument("--config", default="")
     ap.add_argument("--namespace", required=True)
     ap.add_argument("--robot", default="expert")
     ap.add_argument("--control-every", type=float, default=0.5)
@@ -35,7 +41,11 @@ def main() -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    node = Node("rogue", Settings(namespace=args.namespace, connect=(args.connect,)))
+    if args.config:
+        settings = replace(load_settings(Path(args.config)), namespace=args.namespace)
+    else:
+        settings = Settings(namespace=args.namespace, connect=(args.connect,))
+    node = Node("rogue", settings)
     keys = node.keys
     pub = node.publisher(keys.robot_cmd(args.robot))
     sent = {"cmds": 0, "control": 0, "refused": 0, "served": 0, "ticks": 0}

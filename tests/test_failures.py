@@ -106,15 +106,16 @@ def test_a_phase_that_does_not_complete_is_a_failure(tmp_path: Path, namespace: 
 
 
 def test_rogue_client_commands_and_control_are_refused(tmp_path: Path, namespace: str) -> None:
-    """A client with its own session answers every tick with the expert's command (hold still) and
-    asks sim/control pause and sim/reset twice a second: none is applied, the expert sorts 12/12,
-    the run says how many it refused and exits 3."""
+    """On the --insecure hub, a client with its own session answers every tick with the expert's
+    command (hold still) and asks sim/control pause and sim/reset twice a second: none is applied,
+    the expert sorts 12/12, the run says how many it refused and exits 3."""
     out = tmp_path / "run"
     hub = f"tcp/127.0.0.1:{free_port()}"
     run = subprocess.Popen(
         [
             *(sys.executable, "-m", "services.cli", "run", "--hub", hub, "--namespace", namespace, "--no-progress"),
             *("--phase", "expert", "--trials", "1", "--n-debris", "12", "--out", str(out)),
+            "--insecure",  # the sim's in-band checks, on a hub anyone reaches (tests/test_attacks.py: the default)
         ],
         cwd=ROOT,
         stdout=subprocess.PIPE,

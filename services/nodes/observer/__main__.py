@@ -33,14 +33,17 @@ Each trajectory says how it ended (``Trajectory.end``, :mod:`services.nodes.obse
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
+from collections import Counter
 
 from protocols import messages as m
 from protocols.codec import Header
+from protocols.errors import ProtocolError
 from protocols.node import Node, QueryFailed
-from protocols.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, run_service, service_parser
-from protocols.task import Grid, TaskParams, state_index
+from protocols.service import ENV_ORCHESTRATOR, EXIT_FAILED, EXIT_OK, EXIT_USAGE, run_service, service_parser
+from protocols.task import ARM_JOINTS, Grid, TaskParams, state_index
 
 from .watch import IDLE_AFTER, Watcher, trajectory_message
 
@@ -61,6 +64,10 @@ class Observer:
         self._answered: tuple[int, int] | None = None
         """(episode, tick) of the last clock answered."""
         self.answered = 0
+        self.orchestrator = os.environ.get(ENV_ORCHESTRATOR, "")
+        """The run's session (``$APPRENTICE_ORCHESTRATOR``): run/phase only from it ('' : anyone's)."""
+        self.foreign_phases: Counter[str] = Counter()
+        """run/phase messages refused per src: not the orchestrator's (one warning per src)."""
 
     @property
     def subscriptions(self) -> tuple[str, ...]:
@@ -83,8 +90,12 @@ class Observer:
             self._clock = c
             self._try_answer()
 
-    def on_state(self, _key: str, _h: Header, s: m.RobotState) -> None:
+    def on_state(self, key: str, _h: Header, s: m.RobotState) -> None:
         if s.name != self.watcher.target:
+            return
+        if len(s.joints) != len(ARM_JOINTS):  # the schema allows it; the arm has no such pose
+            why = f"{len(s.joints)} arm joints, expected {len(ARM_JOINTS)}"
+            self.node.bad.record(ProtocolError(why, key=key, schema=m.RobotState.SCHEMA, field="joints"))
             return
         with self.lock:
             self._state = s
@@ -107,7 +118,14 @@ class Observer:
         self.watcher.on_world(w)
         self.observe(s)
 
-    def on_phase(self, _key: str, _h: Header, p: m.RunPhase) -> None:
+    def on_phase(self, _key: str, h: Header, p: m.RunPhase) -> None:
+        if self.orchestrator and h.src != self.orchestrator:
+            self.foreign_phases[h.src] += 1
+            if self.foreign_phases[h.src] == 1:
+                self.node.log.warning(
+                    "refused run/phase from %s (not the run's session); counted, logged once per source", h.src
+                )
+            return
         if p.phase != "expert" or p.status != "done":
             return
         with self.lock:
@@ -225,6 +243,8 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     node.ready()
     stop.wait()
     node.log.info("answered %d ticks", obs.answered)
+    if obs.foreign_phases:
+        node.log.warning("refused %d run/phase message(s) not from the run's session", sum(obs.foreign_phases.values()))
     return EXIT_OK
 
 

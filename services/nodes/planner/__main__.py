@@ -8,8 +8,10 @@
   The planner never knows the expert's weights (its MDP has none), so it cannot
   score what it learned: the estimate's ILE and divergence fields stay NaN; the
   orchestrator scores after the phase, against the run's weights.
-* Serves ``<ns>/planner/request`` (``PlannerRequest``): ``irl`` (on the latest
-  complete trajectory; ``max_debris`` cuts it) replies an ``IrlReply`` (learned
+* Takes trajectories only from the observer's session (the one whose NodeInfo answers on
+  ``nodes/observer``, protocols.sources); others are refused and counted.
+* Serves ``<ns>/planner/request`` (``PlannerRequest``): ``irl`` (on the trajectory of the
+  request's ``episode``, or the latest complete one for 0; ``max_debris`` cuts it) replies an ``IrlReply`` (learned
   weights, greedy policy, the visited states, the optimiser's figures);
   ``sample`` (Bayes-adaptive counts with the expert on its IRL-derived policy;
   publishes ``TransitionCounts`` on ``<ns>/planner/counts``), ``best_response``
@@ -37,6 +39,7 @@ from protocols.codec import Header
 from protocols.keys import Keys
 from protocols.node import Node
 from protocols.service import EXIT_OK, EXIT_USAGE, run_service, service_parser
+from protocols.sources import Sources
 from protocols.task import FEATURES, N_FEATURES, TaskParams, action_index, state_index
 
 from . import bayes, measures, pipeline, posterior
@@ -89,6 +92,7 @@ class Planner:
         self.pub_counts = node.publisher(k.planner_counts)
         self.pub_policy = node.publisher(k.planner_policy)
         self._sampler: bayes.Sampler | None = None
+        self.sources = Sources(node, {"observer": ("observer",)}, sync=True)
 
     @property
     def subscriptions(self) -> list[str]:
@@ -104,8 +108,8 @@ class Planner:
 
     # ------------------------------------------------------------ inputs
 
-    def on_trajectory(self, _key: str, _h: Header, t: m.Trajectory) -> None:
-        if not t.complete:
+    def on_trajectory(self, key: str, h: Header, t: m.Trajectory) -> None:
+        if not t.complete or not self.sources.accept("observer", key, h.src):
             return
         try:
             steps = [(state_index(st.state), action_index(st.action)) for st in t.steps]
@@ -129,7 +133,7 @@ class Planner:
         """Each command answers with its own reply type; a failure is that type with ``ok`` false."""
         assert req is not None
         if req.command == "irl":
-            return self.irl_reply(req.max_debris)
+            return self.irl_reply(req.max_debris, req.episode)
         if req.command == "status":
             with self.state.lock:
                 return m.PlannerStatus(
@@ -162,12 +166,17 @@ class Planner:
             converged=bool(br.converged),
         )
 
-    def irl_reply(self, max_debris: int) -> m.IrlReply:
-        """IRL on the latest complete trajectory, as the ``irl`` request's reply (unscored)."""
+    def irl_reply(self, max_debris: int, episode: int = 0) -> m.IrlReply:
+        """IRL on ``episode``'s complete trajectory (0: the latest), as the ``irl`` request's reply (unscored)."""
         with self.state.lock:
-            ep = self.state.latest_episode
+            ep = episode or self.state.latest_episode
+            have = ep in self.state.trajectories
         if ep < 0:
             return m.IrlReply(ok=False, detail="no complete trajectory yet", max_debris=max_debris)
+        if not have:
+            return m.IrlReply(
+                ok=False, detail=f"no complete trajectory of episode {ep}", episode=ep, max_debris=max_debris
+            )
         try:
             rep, visited = self.irl(ep, max_debris)
         except (TrajectoryError, RuntimeError, ValueError) as e:

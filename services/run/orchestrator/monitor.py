@@ -7,6 +7,11 @@ and hard locks, failed skills and replans per robot, the non-noop skills each
 robot started and when the last one started or ended (how long the robots
 have been idle), the clock's sim time and RTF. The orchestrator resets it when
 it starts a phase and reads a :class:`PhaseResult` when the phase ends.
+
+It takes the clock, sim/world and sim/events only from the sim's session and each robot's skill
+only from its controller's: the sessions whose NodeInfo answers on their own ``nodes/<name>``
+keys (protocols.sources), resolved when a phase begins. Anything else is refused and counted
+(``foreign_inputs``) - one forged event would otherwise end a phase or change its results.
 """
 
 from __future__ import annotations
@@ -18,7 +23,9 @@ from typing import NamedTuple
 
 from protocols import messages as m
 from protocols.codec import Header
+from protocols.keys import SERVICE_NAMES
 from protocols.node import Node
+from protocols.sources import Sources
 
 ENDS = ("done", "idle", "hard_lock", "limit")
 """How a phase ended (``PhaseResult.ended``): every debris accounted for with table and hands
@@ -103,9 +110,12 @@ class PhaseResult:
 class PhaseMonitor:
     """Subscriptions of the orchestrator, tallied per episode."""
 
-    def __init__(self, node: Node, robots: tuple[str, ...]) -> None:
+    def __init__(self, node: Node, robots: tuple[str, ...], sources: Sources | None = None) -> None:
         self.node = node
         self.robots = robots
+        owners = {"sim": SERVICE_NAMES["sim"], **{r: (r, f"controller_{r}") for r in robots}}
+        self.sources = sources or Sources(node, owners)
+        """Whose messages count (module docstring); refused ones are :meth:`foreign_inputs`."""
         self._lock = threading.Lock()
         self._changed = threading.Condition(self._lock)
         self._episode = -1
@@ -122,7 +132,9 @@ class PhaseMonitor:
             node.subscribe(k.robot_skill(r), m.Skill, self._on_skill)
 
     def begin(self, episode: int) -> None:
-        """Start tallying ``episode`` (messages of other episodes are ignored)."""
+        """Start tallying ``episode`` (messages of other episodes are ignored); who the sim and the
+        controllers are is asked anew (SourceConflict when two sessions claim one)."""
+        self.sources.resolve()
         with self._lock:
             self._episode = episode
             self._result = PhaseResult(episode)
@@ -130,6 +142,10 @@ class PhaseMonitor:
             self._t_first = None
             self._colours = {}
             self._released_by = {}
+
+    def foreign_inputs(self) -> dict[str, int]:
+        """Messages refused per key: not from the sim's or the robot's controller's session."""
+        return self.sources.summary()
 
     def snapshot(self) -> PhaseResult:
         with self._lock:
@@ -151,7 +167,9 @@ class PhaseMonitor:
 
     # ------------------------------------------------------------ callbacks
 
-    def _on_clock(self, _k: str, _h: Header, c: m.Clock) -> None:
+    def _on_clock(self, k: str, h: Header, c: m.Clock) -> None:
+        if not self.sources.accept("sim", k, h.src):
+            return
         with self._changed:
             if c.episode != self._episode:
                 return
@@ -164,7 +182,9 @@ class PhaseMonitor:
                 r.rtf = c.sim_time / wall if wall > 0 else 0.0
             self._changed.notify_all()
 
-    def _on_world(self, _k: str, _h: Header, w: m.World) -> None:
+    def _on_world(self, k: str, h: Header, w: m.World) -> None:
+        if not self.sources.accept("sim", k, h.src):
+            return
         with self._changed:
             if w.episode != self._episode:
                 return
@@ -175,7 +195,11 @@ class PhaseMonitor:
                 self._colours[d.id] = d.colour
             self._changed.notify_all()
 
-    def _on_events(self, _k: str, _h: Header, ev: m.Events) -> None:
+    def _on_events(self, k: str, h: Header, ev: m.Events) -> None:
+        if self.sources.accept("sim", k, h.src):
+            self._tally_events(ev)
+
+    def _tally_events(self, ev: m.Events) -> None:
         with self._changed:
             if ev.episode != self._episode:
                 return
@@ -211,7 +235,13 @@ class PhaseMonitor:
         where = e.bin if e.kind == "sorted" else "floor"
         return Sort(e.debris, colour, where, self._released_by.get(e.debris, ""), sim_time)
 
-    def _on_skill(self, _k: str, _h: Header, s: m.Skill) -> None:
+    def _on_skill(self, k: str, h: Header, s: m.Skill) -> None:
+        if (
+            s.name not in self.robots
+            or k != self.node.keys.robot_skill(s.name)
+            or not self.sources.accept(s.name, k, h.src)
+        ):
+            return
         with self._changed:
             if s.episode != self._episode:
                 return

@@ -125,6 +125,8 @@ def place(manifest: dict[str, Any], hosts: Mapping[str, str], *, here: str | Non
         body = {**body, "host": "localhost" if host == (here or ORCHESTRATOR_HOST) else host}
         if host != ORCHESTRATOR_HOST and "args" in body:
             body["args"] = _without_launcher_src(body["args"])
+        if host != ORCHESTRATOR_HOST and "env" in body:  # APPRENTICE_ORCHESTRATOR: likewise
+            body["env"] = {k: v for k, v in body["env"].items() if v != "${launcher_src}"}
         out[name] = body
     return {**manifest, "services": out}
 

@@ -1,0 +1,155 @@
+"""Which session a consumer takes a key from: the owner's, named by its NodeInfo on its own key.
+
+Zenoh hands a subscriber no sender identity; a message names its session only by the header
+``src`` its Node stamps. A consumer that must not be fooled (the orchestrator's sim/events,
+sim/world and skills; the planner's trajectories; the observer's run/phase) asks who the owner
+is the way sim_host.binding asks who holds a controller token: each Node answers
+``<ns>/nodes/<name>`` with a NodeInfo naming its src, and a claim counts only when it arrives on
+one of the owner's own names (the key table gives ``nodes/<name>`` to that name's role alone,
+so behind the run's router no other credential can answer there).
+
+:class:`Sources` keeps, per owner label (``"sim"``, ``"expert"``, ...), the one src that claims
+it. ``accept(label, key, src)`` says whether a message may be used; anything refused is counted
+per (key, src) and logged once per key, source and reason (``refused``, ``summary()``). An owner
+that two sessions claim is a :class:`SourceConflict` (``resolve`` raises it, naming both). An
+owner not resolved yet accepts nothing but is re-resolved at most once a wall second while its
+messages arrive, so a late service is never locked out.
+
+With ``--insecure`` any src can be copied from a header; this stops a rogue with its own session,
+the router stops the rest (docs/threat-model.md).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from collections.abc import Mapping
+
+from .errors import Failure
+from .messages import NodeInfo
+from .node import Node
+
+log = logging.getLogger("apprentice.sources")
+
+
+class SourceConflict(Failure, RuntimeError):
+    """Two sessions claim one owner on its own NodeInfo keys; the message names both."""
+
+
+class Sources:
+    """Per owner label, the src whose messages a consumer takes (module docstring)."""
+
+    def __init__(
+        self,
+        node: Node,
+        owners: Mapping[str, tuple[str, ...]],
+        *,
+        query_timeout: float = 1.0,
+        retry_s: float = 1.0,
+        sync: bool = False,
+    ) -> None:
+        self.node = node
+        self.owners = dict(owners)
+        """label -> the service names whose ``nodes/<name>`` may name its session."""
+        self.query_timeout = query_timeout
+        self.retry_s = retry_s
+        self.sync = sync
+        """Resolve an unknown owner in the caller's thread before refusing its message (rare inputs, e.g.
+        a planner's trajectories: the first must not be lost); else in the background."""
+        self._lock = threading.Lock()
+        self._src: dict[str, str] = {}
+        self._last_try: dict[str, float] = {}
+        self.refused: Counter[tuple[str, str]] = Counter()
+        """(key, src) -> messages refused: not from the owner's session."""
+        self._logged: set[tuple[str, str, str]] = set()
+        self._resolving = False
+
+    def src(self, label: str) -> str | None:
+        with self._lock:
+            return self._src.get(label)
+
+    def resolve(self, labels: tuple[str, ...] | None = None) -> dict[str, str]:
+        """Ask ``nodes/<name>`` of each owner's names; returns label -> src of those found. Raises
+        :class:`SourceConflict` when two sessions claim one owner."""
+        labels = tuple(self.owners) if labels is None else labels
+        keys = self.node.keys
+        wanted = {keys.node_info(n): lab for lab in labels for n in self.owners[lab]}
+        answers = self.node.query_keyed(sorted(wanted), NodeInfo, timeout=self.query_timeout)
+        found: dict[str, set[str]] = {lab: set() for lab in labels}
+        for key, info in answers:
+            lab = wanted.get(key)
+            if lab is not None and info.src and keys.node_info(info.name) == key:
+                found[lab].add(info.src)
+        out: dict[str, str] = {}
+        for lab, srcs in found.items():
+            if len(srcs) > 1:
+                both = " and ".join(sorted(srcs))
+                raise SourceConflict(f"sessions {both} both claim to be {lab!r} on its own NodeInfo keys")
+            if srcs:
+                out[lab] = srcs.pop()
+        now = time.monotonic()
+        with self._lock:
+            self._src.update(out)
+            for lab in labels:
+                self._last_try[lab] = now
+            # the owner's own messages refused before it was known were not foreign
+            for k in [k for k in self.refused if k[1] in out.values()]:
+                del self.refused[k]
+        return out
+
+    def accept(self, label: str, key: str, src: str) -> bool:
+        """Whether a message on ``key`` from ``src`` is the owner ``label``'s; counts and logs it if not."""
+        if self.sync and self.src(label) is None:
+            with self._lock:
+                due = time.monotonic() - self._last_try.get(label, 0.0) >= self.retry_s
+            if due:
+                self._retry(label)
+        with self._lock:
+            owner = self._src.get(label)
+            retry = owner is None and time.monotonic() - self._last_try.get(label, 0.0) >= self.retry_s
+            if owner == src:
+                return True
+            if retry and not self._resolving:
+                self._resolving = True
+                self._last_try[label] = time.monotonic()
+                threading.Thread(target=self._retry, args=(label,), daemon=True).start()
+            self.refused[(key, src)] += 1
+            reason = "owner not known yet" if owner is None else "not the owner's session"
+            first = (key, src, reason) not in self._logged
+            self._logged.add((key, src, reason))
+        if first and owner is not None:
+            log.warning(
+                "refused %s from %s (%s: %r is session %s); counted, logged once per key, source and reason",
+                key,
+                src,
+                reason,
+                label,
+                owner,
+            )
+        return False
+
+    def _retry(self, label: str) -> None:
+        try:
+            self.resolve((label,))
+        except SourceConflict as e:
+            log.error("%s", e)
+        except Exception as e:  # the session is closing
+            log.debug("resolving %s failed: %s", label, e)
+        finally:
+            with self._lock:
+                self._resolving = False
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self.refused.values())
+
+    def summary(self) -> dict[str, int]:
+        """Refused messages per key (for metrics.json)."""
+        out: Counter[str] = Counter()
+        with self._lock:
+            for (key, _src), n in self.refused.items():
+                out[key] += n
+        return dict(out)
