@@ -455,9 +455,9 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "node_info",
         QUERYABLE,
         "{service}",
-        query=("orchestrator", "operator", "sim", "planner@observer"),
+        query=("orchestrator", "operator", "sim", "planner@observer", "learner@planner"),
         about="a ready service's pid, host, role and tokens (the sim: who holds a controller token; the planner: "
-        "which session is the observer's)",
+        "which session is the observer's; the learner: the planner's)",
     ),
     KeyUse(
         "replay/control",

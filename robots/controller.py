@@ -54,11 +54,13 @@ import numpy as np
 
 from protocols import task
 from protocols.codec import Header
+from protocols.errors import ProtocolError
 from protocols.keys import Keys, check_chunk
 from protocols.mdp import debris_mdp, expert_policy
 from protocols.messages import BestResponse, Clock, MdpState, RobotCmd, RobotState, Skill, World, WorldInfo
 from protocols.node import Node, QueryFailed
 from protocols.service import EXIT_OK, UsageError, run_service, service_parser
+from protocols.sources import Sources
 
 from .arm import ArmModel, ArmModelError
 from .base_planner import (
@@ -221,6 +223,8 @@ class Controller:
         self.role = role
         self.brain = brain
         self.keys = node.keys
+        self.sources = Sources(node, {"planner": ("planner",)}, sync=True)
+        """A best response counts only from the planner's session (protocols.sources)."""
         self.expert = expert
         self.clock_timeout = clock_timeout
         self.state_wait = state_wait
@@ -365,12 +369,12 @@ class Controller:
                 if not self._ready():
                     return
 
-    def _on_expert_state(self, _key: str, _h: Header, msg: MdpState) -> None:
+    def _on_expert_state(self, key: str, _h: Header, msg: MdpState) -> None:
         if msg.state:
             try:
                 task.check_state(msg.state)
-            except ValueError as e:
-                self.node.log.warning("ignored expert mdp_state: %s", e)
+            except ValueError as e:  # counted; logged once per key and reason (the node's bad-input ledger)
+                self.node.bad.record(ProtocolError(str(e), key=key, schema=MdpState.SCHEMA, field="state"))
                 return
         with self._cv:
             est = self._estimates
@@ -395,16 +399,18 @@ class Controller:
         state = self._estimates.get((clock.episode, clock.tick - 1)) if clock.tick > 0 else None
         return (clock.episode, state) if state else None
 
-    def _on_policy(self, _key: str, _h: Header, msg: BestResponse) -> None:
+    def _on_policy(self, key: str, h: Header, msg: BestResponse) -> None:
         beh = self.brain.behaviour
-        if isinstance(beh, LearnerBehaviour):
+        if isinstance(beh, LearnerBehaviour) and self.sources.accept("planner", key, h.src):
             with self._inputs:
                 try:
                     beh.set_policy(msg.actions, msg.episode if msg.episode > 0 else None)
-                except ValueError as e:
-                    self.node.log.warning("ignored %s: %s", self.keys.planner_policy, e)
+                except ValueError as e:  # counted; logged once per key and reason
+                    self.node.bad.record(ProtocolError(str(e), key=key, schema=BestResponse.SCHEMA, field="actions"))
                     return
-            self.node.log.info("best-response policy received (%d joint states)", len(msg.actions))
+            self.node.log.info(
+                "best-response policy received (%d joint states, episode %d)", len(msg.actions), msg.episode
+            )
 
     # ------------------------------------------------------------ loop
 
