@@ -8,6 +8,11 @@ and what the sim answered, so the test can see that it really took part.
     python tests/_rogue.py --connect tcp/127.0.0.1:PORT --namespace NS [--robot expert]
     python tests/_rogue.py --config RUN/secure/credentials/learner.toml --namespace NS --robot learner
 
+With ``--forge`` it also forges, on every tick, what each consumer takes in: a hard lock and a
+sort on ``sim/events`` (the orchestrator would end the phase, or count a sort), a skill of the
+robot (``robots/<robot>/skill``), an expert phase's end on ``run/phase`` (the observer would close
+its trajectory), and a trajectory of episode 999 (the planner would learn from it).
+
 With ``--config`` it opens its session on that deploy (a stolen role credential of the run's own
 router, docs/threat-model.md) instead of as a peer of ``--connect``.
 """
@@ -37,6 +42,7 @@ def main() -> int:
     ap.add_argument("--namespace", required=True)
     ap.add_argument("--robot", default="expert")
     ap.add_argument("--control-every", type=float, default=0.5)
+    ap.add_argument("--forge", action="store_true")
     args = ap.parse_args()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -48,12 +54,44 @@ def main() -> int:
     node = Node("rogue", settings)
     keys = node.keys
     pub = node.publisher(keys.robot_cmd(args.robot))
-    sent = {"cmds": 0, "control": 0, "refused": 0, "served": 0, "ticks": 0}
+    sent = {"cmds": 0, "control": 0, "refused": 0, "served": 0, "ticks": 0, "forged": 0}
+    forge = {
+        "events": node.publisher(keys.events),
+        "skill": node.publisher(keys.robot_skill(args.robot)),
+        "phase": node.publisher(keys.run_phase),
+        "trajectory": node.publisher(keys.trajectory("expert")),
+    }
+
+    def forgeries(clock: m.Clock) -> None:
+        lock = m.Event(kind="trial_end", robots=("expert", "learner"), detail="forged hard lock")
+        sort = m.Event(kind="sorted", debris=0, bin="red", correct=True, robots=("expert",))
+        ep = clock.episode
+        forge["events"].put(m.Events(tick=clock.tick, sim_time=clock.sim_time, events=(sort, lock), episode=ep))
+        forge["skill"].put(
+            m.Skill(
+                tick=clock.tick,
+                sim_time=clock.sim_time,
+                name=args.robot,
+                step=1,
+                action="pickup",
+                status="started",
+                state=(3, 5, 0, 1, 0),
+                episode=ep,
+            )
+        )
+        forge["phase"].put(m.RunPhase(trial=0, phase="expert", status="done", episode=ep))
+        step = m.TrajectoryStep(state=(3, 5, 0, 1, 0), action="drop")
+        forge["trajectory"].put(
+            m.Trajectory(target="expert", steps=(step,) * 20, complete=True, episode=999, end="finished")
+        )
+        sent["forged"] += 4
 
     def on_clock(_k: str, _h: object, clock: m.Clock) -> None:
         sent["ticks"] += 1
         pub.put(m.RobotCmd(tick=clock.tick, name=args.robot, hold=True))
         sent["cmds"] += 1
+        if args.forge:
+            forgeries(clock)
 
     node.subscribe(keys.clock, m.Clock, on_clock)
     last_report = time.monotonic()

@@ -135,7 +135,8 @@ class Ledger:
             "malformed": sum(self.malformed.values()),
             "over_budget": sum(self.over_budget.values()),
             "over_budget_by_reason": {
-                r: sum(n for (_k, why), n in self.over_budget.items() if why == r) for r in ("message", "total")
+                r: sum(n for (_k, why), n in self.over_budget.items() if why == r)
+                for r in ("message", "total", "queue")
             },
             "keys": self.per_key(),
             "streams": [{"key": k, "src": s, **st.__dict__} for (k, s), st in sorted(self.streams.items())],
@@ -286,6 +287,9 @@ def _next(q: queue.SimpleQueue[Any]) -> Any:
         return None
 
 
+MAX_QUEUED_BYTES = 512_000_000
+"""The recorder's default bound on payload bytes queued in memory (``--max-queue-mb``)."""
+
 class Recorder:
     """Subscribes raw to the include expressions and writes every accepted sample to a sink."""
 
@@ -303,7 +307,8 @@ class Recorder:
     ) -> None:
         """``max_message_bytes`` / ``max_total_bytes`` > 0: budgets. A payload larger than the first,
         or one that would take the payload bytes written past the second, is not written (nor
-        queued): it is counted per key in ``ledger.over_budget``."""
+        queued): it is counted per key in ``ledger.over_budget``. :attr:`max_queued_bytes` bounds the
+        memory the queue between zenoh and the writer may hold."""
         if not keys.include:
             raise ValueError("a Recorder needs at least one include expression")
         self.node = node
@@ -314,6 +319,12 @@ class Recorder:
         self.on_failure = on_failure
         self.max_message_bytes = max_message_bytes
         self.max_total_bytes = max_total_bytes
+        self.max_queued_bytes = MAX_QUEUED_BYTES
+        """> 0: a payload that would take the queue's bytes past this is dropped and counted (``queue``),
+        so that a flood cannot grow the recorder's memory without bound (set before :meth:`start`)."""
+        self._queued = 0
+        """Payload bytes in the queue now (added by zenoh's threads, taken off by the writer's)."""
+        self._queued_lock = threading.Lock()
         self.payload_bytes = 0
         self.failed: BaseException | None = None
         self.max_backlog = 0
@@ -333,6 +344,8 @@ class Recorder:
         PUT = zenoh.SampleKind.PUT
         over = self.ledger.over_budget
         max_message = self.max_message_bytes
+        max_queued = self.max_queued_bytes
+        lock = self._queued_lock
 
         def on_sample(sample: zenoh.Sample) -> None:
             t = now()
@@ -348,6 +361,12 @@ class Recorder:
                 if max_message and len(payload) > max_message:
                     over[(key, "message")] += 1
                     return
+                if max_queued:
+                    with lock:
+                        if self._queued + len(payload) > max_queued:
+                            over[(key, "queue")] += 1
+                            return
+                        self._queued += len(payload)
                 put((t, key, payload))
 
         return on_sample
@@ -383,6 +402,11 @@ class Recorder:
             if self.on_failure is not None:
                 self.on_failure(e)
 
+    def _dequeued(self, n: int) -> None:
+        if self.max_queued_bytes:
+            with self._queued_lock:
+                self._queued -= n
+
     def _loop(self) -> None:
         q = self._q
         get = q.get
@@ -404,6 +428,7 @@ class Recorder:
                     sink.flush()
                     return
                 t, key, payload = item
+                self._dequeued(len(payload))
                 if self.max_total_bytes and self.payload_bytes + len(payload) > self.max_total_bytes:
                     ledger.over_budget[(key, "total")] += 1
                     item = None if n + 1 >= 512 else _next(q)

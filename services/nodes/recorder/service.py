@@ -59,6 +59,8 @@ MAX_MESSAGE_MB = 4.0
 """Budget of one message: the largest message of a run (a best-response policy, a long
 trajectory) is well under 1 MB."""
 MAX_TOTAL_MB = 4096.0
+MAX_QUEUE_MB = 512.0  # core.MAX_QUEUED_BYTES
+"""Payload bytes the recorder holds in memory between zenoh and the writer (a flood is dropped past it)."""
 """Budget of a recording's payloads: a 100-trial run records about 100 MB."""
 
 
@@ -116,6 +118,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="stop writing messages once their payloads reach this many MB; count the rest per key"
         f" (default {MAX_TOTAL_MB:g} MB)",
     )
+    p.add_argument(
+        "--max-queue-mb",
+        type=_positive(float, "--max-queue-mb"),
+        default=MAX_QUEUE_MB,
+        metavar="MB",
+        help="hold at most this much received payload in memory before it is written; more is dropped and "
+        f"counted (default {MAX_QUEUE_MB:g} MB)",
+    )
     p.add_argument("--json", action="store_true", help="print the exit summary as one JSON object")
     add_session_arguments(p)
     p.add_argument("--name", help="service name (liveliness token, log prefix)")
@@ -162,6 +172,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         max_message_bytes=int(args.max_message_mb * 1e6),
         max_total_bytes=int(args.max_total_mb * 1e6),
     )
+    rec.max_queued_bytes = int(args.max_queue_mb * 1e6)
     rec.start()
     node.ready()
     node.log.info("recording %s to %s", " ".join(include), sink.files[0])
@@ -203,7 +214,7 @@ def format_summary(s: dict[str, Any]) -> str:
         why = s.get("over_budget_by_reason", {})
         lines.append(
             f"  over budget, not written: {s['over_budget']} ({why.get('message', 0)} too large,"
-            f" {why.get('total', 0)} past the total budget)"
+            f" {why.get('total', 0)} past the total budget, {why.get('queue', 0)} past the memory queue's bound)"
         )
     if s.get("failed"):
         lines.append(f"  writing failed: {s['failed']}")
