@@ -81,13 +81,14 @@ def test_default_run_refuses_strangers_at_open_and_a_stolen_learner_credential_c
     learner's credential commands the expert and forges a hard lock, a sort, a skill, the expert
     phase's end and a trajectory of episode 999 on every tick - the router drops all of it - and a
     second one commands the learner robot (its role may put that key): the sim refuses it in band.
-    The expert sorts both debris, the phase ends 'done', and the run exits 3 naming what it refused."""
+    The operator's credential beside the run lists its nodes. The expert sorts all 4 debris, the
+    phase ends 'done', and the run exits 3 naming what it refused."""
     out = tmp_path / "run"
     hub = f"tcp/127.0.0.1:{free_port()}"
     learner = out / "secure" / "credentials" / "learner.toml"
 
     run = subprocess.Popen(
-        [*RUN, "--hub", hub, "--namespace", namespace, "--out", str(out), "--n-debris", "2"],
+        [*RUN, "--hub", hub, "--namespace", namespace, "--out", str(out), "--n-debris", "4"],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -121,6 +122,20 @@ def test_default_run_refuses_strangers_at_open_and_a_stolen_learner_credential_c
                     start_new_session=True,
                 )
             )
+        # the operator's credential, written beside the run, is what the tools are pointed at
+        operator = out / "secure" / "credentials" / "operator.toml"
+
+        def listed() -> set[str]:
+            r = subprocess.run(
+                [*RUN[:3], "node", "list", "--config", str(operator), "--namespace", namespace, "--json"],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+            return {e["name"] for e in json.loads(r.stdout)} if r.returncode == 0 else set()
+
+        assert wait_for(lambda: {"sim", "recorder"} <= listed(), timeout=60)
         _, err = run.communicate(timeout=300)
     finally:
         for p in (run, *rogues):
@@ -133,7 +148,7 @@ def test_default_run_refuses_strangers_at_open_and_a_stolen_learner_credential_c
     assert run.returncode == 3, err[-3000:]
     assert "Traceback" not in err
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["expert"]["sorted_correct"] == [2] and metrics["expert"]["ended"] == ["done"], metrics["expert"]
+    assert metrics["expert"]["sorted_correct"] == [4] and metrics["expert"]["ended"] == ["done"], metrics["expert"]
     assert metrics["foreign_commands"]["expert"] == 0  # the router dropped them: they never reached the sim
     assert metrics["foreign_commands"]["learner"] > 0  # the learner's key, not the learner's session
     assert metrics["foreign_commands_applied"] == {"expert": 0, "learner": 0}
