@@ -226,3 +226,26 @@ def test_the_planner_learns_from_the_requested_episode_and_refuses_a_forged_traj
     finally:
         rogue.close()
         observer.close()
+
+
+def test_the_recorders_memory_queue_is_bounded(hub: Settings, tmp_path: Path) -> None:
+    """Payloads that arrive faster than the writer takes them wait in memory at most
+    ``max_queued_bytes``; the rest are dropped and counted per key ('queue'). The writer is not
+    started here, so nothing drains: 10 real 100 kB samples against a 350 kB bound queue 3."""
+    from services.nodes.recorder.core import Ledger, McapSink, Recorder
+    from services.nodes.recorder.filters import KeyFilter
+
+    with Node("rec", hub) as node, Node("flood", hub) as flood:
+        led = Ledger()
+        sink = McapSink(tmp_path / "q.mcap", metadata={"namespace": hub.namespace}, ledger=led)
+        key = node.keys.toy("flood")
+        rec = Recorder(node, sink, led, KeyFilter([node.keys.all]))
+        rec.max_queued_bytes = 350_000
+        node.subscribe_raw(node.keys.all, rec._callback(0))
+        pub = flood.publisher(key)
+        assert wait_for(lambda: pub.matching, timeout=20)
+        for _ in range(10):
+            pub.put_raw(b"\x00" * 100_000)
+        assert wait_for(lambda: led.over_budget[(key, "queue")] == 7, timeout=20), led.over_budget
+        assert rec._q.qsize() == 3
+        sink.close()

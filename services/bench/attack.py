@@ -80,7 +80,7 @@ def _late_manifest(d: Path) -> Path:
     """deploy/run.toml with the expert's controller started ``LATE_S`` s after the others."""
     raw = tomllib.loads(DEFAULT_MANIFEST.read_text())
     svcs = raw["services"]
-    svcs["delay_expert"] = {"command": ["sleep", str(LATE_S)], "required": False}
+    svcs["delay_expert"] = {"command": ["sleep", str(LATE_S)], "required": False, "role": "toy"}
     svcs["expert"]["after"] = [*svcs["expert"].get("after", []), "delay_expert"]
     path = d / "late.toml"
     path.write_text(manifest_toml(raw))

@@ -308,11 +308,18 @@ def outcome_status(metrics: dict[str, Any]) -> int:
     foreign = {r: n for r, n in metrics.get("foreign_commands", {}).items() if n}
     applied = sum(metrics.get("foreign_commands_applied", {}).values())
     control = metrics.get("foreign_control_requests", 0)
-    if foreign or control or applied:
+    inputs = {k: n for k, n in metrics.get("foreign_inputs", {}).items() if n}
+    if foreign or control or applied or inputs:
         print(
             f"apprentice run: foreign input: the sim refused {sum(foreign.values())} command(s) not from the "
             f"robot's controller ({', '.join(f'{r}: {n}' for r, n in foreign.items()) or 'none'}) and {control} "
             "sim/control or sim/reset request(s) not from this run; "
+            + (
+                f"the orchestrator refused {sum(inputs.values())} message(s) not from their owner's session "
+                f"({', '.join(f'{k}: {n}' for k, n in sorted(inputs.items()))}); "
+                if inputs
+                else ""
+            )
             + (f"{applied} were applied before the controller was known" if applied else "none was applied")
             + " (exit status 3)",
             file=sys.stderr,
