@@ -310,7 +310,8 @@ class SimHost:
         """Two sessions claim ``robot``'s controller: end the run, naming both (sim_host.binding)."""
         self.conflict = (
             f"conflict: sessions {' and '.join(srcs)} both claim the controller of robot {robot} on its own "
-            f"{self.keys.node_info(robot)} keys; the run cannot tell which is real"
+            f"NodeInfo keys ({self.keys.node_info(robot)}, {self.keys.node_info('controller_' + robot)}); the run "
+            "cannot tell which is real"
         )
         log.error("%s: ending the run", self.conflict)
         if self._stop is not None:

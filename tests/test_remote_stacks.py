@@ -63,7 +63,7 @@ def farm(tmp_path: Path, namespace: str, router: list[str], deploy: Path, *launc
         r = subprocess.run([*CLI, "run", "--config", str(deploy), *RUN, "--print-manifest", "stack"],
                            cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
         assert r.returncode == 0, r.stderr
-        assert "--orchestrator" not in r.stdout  # the stack's launcher is not the run's
+        assert "--orchestrator" not in r.stdout and "APPRENTICE_ORCHESTRATOR" not in r.stdout  # not the run's
         (tmp_path / "stack.toml").write_text(r.stdout)
         # s1 first, so that it is given a trial; s2 joins once the run is under way
         stack("s1")

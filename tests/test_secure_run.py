@@ -304,7 +304,9 @@ def test_a_run_through_the_secure_router_survives_a_rogue_learner(deploy: Deploy
     sim_log = (tmp_path / "run" / "logs" / "sim.log").read_text()
     for robot in ("expert", "learner"):
         assert re.search(
-            rf"controller of {robot}: session {robot}:\S+ \(it holds \S+/alive/controller/{robot}\)", sim_log
+            rf"controller of {robot}: session {robot}:\S+ \(its NodeInfo on \S+/nodes/{robot} or \S+/nodes/controller_"
+            rf"{robot} names the token\)",
+            sim_log,
         )
     assert "no NodeInfo names" not in sim_log
 

@@ -155,7 +155,7 @@ def test_alone_sorts_a_debris_and_the_processes_end_when_collected(tmp_path: Any
         deadline, reps = time.monotonic() + 10.0, []
         while not reps and time.monotonic() < deadline:
             reps = intruder.query(intruder.keys.reset, m.ResetRequest(seed=0), m.ResetReply, timeout=2.0)
-        assert [(r.ok, r.detail) for r in reps] == [(False, "refused: not the orchestrator")]
+        assert [(r.ok, r.detail) for r in reps] == [(False, "refused")]  # and nothing else
     finally:
         intruder.close()
 

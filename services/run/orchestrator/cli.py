@@ -288,6 +288,9 @@ def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
         where = f" in trial {e.trial}" if e.trial is not None else ""
         what = f"{e}{where}" if e.signalled else f"failed{where}: {e}"  # "interrupted (SIGINT) in trial 1"
         print(f"apprentice run: {what}; metrics.json of the finished trials in {cfg.out}/", file=sys.stderr)
+        last = last_error(cfg.out / cfg.logs / f"{e.failed_service}.log") if e.failed_service else ""
+        if last:
+            print(f"apprentice run: {e.failed_service}'s last error: {last}", file=sys.stderr)
         return e.exit_code
     except ExperimentError as e:
         return exit_status("apprentice run", e)
@@ -296,6 +299,17 @@ def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
     else:
         summarise(metrics, cfg.out)
     return outcome_status(metrics)
+
+
+def last_error(log: Path) -> str:
+    """The last ERROR line of a service's log ('' if none): why it failed, e.g. the sim's conflict of two
+    sessions claiming one robot (sim_host.binding), which names both."""
+    try:
+        lines = log.read_text(errors="replace").splitlines()[-200:]
+    except OSError:
+        return ""
+    errors = [ln for ln in lines if " ERROR " in ln]
+    return errors[-1].split(" ERROR ", 1)[1].strip()[:500] if errors else ""
 
 
 def outcome_status(metrics: dict[str, Any]) -> int:
