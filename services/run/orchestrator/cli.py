@@ -23,15 +23,10 @@ from protocols.task import FEATURES, TRUE_WEIGHTS, format_weights, parse_weights
 from services.nodes.observer.watch import IDLE_AFTER
 from services.nodes.planner.pipeline import default_tie
 
-from .experiment import (
-    EXIT_FOREIGN,
-    ExperimentError,
-    RunAborted,
-    RunConfig,
-    build_manifest,
-    run_experiment,
-    stack_config,
-)
+from .config import RunConfig, stack_config
+from .errors import EXIT_FOREIGN, ExperimentError, RunAborted
+from .experiment import run_experiment
+from .manifest import build_manifest
 from .own_router import RouterFailed, own_router
 from .topology import manifest_toml, place, read_hosts
 
