@@ -175,6 +175,9 @@ def test_insecure_run_refuses_forgeries_from_a_session_of_its_own(tmp_path: Path
     assert len(metrics["expert"]["sim_time_at_sort_s"][0]) == 2  # the forged sorts did not count
     assert metrics["foreign_commands"]["expert"] > 0
     assert metrics["foreign_commands_applied"] == {"expert": 0, "learner": 0}
+    refused = metrics["foreign_inputs"]  # what the orchestrator refused, per key
+    assert refused.get(f"{namespace}/sim/events", 0) > 5 and refused.get(f"{namespace}/robots/expert/skill", 0) > 5
+    assert "the orchestrator refused" in err
     logs = out / "logs"
     observer = (logs / "observer.log").read_text()
     assert observer.count("refused run/phase from rogue:") == 1  # once per source, however many

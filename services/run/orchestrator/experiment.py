@@ -106,6 +106,8 @@ class RunState:
     """Per stack, the sim's last status (its foreign counters are cumulative)."""
     incomplete: list[str] = field(default_factory=list)
     """Phases that ended at the wall-time limit, not at a stop rule of the simulation: a failure."""
+    foreign_inputs: dict[int, dict[str, int]] = field(default_factory=dict)
+    """Per stack, messages the orchestrator refused per key: not from their owner's session."""
 
 
 def _run_stack(
@@ -171,6 +173,7 @@ def _run_stack(
                 if exp.sim_status is not None:
                     state.sim_status[k] = exp.sim_status
                 state.incomplete.extend(exp.incomplete)
+                state.foreign_inputs[k] = exp.monitor.foreign_inputs()
         launcher.stop(timeout=60.0)
 
 
@@ -276,8 +279,10 @@ def _first_error(errors: list[BaseException]) -> BaseException | None:
 def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) -> dict[str, Any]:
     """metrics.json's fields on how the run ended: ``interrupted`` (the trial a Ctrl-C or a failure cut
     short, or null), ``failed_service`` (or null), ``failure`` (the message, or null), the phases that did
-    not complete, and what the sim refused as foreign (summed over stacks) - and applied as foreign
-    (``foreign_commands_applied``: a first commander its robot's NodeInfo later disowned; target 0)."""
+    not complete, what the sim refused as foreign (summed over stacks) and applied as foreign
+    (``foreign_commands_applied``; 0: a robot is bound only to its controller's session), and what the
+    orchestrator refused (``foreign_inputs``, per key: clock, world, events, skills not from their
+    owner's session)."""
     foreign: dict[str, int] = {EXPERT: 0, LEARNER: 0}
     applied: dict[str, int] = {EXPERT: 0, LEARNER: 0}
     control = 0
@@ -287,6 +292,10 @@ def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) ->
         for robot, n in st.foreign_applied.items():
             applied[robot] = applied.get(robot, 0) + n
         control += st.foreign_control_requests
+    inputs: dict[str, int] = {}
+    for per_key in state.foreign_inputs.values():
+        for key, n in per_key.items():
+            inputs[key] = inputs.get(key, 0) + n
     aborted = error if isinstance(error, RunAborted) else None
     return {
         "trials_requested": cfg.trials,
@@ -297,6 +306,7 @@ def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) ->
         "foreign_commands": foreign,
         "foreign_commands_applied": applied,
         "foreign_control_requests": control,
+        "foreign_inputs": inputs,
     }
 
 

@@ -128,16 +128,19 @@ class Experiment:
             raise ExperimentError(f"planner {command}: {rep.detail}")
         return rep
 
-    def irl(self, max_debris: int = 0) -> m.IrlReply:
-        """The planner's IRL on the latest trajectory (cut to ``max_debris`` sorts if > 0), unscored."""
+    def irl(self, episode: int, max_debris: int = 0) -> m.IrlReply:
+        """The planner's IRL on ``episode``'s trajectory (cut to ``max_debris`` sorts if > 0), unscored.
+        A reply for any other episode (a forged trajectory, a stale one) is refused: ExperimentError."""
         rep: m.IrlReply = self._query(
             self.keys.planner_request,
-            m.PlannerRequest(command="irl", max_debris=max_debris),
+            m.PlannerRequest(command="irl", max_debris=max_debris, episode=episode),
             m.IrlReply,
             timeout=600.0,
         )
         if not rep.ok:
             raise ExperimentError(f"planner irl: {rep.detail}")
+        if rep.episode != episode:
+            raise ExperimentError(f"planner irl: answered for episode {rep.episode}, asked for episode {episode}")
         return rep
 
     def score(self, rep: m.IrlReply) -> dict[str, Any]:
@@ -263,8 +266,8 @@ class Experiment:
         if self.cfg.team:
             self.phase(trial, "irl", "started")
             self.wait_trajectory(expert.episode)
-            rec.irl = self.score(self.irl())  # the estimate the learner uses
-            rec.irl5 = self.score(self.irl(max_debris=5))  # measured only: the planner keeps the full one
+            rec.irl = self.score(self.irl(expert.episode))  # the estimate the learner uses
+            rec.irl5 = self.score(self.irl(expert.episode, max_debris=5))  # measured only; the planner keeps all
             self.phase(trial, "irl", "done")
             self.phase(trial, "sampling", "started")
             rec.sampling = self.planner("sample", m.SampleReply, seed=seed)
