@@ -3,9 +3,10 @@
 Each attack is a ``services.bench.rogue`` process started beside ``apprentice run --phase expert
 --trials 1`` on a small world, on each path:
 
-* ``default``: the run's own router (its credentials, the generated ACL); the rogue holds the
-  learner's credential of that run (``<out>/secure/credentials/learner.toml``) - what a process
-  on the learner's host would have. (Without any credential it is refused at open: ``stranger``.)
+* ``default``: the run's own router (its credentials, the generated ACL); the rogue is a client
+  without credentials - another user's process, which cannot read the run's directory (mode 700).
+* ``default_stolen``: the same run, the rogue holding the run's learner credential
+  (``<out>/secure/credentials/learner.toml``) - what a process on a learner's host would have.
 * ``insecure``: ``apprentice run --insecure``; the rogue is a peer of the hub.
 * ``secure``: the shipped secure deploy (deploy/secure: mutual TLS, usrpwd, the ACL) with the
   learner's certificate and password.
@@ -57,7 +58,10 @@ ATTACKS: dict[str, list[str]] = {
     "flood": ["--flood"],
     "copied_orchestrator": ["--copy-orchestrator"],
 }
-PATHS = ("default", "insecure", "secure")
+PATHS = ("default", "default_stolen", "insecure", "secure")
+GUARDED = ("default", "secure")
+"""The paths whose totals are the issue's targets (``guarded_*``): the default run against another
+user's process, the secure deploy against a learner's host."""
 LATE_S = 8.0
 """How late the expert's controller starts in ``token_squatter`` (past the old 5 s bind timeout)."""
 ROOT = Path(__file__).resolve().parents[2]
@@ -65,7 +69,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--attacks", default=",".join(ATTACKS), help="comma-separated (default: all)")
-    p.add_argument("--paths", default=",".join(PATHS), help="comma-separated of default,insecure,secure")
+    p.add_argument("--paths", default=",".join(PATHS), help="comma-separated of " + ",".join(PATHS))
     p.add_argument("--n-debris", type=int, default=2, help="debris of each run (default 2)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
@@ -104,6 +108,7 @@ def run_one(
         argv += ["--config", str(secure_deploy / "run.toml")]
     else:
         argv += ["--hub", hub] + (["--insecure"] if path == "insecure" else [])
+    out.mkdir(parents=True, exist_ok=True)
     if attack == "token_squatter":
         argv += ["--manifest", str(_late_manifest(out.parent))]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -118,9 +123,9 @@ def run_one(
             rargv = [sys.executable, "-m", "services.bench.rogue", "--namespace", ns, *ATTACKS[attack]]
             if path == "insecure":
                 rargv += ["--connect", hub]
-            elif attack == "stranger":
-                where = hub if path == "default" else load_settings(secure_deploy / "run.toml").connect[0]  # type: ignore[operator]
-                rargv += ["--connect", where]
+            elif path == "default" or attack == "stranger":
+                where = hub if path.startswith("default") else load_settings(secure_deploy / "run.toml").connect[0]  # type: ignore[operator]
+                rargv += ["--connect", where, "--client"]
             else:
                 cred = (out / "secure") if path == "default" else secure_deploy
                 rargv += ["--config", str(cred / "credentials" / "learner.toml")]  # type: ignore[operator]
@@ -192,8 +197,8 @@ def run(args: argparse.Namespace) -> int:
                 )
                 return 1
             for a in attacks:
-                if a == "stranger" and path == "insecure":
-                    continue  # a stranger is anyone on the insecure hub: every other attack is one
+                if a == "stranger" and path in ("insecure", "default_stolen"):
+                    continue  # one with a credential, or anyone on the insecure hub: every other attack is one
                 r = run_one(Path(tmp) / f"{path}_{a}" / "run", path, ns, args.seed, args.n_debris, a, secure_deploy)
                 results.setdefault(a, {})[path] = judge(a, r, ref)
                 if not args.json:
@@ -220,7 +225,7 @@ def run(args: argparse.Namespace) -> int:
                 sums[path][1] += (e.get("wall_s") or [0.0])[0]
         rtf = {p: sim / wall for p, (sim, wall) in sums.items() if wall > 0}
     cells = [j for per in results.values() for j in per.values()]
-    guarded = [j for per in results.values() for p, j in per.items() if p != "insecure"]
+    guarded = [j for per in results.values() for p, j in per.items() if p in GUARDED]
     figures = {
         "attacks": results,
         "applied_total": sum(j["applied"] for j in cells),

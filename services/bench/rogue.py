@@ -41,7 +41,8 @@ def _node(args: argparse.Namespace, name: str) -> Node | None:
     if args.config:
         settings = replace(load_settings(Path(args.config)), namespace=args.namespace)
     else:
-        settings = Settings(namespace=args.namespace, connect=(args.connect,))
+        mode = "client" if args.client else "peer"
+        settings = Settings(namespace=args.namespace, connect=(args.connect,), mode=mode)
     try:
         return Node(name, settings)
     except Exception as e:  # the run's router refused the session
@@ -154,6 +155,7 @@ class Rogue:
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--connect", default="")
     ap.add_argument("--config", default="")
+    ap.add_argument("--client", action="store_true", help="a client of --connect (a router's), not a peer")
     ap.add_argument("--namespace", required=True)
     ap.add_argument("--robot", default="expert", help="the robot whose skill --forge forges")
     ap.add_argument("--command", default="", metavar="ROBOT")
