@@ -275,8 +275,9 @@ class SimHost:
             return True
         with self._lock:
             self.foreign_cmds[robot] += 1
-            first = (robot, src) not in self._foreign_seen
-            self._foreign_seen.add((robot, src))
+            seen = (robot, src if owner is not None else "unbound:" + src)  # logged once per source and reason
+            first = seen not in self._foreign_seen
+            self._foreign_seen.add(seen)
             if owner is None and cmd is not None and robot in self._live:
                 # maybe the controller's own, before the bind: kept (the newest, a few srcs) for its tick
                 if len(self._unbound_cmd) < 8 * len(self.names) or (robot, src) in self._unbound_cmd:
@@ -284,6 +285,14 @@ class SimHost:
         if owner is None:
             self.binder.refused(robot, src)
             self.binder.trigger()
+            if first:
+                log.info(
+                    "command on robots/%s/cmd from %s while no session is bound to %s: not applied; counted as "
+                    "foreign unless its NodeInfo binds it; logged once per source",
+                    robot,
+                    src,
+                    robot,
+                )
         if first and owner is not None:
             log.warning(
                 "foreign command on robots/%s/cmd from %s (not the controller's session %s): not applied; "
