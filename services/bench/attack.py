@@ -73,6 +73,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-debris", type=int, default=2, help="debris of each run (default 2)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
+        "--wall-limit",
+        type=float,
+        default=60.0,
+        help="each run's --wall-limit (s): a phase an attack holds (a copied orchestrator's pause) ends there",
+    )
+    p.add_argument(
         "--rtf-pairs",
         type=int,
         default=2,
@@ -97,12 +103,18 @@ def _metrics_key(m: dict[str, Any]) -> Any:
 
 
 def run_one(
-    out: Path, path: str, ns: str, seed: int, n_debris: int, attack: str | None, secure_deploy: Path | None
+    out: Path,
+    path: str,
+    ns: str,
+    args: argparse.Namespace,
+    attack: str | None,
+    secure_deploy: Path | None,
 ) -> dict[str, Any]:
     """One ``apprentice run`` on ``path``, with ``attack``'s rogue beside it (None: the reference)."""
     hub = free_loopback_endpoint()
     argv = [sys.executable, "-m", "services.cli", "run", "--no-progress", "--phase", "expert", "--trials", "1"]
-    argv += ["--seed", str(seed), "--n-debris", str(n_debris), "--namespace", ns, "--out", str(out)]
+    argv += ["--seed", str(args.seed), "--n-debris", str(args.n_debris), "--namespace", ns, "--out", str(out)]
+    argv += ["--wall-limit", repr(args.wall_limit)]
     if path == "secure":
         assert secure_deploy is not None
         argv += ["--config", str(secure_deploy / "run.toml")]
@@ -178,6 +190,11 @@ def run(args: argparse.Namespace) -> int:
         why = f"unknown {bad[0]!r}" if bad else "--n-debris must be in 1..12, --rtf-pairs >= 0"
         print(f"apprentice bench attack: error: {why}", file=sys.stderr)
         return 2
+    if not 0 < args.wall_limit <= 3600:
+        print("apprentice bench attack: error: --wall-limit must be in (0, 3600]", file=sys.stderr)
+        return 2
+    # a SIGTERM ends the bench through its finally blocks: every run and rogue it started is stopped
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     results: dict[str, dict[str, Any]] = {}
     rtf: dict[str, float] = {}
     with TemporaryDirectory(prefix="bench-attack-") as tmp, ExitStack() as stack:
@@ -189,7 +206,7 @@ def run(args: argparse.Namespace) -> int:
             secure_deploy = Path(tmp) / "deploy"
         for path in paths:
             ns = f"atk{os.getpid()}_sec" if path == "secure" else f"atk{os.getpid()}_{path}"
-            ref = run_one(Path(tmp) / f"{path}_ref" / "run", path, ns, args.seed, args.n_debris, None, secure_deploy)
+            ref = run_one(Path(tmp) / f"{path}_ref" / "run", path, ns, args, None, secure_deploy)
             if ref["rc"] != 0:
                 print(
                     f"apprentice bench attack: the {path} reference run failed ({ref['rc']}): {ref['stderr']}",
@@ -199,7 +216,7 @@ def run(args: argparse.Namespace) -> int:
             for a in attacks:
                 if a == "stranger" and path in ("insecure", "default_stolen"):
                     continue  # one with a credential, or anyone on the insecure hub: every other attack is one
-                r = run_one(Path(tmp) / f"{path}_{a}" / "run", path, ns, args.seed, args.n_debris, a, secure_deploy)
+                r = run_one(Path(tmp) / f"{path}_{a}" / "run", path, ns, args, a, secure_deploy)
                 results.setdefault(a, {})[path] = judge(a, r, ref)
                 if not args.json:
                     j = results[a][path]
@@ -215,8 +232,7 @@ def run(args: argparse.Namespace) -> int:
                     Path(tmp) / f"rtf{k}_{path}" / "run",
                     path,
                     f"atk{os.getpid()}_rtf{k}_{path}",
-                    args.seed,
-                    args.n_debris,
+                    args,
                     None,
                     None,
                 )
