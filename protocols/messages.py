@@ -264,6 +264,8 @@ class ResetRequest(Message):
     seed: Count
     n_debris: Annotated[int, Meta(ge=0, le=64)] = 12
     robots: Annotated[tuple[RobotStart, ...], Meta(max_length=8)] = ()
+    issued_ns: Annotated[Count, Meta(description="when the orchestrator issued it (protocols.auth; 0: unsigned)")] = 0
+    auth: Annotated[bytes, Meta(max_length=64, description="HMAC of the request with the run's secret")] = b""
 
 
 @message("apprentice.Reply", 1)
@@ -285,6 +287,8 @@ class ControlRequest(Message):
     settle: Annotated[
         Real, Meta(description="start: pause so long (sim s) after all debris are accounted for, or at a lock (<0: no)")
     ] = -1.0
+    issued_ns: Annotated[Count, Meta(description="when the orchestrator issued it (protocols.auth; 0: unsigned)")] = 0
+    auth: Annotated[bytes, Meta(max_length=64, description="HMAC of the request with the run's secret")] = b""
 
 
 @message("apprentice.SimStatus", 1)

@@ -20,6 +20,7 @@ import os
 import sys
 import threading
 
+from protocols.auth import ENV_SECRET
 from protocols.keys import check_chunk
 from protocols.node import Node
 from protocols.service import ENV_ORCHESTRATOR, EXIT_OK, UsageError, run_service, service_parser
@@ -157,6 +158,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
             autostart=args.autostart,
             n_debris=args.n_debris,
             orchestrator=args.orchestrator,
+            secret=os.environ.get(ENV_SECRET, ""),
         )
         host = SimHost(node, world, opts)
         host.run(stop)

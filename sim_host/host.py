@@ -62,6 +62,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
+from protocols.auth import Verifier
 from protocols.codec import Header
 from protocols.errors import ProtocolError
 from protocols.messages import (
@@ -103,6 +104,8 @@ class HostOptions:
     n_debris: int = L.MAX_DEBRIS
     orchestrator: str = ""
     """The src of the one session whose sim/control and sim/reset requests are served ('': anyone's)."""
+    secret: str = ""
+    """The run's secret: sim/control and sim/reset are served only signed with it (protocols.auth; '': unsigned)."""
 
 
 def world_info(world: SimWorld) -> WorldInfo:
@@ -200,6 +203,7 @@ class SimHost:
         self.foreign_applied: Counter[str] = Counter()
         """Commands applied from a session not the robot's controller (no fallback binds one: 0)."""
         self.foreign_control = 0
+        self._verifier = Verifier(options.secret)
         self._foreign_seen: set[tuple[str, str]] = set()
 
         # not express: a put queues the message for zenoh's transmit thread (about 1 us instead
@@ -328,30 +332,31 @@ class SimHost:
         self._all_in.set()
         self._wake.set()
 
-    def _from_orchestrator(self, what: str, src: str) -> bool:
-        """Whether a sim/control or sim/reset request from ``src`` may be served; counts it if not."""
+    def _from_orchestrator(self, what: str, src: str, req: ControlRequest | ResetRequest | None) -> bool:
+        """Whether a sim/control or sim/reset request from ``src`` may be served: from the orchestrator's
+        session and, with a secret, signed with it and newer than the last served (protocols.auth);
+        counts and logs it (once per source and reason) if not."""
         orch = self.opts.orchestrator
-        if not orch or src == orch:
+        why = "not the orchestrator's session" if orch and src != orch else ""
+        if not why and req is not None:
+            why = self._verifier.check(req)
+        if not why:
             return True
         with self._lock:
             self.foreign_control += 1
-            first = ("", src) not in self._foreign_seen
-            self._foreign_seen.add(("", src))
+            first = (why, src) not in self._foreign_seen
+            self._foreign_seen.add((why, src))
         if first:
-            log.warning(
-                "refused %s from %s (not the orchestrator's session); counted, logged once per source",
-                what,
-                src,
-            )
+            log.warning("refused %s from %s (%s); counted, logged once per source and reason", what, src, why)
         return False
 
     def _on_reset_from(self, key: str, req: ResetRequest | None, src: str) -> ResetReply:
-        if not self._from_orchestrator("sim/reset", src):
+        if not self._from_orchestrator("sim/reset", src, req):
             return ResetReply(ok=False, detail="refused")
         return self._on_reset(key, req)
 
     def _on_control_from(self, key: str, req: ControlRequest | None, src: str) -> SimStatus:
-        if not self._from_orchestrator(f"sim/control {req.command if req else ''}".strip(), src):
+        if not self._from_orchestrator(f"sim/control {req.command if req else ''}".strip(), src, req):
             return SimStatus(ok=False, detail="refused")  # nothing else: no tick, no counters, no one's names
         return self._on_control(key, req)
 

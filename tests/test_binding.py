@@ -158,3 +158,45 @@ def test_two_claimants_on_the_robots_own_keys_end_the_run_naming_both(
     finally:
         for n in (a, b, node):
             n.close()
+
+
+def test_control_is_served_only_signed_with_the_runs_secret_and_never_replayed(
+    spawn: Callable[..., Any], hub: Settings
+) -> None:
+    """With the run's secret in its environment (never on its command line), the sim serves
+    sim/control and sim/reset only when signed with it (protocols.auth) - whatever src the header
+    names, so a copied orchestrator src is not enough - and never a signed request twice."""
+    import sys
+
+    from conftest import child_env
+
+    from protocols.auth import ENV_SECRET, Signer, new_secret
+
+    secret = new_secret()
+    node = Node("orchestrator", hub)
+    try:
+        env = {**child_env(hub), ENV_SECRET: secret}
+        proc = spawn(
+            [sys.executable, "-m", "sim_host", "--robots", "expert,learner", "--tick-timeout", "0.5"],
+            env=env,
+            log="sim_host.log",
+        )
+        assert wait_for(lambda: bool(node.alive(node.keys.alive_service("sim_host"), timeout=0.5)), timeout=30)
+        assert secret not in " ".join(proc.args)
+        k = node.keys
+
+        def ask(req: ControlRequest) -> SimStatus:
+            return node.query_one(k.control, req, SimStatus, timeout=10)
+
+        assert ask(ControlRequest(command="status")) == SimStatus(ok=False, detail="refused")  # unsigned
+        forged = Signer(new_secret()).sign(ControlRequest(command="pause"))
+        assert ask(forged) == SimStatus(ok=False, detail="refused")  # another secret
+        signer = Signer(secret)
+        signed = signer.sign(ControlRequest(command="status"))
+        assert ask(signed).ok
+        assert ask(signed) == SimStatus(ok=False, detail="refused")  # a replay
+        reset = signer.sign(ResetRequest(seed=1, n_debris=1))
+        assert node.query_one(k.reset, reset, ResetReply, timeout=30).ok
+        assert ask(signer.sign(ControlRequest(command="status"))).foreign_control_requests == 3
+    finally:
+        node.close()

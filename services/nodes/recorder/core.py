@@ -290,6 +290,7 @@ def _next(q: queue.SimpleQueue[Any]) -> Any:
 MAX_QUEUED_BYTES = 512_000_000
 """The recorder's default bound on payload bytes queued in memory (``--max-queue-mb``)."""
 
+
 class Recorder:
     """Subscribes raw to the include expressions and writes every accepted sample to a sink."""
 

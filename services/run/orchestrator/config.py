@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Literal
 
 from protocols import messages as m
+from protocols.auth import new_secret
 from protocols.session import Settings
 from protocols.task import TRUE_WEIGHTS, TaskParams
 from services.nodes.planner.bayes import Tie
@@ -69,6 +70,9 @@ class RunConfig:
     phase_bars: bool = True
     expert_weights: tuple[float, ...] = TRUE_WEIGHTS
     """The expert's reward weights over protocols.task.FEATURES (only the expert and the evaluation know them)."""
+    orchestrator_secret: str = field(default_factory=new_secret, repr=False, compare=False)
+    """Signs this run's sim/control and sim/reset requests (protocols.auth); the sim gets it in its
+    environment, never on a command line."""
     idle_end_s: float = 30.0
     """A phase ends ``idle`` when no robot has started a non-noop skill for this many sim s with debris
     left. Must exceed the observer's ``--idle-after`` (20 s), so that the observer ends the expert's

@@ -35,6 +35,7 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "tie": cfg.tie,
         "active": "--active" if cfg.active else "",
         "view_port": str(cfg.view_port),
+        "orchestrator_secret": cfg.orchestrator_secret,
     }
     conditions = {
         "record": cfg.record,

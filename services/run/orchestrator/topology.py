@@ -126,7 +126,9 @@ def place(manifest: dict[str, Any], hosts: Mapping[str, str], *, here: str | Non
         if host != ORCHESTRATOR_HOST and "args" in body:
             body["args"] = _without_launcher_src(body["args"])
         if host != ORCHESTRATOR_HOST and "env" in body:  # APPRENTICE_ORCHESTRATOR: likewise
-            body["env"] = {k: v for k, v in body["env"].items() if v != "${launcher_src}"}
+            body["env"] = {
+                k: v for k, v in body["env"].items() if v not in ("${launcher_src}", "${orchestrator_secret}")
+            }
         out[name] = body
     return {**manifest, "services": out}
 

@@ -14,6 +14,7 @@ from typing import Any, Protocol, TypeVar
 from tqdm import tqdm
 
 from protocols import messages as m
+from protocols.auth import Signer
 from protocols.node import Node, QueryFailed
 from protocols.task import TaskParams
 from services.nodes.planner import measures
@@ -54,6 +55,8 @@ class Experiment:
         self.incomplete: list[str] = []
         self.keys = node.keys
         self.monitor = PhaseMonitor(node, (EXPERT, LEARNER))
+        self.signer = Signer(cfg.orchestrator_secret)
+        """Signs sim/control and sim/reset with the run's secret (protocols.auth)."""
         self.pub_phase = node.publisher(self.keys.run_phase)
         self.pub_result = node.publisher(self.keys.run_result)
         self.params = TaskParams(true_weights=cfg.expert_weights)
@@ -105,7 +108,10 @@ class Experiment:
                 return False
 
     def control(self, command: str, **rules: float) -> m.SimStatus:
-        req = m.ControlRequest(command=command, **rules)  # start: the sim's stop rules (until, settle)
+        # start: the sim's stop rules (until, settle)
+        req = self.signer.sign(
+            m.ControlRequest(command=command, until=rules.get("until", 0.0), settle=rules.get("settle", -1.0))
+        )
         rep: m.SimStatus = self._query(self.keys.control, req, m.SimStatus, timeout=10.0)
         self.sim_status = rep
         if not rep.ok:
@@ -113,7 +119,7 @@ class Experiment:
         return rep
 
     def reset(self, seed: int, *, learner_active: bool) -> int:
-        req = reset_request(self.params, seed, self.cfg.n_debris, learner_active=learner_active)
+        req = self.signer.sign(reset_request(self.params, seed, self.cfg.n_debris, learner_active=learner_active))
         rep: m.ResetReply = self._query(self.keys.reset, req, m.ResetReply, timeout=30.0)
         if not rep.ok:
             raise ExperimentError(f"{self.keys.reset}: {rep.detail}")
