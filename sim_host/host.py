@@ -52,6 +52,14 @@ src are refused, counted (``foreign_control_requests``) and answered "refused" a
 In band any identity can be copied: behind the run's own router (the default ``apprentice run``,
 docs/threat-model.md) the generated ACL lets only the robot's role put its command, answer its
 ``nodes/`` keys and query ``sim/control``.
+
+Why one module, over 600 lines: :class:`SimHost` is one loop, and its state - the tick, the
+answers pending, the robots bound to their controllers' sessions, the stop rules, the outages -
+is shared by the loop thread and the query handlers under one lock; the numbered rules above are
+its methods. The parts that stand alone are modules of their own: the physics
+(:mod:`sim_host.world`), the faults (:mod:`sim_host.faults`), the sandbox
+(:mod:`sim_host.sandbox`), the binding of robots to sessions (:mod:`sim_host.binding`) and the
+command line (:mod:`sim_host.__main__`).
 """
 
 from __future__ import annotations
