@@ -197,6 +197,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
     results: dict[str, dict[str, Any]] = {}
     rtf: dict[str, float] = {}
+    each: dict[str, list[float]] = {}
     with TemporaryDirectory(prefix="bench-attack-") as tmp, ExitStack() as stack:
         secure_deploy: Path | None = None
         if "secure" in paths:
@@ -226,6 +227,7 @@ def run(args: argparse.Namespace) -> int:
                         flush=True,
                     )
         sums = {p: [0.0, 0.0] for p in ("default", "insecure")}
+        each: dict[str, list[float]] = {"default": [], "insecure": []}
         for k in range(args.rtf_pairs):
             for path in ("default", "insecure"):
                 ref = run_one(
@@ -237,8 +239,10 @@ def run(args: argparse.Namespace) -> int:
                     None,
                 )
                 e = ref["metrics"].get("expert", {})
-                sums[path][0] += (e.get("sim_time_s") or [0.0])[0]
-                sums[path][1] += (e.get("wall_s") or [0.0])[0]
+                sim_s, wall_s = (e.get("sim_time_s") or [0.0])[0], (e.get("wall_s") or [0.0])[0]
+                sums[path][0] += sim_s
+                sums[path][1] += wall_s
+                each[path].append(sim_s / wall_s if wall_s > 0 else 0.0)
         rtf = {p: sim / wall for p, (sim, wall) in sums.items() if wall > 0}
     cells = [j for per in results.values() for j in per.values()]
     guarded = [j for per in results.values() for p, j in per.items() if p in GUARDED]
@@ -253,6 +257,7 @@ def run(args: argparse.Namespace) -> int:
         "rtf": rtf,
         "default_vs_insecure_rtf_ratio": rtf["default"] / rtf["insecure"] if len(rtf) == 2 else None,
         "rtf_pairs": args.rtf_pairs,
+        "rtf_each": each,
         "n_debris": args.n_debris,
         "seed": args.seed,
     }
