@@ -227,7 +227,7 @@ def run(args: argparse.Namespace) -> int:
                         flush=True,
                     )
         sums = {p: [0.0, 0.0] for p in ("default", "insecure")}
-        each: dict[str, list[float]] = {"default": [], "insecure": []}
+        each = {"default": [], "insecure": []}
         for k in range(args.rtf_pairs):
             for path in ("default", "insecure"):
                 ref = run_one(
