@@ -270,6 +270,8 @@ class ResetRequest(Message):
     seed: Count
     n_debris: Annotated[int, Meta(ge=0, le=64)] = 12
     robots: Annotated[tuple[RobotStart, ...], Meta(max_length=8)] = ()
+    issued_ns: Annotated[Count, Meta(description="when the orchestrator issued it (protocols.auth; 0: unsigned)")] = 0
+    auth: Annotated[bytes, Meta(max_length=64, description="HMAC of the request with the run's secret")] = b""
 
 
 @message("apprentice.Reply", 1)
@@ -291,6 +293,8 @@ class ControlRequest(Message):
     settle: Annotated[
         Real, Meta(description="start: pause so long (sim s) after all debris are accounted for, or at a lock (<0: no)")
     ] = -1.0
+    issued_ns: Annotated[Count, Meta(description="when the orchestrator issued it (protocols.auth; 0: unsigned)")] = 0
+    auth: Annotated[bytes, Meta(max_length=64, description="HMAC of the request with the run's secret")] = b""
 
 
 @message("apprentice.SimStatus", 1)
@@ -330,8 +334,8 @@ class SimStatus(Message):
         dict[RobotName, Count],
         Meta(
             max_length=64,
-            description="commands applied per robot from a session later found not to hold its controller token "
-            "(taken as its first commander before its NodeInfo named the holder)",
+            description="commands applied per robot from a session not its controller's (0: a robot is bound "
+            "only to the session whose NodeInfo names its token on its own key, sim_host.binding)",
         ),
     ] = msgspec.field(default_factory=dict)
 
@@ -541,7 +545,13 @@ class PlannerRequest(Message):
     command: PlannerCommand
     seed: Count = 0
     max_debris: Annotated[Count, Meta(description="cut the trajectory to the first N debris (0: all)")] = 0
-    episode: Annotated[Count, Meta(description="best_response: the sim episode the policy is for (0: any)")] = 0
+    episode: Annotated[
+        Count,
+        Meta(
+            description="best_response: the sim episode the policy is for (0: any); irl: the expert phase's "
+            "episode whose trajectory to learn from (0: the latest)"
+        ),
+    ] = 0
 
 
 # ---------------------------------------------------------------- orchestrator

@@ -20,13 +20,17 @@ import os
 import sys
 import threading
 
+from protocols.auth import ENV_SECRET
 from protocols.keys import check_chunk
 from protocols.node import Node
-from protocols.service import EXIT_OK, UsageError, run_service, service_parser
+from protocols.service import ENV_ORCHESTRATOR, EXIT_OK, UsageError, run_service, service_parser
 from protocols.task import DEFAULT_PARAMS
 
 from . import layout as L
 from .faults import FaultConfigError, FaultModel
+
+EXIT_CONFLICT = 3
+"""Two sessions claimed one robot's controller (sim_host.binding): the run ends, naming both."""
 
 # PyBullet (sim_host.world, sim_host.host) is imported only once the arguments are
 # checked: its import prints a banner on stderr, and bad input gets one line only.
@@ -95,10 +99,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--world-every", type=int, default=10, help="publish World at least every N ticks (default 10)")
     g.add_argument(
         "--orchestrator",
-        default="",
+        default=os.environ.get(ENV_ORCHESTRATOR, ""),
         metavar="SRC",
-        help="serve sim/control and sim/reset only for the session whose header src is SRC (apprentice run "
-        "passes its own); others are refused and counted as foreign (default: serve anyone)",
+        help="serve sim/control and sim/reset only for the session whose header src is SRC; others are "
+        f"refused and counted as foreign (default ${ENV_ORCHESTRATOR}, which apprentice run sets to its own "
+        "session's, so that it is on no command line; empty: serve anyone)",
     )
     f = ap.add_argument_group("faults (see sim_host/faults.py)")
     f.add_argument("--faults", metavar="FILE.toml", help="fault consequence model")
@@ -142,6 +147,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         )
     except WorldError as e:
         raise UsageError(str(e)) from None
+    host: SimHost | None = None
     try:
         world.reset(args.seed, args.n_debris)
         opts = HostOptions(
@@ -152,10 +158,15 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
             autostart=args.autostart,
             n_debris=args.n_debris,
             orchestrator=args.orchestrator,
+            secret=os.environ.get(ENV_SECRET, ""),
         )
-        SimHost(node, world, opts).run(stop)
+        host = SimHost(node, world, opts)
+        host.run(stop)
     finally:
         world.close()
+    if host is not None and host.conflict:
+        print(f"sim_host: {host.conflict}", file=sys.stderr)
+        return EXIT_CONFLICT
     return EXIT_OK
 
 

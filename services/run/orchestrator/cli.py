@@ -23,10 +23,11 @@ from protocols.task import FEATURES, TRUE_WEIGHTS, format_weights, parse_weights
 from services.nodes.observer.watch import IDLE_AFTER
 from services.nodes.planner.pipeline import default_tie
 
-from .config import RunConfig
+from .config import RunConfig, stack_config
 from .errors import EXIT_FOREIGN, ExperimentError, RunAborted
 from .experiment import run_experiment
 from .manifest import build_manifest
+from .own_router import RouterFailed, own_router
 from .topology import manifest_toml, place, read_hosts
 
 
@@ -146,6 +147,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="print the run's manifest for HOST's launcher (apprentice launch FILE --skip-remote there; the same "
         "run options) and exit; 'orchestrator': this host's; 'stack': a whole stack for --stacks remote",
     )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="today's embedded hub instead of the run's own router: no credentials, no ACL, so any process that "
+        "reaches the hub may publish and query any key; only the sim's in-band checks (commands, control) remain "
+        "(docs/threat-model.md)",
+    )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print metrics.json to stdout at the end")
     add_zenoh_arguments(p)
@@ -225,12 +233,45 @@ def run(args: argparse.Namespace) -> int:
         expert_weights=expert_weights,
     )
     if args.print_manifest:
-        hosts = cfg.hosts
-        if args.print_manifest == "stack":  # a whole stack on its own launcher: every service there
-            hosts = {name: "stack" for name in build_manifest(replace(cfg, hosts={}))["services"]}
-        print(manifest_toml(place(build_manifest(replace(cfg, hosts={})), hosts, here=args.print_manifest)), end="")
-        return 0
-    return run_and_report(cfg, as_json=args.json)
+        return print_manifest(cfg, args.print_manifest)
+    if args.insecure or not own_router_applies(cfg, settings):
+        return run_and_report(cfg, as_json=args.json)
+    return run_with_own_router(cfg, as_json=args.json)
+
+
+def print_manifest(cfg: RunConfig, here: str) -> int:
+    """``--print-manifest HOST``: the run's manifest for HOST's launcher."""
+    hosts = cfg.hosts
+    if here == "stack":  # a whole stack on its own launcher: every service there
+        hosts = {name: "stack" for name in build_manifest(replace(cfg, hosts={}))["services"]}
+    print(manifest_toml(place(build_manifest(replace(cfg, hosts={})), hosts, here=here)), end="")
+    return 0
+
+
+def own_router_applies(cfg: RunConfig, settings: Settings) -> bool:
+    """Whether the run starts its own router (services/run/orchestrator/own_router.py): a run on this
+    machine alone on a peer deploy; a deploy of its own (a client of some router, per-role
+    credentials), other hosts or remote stacks bring their own security."""
+    return (
+        cfg.hub is not None
+        and settings.mode != "client"
+        and settings.roles is None
+        and not cfg.hosts
+        and not (cfg.remote_stacks)
+    )
+
+
+def run_with_own_router(cfg: RunConfig, *, as_json: bool) -> int:
+    """:func:`run_and_report` with every session a client of the run's own router on the hub's endpoint,
+    each on its role's credentials made for this run, under the ACL generated from the key table."""
+    assert cfg.hub is not None
+    namespaces = [stack_config(cfg, k).settings.namespace for k in range(cfg.stacks)]
+    try:
+        with own_router(cfg.out, namespaces, cfg.hub) as secure:
+            settings = replace(secure, namespace=cfg.settings.namespace)
+            return run_and_report(replace(cfg, hub=None, settings=settings), as_json=as_json)
+    except RouterFailed as e:
+        return exit_status("apprentice run", e)
 
 
 def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
@@ -242,6 +283,9 @@ def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
         where = f" in trial {e.trial}" if e.trial is not None else ""
         what = f"{e}{where}" if e.signalled else f"failed{where}: {e}"  # "interrupted (SIGINT) in trial 1"
         print(f"apprentice run: {what}; metrics.json of the finished trials in {cfg.out}/", file=sys.stderr)
+        last = last_error(cfg.out / cfg.logs / f"{e.failed_service}.log") if e.failed_service else ""
+        if last:
+            print(f"apprentice run: {e.failed_service}'s last error: {last}", file=sys.stderr)
         return e.exit_code
     except ExperimentError as e:
         return exit_status("apprentice run", e)
@@ -250,6 +294,17 @@ def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
     else:
         summarise(metrics, cfg.out)
     return outcome_status(metrics)
+
+
+def last_error(log: Path) -> str:
+    """The last ERROR line of a service's log ('' if none): why it failed, e.g. the sim's conflict of two
+    sessions claiming one robot (sim_host.binding), which names both."""
+    try:
+        lines = log.read_text(errors="replace").splitlines()[-200:]
+    except OSError:
+        return ""
+    errors = [ln for ln in lines if " ERROR " in ln]
+    return errors[-1].split(" ERROR ", 1)[1].strip()[:500] if errors else ""
 
 
 def outcome_status(metrics: dict[str, Any]) -> int:
@@ -262,11 +317,18 @@ def outcome_status(metrics: dict[str, Any]) -> int:
     foreign = {r: n for r, n in metrics.get("foreign_commands", {}).items() if n}
     applied = sum(metrics.get("foreign_commands_applied", {}).values())
     control = metrics.get("foreign_control_requests", 0)
-    if foreign or control or applied:
+    inputs = {k: n for k, n in metrics.get("foreign_inputs", {}).items() if n}
+    if foreign or control or applied or inputs:
         print(
             f"apprentice run: foreign input: the sim refused {sum(foreign.values())} command(s) not from the "
             f"robot's controller ({', '.join(f'{r}: {n}' for r, n in foreign.items()) or 'none'}) and {control} "
             "sim/control or sim/reset request(s) not from this run; "
+            + (
+                f"the orchestrator refused {sum(inputs.values())} message(s) not from their owner's session "
+                f"({', '.join(f'{k}: {n}' for k, n in sorted(inputs.items()))}); "
+                if inputs
+                else ""
+            )
             + (f"{applied} were applied before the controller was known" if applied else "none was applied")
             + " (exit status 3)",
             file=sys.stderr,
@@ -285,7 +347,7 @@ def run_hub(choice: str | None, settings: Settings) -> str | None:
             raise UsageError(f"--hub {choice}: {settings.source} is a client deploy (it reaches a router); give none")
         return None
     if settings.roles is not None:
-        raise UsageError(f"{settings.source}: roles (per-role credentials) need a client deploy (mode = \"client\")")
+        raise UsageError(f'{settings.source}: roles (per-role credentials) need a client deploy (mode = "client")')
     return choice or DEFAULT_HUB
 
 
