@@ -92,6 +92,8 @@ from protocols.node import Node
 
 from . import layout as L
 from .binding import Binder
+from .idle import IdleRule
+from .profile import TickProfile
 from .urdfgen import robot_urdf
 from .world import SimWorld, Start, WorldError
 
@@ -199,6 +201,13 @@ class SimHost:
         """This episode's sorted + floor events, the sim time of the last, and whether a lock was reported."""
         self._held_tick: tuple[int, int] | None = None
         """(episode, tick) published and answered but not stepped: a stop rule paused there."""
+        self._idle = IdleRule()
+        """The idle_end stop rule (sim_host/idle.py): its setting and when the world last moved."""
+        self._stopped_by = ""
+        """The stop rule the clock last paused at (SimStatus.stopped_by); cleared at a start or reset."""
+        self.profile = TickProfile()
+        """This episode's wall time per tick by part (sim_host/profile.py)."""
+        self._t_clock = 0.0
         self._clock_token = False
         self.binder = Binder(node, self.names, on_conflict=self._on_conflict, on_bound=self._on_bound)
         """robot -> src of the session whose commands are applied (module docstring)."""
@@ -275,6 +284,7 @@ class SimHost:
                     log.info("%s is back (answered tick %d late)", who, tick)
                 return
             self._answered[who] = answer
+            self.profile.answer(who, time.perf_counter() - self._t_clock)
             if self._expected and self._expected.issubset(self._answered):
                 self._all_in.set()
 
@@ -415,6 +425,7 @@ class SimHost:
         if cmd == "start":
             with self._lock:
                 self._until, self._settle = req.until, req.settle
+                self._idle.idle_end, self._stopped_by = req.idle_end, ""
             self._start_running()
         elif cmd == "pause":
             self.running = False
@@ -447,6 +458,9 @@ class SimHost:
             live_observers=observers,
             until=self._until,
             settle=self._settle,
+            idle_end=self._idle.idle_end,
+            stopped_by=self._stopped_by,
+            profile=self.profile.ms(),
             controller_timeouts=self.timeouts,
             outage=outage,
             late_cmds=self.late_cmds,
@@ -484,6 +498,7 @@ class SimHost:
             self._one_tick(stop)
         self.binder.stop()
         self._serve_pending(shutting_down=True)
+        self._log_profile()
         self.running = False
         self._clock_liveliness()
         st = self.status()
@@ -493,6 +508,16 @@ class SimHost:
             self.rtf,
             {k: round(v, 4) for k, v in st.ms_per_tick.items()},
         )
+
+    def _active(self) -> list[str]:
+        return [n for n in self.names if self.world.robots[n].active]
+
+    def _log_profile(self, episode: int | None = None, active: list[str] | None = None) -> None:
+        """Log the ending episode's time per tick by part (sim_host/profile.py), and start anew."""
+        if self.profile.ticks:
+            ep = self.episode if episode is None else episode
+            log.info("%s", self.profile.log_line(ep, self._active() if active is None else active))
+        self.profile.reset()
 
     def _clock_liveliness(self) -> None:
         """Declare ``alive/clock`` while running, undeclare it while paused."""
@@ -527,6 +552,7 @@ class SimHost:
 
     def _do_reset(self, req: ResetRequest) -> ResetReply:
         starts = [Start(s.name, s.lane, s.row, s.active) for s in req.robots]
+        ending = (self.episode, self._active())
         try:
             self.world.reset(req.seed, req.n_debris, starts)
         except WorldError as e:
@@ -539,6 +565,9 @@ class SimHost:
             self._last_cmd = {}
             self._last_answer_wall = {}
             self._until, self._settle = 0.0, -1.0
+            self._idle.idle_end, self._stopped_by = 0.0, ""
+        self._idle.reset()
+        self._log_profile(*ending)
         self._accounted, self._last_accounted, self._locked = 0, 0.0, False
         self._held_tick = None
         self._events = [Event(kind="reset", detail=f"seed {req.seed}")]
@@ -583,6 +612,7 @@ class SimHost:
                     self._locked = True
             self.pub_events.put(Events(tick=tick, sim_time=w.sim_time, events=tuple(self._events), episode=ep))
             self._events = []
+        self._t_clock = time.perf_counter()  # (just before the put: an answer cannot come before it)
         self.pub_clock.put(
             Clock(
                 tick=tick,
@@ -597,24 +627,30 @@ class SimHost:
     def _stop_rule(self) -> str:
         """Which stop rule of the last start holds at this tick ('' for none; module docstring)."""
         w = self.world
+        self._idle.observe(w)  # once per tick (a held tick's second look sees the same world)
         if self._until > 0 and w.sim_time >= self._until:
+            self._stopped_by = "until"
             return f"sim time {w.sim_time:g} s reached {self._until:g} s"
-        if self._settle < 0:
-            return ""
-        if self._locked:
+        if self._settle >= 0 and self._locked:
+            self._stopped_by = "lock"
             return "a hard lock"
         if (
-            self._accounted >= len(w.debris)
+            self._settle >= 0
+            and self._accounted >= len(w.debris)
             and w.sim_time >= self._last_accounted + self._settle
             and not any(d.where in ("table", "held") for d in w.debris)
         ):
+            self._stopped_by = "settle"
             return f"every debris accounted for, {self._settle:g} s after the last"
+        if self._idle.holds(w.sim_time):
+            self._stopped_by = "idle"
+            return f"nothing moved for {self._idle.idle_end:g} s (since sim time {self._idle.last_change:g} s)"
         return ""
 
     def _one_tick(self, stop: threading.Event) -> None:
         w = self.world
         realtime = self.opts.realtime
-        t_start = time.perf_counter()
+        t_start, c_start = time.perf_counter(), time.thread_time()
         with self._lock:
             self._expected = frozenset(r for r in self._live if self._participates(r) and r not in self._outage)
             self._all_in.clear()
@@ -622,7 +658,7 @@ class SimHost:
         if self._held_tick != (self.episode, self.tick):
             self._publish_tick()  # (a tick a stop rule paused at was published already)
         self._held_tick = None
-        t_pub = time.perf_counter()
+        t_pub, c_pub = time.perf_counter(), time.thread_time()
         if not done:
             self._wait_answers(stop, t_start)
         t_wait = time.perf_counter()
@@ -633,6 +669,7 @@ class SimHost:
             if why:
                 self._held_tick = (self.episode, self.tick)
                 self._until, self._settle = 0.0, -1.0  # spent: a new start runs on without them
+                self._idle.idle_end = 0.0
                 self.running = False
                 log.info("paused at tick %d (sim time %g s): %s", self.tick, w.sim_time, why)
                 return
@@ -644,14 +681,16 @@ class SimHost:
                 self._last_answer_wall[r] = now
             self.tick += 1
         self._apply(answered, expected, now)
-        t_apply = time.perf_counter()
+        t_apply, c_apply = time.perf_counter(), time.thread_time()
         self._events.extend(w.step())
-        t_step = time.perf_counter()
+        t_step, c_step = time.perf_counter(), time.thread_time()
         ph = self.phase_s
         ph["publish"] += t_pub - t_start
         ph["wait"] += t_wait - t_pub
         ph["apply"] += t_apply - t_wait
         ph["step"] += t_step - t_apply
+        self.profile.tick(t_pub - t_start, t_wait - t_pub, t_apply - t_wait, t_step - t_apply)
+        self.profile.cpu(c_pub - c_start, c_step - c_apply)
         self.ticks_run += 1
         if realtime:
             self._pace(stop)
