@@ -20,16 +20,17 @@ CHECK_PATHS := protocols sim_host robots services
 
 .PHONY: run test lint typecheck unit bench clean lock test-latest
 
-# The stamp is remade only when the lock or pyproject changes, so a second `make test` installs nothing.
+# The stamp is remade only when the lock, pyproject or this Makefile changes, so a second `make test` installs nothing.
 # uv comes first, by pip, with its own hashes from the lock; then uv installs the whole lock (--no-deps:
 # the lock is the whole tree, every file checked against its hash) and the project itself, editable, with
 # the locked setuptools (no build isolation, so nothing unpinned is fetched to build it).
-$(STAMP): $(LOCK) pyproject.toml
+$(STAMP): $(LOCK) pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	awk '/^uv==/{p=1;print;next} p&&/^ +--hash/{print;next} p&&/^[^ ]/{exit}' $(LOCK) > $(VENV)/uv.lock.txt
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps --require-hashes -r $(VENV)/uv.lock.txt
 	$(BIN)/uv pip install --quiet --python $(BIN)/python --no-deps --require-hashes -r $(LOCK)
 	$(BIN)/uv pip install --quiet --python $(BIN)/python --no-deps --no-build-isolation -e .
+	$(BIN)/python -m services.envs.autoregister > /dev/null  # gymnasium.make("apprentice/...") with nothing imported first
 	touch $(STAMP)
 
 run: $(STAMP)
@@ -46,8 +47,11 @@ unit: $(STAMP)
 
 test: lint typecheck unit
 
+# A named quick set (each bench's own defaults; `apprentice bench --help` lists all of them, some take
+# many minutes): make bench BENCH="sim bayes" runs others.
+BENCH ?= wire irl
 bench: $(STAMP)
-	$(BIN)/apprentice bench all
+	@for b in $(BENCH); do echo "== apprentice bench $$b --json"; $(BIN)/apprentice bench $$b --json || exit $$?; done
 
 lock: $(STAMP)
 	$(BIN)/uv pip compile pyproject.toml $(addprefix --extra ,$(EXTRAS)) \

@@ -134,7 +134,28 @@ def parse_weights(text: str | Sequence[float], *, what: str = "weights") -> tupl
     bad = [FEATURES[i] for i, v in enumerate(values) if not math.isfinite(v)]
     if bad:
         raise ValueError(f"{what}: {', '.join(bad)} is not a finite number")
+    big = [FEATURES[i] for i, v in enumerate(values) if abs(v) > WEIGHT_MAX]
+    if big:
+        raise ValueError(f"{what}: {', '.join(big)} is outside -{WEIGHT_MAX:g}..{WEIGHT_MAX:g}")
     return tuple(values)
+
+
+WEIGHT_MAX = 1e6
+"""The largest magnitude of a reward weight: a finite float is not enough (1e308 overflows the value
+iteration's sums to inf), and an optimal policy does not change with the weights' scale."""
+SEED_MAX = 2**63 - 1
+"""The largest seed: what the wire's integers hold (msgpack, signed 64 bits) and what every seed
+consumer takes; ``apprentice run`` checks ``--seed`` + trials - 1 against it."""
+
+
+def substeps(control_dt: float, physics_dt: float) -> int:
+    """Physics steps per control period; ValueError unless a whole number >= 1."""
+    if not (physics_dt > 0 and control_dt > 0):
+        raise ValueError("physics_dt and control_dt must be > 0")
+    n = control_dt / physics_dt
+    if abs(n - round(n)) > 1e-6 or round(n) < 1:
+        raise ValueError(f"control_dt={control_dt:g} must be a whole multiple of physics_dt={physics_dt:g}")
+    return round(n)
 
 
 def format_weights(weights: Sequence[float]) -> str:
@@ -393,6 +414,9 @@ BASE_RADIUS = 0.177
 """Footprint radius of a robot base (Kobuki: 354 mm diameter)."""
 BALL_RADIUS = 0.02
 """Radius of a debris ball."""
+MAX_DEBRIS = 12
+"""Table capacity: two columns of six slots (sim_host's layout places them; ``apprentice run
+--n-debris`` is checked against it at the door, before any service starts)."""
 WALL_X: tuple[float, float] = (-0.50, 2.30)
 """Inner faces of the arena's west and east walls."""
 WALL_Y: tuple[float, float] = (-0.50, 4.50)

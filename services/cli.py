@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
+import re
 import sys
 from collections.abc import Sequence
 
@@ -38,12 +40,30 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "services.tools.foxglove.view",
         "serve a running system live to Foxglove (WebSocket): top view, every key",
     ),
-    "bench": ("services.bench.cli", "benchmarks: wire, sim, irl, bayes"),
+    "bench": ("services.bench.cli", "benchmarks (NAME: see apprentice bench --help)"),
     "env": ("services.envs.check", "Gymnasium / PettingZoo environments of the task: API checks and speed"),
 }
 
 
+_REST_ROLE = re.compile(r":(?:mod|class|func|meth|attr|data|obj|exc):`~?([^`]+)`")
+_REST_LITERAL = re.compile(r"``([^`]+)``")
+
+
+def plain_text(text: str) -> str:
+    """A docstring's reST as a help page shows it: ``:mod:`x``` and ````x```` become x."""
+    return _REST_LITERAL.sub(r"\1", _REST_ROLE.sub(r"\1", text))
+
+
 class _Parser(argparse.ArgumentParser):
+    """Every command's parser: one error line and exit 2; help pages without raw reST (descriptions and
+    epilogs come from docstrings)."""
+
+    def format_help(self) -> str:
+        return plain_text(super().format_help())
+
+    def format_usage(self) -> str:
+        return plain_text(super().format_usage())
+
     def error(self, message: str) -> None:  # type: ignore[override]
         self.print_usage(sys.stderr)
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
@@ -61,24 +81,76 @@ def build_parser(argv: Sequence[str]) -> tuple[_Parser, str | None]:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     chosen = next((a for a in argv if not a.startswith("-")), None)
     for name, (module, help_text) in COMMANDS.items():
+        if name == "bench":  # every bench by name, from its own table (a light module: no bench is imported)
+            from services.bench.cli import BENCHES
+
+            help_text = "benchmarks: " + ", ".join(BENCHES)
         p = sub.add_parser(name, help=help_text, description=help_text)
         if name == chosen:
             mod = importlib.import_module(module)
             mod.add_arguments(p)
-            p.set_defaults(_run=mod.run)
+            bound_numbers(p)
+            p.set_defaults(_run=mod.run, _parser=p)
     return parser, chosen
 
 
+INT_LIMIT = 2**63 - 1
+
+
+def _finite_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):
+        raise ValueError(text)
+    return v
+
+
+def _int64(text: str) -> int:
+    v = int(text)
+    if not -INT_LIMIT - 1 <= v <= INT_LIMIT:
+        raise ValueError(text)
+    return v
+
+
+_finite_float.__name__ = "finite float"  # argparse's message: "invalid finite float value: 'nan'"
+_int64.__name__ = "64-bit int"
+
+
+def bound_numbers(parser: argparse.ArgumentParser) -> None:
+    """Every ``float`` option of every command is finite and every ``int`` option fits 64 bits (nan, inf
+    and 10**30 are refused by argparse itself: one line naming the option, exit 2); each command checks
+    its own tighter ranges. Sub-commands (``topic echo``) are walked too."""
+    for action in parser._actions:
+        if action.type is float:
+            action.type = _finite_float
+        elif action.type is int:
+            action.type = _int64
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                bound_numbers(sub)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        return _main(list(sys.argv[1:] if argv is None else argv))
+    except BrokenPipeError:  # also from a help page or from argparse's own output
+        return _reader_left()
+
+
+def _main(argv: list[str]) -> int:
     parser, _ = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()
         return EXIT_USAGE
+    for dest, value in vars(args).items():  # what an option's own type let through (a custom type's inf)
+        if isinstance(value, float) and not math.isfinite(value):
+            args._parser.error(f"argument --{dest.replace('_', '-')}: not a finite number: {value}")
     try:
         rc: int = args._run(args)
+        sys.stdout.flush()  # here, so that a closed pipe is met inside main, not at interpreter exit
         return rc
+    except BrokenPipeError:
+        raise
     except ApprenticeError as e:
         return exit_status(f"apprentice {args.command}", e)
     except KeyboardInterrupt:
@@ -92,6 +164,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return EXIT_FAILED
+
+
+def _reader_left() -> int:
+    """stdout's reader closed the pipe (``apprentice info FILE | head``): the reader chose to stop, so
+    this is no failure. Exit 0 quietly; stdout goes to /dev/null so the exit's own flush raises nothing."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+    return 0
+
+
+Parser = _Parser  # for the commands that make parsers of their own (apprentice bench NAME)
 
 
 if __name__ == "__main__":

@@ -35,6 +35,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from protocols import task
+
 # the footprints (table, bins, base, walls) live in protocols, where the Foxglove top view reads them too
 from protocols.task import BALL_RADIUS as BALL_RADIUS
 from protocols.task import BASE_RADIUS as BASE_RADIUS
@@ -128,8 +130,8 @@ GRIPPER_LINKS = ("arm_wrist_flex_link", "gripper_finger_left_link", "gripper_fin
 # ---------------------------------------------------------------- debris
 
 BALL_MASS = 0.03
-MAX_DEBRIS = 12
-"""Table capacity: two columns of six slots."""
+MAX_DEBRIS = task.MAX_DEBRIS
+"""Table capacity: two columns of six slots (protocols.task holds it, so the CLI checks it at the door)."""
 BALL_COLUMN_OFFSET = 0.04
 """Each column's distance from the table's centre line (X)."""
 BALL_SPACING = 0.05
@@ -161,14 +163,7 @@ ROBOT_RGBA = {
 DEFAULT_ROBOT_RGBA = (0.4, 0.4, 0.4, 1.0)
 
 
-def substeps(control_dt: float, physics_dt: float) -> int:
-    """Physics steps per control period; ValueError unless a whole number >= 1."""
-    if not (physics_dt > 0 and control_dt > 0):
-        raise ValueError("physics_dt and control_dt must be > 0")
-    n = control_dt / physics_dt
-    if abs(n - round(n)) > 1e-6 or round(n) < 1:
-        raise ValueError(f"control_dt={control_dt:g} must be a whole multiple of physics_dt={physics_dt:g}")
-    return round(n)
+substeps = task.substeps  # physics steps per control period (protocols.task, so the CLI checks it at the door)
 
 
 @dataclass(frozen=True, slots=True)

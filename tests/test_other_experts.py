@@ -284,7 +284,8 @@ def test_observer_match_ignores_noops_on_both_sides() -> None:
 def test_idle_end_must_exceed_the_observers_idle_time(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["run", "--idle-end", f"{IDLE_AFTER:g}", "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert "--idle-end must exceed the observer's idle time" in err and "Traceback" not in err
+    assert "--idle-end must be > 20 and <= 86400 (it must exceed the observer's idle time)" in err
+    assert "Traceback" not in err
     assert experiment.RunConfig(out=Path("x")).idle_end_s == 30.0 > IDLE_AFTER
 
 

@@ -39,9 +39,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     module, help_text = BENCHES[args.bench]
     mod = importlib.import_module(module)
-    sp = argparse.ArgumentParser(prog=f"apprentice bench {args.bench}", description=help_text)
+    from services.cli import Parser, bound_numbers  # one error line, exit 2; help without raw reST
+
+    sp = Parser(prog=f"apprentice bench {args.bench}", description=help_text)
     sp.add_argument("--json", action="store_true", help="print one JSON object (figures, machine, versions)")
     mod.add_arguments(sp)
+    bound_numbers(sp)  # every float finite, every int in 64 bits, as for every command
     bargs = sp.parse_args(args.rest)
     rc: int | None = mod.run(bargs)
     return rc if rc is not None else EXIT_OK

@@ -1,4 +1,7 @@
-"""Gymnasium and PettingZoo environments of the debris task (``pip install apprentice[env]``).
+"""Gymnasium and PettingZoo environments of the debris task (the ``env`` extra: ``make`` installs it).
+
+From the checkout without make: ``pip install -e ".[env]"`` (the PyPI project named ``apprentice`` is
+another one).
 
 * :class:`services.envs.debris.DebrisEnv` - one robot in the debris MDP (``gymnasium.Env``,
   registered as ``apprentice/Debris-v0``);
@@ -15,9 +18,10 @@ one of its modules is used, so ``import services.envs`` works without the ``env`
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
-
+TYPE_CHECKING = False  # not typing: autoregister.py imports this package at every interpreter start
 if TYPE_CHECKING:
+    from typing import Any
+
     from .debris import DebrisEnv
     from .sim_env import SimDebrisEnv
     from .team import TeamEnv

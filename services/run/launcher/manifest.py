@@ -244,8 +244,10 @@ def manifest_from_dict(raw: Mapping[str, Any], *, source: str = "<dict>", base_d
     return m
 
 
-_FINITE = 1.7976931348623157e308
-_Seconds = Annotated[float, Meta(ge=0.0, le=_FINITE)]
+MAX_SECONDS = 7 * 86400.0
+"""Every duration of a manifest is at most a week: a finite float is not enough (a wait of 1e308 s
+overflows the platform's time_t inside threading), and no service is waited for longer."""
+_Seconds = Annotated[float, Meta(ge=0.0, le=MAX_SECONDS)]
 _Scalar = str | int | float
 
 
@@ -266,7 +268,7 @@ class _Fields(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     respawn_delay_max: _Seconds = 30.0
     respawn_max_retries: Annotated[int, Meta(ge=-1)] = 3
     readiness: Literal["token", "none"] = "token"
-    ready_timeout: Annotated[float, Meta(gt=0.0, le=_FINITE)] = 30.0
+    ready_timeout: Annotated[float, Meta(gt=0.0, le=MAX_SECONDS)] = 30.0
     after: str | list[str] = []
     name_arg: bool | None = None
     stop_sigint_timeout: _Seconds = 5.0

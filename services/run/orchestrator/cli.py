@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -19,7 +21,7 @@ from protocols.errors import exit_status
 from protocols.service import UsageError
 from protocols.session import DEFAULT_HUB, Settings, settings_from_args
 from protocols.session import add_arguments as add_zenoh_arguments
-from protocols.task import FEATURES, TRUE_WEIGHTS, format_weights, parse_weights
+from protocols.task import FEATURES, MAX_DEBRIS, SEED_MAX, TRUE_WEIGHTS, format_weights, parse_weights, substeps
 from services.nodes.observer.watch import IDLE_AFTER
 from services.nodes.planner.pipeline import default_tie
 
@@ -169,27 +171,76 @@ def _view_port(text: str) -> int:
     return port
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.trials < 1:
-        raise UsageError("--trials must be >= 1")
-    if not 1 <= args.n_debris <= 64:
-        raise UsageError("--n-debris must be in 1..64")
-    if args.episodes < 100:
-        raise UsageError("--episodes must be >= 100 (L∞ is measured every 100 episodes)")
-    if not 0.0 < args.physics_dt <= args.control_dt:
-        raise UsageError("--physics-dt must be > 0 and <= --control-dt")
+# Every numeric option's range, checked before anything starts (exit 2, one line naming the option and its
+# range). Durations are at most a day: finite is not enough (a wait of 1e308 s overflows time_t).
+DAY = 86400.0
+INT_RANGES: dict[str, tuple[int, int]] = {
+    "trials": (1, 100_000),
+    "n_debris": (1, MAX_DEBRIS),  # what the simulator accepts (the table's slots)
+    "episodes": (100, 10_000_000),  # L∞ is measured every 100 episodes
+    "workers": (1, 64),
+}
+FLOAT_RANGES: dict[str, tuple[float, float]] = {  # open below (> lo), closed above (<= hi)
+    "control_dt": (0.0, 10.0),
+    "physics_dt": (0.0, 10.0),
+    "expert_limit": (0.0, DAY),
+    "team_limit": (0.0, DAY),
+    "wall_limit": (0.0, DAY),
+    "idle_end": (IDLE_AFTER, DAY),  # must exceed the observer's idle time
+}
+
+
+def _opt(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def check_options(args: argparse.Namespace) -> tuple[float, ...]:
+    """Every option of ``apprentice run`` in its range, or a UsageError naming it and the range (before
+    any service starts: a service's own check would cost a launch and hide the reason in its log).
+    Returns the expert's weights."""
+    for dest, (lo, hi) in INT_RANGES.items():
+        if not lo <= getattr(args, dest) <= hi:
+            raise UsageError(f"{_opt(dest)} must be in {lo}..{hi}, got {getattr(args, dest)}")
+    for dest, (flo, fhi) in FLOAT_RANGES.items():
+        v = getattr(args, dest)
+        if not (math.isfinite(v) and flo < v <= fhi):
+            why = " (it must exceed the observer's idle time)" if dest == "idle_end" else ""
+            raise UsageError(f"{_opt(dest)} must be > {flo:g} and <= {fhi:g}{why}, got {v:g}")
+    if not 0 <= args.seed <= SEED_MAX - (args.trials - 1):
+        raise UsageError(f"--seed must be in 0..{SEED_MAX - (args.trials - 1)} (seed + trials - 1 <= 2**63 - 1)")
+    try:
+        substeps(args.control_dt, args.physics_dt)
+    except ValueError as e:
+        raise UsageError(f"--control-dt/--physics-dt: {e}") from None
     if args.stacks != REMOTE and not 1 <= args.stacks <= 8:
         raise UsageError("--stacks must be in 1..8")
-    if args.workers < 1:
-        raise UsageError("--workers must be >= 1")
-    if not args.idle_end > IDLE_AFTER:
-        raise UsageError(f"--idle-end must exceed the observer's idle time ({IDLE_AFTER:g} s), got {args.idle_end:g}")
-    if args.out.exists() and not args.out.is_dir():
-        raise UsageError(f"--out {args.out}: exists and is not a directory")
+    if args.view and args.stacks != REMOTE and args.view_port + args.stacks - 1 > 65535:
+        raise UsageError(f"--view-port: stack {args.stacks - 1} would use port {args.view_port + args.stacks - 1}")
     try:
-        expert_weights = parse_weights(args.expert_weights, what="--expert-weights")
+        return parse_weights(args.expert_weights, what="--expert-weights")
     except ValueError as e:
         raise UsageError(str(e)) from None
+
+
+def check_out(out: Path) -> None:
+    """``--out`` is a directory this process can write (made here if need be), not under /proc or /sys."""
+    resolved = out.resolve()
+    if resolved.parts[1:2] in (("proc",), ("sys",), ("dev",)):
+        raise UsageError(f"--out {out}: under /{resolved.parts[1]}, a kernel file system, not a place for outputs")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
+            pass
+    except OSError as e:
+        raise UsageError(f"--out {out}: not writable ({e.strerror or e})") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    expert_weights = check_options(args)
+    if not args.print_manifest:
+        check_out(args.out)
     settings = settings_from_args(args)
     hub = run_hub(args.hub, settings)
     cfg = RunConfig(

@@ -91,7 +91,7 @@ def _doc(command: str) -> str:
     text = __doc__ or ""
     for para in text.split("\n* "):
         if para.startswith(f"``{command}"):
-            return " ".join(para.split())
+            return " ".join(para.split("\n\n")[0].split())  # its own paragraph, not the module's closing one
     return ""
 
 
