@@ -158,6 +158,14 @@ def substeps(control_dt: float, physics_dt: float) -> int:
     return round(n)
 
 
+def common_scale(weights: Sequence[float]) -> list[float]:
+    """``weights`` divided by their largest magnitude, so every entry is in -1..1 (all zeros stay zeros).
+    MaxEnt IRL's weights carry a scale of their own (the fit's temperature): only their direction can be
+    compared with the expert's, so learned and true weights are shown side by side on this scale."""
+    m = max((abs(float(w)) for w in weights), default=0.0)
+    return [float(w) / m if m else 0.0 for w in weights]
+
+
 def format_weights(weights: Sequence[float]) -> str:
     """``"RR,GG,RG,GR,AP"`` as :func:`parse_weights` reads it back exactly (``repr`` of each float)."""
     return ",".join(repr(float(w)) for w in weights)

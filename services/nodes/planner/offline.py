@@ -31,7 +31,7 @@ import numpy as np
 
 from protocols.keys import DEFAULT_NS
 from protocols.service import UsageError
-from protocols.task import FEATURES, TaskParams, format_weights, parse_weights, state_of
+from protocols.task import FEATURES, TaskParams, common_scale, format_weights, parse_weights, state_of
 from services.nodes.recorder.reader import metadata
 
 from . import export
@@ -193,8 +193,15 @@ def _print_text(
         print(f"  {rep.n_truncated} trajectory(ies) end before the task is done: learned from as prefixes")
     names = list(src.mdp.feature_names or FEATURES)
     width = max(len(f) for f in names)
-    for f, w in zip(names, rep.weights, strict=True):
-        print(f"  {f:<{width}}  {w:+.4f}")
+    scaled = common_scale([float(w) for w in rep.weights])
+    true_scaled = common_scale(truth) if truth is not None else None
+    print(
+        f"  {'learned weights':<{width}}  {'raw':>10}  {'÷ max |w|':>9}"
+        + (f"  {'truth ÷ max |w|':>15}" if true_scaled else "")
+        + "   (MaxEnt IRL fixes a direction, not a scale: compare the scaled columns)"
+    )
+    for i, (f, w) in enumerate(zip(names, rep.weights, strict=True)):
+        print(f"  {f:<{width}}  {w:+10.4f}  {scaled[i]:+9.3f}" + (f"  {true_scaled[i]:+15.3f}" if true_scaled else ""))
     if truth is None:
         print(
             "  no truth to score against: give --true-weights W (recordings of 'apprentice run' and"

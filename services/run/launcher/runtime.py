@@ -81,6 +81,7 @@ from protocols.session import (
     write_settings,
 )
 from services.run import procs
+from services.run.files import OutputError, write_atomic
 
 from .manifest import Manifest, ManifestError, ServiceSpec
 
@@ -984,11 +985,8 @@ class Launcher:
             "services": {n: v.snapshot().as_json() for n, v in self._svcs.items()},
             "all_pids": sorted({p for v in self._svcs.values() for p in v.pids}),
         }
-        path = self.log_dir / PIDS_FILE
-        tmp = path.with_suffix(".json.tmp")
-        with contextlib.suppress(OSError):
-            tmp.write_text(json.dumps(doc, indent=1))
-            os.replace(tmp, path)
+        with contextlib.suppress(OutputError):  # best effort: the launch goes on; the old file stays whole
+            write_atomic(self.log_dir / PIDS_FILE, json.dumps(doc, indent=1))
 
 
 def _describe_rc(rc: int | None) -> str:

@@ -21,7 +21,16 @@ from protocols.errors import exit_status
 from protocols.service import UsageError
 from protocols.session import DEFAULT_HUB, Settings, settings_from_args
 from protocols.session import add_arguments as add_zenoh_arguments
-from protocols.task import FEATURES, MAX_DEBRIS, SEED_MAX, TRUE_WEIGHTS, format_weights, parse_weights, substeps
+from protocols.task import (
+    FEATURES,
+    MAX_DEBRIS,
+    SEED_MAX,
+    TRUE_WEIGHTS,
+    common_scale,
+    format_weights,
+    parse_weights,
+    substeps,
+)
 from services.nodes.observer.watch import IDLE_AFTER
 from services.nodes.planner.pipeline import default_tie
 
@@ -351,7 +360,12 @@ def summarise(metrics: dict, out: Path) -> None:  # type: ignore[type-arg]
     )
     if "team" in metrics:
         team, irl = metrics["team"], metrics["irl"]
-        print(f"  IRL: divergence {irl['policy_divergence_pct']} %, ILE {irl['ile']}")
+        truth = ", ".join(f"{x:+.2f}" for x in common_scale(metrics["expert_weights"]))
+        print(f"  IRL: divergence {_rounded(irl['policy_divergence_pct'], 2)} %, ILE {_rounded(irl['ile'], 3)}")
+        for i, w in enumerate(irl.get("weights", [])):
+            if w:
+                scaled = ", ".join(f"{x:+.2f}" for x in common_scale(w))
+                print(f"  learned weights, trial {i}, ÷ their max |w| (the truth's: {truth}): {scaled}")
         print(
             f"  team: sorted {team['sorted_correct']} of {n}; sim time {[round(t) for t in team['sim_time_s']]} s;"
             f" collisions {team['collisions']}; disasters {team['disasters']}; ended {team.get('ended', [])}"
@@ -364,3 +378,8 @@ def summarise(metrics: dict, out: Path) -> None:  # type: ignore[type-arg]
                 f"{team['penalised_sorts']}; penalised by the learner {team['penalised_by_learner']}"
             )
     print(f"  report: {out / 'report.md'}")
+
+
+def _rounded(xs: list[Any], digits: int) -> list[Any]:
+    """A per-trial list as a reader wants it: 8.33, not 8.333333333333332 (None stays None)."""
+    return [round(x, digits) if isinstance(x, float) else x for x in xs]

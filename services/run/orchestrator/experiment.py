@@ -54,6 +54,7 @@ from typing import Any
 from tqdm import tqdm
 
 from protocols import messages as m
+from services.run.files import OutputError, write_atomic
 from services.run.launcher import Launcher, LaunchFailed, manifest_from_dict
 from services.tools.jsonout import finite
 
@@ -257,11 +258,22 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
     metrics.update(run_outcome(cfg, state, error))
     metrics = dict(finite(metrics))
     if ordered or error is not None:
-        (cfg.out / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=False))
+        write_metrics(cfg.out / "metrics.json", metrics, error)
     if error is not None:
         raise error  # metrics.json of the finished trials is written; report.md is for complete runs
     render(metrics, cfg.out)
     return metrics
+
+
+def write_metrics(path: Path, metrics: dict[str, Any], error: BaseException | None) -> None:
+    """metrics.json whole or not at all (a temp file, then rename); a full disk is one line naming the
+    path. When the run failed already, that failure stays the one reported (the first), this one a line."""
+    try:
+        write_atomic(path, json.dumps(metrics, indent=1, allow_nan=False))
+    except OutputError as e:
+        if error is None:
+            raise
+        print(f"apprentice run: also: {e}", file=sys.stderr)
 
 
 def _first_error(errors: list[BaseException]) -> BaseException | None:

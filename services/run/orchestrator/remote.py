@@ -166,6 +166,7 @@ def run_remote_experiment(cfg: RunConfig) -> dict[str, Any]:
     """:func:`run_remote`, then metrics.json and report.md as ``run_experiment`` writes them."""
     import json
 
+    from services.run.files import write_atomic
     from services.tools.jsonout import finite
 
     from .metrics import metrics_of
@@ -180,6 +181,6 @@ def run_remote_experiment(cfg: RunConfig) -> dict[str, Any]:
     metrics = metrics_of(cfg, ordered, time.monotonic() - t0, table42)
     metrics.update(extra, stacks="remote")
     metrics = dict(finite(metrics))
-    (cfg.out / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=False))
+    write_atomic(cfg.out / "metrics.json", json.dumps(metrics, indent=1, allow_nan=False))
     render(metrics, cfg.out)
     return metrics

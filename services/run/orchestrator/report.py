@@ -16,8 +16,10 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.ticker import MaxNLocator
 
-from protocols.task import FEATURES
+from protocols.task import FEATURES, common_scale
+from services.run.files import save_atomic, write_atomic
 
 THESIS: dict[str, Any] = {
     "policy_divergence_pct": 1.71296,
@@ -57,6 +59,26 @@ def _vals(xs: list[float]) -> list[float]:
 def _stat(xs: list[float], fn: Any) -> float:
     vals = _vals(xs)
     return float(fn(vals)) if vals else float("nan")
+
+
+def _over(k: int) -> str:
+    """"mean ± sd over 3 trials", "over 1 trial" (no sd of one value)."""
+    return f"mean ± sd over {k} trials" if k > 1 else f"over {k} trial" if k == 1 else "no trials"
+
+
+def _pm(xs: list[float], digits: int = 1) -> str:
+    """"12.3 ± 0.4" (sd only where there are two values or more), "12.3" for one, "—" for none."""
+    vals = _vals(xs)
+    if len(vals) > 1:
+        return f"{_fmt(float(np.mean(vals)), digits)} ± {_fmt(float(np.std(vals)), digits)}"
+    return _fmt(vals[0], digits) if vals else "—"
+
+
+def _save(fig: Any, path: Path) -> Path:
+    """The figure written whole or not at all (a temp file, then rename); the path named on failure."""
+    save_atomic(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+    return path
 
 
 def _fmt(x: float, digits: int = 3) -> str:
@@ -99,9 +121,10 @@ def figure_sort_times(metrics: dict[str, Any], out: Path) -> Path:
         ax.errorbar(k[ok], mean[ok], yerr=std[ok], marker="o", capsize=3, label=label, color=colour)
     ax.set_xlabel("debris sorted")
     ax.set_ylabel("simulated time (s)")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_title(
-        f"Sim time vs debris sorted (mean ± sd over {metrics.get('trials', '?')} trials)\n"
-        "thesis figs. 4.4 / 4.8: the team is 'statistically' faster"
+        f"Sim time vs debris sorted ({_over(int(metrics.get('trials', 0)))})\n"
+        + ("thesis figs. 4.4 / 4.8: the team is 'statistically' faster" if "team" in metrics else "the expert alone")
     )
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
@@ -109,10 +132,7 @@ def figure_sort_times(metrics: dict[str, Any], out: Path) -> Path:
     else:  # no phase sorted anything (an expert that never delivers): say so instead of an empty legend
         ax.text(0.5, 0.5, "no debris sorted", transform=ax.transAxes, ha="center", va="center")
     fig.tight_layout()
-    path = out / "fig_sim_time_vs_sorted.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "fig_sim_time_vs_sorted.png")
 
 
 def figure_team_histogram(metrics: dict[str, Any], out: Path) -> Path:
@@ -124,16 +144,14 @@ def figure_team_histogram(metrics: dict[str, Any], out: Path) -> Path:
     ax.set_xlabel("debris sorted correctly by the team")
     ax.set_ylabel("trials")
     ax.set_xticks(range(0, n + 1))
-    pct = 100.0 * np.mean([c > 10 for c in sorted_correct]) if sorted_correct else float("nan")
-    ax.set_title(
-        f"Team accuracy: > 10 sorted in {_fmt(pct, 0)} % of trials (thesis fig. 4.7: {THESIS['team_gt10_pct']:.0f} %)"
-    )
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))  # a count of trials
+    near = near_all(n)
+    pct = 100.0 * np.mean([c >= near for c in sorted_correct]) if sorted_correct else float("nan")
+    thesis = f" (thesis fig. 4.7, > 10 of 12: {THESIS['team_gt10_pct']:.0f} %)" if n == THESIS_DEBRIS else ""
+    ax.set_title(f"Team accuracy: ≥ {near} of {n} sorted in {_fmt(pct, 0)} % of trials{thesis}")
     ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
-    path = out / "fig_team_histogram.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "fig_team_histogram.png")
 
 
 def figure_linf(metrics: dict[str, Any], out: Path) -> Path:
@@ -142,10 +160,21 @@ def figure_linf(metrics: dict[str, Any], out: Path) -> Path:
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     ax.plot(THESIS["linf_episodes"], THESIS["linf_mean"], "k--o", label="thesis table 4.2")
     eps = ba.get("episodes", [])
+    # random drawn wide and under, active thin and dashed over it: where they agree both stay visible
     if eps and ba.get("linf_mean"):
-        ax.plot(eps, ba["linf_mean"], "-o", label=f"ours, random ({ba.get('sampler', '?')})")
+        label = f"ours, random ({ba.get('sampler')})"
+        ax.plot(eps, ba["linf_mean"], "-o", lw=4, ms=8, alpha=0.5, zorder=2, label=label)
     if eps and ba.get("linf_active_mean"):
-        ax.plot(eps, ba["linf_active_mean"], "-s", label=f"ours, active ({ba.get('sampler', '?')})")
+        same = ba.get("linf_mean") == ba["linf_active_mean"]
+        ax.plot(
+            eps,
+            ba["linf_active_mean"],
+            "--s",
+            lw=1.5,
+            ms=4,
+            zorder=3,
+            label=f"ours, active ({ba.get('sampler')})" + (" = random" if same else ""),
+        )
     for name, curve in (ba.get("physics", {}) or {}).items():
         if isinstance(curve, list) and len(curve) == len(eps):
             ax.plot(eps, curve, ":^", label=f"ours, physics, {name}")
@@ -156,10 +185,7 @@ def figure_linf(metrics: dict[str, Any], out: Path) -> Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
-    path = out / "fig_linf.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, out / "fig_linf.png")
 
 
 def _weights_line(metrics: dict[str, Any]) -> str:
@@ -170,8 +196,8 @@ def _weights_line(metrics: dict[str, Any]) -> str:
         return "Expert's reward weights: not recorded (runs before they were an input: DESIGN.md's default)."
     pairs = ", ".join(f"{n} {float(x):g}" for n, x in zip(names, w, strict=False))
     return (
-        f"Expert's reward weights: {pairs}. The observer, the planner and the learner never see them; "
-        "the IRL figures below score the planner's result against them."
+        f"Expert's reward weights: {pairs}. The observer, the planner and the learner never see them"
+        + ("; the IRL figures below score the planner's result against them." if metrics.get("irl") else ".")
     )
 
 
@@ -259,76 +285,128 @@ def _is_num(x: Any) -> bool:
     return isinstance(x, (int, float)) and not (isinstance(x, float) and math.isnan(x))
 
 
-def render(metrics: dict[str, Any], out: Path) -> Path:
-    """Write report.md and the figures into ``out``; returns the report's path."""
-    out.mkdir(parents=True, exist_ok=True)
-    figs = [figure_sort_times(metrics, out), figure_team_histogram(metrics, out), figure_linf(metrics, out)]
-    irl = metrics.get("irl", {})
-    exp = metrics.get("expert", {})
-    team = metrics.get("team", {})
-    ba = metrics.get("bayes_adaptive", {})
+THESIS_DEBRIS = 12
+"""The thesis's figures are for 12 debris; its column is shown beside ours only for a 12-debris run."""
+
+
+def near_all(n: int) -> int:
+    """The team-accuracy threshold: all but one of ``n`` (the thesis's '> 10 of 12' for 12 debris)."""
+    return max(n - 1, 1)
+
+
+def _thesis(n: int, text: str) -> str:
+    return text if n == THESIS_DEBRIS else "—"
+
+
+def header_section(metrics: dict[str, Any]) -> list[str]:
     trials = int(metrics.get("trials", 0))
-    n = int(metrics.get("n_debris", 12))
-    team_sorted = team.get("sorted_correct", [])
-    gt10 = 100.0 * np.mean([c > 10 for c in team_sorted]) if team_sorted else float("nan")
-    ge11 = 100.0 * np.mean([c >= 11 for c in team_sorted]) if team_sorted else float("nan")
-    disasters = int(team.get("disasters", 0))
-    dis_pct = 100.0 * disasters / len(team_sorted) if team_sorted else float("nan")
-    exp_sorted = exp.get("sorted_correct", [])
-    # the time to sort all means something only where the expert alone sorted all (an expert that
-    # discards a colour or stops early does not: those trials are judged by its reward, below)
-    exp_times = [t for t, c in zip(exp.get("sim_time_s", []), exp_sorted, strict=False) if c >= n]
-    complete = [
-        (t, e)
-        for t, e, c, ce in zip(
-            team.get("sim_time_s", []), exp.get("sim_time_s", []), team_sorted, exp_sorted, strict=False
-        )
-        if c >= n and ce >= n
-    ]
-    exp_t = _mean(exp_times)
-    team_t = _mean([t for t, _ in complete])
-    worst_ratio = max((t / e for t, e in complete if e), default=float("nan"))
-
-    def irl_mean(name: str, digits: int = 2) -> str:
-        return _fmt(_mean(irl.get(name, [])), digits)
-
-    lines = [
+    n = int(metrics.get("n_debris", THESIS_DEBRIS))
+    ba = metrics.get("bayes_adaptive", {})
+    phases = "the whole pipeline" if "team" in metrics else "the expert phase only (--phase expert)"
+    sampler = f", sampler `{ba['sampler']}`" if ba.get("sampler") else ""
+    note = (
+        ""
+        if n == THESIS_DEBRIS
+        else f" The thesis's column is for {THESIS_DEBRIS} debris: this {n}-debris run leaves it out where the count "
+        "matters."
+    )
+    return [
         "# apprentice: run report",
         "",
-        f"{trials} trial(s), seed {metrics.get('seed')}, {n} debris, sampler `{ba.get('sampler', '?')}`, "
-        f"wall {metrics.get('wall_s', float('nan')):.1f} s.",
+        f"{trials} trial(s), seed {metrics.get('seed')}, {n} debris, {phases}{sampler}, "
+        f"wall {metrics.get('wall_s', float('nan')):.1f} s.{note}",
         "",
         _weights_line(metrics),
         "",
+    ]
+
+
+def irl_section(metrics: dict[str, Any]) -> list[str]:
+    """Table 4.1 and the learned weights beside the true ones; empty when IRL did not run."""
+    irl = metrics.get("irl")
+    if not irl:
+        return []
+    n = int(metrics.get("n_debris", THESIS_DEBRIS))
+
+    def mean(name: str, digits: int = 2) -> str:
+        return _fmt(_mean(irl.get(name, [])), digits)
+
+    rows = [
+        f"| policy divergence, {n} debris (%) | {_thesis(n, format(THESIS['policy_divergence_pct'], '.2f'))} | "
+        f"{mean('policy_divergence_pct')} |",
+        f"| policy divergence, visited states (%) | — | {mean('policy_divergence_visited_pct')} |",
+        f"| strict argmax divergence (%) | — | {mean('strict_divergence_pct')} |",
+        f"| ILE, {n} debris | {_thesis(n, format(THESIS['ile'], '.2f'))} | {mean('ile')} |",
+    ]
+    if n > 5:  # with 5 debris or fewer the first 5 are the whole trajectory: the rows above
+        rows += [
+            f"| policy divergence, first 5 debris (%) | — | {mean('policy_divergence_5_debris_pct')} "
+            f"(median {_fmt(_stat(irl.get('policy_divergence_5_debris_pct', []), np.median), 2)}) |",
+            f"| ILE, first 5 debris | ~{THESIS['ile_5_debris']:.2f} | {mean('ile_5_debris')} |",
+        ]
+    rows += [
+        f"| IRL wall time per trial (s) | — | {mean('wall_s', 3)} (max {_fmt(_stat(irl.get('wall_s', []), max), 3)}) |",
+        f"| observer's inferred actions = expert's skill log (%) | — | "
+        f"{_fmt(_mean(metrics.get('observer_match_pct', [])), 2)} "
+        f"(worst trial {_fmt(_stat(metrics.get('observer_match_pct', []), min), 2)}) |",
+    ]
+    return [
         "## Table 4.1: IRL",
         "",
         "| measure | thesis | ours (mean) |",
         "|---|---|---|",
-        f"| policy divergence, 12 debris (%) | {THESIS['policy_divergence_pct']:.2f} | "
-        f"{_fmt(_mean(irl.get('policy_divergence_pct', [])), 2)} |",
-        f"| policy divergence, visited states (%) | — | {irl_mean('policy_divergence_visited_pct')} |",
-        f"| strict argmax divergence (%) | — | {_fmt(_mean(irl.get('strict_divergence_pct', [])), 2)} |",
-        f"| ILE, 12 debris | {THESIS['ile']:.2f} | {_fmt(_mean(irl.get('ile', [])), 2)} |",
-        f"| policy divergence, first 5 debris (%) | — | {irl_mean('policy_divergence_5_debris_pct')} "
-        f"(median {_fmt(_stat(irl.get('policy_divergence_5_debris_pct', []), np.median), 2)}) |",
-        f"| ILE, first 5 debris | ~{THESIS['ile_5_debris']:.2f} | {_fmt(_mean(irl.get('ile_5_debris', [])), 2)} |",
-        f"| IRL wall time per trial (s) | — | {_fmt(_mean(irl.get('wall_s', [])), 3)} "
-        f"(max {_fmt(_stat(irl.get('wall_s', []), max), 3)}) |",
-        f"| observer's inferred actions = expert's skill log (%) | — | "
-        f"{_fmt(_mean(metrics.get('observer_match_pct', [])), 2)} "
-        f"(worst trial {_fmt(_stat(metrics.get('observer_match_pct', []), min), 2)}) |",
+        *rows,
         "",
         "Divergence counts a state when the learned greedy action is not among the expert's optimal actions "
-        "(ties within tolerance), over all 216 states; the strict figure compares plain argmaxes.",
+        "(ties within tolerance), over all the MDP's states; the strict figure compares plain argmaxes. "
+        "ILE is the inverse learning error: how much worse, by the expert's reward, the policy of the learned "
+        "reward does than the expert's own (docs/glossary.md).",
         "",
+        *weights_section(metrics),
+    ]
+
+
+def weights_section(metrics: dict[str, Any]) -> list[str]:
+    """The learned weights beside the true ones, each divided by its own largest |w|."""
+    learned = [w for w in metrics.get("irl", {}).get("weights", []) if w]
+    truth = metrics.get("expert_weights")
+    if not learned:
+        return []
+    names = metrics.get("features") or list(FEATURES)
+    scaled = [common_scale(w) for w in learned]
+    t = common_scale(truth) if truth else [float("nan")] * len(names)
+    head = "| feature | true | true ÷ max abs | learned ÷ max abs (" + _over(len(learned)) + ") | learned, raw (mean) |"
+    lines = [
+        "### Learned weights",
+        "",
+        "MaxEnt IRL learns a direction, not a scale (its weights carry the fit's own temperature), so each "
+        "vector is shown divided by its own largest magnitude: the two columns are on one scale, -1..1.",
+        "",
+        head,
+        "|---|---|---|---|---|",
+    ]
+    for i, name in enumerate(names):
+        col = [w[i] for w in scaled if i < len(w)]
+        raw = [w[i] for w in learned if i < len(w)]
+        true_raw = _fmt(float(truth[i]), 2) if truth and i < len(truth) else "—"
+        lines.append(f"| {name} | {true_raw} | {_fmt(t[i], 3)} | {_pm(col, 3)} | {_fmt(_mean(raw), 1)} |")
+    return [*lines, ""]
+
+
+def bayes_section(metrics: dict[str, Any], fig: Path | None) -> list[str]:
+    """Table 4.2 and figure 4.6; empty when sampling did not run (an expert-only run)."""
+    ba = metrics.get("bayes_adaptive", {})
+    eps = ba.get("episodes", [])
+    if not eps or fig is None:
+        return []
+    ours_r = ba.get("linf_mean", [])
+    ours_a = ba.get("linf_active_mean", [])
+    lines = [
         "## Table 4.2: Bayes-adaptive transitions, mean L∞ over seeds",
         "",
         "| episodes | thesis | ours, random | ours, active |",
         "|---|---|---|---|",
     ]
-    eps = ba.get("episodes", [])
-    ours_r = ba.get("linf_mean", [])
-    ours_a = ba.get("linf_active_mean", [])
     for i, e in enumerate(THESIS["linf_episodes"]):
         j = eps.index(e) if e in eps else -1
         r = ours_r[j] if 0 <= j < len(ours_r) else float("nan")
@@ -336,42 +414,105 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
         lines.append(f"| {e} | {THESIS['linf_mean'][i]:.4f} | {_fmt(r, 4)} | {_fmt(a, 4)} |")
     if ba.get("note"):
         lines += ["", str(ba["note"])]
-    lines += [
-        "",
-        f"![L∞]({figs[2].name})",
-        "",
+    return [*lines, "", f"![L∞]({fig.name})", ""]
+
+
+def team_section(metrics: dict[str, Any], fig: Path | None) -> list[str]:
+    """Figure 4.7: what the team sorted; empty when the team phase did not run."""
+    team = metrics.get("team")
+    if not team or fig is None:
+        return []
+    n = int(metrics.get("n_debris", THESIS_DEBRIS))
+    near = near_all(n)
+    team_sorted = team.get("sorted_correct", [])
+    all_pct = 100.0 * np.mean([c >= n for c in team_sorted]) if team_sorted else float("nan")
+    near_pct = 100.0 * np.mean([c >= near for c in team_sorted]) if team_sorted else float("nan")
+    disasters = int(team.get("disasters", 0))
+    dis_pct = 100.0 * disasters / len(team_sorted) if team_sorted else float("nan")
+    return [
         "## Figure 4.7: debris sorted by the team",
         "",
         "| measure | thesis | ours |",
         "|---|---|---|",
-        f"| trials with > 10 of {n} sorted correctly (%) | {THESIS['team_gt10_pct']:.0f} | {_fmt(gt10, 0)} |",
-        f"| trials with ≥ 11 of {n} sorted correctly (%) | — | {_fmt(ge11, 0)} |",
-        f"| disastrous runs (%) | {THESIS['disaster_pct']:.0f} | {_fmt(dis_pct, 0)} |",
+        f"| trials with ≥ {near} of {n} sorted correctly (%) | "
+        f"{_thesis(n, format(THESIS['team_gt10_pct'], '.0f') + ' (> 10 of 12)')} | {_fmt(near_pct, 0)} |",
+        f"| trials with all {n} sorted correctly (%) | — | {_fmt(all_pct, 0)} |",
+        f"| disastrous runs (%) | {_thesis(n, format(THESIS['disaster_pct'], '.0f'))} | {_fmt(dis_pct, 0)} |",
         f"| robot-robot collisions per trial (mean) | — | {_fmt(_mean(team.get('collisions', [])), 2)} |",
         "",
-        f"![team histogram]({figs[1].name})",
+        f"![team histogram]({fig.name})",
         "",
+    ]
+
+
+def sort_time_section(metrics: dict[str, Any], fig: Path) -> list[str]:
+    """Figures 4.4 / 4.8: the expert alone, and the team beside it where the team ran."""
+    exp = metrics.get("expert", {})
+    team = metrics.get("team")
+    n = int(metrics.get("n_debris", THESIS_DEBRIS))
+    exp_sorted = exp.get("sorted_correct", [])
+    # the time to sort all means something only where the expert alone sorted all (an expert that
+    # discards a colour or stops early does not: those trials are judged by its reward, below)
+    exp_times = [t for t, c in zip(exp.get("sim_time_s", []), exp_sorted, strict=False) if c >= n]
+    lines = [
         "## Figures 4.4 / 4.8: sim time vs debris sorted",
         "",
         "| measure | thesis | ours |",
         "|---|---|---|",
-        f"| expert alone, sim time to sort all (s, mean ± sd over trials it sorted all) | — | {_fmt(exp_t, 1)} ± "
-        f"{_fmt(_stat(exp_times, np.std), 1)} |",
-        f"| team, sim time to sort all (s, mean ± sd over runs both sorted all) | 'statistically less' | "
-        f"{_fmt(team_t, 1)} ± "
-        f"{_fmt(_stat([t for t, _ in complete], np.std), 1)} |",
-        f"| team / expert sim time (mean; worst trial) | < 1 | "
-        f"{_fmt(team_t / exp_t if exp_t and exp_t == exp_t else float('nan'), 2)}; {_fmt(worst_ratio, 2)} |",
-        f"| expert sorted correctly (mean of {n}) | {n} | {_fmt(_mean(exp.get('sorted_correct', [])), 2)} |",
-        f"| RTF, expert phase | {THESIS['rtf_expert']} | {_fmt(_mean(exp.get('rtf', [])), 1)} |",
-        f"| RTF, team phase | {THESIS['rtf_team']} | {_fmt(_mean(team.get('rtf', [])), 1)} |",
-        "",
-        f"![sim time vs sorted]({figs[0].name})",
-        "",
+        f"| expert alone, sim time to sort all (s, {_over(len(exp_times))} it sorted all) | — | {_pm(exp_times)} |",
+    ]
+    if team:
+        team_sorted = team.get("sorted_correct", [])
+        complete = [
+            (t, e)
+            for t, e, c, ce in zip(
+                team.get("sim_time_s", []), exp.get("sim_time_s", []), team_sorted, exp_sorted, strict=False
+            )
+            if c >= n and ce >= n
+        ]
+        exp_t, team_t = _mean(exp_times), _mean([t for t, _ in complete])
+        worst = max((t / e for t, e in complete if e), default=float("nan"))
+        lines += [
+            f"| team, sim time to sort all (s, {_over(len(complete))} both sorted all) | 'statistically less' | "
+            f"{_pm([t for t, _ in complete])} |",
+            f"| team / expert sim time (mean; worst trial) | < 1 | "
+            f"{_fmt(team_t / exp_t if exp_t and exp_t == exp_t else float('nan'), 2)}; {_fmt(worst, 2)} |",
+        ]
+    lines += [
+        f"| expert sorted correctly (mean of {n}) | {_thesis(n, str(n))} | {_fmt(_mean(exp_sorted), 2)} |",
+        f"| RTF (real-time factor: sim s per wall s), expert phase | {THESIS['rtf_expert']} | "
+        f"{_fmt(_mean(exp.get('rtf', [])), 1)} |",
+    ]
+    if team:
+        lines.append(
+            f"| RTF, team phase | {THESIS['rtf_team']} | {_fmt(_mean(team.get('rtf', [])), 1)} |",
+        )
+    return [*lines, "", f"![sim time vs sorted]({fig.name})", ""]
+
+
+def render(metrics: dict[str, Any], out: Path) -> Path:
+    """Write report.md and the figures of the phases that ran into ``out``; returns the report's path.
+    A figure or section of a phase that did not run is not written (an old figure of that name is removed,
+    so the directory holds only what this report shows)."""
+    out.mkdir(parents=True, exist_ok=True)
+    ran_team = bool(metrics.get("team"))
+    ran_sampling = bool(metrics.get("bayes_adaptive", {}).get("episodes"))
+    sort_fig = figure_sort_times(metrics, out)
+    team_fig = figure_team_histogram(metrics, out) if ran_team else None
+    linf_fig = figure_linf(metrics, out) if ran_sampling else None
+    for name, fig in (("fig_team_histogram.png", team_fig), ("fig_linf.png", linf_fig)):
+        if fig is None:
+            (out / name).unlink(missing_ok=True)
+    lines = [
+        *header_section(metrics),
+        *irl_section(metrics),
+        *bayes_section(metrics, linf_fig),
+        *team_section(metrics, team_fig),
+        *sort_time_section(metrics, sort_fig),
         *expert_terms_section(metrics),
     ]
     path = out / "report.md"
-    path.write_text("\n".join(lines))
+    write_atomic(path, "\n".join(lines))
     return path
 
 
