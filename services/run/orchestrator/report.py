@@ -359,8 +359,8 @@ def irl_section(metrics: dict[str, Any]) -> list[str]:
         "",
         "Divergence counts a state when the learned greedy action is not among the expert's optimal actions "
         "(ties within tolerance), over all the MDP's states; the strict figure compares plain argmaxes. "
-        "ILE is the inverse learning error: how much worse, by the expert's reward, the policy of the learned "
-        "reward does than the expert's own (docs/glossary.md).",
+        "ILE is the inverse learning error: how much worse the policy of the learned "
+        "reward does than the expert's own, valued by the true reward (docs/glossary.md).",
         "",
         *weights_section(metrics),
     ]
