@@ -35,6 +35,7 @@ import argparse
 import json
 import os
 import re
+import socket
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
@@ -44,7 +45,7 @@ from typing import Annotated, Any, Literal, TypeVar
 import msgspec
 from msgspec import Meta
 
-from .errors import UsageError, field_error
+from .errors import Failure, UsageError, field_error
 from .keys import DEFAULT_NS, check_namespace
 
 MODES = ("peer", "client", "router")
@@ -414,3 +415,34 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         namespace=getattr(args, "namespace", None),
         cfg=getattr(args, "cfg", None),
     )
+
+
+class NoHub(Failure):
+    """A one-shot tool's session would reach nobody: no hub listens where the deploy connects (exit 1)."""
+
+
+HUB_HELP = (
+    "start one in another terminal ('apprentice router'), or run this beside 'apprentice run' or "
+    "'apprentice launch', whose launcher listens there"
+)
+
+
+def require_hub(settings: Settings, timeout: float = 1.0) -> None:
+    """Raise :class:`NoHub` when the session's ``connect`` endpoints are all TCP and none accepts a
+    connection: on the embedded default a one-shot tool (replay, topic, node, replay-ctl) then meets
+    nobody, and zenoh itself says nothing (a peer that cannot connect keeps trying in silence).
+    A session that listens on a fixed endpoint of its own, or connects over another protocol, is left
+    to zenoh."""
+    if settings.mode == "router" or not settings.connect:
+        return
+    tcp = [e for e in settings.connect if e.startswith("tcp/")]
+    if len(tcp) != len(settings.connect) or set(tcp) & set(settings.listen):  # other protocols; it is the hub
+        return
+    for endpoint in tcp:
+        host, _, port = endpoint.removeprefix("tcp/").split("#", 1)[0].rpartition(":")
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+                return
+        except (OSError, ValueError):
+            continue
+    raise NoHub(f"no zenoh hub at {', '.join(tcp)} (nothing listens there): {HUB_HELP}")

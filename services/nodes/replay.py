@@ -68,9 +68,9 @@ from tqdm import tqdm
 from protocols.keys import Keys, check_namespace
 from protocols.messages import Clock, ReplayControl, ReplayStatus
 from protocols.node import Node
-from protocols.service import EXIT_OK, UsageError, setup_logging
+from protocols.service import EXIT_FAILED, EXIT_OK, UsageError, setup_logging
 from protocols.session import add_arguments as add_session_arguments
-from protocols.session import settings_from_args
+from protocols.session import require_hub, settings_from_args
 from services.nodes.recorder.filters import KeyFilter
 from services.nodes.recorder.reader import FileInfo, iter_merged, recording_files, scan
 
@@ -255,6 +255,7 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    require_hub(settings)  # NoHub: one line naming the endpoint and how to start a hub, exit 1
     node = Node("replay", settings, logger=log)
     try:
         return _replay(args, node, plan, total, stop)
@@ -326,7 +327,19 @@ class Steering:
             self.cond.notify_all()
             if req.op in ("step", "seek"):  # answer once the messages are out / the seek is taken
                 self._settle(self.generation)
+            elif req.op in ("pause", "resume"):  # answer with the state after the request, not before it
+                self._settle_state(self.generation, "paused" if req.op == "pause" else "playing")
         return self.status()
+
+    def _settle_state(self, gen: int, want: str, timeout: float = 5.0) -> None:
+        """Wait (holding the condition) until the playing loop has taken the pause or resume (it sets
+        ``state`` at its next message), the replay has ended or is not playing yet, or another request."""
+        deadline = time.monotonic() + timeout
+        while self.state != want and self.state in ("playing", "paused") and self.generation == gen:
+            left = deadline - time.monotonic()
+            if left <= 0 or self.finished:
+                return
+            self.cond.wait(left)
 
     def _pause(self, _req: ReplayControl) -> None:
         self.paused = True
@@ -379,11 +392,22 @@ class Player:
         self.tick = 0
         self.grid: int | None = None
         self.bar: Any = None
+        self.heard: set[str] = set()
+        """Keys whose publisher matched a subscriber at some look (twice a second while playing)."""
+        self._looked = 0.0
+
+    def look(self) -> None:
+        """Which keys someone hears now (zenoh's matching status); at most twice a second."""
+        now = time.monotonic()
+        if now - self._looked < 0.5:
+            return
+        self._looked = now
+        self.heard.update(k for k, p in self.by_topic.items() if k not in self.heard and _matching(p))
 
     def wait_for_subscribers(self) -> None:
         deadline = time.monotonic() + self.args.wait
         while time.monotonic() < deadline and not self.stop.is_set():
-            if all(p.matching_status for p in self.by_topic.values()) and (
+            if all(_matching(p) for p in self.by_topic.values()) and (
                 self.clock_pub is None or self.clock_pub.matching
             ):
                 break
@@ -464,6 +488,7 @@ class Player:
             self.tick += 1
             return
         self.by_topic[key].put(payload)
+        self.look()
         self.bar.update(1)
         with self.steer.cond:
             self.steer.sent += 1
@@ -471,6 +496,13 @@ class Player:
             if stepping and self.steer.steps > 0:
                 self.steer.steps -= 1
             self.steer.cond.notify_all()
+
+
+def _matching(pub: Any) -> bool:
+    """Whether a subscriber matches the publisher now. zenoh's ``matching_status`` is a MatchingStatus,
+    always truthy (its stub says bool): the answer is its ``matching``."""
+    status = pub.matching_status
+    return bool(getattr(status, "matching", status))
 
 
 def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: threading.Event) -> int:
@@ -497,8 +529,19 @@ def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: 
             steer.state, steer.finished = "ended", True
             steer.cond.notify_all()
     stop.wait(0.2)  # let the last batch leave before the session closes
+    player._looked = 0.0
+    player.look()
     wall = time.monotonic() - began
     passes = steer.passes
+    if steer.sent and not player.heard:  # not a success: the messages went nowhere
+        print(
+            f"apprentice replay: failed: sent {steer.sent} messages on {len(player.by_topic)} keys in {wall:.2f} s, "
+            "but no subscriber matched any of them: nothing heard them (start the listener first, or give "
+            "--wait S to wait for one)",
+            file=sys.stderr,
+            flush=True,
+        )
+        return EXIT_FAILED
     print(
         f"replayed {steer.sent} messages on {len(player.by_topic)} keys in {wall:.2f} s"
         + (f" ({passes} passes)" if passes > 1 else "")

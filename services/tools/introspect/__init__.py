@@ -23,13 +23,14 @@ import zenoh
 
 from protocols.node import Node
 from protocols.service import UsageError
-from protocols.session import Settings, settings_from_args
+from protocols.session import Settings, require_hub, settings_from_args
 
 
 def open_node(name: str, args: argparse.Namespace, settings: Settings | None = None) -> Node:
     """A session for the tool (``--config`` and the other session options); bad config: UsageError."""
     if settings is None:
         settings = settings_from_args(args)  # ConfigError: one line, exit 2
+    require_hub(settings)  # NoHub: one line naming the endpoint and how to start a hub, exit 1
     try:
         return Node(name, settings)
     except Exception as e:  # zenoh refuses the configuration (an endpoint it cannot parse, ...)
