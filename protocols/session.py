@@ -427,22 +427,29 @@ HUB_HELP = (
 )
 
 
-def require_hub(settings: Settings, timeout: float = 1.0) -> None:
-    """Raise :class:`NoHub` when the session's ``connect`` endpoints are all TCP and none accepts a
-    connection: on the embedded default a one-shot tool (replay, topic, node, replay-ctl) then meets
-    nobody, and zenoh itself says nothing (a peer that cannot connect keeps trying in silence).
-    A session that listens on a fixed endpoint of its own, or connects over another protocol, is left
-    to zenoh."""
+def missing_hub(settings: Settings, timeout: float = 1.0) -> str | None:
+    """Why the session would meet nobody, or None: its ``connect`` endpoints are all TCP and none accepts
+    a connection now. zenoh itself says nothing then (a peer that cannot connect keeps retrying in
+    silence). A session that listens on one of them itself (it is the hub), or connects over another
+    protocol, is left to zenoh."""
     if settings.mode == "router" or not settings.connect:
-        return
+        return None
     tcp = [e for e in settings.connect if e.startswith("tcp/")]
-    if len(tcp) != len(settings.connect) or set(tcp) & set(settings.listen):  # other protocols; it is the hub
-        return
+    if len(tcp) != len(settings.connect) or set(tcp) & set(settings.listen):
+        return None
     for endpoint in tcp:
         host, _, port = endpoint.removeprefix("tcp/").split("#", 1)[0].rpartition(":")
         try:
             with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
-                return
+                return None
         except (OSError, ValueError):
             continue
-    raise NoHub(f"no zenoh hub at {', '.join(tcp)} (nothing listens there): {HUB_HELP}")
+    return f"no zenoh hub at {', '.join(tcp)} (nothing listens there): {HUB_HELP}"
+
+
+def require_hub(settings: Settings, timeout: float = 1.0) -> None:
+    """:class:`NoHub` (exit 1, one line) when :func:`missing_hub` says why: for a tool that asks once
+    (replay, node list, replay-ctl) and has no use for a session that meets nobody."""
+    why = missing_hub(settings, timeout)
+    if why is not None:
+        raise NoHub(why)

@@ -26,19 +26,30 @@ def _cli(env: dict[str, str], *args: str, timeout: float = 60) -> subprocess.Com
     return subprocess.run(argv, env={**os.environ, **env}, capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.parametrize(
-    "argv",
-    [["topic", "echo", "sim/clock", "--duration", "5"], ["topic", "list"], ["node", "list"], ["replay-ctl", "status"]],
+WHY = (
+    "no zenoh hub at {endpoint} (nothing listens there): start one in another terminal ('apprentice router'), "
+    "or run this beside 'apprentice run' or 'apprentice launch', whose launcher listens there"
 )
-def test_a_tool_with_no_hub_says_so_in_one_line(argv: list[str], namespace: str) -> None:
+
+
+@pytest.mark.parametrize("argv", [["node", "list"], ["replay-ctl", "status"]])
+def test_a_tool_that_asks_with_no_hub_fails_in_one_line(argv: list[str], namespace: str) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
     r = _cli({"APPRENTICE_CONNECT": endpoint, "APPRENTICE_NS": namespace}, *argv)
     assert r.returncode == 1, (r.stdout, r.stderr)
     assert "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines() == [f"apprentice {argv[0]}: failed: " + WHY.format(endpoint=endpoint)]
+
+
+def test_a_listening_tool_with_no_hub_says_so_and_keeps_listening(namespace: str) -> None:
+    """topic echo may be started before the hub (zenoh retries the connection): it says so, then listens."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {"APPRENTICE_CONNECT": endpoint, "APPRENTICE_NS": namespace}
+    r = _cli(env, "topic", "echo", "sim/clock", "--duration", "2")
+    assert r.returncode == 0 and not r.stdout, (r.stdout, r.stderr)
     assert r.stderr.strip().splitlines() == [
-        f"apprentice {argv[0]}: failed: no zenoh hub at {endpoint} (nothing listens there): start one in another "
-        "terminal ('apprentice router'), or run this beside 'apprentice run' or 'apprentice launch', whose "
-        "launcher listens there"
+        "apprentice topic: waiting: " + WHY.format(endpoint=endpoint),
+        f"apprentice topic echo: 0 message(s) on {namespace}/sim/clock",
     ]
 
 

@@ -29,6 +29,7 @@ def describe(path: Path, e: OSError) -> str:
 def _atomic(path: Path) -> Iterator[Path]:
     """A temp path beside ``path``; renamed over it when the block ends, removed when it fails."""
     fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.fchmod(fd, 0o644)  # as open() would make it (mkstemp's own 0600 is for secrets, not outputs)
     os.close(fd)
     tmp = Path(name)
     try:

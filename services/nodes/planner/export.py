@@ -336,11 +336,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--uniform-start", action="store_true", help="uniform p0 instead of the expert's start state")
     p.add_argument(
         "--expert-weights",
-        default=task.format_weights(task.TRUE_WEIGHTS),
+        default=None,
         metavar="RR,GG,RG,GR,AP",
         help="the expert's reward weights over " + ",".join(task.FEATURES) + ": the synthetic episodes are "
-        "its, the file's true_weights (default DESIGN.md's %(default)s; write --expert-weights=W when the first "
-        "is negative)",
+        "its, and the output's true_weights. Default: with --synthetic DESIGN.md's "
+        + task.format_weights(task.TRUE_WEIGHTS)
+        + "; with --trajectories the file's own true_weights, else none (the output then has no true_weights, "
+        "and 'apprentice irl --from' prints its weights unscored). Write --expert-weights=W when the first "
+        "is negative",
     )
 
 
@@ -356,27 +359,66 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {out}: is a directory")
     if not out.parent.exists():
         raise UsageError(f"--out {out}: directory {out.parent} does not exist")
-    try:
-        weights = task.parse_weights(args.expert_weights, what="--expert-weights")
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    params = dataclasses.replace(task.DEFAULT_PARAMS, true_weights=weights)
-    m = mdp_mod.debris_mdp(params, start="uniform" if args.uniform_start else "robot")
+    given_weights: tuple[float, ...] | None = None
+    if args.expert_weights is not None:
+        try:
+            given_weights = task.parse_weights(args.expert_weights, what="--expert-weights")
+        except ValueError as e:
+            raise UsageError(str(e)) from None
     if args.trajectories is not None:
-        d = read_demonstrations(args.trajectories, m)
-        trajs, given = d.trajectories, d.ends
+        refuse_recording(args.trajectories)
+        # the MDP does not depend on the weights: built with any, checked, then stamped with what is known
+        d = read_demonstrations(args.trajectories, mdp_mod.debris_mdp(start="robot"))  # validates states and actions
+        weights, truth_from = (given_weights, "--expert-weights") if given_weights else (d.true_weights, "the file")
         source = str(args.trajectories)
+    else:
+        weights, truth_from = given_weights or task.TRUE_WEIGHTS, "--expert-weights" if given_weights else "default"
+        d = None
+        source = ""
+    params = dataclasses.replace(task.DEFAULT_PARAMS, true_weights=weights or task.TRUE_WEIGHTS)
+    m = mdp_mod.debris_mdp(params, start="uniform" if args.uniform_start else "robot")
+    if d is not None:
+        trajs, given = d.trajectories, d.ends
     else:
         n = 1 if args.synthetic is None else args.synthetic
         trajs, given = synthetic_demonstrations(m, n, args.seed, params)
         source = f"{n} synthetic (seed {args.seed})"
     trajs, ends = cut_all(m, trajs, args.max_debris, given)
-    write(out, problem_arrays(m, trajs, params, ends=ends))
+    arrays = problem_arrays(m, trajs, params, ends=ends)
+    if weights is None:  # the file knew no truth and none was given: write none rather than a default's
+        del arrays["true_weights"]
+        unknown = {**dataclasses.asdict(params), "true_weights": None}
+        arrays["params_json"] = np.array(json.dumps(unknown, sort_keys=True))
+    write(out, arrays)
     steps = sum(len(t) for t in trajs)
     counts = ", ".join(f"{ends.count(e)} {e}" for e in task.TRAJECTORY_ENDS if e in ends)
+    truth = (
+        f"expert weights {task.format_weights(weights)} (from {truth_from})"
+        if weights is not None
+        else f"no true weights: {source} carries none and --expert-weights was not given, so the output has no "
+        "true_weights ('apprentice irl --from' prints the learned weights unscored)"
+    )
     print(
         f"wrote {out}: {m.n_states} states, {m.n_actions} actions, {m.n_features} features, "
-        f"{len(trajs)} trajectories ({steps} steps; ended: {counts}) from {source}, "
-        f"expert weights {task.format_weights(weights)}"
+        f"{len(trajs)} trajectories ({steps} steps; ended: {counts}) from {source}, {truth}"
     )
     return EXIT_OK
+
+
+MCAP_MAGIC = b"\x89MCAP"
+
+
+def refuse_recording(path: Path) -> None:
+    """A recording where trajectories are expected is refused by name, with the command that turns it
+    into trajectories (numpy's own answer would be 'pickled data')."""
+    try:
+        with path.open("rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError:
+        return  # read_demonstrations names what is wrong with the path
+    if head == MCAP_MAGIC:
+        raise UsageError(
+            f"--trajectories {path}: an MCAP recording, not an .npz of trajectories; make them with "
+            f"'apprentice irl --from {path} --save-trajectories T.npz' (the file then carries the recording's "
+            "expert weights and how each trajectory ended), then give T.npz"
+        )

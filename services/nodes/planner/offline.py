@@ -36,7 +36,7 @@ from services.nodes.recorder.reader import metadata
 
 from . import export
 from .irl import TrajectoryError
-from .mdp import MDP, debris_mdp, pack_trajectories
+from .mdp import MDP, debris_mdp, is_prefix, pack_trajectories
 from .pipeline import RewardReport, learn_reward
 from .recording import trajectories_from_recording
 
@@ -219,6 +219,26 @@ def _print_text(
         print(f"  episode {ep}: divergence {d['policy_divergence_pct']} %, ILE {d['ile']}")
 
 
+def save_trajectories(path: Path, src: Source, truth: Sequence[float] | None) -> None:
+    """The trajectories with what is known of them: how each ended (``traj_end``, which gives
+    ``traj_truncated``) and the expert's weights when known (``true_weights``), so that ``export-mdp
+    --trajectories`` and ``irl --from`` score against the right expert, not a default one."""
+    trajs = [src.episodes[ep] for ep in sorted(src.episodes)]
+    ends = [src.ends[ep] for ep in sorted(src.episodes)]
+    arrays: dict[str, Any] = {
+        **pack_trajectories(trajs),
+        "traj_end": np.array(ends, dtype=str),
+        "traj_truncated": np.array([is_prefix(e) for e in ends], dtype=bool),
+    }
+    if truth is not None:
+        arrays["true_weights"] = np.asarray(truth, dtype=np.float64)
+    try:
+        with path.open("wb") as f:
+            np.savez_compressed(f, **arrays)
+    except OSError as e:
+        raise UsageError(f"--save-trajectories {path}: cannot write ({e.strerror or e})") from None
+
+
 def run(args: argparse.Namespace) -> int:
     if args.max_debris < 0:
         raise UsageError("--max-debris must be >= 0")
@@ -227,8 +247,7 @@ def run(args: argparse.Namespace) -> int:
     truth, truth_from = _truth(given, src)
     rep, per = _learn(args, src, truth)
     if args.save_trajectories is not None:
-        trajs = list(src.episodes.values())
-        np.savez_compressed(args.save_trajectories, **pack_trajectories(trajs))  # type: ignore[arg-type]
+        save_trajectories(args.save_trajectories, src, truth)
     out = {
         "recording": str(args.recording),
         "source": src.kind,

@@ -16,6 +16,7 @@ import argparse
 import base64
 import math
 import signal
+import sys
 import threading
 from typing import Any
 
@@ -23,14 +24,24 @@ import zenoh
 
 from protocols.node import Node
 from protocols.service import UsageError
-from protocols.session import Settings, require_hub, settings_from_args
+from protocols.session import Settings, missing_hub, require_hub, settings_from_args
 
 
-def open_node(name: str, args: argparse.Namespace, settings: Settings | None = None) -> Node:
-    """A session for the tool (``--config`` and the other session options); bad config: UsageError."""
+def open_node(
+    name: str, args: argparse.Namespace, settings: Settings | None = None, *, listens: bool = False
+) -> Node:
+    """A session for the tool (``--config`` and the other session options); bad config: UsageError.
+    With no hub where the deploy connects, a tool that asks (node list, replay-ctl) fails in one line
+    naming the endpoint and how to start a hub (exit 1); one that ``listens`` (topic) says the same
+    line on stderr and goes on listening, since zenoh keeps retrying and a hub may come."""
     if settings is None:
         settings = settings_from_args(args)  # ConfigError: one line, exit 2
-    require_hub(settings)  # NoHub: one line naming the endpoint and how to start a hub, exit 1
+    if listens:
+        why = missing_hub(settings)
+        if why is not None:
+            print(f"apprentice {name}: waiting: {why}", file=sys.stderr, flush=True)
+    else:
+        require_hub(settings)
     try:
         return Node(name, settings)
     except Exception as e:  # zenoh refuses the configuration (an endpoint it cannot parse, ...)

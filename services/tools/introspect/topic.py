@@ -182,7 +182,7 @@ def survey(node: Node, duration: float) -> list[dict[str, Any]]:
 
 
 def run_list(args: argparse.Namespace) -> int:
-    node = open_node("topic", args)
+    node = open_node("topic", args, listens=True)
     try:
         entries = survey(node, args.duration)
     finally:
@@ -212,7 +212,7 @@ def _schema(e: dict[str, Any]) -> str:
 def run_echo(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     key = resolve_key(settings.namespace, args.key)  # a bad KEY is refused before a session opens
-    node = open_node("topic", args, settings)
+    node = open_node("topic", args, settings, listens=True)
     try:
         return _echo(node, key, args)
     finally:
@@ -284,7 +284,7 @@ def rate_report(times: deque[float]) -> dict[str, float] | None:
 def run_hz(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     key = resolve_key(settings.namespace, args.key)  # a bad KEY is refused before a session opens
-    node = open_node("topic", args, settings)
+    node = open_node("topic", args, settings, listens=True)
     try:
         return _hz(node, key, args)
     finally:
