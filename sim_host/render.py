@@ -115,7 +115,12 @@ def render(out: Path, *, seed: int = 0, at_stations: bool = True) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sim_host.render", description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path("docs/world_top.png"))
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=Path("runs/world_top.png"),
+        help="PNG to write (default runs/world_top.png, untracked; the README's figure is --out docs/world_top.png)",
+    )
     ap.add_argument("--seed", type=int, default=0, help="debris placement (default 0)")
     ap.add_argument("--at-start", action="store_true", help="both robots at their start cells")
     args = ap.parse_args(argv)

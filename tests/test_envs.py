@@ -297,7 +297,7 @@ def test_env_check_no_sim(capsys: pytest.CaptureFixture[str]) -> None:
     rc = cli.main(["env", "check", "--json", "--seconds", "0.2", "--no-sim"])
     fig = json.loads(capsys.readouterr().out)
     assert rc == 0 and fig["ok"] is True
-    assert fig["sim_env_check"] is False and "--no-sim" in fig["sim_env_note"]
+    assert fig["sim_env_check"] is None and "--no-sim" in fig["sim_env_note"]  # skipped, not failed
     assert cli.main(["env", "check", "--sim-steps", "0"]) == 2
     assert "--sim-steps" in capsys.readouterr().err
 

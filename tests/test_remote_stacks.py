@@ -108,7 +108,7 @@ def test_remote_stacks_through_the_secure_router(tmp_path: Path) -> None:
     assert certs.main(["--out", str(tmp_path / "certs")]) == 0
     creds = ["--credentials", str(tmp_path / "credentials"), "--certs", str(tmp_path / "certs")]
     assert acl_cli.main([*creds, "--namespace", ns, "--connect", endpoint]) == 0
-    for name, default in (("router.toml", "tls/0.0.0.0:7447"), ("run.toml", "tls/127.0.0.1:7447")):
+    for name, default in (("router.toml", "tls/127.0.0.1:7447"), ("run.toml", "tls/127.0.0.1:7447")):
         text = (ROOT / "deploy" / "secure" / name).read_text()
         (tmp_path / name).write_text(text.replace('namespace = "apprentice"', f'namespace = "{ns}"').replace(
             default, endpoint))  # fmt: skip

@@ -78,7 +78,7 @@ def deploy(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deploy]:
     assert certs.main(["--out", str(d / "certs")]) == 0
     creds = ["--credentials", str(d / "credentials"), "--certs", str(d / "certs"), "--namespace", ns]
     assert acl_cli.main([*creds, "--connect", endpoint]) == 0
-    (d / "router.toml").write_text(_shipped("router.toml", ns, endpoint, "tls/0.0.0.0:7447"))
+    (d / "router.toml").write_text(_shipped("router.toml", ns, endpoint, "tls/127.0.0.1:7447"))
     (d / "run.toml").write_text(_shipped("run.toml", ns, endpoint, "tls/127.0.0.1:7447"))
     log = d / "router.log"
     with open(log, "wb") as out:

@@ -48,7 +48,7 @@ def write_secure_deploy(d: Path, ns: str, endpoint: str) -> Path:
     for namespace ``ns`` and the router at ``endpoint`` (tls/HOST:PORT); returns run.toml."""
     make_certs(d / "certs", list(roles(ROBOTS)), [endpoint.split("/", 1)[1].rsplit(":", 1)[0]])
     write_credentials(d / "credentials", ns, [endpoint], ROBOTS, certs=d / "certs")
-    for name, default in (("router.toml", "tls/0.0.0.0:7447"), ("run.toml", "tls/127.0.0.1:7447")):
+    for name, default in (("router.toml", "tls/127.0.0.1:7447"), ("run.toml", "tls/127.0.0.1:7447")):
         text = (SECURE / name).read_text().replace('namespace = "apprentice"', f'namespace = "{ns}"')
         (d / name).write_text(text.replace(default, endpoint))
     return d / "run.toml"

@@ -13,7 +13,8 @@
   (render checks skipped: each would launch another stack); then, with the expert,
   ``sim_env_steps_per_s`` and ``sim_env_rtf`` (simulated s per wall s while stepping) over
   ``--sim-steps`` uniformly random actions, reset at every episode's end, and ``sim_env_start_s``
-  (launch until ready) and ``sim_env_check_s``. ``--no-sim`` skips it (``sim_env_check`` false,
+  (launch until ready) and ``sim_env_check_s``. ``--no-sim`` skips it (``sim_env_check`` null,
+  printed 'skipped',
   ``sim_env_note`` says so; ``ok`` then does not depend on it).
 
 A check passes when it raises nothing and warns nothing (the checkers report most departures from
@@ -184,7 +185,7 @@ def check(seconds: float = 1.0, *, sim: bool = True, sim_steps: int = 30) -> dic
     warned = {"gymnasium_check_env": gym_warn} if gym_warn else {}
     warned.update({f"parallel_api_test[expert={m}]": r[2] for m, r in par.items() if r[2]})
     par_ok = all(r[0] for r in par.values())
-    sim_figures: dict[str, Any] = {"sim_env_check": False, "sim_env_note": SIM_ENV_NOTE}
+    sim_figures: dict[str, Any] = {"sim_env_check": None, "sim_env_note": SIM_ENV_NOTE}  # null: not run
     if sim:
         got: dict[str, float] = {}
         sim_figures = {"sim_env_note": "check_env against the launched stack, with the expert and alone, 2 debris"}
@@ -228,7 +229,8 @@ def run(args: argparse.Namespace) -> int:
     missing = [m for m in ("gymnasium", "pettingzoo") if importlib.util.find_spec(m) is None]
     if missing:
         print(
-            f"apprentice env check: failed: {', '.join(missing)} not installed (pip install 'apprentice[env]')",
+            f"apprentice env check: failed: {', '.join(missing)} not installed "
+            "(make installs them; in the checkout: pip install -e '.[env]')",
             file=sys.stderr,
         )
         return EXIT_FAILED
@@ -248,7 +250,7 @@ def run(args: argparse.Namespace) -> int:
         shown = {k: v for k, v in figures.items() if k not in ("errors", "warnings")}
         width = max(len(k) for k in shown)
         for k, v in shown.items():
-            print(f"  {k:<{width}}  {v}")
+            print(f"  {k:<{width}}  {'skipped' if v is None else v}")  # a check not run is not a failed one
         for name, msg in figures["errors"].items():
             print(f"  error   {name}: {msg}")
         for name, msgs in figures["warnings"].items():
