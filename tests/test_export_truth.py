@@ -83,3 +83,22 @@ def test_a_recording_given_as_trajectories_is_refused_by_name(tmp_path: Path) ->
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and f"--trajectories {rec}: an MCAP recording, not an .npz of trajectories" in lines[0]
     assert f"apprentice irl --from {rec} --save-trajectories T.npz" in lines[0]
+
+
+def test_export_foxglove_says_when_its_input_is_truncated(tmp_path: Path) -> None:
+    from test_replay_info import synthetic
+
+    whole = tmp_path / "whole.mcap"
+    synthetic(whole, "ns")
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(whole.read_bytes()[: whole.stat().st_size * 2 // 3])
+    r = _cli("export", "foxglove", str(cut), "-o", str(tmp_path / "fg.mcap"), "--no-logs", "--json")
+    assert r.returncode == 0, r.stderr
+    import json
+
+    res = json.loads(r.stdout)
+    assert [t["file"] for t in res["truncated"]] == [str(cut)] and res["truncated"][0]["messages"] <= 40
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"apprentice export: note: {cut} is truncated (")
+    r = _cli("export", "foxglove", str(whole), "-o", str(tmp_path / "fg2.mcap"), "--no-logs", "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["truncated"] == [] and "truncated" not in r.stderr

@@ -141,10 +141,13 @@ def recording_files(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
     return list(out.values())
 
 
-def iter_merged(paths: Sequence[str | os.PathLike[str]]) -> Iterator[tuple[int, Message]]:
+def iter_merged(
+    paths: Sequence[str | os.PathLike[str]], infos: list[FileInfo] | None = None
+) -> Iterator[tuple[int, Message]]:
     """(file index, message) of several recordings in receive-time order: a split set's parts
-    one after the other, recordings made side by side interleaved (ties: the earlier file first)."""
-    streams = [((i, m) for m in iter_messages(p)) for i, p in enumerate(paths)]
+    one after the other, recordings made side by side interleaved (ties: the earlier file first).
+    ``infos``, if a list, gets each file's :class:`FileInfo` as it is opened (truncation at the end)."""
+    streams = [((i, m) for m in iter_messages(p, infos)) for i, p in enumerate(paths)]
     yield from heapq.merge(*streams, key=lambda e: e[1].log_time)  # stable: ties keep file order
 
 

@@ -108,13 +108,15 @@ class _Pick:
             self.scene = scene
 
 
-def _stream(bridge: Bridge, files: list[Path], logs: Path | None, pick: _Pick) -> None:
-    """Every message of ``files`` in receive order through ``bridge``, the log lines between."""
+def _stream(bridge: Bridge, files: list[Path], logs: Path | None, pick: _Pick) -> list[FileInfo]:
+    """Every message of ``files`` in receive order through ``bridge``, the log lines between; returns
+    what each file turned out to be (truncated or finished, once read to its end)."""
     from .logs import LogLine, read_logs
 
     pending: list[LogLine] = []
+    infos: list[FileInfo] = []
     i = 0
-    for _, msg in iter_merged(files):
+    for _, msg in iter_merged(files, infos):
         if pick.start_ns < 0:
             pick.start_ns = msg.log_time
             pending = read_logs(logs, msg.log_time) if logs is not None else []
@@ -124,6 +126,7 @@ def _stream(bridge: Bridge, files: list[Path], logs: Path | None, pick: _Pick) -
         bridge.payload(msg.key, msg.data, msg.log_time)
     for ln in pending[i:]:
         bridge.log_line(ln.stamp_ns, ln.level, ln.name, ln.text)
+    return infos
 
 
 def export(
@@ -144,7 +147,7 @@ def export(
     try:
         with foxglove.open_mcap(out, allow_overwrite=True, context=ctx) as writer:
             bridge = Bridge(ctx, on_scene=pick if png is not None else None)
-            _stream(bridge, files, logs, pick)
+            infos = _stream(bridge, files, logs, pick)
             for name, meta in records:  # the run's own metadata, as the recorder wrote it
                 writer.write_metadata(name, meta)
             writer.write_metadata("apprentice.export", {"inputs": json.dumps([str(f) for f in files])})
@@ -167,6 +170,9 @@ def export(
         "log_lines": c.logs,
         "inferences": c.inferences,
         "refused": c.refused,
+        "truncated": [
+            {"file": fi.path, "truncation": fi.truncation, "messages": fi.message_count} for fi in infos if fi.truncated
+        ],
         "logs": str(logs) if logs is not None else None,
         "png": str(png) if png is not None else None,
     }
@@ -191,6 +197,12 @@ def run(args: argparse.Namespace) -> int:
         path = Path(args.layout)
         path.write_text(layout().to_json() + "\n")
         res["layout"] = str(path)
+    for t in res["truncated"]:  # said on stderr whatever the format: the output is short of what was recorded
+        print(
+            f"apprentice export: note: {t['file']} is truncated ({t['truncation'] or 'no footer'}): exported the "
+            f"{t['messages']} messages it holds, up to its last complete record",
+            file=sys.stderr,
+        )
     if args.json:
         print(json.dumps(res))
     else:
