@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import ROOT
+from conftest import ROOT, free_port
 
 from protocols.task import MAX_DEBRIS, SEED_MAX
 from services import cli
@@ -144,3 +144,21 @@ def test_gymnasium_finds_the_ids_with_nothing_imported_first(tmp_path: Path) -> 
         text=True,
         timeout=120,
     ).stdout
+
+
+def test_a_failed_launch_names_the_service_its_log_and_its_reason(tmp_path: Path) -> None:
+    """A run's first failure names the path it concerns: the service's log and the line it ended with."""
+    manifest = tmp_path / "m.toml"
+    manifest.write_text(
+        "[services.crasher]\n"
+        'command = ["python3", "-c", "import sys; print(\'crasher: error: --thing must be in 0..12\', '
+        'file=sys.stderr); sys.exit(2)"]\n'
+        'readiness = "none"\n'
+    )
+    log_dir = tmp_path / "logs"
+    r = _cli("launch", str(manifest), "--log-dir", str(log_dir), "--hub", f"tcp/127.0.0.1:{free_port()}", "-q")
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert (
+        f"required service crasher failed: exit code 2 (see {log_dir / 'crasher.log'}: "
+        "crasher: error: --thing must be in 0..12)" in r.stderr.strip().splitlines()[-1]
+    )

@@ -818,10 +818,23 @@ class Launcher:
             self._say(logging.ERROR, f"{svc.spec.name}: failed: {why}; it is required, stopping the launch")
             if not self._failure:
                 self._failed_service = svc.spec.name
-                self._failure = f"required service {svc.spec.name} failed: {why}"
+                self._failure = f"required service {svc.spec.name} failed: {why}" + self._log_says(svc.spec.name)
             self._begin_shutdown(self._failure)
         else:
             self._say(logging.WARNING, f"{svc.spec.name}: failed: {why} (optional; the launch goes on)")
+
+    def _log_says(self, name: str) -> str:
+        """`` (see PATH: LAST LINE)``: where the service's own reason is (a service's error is one line,
+        its last), so that the run's one failure line names the path it concerns."""
+        path = self.log_dir / f"{name}.log"
+        try:
+            with open(path, "rb") as f:
+                f.seek(max(0, f.seek(0, os.SEEK_END) - 4096))
+                text = f.read().decode(errors="replace")
+            lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.startswith("[launcher]")]
+        except OSError:
+            return ""
+        return f" (see {path}: {lines[-1][:300]})" if lines else f" (see {path})"
 
     # ---- stopping
 
