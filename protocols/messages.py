@@ -3,6 +3,12 @@
 Each is a frozen msgspec Struct with a schema name and version, its fields declared here once
 with their constraints (ranges, lengths, choices as ``Literal``); :mod:`protocols.codec` derives
 the decoder that validates them and the JSON Schema the recorder stores from these declarations.
+
+Why one module, over 600 lines: it is the wire's one declaration (DESIGN: every message type in
+``protocols/messages.py``), in sections by the room that publishes each type. One module lets
+the import-time check hold every choice against :mod:`protocols.task`'s vocabulary and
+:data:`ALL_TYPES` list every type in one place; the codec and the JSON Schemas are
+:mod:`protocols.codec`'s. Types of other packages live in their packages (docs/extending.md).
 """
 
 from __future__ import annotations
@@ -266,6 +272,8 @@ class ResetRequest(Message):
     seed: Count
     n_debris: Annotated[int, Meta(ge=0, le=64)] = 12
     robots: Annotated[tuple[RobotStart, ...], Meta(max_length=8)] = ()
+    issued_ns: Annotated[Count, Meta(description="when the orchestrator issued it (protocols.auth; 0: unsigned)")] = 0
+    auth: Annotated[bytes, Meta(max_length=64, description="HMAC of the request with the run's secret")] = b""
 
 
 @message("apprentice.Reply", 1)
@@ -287,6 +295,8 @@ class ControlRequest(Message):
     settle: Annotated[
         Real, Meta(description="start: pause so long (sim s) after all debris are accounted for, or at a lock (<0: no)")
     ] = -1.0
+    issued_ns: Annotated[Count, Meta(description="when the orchestrator issued it (protocols.auth; 0: unsigned)")] = 0
+    auth: Annotated[bytes, Meta(max_length=64, description="HMAC of the request with the run's secret")] = b""
     idle_end: Annotated[
         NonNeg,
         Meta(description="start: pause when no robot has moved and no debris has changed for so long (sim s; 0: no)"),
@@ -344,8 +354,8 @@ class SimStatus(Message):
         dict[RobotName, Count],
         Meta(
             max_length=64,
-            description="commands applied per robot from a session later found not to hold its controller token "
-            "(taken as its first commander before its NodeInfo named the holder)",
+            description="commands applied per robot from a session not its controller's (0: a robot is bound "
+            "only to the session whose NodeInfo names its token on its own key, sim_host.binding)",
         ),
     ] = msgspec.field(default_factory=dict)
 
@@ -555,7 +565,13 @@ class PlannerRequest(Message):
     command: PlannerCommand
     seed: Count = 0
     max_debris: Annotated[Count, Meta(description="cut the trajectory to the first N debris (0: all)")] = 0
-    episode: Annotated[Count, Meta(description="best_response: the sim episode the policy is for (0: any)")] = 0
+    episode: Annotated[
+        Count,
+        Meta(
+            description="best_response: the sim episode the policy is for (0: any); irl: the expert phase's "
+            "episode whose trajectory to learn from (0: the latest)"
+        ),
+    ] = 0
 
 
 # ---------------------------------------------------------------- orchestrator

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -19,14 +21,24 @@ from protocols.errors import exit_status
 from protocols.service import UsageError
 from protocols.session import DEFAULT_HUB, Settings, settings_from_args
 from protocols.session import add_arguments as add_zenoh_arguments
-from protocols.task import FEATURES, TRUE_WEIGHTS, format_weights, parse_weights
+from protocols.task import (
+    FEATURES,
+    MAX_DEBRIS,
+    SEED_MAX,
+    TRUE_WEIGHTS,
+    common_scale,
+    format_weights,
+    parse_weights,
+    substeps,
+)
 from services.nodes.observer.watch import IDLE_AFTER
 from services.nodes.planner.pipeline import default_tie
 
-from .config import RunConfig
+from .config import RunConfig, stack_config
 from .errors import EXIT_FOREIGN, ExperimentError, RunAborted
 from .experiment import run_experiment
 from .manifest import build_manifest
+from .own_router import RouterFailed, own_router
 from .topology import manifest_toml, place, read_hosts
 
 
@@ -116,7 +128,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "that stops early): the sim pauses at that tick by itself, so the end is the same on every run of the "
         "seed; metrics.json says how each phase ended. Must exceed the observer's "
         f"idle time ({IDLE_AFTER:g} s), so the observer ends the expert's trajectory 'idle' (a whole "
-        f"demonstration) before the phase ends, and be at most {IDLE_END_MAX:g} s",
+        "demonstration) before the phase ends, and be at most a day",
     )
     p.add_argument(
         "--hub",
@@ -147,22 +159,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="print the run's manifest for HOST's launcher (apprentice launch FILE --skip-remote there; the same "
         "run options) and exit; 'orchestrator': this host's; 'stack': a whole stack for --stacks remote",
     )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="today's embedded hub instead of the run's own router: no credentials, no ACL, so any process that "
+        "reaches the hub may publish and query any key; only the sim's in-band checks (commands, control) remain "
+        "(docs/threat-model.md)",
+    )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print metrics.json to stdout at the end")
     add_zenoh_arguments(p)
 
 
 REMOTE = "remote"
-IDLE_END_MAX = 3600.0
-"""The largest ``--idle-end`` (sim s): a finite range, well beyond any phase's work."""
-
-
-def check_idle_end(s: float) -> None:
-    """``--idle-end``: beyond the observer's idle time, and finite (the sim's rule takes a finite time)."""
-    if not s > IDLE_AFTER:
-        raise UsageError(f"--idle-end must exceed the observer's idle time ({IDLE_AFTER:g} s), got {s:g}")
-    if not s <= IDLE_END_MAX:
-        raise UsageError(f"--idle-end must be at most {IDLE_END_MAX:g} s, got {s:g}")
 
 
 def _stacks(text: str) -> int | str:
@@ -183,26 +192,76 @@ def _view_port(text: str) -> int:
     return port
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.trials < 1:
-        raise UsageError("--trials must be >= 1")
-    if not 1 <= args.n_debris <= 64:
-        raise UsageError("--n-debris must be in 1..64")
-    if args.episodes < 100:
-        raise UsageError("--episodes must be >= 100 (L∞ is measured every 100 episodes)")
-    if not 0.0 < args.physics_dt <= args.control_dt:
-        raise UsageError("--physics-dt must be > 0 and <= --control-dt")
+# Every numeric option's range, checked before anything starts (exit 2, one line naming the option and its
+# range). Durations are at most a day: finite is not enough (a wait of 1e308 s overflows time_t).
+DAY = 86400.0
+INT_RANGES: dict[str, tuple[int, int]] = {
+    "trials": (1, 100_000),
+    "n_debris": (1, MAX_DEBRIS),  # what the simulator accepts (the table's slots)
+    "episodes": (100, 10_000_000),  # L∞ is measured every 100 episodes
+    "workers": (1, 64),
+}
+FLOAT_RANGES: dict[str, tuple[float, float]] = {  # open below (> lo), closed above (<= hi)
+    "control_dt": (0.0, 10.0),
+    "physics_dt": (0.0, 10.0),
+    "expert_limit": (0.0, DAY),
+    "team_limit": (0.0, DAY),
+    "wall_limit": (0.0, DAY),
+    "idle_end": (IDLE_AFTER, DAY),  # must exceed the observer's idle time
+}
+
+
+def _opt(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def check_options(args: argparse.Namespace) -> tuple[float, ...]:
+    """Every option of ``apprentice run`` in its range, or a UsageError naming it and the range (before
+    any service starts: a service's own check would cost a launch and hide the reason in its log).
+    Returns the expert's weights."""
+    for dest, (lo, hi) in INT_RANGES.items():
+        if not lo <= getattr(args, dest) <= hi:
+            raise UsageError(f"{_opt(dest)} must be in {lo}..{hi}, got {getattr(args, dest)}")
+    for dest, (flo, fhi) in FLOAT_RANGES.items():
+        v = getattr(args, dest)
+        if not (math.isfinite(v) and flo < v <= fhi):
+            why = " (it must exceed the observer's idle time)" if dest == "idle_end" else ""
+            raise UsageError(f"{_opt(dest)} must be > {flo:g} and <= {fhi:g}{why}, got {v:g}")
+    if not 0 <= args.seed <= SEED_MAX - (args.trials - 1):
+        raise UsageError(f"--seed must be in 0..{SEED_MAX - (args.trials - 1)} (seed + trials - 1 <= 2**63 - 1)")
+    try:
+        substeps(args.control_dt, args.physics_dt)
+    except ValueError as e:
+        raise UsageError(f"--control-dt/--physics-dt: {e}") from None
     if args.stacks != REMOTE and not 1 <= args.stacks <= 8:
         raise UsageError("--stacks must be in 1..8")
-    if args.workers < 1:
-        raise UsageError("--workers must be >= 1")
-    check_idle_end(args.idle_end)
-    if args.out.exists() and not args.out.is_dir():
-        raise UsageError(f"--out {args.out}: exists and is not a directory")
+    if args.view and args.stacks != REMOTE and args.view_port + args.stacks - 1 > 65535:
+        raise UsageError(f"--view-port: stack {args.stacks - 1} would use port {args.view_port + args.stacks - 1}")
     try:
-        expert_weights = parse_weights(args.expert_weights, what="--expert-weights")
+        return parse_weights(args.expert_weights, what="--expert-weights")
     except ValueError as e:
         raise UsageError(str(e)) from None
+
+
+def check_out(out: Path) -> None:
+    """``--out`` is a directory this process can write (made here if need be), not under /proc or /sys."""
+    resolved = out.resolve()
+    if resolved.parts[1:2] in (("proc",), ("sys",), ("dev",)):
+        raise UsageError(f"--out {out}: under /{resolved.parts[1]}, a kernel file system, not a place for outputs")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
+            pass
+    except OSError as e:
+        raise UsageError(f"--out {out}: not writable ({e.strerror or e})") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    expert_weights = check_options(args)
+    if not args.print_manifest:
+        check_out(args.out)
     settings = settings_from_args(args)
     hub = run_hub(args.hub, settings)
     cfg = RunConfig(
@@ -235,23 +294,63 @@ def run(args: argparse.Namespace) -> int:
         expert_weights=expert_weights,
     )
     if args.print_manifest:
-        hosts = cfg.hosts
-        if args.print_manifest == "stack":  # a whole stack on its own launcher: every service there
-            hosts = {name: "stack" for name in build_manifest(replace(cfg, hosts={}))["services"]}
-        print(manifest_toml(place(build_manifest(replace(cfg, hosts={})), hosts, here=args.print_manifest)), end="")
-        return 0
-    return run_and_report(cfg, as_json=args.json)
+        return print_manifest(cfg, args.print_manifest)
+    if args.insecure or not own_router_applies(cfg, settings):
+        return run_and_report(cfg, as_json=args.json)
+    return run_with_own_router(cfg, as_json=args.json)
+
+
+def print_manifest(cfg: RunConfig, here: str) -> int:
+    """``--print-manifest HOST``: the run's manifest for HOST's launcher."""
+    hosts = cfg.hosts
+    if here == "stack":  # a whole stack on its own launcher: every service there
+        hosts = {name: "stack" for name in build_manifest(replace(cfg, hosts={}))["services"]}
+    print(manifest_toml(place(build_manifest(replace(cfg, hosts={})), hosts, here=here)), end="")
+    return 0
+
+
+def own_router_applies(cfg: RunConfig, settings: Settings) -> bool:
+    """Whether the run starts its own router (services/run/orchestrator/own_router.py): a run on this
+    machine alone on a peer deploy; a deploy of its own (a client of some router, per-role
+    credentials), other hosts or remote stacks bring their own security."""
+    return (
+        cfg.hub is not None
+        and settings.mode != "client"
+        and settings.roles is None
+        and not cfg.hosts
+        and not (cfg.remote_stacks)
+    )
+
+
+def run_with_own_router(cfg: RunConfig, *, as_json: bool) -> int:
+    """:func:`run_and_report` with every session a client of the run's own router on the hub's endpoint,
+    each on its role's credentials made for this run, under the ACL generated from the key table."""
+    assert cfg.hub is not None
+    namespaces = [stack_config(cfg, k).settings.namespace for k in range(cfg.stacks)]
+    try:
+        with own_router(cfg.out, namespaces, cfg.hub) as secure:
+            settings = replace(secure, namespace=cfg.settings.namespace)
+            return run_and_report(replace(cfg, hub=None, settings=settings), as_json=as_json)
+    except RouterFailed as e:
+        return exit_status("apprentice run", e)
 
 
 def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
     """Run, print the summary (or metrics.json with ``as_json``) and return the exit status: 0 done,
     1 failed (a service died, a phase did not complete), 3 foreign input refused, 130 Ctrl-C."""
+    if cfg.view:  # where to point Foxglove, before the run starts (apprentice view listens on 127.0.0.1)
+        for k in range(cfg.stacks):
+            print(f"live view: ws://127.0.0.1:{cfg.view_port + k} (Foxglove: Open connection, Foxglove WebSocket)")
+        sys.stdout.flush()
     try:
         metrics = run_experiment(cfg)
     except RunAborted as e:
         where = f" in trial {e.trial}" if e.trial is not None else ""
         what = f"{e}{where}" if e.signalled else f"failed{where}: {e}"  # "interrupted (SIGINT) in trial 1"
         print(f"apprentice run: {what}; metrics.json of the finished trials in {cfg.out}/", file=sys.stderr)
+        last = last_error(cfg.out / cfg.logs / f"{e.failed_service}.log") if e.failed_service else ""
+        if last:
+            print(f"apprentice run: {e.failed_service}'s last error: {last}", file=sys.stderr)
         return e.exit_code
     except ExperimentError as e:
         return exit_status("apprentice run", e)
@@ -260,6 +359,17 @@ def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
     else:
         summarise(metrics, cfg.out)
     return outcome_status(metrics)
+
+
+def last_error(log: Path) -> str:
+    """The last ERROR line of a service's log ('' if none): why it failed, e.g. the sim's conflict of two
+    sessions claiming one robot (sim_host.binding), which names both."""
+    try:
+        lines = log.read_text(errors="replace").splitlines()[-200:]
+    except OSError:
+        return ""
+    errors = [ln for ln in lines if " ERROR " in ln]
+    return errors[-1].split(" ERROR ", 1)[1].strip()[:500] if errors else ""
 
 
 def outcome_status(metrics: dict[str, Any]) -> int:
@@ -272,11 +382,18 @@ def outcome_status(metrics: dict[str, Any]) -> int:
     foreign = {r: n for r, n in metrics.get("foreign_commands", {}).items() if n}
     applied = sum(metrics.get("foreign_commands_applied", {}).values())
     control = metrics.get("foreign_control_requests", 0)
-    if foreign or control or applied:
+    inputs = {k: n for k, n in metrics.get("foreign_inputs", {}).items() if n}
+    if foreign or control or applied or inputs:
         print(
             f"apprentice run: foreign input: the sim refused {sum(foreign.values())} command(s) not from the "
             f"robot's controller ({', '.join(f'{r}: {n}' for r, n in foreign.items()) or 'none'}) and {control} "
             "sim/control or sim/reset request(s) not from this run; "
+            + (
+                f"the orchestrator refused {sum(inputs.values())} message(s) not from their owner's session "
+                f"({', '.join(f'{k}: {n}' for k, n in sorted(inputs.items()))}); "
+                if inputs
+                else ""
+            )
             + (f"{applied} were applied before the controller was known" if applied else "none was applied")
             + " (exit status 3)",
             file=sys.stderr,
@@ -310,7 +427,12 @@ def summarise(metrics: dict, out: Path) -> None:  # type: ignore[type-arg]
     )
     if "team" in metrics:
         team, irl = metrics["team"], metrics["irl"]
-        print(f"  IRL: divergence {irl['policy_divergence_pct']} %, ILE {irl['ile']}")
+        truth = ", ".join(f"{x:+.2f}" for x in common_scale(metrics["expert_weights"]))
+        print(f"  IRL: divergence {_rounded(irl['policy_divergence_pct'], 2)} %, ILE {_rounded(irl['ile'], 3)}")
+        for i, w in enumerate(irl.get("weights", [])):
+            if w:
+                scaled = ", ".join(f"{x:+.2f}" for x in common_scale(w))
+                print(f"  learned weights, trial {i}, ÷ their max |w| (the truth's: {truth}): {scaled}")
         print(
             f"  team: sorted {team['sorted_correct']} of {n}; sim time {[round(t) for t in team['sim_time_s']]} s;"
             f" collisions {team['collisions']}; disasters {team['disasters']}; ended {team.get('ended', [])}"
@@ -323,3 +445,8 @@ def summarise(metrics: dict, out: Path) -> None:  # type: ignore[type-arg]
                 f"{team['penalised_sorts']}; penalised by the learner {team['penalised_by_learner']}"
             )
     print(f"  report: {out / 'report.md'}")
+
+
+def _rounded(xs: list[Any], digits: int) -> list[Any]:
+    """A per-trial list as a reader wants it: 8.33, not 8.333333333333332 (None stays None)."""
+    return [round(x, digits) if isinstance(x, float) else x for x in xs]
