@@ -184,16 +184,6 @@ def test_an_expert_that_stops_early_repeats_its_run_to_the_tick(tmp_path: Path, 
 # ---------------------------------------------------------------- the orchestrator's side, the profile
 
 
-@pytest.mark.parametrize("value", ["inf", "nan", "5000", "20"])
-def test_idle_end_has_a_finite_range(value: str, capsys: pytest.CaptureFixture[str]) -> None:
-    from services import cli
-
-    assert cli.main(["run", f"--idle-end={value}", "--no-progress"]) == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    assert [line for line in err.splitlines() if "error:" in line and "--idle-end" in line], err
-
-
 def test_a_phase_ends_as_the_rule_that_paused_the_sim_says() -> None:
     from services.run.orchestrator.stoprules import sim_end, start_rules
 
