@@ -110,16 +110,23 @@ def test_the_sim_pauses_idle_at_a_tick_of_the_world_the_same_twice(
     )
     assert wait_for(lambda: bool(node.alive(node.keys.alive_service("sim_host"), timeout=0.5)), timeout=30)
     ticks: list[Clock] = []
-    cmd = node.publisher(node.keys.robot_cmd("expert"))
+    ctl = Node("expert", hub)  # the controller's session: its NodeInfo, on nodes/expert, names its token
+    cmd = ctl.publisher(ctl.keys.robot_cmd("expert"))
 
     def on_clock(_k: str, _h: object, c: Clock) -> None:
         ticks.append(c)
         # drive for the first 0.8 s, then stand still (the robot of an expert that stopped)
         cmd.put(RobotCmd(tick=c.tick, name="expert", v=0.3 if c.sim_time < 0.75 else 0.0))
 
-    node.subscribe(node.keys.clock, Clock, on_clock)
-    node.declare_token(node.keys.alive_controller("expert"))
+    ctl.subscribe(ctl.keys.clock, Clock, on_clock)
+    ctl.declare_token(ctl.keys.alive_controller("expert"))
+    try:
+        _idle_twice(node)
+    finally:
+        ctl.close()
 
+
+def _idle_twice(node: Node) -> None:
     def status() -> SimStatus:
         return node.query_one(node.keys.control, ControlRequest(command="status"), SimStatus, timeout=10)
 
@@ -147,6 +154,7 @@ def test_the_sim_pauses_idle_at_a_tick_of_the_world_the_same_twice(
     assert wait_for(lambda: status().tick > ends[1][0] + 5, timeout=60)
     st = node.query_one(node.keys.control, ControlRequest(command="pause"), SimStatus, timeout=10)
     assert st.stopped_by == ""
+    assert st.foreign_commands["expert"] == 0  # every command was the controller's, and applied
 
 
 # ---------------------------------------------------------------- the whole run: bench repro --idle-expert
