@@ -27,8 +27,8 @@ tick of the simulation rather than the moment a pause request arrives:
 the tick that reports a hard lock) and ``idle_end`` (pause when no robot has moved and no
 debris has changed for ``idle_end`` sim s: sim_host/idle.py). Such a tick is published and
 answered, not stepped; the next ``start`` steps it; ``SimStatus.stopped_by`` names the rule.
-Each episode's wall time per tick by part is counted in sim_host/profile.py. While the clock runs, sim_host declares
-the token ``alive/clock``, so that a controller told nothing for a while can
+Each episode's wall time per tick by part is counted in sim_host/profile.py. While the clock
+runs, sim_host declares the token ``alive/clock``, so that a controller told nothing for a while can
 tell a paused clock from a stalled one.
 
 With ``realtime`` the loop is paced to the wall clock instead: it waits at most
