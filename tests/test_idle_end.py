@@ -161,6 +161,8 @@ def _idle_twice(node: Node) -> None:
 
 
 @pytest_integration
+@pytest.mark.expensive  # three launches of a whole trial: 2-5 min on a loaded 2-core machine
+@pytest.mark.timeout(900)
 def test_an_expert_that_stops_early_repeats_its_run_to_the_tick(tmp_path: Path, namespace: str) -> None:
     """``bench repro --idle-expert`` in short: the stopping expert's phases end idle at a tick the
     sim's rule fixes, so two launches (the second beside a hog) and the trial alone are identical,
@@ -230,3 +232,26 @@ def test_the_bench_reads_each_phases_profile_back_from_the_sim_log(tmp_path: Pat
     assert {"tick_ms_physics", "tick_ms_wait", "tick_ms_publish"} <= set(fig)
     (tmp_path / "empty.log").write_text("no profile lines\n")
     assert bp.tick_profile(tmp_path / "empty.log", team=True) == {}
+
+
+def test_a_phases_start_request_carries_every_stop_rule() -> None:
+    """What the orchestrator sends: idle_end beside until and settle (a merge once dropped it, and
+    a stopping expert's phase ran to its sim-time limit)."""
+    from protocols.auth import Signer
+    from protocols.keys import Keys
+    from services.run.orchestrator.stoprules import start_rules
+    from services.run.orchestrator.trial import Experiment
+
+    exp = Experiment.__new__(Experiment)  # only what control() touches
+    sent: list[ControlRequest] = []
+
+    def query(_key: str, req: ControlRequest, _cls: type, *, timeout: float = 60.0) -> SimStatus:
+        sent.append(req)
+        return SimStatus(ok=True)
+
+    exp.keys, exp.signer = Keys("t"), Signer("secret")
+    exp._query = query  # type: ignore[method-assign]
+    exp.control("start", **start_rules(1200.0, 1.0, 30.0))
+    assert (sent[0].command, sent[0].until, sent[0].settle, sent[0].idle_end) == ("start", 1200.0, 1.0, 30.0)
+    exp.control("pause")
+    assert (sent[1].until, sent[1].settle, sent[1].idle_end) == (0.0, -1.0, 0.0)

@@ -110,9 +110,14 @@ class Experiment:
                 return False
 
     def control(self, command: str, **rules: float) -> m.SimStatus:
-        # start: the sim's stop rules (until, settle)
+        # start: the sim's stop rules (until, settle, idle_end: stoprules.start_rules)
         req = self.signer.sign(
-            m.ControlRequest(command=command, until=rules.get("until", 0.0), settle=rules.get("settle", -1.0))
+            m.ControlRequest(
+                command=command,
+                until=rules.get("until", 0.0),
+                settle=rules.get("settle", -1.0),
+                idle_end=rules.get("idle_end", 0.0),
+            )
         )
         rep: m.SimStatus = self._query(self.keys.control, req, m.SimStatus, timeout=10.0)
         self.sim_status = rep
