@@ -139,7 +139,7 @@ def run_one(
                 where = hub if path.startswith("default") else load_settings(secure_deploy / "run.toml").connect[0]  # type: ignore[operator]
                 rargv += ["--connect", where, "--client"]
             else:
-                cred = (out / "secure") if path == "default" else secure_deploy
+                cred = (out / "secure") if path.startswith("default") else secure_deploy
                 rargv += ["--config", str(cred / "credentials" / "learner.toml")]  # type: ignore[operator]
             rogue = subprocess.Popen(
                 rargv, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
