@@ -74,9 +74,10 @@ class RunConfig:
     """Signs this run's sim/control and sim/reset requests (protocols.auth); the sim gets it in its
     environment, never on a command line."""
     idle_end_s: float = 30.0
-    """A phase ends ``idle`` when no robot has started a non-noop skill for this many sim s with debris
-    left. Must exceed the observer's ``--idle-after`` (20 s), so that the observer ends the expert's
-    trajectory ``idle`` (a whole demonstration) before the phase's end would close it as a window."""
+    """A phase ends ``idle`` when no robot has moved and no debris has changed for this many sim s: the
+    sim's ``idle_end`` stop rule, so at a tick the world's state fixes (sim_host/idle.py). Must exceed
+    the observer's ``--idle-after`` (20 s), so that the observer ends the expert's trajectory ``idle``
+    (a whole demonstration) before the phase's end would close it as a window."""
 
     @property
     def team(self) -> bool:
