@@ -18,18 +18,14 @@ counters restart at every reset, so that the status a phase's pause returns hold
 figures alone. At every reset (and at exit) sim_host logs the ending episode's as one line,
 ``profile of episode N (active A,B): {json}`` (:meth:`TickProfile.log_line`), which
 ``apprentice bench sim --profile`` reads back from the run's ``logs/sim.log``
-(:func:`read_log`).
+(:func:`protocols.profile.read_log`).
 """
 
 from __future__ import annotations
 
-import json
-import re
 import threading
-from pathlib import Path
 
-PARTS = ("publish", "wait", "apply", "physics")
-CPU_PARTS = ("publish_cpu", "physics_cpu")
+from protocols.profile import CPU_PARTS, PARTS, log_line
 
 
 class TickProfile:
@@ -84,18 +80,5 @@ class TickProfile:
             return out
 
     def log_line(self, episode: int, active: list[str]) -> str:
-        """The line sim_host logs for the ending episode (module docstring)."""
-        return f"profile of episode {episode} (active {','.join(active)}): {json.dumps(self.ms(), sort_keys=True)}"
-
-
-_LINE = re.compile(r"profile of episode (\d+) \(active ([^)]*)\): (\{.*\})\s*$")
-
-
-def read_log(path: Path) -> list[tuple[int, tuple[str, ...], dict[str, float]]]:
-    """(episode, active robots, ms per tick) of every profile line of a sim_host log, in order."""
-    out = []
-    for line in path.read_text(errors="replace").splitlines():
-        mt = _LINE.search(line)
-        if mt:
-            out.append((int(mt.group(1)), tuple(a for a in mt.group(2).split(",") if a), json.loads(mt.group(3))))
-    return out
+        """The line sim_host logs for the ending episode (:func:`protocols.profile.log_line`)."""
+        return log_line(episode, active, self.ms())

@@ -94,7 +94,7 @@ pytest_integration = pytest.mark.integration
 
 @pytest.fixture
 def node(hub: Settings) -> Iterator[Node]:
-    n = Node("test", hub)
+    n = Node("expert", hub)  # it declares the expert's controller token: the sim binds it by nodes/expert
     yield n
     n.close()
 

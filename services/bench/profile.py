@@ -25,7 +25,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from sim_host.profile import CPU_PARTS, PARTS, read_log
+from protocols.profile import CPU_PARTS, PARTS, read_log
 
 EXPERT = "expert"
 LEARNER = "learner"
