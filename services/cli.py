@@ -8,15 +8,15 @@ Exit codes: 0 ok, 1 failed, 2 bad input (arguments, files, config).
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import math
 import os
-import re
 import sys
 from collections.abc import Sequence
 
 from protocols.errors import EXIT_FAILED, EXIT_USAGE, ApprenticeError, exit_status
+from services.argparsing import Parser as _Parser
+from services.argparsing import bound_numbers
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": (
@@ -45,30 +45,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-_REST_ROLE = re.compile(r":(?:mod|class|func|meth|attr|data|obj|exc):`~?([^`]+)`")
-_REST_LITERAL = re.compile(r"``([^`]+)``")
-
-
-def plain_text(text: str) -> str:
-    """A docstring's reST as a help page shows it: ``:mod:`x``` and ````x```` become x."""
-    return _REST_LITERAL.sub(r"\1", _REST_ROLE.sub(r"\1", text))
-
-
-class _Parser(argparse.ArgumentParser):
-    """Every command's parser: one error line and exit 2; help pages without raw reST (descriptions and
-    epilogs come from docstrings)."""
-
-    def format_help(self) -> str:
-        return plain_text(super().format_help())
-
-    def format_usage(self) -> str:
-        return plain_text(super().format_usage())
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
 def build_parser(argv: Sequence[str]) -> tuple[_Parser, str | None]:
     parser = _Parser(
         prog="apprentice",
@@ -92,41 +68,6 @@ def build_parser(argv: Sequence[str]) -> tuple[_Parser, str | None]:
             bound_numbers(p)
             p.set_defaults(_run=mod.run, _parser=p)
     return parser, chosen
-
-
-INT_LIMIT = 2**63 - 1
-
-
-def _finite_float(text: str) -> float:
-    v = float(text)
-    if not math.isfinite(v):
-        raise ValueError(text)
-    return v
-
-
-def _int64(text: str) -> int:
-    v = int(text)
-    if not -INT_LIMIT - 1 <= v <= INT_LIMIT:
-        raise ValueError(text)
-    return v
-
-
-_finite_float.__name__ = "finite float"  # argparse's message: "invalid finite float value: 'nan'"
-_int64.__name__ = "64-bit int"
-
-
-def bound_numbers(parser: argparse.ArgumentParser) -> None:
-    """Every ``float`` option of every command is finite and every ``int`` option fits 64 bits (nan, inf
-    and 10**30 are refused by argparse itself: one line naming the option, exit 2); each command checks
-    its own tighter ranges. Sub-commands (``topic echo``) are walked too."""
-    for action in parser._actions:
-        if action.type is float:
-            action.type = _finite_float
-        elif action.type is int:
-            action.type = _int64
-        if isinstance(action, argparse._SubParsersAction):
-            for sub in action.choices.values():
-                bound_numbers(sub)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -173,9 +114,6 @@ def _reader_left() -> int:
     os.dup2(devnull, sys.stdout.fileno())
     os.close(devnull)
     return 0
-
-
-Parser = _Parser  # for the commands that make parsers of their own (apprentice bench NAME)
 
 
 if __name__ == "__main__":

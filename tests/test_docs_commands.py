@@ -134,7 +134,7 @@ def test_a_failing_block_fails_the_test(tmp_path: Path) -> None:
         "```sh runnable\napprentice no-such-command | cat\n```\n"
     )
     found = blocks(page)
-    assert [b.line for b in found] == [8, 12, 17]
+    assert [b.line for b in found] == [7, 11, 16]
     check_block(found[0], tmp_path)
     for bad in found[1:]:
         with pytest.raises(AssertionError, match=rf"page.md:{bad.line}: exit [12]"):

@@ -10,6 +10,7 @@ import argparse
 import importlib
 
 from protocols.service import EXIT_OK
+from services.argparsing import Parser, bound_numbers  # one error line, exit 2; help without raw reST
 
 BENCHES = {
     "wire": ("services.bench.wire", "protocols vs raw zenoh throughput/latency; recorder lossless rate"),
@@ -39,8 +40,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     module, help_text = BENCHES[args.bench]
     mod = importlib.import_module(module)
-    from services.cli import Parser, bound_numbers  # one error line, exit 2; help without raw reST
-
     sp = Parser(prog=f"apprentice bench {args.bench}", description=help_text)
     sp.add_argument("--json", action="store_true", help="print one JSON object (figures, machine, versions)")
     mod.add_arguments(sp)
