@@ -114,15 +114,24 @@ def test_a_closed_pipe_ends_a_command_quietly() -> None:
         assert err == "", err
 
 
-def test_help_pages_have_no_raw_rest_and_list_every_bench() -> None:
+def _help(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    with pytest.raises(SystemExit) as e:
+        cli.main(argv)
+    assert e.value.code == 0
+    return capsys.readouterr().out
+
+
+def test_help_pages_have_no_raw_rest_and_list_every_bench(capsys: pytest.CaptureFixture[str]) -> None:
     from services.bench.cli import BENCHES
 
-    top = _cli("--help").stdout
+    top = _help(["--help"], capsys)
     assert all(name in top for name in BENCHES), top
-    for argv in (["topic", "hz", "--help"], ["replay-ctl", "--help"], ["env", "--help"], ["run", "--help"]):
-        text = _cli(*argv).stdout
+    pages = [[c, "--help"] for c in cli.COMMANDS] + [["topic", s, "--help"] for s in ("list", "echo", "hz")]
+    pages += [["bench", b, "--help"] for b in BENCHES]
+    for argv in pages:
+        text = _help(argv, capsys)
         assert text and "``" not in text and ":mod:" not in text and ":class:" not in text, (argv, text)
-    assert "--count" not in _cli("topic", "hz", "--help").stdout  # hz has no --count
+    assert "--count" not in _help(["topic", "hz", "--help"], capsys)  # hz has no --count
 
 
 def test_gymnasium_finds_the_ids_with_nothing_imported_first(tmp_path: Path) -> None:

@@ -184,6 +184,7 @@ def test_run_with_view_serves_the_run_live(tmp_path: Path, namespace: str) -> No
     assert len(scenes) >= 5 and "robot/expert" in {e.id for e in scenes[-1].entities}
     assert json.loads(stdout.decode().strip().splitlines()[-1])["expert"]["sorted_correct"] == [12]
     assert "serving" in (out / "logs" / "viewer.log").read_text()
+    assert f"live view: ws://127.0.0.1:{port} " in (stdout + stderr).decode()  # where to point Foxglove
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path: Path, namespace: str) -> None:

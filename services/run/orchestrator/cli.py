@@ -297,9 +297,11 @@ def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
     """Run, print the summary (or metrics.json with ``as_json``) and return the exit status: 0 done,
     1 failed (a service died, a phase did not complete), 3 foreign input refused, 130 Ctrl-C."""
     if cfg.view:  # where to point Foxglove, before the run starts (apprentice view listens on 127.0.0.1)
+        to = sys.stderr if as_json else sys.stdout  # --json keeps stdout one JSON object
         for k in range(cfg.stacks):
-            print(f"live view: ws://127.0.0.1:{cfg.view_port + k} (Foxglove: Open connection, Foxglove WebSocket)")
-        sys.stdout.flush()
+            url = f"ws://127.0.0.1:{cfg.view_port + k}"
+            print(f"live view: {url} (Foxglove: Open connection, Foxglove WebSocket)", file=to)
+        to.flush()
     try:
         metrics = run_experiment(cfg)
     except RunAborted as e:
