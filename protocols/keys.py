@@ -413,9 +413,10 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "alive_service",
         TOKEN,
         "{service}",
-        subscribe=("orchestrator", "operator"),
+        subscribe=("orchestrator", "operator", "sim"),
         query=("orchestrator", "operator", "sim"),
-        about="a service is ready (a host's launcher watches them as operator; the sim asks who is there)",
+        about="a service is ready (a host's launcher watches them as operator; the sim asks who is there, and "
+        "checks a robot's binding when one appears)",
     ),
     KeyUse(
         "stacks/*/alive/service/*",
@@ -465,8 +466,9 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "node_info",
         QUERYABLE,
         "{service}",
-        query=("orchestrator", "operator", "sim"),
-        about="a ready service's pid, host, role and tokens (the sim: who holds a controller token)",
+        query=("orchestrator", "operator", "sim", "planner@observer", "learner@planner"),
+        about="a ready service's pid, host, role and tokens (the sim: who holds a controller token; the planner: "
+        "which session is the observer's; the learner: the planner's)",
     ),
     KeyUse(
         "replay/control",

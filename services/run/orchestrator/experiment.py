@@ -8,8 +8,8 @@ drives every trial over Zenoh only:
 1. reset (seed + trial) with the expert active and the learner parked; the
    expert sorts while the observer watches; the phase ends when every debris
    is accounted for (bin or floor) with table and hands clear (``done``), when
-   no robot has started a non-noop skill for ``idle_end_s`` sim s with debris
-   left (``idle``: an expert that stops early; the observer, idle after 20 s,
+   no robot has moved and no debris has changed for ``idle_end_s`` sim s (``idle``, the sim's
+   stop rule, at a tick: stoprules.py: an expert that stops early; the observer, idle after 20 s,
    has ended its trajectory ``idle`` by then), at a hard lock, or at the
    sim-time limit;
 2. IRL on the observer's trajectory (and again cut to 5 debris, for table 4.1),
@@ -107,6 +107,8 @@ class RunState:
     """Per stack, the sim's last status (its foreign counters are cumulative)."""
     incomplete: list[str] = field(default_factory=list)
     """Phases that ended at the wall-time limit, not at a stop rule of the simulation: a failure."""
+    foreign_inputs: dict[int, dict[str, int]] = field(default_factory=dict)
+    """Per stack, messages the orchestrator refused per key: not from their owner's session."""
 
 
 def _run_stack(
@@ -134,9 +136,7 @@ def _run_stack(
             name = signal.Signals(state.signum).name
             raise RunAborted(f"interrupted ({name})", signum=state.signum)
         if launcher.failure:
-            raise RunAborted(
-                f"{launcher.failure} (logs in {log_dir})", failed_service=launcher.failed_service or None
-            )
+            raise RunAborted(f"{launcher.failure} (logs in {log_dir})", failed_service=launcher.failed_service or None)
         if state.ended.is_set():
             raise RunAborted("stopped: another stack of the run failed")
 
@@ -172,6 +172,7 @@ def _run_stack(
                 if exp.sim_status is not None:
                     state.sim_status[k] = exp.sim_status
                 state.incomplete.extend(exp.incomplete)
+                state.foreign_inputs[k] = exp.monitor.foreign_inputs()
         launcher.stop(timeout=60.0)
 
 
@@ -288,8 +289,10 @@ def _first_error(errors: list[BaseException]) -> BaseException | None:
 def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) -> dict[str, Any]:
     """metrics.json's fields on how the run ended: ``interrupted`` (the trial a Ctrl-C or a failure cut
     short, or null), ``failed_service`` (or null), ``failure`` (the message, or null), the phases that did
-    not complete, and what the sim refused as foreign (summed over stacks) - and applied as foreign
-    (``foreign_commands_applied``: a first commander its robot's NodeInfo later disowned; target 0)."""
+    not complete, what the sim refused as foreign (summed over stacks) and applied as foreign
+    (``foreign_commands_applied``; 0: a robot is bound only to its controller's session), and what the
+    orchestrator refused (``foreign_inputs``, per key: clock, world, events, skills not from their
+    owner's session)."""
     foreign: dict[str, int] = {EXPERT: 0, LEARNER: 0}
     applied: dict[str, int] = {EXPERT: 0, LEARNER: 0}
     control = 0
@@ -299,6 +302,10 @@ def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) ->
         for robot, n in st.foreign_applied.items():
             applied[robot] = applied.get(robot, 0) + n
         control += st.foreign_control_requests
+    inputs: dict[str, int] = {}
+    for per_key in state.foreign_inputs.values():
+        for key, n in per_key.items():
+            inputs[key] = inputs.get(key, 0) + n
     aborted = error if isinstance(error, RunAborted) else None
     return {
         "trials_requested": cfg.trials,
@@ -309,6 +316,7 @@ def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) ->
         "foreign_commands": foreign,
         "foreign_commands_applied": applied,
         "foreign_control_requests": control,
+        "foreign_inputs": inputs,
     }
 
 

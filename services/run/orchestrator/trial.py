@@ -5,6 +5,7 @@ reset, the expert's phase, IRL, sampling, the best response, the team's phase; a
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import threading
 import time
@@ -14,6 +15,7 @@ from typing import Any, Protocol, TypeVar
 from tqdm import tqdm
 
 from protocols import messages as m
+from protocols.auth import Signer
 from protocols.node import Node, QueryFailed
 from protocols.task import TaskParams
 from services.nodes.planner import measures
@@ -24,6 +26,7 @@ from .errors import ExperimentError, RunAborted
 from .metrics import TrialRecord, trial_summary
 from .monitor import PhaseMonitor, PhaseResult
 from .scoring import score_irl
+from .stoprules import sim_end, start_rules
 
 
 class _Answer(Protocol):
@@ -54,6 +57,8 @@ class Experiment:
         self.incomplete: list[str] = []
         self.keys = node.keys
         self.monitor = PhaseMonitor(node, (EXPERT, LEARNER))
+        self.signer = Signer(cfg.orchestrator_secret)
+        """Signs sim/control and sim/reset with the run's secret (protocols.auth)."""
         self.pub_phase = node.publisher(self.keys.run_phase)
         self.pub_result = node.publisher(self.keys.run_result)
         self.params = TaskParams(true_weights=cfg.expert_weights)
@@ -105,7 +110,10 @@ class Experiment:
                 return False
 
     def control(self, command: str, **rules: float) -> m.SimStatus:
-        req = m.ControlRequest(command=command, **rules)  # start: the sim's stop rules (until, settle)
+        # start: the sim's stop rules (until, settle)
+        req = self.signer.sign(
+            m.ControlRequest(command=command, until=rules.get("until", 0.0), settle=rules.get("settle", -1.0))
+        )
         rep: m.SimStatus = self._query(self.keys.control, req, m.SimStatus, timeout=10.0)
         self.sim_status = rep
         if not rep.ok:
@@ -113,7 +121,7 @@ class Experiment:
         return rep
 
     def reset(self, seed: int, *, learner_active: bool) -> int:
-        req = reset_request(self.params, seed, self.cfg.n_debris, learner_active=learner_active)
+        req = self.signer.sign(reset_request(self.params, seed, self.cfg.n_debris, learner_active=learner_active))
         rep: m.ResetReply = self._query(self.keys.reset, req, m.ResetReply, timeout=30.0)
         if not rep.ok:
             raise ExperimentError(f"{self.keys.reset}: {rep.detail}")
@@ -128,16 +136,19 @@ class Experiment:
             raise ExperimentError(f"planner {command}: {rep.detail}")
         return rep
 
-    def irl(self, max_debris: int = 0) -> m.IrlReply:
-        """The planner's IRL on the latest trajectory (cut to ``max_debris`` sorts if > 0), unscored."""
+    def irl(self, episode: int, max_debris: int = 0) -> m.IrlReply:
+        """The planner's IRL on ``episode``'s trajectory (cut to ``max_debris`` sorts if > 0), unscored.
+        A reply for any other episode (a forged trajectory, a stale one) is refused: ExperimentError."""
         rep: m.IrlReply = self._query(
             self.keys.planner_request,
-            m.PlannerRequest(command="irl", max_debris=max_debris),
+            m.PlannerRequest(command="irl", max_debris=max_debris, episode=episode),
             m.IrlReply,
             timeout=600.0,
         )
         if not rep.ok:
             raise ExperimentError(f"planner irl: {rep.detail}")
+        if rep.episode != episode:
+            raise ExperimentError(f"planner irl: answered for episode {rep.episode}, asked for episode {episode}")
         return rep
 
     def score(self, rep: m.IrlReply) -> dict[str, Any]:
@@ -167,11 +178,13 @@ class Experiment:
             disable=not (self.cfg.progress and self.cfg.phase_bars),
             file=sys.stderr,
         )
-        self.control("start", until=limit_s, settle=self.cfg.settle_s)  # the phase ends at a tick, not a wall time
+        # the phase ends at a tick, not a wall time (stoprules.py)
+        self.control("start", **start_rules(limit_s, self.cfg.settle_s, self.cfg.idle_end_s))
         deadline = time.monotonic() + self.cfg.wall_limit_s
         last = 0
+        seen_clock = -1.0
 
-        idle_s = self.cfg.idle_end_s
+        idle_s = math.inf  # an idle end is the sim's idle_end rule, at a tick: not read from skill reports
         why = [""]
 
         def done(r: PhaseResult) -> bool:  # under the monitor's lock: why it ended is what held then
@@ -187,6 +200,14 @@ class Experiment:
             bar.set_postfix(sim_s=f"{r.clock_s:.0f}", rtf=f"{r.rtf:.1f}", refresh=False)
             if finished:
                 break
+            if r.clock_s == seen_clock:  # the clock stood still for a while: did a stop rule pause it?
+                end = sim_end(self.control("status"))
+                if end:
+                    r = self.monitor.snapshot()
+                    why[0] = phase_end(r, n, idle_s, limit_s) or end  # (a lock or done seen meanwhile: that)
+                    finished = True
+                    break
+            seen_clock = r.clock_s
             if time.monotonic() > deadline:
                 r.timed_out = True
                 log.warning("trial %d %s: wall-time limit %.0f s reached", trial, name, self.cfg.wall_limit_s)
@@ -263,8 +284,8 @@ class Experiment:
         if self.cfg.team:
             self.phase(trial, "irl", "started")
             self.wait_trajectory(expert.episode)
-            rec.irl = self.score(self.irl())  # the estimate the learner uses
-            rec.irl5 = self.score(self.irl(max_debris=5))  # measured only: the planner keeps the full one
+            rec.irl = self.score(self.irl(expert.episode))  # the estimate the learner uses
+            rec.irl5 = self.score(self.irl(expert.episode, max_debris=5))  # measured only; the planner keeps all
             self.phase(trial, "irl", "done")
             self.phase(trial, "sampling", "started")
             rec.sampling = self.planner("sample", m.SampleReply, seed=seed)
