@@ -15,7 +15,8 @@ import sys
 from collections.abc import Sequence
 
 from protocols.errors import EXIT_FAILED, EXIT_USAGE, ApprenticeError, exit_status
-from services.cli_parser import Parser, bound_numbers
+from services.argparsing import Parser as _Parser
+from services.argparsing import bound_numbers
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": (
@@ -44,8 +45,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def build_parser(argv: Sequence[str]) -> tuple[Parser, str | None]:
-    parser = Parser(
+def build_parser(argv: Sequence[str]) -> tuple[_Parser, str | None]:
+    parser = _Parser(
         prog="apprentice",
         description=(
             "A learner robot watches an expert sort debris, learns its reward by MaxEnt IRL and the "
@@ -53,7 +54,7 @@ def build_parser(argv: Sequence[str]) -> tuple[Parser, str | None]:
         ),
         epilog="Run 'apprentice COMMAND --help' for a command's options.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     chosen = next((a for a in argv if not a.startswith("-")), None)
     for name, (module, help_text) in COMMANDS.items():
         if name == "bench":  # every bench by name, from its own table (a light module: no bench is imported)
@@ -113,8 +114,6 @@ def _reader_left() -> int:
     os.dup2(devnull, sys.stdout.fileno())
     os.close(devnull)
     return 0
-
-
 
 
 if __name__ == "__main__":

@@ -1,7 +1,6 @@
-"""The parser every ``apprentice`` command uses: one error line and exit 2, help pages without raw
-reST, and every number option bounded (finite floats, 64-bit ints). Its own module, so that the
-entry point (:mod:`services.cli`) and the commands that make parsers of their own (``apprentice
-bench NAME``) share it without importing each other."""
+"""The parsers of every ``apprentice`` command: one error line and exit 2, help pages without raw reST,
+every float option finite and every int option within 64 bits. ``services.cli`` builds its parsers
+with these; a command that makes a parser of its own (``apprentice bench NAME``) uses them too."""
 
 from __future__ import annotations
 
