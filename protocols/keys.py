@@ -258,6 +258,31 @@ ROBOTS: tuple[str, ...] = ("expert", "learner")
 OBSERVED: tuple[str, ...] = ("expert",)
 """The robots the observer watches (``observer/{target}/...``)."""
 
+ROBOT_KINDS: tuple[str, ...] = ("expert", "learner")
+"""What a robot of a team is, by its name: ``expert``, ``expert2``, ``learner``, ``learner_3``, ...
+(:func:`robot_kind`). In :data:`KEY_TABLE` an entry naming a kind stands for every robot of that
+kind in the team: ``"expert"`` is each expert's controller, ``"observer@expert"`` the observer on
+every expert's instance, ``"learner@expert"`` every learner on every expert's instance, and
+``"learner@learner"`` (a kind on its own kind) each learner on its own instance only."""
+_KIND_NAME = re.compile(r"^(expert|learner)(?:[_-]?[0-9]+)?$")
+
+
+def robot_kind(name: str) -> str | None:
+    """``expert`` or ``learner`` for a robot of that kind by name (``learner2``), else None."""
+    m = _KIND_NAME.match(name)
+    return m.group(1) if m else None
+
+
+def robots_of_kind(robots: tuple[str, ...], kind: str) -> tuple[str, ...]:
+    """The robots of ``robots`` whose :func:`robot_kind` is ``kind``, in order."""
+    return tuple(r for r in robots if robot_kind(r) == kind)
+
+
+def observed(robots: tuple[str, ...] = ROBOTS) -> tuple[str, ...]:
+    """The robots the observer watches in a team: every expert."""
+    return robots_of_kind(robots, "expert")
+
+
 FIXED_ROLES: dict[str, str] = {
     "sim": "the simulator (sim_host): clock, world, robot states; applies commands",
     "sandbox": "a sandbox worker (sim_host.sandbox): sampled episodes in PyBullet",
@@ -527,7 +552,8 @@ def _instances(row: KeyUse, robots: tuple[str, ...]) -> list[tuple[str, str]]:
 
 
 def _resolve(entry: str, row: KeyUse, ns: str, robots: tuple[str, ...]) -> list[tuple[str, str]]:
-    """(role, key expression) pairs of one access entry of ``row``."""
+    """(role, key expression) pairs of one access entry of ``row``; a robot kind stands for
+    every robot of that kind in ``robots`` (:data:`ROBOT_KINDS`)."""
     if entry.startswith("{"):
         if entry != f"{{{row.placeholder}}}":
             raise ValueError(f"{row.key}: entry {entry!r} does not name the key's placeholder")
@@ -535,7 +561,20 @@ def _resolve(entry: str, row: KeyUse, ns: str, robots: tuple[str, ...]) -> list[
     role, _, value = entry.partition("@")
     if value and row.placeholder is None:
         raise ValueError(f"{row.key}: entry {entry!r} names an instance of a key without one")
-    return [(role, row.expr(ns, value or None))]
+    who = _kind_or_name(role, robots)
+    if not value:
+        return [(r, row.expr(ns)) for r in who]
+    if role == value and role in ROBOT_KINDS:  # each robot of the kind on its own instance
+        return [(r, row.expr(ns, r)) for r in who]
+    return [(r, row.expr(ns, v)) for r in who for v in _kind_or_name(value, robots)]
+
+
+def _kind_or_name(name: str, robots: tuple[str, ...]) -> tuple[str, ...]:
+    """The robots of kind ``name`` when it is a kind (none when the team has no robot of it: a
+    team of experts alone grants nothing to learners); else ``name`` itself, a fixed role."""
+    if name in ROBOT_KINDS:
+        return robots_of_kind(robots, name)
+    return (name,)
 
 
 def key_grants(namespaces: tuple[str, ...] = (DEFAULT_NS,), robots: tuple[str, ...] = ROBOTS) -> tuple[Grant, ...]:
