@@ -25,7 +25,8 @@ NonNeg = Annotated[float, Meta(ge=0.0, le=FMAX)]
 DebrisId = Annotated[int, Meta(ge=0, le=1023)]
 DebrisRef = Annotated[int, Meta(ge=-1, le=1023)]
 """A debris id, or -1 for none."""
-Lane = Annotated[int, Meta(ge=1, le=3)]
+Lane = Annotated[int, Meta(ge=1, le=6)]
+"""A lane of a world of up to six (protocols.team.MAX_LANES; today's world has three)."""
 Text = Annotated[str, Meta(max_length=4096)]
 Detail = Annotated[str, Meta(max_length=512)]
 RobotName = Annotated[str, Meta(max_length=64)]
@@ -234,7 +235,7 @@ class RobotInfo(Message):
 class WorldInfo(Message):
     """Reply of the sim/info queryable: the static map, the grid, the robots."""
 
-    lane_x: Annotated[Reals, Meta(max_length=3)]
+    lane_x: Annotated[Reals, Meta(max_length=6)]
     row_y0: Real
     row_spacing: NonNeg
     station_x: Real
@@ -245,6 +246,9 @@ class WorldInfo(Message):
     table_z: Real = 0.0
     bin_rim_z: Real = 0.0
     bounds: Annotated[Reals, Meta(max_length=4, description="xmin, xmax, ymin, ymax of the floor")] = ()
+    islands: Annotated[
+        Reals, Meta(max_length=5, description="X of every station island of a team's world, home first; () today's one")
+    ] = ()
 
 
 @message("apprentice.RobotStart", 1)

@@ -70,6 +70,7 @@ def _check_lanes(lanes: int) -> None:
     if int(lanes) != lanes or lanes < 1:
         raise ValueError(f"lanes={lanes} must be a whole number >= 1")
 
+
 TRUE_WEIGHTS = (10.0, 10.0, -10.0, -10.0, -0.5)
 """DESIGN.md's default expert: the weights of its reward over :data:`FEATURES`. A run's expert may
 have others (``apprentice run --expert-weights``); only the expert and the evaluation know them."""
@@ -325,9 +326,7 @@ def transitions(
     return [(p, ns) for ns, p in out.items()]
 
 
-def features(
-    s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS, lanes: int = LANES
-) -> tuple[float, ...]:
+def features(s: Sequence[int], a: int, params: TaskParams = DEFAULT_PARAMS, lanes: int = LANES) -> tuple[float, ...]:
     """φ(s, a): binary (red_in_red, green_in_green, red_in_green, green_in_red, action_penalty)."""
     _, y, hand, arm, _ = check_state(s, lanes)
     rr = gg = rg = gr = 0.0
@@ -377,6 +376,36 @@ class Grid:
     row_y0: float = 0.0
     row_spacing: float = 0.8
     station_x: float = 1.35
+    islands: tuple[float, ...] = ()
+    """X of every station island (a pickup table, a green and a red bin, at their rows) of a team's
+    world (:func:`team_grid`), the home island of the top lanes first; empty: the one island at
+    ``station_x`` (today's world)."""
+
+    @property
+    def island_x(self) -> tuple[float, ...]:
+        """Every island's X (``islands``, or ``station_x`` alone)."""
+        return self.islands or (self.station_x,)
+
+    def islands_of(self, lane: int) -> tuple[float, ...]:
+        """The islands a robot in ``lane`` reaches: those nearer its lane than any other lane is -
+        the islands between it and its neighbours - home first (the order of :attr:`island_x`)."""
+        x = self.lane_x[lane - 1]
+        gap = min((abs(o - x) for i, o in enumerate(self.lane_x) if i != lane - 1), default=math.inf)
+        return tuple(s for s in self.island_x if abs(s - x) < gap)
+
+    def home_island(self, lane: int) -> float:
+        """The island a robot in ``lane`` faces at a station unless it picks at another: the first
+        it reaches (``station_x`` for a lane that reaches none)."""
+        got = self.islands_of(lane)
+        return got[0] if got else self.station_x
+
+    @property
+    def walls_x(self) -> tuple[float, float]:
+        """Inner faces of the west and east walls: :data:`WALL_X` on today's lanes, else half a
+        metre beyond the outer lanes."""
+        if self.lane_x == DEFAULT_LANE_X:
+            return WALL_X
+        return (self.lane_x[0] - WALL_MARGIN, self.lane_x[-1] + WALL_MARGIN)
 
     def center(self, lane: int, row: int) -> tuple[float, float]:
         if not 1 <= lane <= len(self.lane_x):
@@ -396,12 +425,44 @@ class Grid:
     def cell_of(self, x: float, y: float) -> tuple[int, int]:
         return (self.lane_of(x), self.row_of(y))
 
-    def facing_station(self, lane: int) -> float:
-        """Yaw (rad) a robot in ``lane`` turns to face the station islands."""
-        return math.pi if self.lane_x[lane - 1] > self.station_x else 0.0
+    def facing_station(self, lane: int, island: float | None = None) -> float:
+        """Yaw (rad) a robot in ``lane`` turns to face ``island`` (default its home island)."""
+        s = self.home_island(lane) if island is None else island
+        return math.pi if self.lane_x[lane - 1] > s else 0.0
 
 
 DEFAULT_GRID = Grid()
+DEFAULT_LANE_X = DEFAULT_GRID.lane_x
+LANE_SPACING = 0.9
+"""Metres between adjacent lanes of a team's world (today's)."""
+WALL_MARGIN = 0.5
+"""Metres from an outer lane's centre to its wall (today's)."""
+
+
+def team_grid(lanes: int, occupied: Sequence[int]) -> Grid:
+    """The grid of a world of ``lanes`` lanes, ``LANE_SPACING`` apart from X = 0, whose robots are
+    in the lanes ``occupied``: an island midway between every two adjacent occupied lanes (robots in
+    adjacent lanes share the stations between them), and for an occupied lane with no occupied
+    neighbour the island toward the lane above it (below it, for the top lane), so that every robot
+    reaches one. Islands are listed from the top lane down. Today's grid (:data:`DEFAULT_GRID`)
+    for 3 lanes whose robots are in lanes 2 and 3, or in one of them."""
+    _check_lanes(lanes)
+    occ = sorted(set(int(v) for v in occupied))
+    for v in occ:
+        if not 1 <= v <= lanes:
+            raise ValueError(f"lane {v} is out of range 1..{lanes}")
+    if lanes == 1:
+        raise ValueError("a world of 1 lane has no room for a station island; give it 2 lanes or more")
+    pairs = {(a, a + 1) for a in occ if a + 1 in occ}
+    for v in occ:
+        if not any(v in pr for pr in pairs):
+            pairs.add((v, v + 1) if v < lanes else (v - 1, v))
+    if lanes == LANES and pairs == {(2, 3)}:
+        return DEFAULT_GRID
+    lane_x = tuple(round(LANE_SPACING * i, 9) for i in range(lanes))
+    islands = tuple(round((lane_x[a - 1] + lane_x[a]) / 2, 9) for a, _ in sorted(pairs, reverse=True))
+    return Grid(lane_x=lane_x, station_x=islands[0], islands=islands)
+
 
 # ---------------------------------------------------------------- footprints
 #

@@ -65,16 +65,18 @@ class ExpertBehaviour(Behaviour):
 
     role = "expert"
 
-    def __init__(self, policy: Sequence[int] | np.ndarray) -> None:
+    def __init__(self, policy: Sequence[int] | np.ndarray, lanes: int = task.LANES) -> None:
         pol = np.asarray(policy, dtype=np.int64)
-        if pol.shape != (task.N_STATES,):
-            raise ValueError(f"expert policy needs {task.N_STATES} actions, got shape {pol.shape}")
+        n = task.n_states(lanes)
+        if pol.shape != (n,):
+            raise ValueError(f"expert policy needs {n} actions ({lanes} lanes), got shape {pol.shape}")
         if pol.min() < 0 or pol.max() >= task.N_ACTIONS:
             raise ValueError("expert policy holds an action index out of range")
         self.policy = pol
+        self.lanes = lanes
 
     def choose(self, own: task.State) -> int | None:
-        return int(self.policy[task.state_index(own)])
+        return int(self.policy[task.state_index(own, self.lanes)])
 
     def finishes(self) -> bool:
         return True

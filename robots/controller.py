@@ -59,6 +59,7 @@ from protocols.mdp import debris_mdp, expert_policy
 from protocols.messages import BestResponse, Clock, MdpState, RobotCmd, RobotState, Skill, World, WorldInfo
 from protocols.node import Node, QueryFailed
 from protocols.service import EXIT_OK, UsageError, run_service, service_parser
+from protocols.team import MAX_LANES
 
 from .arm import ArmModel, ArmModelError
 from .base_planner import (
@@ -578,12 +579,13 @@ def fetch_info(node: Node, stop: threading.Event, timeout: float) -> WorldInfo |
     return None
 
 
-def expert_behaviour(params: task.TaskParams, weights: str) -> ExpertBehaviour:
+def expert_behaviour(params: task.TaskParams, weights: str, lanes: int = task.LANES) -> ExpertBehaviour:
     """The expert acting on its own reward: ``weights`` (from ``--weights``, published nowhere) solved
     on the shared model (:func:`protocols.mdp.expert_policy`, the policy the planner and the
     benchmarks take for the expert's)."""
     own = task.parse_weights(weights, what="--weights")
-    return ExpertBehaviour(expert_policy(debris_mdp(dataclasses.replace(params, true_weights=own))).policy)
+    mdp = debris_mdp(dataclasses.replace(params, true_weights=own), lanes=lanes)
+    return ExpertBehaviour(expert_policy(mdp).policy, lanes)
 
 
 def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace) -> Brain:
@@ -591,9 +593,11 @@ def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace
     if rinfo is None:
         names = [r.name for r in info.robots]
         raise UsageError(f"--robot {robot!r}: sim/info knows robots {names}")
-    if len(info.lane_x) != task.LANES or len(info.bounds) != 4:
-        raise UsageError(f"sim/info has {len(info.lane_x)} lanes and {len(info.bounds)} bounds; need 3 and 4")
-    grid = task.Grid(tuple(info.lane_x), info.row_y0, info.row_spacing, info.station_x)
+    if not 2 <= len(info.lane_x) <= MAX_LANES or len(info.bounds) != 4:
+        raise UsageError(
+            f"sim/info has {len(info.lane_x)} lanes and {len(info.bounds)} bounds; need 2..{MAX_LANES} and 4"
+        )
+    grid = task.Grid(tuple(info.lane_x), info.row_y0, info.row_spacing, info.station_x, tuple(info.islands))
     quiet_ompl()
     salt = episode_seed(args.seed, zlib.crc32(robot.encode()))
     seed_ompl(salt)  # reseeded at every episode (Brain.reset) from the salt and the world seed
@@ -612,7 +616,7 @@ def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace
     ctx = RobotContext(robot, rinfo.lane, info, grid, params, arm, planner, SkillConfig())
     behaviour: Behaviour
     if role == "expert":
-        behaviour = expert_behaviour(params, args.weights)
+        behaviour = expert_behaviour(params, args.weights, len(info.lane_x))
     elif role == "learner":
         behaviour = LearnerBehaviour()
     elif role == "agent":

@@ -140,7 +140,20 @@ class RobotContext:
     """The ball the last extend at the table aimed at (pickup takes it if it is still there)."""
 
     def station_xy(self, row: int) -> tuple[float, float]:
-        return (self.grid.station_x, self.grid.row_y0 + (row - 1) * self.grid.row_spacing)
+        """The station of ``row`` on the robot's home island (its bins are always there)."""
+        return (self.grid.home_island(self.lane), self.grid.row_y0 + (row - 1) * self.grid.row_spacing)
+
+    def island_for(self, row: int, debris: Sequence[DebrisInfo]) -> float:
+        """X of the island a robot at station ``row`` faces: its home island, but at the pickup
+        row of a lane between two islands (a team's middle robot) the first island it reaches whose
+        table still holds debris - so it picks from both tables it shares and drops at home."""
+        reach = self.grid.islands_of(self.lane)
+        if len(reach) < 2 or row != self.params.pickup_row:
+            return self.grid.home_island(self.lane)
+        for x in reach:
+            if any(d.where == "table" and abs(d.x - x) <= task.TABLE_HALF[0] + 0.05 for d in debris):
+                return x
+        return reach[0]
 
 
 class Skill:
@@ -206,7 +219,10 @@ class Goto(Skill):
         target = row if row == station else row + (1 if station > row else -1)
         gx, gy = ctx.grid.center(ctx.lane, target)
         at_station = target == station
-        heading = ctx.grid.facing_station(ctx.lane) if at_station else (math.pi / 2 if gy > y else -math.pi / 2)
+        if at_station:
+            heading = ctx.grid.facing_station(ctx.lane, ctx.island_for(station, obs.debris))
+        else:
+            heading = math.pi / 2 if gy > y else -math.pi / 2
         self.goal: Pose = (gx, gy, heading)
         self.align_at_end = at_station
         self.phase = "plan"
@@ -388,9 +404,11 @@ class AlignThen(Skill):
         return (cmd, status)
 
 
-def station_goal(ctx: RobotContext, row: int) -> Pose:
+def station_goal(ctx: RobotContext, row: int, debris: Sequence[DebrisInfo] = ()) -> Pose:
+    """The pose at station ``row``: the lane's cell, facing the island it works there
+    (:meth:`RobotContext.island_for`)."""
     x, y = ctx.grid.center(ctx.lane, row)
-    return (x, y, ctx.grid.facing_station(ctx.lane))
+    return (x, y, ctx.grid.facing_station(ctx.lane, ctx.island_for(row, debris)))
 
 
 def make_extend(ctx: RobotContext, obs: Obs) -> Skill:
@@ -400,7 +418,7 @@ def make_extend(ctx: RobotContext, obs: Obs) -> Skill:
     row = ctx.grid.row_of(obs.pose[1])
     p = ctx.params
     if row in (p.pickup_row, p.red_row, p.green_row):
-        goal = station_goal(ctx, row)
+        goal = station_goal(ctx, row, obs.debris)
         along, _, eyaw = Aligner(goal, ctx.config.align).errors(*obs.pose)
         if abs(eyaw) > 2 * ctx.config.align.yaw_tolerance or abs(along) > 2 * ctx.config.align.position_tolerance:
             return AlignThen(ctx, obs, "extend", goal, lambda o: _extend_here(ctx, o))
@@ -661,7 +679,7 @@ def discard_point(
     """
     c = ctx.config
     lane_x = ctx.info.lane_x[ctx.lane - 1]
-    away = 1.0 if lane_x > ctx.grid.station_x else -1.0
+    away = 1.0 if lane_x > ctx.grid.home_island(ctx.lane) else -1.0
     radius = next((r.radius for r in ctx.info.robots if r.name == ctx.name), 0.0)
     pan_lo, pan_hi = (float(v) for v in ctx.arm.limits[0])
     # the pan axis (arm straight up) and the arm's horizontal reach from it (lifted level)
@@ -704,7 +722,7 @@ def make_drop(ctx: RobotContext, obs: Obs) -> Skill:
     if row in (p.red_row, p.green_row):
         return Drop(ctx, obs)
     yaw = obs.pose[2]
-    home: Pose = station_goal(ctx, row) if row == p.pickup_row else obs.pose
+    home: Pose = station_goal(ctx, row, obs.debris) if row == p.pickup_row else obs.pose
     # face along the lane (the nearer way, north on a tie): the arm then reaches out of the lane
     headings = sorted((math.pi / 2, -math.pi / 2), key=lambda h: (round(abs(wrap_angle(h - yaw)), 6), -h))
     for h in headings:

@@ -23,7 +23,8 @@ import threading
 from protocols.keys import check_chunk
 from protocols.node import Node
 from protocols.service import EXIT_OK, UsageError, run_service, service_parser
-from protocols.task import DEFAULT_PARAMS
+from protocols.task import DEFAULT_PARAMS, LANES
+from protocols.team import MAX_LANES, MAX_ROBOTS, TeamError, parse_team
 
 from . import layout as L
 from .faults import FaultConfigError, FaultModel
@@ -34,8 +35,9 @@ from .faults import FaultConfigError, FaultModel
 DEFAULT_LANES = {"expert": DEFAULT_PARAMS.expert_lane, "learner": DEFAULT_PARAMS.learner_lane}
 
 
-def parse_robots(text: str) -> list[tuple[str, int]]:
-    """``expert,learner`` or ``a:3,b:2`` -> (name, lane) pairs; UsageError on anything else."""
+def parse_robots(text: str, lanes: int = LANES) -> list[tuple[str, int]]:
+    """``expert,learner`` or ``a:3,b:2`` -> (name, lane) pairs in a world of ``lanes`` lanes, one
+    robot a lane, at most :data:`protocols.team.MAX_ROBOTS`; UsageError on anything else."""
     out: list[tuple[str, int]] = []
     for item in (t.strip() for t in text.split(",")):
         if not item:
@@ -50,8 +52,8 @@ def parse_robots(text: str) -> list[tuple[str, int]]:
             lane = DEFAULT_LANES[name]
         else:
             raise UsageError(f"--robots: robot {name!r} needs a lane (NAME:LANE)")
-        if not 1 <= lane <= 3:
-            raise UsageError(f"--robots: lane {lane} of {name!r} is not in 1..3")
+        if not 1 <= lane <= lanes:
+            raise UsageError(f"--robots: lane {lane} of {name!r} is not in 1..{lanes}")
         try:
             check_chunk(name, "robot")
         except ValueError as e:
@@ -61,9 +63,20 @@ def parse_robots(text: str) -> list[tuple[str, int]]:
         raise UsageError("--robots: at least one robot is needed")
     if len({name for name, _ in out}) != len(out):
         raise UsageError("--robots: robot names must be unique")
-    if len(out) > 2:
-        raise UsageError("--robots: the world has room for two robots")
+    if len(out) > MAX_ROBOTS:
+        raise UsageError(f"--robots: {len(out)} robots, more than the supported team size {MAX_ROBOTS}")
+    if len({lane for _, lane in out}) != len(out):
+        raise UsageError("--robots: two robots in one lane (one robot a lane)")
     return out
+
+
+def team_robots(text: str, lanes: int | None) -> tuple[list[tuple[str, int]], int]:
+    """``--team expert,learner,learner``: the team's (name, lane) pairs and its lane count."""
+    try:
+        team = parse_team(text, lanes)
+    except TeamError as e:
+        raise UsageError(f"--team: {e}") from None
+    return [(r.name, r.lane) for r in team.robots], team.lanes
 
 
 def fault_model(args: argparse.Namespace) -> FaultModel:
@@ -87,6 +100,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--n-debris", type=int, default=L.MAX_DEBRIS, help=f"debris of the initial world (default {L.MAX_DEBRIS})"
     )
     g.add_argument("--robots", default="expert,learner", help="NAME[:LANE],... (default expert,learner)")
+    g.add_argument(
+        "--team",
+        default="",
+        metavar="ROLES",
+        help="the robots of a team instead of --robots: roles in lane order from the top lane down, "
+        "e.g. expert,learner,learner (protocols.team: names expert, learner1, learner2, ...)",
+    )
+    g.add_argument(
+        "--lanes",
+        type=int,
+        default=None,
+        metavar="W",
+        help=f"lanes of the world (default {LANES}, or the team's: max({LANES}, robots)); a station island "
+        "stands between every two adjacent robots",
+    )
     g.add_argument("--wait-for", default="", help="robots whose controllers --autostart waits for")
     g.add_argument("--autostart", action="store_true", help="start the clock once --wait-for controllers are live")
     g.add_argument("--tick-timeout", type=float, default=2.0, help="wall s to wait for a tick's commands (default 2)")
@@ -108,7 +136,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
-    robots = parse_robots(args.robots)
+    if args.lanes is not None and not 2 <= args.lanes <= MAX_LANES:
+        raise UsageError(f"--lanes {args.lanes}: a world has 2..{MAX_LANES} lanes")
+    if args.team:
+        robots, lanes = team_robots(args.team, args.lanes)
+    else:
+        lanes = LANES if args.lanes is None else args.lanes
+        robots = parse_robots(args.robots, lanes)
+    layout = L.team_layout(lanes, [lane for _, lane in robots])
     names = {name for name, _ in robots}
     wait_for = tuple(t.strip() for t in args.wait_for.split(",") if t.strip())
     for n in wait_for:
@@ -139,6 +174,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
             control_dt=args.control_dt,
             gui=args.gui,
             faults=faults,
+            layout=layout,
         )
     except WorldError as e:
         raise UsageError(str(e)) from None

@@ -137,6 +137,7 @@ def world_info(world: SimWorld) -> WorldInfo:
         table_z=L.TABLE_TOP,
         bin_rim_z=L.BIN_RIM,
         bounds=lay.bounds,
+        islands=tuple(lay.grid.islands),
     )
 
 
@@ -655,7 +656,6 @@ class SimHost:
         self._run_wall += time.perf_counter() - t_start
         self._run_sim += w.control_dt
         self.rtf = self._run_sim / self._run_wall if self._run_wall > 0 else 0.0
-
 
     def _wait_answers(self, stop: threading.Event, t_start: float) -> None:
         """Until every expected participant answered the tick, or its time is up: the tick timeout

@@ -33,6 +33,7 @@ Where the numbers come from
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 # the footprints (table, bins, base, walls) live in protocols, where the Foxglove top view reads them too
@@ -45,6 +46,7 @@ from protocols.task import (
     DEFAULT_PARAMS,
     Grid,
     TaskParams,
+    team_grid,
 )
 from protocols.task import TABLE_HALF as TABLE_HALF
 from protocols.task import TABLE_TOP as TABLE_TOP
@@ -187,28 +189,40 @@ class BoxSpec:
 
 @dataclass(frozen=True, slots=True)
 class Layout:
-    """The world's layout on a grid: stations, debris slots, walls."""
+    """The world's layout on a grid: stations, debris slots, walls.
+
+    Today's world has one station island (``grid.station_x``); a team's world
+    (:func:`team_layout`) has one per pair of adjacent lanes (``grid.island_x``), each with a
+    pickup table, a green and a red bin. Island 0 is today's; its boxes keep today's names
+    (``table``, ``green_bin``, ``red_bin``), island ``i > 0`` adds ``_{i+1}`` (``table_2``)."""
 
     grid: Grid = DEFAULT_GRID
     params: TaskParams = DEFAULT_PARAMS
 
-    def station_xy(self, row: int) -> tuple[float, float]:
-        return (self.grid.station_x, self.grid.row_y0 + (row - 1) * self.grid.row_spacing)
+    def station_xy(self, row: int, island: int = 0) -> tuple[float, float]:
+        return (self.grid.island_x[island], self.grid.row_y0 + (row - 1) * self.grid.row_spacing)
+
+    @property
+    def n_islands(self) -> int:
+        return len(self.grid.island_x)
 
     @property
     def table_xy(self) -> tuple[float, float]:
         return self.station_xy(self.params.pickup_row)
 
-    def bin_xy(self, colour: str) -> tuple[float, float]:
+    def table_xy_of(self, island: int) -> tuple[float, float]:
+        return self.station_xy(self.params.pickup_row, island)
+
+    def bin_xy(self, colour: str, island: int = 0) -> tuple[float, float]:
         if colour == "red":
-            return self.station_xy(self.params.red_row)
+            return self.station_xy(self.params.red_row, island)
         if colour == "green":
-            return self.station_xy(self.params.green_row)
+            return self.station_xy(self.params.green_row, island)
         raise ValueError(f"unknown bin colour {colour!r}")
 
-    def debris_slots(self) -> list[tuple[float, float, float]]:
-        """Ball centres on the table: two columns either side of its centre line."""
-        tx, ty = self.table_xy
+    def debris_slots(self, island: int = 0) -> list[tuple[float, float, float]]:
+        """Ball centres on an island's table: two columns either side of its centre line."""
+        tx, ty = self.table_xy_of(island)
         n_per = MAX_DEBRIS // 2
         out = []
         for side in (-1.0, 1.0):
@@ -217,8 +231,13 @@ class Layout:
                 out.append((tx + side * BALL_COLUMN_OFFSET, y, TABLE_TOP + BALL_RADIUS))
         return out
 
+    def islands_of(self, lane: int) -> tuple[int, ...]:
+        """Indices of the islands a robot in ``lane`` reaches (home first)."""
+        xs = self.grid.island_x
+        return tuple(xs.index(x) for x in self.grid.islands_of(lane))
+
     def station_pose(self, lane: int, row: int) -> tuple[float, float, float]:
-        """(x, y, yaw) of a robot at its station: the lane centre, facing the islands."""
+        """(x, y, yaw) of a robot at its station: the lane centre, facing its home island."""
         x, y = self.grid.center(lane, row)
         return (x, y, self.grid.facing_station(lane))
 
@@ -231,14 +250,21 @@ class Layout:
         """Where inactive robot number ``index`` waits, outside the walls."""
         return (PARK_X, PARK_ROW_Y0 - index * PARK_SPACING, math.pi / 2)
 
+    @staticmethod
+    def island_suffix(island: int) -> str:
+        return "" if island == 0 else f"_{island + 1}"
+
     def obstacles(self) -> list[BoxSpec]:
-        """Walls, table and bins as boxes (z = box centre)."""
-        tx, ty = self.table_xy
-        out = [BoxSpec("table", tx, ty, TABLE_TOP / 2, TABLE_HALF[0], TABLE_HALF[1], TABLE_TOP / 2)]
-        for colour in ("green", "red"):
-            bx, by = self.bin_xy(colour)
-            out.append(BoxSpec(f"{colour}_bin", bx, by, BIN_RIM / 2, BIN_HALF[0], BIN_HALF[1], BIN_RIM / 2))
-        x0, x1 = WALL_X
+        """Walls, tables and bins as boxes (z = box centre)."""
+        out = []
+        for i in range(self.n_islands):
+            sfx = self.island_suffix(i)
+            tx, ty = self.table_xy_of(i)
+            out.append(BoxSpec(f"table{sfx}", tx, ty, TABLE_TOP / 2, TABLE_HALF[0], TABLE_HALF[1], TABLE_TOP / 2))
+            for colour in ("green", "red"):
+                bx, by = self.bin_xy(colour, i)
+                out.append(BoxSpec(f"{colour}_bin{sfx}", bx, by, BIN_RIM / 2, BIN_HALF[0], BIN_HALF[1], BIN_RIM / 2))
+        x0, x1 = self.grid.walls_x
         y0, y1 = WALL_Y
         t = WALL_THICKNESS / 2
         h = WALL_HEIGHT / 2
@@ -255,7 +281,23 @@ class Layout:
     @property
     def bounds(self) -> tuple[float, float, float, float]:
         """xmin, xmax, ymin, ymax inside the walls."""
-        return (WALL_X[0], WALL_X[1], WALL_Y[0], WALL_Y[1])
+        x0, x1 = self.grid.walls_x
+        return (x0, x1, WALL_Y[0], WALL_Y[1])
+
+    @property
+    def is_default(self) -> bool:
+        """Today's world: three lanes, one island (its assets are the committed ones)."""
+        return self.grid.lane_x == DEFAULT_GRID.lane_x and self.grid.island_x == DEFAULT_GRID.island_x
+
+
+def team_layout(lanes: int, occupied: Sequence[int], params: TaskParams = DEFAULT_PARAMS) -> Layout:
+    """The layout of a world of ``lanes`` lanes whose robots are in the lanes ``occupied``
+    (:func:`protocols.task.team_grid`: an island between adjacent robots); today's layout for
+    today's two robots."""
+    grid = team_grid(lanes, occupied)
+    if grid == DEFAULT_GRID and params == DEFAULT_PARAMS:
+        return DEFAULT_LAYOUT
+    return Layout(grid=grid, params=params)
 
 
 DEFAULT_LAYOUT = Layout()

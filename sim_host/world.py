@@ -46,12 +46,13 @@ import numpy as np
 import pybullet as p
 
 from protocols.errors import UsageError
+from protocols.keys import robot_kind
 from protocols.messages import DebrisInfo, Event, RobotState
 from protocols.task import ARM_JOINTS
 
 from . import layout as L
 from .faults import FaultModel, contact_class, worst_class
-from .urdfgen import asset_path
+from .urdfgen import arena_path, asset_path
 
 G_STATIC, G_ROBOT, G_GRIPPER, G_BALL, G_FLOOR = 1, 2, 4, 8, 16
 MASK_STATIC = G_ROBOT | G_GRIPPER | G_BALL
@@ -190,11 +191,13 @@ class SimWorld:
         self._steps = 0
         self.seed = 0
         self._rng = np.random.default_rng(0)
-        self._pair: tuple[_Robot, _Robot] | None = None
-        self._contact_since = -1.0
-        self._contact_last = -1.0
+        self._pairs: list[tuple[_Robot, _Robot]] = []
+        """Every pair of active robots (one for today's two): their contacts are read each substep."""
+        self._contact_since: list[float] = []
+        self._contact_last: list[float] = []
         self._events: list[Event] = []
         self._slots = layout.debris_slots()
+        self._island_slots = [layout.debris_slots(i) for i in range(layout.n_islands)]
         self._active = {s.name: True for s in self.specs}
         self._build()
         self._place([Start(s.name, s.lane, layout.params.start_row) for s in self.specs])
@@ -216,18 +219,20 @@ class SimWorld:
             p.configureDebugVisualizer(p.COV_ENABLE_GUI, 0, physicsClientId=cid)
         floor = p.loadURDF(str(asset_path("floor.urdf")), useFixedBase=True, physicsClientId=cid)
         p.setCollisionFilterGroupMask(floor, -1, G_FLOOR, MASK_FLOOR, physicsClientId=cid)
-        arena = p.loadURDF(str(asset_path("arena.urdf")), useFixedBase=True, physicsClientId=cid)
-        tx, ty = self.layout.table_xy
-        table = p.loadURDF(str(asset_path("table.urdf")), [tx, ty, 0], useFixedBase=True, physicsClientId=cid)
+        arena = p.loadURDF(str(arena_path(self.layout)), useFixedBase=True, physicsClientId=cid)
         self.floor = floor
-        self.static_bodies = [arena, table]
+        self.static_bodies = [arena]
         self.bins: dict[str, int] = {}
-        for colour in ("red", "green"):
-            bx, by = self.layout.bin_xy(colour)
-            b = p.loadURDF(str(asset_path("bin.urdf")), [bx, by, 0], useFixedBase=True, physicsClientId=cid)
-            p.changeVisualShape(b, -1, rgbaColor=L.COLOURS_RGBA[colour], physicsClientId=cid)
-            self.bins[colour] = b
-            self.static_bodies.append(b)
+        for i in range(self.layout.n_islands):  # today's world: one island, loaded as it always was
+            tx, ty = self.layout.table_xy_of(i)
+            table = p.loadURDF(str(asset_path("table.urdf")), [tx, ty, 0], useFixedBase=True, physicsClientId=cid)
+            self.static_bodies.append(table)
+            for colour in ("red", "green"):
+                bx, by = self.layout.bin_xy(colour, i)
+                b = p.loadURDF(str(asset_path("bin.urdf")), [bx, by, 0], useFixedBase=True, physicsClientId=cid)
+                p.changeVisualShape(b, -1, rgbaColor=L.COLOURS_RGBA[colour], physicsClientId=cid)
+                self.bins[f"{colour}{L.Layout.island_suffix(i)}"] = b
+                self.static_bodies.append(b)
         for b in self.static_bodies:
             p.setCollisionFilterGroupMask(b, -1, G_STATIC, MASK_STATIC, physicsClientId=cid)
         for b in (floor, *self.static_bodies):
@@ -260,7 +265,7 @@ class SimWorld:
                 p.setCollisionFilterGroupMask(body, j, G_GRIPPER, MASK_GRIPPER, physicsClientId=cid)
             else:
                 p.setCollisionFilterGroupMask(body, j, G_ROBOT, MASK_ROBOT, physicsClientId=cid)
-        rgba = L.ROBOT_RGBA.get(spec.name, L.DEFAULT_ROBOT_RGBA)
+        rgba = L.ROBOT_RGBA.get(spec.name) or L.ROBOT_RGBA.get(robot_kind(spec.name) or "", L.DEFAULT_ROBOT_RGBA)
         p.changeVisualShape(body, links[L.BASE_LINK], rgbaColor=rgba, physicsClientId=cid)
         p.changeVisualShape(body, links["arm_shoulder_pan_link"], rgbaColor=rgba, physicsClientId=cid)
         return _Robot(
@@ -298,9 +303,9 @@ class SimWorld:
                 physicsClientId=self.cid,
             )
         act = [r for r in self.robots.values() if r.active]
-        self._pair = (act[0], act[1]) if len(act) == 2 else None
-        self._contact_since = -1.0
-        self._contact_last = -1.0
+        self._pairs = [(act[i], act[k]) for i in range(len(act)) for k in range(i + 1, len(act))]
+        self._contact_since = [-1.0] * len(self._pairs)
+        self._contact_last = [-1.0] * len(self._pairs)
 
     def teleport(self, name: str, pose: Pose, arm: Sequence[float], opening: float) -> None:
         """Put a robot at ``pose`` (x, y, yaw) with its arm at ``arm`` and the gripper at ``opening``,
@@ -334,8 +339,8 @@ class SimWorld:
         the first ``n_debris`` slots of a seeded shuffle of the table's slots,
         colours alternating red, green, ... (the odd one red).
         """
-        if not 0 <= n_debris <= len(self._slots):
-            raise WorldError(f"n_debris={n_debris}: the table holds 0..{len(self._slots)}")
+        if not 0 <= n_debris <= len(self._slots) * self.layout.n_islands:
+            raise WorldError(f"n_debris={n_debris}: the tables hold 0..{len(self._slots) * self.layout.n_islands}")
         if starts is None or len(starts) == 0:
             starts = [Start(s.name, s.lane, self.layout.params.start_row) for s in self.specs]
         seen = set()
@@ -350,12 +355,22 @@ class SimWorld:
         self._place(starts)
         self.seed = seed
         self._rng = np.random.default_rng([seed, 0xFA017])
-        order = np.random.default_rng(seed).permutation(len(self._slots))[:n_debris]
-        for i, slot in enumerate(order):
-            self.add_debris("red" if i % 2 == 0 else "green", self._slots[int(slot)])
+        tables = self.active_islands()
+        if n_debris > len(self._slots) * len(tables):
+            raise WorldError(f"n_debris={n_debris}: the active robots' tables hold 0..{len(self._slots) * len(tables)}")
+        order = np.random.default_rng(seed).permutation(len(self._slots))
+        for i in range(n_debris):  # dealt round the tables: debris i to table i mod k, its (i div k)-th slot
+            island, k = tables[i % len(tables)], i // len(tables)
+            self.add_debris("red" if k % 2 == 0 else "green", self._island_slots[island][int(order[k])])
         self.sim_time = 0.0
         self._steps = 0
         self._events = []
+
+    def active_islands(self) -> list[int]:
+        """The islands an active robot reaches, in island order (where a reset deals the debris:
+        today's one table; the expert's alone in a team's expert phase; every table of the team)."""
+        reached = {i for r in self.robots.values() if r.active for i in self.layout.islands_of(r.spec.lane)}
+        return sorted(reached) or [0]
 
     def add_debris(self, colour: str, pos: Sequence[float]) -> int:
         """Add a ball of ``colour`` at ``pos``; returns its id."""
@@ -515,23 +530,27 @@ class SimWorld:
         return events
 
     def _substeps(self, cid: int) -> None:
-        """The physics steps of one control period; with two robots, their contacts after each."""
-        pair = self._pair
+        """The physics steps of one control period; after each, the contacts of every pair of
+        active robots (none for one robot, one pair for today's two)."""
+        pairs = self._pairs
         step_sim = p.stepSimulation
-        if pair is None:
+        if not pairs:
             for _ in range(self.substeps):
                 step_sim(physicsClientId=cid)
             return
-        a, b = pair[0].body, pair[1].body
+        bodies = [(a.body, b.body) for a, b in pairs]
         contacts = p.getContactPoints
         dt = self.physics_dt
+        since, last = self._contact_since, self._contact_last
         for k in range(self.substeps):
             step_sim(physicsClientId=cid)
-            pts = contacts(a, b, physicsClientId=cid)
-            if pts:
-                self._on_contact(pair, pts, self.sim_time + (k + 1) * dt)
-            elif self._contact_since >= 0.0 and self.sim_time + (k + 1) * dt - self._contact_last > CONTACT_GAP_S:
-                self._contact_since = -1.0
+            t = self.sim_time + (k + 1) * dt
+            for j, (a, b) in enumerate(bodies):
+                pts = contacts(a, b, physicsClientId=cid)
+                if pts:
+                    self._on_contact(j, pts, t)
+                elif since[j] >= 0.0 and t - last[j] > CONTACT_GAP_S:
+                    since[j] = -1.0
 
     def _measure(self, r: _Robot) -> None:
         states = p.getJointStates(r.body, r.measured, physicsClientId=self.cid)
@@ -624,10 +643,11 @@ class SimWorld:
 
     def _region(self, pos: Sequence[float]) -> str:
         x, y, z = pos[0], pos[1], pos[2]
-        for colour in ("red", "green"):
-            bx, by = self.layout.bin_xy(colour)
-            if abs(x - bx) < L.BIN_HALF[0] - L.BIN_WALL and abs(y - by) < L.BIN_HALF[1] - L.BIN_WALL:
-                return f"{colour}_bin"
+        for i in range(self.layout.n_islands):  # every island's bins are the colour's bin
+            for colour in ("red", "green"):
+                bx, by = self.layout.bin_xy(colour, i)
+                if abs(x - bx) < L.BIN_HALF[0] - L.BIN_WALL and abs(y - by) < L.BIN_HALF[1] - L.BIN_WALL:
+                    return f"{colour}_bin"
         if z < FLOOR_Z:
             return "floor"
         return "table"
@@ -656,13 +676,15 @@ class SimWorld:
 
     # ------------------------------------------------------------ contacts and faults
 
-    def _on_contact(self, pair: tuple[_Robot, _Robot], pts: Sequence[Sequence[object]], t_now: float) -> None:
-        self._contact_last = t_now
-        if self._contact_since >= 0.0:
+    def _on_contact(self, j: int, pts: Sequence[Sequence[object]], t_now: float) -> None:
+        """A contact of pair ``j`` (debounced per pair): its event, and the fault model's consequence."""
+        self._contact_last[j] = t_now
+        if self._contact_since[j] >= 0.0:
             return
+        pair = self._pairs[j]
         a, b = pair
         classes = {contact_class(pt[3] not in a.base_links, pt[4] not in b.base_links) for pt in pts}
-        self._contact_since = t_now
+        self._contact_since[j] = t_now
         kind = worst_class(classes)
         names = (a.spec.name, b.spec.name)
         self._events.append(Event(kind="contact", robots=names, detail=kind))
@@ -691,13 +713,11 @@ class SimWorld:
 
     @property
     def in_contact(self) -> bool:
-        return self._contact_since >= 0.0
+        return any(t >= 0.0 for t in self._contact_since)
 
     def contact_now(self) -> bool:
-        """Whether the two active robots touch right now (contact points after the last step)."""
-        if self._pair is None:
-            return False
-        return bool(p.getContactPoints(self._pair[0].body, self._pair[1].body, physicsClientId=self.cid))
+        """Whether two active robots touch right now (contact points after the last step)."""
+        return any(bool(p.getContactPoints(a.body, b.body, physicsClientId=self.cid)) for a, b in self._pairs)
 
     # ------------------------------------------------------------ messages
 

@@ -155,7 +155,13 @@ def fetch_world_info(node: Node, stop: threading.Event, *, timeout: float = 60.0
 
 
 def grid_of(info: m.WorldInfo) -> Grid:
-    return Grid(lane_x=info.lane_x, row_y0=info.row_y0, row_spacing=info.row_spacing, station_x=info.station_x)
+    return Grid(
+        lane_x=info.lane_x,
+        row_y0=info.row_y0,
+        row_spacing=info.row_spacing,
+        station_x=info.station_x,
+        islands=tuple(info.islands),
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
