@@ -17,6 +17,9 @@ from . import task
 from .codec import FMAX, MaybeNan, Message, Real, message
 from .task import N_JOINT_STATES, N_STATES
 
+MAX_STATES = task.n_states(6)
+"""Single-robot states of the widest world (six lanes, protocols.team.MAX_LANES): an MdpState's index."""
+
 # ---------------------------------------------------------------- field types
 
 Count = Annotated[int, Meta(ge=0)]
@@ -388,7 +391,7 @@ class MdpState(Message):
     sim_time: NonNeg
     target: RobotName
     state: Annotated[Ints, Meta(max_length=5)]
-    index: Annotated[int, Meta(ge=0, le=N_STATES - 1)]
+    index: Annotated[int, Meta(ge=0, le=MAX_STATES - 1)]
     episode: Count = 0
 
 

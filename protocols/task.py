@@ -399,6 +399,14 @@ class Grid:
         got = self.islands_of(lane)
         return got[0] if got else self.station_x
 
+    def reaches_table(self, lane: int, x: float) -> bool:
+        """Whether a ball at X = ``x`` on a table is on one a robot in ``lane`` reaches: always in
+        a world of one island (today's); else on one of :meth:`islands_of` (a robot's table is
+        empty, for its MDP state, when none of the tables it reaches holds debris)."""
+        if len(self.island_x) == 1:
+            return True
+        return any(abs(x - s) <= TABLE_HALF[0] + 0.05 for s in self.islands_of(lane))
+
     @property
     def walls_x(self) -> tuple[float, float]:
         """Inner faces of the west and east walls: :data:`WALL_X` on today's lanes, else half a

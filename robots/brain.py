@@ -240,7 +240,8 @@ class Brain:
         except KeyError:
             self.waiting = f"held debris {state.held} not in sim/world yet"
             return None
-        table_empty = not any(d.where == "table" for d in world.debris)
+        grid, lane = self.ctx.grid, self.ctx.lane  # the tables this robot reaches (a team's world has several)
+        table_empty = not any(d.where == "table" and grid.reaches_table(lane, d.x) for d in world.debris)
         own = self.discretiser.discretise(pose[0], pose[1], state.joints, colour, table_empty)
         self.own = own
         obs = Obs(

@@ -509,7 +509,7 @@ def make_pickup(ctx: RobotContext, obs: Obs) -> Skill:
         return Failed(ctx, obs, "pickup", "arm not extended")
     if obs.held >= 0:
         return Failed(ctx, obs, "pickup", f"hand not empty (holds {obs.held})")
-    if not any(d.where == "table" for d in obs.debris):
+    if not any(d.where == "table" and ctx.grid.reaches_table(ctx.lane, d.x) for d in obs.debris):
         return Failed(ctx, obs, "pickup", "table empty")
     pick = choose_ball(ctx, obs, ctx.chosen_ball)
     if pick is None:

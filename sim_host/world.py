@@ -170,6 +170,10 @@ class SimWorld:
         names = [r.name for r in robots]
         if len(set(names)) != len(names):
             raise WorldError(f"robot names must be unique, got {names}")
+        w = len(layout.grid.lane_x)
+        bad = [r for r in robots if not 1 <= r.lane <= w]
+        if bad:
+            raise WorldError(f"robot {bad[0].name!r} is in lane {bad[0].lane}; the world has lanes 1..{w}")
         try:
             n = L.substeps(control_dt, physics_dt)
         except ValueError as e:

@@ -127,7 +127,7 @@ class Observer:
                 sim_time=s.sim_time,
                 target=self.watcher.target,
                 state=state if state is not None else (),
-                index=state_index(state) if state is not None else 0,
+                index=state_index(state, len(self.watcher.grid.lane_x)) if state is not None else 0,
                 episode=s.episode,
             )
         )
@@ -166,7 +166,9 @@ def grid_of(info: m.WorldInfo) -> Grid:
 
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser("observer", "Watch a robot as a camera would; infer its MDP states and actions.")
-    p.add_argument("--target", default="expert", help="robot to watch (default expert)")
+    p.add_argument(
+        "--target", default="expert", help="robot to watch, or robots (A,B: every expert of a team; default expert)"
+    )
     p.add_argument("--noise-xy", type=float, default=0.0, help="observation noise on x, y (m, Gaussian sigma)")
     p.add_argument("--noise-joint", type=float, default=0.0, help="observation noise on arm joints (rad)")
     p.add_argument("--seed", type=int, default=0, help="seed of the observation noise")
@@ -213,24 +215,34 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
             return EXIT_OK
         node.log.error("no reply from %s within %.0f s: is sim_host running?", node.keys.info, args.info_timeout)
         return EXIT_FAILED
-    watcher = Watcher(
-        args.target,
-        grid_of(info),
-        TaskParams(),
-        noise_xy=args.noise_xy,
-        noise_joint=args.noise_joint,
-        seed=args.seed,
-        debounce=args.debounce,
-        noop_after=args.noop_after,
-        idle_after=args.idle_after,
-        max_sorts=args.max_sorts,
-    )
-    obs = Observer(node, watcher)
-    obs.start()
-    node.log.info("watching %s via %s", args.target, ", ".join(obs.subscriptions))
+    targets = [t.strip() for t in args.target.split(",") if t.strip()]
+    known = {r.name for r in info.robots}
+    unknown = [t for t in targets if t not in known]
+    if not targets or unknown or len(set(targets)) != len(targets):
+        why = f"{unknown[0]!r} is not a robot of sim/info ({', '.join(sorted(known))})" if unknown else "give each once"
+        print(f"observer: error: --target {args.target!r}: {why}", file=sys.stderr)
+        return EXIT_USAGE
+    observers = []
+    for i, target in enumerate(targets):  # one watcher per expert of a team, each its own noise stream
+        watcher = Watcher(
+            target,
+            grid_of(info),
+            TaskParams(),
+            noise_xy=args.noise_xy,
+            noise_joint=args.noise_joint,
+            seed=args.seed if i == 0 else args.seed + 7919 * i,
+            debounce=args.debounce,
+            noop_after=args.noop_after,
+            idle_after=args.idle_after,
+            max_sorts=args.max_sorts,
+        )
+        obs = Observer(node, watcher)
+        obs.start()
+        observers.append(obs)
+        node.log.info("watching %s via %s", target, ", ".join(obs.subscriptions))
     node.ready()
     stop.wait()
-    node.log.info("answered %d ticks", obs.answered)
+    node.log.info("answered %s ticks", ", ".join(f"{o.watcher.target}: {o.answered}" for o in observers))
     return EXIT_OK
 
 

@@ -109,6 +109,8 @@ class Watcher:
     max_sorts: int = 0
     colours: dict[int, str] = field(default_factory=dict)
     on_table: int = -1
+    table_x: list[float] = field(default_factory=list)
+    """X of every ball on a table (which of them the target reaches decides its ``empty``)."""
     world_episode: int = -1
     world_seed: int = 0
     episodes: dict[int, Episode] = field(default_factory=dict)
@@ -126,6 +128,7 @@ class Watcher:
         for d in w.debris:
             self.colours[d.id] = d.colour
         self.on_table = sum(1 for d in w.debris if d.where == "table")
+        self.table_x = [d.x for d in w.debris if d.where == "table"]
         self.world_episode = w.episode
         self.world_seed = w.seed
 
@@ -182,7 +185,9 @@ class Watcher:
         if self.noise_joint > 0:
             joints = tuple(j + float(self.rng.normal(0.0, self.noise_joint)) for j in joints)
         held = self.colours.get(s.held) if s.held >= 0 else None
-        state = self.disc.discretise(x, y, joints, held, self.on_table == 0)
+        lane = self.grid.lane_of(x)  # its tables: every one in today's world, those it reaches in a team's
+        empty = not any(self.grid.reaches_table(lane, tx) for tx in self.table_x)
+        state = self.disc.discretise(x, y, joints, held, empty)
         moving = abs(s.v) > MOVING_V or abs(s.w) > MOVING_W
         if ep.last_joints and len(ep.last_joints) == len(s.joints):
             moving = moving or max(abs(a - b) for a, b in zip(ep.last_joints, s.joints, strict=True)) > MOVING_JOINT
