@@ -293,6 +293,8 @@ def _entry_md(entry: str, row: KeyUse) -> str:
     if entry.startswith("{"):
         return "its own role" if row.placeholder == "service" else "its robot's controller"
     role, _, value = entry.partition("@")
+    if value.startswith("*"):
+        return f"{role} (every other `{value[1:]}`, in a team of two or more)"
     if value:
         return f"{role} (`{value}` only)"
     return f"{role} (every `{{{row.placeholder}}}`)" if row.placeholder else role

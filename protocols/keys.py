@@ -130,6 +130,10 @@ class Keys:
     def planner_policy(self) -> str:
         return f"{self.ns}/planner/policy"
 
+    def planner_team_policy(self, learner: str) -> str:
+        """A team learner's decomposed best response (over its own state and its neighbours')."""
+        return f"{self.ns}/planner/policy/{check_chunk(learner, 'robot')}"
+
     @property
     def planner_request(self) -> str:
         """Queryable: run IRL / sampling / best response on request."""
@@ -262,8 +266,10 @@ ROBOT_KINDS: tuple[str, ...] = ("expert", "learner")
 """What a robot of a team is, by its name: ``expert``, ``expert2``, ``learner``, ``learner_3``, ...
 (:func:`robot_kind`). In :data:`KEY_TABLE` an entry naming a kind stands for every robot of that
 kind in the team: ``"expert"`` is each expert's controller, ``"observer@expert"`` the observer on
-every expert's instance, ``"learner@expert"`` every learner on every expert's instance, and
-``"learner@learner"`` (a kind on its own kind) each learner on its own instance only."""
+every expert's instance, ``"learner@expert"`` every learner on every expert's instance,
+``"learner@learner"`` (a kind on its own kind) each learner on its own instance only, and
+``"learner@*learner"`` every learner on every *other* learner's instance, in a team of two learners
+or more (learners next to each other act on the observer's estimates of one another)."""
 _KIND_NAME = re.compile(r"^(expert|learner)(?:[_-]?[0-9]+)?$")
 
 
@@ -369,7 +375,7 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "robot_state",
         TOPIC,
         "sim",
-        subscribe=("{robot}", "observer@expert"),
+        subscribe=("{robot}", "observer@expert", "observer@*learner"),
         about="pose, joints, gripper, held debris",
     ),
     KeyUse("robots/{robot}/cmd", "robot_cmd", TOPIC, "{robot}", subscribe=("sim",), about="base, arm, gripper command"),
@@ -397,7 +403,7 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "mdp_state",
         TOPIC,
         "observer",
-        subscribe=("learner@expert", "sim", "orchestrator@expert"),
+        subscribe=("learner@expert", "learner@*learner", "sim", "orchestrator@expert"),
         about="the watched robot's MDP state (the sim waits for it in lockstep)",
     ),
     KeyUse(
@@ -419,6 +425,14 @@ KEY_TABLE: tuple[KeyUse, ...] = (
     KeyUse("planner/reward", "planner_reward", TOPIC, "planner", about="reward estimate"),
     KeyUse("planner/counts", "planner_counts", TOPIC, "planner", about="transition counts"),
     KeyUse("planner/policy", "planner_policy", TOPIC, "planner", subscribe=("learner",), about="best response"),
+    KeyUse(
+        "planner/policy/{robot}",
+        "planner_team_policy",
+        TOPIC,
+        "planner",
+        subscribe=("learner@learner",),
+        about="a team learner's best response over its neighbourhood (its own only)",
+    ),
     KeyUse("planner/request", "planner_request", QUERYABLE, "planner", query=("orchestrator",), about="run a stage"),
     KeyUse("run/phase", "run_phase", TOPIC, "orchestrator", subscribe=("observer",), about="phase changes"),
     KeyUse("run/result", "run_result", TOPIC, "orchestrator", about="per-trial results"),
@@ -462,7 +476,7 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "alive_observer",
         TOKEN,
         "observer",
-        subscribe=("sim", "learner@expert"),
+        subscribe=("sim", "learner@expert", "learner@*learner"),
         query=("operator",),
         about="an observer takes part in lockstep",
     ),
@@ -566,6 +580,9 @@ def _resolve(entry: str, row: KeyUse, ns: str, robots: tuple[str, ...]) -> list[
         return [(r, row.expr(ns)) for r in who]
     if role == value and role in ROBOT_KINDS:  # each robot of the kind on its own instance
         return [(r, row.expr(ns, r)) for r in who]
+    if value.startswith("*"):  # a team's learners watch one another: only when it has two or more
+        of_kind = robots_of_kind(robots, value[1:])
+        return [(r, row.expr(ns, v)) for r in who for v in of_kind if v != r] if len(of_kind) > 1 else []
     return [(r, row.expr(ns, v)) for r in who for v in _kind_or_name(value, robots)]
 
 

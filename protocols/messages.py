@@ -535,6 +535,22 @@ class BestResponse(Message):
     episode: Count = 0
 
 
+@message("apprentice.TeamPolicy", 1)
+class TeamPolicy(Message):
+    """A team learner's decomposed best response (``planner/policy/<learner>``): one action index
+    per state of its neighbourhood, ``actions[((part_1 * parts + part_2) * parts + ... + part_own) * 2
+    + empty]`` - ``neighbours`` in lane order, then the learner itself; a robot's lane-local part is
+    ``((y - 1) * 3 + hand) * 2 + arm`` (``parts`` of them: 36 on six rows). With ``episode`` > 0 the
+    learner uses it in that sim episode only."""
+
+    learner: RobotName
+    neighbours: Annotated[tuple[RobotName, ...], Meta(max_length=2)]
+    parts: Annotated[int, Meta(ge=1, le=36)]
+    actions: Annotated[bytes, Meta(max_length=36**3 * 2)]
+    episode: Count = 0
+    wall_s: NonNeg = 0.0
+
+
 @message("apprentice.PlannerRequest", 1)
 class PlannerRequest(Message):
     """Payload of a planner/request query."""

@@ -110,6 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="the expert's robot name (learner and agent roles: whose mdp_state to read; default expert)",
     )
     p.add_argument(
+        "--watch",
+        default="",
+        metavar="A,B",
+        help="learner of a team: its neighbours in lane order, whose observer estimates it acts on by its "
+        "decomposed policy (planner/policy/<robot>, robots.team_learner); default: today's learner of --expert",
+    )
+    p.add_argument(
         "--alone",
         action="store_true",
         help="agent role: decide on the robot's own state, reading nothing of the expert (default: off, the agent "
@@ -177,6 +184,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_watch(args: argparse.Namespace) -> None:
+    """``--watch``: a team learner's one or two neighbours, each a robot name once, not itself."""
+    watch = [n.strip() for n in args.watch.split(",") if n.strip()]
+    if args.watch and args.role != "learner":
+        raise UsageError(f"--watch: only a team's learner watches its neighbours, not --role {args.role}")
+    if args.watch and not 1 <= len(watch) <= 2:
+        raise UsageError(f"--watch {args.watch!r}: a learner has one or two neighbours (the lanes beside it)")
+    try:
+        for n in watch:
+            check_chunk(n, "--watch")
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if args.robot in watch or len(set(watch)) != len(watch):
+        raise UsageError(f"--watch {args.watch!r}: name each neighbour once, not the robot itself")
+
+
 def check_args(args: argparse.Namespace) -> None:
     try:
         check_chunk(args.robot, "--robot")
@@ -195,6 +218,7 @@ def check_args(args: argparse.Namespace) -> None:
         raise UsageError("--clock-timeout must be > 0")
     if args.seed < 0:
         raise UsageError(f"--seed {args.seed}: must be >= 0")
+    check_watch(args)
     if args.alone and args.role != "agent":
         raise UsageError(f"--alone: only the agent role decides alone, not --role {args.role}")
     try:
@@ -643,7 +667,18 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         return 1
     brain = build_brain(info, args.robot, args.role, args)
     ctl: Controller
-    if args.role == "agent":
+    if args.role == "learner" and args.watch:
+        from .team_learner import TeamLearnerBehaviour, TeamLearnerController
+
+        watch = [n.strip() for n in args.watch.split(",") if n.strip()]
+        known = {r.name for r in info.robots}
+        if not set(watch) <= known:
+            raise UsageError(f"--watch {args.watch!r}: sim/info knows robots {sorted(known)}")
+        brain.behaviour = TeamLearnerBehaviour(watch, len(info.lane_x))
+        ctl = TeamLearnerController(
+            node, args.robot, brain, watch, clock_timeout=args.clock_timeout, state_wait=args.state_wait
+        )
+    elif args.role == "agent":
         from .agent import AgentController
 
         ctl = AgentController(

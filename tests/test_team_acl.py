@@ -60,6 +60,11 @@ def test_the_team_grants_in_python() -> None:
         assert acl.decide(section, learner, "ingress", "put", k.robot_cmd(learner))
         for e in EXPERTS:  # each learner reads the observer's estimate of every expert
             assert acl.decide(section, learner, "ingress", "declare_subscriber", k.mdp_state(e))
+    for a, b in ((LEARNERS[0], LEARNERS[1]), (LEARNERS[1], LEARNERS[0])):  # learners act on each other's estimates
+        assert acl.decide(section, a, "ingress", "declare_subscriber", k.mdp_state(b))
+        assert acl.decide(section, a, "ingress", "declare_subscriber", k.planner_team_policy(a))
+        assert not acl.decide(section, a, "ingress", "declare_subscriber", k.planner_team_policy(b))
+        assert not acl.decide(section, a, "ingress", "put", k.planner_team_policy(a))
     for e in EXPERTS:  # the observer watches every expert, the planner reads every expert's trajectory
         assert acl.decide(section, "observer", "ingress", "put", k.mdp_state(e))
         assert acl.decide(section, "planner", "ingress", "declare_subscriber", k.trajectory(e))

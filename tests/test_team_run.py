@@ -1,0 +1,152 @@
+"""A team of three end to end: an expert and two learners, one process per robot, over real Zenoh.
+
+sim_host runs ``--team expert,learner,learner`` (lanes 3, 2, 1: the expert's and the first
+learner's island at X = 1.35, both learners' at 0.45); the expert's controller acts on its own
+reward; the observer watches all three (``--target``); each learner acts on the observer's
+estimates of its neighbours by its decomposed best response (robots.team_learner), which this test
+publishes as the planner role would - computed by :mod:`services.nodes.planner.decompose` from the
+expert's weights, so what is tested here is the team's middleware: N robots in one lockstep, each
+learner's neighbourhood policy applied on the estimates the lockstep fixes, every debris sorted
+correctly and no hard lock. (IRL per expert and the orchestrated phases are the run's.)
+"""
+
+from __future__ import annotations
+
+import subprocess
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocols import task
+from protocols.codec import Header
+from protocols.messages import (
+    ControlRequest,
+    Events,
+    ResetReply,
+    ResetRequest,
+    RobotStart,
+    SimStatus,
+    Skill,
+    TeamPolicy,
+)
+from protocols.node import Node
+from protocols.session import Settings
+from protocols.team import parse_team
+from robots.team_learner import TeamLearnerBehaviour, lane_part
+from services.nodes.planner import decompose
+from services.run import procs
+from tests.conftest import child_env, wait_for
+
+N_DEBRIS = 4
+
+
+def team_policies(text: str, episode: int) -> list[TeamPolicy]:
+    """Every learner's decomposed best response under the expert's true weights."""
+    team = parse_team(text)
+    resp = decompose.decomposed_best_response(decompose.problem(team, task.TRUE_WEIGHTS))
+    out = []
+    for i in team.learners:
+        table = resp.table(i)
+        nbrs = tuple(team.names[k] for k in team.neighbours(i))
+        out.append(
+            TeamPolicy(
+                learner=team.names[i], neighbours=nbrs, parts=resp.problem.loc.n_parts, actions=table.tobytes(),
+                episode=episode,
+            )
+        )  # fmt: skip
+    return out
+
+
+def test_a_team_policy_indexes_the_neighbourhood_as_the_decomposition_does() -> None:
+    team = parse_team("expert,learner,learner")
+    resp = decompose.decomposed_best_response(decompose.problem(team, task.TRUE_WEIGHTS))
+    msg = team_policies("expert,learner,learner", 0)[0]  # learner1: between the expert and learner2
+    beh = TeamLearnerBehaviour(msg.neighbours, team.lanes)
+    beh.set_team_policy(msg)
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        states = [
+            (lane, int(rng.integers(1, 7)), int(rng.integers(0, 3)), int(rng.integers(0, 2)), 0) for lane in (3, 2, 1)
+        ]
+        g = int(rng.integers(0, 2))
+        own = (*states[1][:4], g)
+        beh.set_expert((*states[0], *states[2]))
+        parts = {r: np.array([lane_part(states[r])]) for r in range(3)}
+        want = int(resp.actions(1, parts, np.array([g]))[0])
+        assert beh.choose(own) == want  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="neighbours"):
+        TeamLearnerBehaviour(("expert",), 3).set_team_policy(msg)
+
+
+@pytest.mark.integration
+def test_an_expert_and_two_learners_sort_every_debris(
+    hub: Settings, spawn: Callable[..., subprocess.Popen[bytes]], tmp_path: Path
+) -> None:
+    text = "expert,learner,learner"
+    team = parse_team(text)
+    names = team.names
+    node = Node("test_team", hub)
+    k = node.keys
+    lock = threading.Lock()
+    skills: dict[str, list[Skill]] = {n: [] for n in names}
+    events: list = []
+
+    def on_skill(_k: str, _h: Header, m: Skill) -> None:
+        with lock:
+            skills[m.name].append(m)
+
+    def on_events(_k: str, _h: Header, m: Events) -> None:
+        with lock:
+            events.extend((m.episode, e) for e in m.events)
+
+    for n in names:
+        node.subscribe(k.robot_skill(n), Skill, on_skill)
+    node.subscribe(k.events, Events, on_events)
+    pubs = {n: node.publisher(k.planner_team_policy(n)) for n in names if n != "expert"}
+    env = child_env(hub)
+    try:
+        spawn(procs.python_module("sim_host", "--team", text, "--n-debris", str(N_DEBRIS)), env=env, log="sim.log")
+        spawn(procs.python_module("services.nodes.observer", "--target", ",".join(names)), env=env, log="obs.log")
+        for r in team.robots:
+            argv = ["--robot", r.name, "--role", r.role, "--seed", "1"]
+            if r.is_learner:
+                argv += ["--watch", ",".join(names[j] for j in team.neighbours(team.index(r.name)))]
+            spawn(procs.python_module("robots.controller", *argv), env=env, log=f"{r.name}.log")
+
+        def logs() -> str:
+            files = ("sim.log", "obs.log", *(f"{n}.log" for n in names))
+            return "\n".join(f"--- {f}\n" + (tmp_path / f).read_text()[-1500:] for f in files)
+
+        assert wait_for(lambda: len(node.alive(k.alive_controller_all, timeout=0.5)) == 3, 120), logs()
+        assert wait_for(lambda: len(node.alive(k.alive_observer_all, timeout=0.5)) == 3, 60), logs()
+        starts = tuple(RobotStart(name=r.name, lane=r.lane, row=6) for r in team.robots)
+        reply = node.query_one(k.reset, ResetRequest(seed=3, n_debris=N_DEBRIS, robots=starts), ResetReply, timeout=30)
+        assert reply.ok, reply.detail
+        episode = reply.episode
+        policies = team_policies(text, episode)
+
+        def received() -> bool:
+            for p in policies:
+                pubs[p.learner].put(p)
+            return all("team policy received" in (tmp_path / f"{p.learner}.log").read_text() for p in policies)
+
+        assert wait_for(received, 30, interval=0.5), logs()
+        assert node.query_one(k.control, ControlRequest(command="start"), SimStatus, timeout=10).ok
+
+        def all_idle() -> bool:
+            with lock:
+                return all(any(s.status == "idle" and s.episode == episode for s in skills[n]) for n in names)
+
+        assert wait_for(all_idle, 240), logs()
+        with lock:
+            mine = [e for ep, e in events if ep == episode]
+        sorted_ = [e for e in mine if e.kind == "sorted"]
+        assert len(sorted_) == N_DEBRIS and all(e.correct for e in sorted_), mine
+        assert not [e for e in mine if e.kind in ("trial_end", "controller_timeout")], mine
+        grasped = {e.robots[0] for e in mine if e.kind == "grasp"}
+        assert "learner2" in grasped and len(grasped) >= 2, mine  # learner2's table: only the learners reach it
+    finally:
+        node.close()
