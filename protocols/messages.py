@@ -559,6 +559,7 @@ class PlannerRequest(Message):
     seed: Count = 0
     max_debris: Annotated[Count, Meta(description="cut the trajectory to the first N debris (0: all)")] = 0
     episode: Annotated[Count, Meta(description="best_response: the sim episode the policy is for (0: any)")] = 0
+    target: Annotated[RobotName, Meta(description="irl of a team's planner: which expert ('': the first)")] = ""
 
 
 # ---------------------------------------------------------------- orchestrator

@@ -38,12 +38,14 @@ from protocols.keys import Keys
 from protocols.node import Node
 from protocols.service import EXIT_OK, EXIT_USAGE, run_service, service_parser
 from protocols.task import FEATURES, N_FEATURES, TaskParams, action_index, state_index
+from protocols.team import TeamError, parse_team
 
 from . import bayes, measures, pipeline, posterior
 from .best_response import InteractionConfig
 from .irl import TrajectoryError
 from .mdp import MDP, cut_to_debris, debris_mdp
 from .pipeline import default_tie
+from .team_planner import TeamPlanner
 
 PlannerReply = m.IrlReply | m.PlannerStatus | m.SampleReply | m.BestResponseReply
 
@@ -337,6 +339,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="designer reward of a collision, weighted by its learned probability",
     )
     p.add_argument("--no-auto", dest="auto", action="store_false", help="run IRL only on request")
+    p.add_argument(
+        "--team",
+        default="",
+        metavar="ROLES",
+        help="plan for a team (roles in lane order, protocols.team): IRL per expert, the pairs' counts, the "
+        "decomposed best response per learner (services/nodes/planner/team_planner.py); default: today's pair",
+    )
     p.add_argument("--worker-timeout", type=float, default=30.0, help="wait this long for sandbox workers (s)")
     return p
 
@@ -350,7 +359,19 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         return EXIT_USAGE
     if args.tie is None:
         args.tie = default_tie(args.sampler)
-    planner = Planner(node, args)
+    planner: Planner | TeamPlanner
+    if args.team:
+        try:
+            team = parse_team(args.team)
+        except TeamError as e:
+            print(f"planner: error: --team: {e}", file=sys.stderr)
+            return EXIT_USAGE
+        if args.sampler != "abstract":
+            print("planner: error: --team: a team's pairs are sampled in the abstract model only", file=sys.stderr)
+            return EXIT_USAGE
+        planner = TeamPlanner(node, args, team)
+    else:
+        planner = Planner(node, args)
     planner.start()
     node.ready()
     stop.wait()

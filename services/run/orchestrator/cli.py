@@ -20,6 +20,9 @@ from protocols.service import UsageError
 from protocols.session import DEFAULT_HUB, Settings, settings_from_args
 from protocols.session import add_arguments as add_zenoh_arguments
 from protocols.task import FEATURES, TRUE_WEIGHTS, format_weights, parse_weights
+from protocols.team import DEFAULT as DEFAULT_TEAM
+from protocols.team import DEFAULT_TEAM as DEFAULT_TEAM_TEXT
+from protocols.team import TeamError, TeamSpec, parse_team
 from services.nodes.observer.watch import IDLE_AFTER
 from services.nodes.planner.pipeline import default_tie
 
@@ -148,6 +151,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print metrics.json to stdout at the end")
+    p.add_argument(
+        "--team",
+        default=DEFAULT_TEAM_TEXT,
+        metavar="ROLES",
+        help="the robots' roles in lane order from the top lane down, e.g. expert,learner,learner or "
+        "expert,learner,expert (protocols.team; docs/teams.md); default %(default)s, today's run",
+    )
     add_zenoh_arguments(p)
 
 
@@ -172,6 +182,17 @@ def _view_port(text: str) -> int:
     return port
 
 
+def _team(args: argparse.Namespace) -> TeamSpec:
+    """--team: a valid team (one line and exit 2 for a bad one)."""
+    try:
+        team = parse_team(args.team)
+    except TeamError as e:
+        raise UsageError(f"--team: {e}") from None
+    if args.sampler != "abstract" and team != DEFAULT_TEAM:
+        raise UsageError("--team: a team's pairs are sampled in the abstract model only; leave out --sampler physics")
+    return team
+
+
 def run(args: argparse.Namespace) -> int:
     if args.trials < 1:
         raise UsageError("--trials must be >= 1")
@@ -193,9 +214,11 @@ def run(args: argparse.Namespace) -> int:
         expert_weights = parse_weights(args.expert_weights, what="--expert-weights")
     except ValueError as e:
         raise UsageError(str(e)) from None
+    team = _team(args)
     settings = settings_from_args(args)
     hub = run_hub(args.hub, settings)
     cfg = RunConfig(
+        team_spec=team,
         out=args.out,
         trials=args.trials,
         seed=args.seed,
@@ -285,7 +308,7 @@ def run_hub(choice: str | None, settings: Settings) -> str | None:
             raise UsageError(f"--hub {choice}: {settings.source} is a client deploy (it reaches a router); give none")
         return None
     if settings.roles is not None:
-        raise UsageError(f"{settings.source}: roles (per-role credentials) need a client deploy (mode = \"client\")")
+        raise UsageError(f'{settings.source}: roles (per-role credentials) need a client deploy (mode = "client")')
     return choice or DEFAULT_HUB
 
 

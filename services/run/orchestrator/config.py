@@ -9,17 +9,28 @@ from typing import Literal
 from protocols import messages as m
 from protocols.session import Settings
 from protocols.task import TRUE_WEIGHTS, TaskParams
+from protocols.team import DEFAULT as DEFAULT_TEAM
+from protocols.team import TeamSpec
 from services.nodes.planner.bayes import Tie
 
 EXPERT, LEARNER = "expert", "learner"
 
 
-def reset_request(p: TaskParams, seed: int, n_debris: int, *, learner_active: bool) -> m.ResetRequest:
-    """The sim/reset a trial starts with: both robots at their lanes' start row, the learner parked unless active."""
-    robots = (
-        m.RobotStart(name=EXPERT, lane=p.expert_lane, row=p.start_row, active=True),
-        m.RobotStart(name=LEARNER, lane=p.learner_lane, row=p.start_row, active=learner_active),
-    )
+def reset_request(
+    p: TaskParams, seed: int, n_debris: int, *, learner_active: bool, team: TeamSpec | None = None
+) -> m.ResetRequest:
+    """The sim/reset a trial starts with: every robot at its lane's start row, the learners parked
+    unless active (the experts always work). Today's team: the expert, then the learner."""
+    if team is None or team == DEFAULT_TEAM:
+        robots: tuple[m.RobotStart, ...] = (
+            m.RobotStart(name=EXPERT, lane=p.expert_lane, row=p.start_row, active=True),
+            m.RobotStart(name=LEARNER, lane=p.learner_lane, row=p.start_row, active=learner_active),
+        )
+    else:
+        robots = tuple(
+            m.RobotStart(name=r.name, lane=r.lane, row=p.start_row, active=r.is_expert or learner_active)
+            for r in team.robots
+        )
     return m.ResetRequest(seed=seed, n_debris=n_debris, robots=robots)
 
 
@@ -74,9 +85,18 @@ class RunConfig:
     left. Must exceed the observer's ``--idle-after`` (20 s), so that the observer ends the expert's
     trajectory ``idle`` (a whole demonstration) before the phase's end would close it as a window."""
 
+    team_spec: TeamSpec = DEFAULT_TEAM
+    """The robots of the run, their roles and lanes (``apprentice run --team``; today's expert + learner)."""
+
     @property
     def team(self) -> bool:
-        return self.phase == "all"
+        """The run has a team phase: ``--phase all`` with a learner in the team (a team of experts
+        alone has none: its one phase is the experts' working together, the baseline)."""
+        return self.phase == "all" and bool(self.team_spec.learners)
+
+    @property
+    def is_default_team(self) -> bool:
+        return self.team_spec == DEFAULT_TEAM
 
 
 def stack_config(cfg: RunConfig, k: int) -> RunConfig:

@@ -278,8 +278,9 @@ def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) ->
     short, or null), ``failed_service`` (or null), ``failure`` (the message, or null), the phases that did
     not complete, and what the sim refused as foreign (summed over stacks) - and applied as foreign
     (``foreign_commands_applied``: a first commander its robot's NodeInfo later disowned; target 0)."""
-    foreign: dict[str, int] = {EXPERT: 0, LEARNER: 0}
-    applied: dict[str, int] = {EXPERT: 0, LEARNER: 0}
+    names = (EXPERT, LEARNER) if cfg.is_default_team else cfg.team_spec.names
+    foreign: dict[str, int] = dict.fromkeys(names, 0)
+    applied: dict[str, int] = dict.fromkeys(names, 0)
     control = 0
     for st in state.sim_status.values():
         for robot, n in st.foreign_commands.items():

@@ -7,6 +7,7 @@ import json
 from typing import Any
 
 from protocols.task import FEATURES, TaskParams, format_weights
+from protocols.team import TeamSpec
 
 from .config import EXPERT, LEARNER, RunConfig
 from .topology import DEFAULT_MANIFEST, place, read_manifest, run_manifest
@@ -20,10 +21,16 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
     recording's ``apprentice.run`` metadata), to no other service."""
     p = TaskParams(true_weights=cfg.expert_weights)
     path = cfg.manifest or DEFAULT_MANIFEST
+    team = cfg.team_spec
     variables = {
         "recording": str(cfg.out / cfg.recording),
         "run_metadata": run_metadata(cfg),
-        "robots": f"{EXPERT}:{p.expert_lane},{LEARNER}:{p.learner_lane}",
+        "robots": f"{EXPERT}:{p.expert_lane},{LEARNER}:{p.learner_lane}"
+        if cfg.is_default_team
+        else ",".join(f"{r.name}:{r.lane}" for r in team.robots),
+        "lanes": "" if cfg.is_default_team else f"--lanes={team.lanes}",
+        "observed": ",".join(observed_robots(team)),
+        "team_arg": "" if cfg.is_default_team else f"--team={team.text()}",
         "seed": str(cfg.seed),
         "n_debris": str(cfg.n_debris),
         "control_dt": repr(cfg.control_dt),
@@ -43,8 +50,38 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "physics": cfg.sampler == "physics",
         "view": cfg.view,
     }
-    filled = run_manifest(read_manifest(path), variables, conditions, {"workers": cfg.workers}, source=str(path))
+    members = {"robots": robot_members(cfg)}
+    filled = run_manifest(
+        read_manifest(path), variables, conditions, {"workers": cfg.workers}, source=str(path), members=members
+    )
     return place(filled, cfg.hosts) if cfg.hosts else filled
+
+
+def observed_robots(team: TeamSpec) -> tuple[str, ...]:
+    """Whom the observer watches: every expert, and every learner that another learner acts on."""
+    watched = {k for i in team.learners for k in team.neighbours(i)} | set(team.experts)
+    return tuple(team.names[i] for i in range(team.n) if i in watched)
+
+
+def robot_members(cfg: RunConfig) -> list[dict[str, str]]:
+    """One controller per robot (``instances = "robots"`` of the manifest): its name (the service's
+    and the role's), ``${robot_role}``, ``${robot_weights}`` (an expert's ``--weights``: the run's
+    expert weights, every expert's), ``${robot_watch}`` (a team learner's ``--watch`` of its neighbours;
+    today's learner reads its one expert without it)."""
+    team = cfg.team_spec
+    out = []
+    for i, r in enumerate(team.robots):
+        watch = ",".join(team.names[k] for k in team.neighbours(i))
+        out.append(
+            {
+                "name": r.name,
+                "robot": r.name,
+                "robot_role": "expert" if r.is_expert else ("learner" if cfg.team else "idle"),
+                "robot_weights": f"--weights={format_weights(cfg.expert_weights)}" if r.is_expert else "",
+                "robot_watch": f"--watch={watch}" if r.is_learner and cfg.team and not cfg.is_default_team else "",
+            }
+        )
+    return out
 
 
 def run_metadata(cfg: RunConfig) -> str:
@@ -58,5 +95,6 @@ def run_metadata(cfg: RunConfig) -> str:
             "n_debris": cfg.n_debris,
             "phase": cfg.phase,
             "namespace": cfg.settings.namespace,
+            **({} if cfg.is_default_team else {"team_spec": cfg.team_spec.text()}),
         }
     )

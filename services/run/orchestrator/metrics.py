@@ -32,6 +32,8 @@ class TrialRecord:
     """How many of the expert's succeeded skills (its own log) the observer inferred, in order (%)."""
     expert_weights: tuple[float, ...] = TRUE_WEIGHTS
     """The run's expert weights, which the trial's phases are valued by (the evaluation)."""
+    irl_by_expert: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """A team of several experts: each expert's IRL, scored (the first's is also ``irl``)."""
 
 
 def trial_summary(rec: TrialRecord) -> dict[str, float]:
@@ -96,6 +98,8 @@ def metrics_of(cfg: RunConfig, records: list[TrialRecord], wall_s: float, table4
         "features": list(FEATURES),
         "n_debris": cfg.n_debris,
         "phase": cfg.phase,
+        "team_spec": cfg.team_spec.text(),
+        "robots": [{"name": r.name, "role": r.role, "lane": r.lane} for r in cfg.team_spec.robots],
         "stacks": cfg.stacks,
         "control_dt": cfg.control_dt,
         "physics_dt": cfg.physics_dt,
@@ -120,6 +124,14 @@ def metrics_of(cfg: RunConfig, records: list[TrialRecord], wall_s: float, table4
             "n_truncated": irl_list("n_truncated"),
             "converged": irl_list("converged"),
         }
+        if any(r.irl_by_expert for r in records):
+            out["irl"]["by_expert"] = [
+                {
+                    e: {k: s.get(k) for k in ("policy_divergence_pct", "ile", "weights")}
+                    for e, s in r.irl_by_expert.items()
+                }
+                for r in records
+            ]
         out["bayes_adaptive"] = {
             "sampler": cfg.sampler,
             "tie": cfg.tie,

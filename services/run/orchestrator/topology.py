@@ -10,7 +10,7 @@ variables (``${log_dir}``, ``${name}``, ...) are left for it.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from string import Template
 from typing import Any
@@ -22,7 +22,7 @@ DEFAULT_MANIFEST = Path(__file__).resolve().parents[3] / "deploy" / "run.toml"
 """``deploy/run.toml`` of the source tree."""
 
 CONDITIONS = ("record", "observer", "team", "physics", "view")
-INSTANCES = ("workers",)
+INSTANCES = ("workers", "robots")
 
 
 def read_manifest(path: Path) -> dict[str, Any]:
@@ -37,10 +37,14 @@ def run_manifest(
     counts: Mapping[str, int],
     *,
     source: str = "<run manifest>",
+    members: Mapping[str, Sequence[Mapping[str, str]]] | None = None,
 ) -> dict[str, Any]:
     """The manifest dict of one run: services whose ``when`` holds (the others dropped from every
     ``after``), ``instances`` copies numbered from 1 with ``${worker}`` = ``w1``, ``w2``, ...,
-    ``${...}`` of ``variables`` filled in ``args``/``command``/``env`` and empty arguments left out."""
+    or one copy per member (``instances = "robots"``: one controller per robot of the team, each
+    named by its member's ``name`` and filled with its variables), ``${...}`` of ``variables``
+    filled in ``args``/``command``/``env``/``role`` and empty arguments left out."""
+    members = members or {}
     services = raw.get("services")
     if not isinstance(services, Mapping):
         raise ManifestError(f"{source}: services: missing; add at least one [services.NAME] table")
@@ -61,6 +65,12 @@ def run_manifest(
         if not all(conditions[c] for c in when):
             dropped.add(name)
             continue
+        if inst is not None and inst in members:
+            group = list(members[inst])
+            copies[name] = [mb["name"] for mb in group]
+            for mb in group:
+                out[mb["name"]] = _fill(body, {**variables, **mb})
+            continue
         n = counts[inst] if inst is not None else 0
         names = [f"{name}{i}" for i in range(1, n + 1)] if inst is not None else [name]
         copies[name] = names
@@ -80,6 +90,8 @@ def _fill(body: Mapping[str, Any], variables: Mapping[str, str]) -> dict[str, An
         if isinstance(out.get(f), list):
             filled = [Template(a).safe_substitute(variables) if isinstance(a, str) else a for a in out[f]]
             out[f] = [a for a in filled if a != ""]
+    if isinstance(out.get("role"), str):
+        out["role"] = Template(out["role"]).safe_substitute(variables)
     if isinstance(out.get("env"), Mapping):
         env = out["env"]
         out["env"] = {k: Template(v).safe_substitute(variables) if isinstance(v, str) else v for k, v in env.items()}

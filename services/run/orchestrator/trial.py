@@ -53,7 +53,10 @@ class Experiment:
         """The sim's answer to the last sim/control request (its foreign counters)."""
         self.incomplete: list[str] = []
         self.keys = node.keys
-        self.monitor = PhaseMonitor(node, (EXPERT, LEARNER))
+        team = cfg.team_spec
+        self.monitor = PhaseMonitor(node, (EXPERT, LEARNER) if cfg.is_default_team else team.names)
+        self.experts = tuple(team.names[i] for i in team.experts)
+        """The team's experts (today: ``expert``); the first is the one the observer's match is measured on."""
         self.pub_phase = node.publisher(self.keys.run_phase)
         self.pub_result = node.publisher(self.keys.run_result)
         self.params = TaskParams(true_weights=cfg.expert_weights)
@@ -113,13 +116,15 @@ class Experiment:
         return rep
 
     def reset(self, seed: int, *, learner_active: bool) -> int:
-        req = reset_request(self.params, seed, self.cfg.n_debris, learner_active=learner_active)
+        req = reset_request(
+            self.params, seed, self.cfg.n_debris, learner_active=learner_active, team=self.cfg.team_spec
+        )
         rep: m.ResetReply = self._query(self.keys.reset, req, m.ResetReply, timeout=30.0)
         if not rep.ok:
             raise ExperimentError(f"{self.keys.reset}: {rep.detail}")
         return rep.episode
 
-    def planner(self, command: str, reply_cls: type[R], **kw: int) -> R:
+    def planner(self, command: str, reply_cls: type[R], **kw: Any) -> R:
         """The planner's typed answer to ``command``; a refusal (``ok`` false) is an ExperimentError."""
         rep: R = self._query(
             self.keys.planner_request, m.PlannerRequest(command=command, **kw), reply_cls, timeout=600.0
@@ -128,11 +133,12 @@ class Experiment:
             raise ExperimentError(f"planner {command}: {rep.detail}")
         return rep
 
-    def irl(self, max_debris: int = 0) -> m.IrlReply:
-        """The planner's IRL on the latest trajectory (cut to ``max_debris`` sorts if > 0), unscored."""
+    def irl(self, max_debris: int = 0, target: str = "") -> m.IrlReply:
+        """The planner's IRL on the latest trajectory (cut to ``max_debris`` sorts if > 0), unscored;
+        ``target``: which expert of a team ('': the planner's first)."""
         rep: m.IrlReply = self._query(
             self.keys.planner_request,
-            m.PlannerRequest(command="irl", max_debris=max_debris),
+            m.PlannerRequest(command="irl", max_debris=max_debris, target=target),
             m.IrlReply,
             timeout=600.0,
         )
@@ -221,13 +227,14 @@ class Experiment:
         noop step per stretch of standing still, so noops would count waiting time, not actions.
         The observer never reads the skill key; the orchestrator does, only to measure it.
         """
-        log = [a for a in expert.succeeded_actions.get(EXPERT, []) if a != "noop"]
+        first = self.experts[0]
+        log = [a for a in expert.succeeded_actions.get(first, []) if a != "noop"]
         if not log:
             return float("nan")
         deadline = time.monotonic() + timeout
         while True:
             try:
-                traj: m.Trajectory = self._query(self.keys.trajectory(EXPERT), None, m.Trajectory, timeout=5.0)
+                traj: m.Trajectory = self._query(self.keys.trajectory(first), None, m.Trajectory, timeout=5.0)
             except RunAborted:
                 raise
             except ExperimentError:
@@ -265,6 +272,8 @@ class Experiment:
             self.wait_trajectory(expert.episode)
             rec.irl = self.score(self.irl())  # the estimate the learner uses
             rec.irl5 = self.score(self.irl(max_debris=5))  # measured only: the planner keeps the full one
+            if len(self.experts) > 1:  # a team's planner learns every expert's reward
+                rec.irl_by_expert = {e: self.score(self.irl(target=e)) for e in self.experts}
             self.phase(trial, "irl", "done")
             self.phase(trial, "sampling", "started")
             rec.sampling = self.planner("sample", m.SampleReply, seed=seed)
