@@ -66,19 +66,33 @@ def measure(
     robots: str = "expert,learner",
     active: str = "",
     seed: int = 0,
+    team: str = "",
 ) -> dict[str, float | int | str]:
     """Step the world for ``seconds`` of sim time; returns the figures.
 
-    ``active`` names the robots that take part (comma separated; default all).
-    """
-    specs = _specs(robots)
+    ``active`` names the robots that take part (comma separated; default all). ``team``: the world
+    of a team instead (``--team expert,learner,learner``: its robots, lanes and islands, as
+    ``python -m sim_host --team`` builds it)."""
+    layout = L.DEFAULT_LAYOUT
+    if team:
+        from protocols.team import TeamError, parse_team
+
+        try:
+            spec = parse_team(team)
+        except TeamError as e:
+            raise WorldError(f"--team: {e}") from None
+        specs = [RobotSpec(r.name, r.lane) for r in spec.robots]
+        layout = L.team_layout(spec.lanes, [r.lane for r in spec.robots])
+        robots = ",".join(spec.names)
+    else:
+        specs = _specs(robots)
     names = {s.name for s in specs}
     act = [a for a in active.split(",") if a] or sorted(names)
     for a in act:
         if a not in names:
             raise WorldError(f"--active: {a!r} is not one of --robots")
     starts = [Start(s.name, s.lane, 6) for s in specs if s.name in act]
-    with SimWorld(specs, physics_dt=physics_dt, control_dt=control_dt) as world:
+    with SimWorld(specs, physics_dt=physics_dt, control_dt=control_dt, layout=layout) as world:
         world.reset(seed, starts=starts)
         ticks = max(1, round(seconds / control_dt))
         t0 = time.perf_counter()
@@ -208,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robots", default="expert,learner", help="robots of the world (default expert,learner)")
     ap.add_argument("--active", default="", help="robots that take part (default all; others parked)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--team", default="", metavar="ROLES", help="the world of a team (its robots and islands)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument(
         "--replay",
@@ -231,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
                 robots=args.robots,
                 active=args.active,
                 seed=args.seed,
+                team=args.team,
             )
     except (WorldError, ScriptError) as e:
         print(f"{ap.prog}: error: {e}", file=sys.stderr)
