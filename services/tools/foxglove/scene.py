@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 from protocols import messages as m
 from protocols import task
+from protocols.keys import robot_kind
 
 Rgba = tuple[float, float, float, float]
 Point = tuple[float, float, float]
@@ -105,10 +106,25 @@ class SceneState:
     inferred: dict[str, m.TrajectoryStep] = field(default_factory=dict)
     clock: m.Clock | None = None
 
+    lanes_seen: set[int] = field(default_factory=set)
+    """Lanes a robot has been seen in (at a lane's centre) this episode: a team's world is drawn from
+    them (:func:`protocols.task.team_grid`: its lanes and its islands; today's grid for today's robots)."""
+    episode: int = -1
+
+    def _see_lane(self, s: m.RobotState) -> None:
+        if s.episode != self.episode:
+            self.episode, self.lanes_seen = s.episode, set()
+        lane = round(s.x / task.LANE_SPACING) + 1
+        if lane >= 1 and abs(s.x - (lane - 1) * task.LANE_SPACING) < 0.2 and lane not in self.lanes_seen:
+            self.lanes_seen.add(lane)
+            if lane > task.LANES or len(self.lanes_seen) > 1 or self.grid != task.DEFAULT_GRID:
+                self.grid = task.team_grid(max(task.LANES, *self.lanes_seen), sorted(self.lanes_seen))
+
     def feed(self, msg: object) -> bool:
         """Keep ``msg`` if the picture needs it; True when it was a clock tick (time to draw)."""
         if isinstance(msg, m.RobotState):
             self.robots[msg.name] = msg
+            self._see_lane(msg)
         elif isinstance(msg, m.Clock):
             self.clock = msg
             return True
@@ -124,8 +140,9 @@ class SceneState:
 
     # ---------------------------------------------------------------- static
 
-    def station_xy(self, row: int) -> tuple[float, float]:
-        return (self.grid.station_x, self.grid.row_y0 + (row - 1) * self.grid.row_spacing)
+    def station_xy(self, row: int, island: float | None = None) -> tuple[float, float]:
+        x = self.grid.station_x if island is None else island
+        return (x, self.grid.row_y0 + (row - 1) * self.grid.row_spacing)
 
     def static_entities(self) -> list[Entity]:
         """Floor grid and walls, table, bins: the same every tick."""
@@ -140,7 +157,7 @@ class SceneState:
         for r in range(task.ROWS + 1):
             y = y0 + r * g.row_spacing
             segs += [(xs[0], y, 0.0), (xs[-1], y, 0.0)]
-        (wx0, wx1), (wy0, wy1) = task.WALL_X, task.WALL_Y
+        (wx0, wx1), (wy0, wy1) = g.walls_x, task.WALL_Y
         walls = ((wx0, wy0, 0.0), (wx1, wy0, 0.0), (wx1, wy1, 0.0), (wx0, wy1, 0.0), (wx0, wy0, 0.0))
         labels = [
             Shape("text", x, y0 - 0.15, 0.0, sz=0.12, text=f"lane {i + 1}", rgba=GRID_RGBA)
@@ -154,40 +171,44 @@ class SceneState:
                 *labels,
             ),
         )
-        tx, ty = self.station_xy(self.params.pickup_row)
-        th = task.TABLE_HALF
-        table = Entity(
-            "table",
-            (
-                Shape("cube", tx, ty, task.TABLE_TOP / 2, 2 * th[0], 2 * th[1], task.TABLE_TOP, rgba=TABLE_RGBA),
-                Shape("text", tx, ty + th[1] + 0.1, task.TABLE_TOP, sz=0.1, text="table"),
-            ),
-        )
-        out = [floor, table]
-        bh = task.BIN_HALF
-        for colour, row in (("red", self.params.red_row), ("green", self.params.green_row)):
-            bx, by = self.station_xy(row)
-            cr, cg, cb, _ = COLOURS[colour]
-            tint: Rgba = (0.6 + 0.4 * cr, 0.6 + 0.4 * cg, 0.6 + 0.4 * cb, 0.5)
-            out.append(
-                Entity(
-                    f"{colour}_bin",
-                    (
-                        Shape("cube", bx, by, task.BIN_RIM / 2, 2 * bh[0], 2 * bh[1], task.BIN_RIM, rgba=tint),
-                        Shape("text", bx, by + bh[1] + 0.1, task.BIN_RIM, sz=0.1, text=f"{colour} bin"),
-                    ),
-                )
+        out = [floor]
+        for i, isl in enumerate(g.island_x):  # today's one island keeps its entities' names
+            sfx = "" if i == 0 else f"_{i + 1}"
+            tx, ty = self.station_xy(self.params.pickup_row, isl)
+            th = task.TABLE_HALF
+            table = Entity(
+                f"table{sfx}",
+                (
+                    Shape("cube", tx, ty, task.TABLE_TOP / 2, 2 * th[0], 2 * th[1], task.TABLE_TOP, rgba=TABLE_RGBA),
+                    Shape("text", tx, ty + th[1] + 0.1, task.TABLE_TOP, sz=0.1, text="table"),
+                ),
             )
+            out.append(table)
+            bh = task.BIN_HALF
+            for colour, row in (("red", self.params.red_row), ("green", self.params.green_row)):
+                bx, by = self.station_xy(row, isl)
+                cr, cg, cb, _ = COLOURS[colour]
+                tint: Rgba = (0.6 + 0.4 * cr, 0.6 + 0.4 * cg, 0.6 + 0.4 * cb, 0.5)
+                out.append(
+                    Entity(
+                        f"{colour}_bin{sfx}",
+                        (
+                            Shape("cube", bx, by, task.BIN_RIM / 2, 2 * bh[0], 2 * bh[1], task.BIN_RIM, rgba=tint),
+                            Shape("text", bx, by + bh[1] + 0.1, task.BIN_RIM, sz=0.1, text=f"{colour} bin"),
+                        ),
+                    )
+                )
         return out
 
     # ---------------------------------------------------------------- per tick
 
     def reach(self, lane: int) -> float:
         """How far an extended arm reaches from the lane centre: to the station islands."""
-        return abs(self.grid.lane_x[min(max(lane, 1), len(self.grid.lane_x)) - 1] - self.grid.station_x)
+        lane = min(max(lane, 1), len(self.grid.lane_x))
+        return abs(self.grid.lane_x[lane - 1] - self.grid.home_island(lane))
 
     def robot_entity(self, s: m.RobotState) -> Entity:
-        colour = ROBOT_COLOURS.get(s.name, OTHER_ROBOT)
+        colour = ROBOT_COLOURS.get(s.name) or ROBOT_COLOURS.get(robot_kind(s.name) or "", OTHER_ROBOT)
         r = task.BASE_RADIUS
         shapes = [
             Shape("cylinder", s.x, s.y, BASE_DISC / 2, 2 * r, 2 * r, BASE_DISC, rgba=colour),
@@ -214,7 +235,7 @@ class SceneState:
             lines[0] += f", {s.fault}"
         sk = self.skills.get(s.name)
         if sk is not None and sk.action:
-            who = "policy" if s.name == "learner" else "skill"
+            who = "policy" if robot_kind(s.name) == "learner" else "skill"
             lines.append(f"{who}: {sk.action} ({sk.status})")
         est = self.mdp.get(s.name)
         if est is not None:
@@ -236,7 +257,7 @@ class SceneState:
             where[d.where] = where.get(d.where, 0) + 1
         counts = ", ".join(f"{k.replace('_', ' ')} {n}" for k, n in sorted(where.items()))
         text = f"episode {c.episode}  tick {c.tick}  t {c.sim_time:.1f} s  RTF {c.rtf:.1f}\n{counts}"
-        x = (task.WALL_X[0] + task.WALL_X[1]) / 2
+        x = (self.grid.walls_x[0] + self.grid.walls_x[1]) / 2
         return Entity("status", (Shape("text", x, task.WALL_Y[1] + 0.3, 0.0, sz=0.14, text=text),))
 
     def scene(self) -> Scene:
