@@ -175,6 +175,15 @@ def _weights_line(metrics: dict[str, Any]) -> str:
     )
 
 
+def _team_lines(metrics: dict[str, Any]) -> list[str]:
+    """A team other than today's expert + learner: its robots, roles and lanes (docs/teams.md)."""
+    spec = metrics.get("team_spec", "expert,learner")
+    if spec == "expert,learner":
+        return []
+    robots = ", ".join(f"`{r['name']}` ({r['role']}, lane {r['lane']})" for r in metrics.get("robots", []))
+    return [f"Team `{spec}`: {robots}. Expert figures are the experts' phase (learners parked).", ""]
+
+
 def _num(x: Any, digits: int = 1) -> str:
     return _fmt(float(x), digits) if isinstance(x, (int, float)) else "—"
 
@@ -298,6 +307,7 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
         f"{trials} trial(s), seed {metrics.get('seed')}, {n} debris, sampler `{ba.get('sampler', '?')}`, "
         f"wall {metrics.get('wall_s', float('nan')):.1f} s.",
         "",
+        *_team_lines(metrics),
         _weights_line(metrics),
         "",
         "## Table 4.1: IRL",
