@@ -13,6 +13,7 @@ correctly and no hard lock. (IRL per expert and the orchestrated phases are the 
 from __future__ import annotations
 
 import subprocess
+import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -150,3 +151,31 @@ def test_an_expert_and_two_learners_sort_every_debris(
         assert "learner2" in grasped and len(grasped) >= 2, mine  # learner2's table: only the learners reach it
     finally:
         node.close()
+
+
+@pytest.mark.integration
+def test_apprentice_run_of_a_team_of_three(tmp_path: Path, namespace: str) -> None:
+    """``apprentice run --team expert,learner,learner`` on 2 debris: every phase, one process per
+    robot under the launcher, the team planner's IRL, counts and decomposed best response."""
+    import json
+
+    from tests.conftest import ROOT, free_port
+
+    out = tmp_path / "team3"
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    argv = [sys.executable, "-m", "services.cli", "run", "--hub", hub, "--namespace", namespace, "--no-progress"]
+    argv += ["--team", "expert,learner,learner", "--trials", "1", "--n-debris", "2", "--episodes", "100"]
+    argv += ["--out", str(out), "--json", "--no-record"]
+    r = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads(r.stdout.strip().splitlines()[-1])
+    assert m["team_spec"] == "expert,learner,learner"
+    assert [(x["name"], x["lane"]) for x in m["robots"]] == [("expert", 3), ("learner1", 2), ("learner2", 1)]
+    assert m["expert"]["sorted_correct"] == [2] and m["expert"]["learner_actions"] == [0]
+    assert m["team"]["sorted_correct"] == [2] and m["team"]["disasters"] == 0
+    assert m["team"]["best_response_s"][0] > 0 and m["irl"]["policy_divergence_pct"][0] is not None
+    assert set(m["foreign_commands"]) == {"expert", "learner1", "learner2"} and not any(m["foreign_commands"].values())
+    logs = out / "logs"
+    assert "team policy received" in (logs / "learner1.log").read_text()
+    assert "team policy received" in (logs / "learner2.log").read_text()
+    assert "team best response" in (logs / "planner.log").read_text()

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from protocols import messages as m
+from protocols.keys import robot_kind
 from protocols.task import FEATURES, N_STATES, TaskParams
 from services.nodes.planner import measures
 from services.nodes.planner.mdp import MDP
@@ -41,9 +42,10 @@ def expert_terms(r: PhaseResult, weights: tuple[float, ...]) -> dict[str, Any]:
     cost the expert nothing; whoever sorted, the debris is sorted). For DESIGN.md's default weights
     ``valued_sorts`` is ``sorted_correct`` and ``penalised_sorts`` ``sorted_wrong``."""
     values = [sort_value(s, weights) for s in r.sorts]
-    by_learner = [(s, v) for s, v in zip(r.sorts, values, strict=True) if s.robot == LEARNER]
+    # a team's robots by kind (protocols.keys.robot_kind): today's names are their kinds
+    by_learner = [(s, v) for s, v in zip(r.sorts, values, strict=True) if robot_kind(s.robot) == LEARNER]
     penalty = float(weights[FEATURES.index("action_penalty")])
-    expert_actions = r.actions.get(EXPERT, 0)
+    expert_actions = sum(n for who, n in r.actions.items() if robot_kind(who) == EXPERT)
     return {
         "return": sum(values) + penalty * expert_actions,
         "sort_value": sum(values),
@@ -55,7 +57,7 @@ def expert_terms(r: PhaseResult, weights: tuple[float, ...]) -> dict[str, Any]:
         "floor_by_learner": sum(1 for s, _ in by_learner if s.where == "floor"),
         "sorts_by_learner": len(by_learner),
         "expert_actions": expert_actions,
-        "learner_actions": r.actions.get(LEARNER, 0),
+        "learner_actions": sum(n for who, n in r.actions.items() if robot_kind(who) == LEARNER),
     }
 
 
