@@ -26,7 +26,7 @@ from protocols.codec import Header
 from protocols.messages import Clock, MdpState, RobotState, TeamPolicy, World
 
 from .brain import Brain, LearnerBehaviour
-from .controller import Controller
+from .tick_loop import Controller
 
 STATE_VARS = 5
 """Variables of a single-robot state (x, y, hand, arm, empty)."""
