@@ -59,6 +59,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="NS",
         help="apply the ACL generated from the key table for namespace NS (repeatable; needs usrpwd credentials)",
     )
+    p.add_argument(
+        "--acl-robots",
+        default="",
+        metavar="A,B",
+        help="--acl-namespace: the robots of the team the ACL is generated for (default today's expert,learner; "
+        "a team's names, e.g. expert,learner1,learner2: docs/teams.md)",
+    )
     p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default $APPRENTICE_LOG or INFO)")
 
 
@@ -71,10 +78,18 @@ def router_settings(s: Settings, *, explicit_listen: bool) -> Settings:
     return replace(s, mode="router", listen=s.connect, connect=())
 
 
-def with_generated_acl(s: Settings, namespaces: list[str]) -> Settings:
-    """``s`` with the access_control generated for ``namespaces`` (ConfigError when it cannot apply)."""
+def with_generated_acl(s: Settings, namespaces: list[str], robots: tuple[str, ...] = ()) -> Settings:
+    """``s`` with the access_control generated for ``namespaces`` and the team's ``robots`` (default
+    today's two) (ConfigError when it cannot apply)."""
     from protocols.acl import access_control
-    from protocols.keys import check_namespace
+    from protocols.keys import ROBOTS, check_chunk, check_namespace, roles
+
+    try:
+        for r in robots:
+            check_chunk(r, "robot")
+        roles(robots or ROBOTS)
+    except ValueError as e:
+        raise ConfigError(f"--acl-robots: {e}") from None
 
     for ns in namespaces:
         try:
@@ -89,7 +104,7 @@ def with_generated_acl(s: Settings, namespaces: list[str]) -> Settings:
             "[zenoh.transport.auth.usrpwd] dictionary_file (apprentice acl --credentials DIR writes one)"
         )
     mtls = _dig(s, "transport", "link", "tls", "enable_mtls") is True
-    section = access_control(namespaces, cert_common_names=mtls)
+    section = access_control(namespaces, robots or ROBOTS, cert_common_names=mtls)
     return replace(s, passthrough={**s.passthrough, "access_control": section})
 
 
@@ -136,7 +151,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         settings = router_settings(settings_from_args(args), explicit_listen=bool(args.listen))
         if args.acl_namespace:
-            settings = with_generated_acl(settings, args.acl_namespace)
+            robots = tuple(r.strip() for r in args.acl_robots.split(",") if r.strip())
+            settings = with_generated_acl(settings, args.acl_namespace, robots)
         if not settings.listen:
             raise ConfigError(f"{settings.source}: nothing to listen on; give --listen ENDPOINT")
         check_files(settings)

@@ -33,6 +33,7 @@ from foxglove import messages as fm
 from protocols import codec
 from protocols import messages as m
 from protocols.errors import ProtocolError
+from protocols.keys import robot_kind
 
 from .scene import WORLD_FRAME, Scene, SceneState, Shape, hand_text
 
@@ -340,10 +341,10 @@ class Bridge:
                 text, name = f"{msg.target} did {s.action} in {hand_text(tuple(s.state))} (step {n})", "observer"
         elif isinstance(msg, m.MdpState):
             return
-        elif isinstance(msg, m.Skill) and msg.name == "learner" and msg.status == "started":
-            if msg.step != self._last_skill.get(msg.name):
+        elif isinstance(msg, m.Skill) and robot_kind(msg.name) == "learner" and msg.status == "started":
+            if msg.step != self._last_skill.get(msg.name):  # every learner of a team (today: learner)
                 self._last_skill[msg.name] = msg.step
-                text, name = f"policy chose {msg.action} in {hand_text(tuple(msg.state))}", "learner"
+                text, name = f"policy chose {msg.action} in {hand_text(tuple(msg.state))}", msg.name
         if text:
             self.inference_ch.log(log_message(log_ns, "INFO", name, text), log_time=log_ns)
             self.counts.inferences += 1
