@@ -69,6 +69,7 @@ def test_a_team_world_deals_the_debris_round_the_reached_tables() -> None:
 
 
 @pytest.mark.integration
+@pytest.mark.expensive  # ~35 s; tests/test_team_run.py keeps a three-robot lockstep in make test
 def test_three_experts_sort_in_one_lockstep(
     hub: Settings, spawn: Callable[..., subprocess.Popen[bytes]], tmp_path: Path
 ) -> None:
