@@ -58,6 +58,21 @@ def _specs(robots: str) -> list[RobotSpec]:
     return [RobotSpec(name, {"expert": 3, "learner": 2}.get(name, 1)) for name in robots.split(",")]
 
 
+def world_of(robots: str, team: str) -> tuple[list[RobotSpec], L.Layout, str]:
+    """The robots, layout and robot names of ``--robots`` (today's world) or of ``--team ROLES``
+    (its robots, lanes and islands, as ``python -m sim_host --team`` builds it)."""
+    if not team:
+        return _specs(robots), L.DEFAULT_LAYOUT, robots
+    from protocols.team import TeamError, parse_team
+
+    try:
+        spec = parse_team(team)
+    except TeamError as e:
+        raise WorldError(f"--team: {e}") from None
+    specs = [RobotSpec(r.name, r.lane) for r in spec.robots]
+    return specs, L.team_layout(spec.lanes, [r.lane for r in spec.robots]), ",".join(spec.names)
+
+
 def measure(
     seconds: float,
     *,
@@ -73,19 +88,7 @@ def measure(
     ``active`` names the robots that take part (comma separated; default all). ``team``: the world
     of a team instead (``--team expert,learner,learner``: its robots, lanes and islands, as
     ``python -m sim_host --team`` builds it)."""
-    layout = L.DEFAULT_LAYOUT
-    if team:
-        from protocols.team import TeamError, parse_team
-
-        try:
-            spec = parse_team(team)
-        except TeamError as e:
-            raise WorldError(f"--team: {e}") from None
-        specs = [RobotSpec(r.name, r.lane) for r in spec.robots]
-        layout = L.team_layout(spec.lanes, [r.lane for r in spec.robots])
-        robots = ",".join(spec.names)
-    else:
-        specs = _specs(robots)
+    specs, layout, robots = world_of(robots, team)
     names = {s.name for s in specs}
     act = [a for a in active.split(",") if a] or sorted(names)
     for a in act:
@@ -165,10 +168,12 @@ def replay(
     physics_dt: float = 1.0 / 240.0,
     control_dt: float = 0.1,
     robots: str = "expert,learner",
+    team: str = "",
 ) -> dict[str, object]:
-    """Step the episodes of a command script; returns the figures and what each episode sorted."""
+    """Step the episodes of a command script; returns the figures and what each episode sorted
+    (``team``: in the world of that team)."""
     episodes = read_script(path)
-    specs = _specs(robots)
+    specs, layout, robots = world_of(robots, team)
     names = [s.name for s in specs]
     for i, ep in enumerate(episodes):
         strangers = sorted({n for _, n in ep.cmds} - set(names))
@@ -177,7 +182,7 @@ def replay(
     wall = sim_s = 0.0
     ticks_total = 0
     results = []
-    with SimWorld(specs, physics_dt=physics_dt, control_dt=control_dt) as world:
+    with SimWorld(specs, physics_dt=physics_dt, control_dt=control_dt, layout=layout) as world:
         for ep in episodes:
             req = ep.reset
             world.reset(req.seed, req.n_debris, [Start(r.name, r.lane, r.row, r.active) for r in req.robots])
@@ -237,7 +242,9 @@ def main(argv: list[str] | None = None) -> int:
     fig: Mapping[str, object]
     try:
         if args.replay is not None:
-            fig = replay(args.replay, physics_dt=args.physics_dt, control_dt=args.control_dt, robots=args.robots)
+            fig = replay(
+                args.replay, physics_dt=args.physics_dt, control_dt=args.control_dt, robots=args.robots, team=args.team
+            )
         else:
             fig = measure(
                 args.seconds,

@@ -10,9 +10,13 @@ For each team size N (one expert and N - 1 learners, robots in lanes N .. 1) and
   response's build + solve, per learner, mean), each expert's return in its own terms alone
   and in the team (``team_N_expert_return_alone`` / ``_team``) and ``team_N_rtf`` (the team phase's
   sim time over its wall time);
-* **bare physics of the same world** (``sim_host.bare --team``: the team's robots, lanes and
-  islands, every robot active on the canned pattern, no processes, no Zenoh), timed in the same
-  run: ``team_N_bare_rtf`` and ``team_N_rtf_ratio_vs_bare`` = the stack's RTF over it;
+* **bare physics of the same world, the stack's own commands** (as ``bench sim`` does for two
+  robots): the team phases' commands of every robot are taken from the run's recording and stepped
+  by ``sim_host.bare --team --replay`` into the team's world (same bodies, resets, physics and
+  control periods), one process, no Zenoh: ``team_N_replay_rtf``, ``team_N_rtf_ratio_vs_bare`` =
+  the stack's team-phase RTF over it, and ``team_N_replay_reproduces`` (the replay sorts the same
+  debris in the same order); beside it the canned pattern with every robot active
+  (``team_N_canned_rtf``, ``team_N_rtf_ratio_vs_canned``), a lighter load;
 * **the abstract reference** (:func:`services.nodes.planner.team_sim.reference`, the model the
   best response plans in, ``--abstract-trials`` episodes): ``abstract_team_N_*``, with
   ``team_N_br_value_loss_pct`` - the decomposition's value loss against the exact team solve on a
@@ -25,16 +29,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
+from protocols.codec import decode, encode
+from protocols.keys import Keys
+from protocols.messages import RobotCmd
 from protocols.service import UsageError
-from protocols.team import MAX_ROBOTS, parse_team
+from protocols.session import Settings
+from protocols.task import TaskParams
+from protocols.team import MAX_ROBOTS, TeamSpec, parse_team
 from services.nodes.planner.pipeline import default_tie
-from services.run.orchestrator.config import RunConfig
+from services.nodes.recorder.reader import iter_messages
+from services.run.orchestrator.config import RunConfig, reset_request
 from services.run.orchestrator.experiment import run_experiment
 
 from .common import emit
@@ -77,6 +88,45 @@ def bare_rtf(team: str, args: argparse.Namespace) -> float:
     return float(json.loads(r.stdout.strip().splitlines()[-1])["bare_physics_rtf"])
 
 
+def team_script(recording: Path, namespace: str, team: TeamSpec, seeds: list[int], n_debris: int, script: Path) -> int:
+    """The team phases' commands of ``recording`` as a ``sim_host.bare --replay`` script; returns
+    the episodes written. A trial's episodes alternate, the experts' then the team's: an episode
+    starts at the first expert's answer to tick 0, and every second one is a team phase."""
+    keys = Keys(namespace)
+    names = {keys.robot_cmd(r): r for r in team.names}
+    first = team.names[team.experts[0]]
+    episodes: list[list[bytes]] = []
+    starts = 0
+    for msg in iter_messages(recording):
+        robot = names.get(msg.key)
+        if robot is None:
+            continue
+        _, cmd = decode(msg.data, RobotCmd, key=msg.key)
+        if robot == first and cmd.tick == 0:
+            starts += 1
+            if starts % 2 == 0:
+                episodes.append([])
+        if starts % 2 == 0 and episodes:
+            episodes[-1].append(msg.data)
+    with open(script, "wb") as f:
+        for seed, cmds in zip(seeds, episodes, strict=False):
+            reset = encode(reset_request(TaskParams(), seed, n_debris, learner_active=True, team=team))
+            for payload in (reset, *cmds):
+                f.write(len(payload).to_bytes(4, "big"))
+                f.write(payload)
+    return min(len(episodes), len(seeds))
+
+
+def replay_rtf(team: str, script: Path, args: argparse.Namespace) -> dict[str, Any]:
+    argv = [sys.executable, "-m", "sim_host.bare", "--json", "--team", team, "--replay", str(script)]
+    argv += ["--control-dt", repr(args.control_dt)]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=1800)
+    if r.returncode != 0:
+        raise RuntimeError(f"sim_host.bare --replay failed: {r.stderr.strip()[-500:]}")
+    out: dict[str, Any] = json.loads(r.stdout.strip().splitlines()[-1])
+    return out
+
+
 def stack(n: int, args: argparse.Namespace, out: Path) -> dict[str, float]:
     """One team size through ``apprentice run --team`` (module docstring)."""
     team = parse_team(roles(n))
@@ -90,9 +140,10 @@ def stack(n: int, args: argparse.Namespace, out: Path) -> dict[str, float]:
         hub=args.hub,
         progress=False,
         control_dt=args.control_dt,
-        record=False,
+        record=True,
         table42_seeds=1,
         team_spec=team,
+        settings=Settings(namespace=f"benchteam{os.getpid()}_{n}"),
     )
     m = run_experiment(cfg)
     e, t = m["expert"], m["team"]
@@ -113,9 +164,18 @@ def stack(n: int, args: argparse.Namespace, out: Path) -> dict[str, float]:
         f"{k}_expert_return_team": sum(t["return"]) / len(t["return"]),
         f"{k}_rtf": sum(t["sim_time_s"]) / max(sum(t["wall_s"]), 1e-9),
     }
-    bare = bare_rtf(team.text(), args)
-    out_figs[f"{k}_bare_rtf"] = bare
-    out_figs[f"{k}_rtf_ratio_vs_bare"] = out_figs[f"{k}_rtf"] / bare
+    seeds = [args.seed + t for t in range(args.trials)]
+    script = cfg.out / "team_commands.bin"
+    wrote = team_script(cfg.out / cfg.recording, cfg.settings.namespace, team, seeds, nd, script)
+    if wrote:
+        rep = replay_rtf(team.text(), script, args)
+        out_figs[f"{k}_replay_rtf"] = float(rep["replay_physics_rtf"])
+        out_figs[f"{k}_rtf_ratio_vs_bare"] = out_figs[f"{k}_rtf"] / out_figs[f"{k}_replay_rtf"]
+        orders = [ep["sorted_order"] for ep in rep["episodes"]]
+        out_figs[f"{k}_replay_reproduces"] = float(orders == t["sorted_order"][: len(orders)])
+    canned = bare_rtf(team.text(), args)
+    out_figs[f"{k}_canned_rtf"] = canned
+    out_figs[f"{k}_rtf_ratio_vs_canned"] = out_figs[f"{k}_rtf"] / canned
     return out_figs
 
 
