@@ -20,14 +20,18 @@ import os
 import sys
 import threading
 
+from protocols.auth import ENV_SECRET
 from protocols.keys import check_chunk
 from protocols.node import Node
-from protocols.service import EXIT_OK, UsageError, run_service, service_parser
+from protocols.service import ENV_ORCHESTRATOR, EXIT_OK, UsageError, run_service, service_parser
 from protocols.task import DEFAULT_PARAMS, LANES
 from protocols.team import MAX_LANES, MAX_ROBOTS, TeamError, parse_team
 
 from . import layout as L
 from .faults import FaultConfigError, FaultModel
+
+EXIT_CONFLICT = 3
+"""Two sessions claimed one robot's controller (sim_host.binding): the run ends, naming both."""
 
 # PyBullet (sim_host.world, sim_host.host) is imported only once the arguments are
 # checked: its import prints a banner on stderr, and bad input gets one line only.
@@ -123,10 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--world-every", type=int, default=10, help="publish World at least every N ticks (default 10)")
     g.add_argument(
         "--orchestrator",
-        default="",
+        default=os.environ.get(ENV_ORCHESTRATOR, ""),
         metavar="SRC",
-        help="serve sim/control and sim/reset only for the session whose header src is SRC (apprentice run "
-        "passes its own); others are refused and counted as foreign (default: serve anyone)",
+        help="serve sim/control and sim/reset only for the session whose header src is SRC; others are "
+        f"refused and counted as foreign (default ${ENV_ORCHESTRATOR}, which apprentice run sets to its own "
+        "session's, so that it is on no command line; empty: serve anyone)",
     )
     f = ap.add_argument_group("faults (see sim_host/faults.py)")
     f.add_argument("--faults", metavar="FILE.toml", help="fault consequence model")
@@ -135,7 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
+def world_robots(args: argparse.Namespace) -> tuple[list[tuple[str, int]], L.Layout]:
+    """``--team`` or ``--robots`` in ``--lanes``: the world's (name, lane) pairs and its layout."""
     if args.lanes is not None and not 2 <= args.lanes <= MAX_LANES:
         raise UsageError(f"--lanes {args.lanes}: a world has 2..{MAX_LANES} lanes")
     if args.team:
@@ -143,7 +149,11 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     else:
         lanes = LANES if args.lanes is None else args.lanes
         robots = parse_robots(args.robots, lanes)
-    layout = L.team_layout(lanes, [lane for _, lane in robots])
+    return robots, L.team_layout(lanes, [lane for _, lane in robots])
+
+
+def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
+    robots, layout = world_robots(args)
     names = {name for name, _ in robots}
     wait_for = tuple(t.strip() for t in args.wait_for.split(",") if t.strip())
     for n in wait_for:
@@ -178,6 +188,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         )
     except WorldError as e:
         raise UsageError(str(e)) from None
+    host: SimHost | None = None
     try:
         world.reset(args.seed, args.n_debris)
         opts = HostOptions(
@@ -188,10 +199,15 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
             autostart=args.autostart,
             n_debris=args.n_debris,
             orchestrator=args.orchestrator,
+            secret=os.environ.get(ENV_SECRET, ""),
         )
-        SimHost(node, world, opts).run(stop)
+        host = SimHost(node, world, opts)
+        host.run(stop)
     finally:
         world.close()
+    if host is not None and host.conflict:
+        print(f"sim_host: {host.conflict}", file=sys.stderr)
+        return EXIT_CONFLICT
     return EXIT_OK
 
 

@@ -41,33 +41,25 @@ start-up; ``control`` only flips flags. A malformed or inconsistent command
 node's bad-input ledger, and the loop keeps running.
 
 Commands and control in band. A robot's command is applied only when it comes
-from the session of that robot's controller: the one that holds the token
-``alive/controller/<robot>``. Zenoh hands a subscriber no sender identity (a
-sample's ``source_info`` is empty unless the sender sets it, and a token says
-only its key), so a session is named by the ``src`` that its Node stamps into
-every message header (``name:pid:random``). When the token appears, sim_host
-asks every ``nodes/*`` queryable, and each ready service (``alive/service/*``)
-on its own ``nodes/<name>`` as well (a wildcard query passes no router with the
-generated ACL), for the NodeInfo a Node answers - listing its tokens before it
-declares its first one - to learn which session declared it, and binds
-the robot to that src; a holder without a NodeInfo answer (a raw zenoh token)
-is bound to the first src that commands the robot, until a NodeInfo names
-another (what it got applied is then ``SimStatus.foreign_applied``). Any other
-command on ``robots/<robot>/cmd`` is foreign: it is counted per robot
-(``SimStatus.foreign_commands``), logged once per source, and never applied.
-Likewise, with ``HostOptions.orchestrator`` set (the launcher passes its own
-session's src, ``--orchestrator``), ``sim/control`` and ``sim/reset`` requests
-from any other src are refused and counted (``foreign_control_requests``).
-This stops a client that commands or pauses the run with its own session; a
-client that forges a header src is the router's ACL's to stop
-(protocols/acl.py): in band, any identity can be copied.
+from the session its controller token's NodeInfo names on the robot's own ``nodes/<robot>`` key
+(sim_host.binding: one claimant binds, none leaves the robot unbound and its commands refused,
+two are a conflict that ends the run naming both; there is no first-commander fallback). Zenoh
+hands a subscriber no sender identity, so a session is named by the ``src`` that its Node stamps
+into every header (``name:pid:random``). Any other command on ``robots/<robot>/cmd`` is foreign:
+counted per robot (``SimStatus.foreign_commands``), logged once per source, and never applied.
+With ``HostOptions.orchestrator`` set, ``sim/control`` and ``sim/reset`` requests from any other
+src are refused, counted (``foreign_control_requests``) and answered "refused" and nothing else.
+In band any identity can be copied: behind the run's own router (the default ``apprentice run``,
+docs/threat-model.md) the generated ACL lets only the robot's role put its command, answer its
+``nodes/`` keys and query ``sim/control``.
 
 Why one module, over 600 lines: :class:`SimHost` is one loop, and its state - the tick, the
 answers pending, the robots bound to their controllers' sessions, the stop rules, the outages -
 is shared by the loop thread and the query handlers under one lock; the numbered rules above are
 its methods. The parts that stand alone are modules of their own: the physics
 (:mod:`sim_host.world`), the faults (:mod:`sim_host.faults`), the sandbox
-(:mod:`sim_host.sandbox`) and the command line (:mod:`sim_host.__main__`).
+(:mod:`sim_host.sandbox`), the binding of robots to sessions (:mod:`sim_host.binding`) and the
+command line (:mod:`sim_host.__main__`).
 """
 
 from __future__ import annotations
@@ -78,6 +70,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
+from protocols.auth import Verifier
 from protocols.codec import Header
 from protocols.errors import ProtocolError
 from protocols.messages import (
@@ -87,7 +80,6 @@ from protocols.messages import (
     Event,
     Events,
     MdpState,
-    NodeInfo,
     ResetReply,
     ResetRequest,
     RobotCmd,
@@ -99,6 +91,9 @@ from protocols.messages import (
 from protocols.node import Node
 
 from . import layout as L
+from .binding import Binder
+from .idle import IdleRule
+from .profile import TickProfile
 from .urdfgen import robot_urdf
 from .world import SimWorld, Start, WorldError
 
@@ -119,8 +114,8 @@ class HostOptions:
     n_debris: int = L.MAX_DEBRIS
     orchestrator: str = ""
     """The src of the one session whose sim/control and sim/reset requests are served ('': anyone's)."""
-    bind_timeout: float = 5.0
-    """Wall s to look for the NodeInfo of a new controller token's holder before trusting its first commander."""
+    secret: str = ""
+    """The run's secret: sim/control and sim/reset are served only signed with it (protocols.auth; '': unsigned)."""
 
 
 def world_info(world: SimWorld) -> WorldInfo:
@@ -207,17 +202,26 @@ class SimHost:
         """This episode's sorted + floor events, the sim time of the last, and whether a lock was reported."""
         self._held_tick: tuple[int, int] | None = None
         """(episode, tick) published and answered but not stepped: a stop rule paused there."""
+        self._idle = IdleRule()
+        """The idle_end stop rule (sim_host/idle.py): its setting and when the world last moved."""
+        self._stopped_by = ""
+        """The stop rule the clock last paused at (SimStatus.stopped_by); cleared at a start or reset."""
+        self.profile = TickProfile()
+        """This episode's wall time per tick by part (sim_host/profile.py)."""
+        self._t_clock = 0.0
         self._clock_token = False
-        self._owner: dict[str, str] = {}
+        self.binder = Binder(node, self.names, on_conflict=self._on_conflict, on_bound=self._on_bound)
         """robot -> src of the session whose commands are applied (module docstring)."""
-        self._claimed: set[str] = set()
-        """Robots whose owner came from the token holder's NodeInfo (not from a first command)."""
+        self.conflict = ""
+        """Why the run must end: two sessions claim one robot's controller ('' while none do)."""
+        self._unbound_cmd: dict[tuple[str, str], RobotCmd] = {}
+        """(robot, src) -> the last command refused while the robot was unbound: the controller's own,
+        once the bind names src, answers the tick it was sent for."""
         self.foreign_cmds: Counter[str] = Counter()
         self.foreign_applied: Counter[str] = Counter()
-        """Commands applied from a first commander that its robot's NodeInfo later disowned (target: 0)."""
-        self._accepted: Counter[tuple[str, str]] = Counter()
-        """(robot, src) -> commands accepted from it, so that a disowned first commander's are counted."""
+        """Commands applied from a session not the robot's controller (no fallback binds one: 0)."""
         self.foreign_control = 0
+        self._verifier = Verifier(options.secret)
         self._foreign_seen: set[tuple[str, str]] = set()
 
         # not express: a put queues the message for zenoh's transmit thread (about 1 us instead
@@ -237,6 +241,8 @@ class SimHost:
         self.node.subscribe(k.mdp_state_all, MdpState, self._on_estimate)
         self.node.watch_liveliness(k.alive_controller_all, self._on_live)
         self.node.watch_liveliness(k.alive_observer_all, self._on_live_observer)
+        self.node.watch_liveliness(k.alive_service_all, lambda _k, _alive: self.binder.trigger())
+        self.binder.start()
         self.node.queryable(k.info, None, lambda _k, _r: self._info)
         self.node.queryable(k.reset, ResetRequest, self._on_reset_from, with_source=True)
         self.node.queryable(k.control, ControlRequest, self._on_control_from, with_source=True)
@@ -256,7 +262,7 @@ class SimHost:
         if cmd.arm and len(cmd.arm) != 4:
             self._bad(key, "arm", f"{len(cmd.arm)} arm targets, expected 0 or 4")
             return
-        if not self._from_controller(robot, header.src):  # malformed first, then foreign
+        if not self._from_controller(robot, header.src, cmd):  # malformed first, then foreign
             return
         self._take_answer(robot, cmd, cmd.tick, None)
 
@@ -279,106 +285,105 @@ class SimHost:
                     log.info("%s is back (answered tick %d late)", who, tick)
                 return
             self._answered[who] = answer
+            self.profile.answer(who, time.perf_counter() - self._t_clock)
             if self._expected and self._expected.issubset(self._answered):
                 self._all_in.set()
 
     # ---- who may command, who may control (module docstring)
 
-    def _from_controller(self, robot: str, src: str) -> bool:
+    def _from_controller(self, robot: str, src: str, cmd: RobotCmd | None = None) -> bool:
         """Whether a command of ``robot`` from ``src`` comes from its controller's session; counts it if not."""
+        owner = self.binder.owner(robot)
+        if owner == src:
+            return True
         with self._lock:
-            owner = self._owner.get(robot)
-            if owner is None and robot in self._live:
-                self._owner[robot] = owner = src  # no NodeInfo claim (yet): the first commander
-                log.info("controller of %s: session %s (its first command; no NodeInfo names the token)", robot, src)
-            if owner == src:
-                self._accepted[(robot, src)] += 1
-                return True
             self.foreign_cmds[robot] += 1
-            first = (robot, src) not in self._foreign_seen
-            self._foreign_seen.add((robot, src))
-        if first:
+            seen = (robot, src if owner is not None else "unbound:" + src)  # logged once per source and reason
+            first = seen not in self._foreign_seen
+            self._foreign_seen.add(seen)
+            if owner is None and cmd is not None and robot in self._live:
+                # maybe the controller's own, before the bind: kept (the newest, a few srcs) for its tick
+                if len(self._unbound_cmd) < 8 * len(self.names) or (robot, src) in self._unbound_cmd:
+                    self._unbound_cmd[(robot, src)] = cmd
+        if owner is None:
+            self.binder.refused(robot, src)
+            self.binder.trigger()
+            if first:
+                log.info(
+                    "command on robots/%s/cmd from %s while no session is bound to %s: not applied; counted as "
+                    "foreign unless its NodeInfo binds it; logged once per source",
+                    robot,
+                    src,
+                    robot,
+                )
+        if first and owner is not None:
             log.warning(
                 "foreign command on robots/%s/cmd from %s (not the controller's session %s): not applied; "
                 "counted, logged once per source",
                 robot,
                 src,
-                owner or "(no controller live)",
+                owner,
             )
         return False
 
-    def _bind(self, robot: str) -> None:
-        """Find the session that declared ``robot``'s controller token (its NodeInfo) and bind the robot to it."""
-        token = self.keys.alive_controller(robot)
-        deadline = time.monotonic() + self.opts.bind_timeout
-        while time.monotonic() < deadline and not (self._stop is not None and self._stop.is_set()):
-            try:
-                # every Node's nodes/<name> at once, and each ready service's by its own key: behind
-                # a router with the generated ACL the wildcard query reaches no one
-                infos = self.node.query(self.keys.node_info_all, None, NodeInfo, timeout=1.0, every_queryable=True)
-                infos += self.node.node_infos(self.node.service_names(timeout=1.0), timeout=1.0)
-            except Exception:  # QueryFailed, or the session is closing
-                infos = []
-            holders = sorted({i.src for i in infos if token in i.tokens and i.src})
-            if holders:
-                with self._lock:
-                    if robot not in self._live:
-                        return  # gone again meanwhile
-                    before = self._owner.get(robot)
-                    self._owner[robot] = holders[0]
-                    self._claimed.add(robot)
-                    if before not in (None, holders[0]):
-                        self.foreign_applied[robot] += self._accepted[(robot, before)]
-                if len(holders) > 1:
-                    log.warning("%d sessions claim %s; the controller is %s", len(holders), token, holders[0])
-                if before not in (None, holders[0]):
-                    log.warning(
-                        "controller of %s: %s, not %s (its first commander, %d of whose commands were applied)",
-                        robot,
-                        holders[0],
-                        before,
-                        self._accepted[(robot, before)],
-                    )
-                log.info("controller of %s: session %s (it holds %s)", robot, holders[0], token)
-                return
-            time.sleep(0.1)
-        log.warning("no NodeInfo names the holder of %s: its first commander is taken as the controller", token)
+    def _on_bound(self, robot: str, src: str) -> None:
+        """The binder named ``src`` the controller of ``robot``: what it sent before is not foreign, and its
+        command for the current tick, if one waits, is its answer."""
+        credit = self.binder.bind_credit(robot)
+        with self._lock:
+            self.foreign_cmds[robot] = max(0, self.foreign_cmds[robot] - credit)
+            cmd = self._unbound_cmd.pop((robot, src), None)
+            for k in [k for k in self._unbound_cmd if k[0] == robot]:
+                del self._unbound_cmd[k]
+        if cmd is not None:
+            self._take_answer(robot, cmd, cmd.tick, None)
 
-    def _from_orchestrator(self, what: str, src: str) -> bool:
-        """Whether a sim/control or sim/reset request from ``src`` may be served; counts it if not."""
+    def _on_conflict(self, robot: str, srcs: tuple[str, ...]) -> None:
+        """Two sessions claim ``robot``'s controller: end the run, naming both (sim_host.binding)."""
+        self.conflict = (
+            f"conflict: sessions {' and '.join(srcs)} both claim the controller of robot {robot} on its own "
+            f"NodeInfo keys ({self.keys.node_info(robot)}, {self.keys.node_info('controller_' + robot)}); the run "
+            "cannot tell which is real"
+        )
+        log.error("%s: ending the run", self.conflict)
+        if self._stop is not None:
+            self._stop.set()
+        self._all_in.set()
+        self._wake.set()
+
+    def _from_orchestrator(self, what: str, src: str, req: ControlRequest | ResetRequest | None) -> bool:
+        """Whether a sim/control or sim/reset request from ``src`` may be served: from the orchestrator's
+        session and, with a secret, signed with it and newer than the last served (protocols.auth);
+        counts and logs it (once per source and reason) if not."""
         orch = self.opts.orchestrator
-        if not orch or src == orch:
+        why = "not the orchestrator's session" if orch and src != orch else ""
+        if not why and req is not None:
+            why = self._verifier.check(req)
+        if not why:
             return True
         with self._lock:
             self.foreign_control += 1
-            first = ("", src) not in self._foreign_seen
-            self._foreign_seen.add(("", src))
+            first = (why, src) not in self._foreign_seen
+            self._foreign_seen.add((why, src))
         if first:
-            log.warning(
-                "refused %s from %s (not the orchestrator's session); counted, logged once per source",
-                what,
-                src,
-            )
+            log.warning("refused %s from %s (%s); counted, logged once per source and reason", what, src, why)
         return False
 
     def _on_reset_from(self, key: str, req: ResetRequest | None, src: str) -> ResetReply:
-        if not self._from_orchestrator("sim/reset", src):
-            return ResetReply(ok=False, detail="refused: not the orchestrator", tick=self.tick, episode=self.episode)
+        if not self._from_orchestrator("sim/reset", src, req):
+            return ResetReply(ok=False, detail="refused")
         return self._on_reset(key, req)
 
     def _on_control_from(self, key: str, req: ControlRequest | None, src: str) -> SimStatus:
-        if not self._from_orchestrator(f"sim/control {req.command if req else ''}".strip(), src):
-            return self.status(ok=False, detail="refused: not the orchestrator")
+        if not self._from_orchestrator(f"sim/control {req.command if req else ''}".strip(), src, req):
+            return SimStatus(ok=False, detail="refused")  # nothing else: no tick, no counters, no one's names
         return self._on_control(key, req)
 
     def _on_live(self, key: str, alive: bool) -> None:
         robot = self.keys.last_chunk(key)
-        with self._lock:
-            self._owner.pop(robot, None)  # a new token is a new controller: bound anew
-            self._claimed.discard(robot)
         self._participant(robot, alive)
-        if alive and robot in self.names:
-            threading.Thread(target=self._bind, args=(robot,), name=f"bind-{robot}", daemon=True).start()
+        if robot in self.names:
+            self.binder.token(robot, alive)  # checked anew: bound to the one session that claims it
 
     def _on_live_observer(self, key: str, alive: bool) -> None:
         self._participant(OBSERVER + self.keys.last_chunk(key), alive)
@@ -421,6 +426,7 @@ class SimHost:
         if cmd == "start":
             with self._lock:
                 self._until, self._settle = req.until, req.settle
+                self._idle.idle_end, self._stopped_by = req.idle_end, ""
             self._start_running()
         elif cmd == "pause":
             self.running = False
@@ -453,6 +459,9 @@ class SimHost:
             live_observers=observers,
             until=self._until,
             settle=self._settle,
+            idle_end=self._idle.idle_end,
+            stopped_by=self._stopped_by,
+            profile=self.profile.ms(),
             controller_timeouts=self.timeouts,
             outage=outage,
             late_cmds=self.late_cmds,
@@ -488,7 +497,9 @@ class SimHost:
                 self._wake.clear()
                 continue
             self._one_tick(stop)
+        self.binder.stop()
         self._serve_pending(shutting_down=True)
+        self._log_profile()
         self.running = False
         self._clock_liveliness()
         st = self.status()
@@ -498,6 +509,16 @@ class SimHost:
             self.rtf,
             {k: round(v, 4) for k, v in st.ms_per_tick.items()},
         )
+
+    def _active(self) -> list[str]:
+        return [n for n in self.names if self.world.robots[n].active]
+
+    def _log_profile(self, episode: int | None = None, active: list[str] | None = None) -> None:
+        """Log the ending episode's time per tick by part (sim_host/profile.py), and start anew."""
+        if self.profile.ticks:
+            ep = self.episode if episode is None else episode
+            log.info("%s", self.profile.log_line(ep, self._active() if active is None else active))
+        self.profile.reset()
 
     def _clock_liveliness(self) -> None:
         """Declare ``alive/clock`` while running, undeclare it while paused."""
@@ -532,6 +553,7 @@ class SimHost:
 
     def _do_reset(self, req: ResetRequest) -> ResetReply:
         starts = [Start(s.name, s.lane, s.row, s.active) for s in req.robots]
+        ending = (self.episode, self._active())
         try:
             self.world.reset(req.seed, req.n_debris, starts)
         except WorldError as e:
@@ -544,6 +566,9 @@ class SimHost:
             self._last_cmd = {}
             self._last_answer_wall = {}
             self._until, self._settle = 0.0, -1.0
+            self._idle.idle_end, self._stopped_by = 0.0, ""
+        self._idle.reset()
+        self._log_profile(*ending)
         self._accounted, self._last_accounted, self._locked = 0, 0.0, False
         self._held_tick = None
         self._events = [Event(kind="reset", detail=f"seed {req.seed}")]
@@ -588,6 +613,7 @@ class SimHost:
                     self._locked = True
             self.pub_events.put(Events(tick=tick, sim_time=w.sim_time, events=tuple(self._events), episode=ep))
             self._events = []
+        self._t_clock = time.perf_counter()  # (just before the put: an answer cannot come before it)
         self.pub_clock.put(
             Clock(
                 tick=tick,
@@ -602,24 +628,30 @@ class SimHost:
     def _stop_rule(self) -> str:
         """Which stop rule of the last start holds at this tick ('' for none; module docstring)."""
         w = self.world
+        self._idle.observe(w)  # once per tick (a held tick's second look sees the same world)
         if self._until > 0 and w.sim_time >= self._until:
+            self._stopped_by = "until"
             return f"sim time {w.sim_time:g} s reached {self._until:g} s"
-        if self._settle < 0:
-            return ""
-        if self._locked:
+        if self._settle >= 0 and self._locked:
+            self._stopped_by = "lock"
             return "a hard lock"
         if (
-            self._accounted >= len(w.debris)
+            self._settle >= 0
+            and self._accounted >= len(w.debris)
             and w.sim_time >= self._last_accounted + self._settle
             and not any(d.where in ("table", "held") for d in w.debris)
         ):
+            self._stopped_by = "settle"
             return f"every debris accounted for, {self._settle:g} s after the last"
+        if self._idle.holds(w.sim_time):
+            self._stopped_by = "idle"
+            return f"nothing moved for {self._idle.idle_end:g} s (since sim time {self._idle.last_change:g} s)"
         return ""
 
     def _one_tick(self, stop: threading.Event) -> None:
         w = self.world
         realtime = self.opts.realtime
-        t_start = time.perf_counter()
+        t_start, c_start = time.perf_counter(), time.thread_time()
         with self._lock:
             self._expected = frozenset(r for r in self._live if self._participates(r) and r not in self._outage)
             self._all_in.clear()
@@ -627,7 +659,7 @@ class SimHost:
         if self._held_tick != (self.episode, self.tick):
             self._publish_tick()  # (a tick a stop rule paused at was published already)
         self._held_tick = None
-        t_pub = time.perf_counter()
+        t_pub, c_pub = time.perf_counter(), time.thread_time()
         if not done:
             self._wait_answers(stop, t_start)
         t_wait = time.perf_counter()
@@ -638,6 +670,7 @@ class SimHost:
             if why:
                 self._held_tick = (self.episode, self.tick)
                 self._until, self._settle = 0.0, -1.0  # spent: a new start runs on without them
+                self._idle.idle_end = 0.0
                 self.running = False
                 log.info("paused at tick %d (sim time %g s): %s", self.tick, w.sim_time, why)
                 return
@@ -649,14 +682,16 @@ class SimHost:
                 self._last_answer_wall[r] = now
             self.tick += 1
         self._apply(answered, expected, now)
-        t_apply = time.perf_counter()
+        t_apply, c_apply = time.perf_counter(), time.thread_time()
         self._events.extend(w.step())
-        t_step = time.perf_counter()
+        t_step, c_step = time.perf_counter(), time.thread_time()
         ph = self.phase_s
         ph["publish"] += t_pub - t_start
         ph["wait"] += t_wait - t_pub
         ph["apply"] += t_apply - t_wait
         ph["step"] += t_step - t_apply
+        self.profile.tick(t_pub - t_start, t_wait - t_pub, t_apply - t_wait, t_step - t_apply)
+        self.profile.cpu(c_pub - c_start, c_step - c_apply)
         self.ticks_run += 1
         if realtime:
             self._pace(stop)

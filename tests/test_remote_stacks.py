@@ -63,7 +63,7 @@ def farm(tmp_path: Path, namespace: str, router: list[str], deploy: Path, *launc
         r = subprocess.run([*CLI, "run", "--config", str(deploy), *RUN, "--print-manifest", "stack"],
                            cwd=ROOT, capture_output=True, text=True, timeout=60)  # fmt: skip
         assert r.returncode == 0, r.stderr
-        assert "--orchestrator" not in r.stdout  # the stack's launcher is not the run's
+        assert "--orchestrator" not in r.stdout and "APPRENTICE_ORCHESTRATOR" not in r.stdout  # not the run's
         (tmp_path / "stack.toml").write_text(r.stdout)
         # s1 first, so that it is given a trial; s2 joins once the run is under way
         stack("s1")
@@ -108,7 +108,7 @@ def test_remote_stacks_through_the_secure_router(tmp_path: Path) -> None:
     assert certs.main(["--out", str(tmp_path / "certs")]) == 0
     creds = ["--credentials", str(tmp_path / "credentials"), "--certs", str(tmp_path / "certs")]
     assert acl_cli.main([*creds, "--namespace", ns, "--connect", endpoint]) == 0
-    for name, default in (("router.toml", "tls/0.0.0.0:7447"), ("run.toml", "tls/127.0.0.1:7447")):
+    for name, default in (("router.toml", "tls/127.0.0.1:7447"), ("run.toml", "tls/127.0.0.1:7447")):
         text = (ROOT / "deploy" / "secure" / name).read_text()
         (tmp_path / name).write_text(text.replace('namespace = "apprentice"', f'namespace = "{ns}"').replace(
             default, endpoint))  # fmt: skip

@@ -93,7 +93,7 @@ class TeamPlanner:
             target = req.target or next(iter(self.experts))
             if target not in self.experts:
                 return m.IrlReply(ok=False, detail=f"{target!r} is not an expert of team {self.team.text()!r}")
-            return self.experts[target].irl_reply(req.max_debris)
+            return self.experts[target].irl_reply(req.max_debris, req.episode)
         if req.command == "status":
             eps = [set(p.state.trajectories) for p in self.experts.values()]
             common = set.intersection(*eps) if eps else set()

@@ -81,6 +81,7 @@ from protocols.session import (
     write_settings,
 )
 from services.run import procs
+from services.run.files import OutputError, write_atomic
 
 from .manifest import Manifest, ManifestError, ServiceSpec
 
@@ -97,6 +98,7 @@ handler only once the main thread runs bytecode again."""
 LINE_MAX = 65_536
 PIDS_FILE = "pids.json"
 LAUNCHER_LOG = "launcher.log"
+
 
 # states of a service
 class SvcState(StrEnum):
@@ -817,10 +819,23 @@ class Launcher:
             self._say(logging.ERROR, f"{svc.spec.name}: failed: {why}; it is required, stopping the launch")
             if not self._failure:
                 self._failed_service = svc.spec.name
-                self._failure = f"required service {svc.spec.name} failed: {why}"
+                self._failure = f"required service {svc.spec.name} failed: {why}" + self._log_says(svc.spec.name)
             self._begin_shutdown(self._failure)
         else:
             self._say(logging.WARNING, f"{svc.spec.name}: failed: {why} (optional; the launch goes on)")
+
+    def _log_says(self, name: str) -> str:
+        """`` (see PATH: LAST LINE)``: where the service's own reason is (a service's error is one line,
+        its last), so that the run's one failure line names the path it concerns."""
+        path = self.log_dir / f"{name}.log"
+        try:
+            with open(path, "rb") as f:
+                f.seek(max(0, f.seek(0, os.SEEK_END) - 4096))
+                text = f.read().decode(errors="replace")
+            lines = [ln.strip() for ln in text.splitlines() if ln.strip() and not ln.startswith("[launcher]")]
+        except OSError:
+            return ""
+        return f" (see {path}: {lines[-1][:300]})" if lines else f" (see {path})"
 
     # ---- stopping
 
@@ -984,11 +999,8 @@ class Launcher:
             "services": {n: v.snapshot().as_json() for n, v in self._svcs.items()},
             "all_pids": sorted({p for v in self._svcs.values() for p in v.pids}),
         }
-        path = self.log_dir / PIDS_FILE
-        tmp = path.with_suffix(".json.tmp")
-        with contextlib.suppress(OSError):
-            tmp.write_text(json.dumps(doc, indent=1))
-            os.replace(tmp, path)
+        with contextlib.suppress(OutputError):  # best effort: the launch goes on; the old file stays whole
+            write_atomic(self.log_dir / PIDS_FILE, json.dumps(doc, indent=1))
 
 
 def _describe_rc(rc: int | None) -> str:
