@@ -174,6 +174,9 @@ def test_apprentice_run_of_a_team_of_three(tmp_path: Path, namespace: str) -> No
     assert m["expert"]["sorted_correct"] == [2] and m["expert"]["learner_actions"] == [0]
     assert m["team"]["sorted_correct"] == [2] and m["team"]["disasters"] == 0
     assert m["team"]["best_response_s"][0] > 0 and m["irl"]["policy_divergence_pct"][0] is not None
+    assert list(m["team"]["return_by_expert"][0]) == ["expert"] and list(m["expert"]["return_by_expert"][0]) == [
+        "expert"
+    ]
     assert set(m["foreign_commands"]) == {"expert", "learner1", "learner2"} and not any(m["foreign_commands"].values())
     logs = out / "logs"
     assert "team policy received" in (logs / "learner1.log").read_text()

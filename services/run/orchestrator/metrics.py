@@ -12,7 +12,7 @@ from protocols.task import FEATURES, TRUE_WEIGHTS
 
 from .config import RunConfig
 from .monitor import PhaseResult
-from .scoring import expert_terms
+from .scoring import expert_terms, sort_value
 
 
 @dataclass
@@ -59,6 +59,14 @@ def trial_summary(rec: TrialRecord) -> dict[str, float]:
             team_penalised_by_learner=float(expert_terms(rec.team, w)["penalised_by_learner"]),
         )
     return {k: v for k, v in out.items() if math.isfinite(v)}
+
+
+def returns_by_expert(r: PhaseResult, experts: list[str], weights: tuple[float, ...]) -> dict[str, float]:
+    """Each expert's undiscounted return in its own terms: every sort valued by its weights (whoever
+    sorted, the debris is sorted) plus its action penalty times the non-noop skills *it* ran."""
+    values = sum(sort_value(s, weights) for s in r.sorts)
+    penalty = float(weights[FEATURES.index("action_penalty")])
+    return {e: values + penalty * r.actions.get(e, 0) for e in experts}
 
 
 def _phase_json(results: list[PhaseResult], weights: tuple[float, ...] = TRUE_WEIGHTS) -> dict[str, Any]:
@@ -146,4 +154,11 @@ def metrics_of(cfg: RunConfig, records: list[TrialRecord], wall_s: float, table4
             r.best_response.build_s + r.best_response.solve_s if r.best_response else 0.0 for r in records
         ]
         out["team"] = team
+    if not cfg.is_default_team:  # each expert's own return (its weights, its own actions), alone and in the team
+        experts = [cfg.team_spec.names[i] for i in cfg.team_spec.experts]
+        out["expert"]["return_by_expert"] = [returns_by_expert(r.expert, experts, cfg.expert_weights) for r in records]
+        if "team" in out:
+            out["team"]["return_by_expert"] = [
+                returns_by_expert(r.team, experts, cfg.expert_weights) for r in records if r.team is not None
+            ]
     return out
