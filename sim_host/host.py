@@ -141,6 +141,7 @@ def world_info(world: SimWorld) -> WorldInfo:
         table_z=L.TABLE_TOP,
         bin_rim_z=L.BIN_RIM,
         bounds=lay.bounds,
+        islands=tuple(lay.grid.islands),
     )
 
 

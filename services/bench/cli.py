@@ -26,6 +26,7 @@ BENCHES = {
         "services.bench.attack",
         "the red team: each attack beside a real run on default, --insecure and the secure deploy",
     ),
+    "team": ("services.bench.team", "teams of N robots: sorted, time vs the expert alone, BR cost, RTF vs bare"),
     "failures": (
         "services.bench.failures",
         "kill -9 of each service of a run (and a Ctrl-C): wall s until apprentice run ends, target 2 s",
