@@ -161,10 +161,25 @@ class _Pub:
         self.sent.append(msg)
 
 
+OBSERVER_SRC = "observer:1:test"
+
+
 def _fake_node(ns: str = "apprentice") -> Any:
+    """Enough of a Node for the planner: publishers that keep what is put, and an observer whose NodeInfo
+    on its own key names ``OBSERVER_SRC`` (the planner takes trajectories from that session only)."""
     pubs: dict[str, _Pub] = {}
+    keys = Keys(ns)
+    observer = m.NodeInfo(name="observer", pid=1, host="test", src=OBSERVER_SRC)
+
+    def query_keyed(wanted: list[str], _cls: type, timeout: float = 1.0) -> list[tuple[str, m.NodeInfo]]:
+        return [(k, observer) for k in wanted if k == keys.node_info("observer")]
+
     return SimpleNamespace(
-        keys=Keys(ns), publisher=lambda k: pubs.setdefault(k, _Pub()), log=logging.getLogger("test"), pubs=pubs
+        keys=keys,
+        publisher=lambda k: pubs.setdefault(k, _Pub()),
+        log=logging.getLogger("test"),
+        pubs=pubs,
+        query_keyed=query_keyed,
     )
 
 
@@ -177,7 +192,10 @@ def test_planner_answers_irl_unscored_and_the_orchestrator_scores_it() -> None:
     assert pl.mdp.true_weights is None  # the planner's MDP knows no reward
     assert pl.subscriptions == [node.keys.trajectory("expert")]
     steps = tuple(m.TrajectoryStep(state=task.state_of(s), action=task.ACTIONS[a]) for s, a in demo)
-    pl.on_trajectory("k", None, m.Trajectory(target="expert", steps=steps, complete=True, episode=3))  # type: ignore[arg-type]
+    traj = m.Trajectory(target="expert", steps=steps, complete=True, episode=3)
+    pl.on_trajectory("k", SimpleNamespace(src="rogue:2:test"), traj)  # type: ignore[arg-type]
+    assert pl.state.trajectories == {}  # not the observer's session: refused
+    pl.on_trajectory("k", SimpleNamespace(src=OBSERVER_SRC), traj)  # type: ignore[arg-type]
 
     for cut in (0, 5):
         rep = pl.on_request("k", m.PlannerRequest(command="irl", max_debris=cut))

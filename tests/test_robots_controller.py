@@ -233,6 +233,7 @@ def test_learner_acts_by_the_published_best_response(
     """The learner holds still until pi_L and the expert's mdp_state arrive, then
     starts exactly the action pi_L gives for the joint state (expert's + its own)."""
     sim = ScriptedSim(hub, robot="learner", lane=2)
+    planner = Node("planner", hub)  # the learner takes a best response from the planner's session only
     k = sim.keys
     try:
         argv = procs.python_module("robots.controller", "--robot", "learner", "--role", "learner")
@@ -240,7 +241,8 @@ def test_learner_acts_by_the_published_best_response(
         assert wait_for(lambda: bool(sim.node.alive(k.alive_controller("learner"), timeout=0.5)), 30), (
             tmp_path / "learner.log"
         ).read_text()[-2000:]
-        policy_pub = sim.node.publisher(k.planner_policy)
+        planner.ready()
+        policy_pub = planner.publisher(k.planner_policy)
         expert_pub = sim.node.publisher(k.mdp_state("expert"))
         assert wait_for(lambda: policy_pub.matching and expert_pub.matching, 10)
         for tick in range(3):
@@ -268,6 +270,7 @@ def test_learner_acts_by_the_published_best_response(
         goto = next(s for s in sim.skill_list() if s.action == "goto_pickup")
         assert tuple(goto.state) == (2, 6, 0, 0, 0)
     finally:
+        planner.close()
         sim.close()
 
 
