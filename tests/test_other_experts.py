@@ -17,6 +17,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -172,8 +173,21 @@ class FakeNode:
     def query_one(self, _key: str, _req: Any, _cls: type, *, timeout: float = 10.0) -> Any:
         return self.trajectory
 
-    def send(self, key: str, msg: Any) -> None:
-        self.callbacks[key](key, None, msg)
+    OWNERS = ("sim_host", "expert", "learner")
+    """The sessions that answer on their own NodeInfo keys (one name each: two would be a conflict)."""
+
+    def query_keyed(self, wanted: list[str], _cls: type, *, timeout: float = 1.0) -> list[tuple[str, m.NodeInfo]]:
+        return [
+            (self.keys.node_info(n), m.NodeInfo(name=n, pid=1, host="fake", src=f"fake:{n}"))
+            for n in self.OWNERS
+            if self.keys.node_info(n) in wanted
+        ]
+
+    def send(self, key: str, msg: Any, src: str = "") -> None:
+        """``msg`` on ``key`` from its owner's session (the robot's controller for a skill, else the sim),
+        or from ``src``."""
+        robot = next((r for r in ("expert", "learner") if key == self.keys.robot_skill(r)), "sim_host")
+        self.callbacks[key](key, SimpleNamespace(src=src or f"fake:{robot}"), msg)
 
 
 def skill(name: str, action: str, status: str, t: float, ep: int = 1) -> m.Skill:
