@@ -56,7 +56,10 @@ class Experiment:
         """The sim's answer to the last sim/control request (its foreign counters)."""
         self.incomplete: list[str] = []
         self.keys = node.keys
-        self.monitor = PhaseMonitor(node, (EXPERT, LEARNER))
+        team = cfg.team_spec
+        self.monitor = PhaseMonitor(node, (EXPERT, LEARNER) if cfg.is_default_team else team.names)
+        self.experts = tuple(team.names[i] for i in team.experts)
+        """The team's experts (today: ``expert``); the first is the one the observer's match is measured on."""
         self.signer = Signer(cfg.orchestrator_secret)
         """Signs sim/control and sim/reset with the run's secret (protocols.auth)."""
         self.pub_phase = node.publisher(self.keys.run_phase)
@@ -126,13 +129,15 @@ class Experiment:
         return rep
 
     def reset(self, seed: int, *, learner_active: bool) -> int:
-        req = self.signer.sign(reset_request(self.params, seed, self.cfg.n_debris, learner_active=learner_active))
+        req = self.signer.sign(
+            reset_request(self.params, seed, self.cfg.n_debris, learner_active=learner_active, team=self.cfg.team_spec)
+        )
         rep: m.ResetReply = self._query(self.keys.reset, req, m.ResetReply, timeout=30.0)
         if not rep.ok:
             raise ExperimentError(f"{self.keys.reset}: {rep.detail}")
         return rep.episode
 
-    def planner(self, command: str, reply_cls: type[R], **kw: int) -> R:
+    def planner(self, command: str, reply_cls: type[R], **kw: Any) -> R:
         """The planner's typed answer to ``command``; a refusal (``ok`` false) is an ExperimentError."""
         rep: R = self._query(
             self.keys.planner_request, m.PlannerRequest(command=command, **kw), reply_cls, timeout=600.0
@@ -141,12 +146,13 @@ class Experiment:
             raise ExperimentError(f"planner {command}: {rep.detail}")
         return rep
 
-    def irl(self, episode: int, max_debris: int = 0) -> m.IrlReply:
+    def irl(self, episode: int, max_debris: int = 0, target: str = "") -> m.IrlReply:
         """The planner's IRL on ``episode``'s trajectory (cut to ``max_debris`` sorts if > 0), unscored.
-        A reply for any other episode (a forged trajectory, a stale one) is refused: ExperimentError."""
+        A reply for any other episode (a forged trajectory, a stale one) is refused: ExperimentError.
+        ``target``: which expert of a team ('': the planner's first)."""
         rep: m.IrlReply = self._query(
             self.keys.planner_request,
-            m.PlannerRequest(command="irl", max_debris=max_debris, episode=episode),
+            m.PlannerRequest(command="irl", max_debris=max_debris, episode=episode, target=target),
             m.IrlReply,
             timeout=600.0,
         )
@@ -247,13 +253,14 @@ class Experiment:
         noop step per stretch of standing still, so noops would count waiting time, not actions.
         The observer never reads the skill key; the orchestrator does, only to measure it.
         """
-        log = [a for a in expert.succeeded_actions.get(EXPERT, []) if a != "noop"]
+        first = self.experts[0]
+        log = [a for a in expert.succeeded_actions.get(first, []) if a != "noop"]
         if not log:
             return float("nan")
         deadline = time.monotonic() + timeout
         while True:
             try:
-                traj: m.Trajectory = self._query(self.keys.trajectory(EXPERT), None, m.Trajectory, timeout=5.0)
+                traj: m.Trajectory = self._query(self.keys.trajectory(first), None, m.Trajectory, timeout=5.0)
             except RunAborted:
                 raise
             except ExperimentError:
@@ -291,6 +298,8 @@ class Experiment:
             self.wait_trajectory(expert.episode)
             rec.irl = self.score(self.irl(expert.episode))  # the estimate the learner uses
             rec.irl5 = self.score(self.irl(expert.episode, max_debris=5))  # measured only; the planner keeps all
+            if len(self.experts) > 1:  # a team's planner learns every expert's reward
+                rec.irl_by_expert = {e: self.score(self.irl(expert.episode, target=e)) for e in self.experts}
             self.phase(trial, "irl", "done")
             self.phase(trial, "sampling", "started")
             rec.sampling = self.planner("sample", m.SampleReply, seed=seed)
