@@ -106,6 +106,15 @@ class Keys:
     def robot_state_all(self) -> str:
         return f"{self.ns}/robots/*/state"
 
+    # ---- sensors
+    def camera_image(self, camera: str) -> str:
+        """A rendered camera's frames with their calibration (sim_host.camera; the observer's ``--source camera``)."""
+        return f"{self.ns}/sensors/{check_chunk(camera, 'camera')}/image"
+
+    @property
+    def camera_image_all(self) -> str:
+        return f"{self.ns}/sensors/*/image"
+
     # ---- observer
     def mdp_state(self, target: str) -> str:
         return f"{self.ns}/observer/{check_chunk(target, 'target')}/mdp_state"
@@ -261,6 +270,7 @@ OBSERVED: tuple[str, ...] = ("expert",)
 FIXED_ROLES: dict[str, str] = {
     "sim": "the simulator (sim_host): clock, world, robot states; applies commands",
     "sandbox": "a sandbox worker (sim_host.sandbox): sampled episodes in PyBullet",
+    "camera": "a rendered camera (sim_host.camera): draws the world from its pose, publishes frames",
     "observer": "the observer (services.nodes.observer): infers the expert's MDP states and trajectories",
     "planner": "the planner (services.nodes.planner): IRL, Bayes-adaptive counts, best response",
     "recorder": "the recorder (services.nodes.recorder): every message under the namespace to MCAP",
@@ -275,6 +285,7 @@ FIXED_ROLES: dict[str, str] = {
 SERVICE_NAMES: dict[str, tuple[str, ...]] = {
     "sim": ("sim", "sim_host"),
     "sandbox": ("sandbox$*",),
+    "camera": ("camera$*",),
     "observer": ("observer",),
     "planner": ("planner",),
     "recorder": ("recorder",),
@@ -328,14 +339,26 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "clock",
         TOPIC,
         "sim",
-        subscribe=("expert", "learner", "observer", "orchestrator"),
+        subscribe=("expert", "learner", "observer", "orchestrator", "camera"),
         about="lockstep tick",
     ),
     KeyUse(
-        "sim/world", "world", TOPIC, "sim", subscribe=("expert", "learner", "observer", "orchestrator"), about="debris"
+        "sim/world",
+        "world",
+        TOPIC,
+        "sim",
+        subscribe=("expert", "learner", "observer", "orchestrator", "camera"),
+        about="debris",
     ),
     KeyUse("sim/events", "events", TOPIC, "sim", subscribe=("orchestrator",), about="contacts, sorts, faults"),
-    KeyUse("sim/info", "info", QUERYABLE, "sim", query=("expert", "learner", "observer", "planner"), about="the map"),
+    KeyUse(
+        "sim/info",
+        "info",
+        QUERYABLE,
+        "sim",
+        query=("expert", "learner", "observer", "planner", "camera"),
+        about="the map",
+    ),
     KeyUse("sim/reset", "reset", QUERYABLE, "sim", query=("orchestrator",), about="reset the world with a seed"),
     KeyUse("sim/control", "control", QUERYABLE, "sim", query=("orchestrator",), about="start / pause / shutdown"),
     KeyUse("sim/sandbox/{worker}", "sandbox", QUERYABLE, "sandbox", query=("planner",), about="one sampled episode"),
@@ -344,8 +367,8 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "robot_state",
         TOPIC,
         "sim",
-        subscribe=("{robot}", "observer@expert"),
-        about="pose, joints, gripper, held debris",
+        subscribe=("{robot}", "observer@expert", "camera"),
+        about="pose, joints, gripper, held debris (the camera draws every robot from it)",
     ),
     KeyUse("robots/{robot}/cmd", "robot_cmd", TOPIC, "{robot}", subscribe=("sim",), about="base, arm, gripper command"),
     KeyUse(
@@ -366,6 +389,14 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "learner@learner",
         subscribe=("orchestrator@learner",),
         about="the learner, as an agent, waits for its next action at this MDP state",
+    ),
+    KeyUse(
+        "sensors/{camera}/image",
+        "camera_image",
+        TOPIC,
+        "camera",
+        subscribe=("observer",),
+        about="a rendered frame with its calibration (the observer's --source camera)",
     ),
     KeyUse(
         "observer/{target}/mdp_state",

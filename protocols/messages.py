@@ -373,6 +373,48 @@ class SandboxReply(Message):
     wall_s: NonNeg = 0.0
 
 
+# ---------------------------------------------------------------- sensors
+
+MAX_IMAGE_BYTES = 4 * 1024 * 1024
+"""Largest encoded frame (a 1280 x 960 RGB PNG is under it)."""
+ImageEncoding = Literal["png", "jpeg", "rgb8"]
+Pixels = Annotated[int, Meta(ge=1, le=4096)]
+
+
+@message("apprentice.CameraFrame", 1)
+class CameraFrame(Message):
+    """One frame of a rendered camera (sim_host.camera) with its calibration.
+
+    The camera renders the world as it was at ``captured_tick`` (``tick`` minus the camera's
+    latency) and publishes it as the frame of ``tick``, every ``every``-th tick. A frame the
+    camera dropped is published with ``data`` empty (so that the lockstep knows not to wait for
+    it): the observer sees no image, only that none came."""
+
+    tick: Count
+    sim_time: NonNeg
+    episode: Count = 0
+    camera: Annotated[str, Meta(max_length=64, description="the camera's name (its key chunk)")]
+    captured_tick: Annotated[Count, Meta(description="the tick whose world the picture shows")]
+    every: Annotated[int, Meta(ge=1, le=10_000, description="a frame every this many ticks")] = 1
+    width: Pixels
+    height: Pixels
+    encoding: ImageEncoding
+    data: Annotated[bytes, Meta(max_length=MAX_IMAGE_BYTES, description="the encoded image; empty: frame dropped")]
+    K: Annotated[
+        Reals,
+        Meta(min_length=9, max_length=9, description="intrinsics, row-major 3x3 (fx 0 cx; 0 fy cy; 0 0 1), pixels"),
+    ]
+    position: Annotated[Reals, Meta(min_length=3, max_length=3, description="optical centre in the world, m")]
+    orientation: Annotated[
+        Reals,
+        Meta(
+            min_length=4,
+            max_length=4,
+            description="world-from-optical rotation (x, y, z, w); optical frame: x right, y down, z forward",
+        ),
+    ]
+
+
 # ---------------------------------------------------------------- observer
 
 

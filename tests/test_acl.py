@@ -51,7 +51,13 @@ KE = zenoh.KeyExpr
 
 # ------------------------------------------------------------------ the table, read by the test
 
-SAMPLE = {"worker": ["w1"], "target": ["expert", "learner"], "toy": ["toyA"], "bench": ["tp-raw"]}
+SAMPLE = {
+    "worker": ["w1"],
+    "target": ["expert", "learner"],
+    "toy": ["toyA"],
+    "bench": ["tp-raw"],
+    "camera": ["overhead"],
+}
 
 
 def _concrete(pattern: str) -> str:

@@ -1,0 +1,193 @@
+"""What one camera frame shows of the watched robot, from its pixels alone (pure; numpy only).
+
+The camera's frame carries its calibration (``K``, the optical centre and the world-from-optical
+rotation); every pixel is back-projected onto a horizontal plane of known height, so distances
+are measured in world metres whatever the resolution. Cues, each a colour the robot is drawn in
+(no ground truth: the simulator's state is never read here):
+
+* **base pose** - the pixels of the target's base colour (the expert is painted blue, the
+  learner orange; ``sim_host/layout.py`` ``ROBOT_RGBA``), back-projected onto its top plate
+  (``arm_mount`` height): their centroid is (x, y); the heading is the direction from it to the
+  dark gripper pixels when the arm is out (else unknown: NaN);
+* **arm** - the reach: the distance from the base centre to the farthest dark (gripper) pixel
+  within ``search`` m. A closed arm folds over the base (reach about 0.15 m); an extended one
+  reaches out about 0.4 m;
+* **hand** - red or green ball pixels within ``hand_radius`` of the gripper, outside the table's
+  footprint. A ball deep in an extended gripper is hidden by the fingers: the hand is then
+  ``unseen`` and the belief (:mod:`.belief`) keeps what it knew;
+* **table** - red or green ball pixels on the table's footprint (from ``sim/info``'s obstacles),
+  away from the target's gripper (which hides what it hovers over; those pixels are ``unseen``).
+
+A frame in which too few base pixels are seen (occluded, out of view) says so:
+``Percept.visible`` is False, and every other cue is unseen.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocols import messages as m
+
+EXPERT_RGB = (0.15, 0.3, 0.75)
+LEARNER_RGB = (0.9, 0.55, 0.1)
+ROBOT_COLOURS = {"expert": EXPERT_RGB, "learner": LEARNER_RGB}
+TABLE = (1.25, 1.45, 3.0, 3.4)
+"""The default world's table footprint (xmin, xmax, ymin, ymax)."""
+BALL_RGB = {"red": (0.85, 0.12, 0.1), "green": (0.1, 0.65, 0.15)}
+
+
+class FrameError(ValueError):
+    """A frame that cannot be decoded (wrong size, bad data)."""
+
+
+def decode_image(f: m.CameraFrame) -> np.ndarray | None:
+    """The (H, W, 3) uint8 picture of a frame; None for a dropped frame (no data)."""
+    if not f.data:
+        return None
+    if f.encoding == "rgb8":
+        if len(f.data) != f.width * f.height * 3:
+            raise FrameError(f"rgb8 frame of {len(f.data)} bytes, expected {f.width}x{f.height}x3")
+        return np.frombuffer(f.data, dtype=np.uint8).reshape(f.height, f.width, 3)
+    from PIL import Image
+
+    try:
+        img = np.asarray(Image.open(io.BytesIO(f.data)).convert("RGB"))
+    except Exception as e:
+        raise FrameError(f"{f.encoding} frame does not decode: {e}") from None
+    if img.shape[:2] != (f.height, f.width):
+        raise FrameError(f"frame is {img.shape[1]}x{img.shape[0]}, its header says {f.width}x{f.height}")
+    return img
+
+
+def rotation(q: tuple[float, ...]) -> np.ndarray:
+    x, y, z, w = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def back_project(f: m.CameraFrame, us: np.ndarray, vs: np.ndarray, z: float) -> tuple[np.ndarray, np.ndarray]:
+    """World (x, y) where the rays through pixel centres (us + 0.5, vs + 0.5) meet the plane at height ``z``."""
+    k = np.asarray(f.K, dtype=float).reshape(3, 3)
+    rays = np.linalg.inv(k) @ np.stack([us + 0.5, vs + 0.5, np.ones_like(us, dtype=float)])
+    world = rotation(f.orientation) @ rays
+    cx, cy, cz = f.position
+    t = (z - cz) / np.where(np.abs(world[2]) < 1e-9, -1e-9, world[2])
+    return cx + t * world[0], cy + t * world[1]
+
+
+def colour_mask(img: np.ndarray, rgb: tuple[float, float, float], *, tol: float = 0.07) -> np.ndarray:
+    """Pixels whose chromaticity (r, g, b over their sum) is within ``tol`` of ``rgb``'s, and not dark."""
+    f = img.astype(np.float32)
+    s = f.sum(axis=2)
+    chroma = f / np.maximum(s, 1.0)[:, :, None]
+    want = np.asarray(rgb, dtype=np.float32)
+    want = want / want.sum()
+    d = np.abs(chroma - want).max(axis=2)
+    out: np.ndarray = (d < tol) & (s > 60.0)
+    return out
+
+
+def dark_mask(img: np.ndarray, *, level: float = 70.0, grey: float = 30.0) -> np.ndarray:
+    """Dark grey or black pixels (the gripper): dim and without colour (a shaded base is dim but blue)."""
+    f = img.astype(np.float32)
+    out: np.ndarray = (f.mean(axis=2) < level) & (f.max(axis=2) - f.min(axis=2) < grey)
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class Scene:
+    """What perception knows of the static world (from ``sim/info``) and of the target's look."""
+
+    target_rgb: tuple[float, float, float] = EXPERT_RGB
+    plate_z: float = 0.41
+    """Height of the base's top plate (``RobotInfo.arm_mount`` z)."""
+    table: tuple[float, float, float, float] = TABLE
+    """The table's footprint xmin, xmax, ymin, ymax."""
+    table_z: float = 0.34
+    gripper_z: float = 0.4
+    min_base_px_m2: float = 0.03
+    """Fewer base pixels than this area (m², about a third of the top plate) and the robot is not visible."""
+    search: float = 0.5
+    extended_reach: float = 0.3
+    hand_radius: float = 0.09
+
+    @staticmethod
+    def of(info: m.WorldInfo, target: str) -> Scene:
+        rgb = ROBOT_COLOURS.get(target, EXPERT_RGB)
+        plate = next((r.arm_mount[2] for r in info.robots if r.name == target and len(r.arm_mount) == 3), 0.41)
+        table = next(
+            ((b.x - b.hx, b.x + b.hx, b.y - b.hy, b.y + b.hy) for b in info.obstacles if b.name == "table"), TABLE
+        )
+        return Scene(target_rgb=rgb, plate_z=plate, table=table, table_z=info.table_z)
+
+
+@dataclass(frozen=True, slots=True)
+class Percept:
+    """One frame's estimate of the target (NaN / None / -1: not seen)."""
+
+    visible: bool
+    x: float = math.nan
+    y: float = math.nan
+    yaw: float = math.nan
+    reach: float = math.nan
+    """Base centre to the farthest gripper pixel, m (NaN: no gripper pixel seen)."""
+    hand: str | None = None
+    """'red', 'green', 'none' or None (unseen)."""
+    table_balls: int = -1
+    """Ball pixels' worth of debris seen on the table (-1: unseen); 0 is an empty table."""
+    base_area: float = 0.0
+
+
+def perceive(img: np.ndarray, f: m.CameraFrame, scene: Scene) -> Percept:
+    """The target as this picture shows it (module docstring)."""
+    h, w = img.shape[:2]
+    vs, us = np.mgrid[0:h, 0:w]
+    us_f, vs_f = us.ravel().astype(float), vs.ravel().astype(float)
+    px, py = back_project(f, us_f, vs_f, scene.plate_z)
+    k = np.asarray(f.K).reshape(3, 3)
+    # the area one pixel covers on the plate (m²): depth / focal length, squared
+    depth = abs(f.position[2] - scene.plate_z)
+    pix_area = (depth / k[0, 0]) * (depth / k[1, 1])
+    base = colour_mask(img, scene.target_rgb).ravel()
+    area = float(base.sum()) * pix_area
+    if area < scene.min_base_px_m2:
+        return Percept(visible=False, base_area=area)
+    bx, by = float(px[base].mean()), float(py[base].mean())
+    gx, gy = back_project(f, us_f, vs_f, scene.gripper_z)
+    dist = np.hypot(gx - bx, gy - by)
+    near = dist < scene.search
+    dark = dark_mask(img).ravel() & near
+    reach, yaw, tip = math.nan, math.nan, None
+    if dark.any():
+        i = int(np.argmax(np.where(dark, dist, -1.0)))
+        reach = float(dist[i])
+        tip = (float(gx[i]), float(gy[i]))
+        yaw = math.atan2(tip[1] - by, tip[0] - bx) if reach > scene.extended_reach else math.nan
+    tx0, tx1, ty0, ty1 = scene.table
+    tbx, tby = back_project(f, us_f, vs_f, scene.table_z + 0.02)
+    on_table = (tbx >= tx0) & (tbx <= tx1) & (tby >= ty0) & (tby <= ty1)
+    balls = {c: colour_mask(img, rgb, tol=0.12).ravel() for c, rgb in BALL_RGB.items()}
+    hand: str | None = None
+    hidden = np.zeros_like(on_table)
+    if tip is not None:
+        hidden = np.hypot(tbx - tip[0], tby - tip[1]) < scene.hand_radius + 0.03
+        near_tip = np.hypot(gx - tip[0], gy - tip[1]) < scene.hand_radius
+        counts = {c: int((mask & near_tip & ~on_table).sum()) for c, mask in balls.items()}
+        best = max(counts, key=lambda c: counts[c])
+        if counts[best] > 0:
+            hand = best
+        elif not (near_tip & on_table).any() and reach <= scene.extended_reach:
+            hand = "none"  # a folded gripper away from the table, and no ball in it: empty
+    table_px = int(sum(int((mask & on_table & ~hidden).sum()) for mask in balls.values()))
+    occluded_table = bool((on_table & hidden).any())
+    table_balls = table_px if (table_px > 0 or not occluded_table) else -1
+    return Percept(visible=True, x=bx, y=by, yaw=yaw, reach=reach, hand=hand, table_balls=table_balls, base_area=area)
