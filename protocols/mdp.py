@@ -272,7 +272,6 @@ def optimal_solution(
     return policy_iteration(T, R, gamma, policy0=policy0)
 
 
-
 # ---------------------------------------------------------------- the MDP
 
 
@@ -457,6 +456,7 @@ data. A demonstration cut before the expert finishes never shows it idling, so w
 penalty's bound the data cannot tell a cost of moving from a reward for it (see
 :mod:`services.nodes.planner.irl`); the committee of :mod:`services.nodes.planner.posterior` draws its reward
 directions inside these signs."""
+
 
 def debris_mdp(
     params: task.TaskParams = task.DEFAULT_PARAMS,

@@ -428,6 +428,12 @@ class MdpState(Message):
     state: Annotated[Ints, Meta(max_length=5)]
     index: Annotated[int, Meta(ge=0, le=N_STATES - 1)]
     episode: Count = 0
+    probability: Annotated[
+        float,
+        Meta(
+            ge=0.0, le=1.0, description="posterior of the observer's belief in this tick's estimate (1: state source)"
+        ),
+    ] = 1.0
 
 
 @message("apprentice.TrajectoryStep", 1)
@@ -438,6 +444,9 @@ class TrajectoryStep(Message):
     action: Action
     tick: Count = 0
     sim_time: NonNeg = 0.0
+    probability: Annotated[
+        float, Meta(ge=0.0, le=1.0, description="posterior of the state the step was inferred from (1: state source)")
+    ] = 1.0
 
 
 @message("apprentice.Trajectory", 1)

@@ -39,6 +39,7 @@ __all__ = [  # the exit codes and UsageError live in protocols.errors; services 
     "setup_logging",
 ]
 
+
 class StopEvent(threading.Event):
     """The ``stop`` event handed to ``main``: ``wait()`` wakes at least every quarter second.
 

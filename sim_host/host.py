@@ -656,7 +656,6 @@ class SimHost:
         self._run_sim += w.control_dt
         self.rtf = self._run_sim / self._run_wall if self._run_wall > 0 else 0.0
 
-
     def _wait_answers(self, stop: threading.Event, t_start: float) -> None:
         """Until every expected participant answered the tick, or its time is up: the tick timeout
         in lockstep, the tick's wall-clock slot with ``--realtime``."""

@@ -168,9 +168,7 @@ class DebrisEnv(gym.Env[Index, Index]):
         """The current state index (-1 before the first reset)."""
         return self._s
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Index, dict[str, Any]]:
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Index, dict[str, Any]]:
         super().reset(seed=seed)
         self.np_random  # noqa: B018 - creates the generator (randomly seeded) on a first reset without a seed
         start: Any = (options or {}).get("state")

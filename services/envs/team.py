@@ -209,9 +209,7 @@ class TeamEnv(ParallelEnv):  # type: ignore[misc]  # pettingzoo has no type info
 
     def step(
         self, actions: dict[str, Any]
-    ) -> tuple[
-        dict[str, int], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]
-    ]:
+    ) -> tuple[dict[str, int], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]]:
         if not self.agents:
             raise RuntimeError("no live agents: call reset() first")
         rng = self._rng

@@ -42,6 +42,9 @@ from protocols.node import Node, QueryFailed
 from protocols.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, run_service, service_parser
 from protocols.task import Grid, TaskParams, state_index
 
+from .belief import Belief
+from .camera_source import CameraObserver, CameraTracker
+from .perception import Scene
 from .watch import IDLE_AFTER, Watcher, trajectory_message
 
 
@@ -180,6 +183,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="end the trajectory 'window' after this many sorts (drops at a bin station; default 0: no limit)",
     )
     p.add_argument("--info-timeout", type=float, default=60.0, help="wait this long for sim/info (s)")
+    p.add_argument(
+        "--source",
+        choices=("state", "camera"),
+        default="state",
+        help="state: the simulator's state keys (default); camera: only a camera's frames (docs/camera.md)",
+    )
+    p.add_argument("--camera", default="overhead", help="with --source camera: the camera's name (default overhead)")
+    p.add_argument(
+        "--min-confidence",
+        type=float,
+        default=0.6,
+        help="with --source camera: the belief's posterior below which a tick's estimate is not used (default 0.6)",
+    )
     return p
 
 
@@ -219,7 +235,16 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         idle_after=args.idle_after,
         max_sorts=args.max_sorts,
     )
-    obs = Observer(node, watcher)
+    obs: Observer | CameraObserver
+    if args.source == "camera":
+        if not 0.0 < args.min_confidence <= 1.0:
+            print("observer: error: --min-confidence must be in (0, 1]", file=sys.stderr)
+            return EXIT_USAGE
+        tracker = CameraTracker(watcher, Scene.of(info, args.target), min_confidence=args.min_confidence)
+        tracker.belief = Belief(grid=watcher.grid, params=watcher.params)
+        obs = CameraObserver(node, tracker, args.camera)
+    else:
+        obs = Observer(node, watcher)
     obs.start()
     node.log.info("watching %s via %s", args.target, ", ".join(obs.subscriptions))
     node.ready()

@@ -37,6 +37,8 @@ LEARNER_RGB = (0.9, 0.55, 0.1)
 ROBOT_COLOURS = {"expert": EXPERT_RGB, "learner": LEARNER_RGB}
 TABLE = (1.25, 1.45, 3.0, 3.4)
 """The default world's table footprint (xmin, xmax, ymin, ymax)."""
+BINS = ((1.23, 1.47, -0.16, 0.16), (1.23, 1.47, 1.44, 1.76))
+"""The default world's bins' footprints (red at row 1, green at row 3)."""
 BALL_RGB = {"red": (0.85, 0.12, 0.1), "green": (0.1, 0.65, 0.15)}
 
 
@@ -113,12 +115,16 @@ class Scene:
     table: tuple[float, float, float, float] = TABLE
     """The table's footprint xmin, xmax, ymin, ymax."""
     table_z: float = 0.34
+    bins: tuple[tuple[float, float, float, float], ...] = BINS
+    """The bins' footprints (a bin is the colour of its balls: a ball over it cannot be told apart)."""
+    bin_z: float = 0.22
     gripper_z: float = 0.4
     min_base_px_m2: float = 0.03
     """Fewer base pixels than this area (m², about a third of the top plate) and the robot is not visible."""
     search: float = 0.5
     extended_reach: float = 0.3
     hand_radius: float = 0.09
+    base_radius: float = 0.177
 
     @staticmethod
     def of(info: m.WorldInfo, target: str) -> Scene:
@@ -127,7 +133,33 @@ class Scene:
         table = next(
             ((b.x - b.hx, b.x + b.hx, b.y - b.hy, b.y + b.hy) for b in info.obstacles if b.name == "table"), TABLE
         )
-        return Scene(target_rgb=rgb, plate_z=plate, table=table, table_z=info.table_z)
+        bins = tuple(
+            (b.x - b.hx, b.x + b.hx, b.y - b.hy, b.y + b.hy) for b in info.obstacles if b.name.endswith("_bin")
+        )
+        return Scene(
+            target_rgb=rgb, plate_z=plate, table=table, table_z=info.table_z, bins=bins or BINS, bin_z=info.bin_rim_z
+        )
+
+
+def base_centre(xs: np.ndarray, ys: np.ndarray, eye: tuple[float, ...], radius: float) -> tuple[float, float]:
+    """The centre of a round base of ``radius`` from its pixels back-projected onto its top plate.
+
+    The camera also sees the side of the base that faces it, and a side pixel back-projected at
+    the plate's height lands between the base and the camera's foot: the plain centroid is pulled
+    toward the camera (8 cm in a corner of the arena). The plate's far edge is not: the centre is
+    ``radius`` in from the farthest pixel along the line from the camera's foot, and midway
+    between the extremes across it."""
+    cx, cy = float(xs.mean()), float(ys.mean())
+    ux, uy = cx - eye[0], cy - eye[1]
+    n = math.hypot(ux, uy)
+    if n < 0.05:  # right below the camera: no side is seen
+        return cx, cy
+    ux, uy = ux / n, uy / n
+    radial = (xs - eye[0]) * ux + (ys - eye[1]) * uy
+    across = (xs - eye[0]) * -uy + (ys - eye[1]) * ux
+    r = float(radial.max()) - radius
+    a = (float(across.max()) + float(across.min())) / 2
+    return eye[0] + r * ux - a * uy, eye[1] + r * uy + a * ux
 
 
 @dataclass(frozen=True, slots=True)
@@ -161,7 +193,7 @@ def perceive(img: np.ndarray, f: m.CameraFrame, scene: Scene) -> Percept:
     area = float(base.sum()) * pix_area
     if area < scene.min_base_px_m2:
         return Percept(visible=False, base_area=area)
-    bx, by = float(px[base].mean()), float(py[base].mean())
+    bx, by = base_centre(px[base], py[base], f.position, scene.base_radius)
     gx, gy = back_project(f, us_f, vs_f, scene.gripper_z)
     dist = np.hypot(gx - bx, gy - by)
     near = dist < scene.search
@@ -176,17 +208,22 @@ def perceive(img: np.ndarray, f: m.CameraFrame, scene: Scene) -> Percept:
     tbx, tby = back_project(f, us_f, vs_f, scene.table_z + 0.02)
     on_table = (tbx >= tx0) & (tbx <= tx1) & (tby >= ty0) & (tby <= ty1)
     balls = {c: colour_mask(img, rgb, tol=0.12).ravel() for c, rgb in BALL_RGB.items()}
+    bbx, bby = back_project(f, us_f, vs_f, scene.bin_z)
+    on_bin = np.zeros_like(on_table)
+    for x0, x1, y0, y1 in scene.bins:
+        on_bin |= (bbx >= x0) & (bbx <= x1) & (bby >= y0) & (bby <= y1)
     hand: str | None = None
     hidden = np.zeros_like(on_table)
     if tip is not None:
-        hidden = np.hypot(tbx - tip[0], tby - tip[1]) < scene.hand_radius + 0.03
         near_tip = np.hypot(gx - tip[0], gy - tip[1]) < scene.hand_radius
-        counts = {c: int((mask & near_tip & ~on_table).sum()) for c, mask in balls.items()}
+        if reach > scene.extended_reach:  # an extended gripper hides what it hovers over
+            hidden = np.hypot(tbx - tip[0], tby - tip[1]) < scene.hand_radius + 0.03
+        counts = {c: int((mask & near_tip & ~on_table & ~on_bin).sum()) for c, mask in balls.items()}
         best = max(counts, key=lambda c: counts[c])
         if counts[best] > 0:
             hand = best
-        elif not (near_tip & on_table).any() and reach <= scene.extended_reach:
-            hand = "none"  # a folded gripper away from the table, and no ball in it: empty
+        elif not (near_tip & (on_table | on_bin)).any() and reach <= scene.extended_reach:
+            hand = "none"  # a folded gripper away from table and bins, and no ball in it: weak evidence
     table_px = int(sum(int((mask & on_table & ~hidden).sum()) for mask in balls.values()))
     occluded_table = bool((on_table & hidden).any())
     table_balls = table_px if (table_px > 0 or not occluded_table) else -1

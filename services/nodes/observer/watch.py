@@ -146,28 +146,38 @@ class Watcher:
         """Feed one state of the target; None until a world of its episode was seen."""
         if s.name != self.target or self.on_table < 0 or self.world_episode != s.episode:
             return None
-        ep = self.episodes.get(s.episode)
+        ep = self.episode(s.episode)
+        state, moving = self._seen(ep, s)
+        return self.on_discrete(ep, state, moving, s.tick, s.sim_time)
+
+    def episode(self, number: int) -> Episode:
+        """The episode ``number`` (made, and made current, when first seen)."""
+        ep = self.episodes.get(number)
         if ep is None:
-            ep = Episode(s.episode, ActionInferrer(self.params, self.debounce, self.noop_after))
-            self.episodes[s.episode] = ep
+            ep = Episode(number, ActionInferrer(self.params, self.debounce, self.noop_after))
+            self.episodes[number] = ep
             # the noise restarts from the seed and the world's: an episode's does not depend on the ones before
             self.rng = np.random.default_rng([self.seed, self.world_seed & 0xFFFFFFFF])
         self.current = ep
-        state, moving = self._seen(ep, s)
+        return ep
+
+    def on_discrete(self, ep: Episode, state: State | None, moving: bool, tick: int, sim_time: float) -> Observation:
+        """One observation of ``ep``'s robot as a discrete state (None: not known this tick - the
+        camera's belief too unsure; nothing is inferred from it)."""
         before = ep.inferrer.current
         was_open = not ep.complete
         n_before = len(ep.inferrer.steps)
-        new_steps = ep.inferrer.observe(state, s.tick, s.sim_time, moving=moving)
+        new_steps = ep.inferrer.observe(state, tick, sim_time, moving=moving) if state is not None else []
         now = ep.inferrer.current
         if not was_open:
             return Observation(ep, now, now != before, [], False)
         if moving or now != before or ep.last_active is None:
-            ep.last_active = s.sim_time
+            ep.last_active = sim_time
         if now is not None and not self._cut_at_sorts(ep, n_before):
             if self._table_and_hand_empty(now):
                 if any(st.action == NOOP for st in new_steps):
                     ep.close(END_FINISHED)  # the task done, and standing still long enough for a noop
-            elif self._idle(ep, s.sim_time):
+            elif self._idle(ep, sim_time):
                 ep.close(END_IDLE)
         if ep.complete:
             new_steps = ep.steps[n_before:]

@@ -128,9 +128,7 @@ def cut_to_debris(mdp: MDP, trajectory: Trajectory, n_debris: int) -> list[tuple
     return out
 
 
-def cut_with_end(
-    mdp: MDP, trajectory: Trajectory, end: str, n_debris: int
-) -> tuple[list[tuple[int, int]], str]:
+def cut_with_end(mdp: MDP, trajectory: Trajectory, end: str, n_debris: int) -> tuple[list[tuple[int, int]], str]:
     """:func:`cut_to_debris`, and how the cut demonstration ended: a cut that shortened it closed
     the observation window (``task.END_WINDOW``); otherwise it keeps its own ``end``."""
     cut = cut_to_debris(mdp, trajectory, n_debris)

@@ -98,6 +98,7 @@ LINE_MAX = 65_536
 PIDS_FILE = "pids.json"
 LAUNCHER_LOG = "launcher.log"
 
+
 # states of a service
 class SvcState(StrEnum):
     """Where a service is in its supervision (a str: pids.json and status() show the value)."""

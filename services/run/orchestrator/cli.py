@@ -15,6 +15,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from protocols.camera import CameraError, add_camera_arguments, spec_from_args, spec_to_json
 from protocols.errors import exit_status
 from protocols.service import UsageError
 from protocols.session import DEFAULT_HUB, Settings, settings_from_args
@@ -148,6 +149,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print metrics.json to stdout at the end")
+    p.add_argument(
+        "--observer-source",
+        choices=("state", "camera"),
+        default="state",
+        help="what the observer sees: the simulator's state keys, or a rendered camera's frames (docs/camera.md)",
+    )
+    add_camera_arguments(p, "camera-")
     add_zenoh_arguments(p)
 
 
@@ -172,6 +180,16 @@ def _view_port(text: str) -> int:
     return port
 
 
+def _camera_options(args: argparse.Namespace) -> str:
+    """The camera's options as JSON for the run's manifest ('' without --observer-source camera);
+    a bad one is one UsageError naming the run's option."""
+    try:
+        camera = spec_to_json(spec_from_args(args, "camera-", seed=args.seed))
+    except CameraError as e:  # its message names the camera's own option: say the run's
+        raise UsageError(str(e).replace("--", "--camera-", 1)) from None
+    return camera if args.observer_source == "camera" else ""
+
+
 def run(args: argparse.Namespace) -> int:
     if args.trials < 1:
         raise UsageError("--trials must be >= 1")
@@ -193,6 +211,7 @@ def run(args: argparse.Namespace) -> int:
         expert_weights = parse_weights(args.expert_weights, what="--expert-weights")
     except ValueError as e:
         raise UsageError(str(e)) from None
+    camera = _camera_options(args)
     settings = settings_from_args(args)
     hub = run_hub(args.hub, settings)
     cfg = RunConfig(
@@ -223,6 +242,8 @@ def run(args: argparse.Namespace) -> int:
         hosts=read_hosts(args.hosts) if args.hosts else {},
         progress=args.progress,
         expert_weights=expert_weights,
+        observer_source=args.observer_source,
+        camera=camera,
     )
     if args.print_manifest:
         hosts = cfg.hosts
@@ -285,7 +306,7 @@ def run_hub(choice: str | None, settings: Settings) -> str | None:
             raise UsageError(f"--hub {choice}: {settings.source} is a client deploy (it reaches a router); give none")
         return None
     if settings.roles is not None:
-        raise UsageError(f"{settings.source}: roles (per-role credentials) need a client deploy (mode = \"client\")")
+        raise UsageError(f'{settings.source}: roles (per-role credentials) need a client deploy (mode = "client")')
     return choice or DEFAULT_HUB
 
 

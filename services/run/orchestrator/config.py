@@ -74,6 +74,11 @@ class RunConfig:
     left. Must exceed the observer's ``--idle-after`` (20 s), so that the observer ends the expert's
     trajectory ``idle`` (a whole demonstration) before the phase's end would close it as a window."""
 
+    observer_source: Literal["state", "camera"] = "state"
+    """What the observer sees: the simulator's state keys, or a rendered camera's frames (docs/camera.md)."""
+    camera: str = ""
+    """With ``observer_source`` camera: the camera's options as JSON (protocols.camera.spec_to_json)."""
+
     @property
     def team(self) -> bool:
         return self.phase == "all"

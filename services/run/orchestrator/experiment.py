@@ -133,9 +133,7 @@ def _run_stack(
             name = signal.Signals(state.signum).name
             raise RunAborted(f"interrupted ({name})", signum=state.signum)
         if launcher.failure:
-            raise RunAborted(
-                f"{launcher.failure} (logs in {log_dir})", failed_service=launcher.failed_service or None
-            )
+            raise RunAborted(f"{launcher.failure} (logs in {log_dir})", failed_service=launcher.failed_service or None)
         if state.ended.is_set():
             raise RunAborted("stopped: another stack of the run failed")
 

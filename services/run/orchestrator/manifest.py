@@ -35,6 +35,8 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "tie": cfg.tie,
         "active": "--active" if cfg.active else "",
         "view_port": str(cfg.view_port),
+        "observer_source": cfg.observer_source,
+        "camera_options": cfg.camera,
     }
     conditions = {
         "record": cfg.record,
@@ -42,6 +44,7 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "team": cfg.team,
         "physics": cfg.sampler == "physics",
         "view": cfg.view,
+        "camera": cfg.observer_source == "camera" and (cfg.observer or cfg.team),
     }
     filled = run_manifest(read_manifest(path), variables, conditions, {"workers": cfg.workers}, source=str(path))
     return place(filled, cfg.hosts) if cfg.hosts else filled
@@ -58,5 +61,7 @@ def run_metadata(cfg: RunConfig) -> str:
             "n_debris": cfg.n_debris,
             "phase": cfg.phase,
             "namespace": cfg.settings.namespace,
+            "observer_source": cfg.observer_source,
+            "camera": json.loads(cfg.camera) if cfg.camera else None,
         }
     )

@@ -21,7 +21,7 @@ from services.run.launcher import ManifestError
 DEFAULT_MANIFEST = Path(__file__).resolve().parents[3] / "deploy" / "run.toml"
 """``deploy/run.toml`` of the source tree."""
 
-CONDITIONS = ("record", "observer", "team", "physics", "view")
+CONDITIONS = ("record", "observer", "team", "physics", "view", "camera")
 INSTANCES = ("workers",)
 
 

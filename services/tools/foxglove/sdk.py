@@ -40,6 +40,8 @@ SCENE_TOPIC = "/scene"
 TF_TOPIC = "/tf"
 LOG_TOPIC = "/log"
 INFERENCE_TOPIC = "/inference"
+CAMERA_TOPIC = "/camera/{}/image"
+CALIBRATION_TOPIC = "/camera/{}/calibration"
 SCENE_TYPES = (m.Clock, m.World, m.RobotState, m.Skill, m.MdpState, m.Trajectory)
 """What the top view and the inference log read."""
 LATEST_ONLY = (m.World, m.RobotState, m.MdpState)
@@ -202,6 +204,38 @@ def frame_transforms(scene: Scene, stamp_ns: int) -> fm.FrameTransforms:
     )
 
 
+def camera_messages(f: m.CameraFrame, stamp_ns: int) -> tuple[fm.CompressedImage | fm.RawImage, fm.CameraCalibration]:
+    """A camera frame as the SDK's image (CompressedImage for PNG/JPEG, RawImage for rgb8) and its
+    calibration, in the camera's optical frame ``camera_<name>`` (x right, y down, z forward)."""
+    ts, frame_id = _ts(stamp_ns), f"camera_{f.camera}"
+    img: fm.CompressedImage | fm.RawImage
+    if f.encoding == "rgb8":
+        img = fm.RawImage(
+            timestamp=ts,
+            frame_id=frame_id,
+            width=f.width,
+            height=f.height,
+            encoding="rgb8",
+            step=3 * f.width,
+            data=f.data,
+        )
+    else:
+        img = fm.CompressedImage(timestamp=ts, frame_id=frame_id, data=f.data, format=f.encoding)
+    k = list(f.K)
+    cal = fm.CameraCalibration(
+        timestamp=ts,
+        frame_id=frame_id,
+        width=f.width,
+        height=f.height,
+        distortion_model="plumb_bob",
+        D=[0.0] * 5,
+        K=k,
+        R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        P=[k[0], 0.0, k[2], 0.0, 0.0, k[4], k[5], 0.0, 0.0, 0.0, 1.0, 0.0],
+    )
+    return img, cal
+
+
 def log_message(stamp_ns: int, level: str, name: str, text: str) -> fm.Log:
     return fm.Log(timestamp=_ts(stamp_ns), level=LEVELS.get(level, fm.LogLevel.Unknown), message=text, name=name)
 
@@ -218,6 +252,7 @@ class Counts:
     scenes: int = 0
     logs: int = 0
     inferences: int = 0
+    images: int = 0
     refused: dict[str, int] = field(default_factory=dict)
 
 
@@ -262,6 +297,7 @@ class Bridge:
         self._json: dict[tuple[str, str, int], foxglove.Channel] = {}
         self._last_step: dict[str, int] = {}
         self._last_skill: dict[str, int] = {}
+        self._camera_ch: dict[str, tuple[Any, fch.CameraCalibrationChannel]] = {}
 
     def _json_channel(self, key: str, spec: codec.Spec) -> foxglove.Channel:
         ch = self._json.get((key, spec.schema, spec.version))
@@ -298,6 +334,8 @@ class Bridge:
         if self.want_json is None or self.want_json(ch):
             ch.log(json_payload(header, msg), log_time=log_ns)
         self.counts.messages += 1
+        if isinstance(msg, m.CameraFrame):
+            self._camera(msg, log_ns)
         self._infer(msg, log_ns)
         if self.state.feed(msg) and log_ns - self._last_scene_ns >= self.scene_every_ns:
             self._last_scene_ns = log_ns
@@ -307,6 +345,22 @@ class Bridge:
             self.counts.scenes += 1
             if self.on_scene is not None:
                 self.on_scene(scene, log_ns)
+
+    def _camera(self, f: m.CameraFrame, log_ns: int) -> None:
+        """A frame with an image (a dropped one has none) on its camera's image and calibration channels."""
+        if not f.data:
+            return
+        img, cal = camera_messages(f, log_ns)
+        chs = self._camera_ch.get(f.camera)
+        if chs is None:
+            img_ch: Any = (fch.RawImageChannel if f.encoding == "rgb8" else fch.CompressedImageChannel)(
+                CAMERA_TOPIC.format(f.camera), context=self.context
+            )
+            chs = (img_ch, fch.CameraCalibrationChannel(CALIBRATION_TOPIC.format(f.camera), context=self.context))
+            self._camera_ch[f.camera] = chs
+        chs[0].log(img, log_time=log_ns)
+        chs[1].log(cal, log_time=log_ns)
+        self.counts.images += 1
 
     def _skip(self, key: str, kind: type, payload: bytes, log_ns: int) -> bool:
         """lazy, and no one wants the key's JSON: True when ``payload`` need not be decoded now.
@@ -327,7 +381,7 @@ class Bridge:
                     self.counts.refused[k] = self.counts.refused.get(k, 0) + 1
             self._latest.clear()
             return False
-        return not issubclass(kind, SCENE_TYPES)
+        return not issubclass(kind, SCENE_TYPES) and kind is not m.CameraFrame  # the view shows the camera
 
     def _infer(self, msg: Any, log_ns: int) -> None:
         """The observer's newest inferred step and the learner's choices, as log lines."""

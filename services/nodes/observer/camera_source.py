@@ -1,0 +1,203 @@
+"""The observer's ``--source camera``: it sees only a camera's frames (``sensors/<camera>/image``).
+
+Per ``Clock(tick=k)`` of an episode it waits for the camera's frame of tick ``k`` when ``k`` is a
+frame tick (a multiple of the frame's ``every``; tick 0 always is), then: perceives the watched
+robot in the picture (:mod:`.perception`), updates its belief (:mod:`.belief`; a tick without a
+frame, a dropped frame or an occluded robot is a prediction alone), and - when the most probable
+state's posterior is at least ``min_confidence`` - passes that state to the action inference
+(:class:`~.watch.Watcher`), else nothing. It publishes exactly one ``MdpState(tick=k)`` (the last
+accepted state, with the belief's probability) and the trajectory when it grew, each step
+carrying the posterior of the state it was inferred from. It never reads the simulator's state
+keys or ``sim/world``.
+
+The camera takes part in the lockstep through this wait (sim_host waits for the observer's
+estimate, the observer for the frame), so the estimates of a run depend on its seed only.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field
+
+from protocols import messages as m
+from protocols.codec import Header
+from protocols.node import Node
+from protocols.task import state_index
+
+from .belief import Belief
+from .perception import FrameError, Percept, Scene, decode_image, perceive
+from .watch import Episode, Observation, Watcher
+
+MOVING_M = 0.015
+"""Base or gripper displacement between two frames (m) above which the robot is moving."""
+
+
+@dataclass
+class CameraTracker:
+    """Percepts -> belief -> discrete states for a :class:`Watcher` (pure; no I/O)."""
+
+    watcher: Watcher
+    scene: Scene
+    belief: Belief = field(default_factory=Belief)
+    min_confidence: float = 0.6
+    episode: int = -1
+    confidence: dict[int, dict[int, float]] = field(default_factory=dict)
+    """episode -> tick -> posterior of the estimate at that tick."""
+    last: Percept | None = None
+    frames = 0
+    dropped = 0
+    unseen = 0
+
+    def tick(self, episode: int, tick: int, sim_time: float, frame: m.CameraFrame | None) -> tuple[Observation, float]:
+        """One tick, with the frame of the tick (None: not a frame tick). Returns the watcher's
+        observation and the posterior of this tick's estimate."""
+        if episode != self.episode:
+            self.episode = episode
+            self.belief.reset()
+            self.last = None
+            self.watcher.on_table = 0  # the camera path never reads sim/world
+            self.watcher.world_episode = episode
+        ep = self.watcher.episode(episode)
+        pc: Percept | None = None
+        if frame is not None:
+            self.frames += 1
+            try:
+                img = decode_image(frame)
+            except FrameError:
+                img = None
+            if img is None:
+                self.dropped += 1
+            else:
+                pc = perceive(img, frame, self.scene)
+                if not pc.visible:
+                    self.unseen += 1
+        self.belief.update(pc)
+        state, p = self.belief.estimate()
+        self.confidence.setdefault(episode, {})[tick] = p
+        seen = pc is not None and pc.visible
+        moving = seen and self._moving(pc)
+        if seen:
+            self.last = pc
+        obs = self.watcher.on_discrete(ep, state if seen and p >= self.min_confidence else None, moving, tick, sim_time)
+        return obs, p
+
+    def _moving(self, pc: Percept | None) -> bool:
+        prev = self.last
+        if pc is None or prev is None:
+            return False
+        d = math.hypot(pc.x - prev.x, pc.y - prev.y)
+        dr = abs(pc.reach - prev.reach) if math.isfinite(pc.reach) and math.isfinite(prev.reach) else 0.0
+        return d > MOVING_M or dr > MOVING_M
+
+    def trajectory(self, ep: Episode) -> m.Trajectory:
+        conf = self.confidence.get(ep.number, {})
+        steps = tuple(
+            m.TrajectoryStep(
+                state=st.state,
+                action=st.action_name,
+                tick=st.tick,
+                sim_time=st.sim_time,
+                probability=min(1.0, max(0.0, conf.get(st.tick, 1.0))),
+            )
+            for st in ep.steps
+        )
+        return m.Trajectory(
+            target=self.watcher.target, steps=steps, complete=ep.complete, episode=ep.number, end=ep.end
+        )
+
+
+class CameraObserver:
+    """The process around a :class:`CameraTracker`: clock and frames in, mdp_state and trajectory out."""
+
+    def __init__(self, node: Node, tracker: CameraTracker, camera: str) -> None:
+        self.node = node
+        self.tracker = tracker
+        self.camera = camera
+        self.target = tracker.watcher.target
+        self.lock = threading.Lock()
+        k = node.keys
+        self.pub_state = node.publisher(k.mdp_state(self.target))
+        self.pub_traj = node.publisher(k.trajectory(self.target))
+        self._clocks: list[m.Clock] = []
+        self._frames: dict[tuple[int, int], m.CameraFrame] = {}
+        self._every: dict[int, int] = {}
+        self.answered = 0
+
+    @property
+    def subscriptions(self) -> tuple[str, ...]:
+        k = self.node.keys
+        return (k.clock, k.camera_image(self.camera), k.run_phase)
+
+    def start(self) -> None:
+        k = self.node.keys
+        self.node.subscribe(k.clock, m.Clock, self.on_clock)
+        self.node.subscribe(k.camera_image(self.camera), m.CameraFrame, self.on_frame)
+        self.node.subscribe(k.run_phase, m.RunPhase, self.on_phase)
+        self.node.queryable(k.trajectory(self.target), None, lambda _k, _r: self.trajectory())
+        self.node.declare_token(k.alive_observer(self.target))
+
+    def on_clock(self, _k: str, _h: Header, c: m.Clock) -> None:
+        with self.lock:
+            if self._clocks and (c.episode, c.tick) <= (self._clocks[-1].episode, self._clocks[-1].tick):
+                if c.episode == self._clocks[-1].episode:
+                    return  # a clock seen already
+            self._clocks.append(c)
+            self._advance()
+
+    def on_frame(self, _k: str, _h: Header, f: m.CameraFrame) -> None:
+        with self.lock:
+            self._frames[(f.episode, f.tick)] = f
+            self._every[f.episode] = f.every
+            self._advance()
+
+    def _advance(self) -> None:
+        """(Under ``lock``.) Answer the clocks in order, each once its frame (if it has one) is in."""
+        while self._clocks:
+            c = self._clocks[0]
+            if self._clocks[-1].episode != c.episode:  # a reset: the older episode's clocks are moot
+                self._clocks.pop(0)
+                continue
+            every = self._every.get(c.episode)
+            frame_tick = c.tick == 0 or every is None or c.tick % every == 0
+            frame = self._frames.pop((c.episode, c.tick), None)
+            if frame_tick and frame is None:
+                return
+            self._clocks.pop(0)
+            for key in [key for key in self._frames if key < (c.episode, c.tick)]:
+                del self._frames[key]
+            self._answer(c, frame)
+
+    def _answer(self, c: m.Clock, frame: m.CameraFrame | None) -> None:
+        obs, p = self.tracker.tick(c.episode, c.tick, c.sim_time, frame)
+        now = obs.state
+        self.answered += 1
+        self.pub_state.put(
+            m.MdpState(
+                tick=c.tick,
+                sim_time=c.sim_time,
+                target=self.target,
+                state=now if now is not None else (),
+                index=state_index(now) if now is not None else 0,
+                episode=c.episode,
+                probability=p,
+            )
+        )
+        if obs.became_complete or (obs.new_steps and not obs.episode.complete):
+            self.pub_traj.put(self.tracker.trajectory(obs.episode))
+
+    def on_phase(self, _k: str, _h: Header, p: m.RunPhase) -> None:
+        if p.phase != "expert" or p.status != "done":
+            return
+        with self.lock:
+            ep = self.tracker.watcher.current
+            if ep is not None and not ep.complete:
+                self.tracker.watcher.finish()
+                self.pub_traj.put(self.tracker.trajectory(ep))
+
+    def trajectory(self) -> m.Trajectory:
+        with self.lock:
+            ep = self.tracker.watcher.current
+            if ep is None:
+                return m.Trajectory(target=self.target, steps=(), complete=False, episode=0)
+            return self.tracker.trajectory(ep)
