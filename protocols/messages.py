@@ -402,13 +402,12 @@ class CameraFrame(Message):
     data: Annotated[bytes, Meta(max_length=MAX_IMAGE_BYTES, description="the encoded image; empty: frame dropped")]
     K: Annotated[
         Reals,
-        Meta(min_length=9, max_length=9, description="intrinsics, row-major 3x3 (fx 0 cx; 0 fy cy; 0 0 1), pixels"),
+        Meta(max_length=9, description="intrinsics (9 entries), row-major 3x3 (fx 0 cx; 0 fy cy; 0 0 1), pixels"),
     ]
-    position: Annotated[Reals, Meta(min_length=3, max_length=3, description="optical centre in the world, m")]
+    position: Annotated[Reals, Meta(max_length=3, description="optical centre (x, y, z) in the world, m")]
     orientation: Annotated[
         Reals,
         Meta(
-            min_length=4,
             max_length=4,
             description="world-from-optical rotation (x, y, z, w); optical frame: x right, y down, z forward",
         ),
@@ -444,9 +443,6 @@ class TrajectoryStep(Message):
     action: Action
     tick: Count = 0
     sim_time: NonNeg = 0.0
-    probability: Annotated[
-        float, Meta(ge=0.0, le=1.0, description="posterior of the state the step was inferred from (1: state source)")
-    ] = 1.0
 
 
 @message("apprentice.Trajectory", 1)
@@ -466,6 +462,14 @@ class Trajectory(Message):
             " a prefix) or idle (no action for the observer's idle time with debris left); '' while open"
         ),
     ] = ""
+    probabilities: Annotated[
+        tuple[Annotated[float, Meta(ge=0.0, le=1.0)], ...],
+        Meta(
+            max_length=100_000,
+            description="per step, the posterior of the state it was inferred from (the observer's --source camera);"
+            " empty: every step certain (the state source)",
+        ),
+    ] = ()
 
 
 # ---------------------------------------------------------------- planner
@@ -691,6 +695,7 @@ ALL_TYPES: tuple[type[Message], ...] = (
     Event,
     Events,
     RobotState,
+    CameraFrame,
     RobotCmd,
     Skill,
     Box,

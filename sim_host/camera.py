@@ -44,12 +44,13 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pybullet as p
 
 from protocols import messages as m
 from protocols.camera import (
+    CameraError,
     CameraSpec,
     add_camera_arguments,
     intrinsics,
@@ -59,10 +60,12 @@ from protocols.camera import (
     spec_from_json,
 )
 from protocols.codec import Header
+from protocols.errors import exit_status
 from protocols.node import Node, QueryFailed
-from protocols.service import EXIT_FAILED, EXIT_OK, run_service, service_parser
+from protocols.service import EXIT_FAILED, EXIT_OK, run_parsed, service_parser
 
-from .world import RobotSpec, SimWorld
+if TYPE_CHECKING:
+    from .world import RobotSpec, SimWorld
 
 NEAR, FAR = 0.05, 30.0
 LIGHT = (0.4, -0.3, 1.0)
@@ -105,6 +108,10 @@ class Renderer:
     _debris_sig: tuple[tuple[int, str], ...] = ()
 
     def __post_init__(self) -> None:
+        import pybullet as p  # here, not at import: a bad option is one line before pybullet prints its banner
+
+        from .world import SimWorld
+
         self.world = SimWorld(list(self.robots))
         self.world.remove_debris()
         s = self.spec
@@ -117,6 +124,8 @@ class Renderer:
 
     def pose(self, snap: Snapshot) -> None:
         """Put robots and debris where the snapshot says."""
+        import pybullet as p
+
         w = self.world
         for name, st in snap.states.items():
             if name in w.robots and len(st.joints) == 4:
@@ -135,6 +144,8 @@ class Renderer:
 
     def render(self, snap: Snapshot, rng: np.random.Generator | None = None) -> np.ndarray:
         """The (H, W, 3) uint8 picture of ``snap`` (with jitter and pixel noise from ``rng``)."""
+        import pybullet as p
+
         s = self.spec
         self.pose(snap)
         eye, target = np.array(s.eye, float), np.array(s.target, float)
@@ -290,6 +301,8 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
             return EXIT_OK
         node.log.error("no reply from %s within %.0f s: is sim_host running?", node.keys.info, args.info_timeout)
         return EXIT_FAILED
+    from .world import RobotSpec
+
     renderer = Renderer(spec, [RobotSpec(r.name, r.lane) for r in info.robots])
     try:
         cam = Camera(node, renderer, [r.name for r in info.robots], info.control_dt)
@@ -313,5 +326,19 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     return EXIT_OK
 
 
+def cli(argv: Sequence[str] | None = None) -> int:
+    """Parse, check the camera's options before any session opens (a bad one: one line, exit 2), run."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.options:
+            spec_from_json(args.options)
+        else:
+            spec_from_args(args, name=args.camera, seed=args.seed)
+    except CameraError as e:
+        return exit_status(parser.prog, e)
+    return run_parsed("camera", parser.prog, main, args)
+
+
 if __name__ == "__main__":
-    sys.exit(run_service("camera", build_parser(), main))
+    sys.exit(cli())

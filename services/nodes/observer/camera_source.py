@@ -20,6 +20,8 @@ import math
 import threading
 from dataclasses import dataclass, field
 
+import msgspec
+
 from protocols import messages as m
 from protocols.codec import Header
 from protocols.node import Node
@@ -27,7 +29,7 @@ from protocols.task import state_index
 
 from .belief import Belief
 from .perception import FrameError, Percept, Scene, decode_image, perceive
-from .watch import Episode, Observation, Watcher
+from .watch import Episode, Observation, Watcher, trajectory_message
 
 MOVING_M = 0.015
 """Base or gripper displacement between two frames (m) above which the robot is moving."""
@@ -52,13 +54,6 @@ class CameraTracker:
     def tick(self, episode: int, tick: int, sim_time: float, frame: m.CameraFrame | None) -> tuple[Observation, float]:
         """One tick, with the frame of the tick (None: not a frame tick). Returns the watcher's
         observation and the posterior of this tick's estimate."""
-        if episode != self.episode:
-            self.episode = episode
-            self.belief.reset()
-            self.last = None
-            self.watcher.on_table = 0  # the camera path never reads sim/world
-            self.watcher.world_episode = episode
-        ep = self.watcher.episode(episode)
         pc: Percept | None = None
         if frame is not None:
             self.frames += 1
@@ -72,6 +67,17 @@ class CameraTracker:
                 pc = perceive(img, frame, self.scene)
                 if not pc.visible:
                     self.unseen += 1
+        return self.percept(episode, tick, sim_time, pc)
+
+    def percept(self, episode: int, tick: int, sim_time: float, pc: Percept | None) -> tuple[Observation, float]:
+        """One tick, with what its frame showed (None: no frame, or dropped): :meth:`tick` after the pixels."""
+        if episode != self.episode:
+            self.episode = episode
+            self.belief.reset()
+            self.last = None
+            self.watcher.on_table = 0  # the camera path never reads sim/world
+            self.watcher.world_episode = episode
+        ep = self.watcher.episode(episode)
         self.belief.update(pc)
         state, p = self.belief.estimate()
         self.confidence.setdefault(episode, {})[tick] = p
@@ -91,20 +97,11 @@ class CameraTracker:
         return d > MOVING_M or dr > MOVING_M
 
     def trajectory(self, ep: Episode) -> m.Trajectory:
+        """The episode's trajectory, each step with the posterior of the estimate at its tick."""
         conf = self.confidence.get(ep.number, {})
-        steps = tuple(
-            m.TrajectoryStep(
-                state=st.state,
-                action=st.action_name,
-                tick=st.tick,
-                sim_time=st.sim_time,
-                probability=min(1.0, max(0.0, conf.get(st.tick, 1.0))),
-            )
-            for st in ep.steps
-        )
-        return m.Trajectory(
-            target=self.watcher.target, steps=steps, complete=ep.complete, episode=ep.number, end=ep.end
-        )
+        t = trajectory_message(self.watcher.target, ep)
+        probs = tuple(min(1.0, max(0.0, conf.get(st.tick, 1.0))) for st in ep.steps)
+        return msgspec.structs.replace(t, probabilities=probs)
 
 
 class CameraObserver:

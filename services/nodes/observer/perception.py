@@ -50,6 +50,8 @@ def decode_image(f: m.CameraFrame) -> np.ndarray | None:
     """The (H, W, 3) uint8 picture of a frame; None for a dropped frame (no data)."""
     if not f.data:
         return None
+    if len(f.K) != 9 or len(f.position) != 3 or len(f.orientation) != 4:
+        raise FrameError("a frame's calibration needs K of 9, position of 3 and orientation of 4 numbers")
     if f.encoding == "rgb8":
         if len(f.data) != f.width * f.height * 3:
             raise FrameError(f"rgb8 frame of {len(f.data)} bytes, expected {f.width}x{f.height}x3")
