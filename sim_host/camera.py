@@ -44,6 +44,7 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -275,6 +276,47 @@ class Camera:
             self.frames += 1
 
 
+def render_offline(spec: CameraSpec, payloads: Sequence[bytes], control_dt: float) -> list[bytes]:
+    """The frames the live camera would have published for these recorded payloads (RobotState of
+    every robot, World, Clock, in recorded order), encoded as on the wire: the same frames, as a
+    frame is a function of the states of its tick and the seeded noise only (module docstring)."""
+    from protocols.codec import decode, encode
+
+    from .world import RobotSpec
+
+    msgs: list[object] = [decode(pl)[1] for pl in payloads]
+    names = sorted({x.name for x in msgs if isinstance(x, m.RobotState)})
+    firsts = {n: next(x for x in msgs if isinstance(x, m.RobotState) and x.name == n) for n in names}
+    lanes = {n: 3 if firsts[n].x > 1.35 else (2 if firsts[n].x > 0.45 else 1) for n in names}
+    renderer = Renderer(spec, [RobotSpec(n, lanes[n]) for n in names])
+    every = spec.every(control_dt)
+    out: list[bytes] = []
+    try:
+        states: dict[tuple[int, int], dict[str, m.RobotState]] = {}
+        world: m.World | None = None
+        history: deque[Snapshot] = deque(maxlen=spec.latency + 1)
+        episode = -1
+        for x in msgs:
+            if isinstance(x, m.RobotState):
+                states.setdefault((x.episode, x.tick), {})[x.name] = x
+            elif isinstance(x, m.World):
+                world = x
+            elif isinstance(x, m.Clock) and world is not None:
+                st = states.pop((x.episode, x.tick), {})
+                if len(st) < len(names) or world.episode != x.episode:
+                    continue
+                if x.episode != episode:
+                    history.clear()
+                    episode = x.episode
+                history.append(Snapshot(x.tick, st, world))
+                if x.tick % every == 0:
+                    frame = renderer.frame(x.tick, history[0], every, x.episode, x.sim_time)
+                    out.append(encode(frame, seq=len(out) + 1, stamp_ns=0, src="camera-offline"))
+    finally:
+        renderer.close()
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser("camera", "A rendered camera: draws the world, publishes frames with calibration.")
     p.add_argument("--camera", default="overhead", help="the camera's name, its key chunk (default overhead)")
@@ -282,6 +324,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the camera's noise and drops")
     p.add_argument("--options", default="", help="every option at once, as JSON (the run passes this; overrides)")
     p.add_argument("--info-timeout", type=float, default=60.0, help="wait this long for sim/info (s)")
+    p.add_argument(
+        "--render-from",
+        type=Path,
+        help="offline: render the frames of recorded payloads (a msgpack array of RobotState, World and Clock"
+        " payloads) into --out, with no session (apprentice bench perception)",
+    )
+    p.add_argument("--out", type=Path, help="with --render-from: where the frames go (a msgpack array of payloads)")
+    p.add_argument("--control-dt", type=float, default=0.2, help="with --render-from: the run's control period")
     return p
 
 
@@ -337,7 +387,26 @@ def cli(argv: Sequence[str] | None = None) -> int:
             spec_from_args(args, name=args.camera, seed=args.seed)
     except CameraError as e:
         return exit_status(parser.prog, e)
+    if args.render_from is not None:
+        return _offline(parser.prog, args)
     return run_parsed("camera", parser.prog, main, args)
+
+
+def _offline(prog: str, args: argparse.Namespace) -> int:
+    import msgpack
+
+    spec = spec_from_json(args.options) if args.options else spec_from_args(args, name=args.camera, seed=args.seed)
+    if args.out is None:
+        print(f"{prog}: error: --render-from needs --out", file=sys.stderr)
+        return 2
+    try:
+        payloads = msgpack.unpackb(args.render_from.read_bytes())
+    except (OSError, ValueError) as e:
+        print(f"{prog}: error: --render-from {args.render_from}: {e}", file=sys.stderr)
+        return 2
+    frames = render_offline(spec, payloads, args.control_dt)
+    args.out.write_bytes(msgpack.packb(frames))
+    return 0
 
 
 if __name__ == "__main__":

@@ -21,6 +21,10 @@ BENCHES = {
     ),
     "repro": ("services.bench.repro", "same seed, same run: two launches (one beside a CPU hog) and a trial alone"),
     "view": ("services.bench.view", "the live Foxglove view's cost: RTF of the same episodes with and without it"),
+    "perception": (
+        "services.bench.perception",
+        "the observer's camera against its state source: accuracy, IRL divergence over noise; RTF cost",
+    ),
     "failures": (
         "services.bench.failures",
         "kill -9 of each service of a run (and a Ctrl-C): wall s until apprentice run ends, target 2 s",
