@@ -317,6 +317,40 @@ def render_offline(spec: CameraSpec, payloads: Sequence[bytes], control_dt: floa
     return out
 
 
+def measure_cost(base: CameraSpec, sizes: Sequence[tuple[int, int]] = ((80, 60), (160, 120), (240, 180), (320, 240)),
+                 n: int = 20) -> dict[str, object]:  # fmt: skip
+    """Per resolution: render ms per frame, and ms and bytes per frame of each encoding, for a start
+    of the default world (two robots, twelve debris) seen by ``base``'s camera."""
+    import dataclasses
+
+    from .world import RobotSpec, SimWorld, Start
+
+    robots = [RobotSpec("expert", 3), RobotSpec("learner", 2)]
+    out: dict[str, object] = {}
+    with SimWorld(robots) as w:
+        w.reset(0, starts=[Start("expert", 3, 6), Start("learner", 2, 5)])
+        snap = Snapshot(0, {r.name: w.robot_state(r.name, 0, 1) for r in robots},
+                        m.World(tick=0, sim_time=0.0, debris=w.debris_infos(), episode=1))  # fmt: skip
+        for width, height in sizes:
+            r = Renderer(dataclasses.replace(base, width=width, height=height), robots)
+            try:
+                img = r.render(snap)
+                t0 = time.perf_counter()
+                for _ in range(n):
+                    img = r.render(snap)
+                row: dict[str, float] = {"render_ms": 1000 * (time.perf_counter() - t0) / n}
+                for enc in ("png", "jpeg", "rgb8"):
+                    t0 = time.perf_counter()
+                    for _ in range(n):
+                        data = encode(img, enc)
+                    row[f"{enc}_ms"] = 1000 * (time.perf_counter() - t0) / n
+                    row[f"{enc}_bytes"] = len(data)
+                out[f"{width}x{height}"] = {k: round(v, 2) for k, v in row.items()}
+            finally:
+                r.close()
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser("camera", "A rendered camera: draws the world, publishes frames with calibration.")
     p.add_argument("--camera", default="overhead", help="the camera's name, its key chunk (default overhead)")
@@ -332,6 +366,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", type=Path, help="with --render-from: where the frames go (a msgpack array of payloads)")
     p.add_argument("--control-dt", type=float, default=0.2, help="with --render-from: the run's control period")
+    p.add_argument(
+        "--cost",
+        action="store_true",
+        help="measure: ms per frame (render, each encoding) and bytes per frame at 80x60 .. 320x240, as JSON",
+    )
     return p
 
 
@@ -389,6 +428,11 @@ def cli(argv: Sequence[str] | None = None) -> int:
         return exit_status(parser.prog, e)
     if args.render_from is not None:
         return _offline(parser.prog, args)
+    if args.cost:
+        import json
+
+        print(json.dumps(measure_cost(spec_from_args(args, name=args.camera, seed=args.seed))))
+        return 0
     return run_parsed("camera", parser.prog, main, args)
 
 

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import io
+import json
 import math
 import subprocess
 import sys
@@ -271,3 +272,36 @@ def test_a_bad_camera_option_of_a_run_is_one_line_and_exit_2(argv: list[str], ne
     assert r.returncode == 2, (r.returncode, r.stderr)
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], r.stderr
+
+
+@pytest.mark.expensive
+def test_a_run_with_the_camera_watches_the_expert_through_pixels(tmp_path: Path) -> None:
+    """``apprentice run --observer-source camera`` end to end: the camera and the observer in the
+    lockstep, the camera's options in the run's metadata, frames in the recording, and the
+    observer's actions against the expert's skill log (the last drop of an episode that ends at it
+    is hidden in the bin: 21 of 22 on seed 0 with 2 debris)."""
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "services.cli", "run", "--phase", "expert", "--trials", "1", "--n-debris", "2"]
+    argv += ["--observer-source", "camera", "--camera-pixel-noise", "2", "--out", str(out), "--json", "--no-progress"]
+    argv += ["--hub", "tcp/127.0.0.1:7481", "--namespace", "camtest"]
+    r = subprocess.run(
+        argv,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    metrics = json.loads(r.stdout.strip().splitlines()[-1])
+    assert metrics["observer_match_pct"][0] >= 90.0, metrics["observer_match_pct"]
+    frames = 0
+    meta: dict[str, Any] = {}
+    with open(out / "recording.mcap", "rb") as f:
+        reader = make_reader(f)
+        for rec in reader.iter_metadata():
+            if rec.name == "apprentice.run":
+                meta = dict(rec.metadata)
+        for _, ch, _msg in reader.iter_messages():
+            frames += ch.topic.endswith("/sensors/overhead/image")
+    assert frames > 100
+    assert meta.get("observer_source") == "camera" and '"pixel_noise": 2.0' in meta.get("camera", ""), meta
