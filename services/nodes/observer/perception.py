@@ -181,52 +181,106 @@ class Percept:
     base_area: float = 0.0
 
 
+@dataclass(frozen=True)
+class _Geometry:
+    """Per-pixel world coordinates of one calibration on the scene's planes (computed once)."""
+
+    plate: tuple[np.ndarray, np.ndarray]
+    gripper: tuple[np.ndarray, np.ndarray]
+    table: tuple[np.ndarray, np.ndarray]
+    on_table: np.ndarray
+    on_bin: np.ndarray
+    pix_area: float
+
+
+_GEOMETRY: dict[tuple[object, ...], _Geometry] = {}
+
+
+def _geometry(f: m.CameraFrame, scene: Scene) -> _Geometry:
+    key = (f.width, f.height, f.K, f.position, f.orientation, scene)
+    g = _GEOMETRY.get(key)
+    if g is not None:
+        return g
+    vs, us = np.mgrid[0 : f.height, 0 : f.width]
+    us_f, vs_f = us.ravel().astype(float), vs.ravel().astype(float)
+    tbx, tby = back_project(f, us_f, vs_f, scene.table_z + 0.02)
+    tx0, tx1, ty0, ty1 = scene.table
+    bbx, bby = back_project(f, us_f, vs_f, scene.bin_z)
+    on_bin = np.zeros(us_f.shape, dtype=bool)
+    for x0, x1, y0, y1 in scene.bins:
+        on_bin |= (bbx >= x0) & (bbx <= x1) & (bby >= y0) & (bby <= y1)
+    k = np.asarray(f.K).reshape(3, 3)
+    depth = abs(f.position[2] - scene.plate_z)  # the area one pixel covers on the plate: (depth / f)²
+    g = _Geometry(
+        plate=back_project(f, us_f, vs_f, scene.plate_z),
+        gripper=back_project(f, us_f, vs_f, scene.gripper_z),
+        table=(tbx, tby),
+        on_table=(tbx >= tx0) & (tbx <= tx1) & (tby >= ty0) & (tby <= ty1),
+        on_bin=on_bin,
+        pix_area=(depth / k[0, 0]) * (depth / k[1, 1]),
+    )
+    if len(_GEOMETRY) > 64:  # a jittering camera's calibration stays nominal; many cameras are few
+        _GEOMETRY.clear()
+    _GEOMETRY[key] = g
+    return g
+
+
 def perceive(img: np.ndarray, f: m.CameraFrame, scene: Scene) -> Percept:
     """The target as this picture shows it (module docstring)."""
-    h, w = img.shape[:2]
-    vs, us = np.mgrid[0:h, 0:w]
-    us_f, vs_f = us.ravel().astype(float), vs.ravel().astype(float)
-    px, py = back_project(f, us_f, vs_f, scene.plate_z)
-    k = np.asarray(f.K).reshape(3, 3)
-    # the area one pixel covers on the plate (m²): depth / focal length, squared
-    depth = abs(f.position[2] - scene.plate_z)
-    pix_area = (depth / k[0, 0]) * (depth / k[1, 1])
-    base = colour_mask(img, scene.target_rgb).ravel()
-    area = float(base.sum()) * pix_area
+    geo = _geometry(f, scene)
+    px, py = geo.plate
+    gx, gy = geo.gripper
+    tbx, tby = geo.table
+    flat = img.reshape(-1, 3)
+    r, g, b = (flat[:, i].astype(np.float32) for i in range(3))  # per channel: numpy reduces a short axis slowly
+    total = r + g + b
+    inv = 1.0 / np.maximum(total, 1.0)
+    chroma = (r * inv, g * inv, b * inv)
+    base = np.flatnonzero(_chroma_near(chroma, total, scene.target_rgb, 0.07))
+    area = float(base.size) * geo.pix_area
     if area < scene.min_base_px_m2:
         return Percept(visible=False, base_area=area)
     bx, by = base_centre(px[base], py[base], f.position, scene.base_radius)
-    gx, gy = back_project(f, us_f, vs_f, scene.gripper_z)
-    dist = np.hypot(gx - bx, gy - by)
-    near = dist < scene.search
-    dark = dark_mask(img).ravel() & near
+    grey = (total < 210.0) & (np.maximum(np.maximum(r, g), b) - np.minimum(np.minimum(r, g), b) < 30.0)
+    dark = np.flatnonzero(grey)
+    dist = np.hypot(gx[dark] - bx, gy[dark] - by)
+    dark, dist = dark[dist < scene.search], dist[dist < scene.search]
     reach, yaw, tip = math.nan, math.nan, None
-    if dark.any():
-        i = int(np.argmax(np.where(dark, dist, -1.0)))
+    if dark.size:
+        i = int(np.argmax(dist))
         reach = float(dist[i])
-        tip = (float(gx[i]), float(gy[i]))
+        tip = (float(gx[dark[i]]), float(gy[dark[i]]))
         yaw = math.atan2(tip[1] - by, tip[0] - bx) if reach > scene.extended_reach else math.nan
-    tx0, tx1, ty0, ty1 = scene.table
-    tbx, tby = back_project(f, us_f, vs_f, scene.table_z + 0.02)
-    on_table = (tbx >= tx0) & (tbx <= tx1) & (tby >= ty0) & (tby <= ty1)
-    balls = {c: colour_mask(img, rgb, tol=0.12).ravel() for c, rgb in BALL_RGB.items()}
-    bbx, bby = back_project(f, us_f, vs_f, scene.bin_z)
-    on_bin = np.zeros_like(on_table)
-    for x0, x1, y0, y1 in scene.bins:
-        on_bin |= (bbx >= x0) & (bbx <= x1) & (bby >= y0) & (bby <= y1)
+    balls = {c: np.flatnonzero(_chroma_near(chroma, total, rgb, 0.12)) for c, rgb in BALL_RGB.items()}
     hand: str | None = None
-    hidden = np.zeros_like(on_table)
+    hidden: set[int] = set()
     if tip is not None:
-        near_tip = np.hypot(gx - tip[0], gy - tip[1]) < scene.hand_radius
+        counts = {}
+        for c, idx in balls.items():
+            near = idx[np.hypot(gx[idx] - tip[0], gy[idx] - tip[1]) < scene.hand_radius]
+            counts[c] = int((~geo.on_table[near] & ~geo.on_bin[near]).sum())
         if reach > scene.extended_reach:  # an extended gripper hides what it hovers over
-            hidden = np.hypot(tbx - tip[0], tby - tip[1]) < scene.hand_radius + 0.03
-        counts = {c: int((mask & near_tip & ~on_table & ~on_bin).sum()) for c, mask in balls.items()}
+            cand = np.flatnonzero(geo.on_table)
+            hidden = set(cand[np.hypot(tbx[cand] - tip[0], tby[cand] - tip[1]) < scene.hand_radius + 0.03].tolist())
         best = max(counts, key=lambda c: counts[c])
         if counts[best] > 0:
             hand = best
-        elif not (near_tip & (on_table | on_bin)).any() and reach <= scene.extended_reach:
-            hand = "none"  # a folded gripper away from table and bins, and no ball in it: weak evidence
-    table_px = int(sum(int((mask & on_table & ~hidden).sum()) for mask in balls.values()))
-    occluded_table = bool((on_table & hidden).any())
+        elif reach <= scene.extended_reach:
+            around = np.hypot(gx - tip[0], gy - tip[1]) < scene.hand_radius
+            if not (around & (geo.on_table | geo.on_bin)).any():
+                hand = "none"  # a folded gripper away from table and bins, and no ball in it: weak evidence
+    table_px = sum(int(sum(1 for i in idx[geo.on_table[idx]].tolist() if i not in hidden)) for idx in balls.values())
+    occluded_table = bool(hidden)
     table_balls = table_px if (table_px > 0 or not occluded_table) else -1
     return Percept(visible=True, x=bx, y=by, yaw=yaw, reach=reach, hand=hand, table_balls=table_balls, base_area=area)
+
+
+def _chroma_near(
+    chroma: tuple[np.ndarray, np.ndarray, np.ndarray], total: np.ndarray, rgb: tuple[float, float, float], tol: float
+) -> np.ndarray:
+    """Pixels whose chromaticity is within ``tol`` of ``rgb``'s in every channel, and not dark."""
+    s = sum(rgb)
+    out: np.ndarray = total > 60.0
+    for ch, want in zip(chroma, rgb, strict=True):
+        out &= np.abs(ch - want / s) < tol
+    return out
