@@ -63,7 +63,9 @@ SETTINGS: tuple[tuple[str, dict[str, Any]], ...] = (
     ("drop_30pct", {"drop": 0.3}),
     ("latency_3", {"latency": 3}),
     ("jitter_3cm", {"jitter": 0.03}),
+    ("low_res_160x120", {"width": 160, "height": 120}),
     ("low_res_120x90", {"width": 120, "height": 90}),
+    ("rate_2.5hz", {"rate": 2.5}),
     ("noisy", NOISY),
 )
 
@@ -124,6 +126,10 @@ def match_pct(inferred: list[str], log: list[str]) -> float:
 
 
 def _irl(traj: list[tuple[int, int]], end: str) -> tuple[float, float]:
+    """Policy divergence (all, visited states) of MaxEnt IRL on one trajectory; NaN when it is empty
+    (a camera that saw no action gives IRL nothing to learn from)."""
+    if not traj:
+        return float("nan"), float("nan")
     from services.nodes.planner import mdp as mdp_mod
     from services.nodes.planner import pipeline
 
