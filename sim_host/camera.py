@@ -30,7 +30,7 @@ would), ``--drop`` (probability that a frame is lost: published with no image), 
 (the frame of tick ``k`` shows tick ``k - latency``), and a lower ``--width/--height``. The
 learner occludes the expert when the pose puts it between them (``--eye`` low at the west wall,
 for instance); seen from above (the default) both lanes are in view and nothing hides the expert.
-Each draw of noise is seeded by (``--seed``, episode, tick).
+Each draw of noise is seeded by (``--seed``, the world's seed, tick): a trial's frames depend on its own seed only.
 """
 
 from __future__ import annotations
@@ -171,9 +171,10 @@ class Renderer:
         return np.ascontiguousarray(img)
 
     def frame(self, tick: int, snap: Snapshot, every: int, episode: int, sim_time: float) -> m.CameraFrame:
-        """The frame of ``tick`` showing ``snap`` (or dropped), its noise seeded by (seed, episode, tick)."""
+        """The frame of ``tick`` showing ``snap`` (or dropped), its noise seeded by (seed, the world's seed, tick)."""
         s = self.spec
-        rng = np.random.default_rng([s.seed & 0xFFFFFFFF, episode, tick])
+        # seeded by the world's seed, not the episode number: a trial's frames do not depend on the trials before
+        rng = np.random.default_rng([s.seed & 0xFFFFFFFF, snap.world.seed & 0xFFFFFFFF, tick])
         dropped = s.drop > 0 and float(rng.random()) < s.drop
         data = b"" if dropped else encode(self.render(snap, rng), s.encoding, s.jpeg_quality)
         return m.CameraFrame(
