@@ -341,6 +341,7 @@ def measure_cost(base: CameraSpec, sizes: Sequence[tuple[int, int]] = ((80, 60),
                     img = r.render(snap)
                 row: dict[str, float] = {"render_ms": 1000 * (time.perf_counter() - t0) / n}
                 for enc in ("png", "jpeg", "rgb8"):
+                    encode(img, enc)  # the first call loads the codec's plugin: not a frame's cost
                     t0 = time.perf_counter()
                     for _ in range(n):
                         data = encode(img, enc)
