@@ -127,6 +127,9 @@ class Scene:
     extended_reach: float = 0.3
     hand_radius: float = 0.09
     base_radius: float = 0.177
+    min_ball_px: int = 1
+    """Ball pixels by the gripper that make a colour claim (at 240 x 180 a carried ball often shows one:
+    asking for 2 dropped the default camera from 95 % to 36 % of the actions)."""
 
     @staticmethod
     def of(info: m.WorldInfo, target: str) -> Scene:
@@ -263,7 +266,7 @@ def perceive(img: np.ndarray, f: m.CameraFrame, scene: Scene) -> Percept:
             cand = np.flatnonzero(geo.on_table)
             hidden = set(cand[np.hypot(tbx[cand] - tip[0], tby[cand] - tip[1]) < scene.hand_radius + 0.03].tolist())
         best = max(counts, key=lambda c: counts[c])
-        if counts[best] > 0:
+        if counts[best] >= scene.min_ball_px:
             hand = best
         elif reach <= scene.extended_reach:
             around = np.hypot(gx - tip[0], gy - tip[1]) < scene.hand_radius
