@@ -3,6 +3,12 @@
 Each is a frozen msgspec Struct with a schema name and version, its fields declared here once
 with their constraints (ranges, lengths, choices as ``Literal``); :mod:`protocols.codec` derives
 the decoder that validates them and the JSON Schema the recorder stores from these declarations.
+
+Why one module, over 600 lines: it is the wire's one declaration (DESIGN: every message type in
+``protocols/messages.py``), in sections by the room that publishes each type. One module lets
+the import-time check hold every choice against :mod:`protocols.task`'s vocabulary and
+:data:`ALL_TYPES` list every type in one place; the codec and the JSON Schemas are
+:mod:`protocols.codec`'s. Types of other packages live in their packages (docs/extending.md).
 """
 
 from __future__ import annotations
@@ -50,6 +56,7 @@ if TYPE_CHECKING:
     PlannerCommand: TypeAlias = str
     Phase: TypeAlias = str
     PhaseStatus: TypeAlias = str
+    StopRule: TypeAlias = str
 else:
     Colour = Literal["red", "green"]
     Action = Literal["goto_pickup", "goto_red", "goto_green", "extend", "close", "pickup", "drop", "noop"]
@@ -75,6 +82,7 @@ else:
     PlannerCommand = Literal["irl", "sample", "best_response", "status"]
     Phase = Literal["expert", "irl", "sampling", "best_response", "team", "metrics", "trial", "run"]
     PhaseStatus = Literal["started", "done", "failed"]
+    StopRule = Literal["", "until", "settle", "lock", "idle"]
 
     for _choice, _words in ((Colour, task.COLOURS), (Action, task.ACTIONS), (TrajectoryEnd, task.TRAJECTORY_ENDS)):
         if typing.get_args(_choice) != _words:  # the wire's choices are the task's vocabulary
@@ -264,6 +272,8 @@ class ResetRequest(Message):
     seed: Count
     n_debris: Annotated[int, Meta(ge=0, le=64)] = 12
     robots: Annotated[tuple[RobotStart, ...], Meta(max_length=8)] = ()
+    issued_ns: Annotated[Count, Meta(description="when the orchestrator issued it (protocols.auth; 0: unsigned)")] = 0
+    auth: Annotated[bytes, Meta(max_length=64, description="HMAC of the request with the run's secret")] = b""
 
 
 @message("apprentice.Reply", 1)
@@ -285,6 +295,12 @@ class ControlRequest(Message):
     settle: Annotated[
         Real, Meta(description="start: pause so long (sim s) after all debris are accounted for, or at a lock (<0: no)")
     ] = -1.0
+    issued_ns: Annotated[Count, Meta(description="when the orchestrator issued it (protocols.auth; 0: unsigned)")] = 0
+    auth: Annotated[bytes, Meta(max_length=64, description="HMAC of the request with the run's secret")] = b""
+    idle_end: Annotated[
+        NonNeg,
+        Meta(description="start: pause when no robot has moved and no debris has changed for so long (sim s; 0: no)"),
+    ] = 0.0
 
 
 @message("apprentice.SimStatus", 1)
@@ -304,6 +320,20 @@ class SimStatus(Message):
     settle: Annotated[
         Real, Meta(description="the start's stop rule: settle time after the last debris (<0: none)")
     ] = -1.0
+    idle_end: Annotated[
+        NonNeg, Meta(description="the start's stop rule: pause after so long without motion (sim s; 0: none)")
+    ] = 0.0
+    stopped_by: Annotated[
+        StopRule, Meta(description="the stop rule the clock paused at ('': none; a pause request, or running)")
+    ] = ""
+    profile: Annotated[
+        dict[Detail, NonNeg],
+        Meta(
+            max_length=64,
+            description="this episode's wall ms per tick by part (publish, wait, apply, physics), per participant "
+            "(wait:<who>, Clock put to its answer) and ticks (sim_host/profile.py)",
+        ),
+    ] = msgspec.field(default_factory=dict)
     controller_timeouts: Count = 0
     outage: Annotated[tuple[RobotName, ...], Meta(max_length=64, description="controllers now held still")] = ()
     late_cmds: Count = 0
@@ -324,8 +354,8 @@ class SimStatus(Message):
         dict[RobotName, Count],
         Meta(
             max_length=64,
-            description="commands applied per robot from a session later found not to hold its controller token "
-            "(taken as its first commander before its NodeInfo named the holder)",
+            description="commands applied per robot from a session not its controller's (0: a robot is bound "
+            "only to the session whose NodeInfo names its token on its own key, sim_host.binding)",
         ),
     ] = msgspec.field(default_factory=dict)
 
@@ -590,7 +620,13 @@ class PlannerRequest(Message):
     command: PlannerCommand
     seed: Count = 0
     max_debris: Annotated[Count, Meta(description="cut the trajectory to the first N debris (0: all)")] = 0
-    episode: Annotated[Count, Meta(description="best_response: the sim episode the policy is for (0: any)")] = 0
+    episode: Annotated[
+        Count,
+        Meta(
+            description="best_response: the sim episode the policy is for (0: any); irl: the expert phase's "
+            "episode whose trajectory to learn from (0: the latest)"
+        ),
+    ] = 0
 
 
 # ---------------------------------------------------------------- orchestrator

@@ -78,6 +78,12 @@ def service_parser(prog: str, description: str) -> argparse.ArgumentParser:
     return p
 
 
+ENV_ORCHESTRATOR = "APPRENTICE_ORCHESTRATOR"
+"""The header src of the run's orchestrator session, set by apprentice run for the services that
+take requests or phases from it only (sim_host, the observer): in the environment, not on a command
+line anyone can read."""
+
+
 def run_service(
     default_name: str,
     parser: argparse.ArgumentParser,

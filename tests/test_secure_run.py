@@ -78,7 +78,7 @@ def deploy(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deploy]:
     assert certs.main(["--out", str(d / "certs")]) == 0
     creds = ["--credentials", str(d / "credentials"), "--certs", str(d / "certs"), "--namespace", ns]
     assert acl_cli.main([*creds, "--connect", endpoint]) == 0
-    (d / "router.toml").write_text(_shipped("router.toml", ns, endpoint, "tls/0.0.0.0:7447"))
+    (d / "router.toml").write_text(_shipped("router.toml", ns, endpoint, "tls/127.0.0.1:7447"))
     (d / "run.toml").write_text(_shipped("run.toml", ns, endpoint, "tls/127.0.0.1:7447"))
     log = d / "router.log"
     with open(log, "wb") as out:
@@ -304,7 +304,9 @@ def test_a_run_through_the_secure_router_survives_a_rogue_learner(deploy: Deploy
     sim_log = (tmp_path / "run" / "logs" / "sim.log").read_text()
     for robot in ("expert", "learner"):
         assert re.search(
-            rf"controller of {robot}: session {robot}:\S+ \(it holds \S+/alive/controller/{robot}\)", sim_log
+            rf"controller of {robot}: session {robot}:\S+ \(its NodeInfo on \S+/nodes/{robot} or \S+/nodes/controller_"
+            rf"{robot} names the token\)",
+            sim_log,
         )
     assert "no NodeInfo names" not in sim_log
 

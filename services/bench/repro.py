@@ -8,6 +8,10 @@ a launch of its own:
   processes, each bounded in time and ended on every exit path) and ``--stacks-second`` stacks;
 * **alone**: trial ``--alone`` by itself (``--trials 1 --seed S+alone``).
 
+With ``--idle-expert`` the expert is one that stops early (weights :data:`IDLE_EXPERT`: one
+delivery, then it stands still with debris left), so that its phases end ``idle``: by the sim's
+``idle_end`` rule, at a tick of the simulation (sim_host/idle.py), which this compares too.
+
 and compares digests of what they produced:
 
 * ``first_vs_second``: every trial of the two launches;
@@ -64,6 +68,10 @@ WALL_FIELDS = frozenset({"wall_s", "rtf", "best_response_s"})
 """Fields (of messages and of metrics.json) that measure wall time, not the simulation."""
 RUN_LISTS = frozenset({"seeds", "trial_wall_s", "observer_match_pct"})
 """Top-level per-trial lists of metrics.json."""
+
+
+IDLE_EXPERT = (5.0, 5.0, -5.0, -5.0, -0.5)
+"""An expert that stops early: one delivery, then idle with debris left (tests/test_other_experts.py's STOP)."""
 
 
 def is_wall(name: str) -> bool:
@@ -180,31 +188,54 @@ def trial_logs(paths: Iterable[Path], namespace: str, first_trial: int = 0) -> d
         first_ep[t] = min(ep, first_ep.get(t, ep))
     logs: dict[int, TrialLog] = {}
     current: int | None = None
+    deferred: list[tuple[str, Any]] = []
     for key, obj in _decoded(paths):
-        trial: int | None = None
-        if obj is not None:
-            if hasattr(obj, "trial"):
-                trial = int(obj.trial)
-            elif getattr(obj, "episode", 0) in episode_trial:
-                trial = episode_trial[obj.episode]
+        trial = _named_trial(obj, episode_trial)
+        if trial is None and type(obj).__name__ == "RobotCmd" and obj.tick == 0:
+            # an answer to an episode's first tick: the recorder may log it just before that tick's
+            # Clock (another subscription's thread), so it is of the trial of the next message that names one
+            deferred.append((key, obj))
+            continue
+        if trial is not None:
+            for dkey, dobj in deferred:
+                _add(logs, trial + first_trial, first_ep.get(trial, 0), dkey, dobj, prefix)
+            deferred = []
         if trial is None:
             trial = current
         if trial is None:
             continue  # before the first trial (the simulator's start-up snapshot)
         current = trial
-        log = logs.setdefault(trial + first_trial, TrialLog(first_episode=first_ep.get(trial, 0)))
-        k = key[len(prefix) :] if key.startswith(prefix) else key
-        kl = log.keys.setdefault(k, KeyLog())
-        if obj is None:
-            log.malformed += 1
-            kl.messages.append("<malformed>")
-            kl.where.append((-1, -1, -1.0))
-            continue
-        d = normalise(plain(obj), log.first_episode)
-        d["_type"] = type(obj).__name__
-        kl.messages.append(json.dumps(d, sort_keys=True, separators=(",", ":")))
-        kl.where.append((int(d.get("episode", -1)), int(d.get("tick", -1)), float(d.get("sim_time", -1.0))))
+        _add(logs, trial + first_trial, first_ep.get(trial, 0), key, obj, prefix)
+    if current is not None:
+        for dkey, dobj in deferred:
+            _add(logs, current + first_trial, first_ep.get(current, 0), dkey, dobj, prefix)
     return logs
+
+
+def _named_trial(obj: Any, episode_trial: dict[int, int]) -> int | None:
+    """The trial a message names: its ``trial`` field, else that of its sim ``episode``."""
+    if obj is None:
+        return None
+    if hasattr(obj, "trial"):
+        return int(obj.trial)
+    ep = getattr(obj, "episode", 0)
+    return episode_trial[ep] if ep in episode_trial else None
+
+
+def _add(logs: dict[int, TrialLog], index: int, first_episode: int, key: str, obj: Any, prefix: str) -> None:
+    """Append one recorded message to trial ``index``'s log of its key."""
+    log = logs.setdefault(index, TrialLog(first_episode=first_episode))
+    k = key[len(prefix) :] if key.startswith(prefix) else key
+    kl = log.keys.setdefault(k, KeyLog())
+    if obj is None:
+        log.malformed += 1
+        kl.messages.append("<malformed>")
+        kl.where.append((-1, -1, -1.0))
+        return
+    d = normalise(plain(obj), log.first_episode)
+    d["_type"] = type(obj).__name__
+    kl.messages.append(json.dumps(d, sort_keys=True, separators=(",", ":")))
+    kl.where.append((int(d.get("episode", -1)), int(d.get("tick", -1)), float(d.get("sim_time", -1.0))))
 
 
 # ---------------------------------------------------------------- comparing
@@ -356,6 +387,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hub", default="tcp/127.0.0.1:7487", help="endpoint the launches' services meet at")
     p.add_argument("--out", type=Path, default=None, help="keep the launches' outputs here (default: a temp dir)")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
+    p.add_argument(
+        "--idle-expert",
+        action="store_true",
+        help=f"an expert that stops early (weights {','.join(f'{w:g}' for w in IDLE_EXPERT)}): its phases end idle",
+    )
     add_zenoh_arguments(p)
 
 
@@ -392,6 +428,8 @@ def run(args: argparse.Namespace) -> int:
             table42_seeds=args.table42_seeds,
             settings=settings_from_args(args),
         )
+        if args.idle_expert:
+            cfg = replace(cfg, expert_weights=IDLE_EXPERT)
         first = launch("first", cfg)
         with cpu_hogs(args.hogs, args.hog_limit) as hogs:
             second = launch("second", replace(cfg, out=base / "second", stacks=args.stacks_second))
@@ -414,6 +452,7 @@ def run(args: argparse.Namespace) -> int:
         "tie": args.tie or default_tie(args.sampler),
         "n_debris": args.n_debris,
         "episodes": args.episodes,
+        "expert_weights": list(cfg.expert_weights),
         "second": {"hogs": len(hogs), "hog_pids": hogs, "stacks": args.stacks_second},
         "wall_s": {"first": first.wall_s, "second": second.wall_s, "alone": alone.wall_s},
     }

@@ -17,7 +17,9 @@ estimate, the observer for the frame), so the estimates of a run depend on its s
 from __future__ import annotations
 
 import math
+import os
 import threading
+from collections import Counter
 from dataclasses import dataclass, field
 
 import msgspec
@@ -25,6 +27,7 @@ import msgspec
 from protocols import messages as m
 from protocols.codec import Header
 from protocols.node import Node
+from protocols.service import ENV_ORCHESTRATOR
 from protocols.task import state_index
 
 from .belief import Belief
@@ -120,6 +123,9 @@ class CameraObserver:
         self._frames: dict[tuple[int, int], m.CameraFrame] = {}
         self._every: dict[int, int] = {}
         self.answered = 0
+        self.orchestrator = os.environ.get(ENV_ORCHESTRATOR, "")
+        """The run's session (``$APPRENTICE_ORCHESTRATOR``): run/phase only from it ('': anyone's)."""
+        self.foreign_phases: Counter[str] = Counter()
 
     @property
     def subscriptions(self) -> tuple[str, ...]:
@@ -183,7 +189,12 @@ class CameraObserver:
         if obs.became_complete or (obs.new_steps and not obs.episode.complete):
             self.pub_traj.put(self.tracker.trajectory(obs.episode))
 
-    def on_phase(self, _k: str, _h: Header, p: m.RunPhase) -> None:
+    def on_phase(self, _k: str, h: Header, p: m.RunPhase) -> None:
+        if self.orchestrator and h.src != self.orchestrator:  # as the state source's Observer does
+            self.foreign_phases[h.src] += 1
+            if self.foreign_phases[h.src] == 1:
+                self.node.log.warning("refused run/phase from %s (not the run's session); counted", h.src)
+            return
         if p.phase != "expert" or p.status != "done":
             return
         with self.lock:

@@ -31,12 +31,12 @@ import numpy as np
 
 from protocols.keys import DEFAULT_NS
 from protocols.service import UsageError
-from protocols.task import FEATURES, TaskParams, format_weights, parse_weights, state_of
+from protocols.task import FEATURES, TaskParams, common_scale, format_weights, parse_weights, state_of
 from services.nodes.recorder.reader import metadata
 
 from . import export
 from .irl import TrajectoryError
-from .mdp import MDP, debris_mdp, pack_trajectories
+from .mdp import MDP, debris_mdp, is_prefix, pack_trajectories
 from .pipeline import RewardReport, learn_reward
 from .recording import trajectories_from_recording
 
@@ -193,8 +193,15 @@ def _print_text(
         print(f"  {rep.n_truncated} trajectory(ies) end before the task is done: learned from as prefixes")
     names = list(src.mdp.feature_names or FEATURES)
     width = max(len(f) for f in names)
-    for f, w in zip(names, rep.weights, strict=True):
-        print(f"  {f:<{width}}  {w:+.4f}")
+    scaled = common_scale([float(w) for w in rep.weights])
+    true_scaled = common_scale(truth) if truth is not None else None
+    print(
+        f"  {'learned weights':<{width}}  {'raw':>10}  {'÷ max |w|':>9}"
+        + (f"  {'truth ÷ max |w|':>15}" if true_scaled else "")
+        + "   (MaxEnt IRL fixes a direction, not a scale: compare the scaled columns)"
+    )
+    for i, (f, w) in enumerate(zip(names, rep.weights, strict=True)):
+        print(f"  {f:<{width}}  {w:+10.4f}  {scaled[i]:+9.3f}" + (f"  {true_scaled[i]:+15.3f}" if true_scaled else ""))
     if truth is None:
         print(
             "  no truth to score against: give --true-weights W (recordings of 'apprentice run' and"
@@ -212,6 +219,26 @@ def _print_text(
         print(f"  episode {ep}: divergence {d['policy_divergence_pct']} %, ILE {d['ile']}")
 
 
+def save_trajectories(path: Path, src: Source, truth: Sequence[float] | None) -> None:
+    """The trajectories with what is known of them: how each ended (``traj_end``, which gives
+    ``traj_truncated``) and the expert's weights when known (``true_weights``), so that ``export-mdp
+    --trajectories`` and ``irl --from`` score against the right expert, not a default one."""
+    trajs = [src.episodes[ep] for ep in sorted(src.episodes)]
+    ends = [src.ends[ep] for ep in sorted(src.episodes)]
+    arrays: dict[str, Any] = {
+        **pack_trajectories(trajs),
+        "traj_end": np.array(ends, dtype=str),
+        "traj_truncated": np.array([is_prefix(e) for e in ends], dtype=bool),
+    }
+    if truth is not None:
+        arrays["true_weights"] = np.asarray(truth, dtype=np.float64)
+    try:
+        with path.open("wb") as f:
+            np.savez_compressed(f, **arrays)
+    except OSError as e:
+        raise UsageError(f"--save-trajectories {path}: cannot write ({e.strerror or e})") from None
+
+
 def run(args: argparse.Namespace) -> int:
     if args.max_debris < 0:
         raise UsageError("--max-debris must be >= 0")
@@ -220,8 +247,7 @@ def run(args: argparse.Namespace) -> int:
     truth, truth_from = _truth(given, src)
     rep, per = _learn(args, src, truth)
     if args.save_trajectories is not None:
-        trajs = list(src.episodes.values())
-        np.savez_compressed(args.save_trajectories, **pack_trajectories(trajs))  # type: ignore[arg-type]
+        save_trajectories(args.save_trajectories, src, truth)
     out = {
         "recording": str(args.recording),
         "source": src.kind,

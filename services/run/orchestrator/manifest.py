@@ -37,6 +37,7 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "view_port": str(cfg.view_port),
         "observer_source": cfg.observer_source,
         "camera_options": cfg.camera,
+        "orchestrator_secret": cfg.orchestrator_secret,
     }
     conditions = {
         "record": cfg.record,
