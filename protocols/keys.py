@@ -150,6 +150,10 @@ class Keys:
     def planner_policy(self) -> str:
         return f"{self.ns}/planner/policy"
 
+    def planner_team_policy(self, learner: str) -> str:
+        """A team learner's decomposed best response (over its own state and its neighbours')."""
+        return f"{self.ns}/planner/policy/{check_chunk(learner, 'robot')}"
+
     @property
     def planner_request(self) -> str:
         """Queryable: run IRL / sampling / best response on request."""
@@ -278,6 +282,33 @@ ROBOTS: tuple[str, ...] = ("expert", "learner")
 OBSERVED: tuple[str, ...] = ("expert",)
 """The robots the observer watches (``observer/{target}/...``)."""
 
+ROBOT_KINDS: tuple[str, ...] = ("expert", "learner")
+"""What a robot of a team is, by its name: ``expert``, ``expert2``, ``learner``, ``learner_3``, ...
+(:func:`robot_kind`). In :data:`KEY_TABLE` an entry naming a kind stands for every robot of that
+kind in the team: ``"expert"`` is each expert's controller, ``"observer@expert"`` the observer on
+every expert's instance, ``"learner@expert"`` every learner on every expert's instance,
+``"learner@learner"`` (a kind on its own kind) each learner on its own instance only, and
+``"learner@*learner"`` every learner on every *other* learner's instance, in a team of two learners
+or more (learners next to each other act on the observer's estimates of one another)."""
+_KIND_NAME = re.compile(r"^(expert|learner)(?:[_-]?[0-9]+)?$")
+
+
+def robot_kind(name: str) -> str | None:
+    """``expert`` or ``learner`` for a robot of that kind by name (``learner2``), else None."""
+    m = _KIND_NAME.match(name)
+    return m.group(1) if m else None
+
+
+def robots_of_kind(robots: tuple[str, ...], kind: str) -> tuple[str, ...]:
+    """The robots of ``robots`` whose :func:`robot_kind` is ``kind``, in order."""
+    return tuple(r for r in robots if robot_kind(r) == kind)
+
+
+def observed(robots: tuple[str, ...] = ROBOTS) -> tuple[str, ...]:
+    """The robots the observer watches in a team: every expert."""
+    return robots_of_kind(robots, "expert")
+
+
 FIXED_ROLES: dict[str, str] = {
     "sim": "the simulator (sim_host): clock, world, robot states; applies commands",
     "sandbox": "a sandbox worker (sim_host.sandbox): sampled episodes in PyBullet",
@@ -378,7 +409,7 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "robot_state",
         TOPIC,
         "sim",
-        subscribe=("{robot}", "observer@expert", "camera"),
+        subscribe=("{robot}", "observer@expert", "observer@*learner", "camera"),
         about="pose, joints, gripper, held debris (the camera draws every robot from it)",
     ),
     KeyUse("robots/{robot}/cmd", "robot_cmd", TOPIC, "{robot}", subscribe=("sim",), about="base, arm, gripper command"),
@@ -414,7 +445,7 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "mdp_state",
         TOPIC,
         "observer",
-        subscribe=("learner@expert", "sim", "orchestrator@expert"),
+        subscribe=("learner@expert", "learner@*learner", "sim", "orchestrator@expert"),
         about="the watched robot's MDP state (the sim waits for it in lockstep)",
     ),
     KeyUse(
@@ -436,6 +467,14 @@ KEY_TABLE: tuple[KeyUse, ...] = (
     KeyUse("planner/reward", "planner_reward", TOPIC, "planner", about="reward estimate"),
     KeyUse("planner/counts", "planner_counts", TOPIC, "planner", about="transition counts"),
     KeyUse("planner/policy", "planner_policy", TOPIC, "planner", subscribe=("learner",), about="best response"),
+    KeyUse(
+        "planner/policy/{robot}",
+        "planner_team_policy",
+        TOPIC,
+        "planner",
+        subscribe=("learner@learner",),
+        about="a team learner's best response over its neighbourhood (its own only)",
+    ),
     KeyUse("planner/request", "planner_request", QUERYABLE, "planner", query=("orchestrator",), about="run a stage"),
     KeyUse("run/phase", "run_phase", TOPIC, "orchestrator", subscribe=("observer",), about="phase changes"),
     KeyUse("run/result", "run_result", TOPIC, "orchestrator", about="per-trial results"),
@@ -480,7 +519,7 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "alive_observer",
         TOKEN,
         "observer",
-        subscribe=("sim", "learner@expert"),
+        subscribe=("sim", "learner@expert", "learner@*learner"),
         query=("operator",),
         about="an observer takes part in lockstep",
     ),
@@ -579,7 +618,8 @@ def _instances(row: KeyUse, robots: tuple[str, ...]) -> list[tuple[str, str]]:
 
 
 def _resolve(entry: str, row: KeyUse, ns: str, robots: tuple[str, ...]) -> list[tuple[str, str]]:
-    """(role, key expression) pairs of one access entry of ``row``."""
+    """(role, key expression) pairs of one access entry of ``row``; a robot kind stands for
+    every robot of that kind in ``robots`` (:data:`ROBOT_KINDS`)."""
     if entry.startswith("{"):
         if entry != f"{{{row.placeholder}}}":
             raise ValueError(f"{row.key}: entry {entry!r} does not name the key's placeholder")
@@ -587,7 +627,23 @@ def _resolve(entry: str, row: KeyUse, ns: str, robots: tuple[str, ...]) -> list[
     role, _, value = entry.partition("@")
     if value and row.placeholder is None:
         raise ValueError(f"{row.key}: entry {entry!r} names an instance of a key without one")
-    return [(role, row.expr(ns, value or None))]
+    who = _kind_or_name(role, robots)
+    if not value:
+        return [(r, row.expr(ns)) for r in who]
+    if role == value and role in ROBOT_KINDS:  # each robot of the kind on its own instance
+        return [(r, row.expr(ns, r)) for r in who]
+    if value.startswith("*"):  # a team's learners watch one another: only when it has two or more
+        of_kind = robots_of_kind(robots, value[1:])
+        return [(r, row.expr(ns, v)) for r in who for v in of_kind if v != r] if len(of_kind) > 1 else []
+    return [(r, row.expr(ns, v)) for r in who for v in _kind_or_name(value, robots)]
+
+
+def _kind_or_name(name: str, robots: tuple[str, ...]) -> tuple[str, ...]:
+    """The robots of kind ``name`` when it is a kind (none when the team has no robot of it: a
+    team of experts alone grants nothing to learners); else ``name`` itself, a fixed role."""
+    if name in ROBOT_KINDS:
+        return robots_of_kind(robots, name)
+    return (name,)
 
 
 def key_grants(namespaces: tuple[str, ...] = (DEFAULT_NS,), robots: tuple[str, ...] = ROBOTS) -> tuple[Grant, ...]:

@@ -23,6 +23,9 @@ from . import task
 from .codec import FMAX, MaybeNan, Message, Real, message
 from .task import N_JOINT_STATES, N_STATES
 
+MAX_STATES = task.n_states(6)
+"""Single-robot states of the widest world (six lanes, protocols.team.MAX_LANES): an MdpState's index."""
+
 # ---------------------------------------------------------------- field types
 
 Count = Annotated[int, Meta(ge=0)]
@@ -31,7 +34,8 @@ NonNeg = Annotated[float, Meta(ge=0.0, le=FMAX)]
 DebrisId = Annotated[int, Meta(ge=0, le=1023)]
 DebrisRef = Annotated[int, Meta(ge=-1, le=1023)]
 """A debris id, or -1 for none."""
-Lane = Annotated[int, Meta(ge=1, le=3)]
+Lane = Annotated[int, Meta(ge=1, le=6)]
+"""A lane of a world of up to six (protocols.team.MAX_LANES; today's world has three)."""
 Text = Annotated[str, Meta(max_length=4096)]
 Detail = Annotated[str, Meta(max_length=512)]
 RobotName = Annotated[str, Meta(max_length=64)]
@@ -242,7 +246,7 @@ class RobotInfo(Message):
 class WorldInfo(Message):
     """Reply of the sim/info queryable: the static map, the grid, the robots."""
 
-    lane_x: Annotated[Reals, Meta(max_length=3)]
+    lane_x: Annotated[Reals, Meta(max_length=6)]
     row_y0: Real
     row_spacing: NonNeg
     station_x: Real
@@ -253,6 +257,9 @@ class WorldInfo(Message):
     table_z: Real = 0.0
     bin_rim_z: Real = 0.0
     bounds: Annotated[Reals, Meta(max_length=4, description="xmin, xmax, ymin, ymax of the floor")] = ()
+    islands: Annotated[
+        Reals, Meta(max_length=5, description="X of every station island of a team's world, home first; () today's one")
+    ] = ()
 
 
 @message("apprentice.RobotStart", 1)
@@ -455,7 +462,7 @@ class MdpState(Message):
     sim_time: NonNeg
     target: RobotName
     state: Annotated[Ints, Meta(max_length=5)]
-    index: Annotated[int, Meta(ge=0, le=N_STATES - 1)]
+    index: Annotated[int, Meta(ge=0, le=MAX_STATES - 1)]
     episode: Count = 0
     probability: Annotated[
         float,
@@ -613,6 +620,22 @@ class BestResponse(Message):
     episode: Count = 0
 
 
+@message("apprentice.TeamPolicy", 1)
+class TeamPolicy(Message):
+    """A team learner's decomposed best response (``planner/policy/<learner>``): one action index
+    per state of its neighbourhood, ``actions[((part_1 * parts + part_2) * parts + ... + part_own) * 2
+    + empty]`` - ``neighbours`` in lane order, then the learner itself; a robot's lane-local part is
+    ``((y - 1) * 3 + hand) * 2 + arm`` (``parts`` of them: 36 on six rows). With ``episode`` > 0 the
+    learner uses it in that sim episode only."""
+
+    learner: RobotName
+    neighbours: Annotated[tuple[RobotName, ...], Meta(max_length=2)]
+    parts: Annotated[int, Meta(ge=1, le=36)]
+    actions: Annotated[bytes, Meta(max_length=36**3 * 2)]
+    episode: Count = 0
+    wall_s: NonNeg = 0.0
+
+
 @message("apprentice.PlannerRequest", 1)
 class PlannerRequest(Message):
     """Payload of a planner/request query."""
@@ -627,6 +650,7 @@ class PlannerRequest(Message):
             "episode whose trajectory to learn from (0: the latest)"
         ),
     ] = 0
+    target: Annotated[RobotName, Meta(description="irl of a team's planner: which expert ('': the first)")] = ""
 
 
 # ---------------------------------------------------------------- orchestrator

@@ -57,6 +57,7 @@ from protocols.mdp import debris_mdp, expert_policy
 from protocols.messages import WorldInfo
 from protocols.node import Node, QueryFailed
 from protocols.service import EXIT_OK, UsageError, run_service, service_parser
+from protocols.team import MAX_LANES
 
 from .agent import AgentBehaviour, AgentController
 from .arm import ArmModel, ArmModelError
@@ -93,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--expert",
         default="expert",
         help="the expert's robot name (learner and agent roles: whose mdp_state to read; default expert)",
+    )
+    p.add_argument(
+        "--watch",
+        default="",
+        metavar="A,B",
+        help="learner of a team: its neighbours in lane order, whose observer estimates it acts on by its "
+        "decomposed policy (planner/policy/<robot>, robots.team_learner); default: today's learner of --expert",
     )
     p.add_argument(
         "--alone",
@@ -162,6 +170,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_watch(args: argparse.Namespace) -> None:
+    """``--watch``: a team learner's one or two neighbours, each a robot name once, not itself."""
+    watch = [n.strip() for n in args.watch.split(",") if n.strip()]
+    if args.watch and args.role != "learner":
+        raise UsageError(f"--watch: only a team's learner watches its neighbours, not --role {args.role}")
+    if args.watch and not 1 <= len(watch) <= 2:
+        raise UsageError(f"--watch {args.watch!r}: a learner has one or two neighbours (the lanes beside it)")
+    try:
+        for n in watch:
+            check_chunk(n, "--watch")
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if args.robot in watch or len(set(watch)) != len(watch):
+        raise UsageError(f"--watch {args.watch!r}: name each neighbour once, not the robot itself")
+
+
 def check_args(args: argparse.Namespace) -> None:
     try:
         check_chunk(args.robot, "--robot")
@@ -180,6 +204,7 @@ def check_args(args: argparse.Namespace) -> None:
         raise UsageError("--clock-timeout must be > 0")
     if args.seed < 0:
         raise UsageError(f"--seed {args.seed}: must be >= 0")
+    check_watch(args)
     if args.alone and args.role != "agent":
         raise UsageError(f"--alone: only the agent role decides alone, not --role {args.role}")
     try:
@@ -205,12 +230,13 @@ def fetch_info(node: Node, stop: threading.Event, timeout: float) -> WorldInfo |
     return None
 
 
-def expert_behaviour(params: task.TaskParams, weights: str) -> ExpertBehaviour:
+def expert_behaviour(params: task.TaskParams, weights: str, lanes: int = task.LANES) -> ExpertBehaviour:
     """The expert acting on its own reward: ``weights`` (from ``--weights``, published nowhere) solved
     on the shared model (:func:`protocols.mdp.expert_policy`, the policy the planner and the
     benchmarks take for the expert's)."""
     own = task.parse_weights(weights, what="--weights")
-    return ExpertBehaviour(expert_policy(debris_mdp(dataclasses.replace(params, true_weights=own))).policy)
+    mdp = debris_mdp(dataclasses.replace(params, true_weights=own), lanes=lanes)
+    return ExpertBehaviour(expert_policy(mdp).policy, lanes)
 
 
 def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace) -> Brain:
@@ -218,9 +244,11 @@ def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace
     if rinfo is None:
         names = [r.name for r in info.robots]
         raise UsageError(f"--robot {robot!r}: sim/info knows robots {names}")
-    if len(info.lane_x) != task.LANES or len(info.bounds) != 4:
-        raise UsageError(f"sim/info has {len(info.lane_x)} lanes and {len(info.bounds)} bounds; need 3 and 4")
-    grid = task.Grid(tuple(info.lane_x), info.row_y0, info.row_spacing, info.station_x)
+    if not 2 <= len(info.lane_x) <= MAX_LANES or len(info.bounds) != 4:
+        raise UsageError(
+            f"sim/info has {len(info.lane_x)} lanes and {len(info.bounds)} bounds; need 2..{MAX_LANES} and 4"
+        )
+    grid = task.Grid(tuple(info.lane_x), info.row_y0, info.row_spacing, info.station_x, tuple(info.islands))
     quiet_ompl()
     salt = episode_seed(args.seed, zlib.crc32(robot.encode()))
     seed_ompl(salt)  # reseeded at every episode (Brain.reset) from the salt and the world seed
@@ -239,7 +267,7 @@ def build_brain(info: WorldInfo, robot: str, role: str, args: argparse.Namespace
     ctx = RobotContext(robot, rinfo.lane, info, grid, params, arm, planner, SkillConfig())
     behaviour: Behaviour
     if role == "expert":
-        behaviour = expert_behaviour(params, args.weights)
+        behaviour = expert_behaviour(params, args.weights, len(info.lane_x))
     elif role == "learner":
         behaviour = LearnerBehaviour()
     elif role == "agent":
@@ -264,7 +292,18 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         return 1
     brain = build_brain(info, args.robot, args.role, args)
     ctl: Controller
-    if args.role == "agent":
+    if args.role == "learner" and args.watch:
+        from .team_learner import TeamLearnerBehaviour, TeamLearnerController
+
+        watch = [n.strip() for n in args.watch.split(",") if n.strip()]
+        known = {r.name for r in info.robots}
+        if not set(watch) <= known:
+            raise UsageError(f"--watch {args.watch!r}: sim/info knows robots {sorted(known)}")
+        brain.behaviour = TeamLearnerBehaviour(watch, len(info.lane_x))
+        ctl = TeamLearnerController(
+            node, args.robot, brain, watch, clock_timeout=args.clock_timeout, state_wait=args.state_wait
+        )
+    elif args.role == "agent":
         ctl = AgentController(
             node,
             args.robot,

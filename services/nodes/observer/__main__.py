@@ -42,7 +42,15 @@ from protocols import messages as m
 from protocols.codec import Header
 from protocols.errors import ProtocolError
 from protocols.node import Node, QueryFailed
-from protocols.service import ENV_ORCHESTRATOR, EXIT_FAILED, EXIT_OK, EXIT_USAGE, run_service, service_parser
+from protocols.service import (
+    ENV_ORCHESTRATOR,
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_USAGE,
+    UsageError,
+    run_service,
+    service_parser,
+)
 from protocols.task import ARM_JOINTS, Grid, TaskParams, state_index
 
 from .belief import Belief
@@ -148,7 +156,7 @@ class Observer:
                 sim_time=s.sim_time,
                 target=self.watcher.target,
                 state=state if state is not None else (),
-                index=state_index(state) if state is not None else 0,
+                index=state_index(state, len(self.watcher.grid.lane_x)) if state is not None else 0,
                 episode=s.episode,
             )
         )
@@ -176,12 +184,47 @@ def fetch_world_info(node: Node, stop: threading.Event, *, timeout: float = 60.0
 
 
 def grid_of(info: m.WorldInfo) -> Grid:
-    return Grid(lane_x=info.lane_x, row_y0=info.row_y0, row_spacing=info.row_spacing, station_x=info.station_x)
+    return Grid(
+        lane_x=info.lane_x,
+        row_y0=info.row_y0,
+        row_spacing=info.row_spacing,
+        station_x=info.station_x,
+        islands=tuple(info.islands),
+    )
+
+
+def _camera_observer(args: argparse.Namespace, node: Node, info: m.WorldInfo, targets: list[str]) -> CameraObserver:
+    """``--source camera``: the observer of the one target through the camera's frames."""
+    if len(targets) != 1:
+        raise UsageError("--source camera watches one --target")
+    if not 0.0 < args.min_confidence <= 1.0:
+        raise UsageError("--min-confidence must be in (0, 1]")
+    watcher = Watcher(
+        targets[0],
+        grid_of(info),
+        TaskParams(),
+        debounce=args.debounce,
+        noop_after=args.noop_after,
+        idle_after=args.idle_after,
+        max_sorts=args.max_sorts,
+    )
+    tracker = CameraTracker(watcher, Scene.of(info, targets[0]), min_confidence=args.min_confidence)
+    tracker.belief = Belief(grid=watcher.grid, params=watcher.params)
+    cam = CameraObserver(node, tracker, args.camera)
+    cam.start()
+    node.log.info("watching %s via %s", targets[0], ", ".join(cam.subscriptions))
+    return cam
+
+
+def _target(o: Observer | CameraObserver) -> str:
+    return o.target if isinstance(o, CameraObserver) else o.watcher.target
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser("observer", "Watch a robot as a camera would; infer its MDP states and actions.")
-    p.add_argument("--target", default="expert", help="robot to watch (default expert)")
+    p.add_argument(
+        "--target", default="expert", help="robot to watch, or robots (A,B: every expert of a team; default expert)"
+    )
     p.add_argument("--noise-xy", type=float, default=0.0, help="observation noise on x, y (m, Gaussian sigma)")
     p.add_argument("--noise-joint", type=float, default=0.0, help="observation noise on arm joints (rad)")
     p.add_argument("--seed", type=int, default=0, help="seed of the observation noise")
@@ -241,35 +284,40 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
             return EXIT_OK
         node.log.error("no reply from %s within %.0f s: is sim_host running?", node.keys.info, args.info_timeout)
         return EXIT_FAILED
-    watcher = Watcher(
-        args.target,
-        grid_of(info),
-        TaskParams(),
-        noise_xy=args.noise_xy,
-        noise_joint=args.noise_joint,
-        seed=args.seed,
-        debounce=args.debounce,
-        noop_after=args.noop_after,
-        idle_after=args.idle_after,
-        max_sorts=args.max_sorts,
-    )
-    obs: Observer | CameraObserver
+    targets = [t.strip() for t in args.target.split(",") if t.strip()]
+    known = {r.name for r in info.robots}
+    unknown = [t for t in targets if t not in known]
+    if not targets or unknown or len(set(targets)) != len(targets):
+        why = f"{unknown[0]!r} is not a robot of sim/info ({', '.join(sorted(known))})" if unknown else "give each once"
+        print(f"observer: error: --target {args.target!r}: {why}", file=sys.stderr)
+        return EXIT_USAGE
+    observers: list[Observer | CameraObserver] = []
     if args.source == "camera":
-        if not 0.0 < args.min_confidence <= 1.0:
-            print("observer: error: --min-confidence must be in (0, 1]", file=sys.stderr)
-            return EXIT_USAGE
-        tracker = CameraTracker(watcher, Scene.of(info, args.target), min_confidence=args.min_confidence)
-        tracker.belief = Belief(grid=watcher.grid, params=watcher.params)
-        obs = CameraObserver(node, tracker, args.camera)
-    else:
+        observers.append(_camera_observer(args, node, info, targets))  # UsageError: one line, exit 2
+        targets = []
+    for i, target in enumerate(targets):  # one watcher per expert of a team, each its own noise stream
+        watcher = Watcher(
+            target,
+            grid_of(info),
+            TaskParams(),
+            noise_xy=args.noise_xy,
+            noise_joint=args.noise_joint,
+            seed=args.seed if i == 0 else args.seed + 7919 * i,
+            debounce=args.debounce,
+            noop_after=args.noop_after,
+            idle_after=args.idle_after,
+            max_sorts=args.max_sorts,
+        )
         obs = Observer(node, watcher)
-    obs.start()
-    node.log.info("watching %s via %s", args.target, ", ".join(obs.subscriptions))
+        obs.start()
+        observers.append(obs)
+        node.log.info("watching %s via %s", target, ", ".join(obs.subscriptions))
     node.ready()
     stop.wait()
-    node.log.info("answered %d ticks", obs.answered)
-    if obs.foreign_phases:
-        node.log.warning("refused %d run/phase message(s) not from the run's session", sum(obs.foreign_phases.values()))
+    node.log.info("answered %s ticks", ", ".join(f"{_target(o)}: {o.answered}" for o in observers))
+    foreign = sum(sum(o.foreign_phases.values()) for o in observers)
+    if foreign:
+        node.log.warning("refused %d run/phase message(s) not from the run's session", foreign)
     return EXIT_OK
 
 

@@ -19,6 +19,7 @@ from typing import Any
 
 from protocols.camera import CameraError, add_camera_arguments, spec_from_args, spec_to_json
 from protocols.errors import exit_status
+from protocols.keys import ROBOTS
 from protocols.service import UsageError
 from protocols.session import DEFAULT_HUB, Settings, settings_from_args
 from protocols.session import add_arguments as add_zenoh_arguments
@@ -32,6 +33,9 @@ from protocols.task import (
     parse_weights,
     substeps,
 )
+from protocols.team import DEFAULT as DEFAULT_TEAM
+from protocols.team import DEFAULT_TEAM as DEFAULT_TEAM_TEXT
+from protocols.team import TeamError, TeamSpec, parse_team
 from services.nodes.observer.watch import IDLE_AFTER
 from services.nodes.planner.pipeline import default_tie
 
@@ -176,6 +180,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="what the observer sees: the simulator's state keys, or a rendered camera's frames (docs/camera.md)",
     )
     add_camera_arguments(p, "camera-")
+    p.add_argument(
+        "--team",
+        default=DEFAULT_TEAM_TEXT,
+        metavar="ROLES",
+        help="the robots' roles in lane order from the top lane down, e.g. expert,learner,learner or "
+        "expert,learner,expert (protocols.team; docs/teams.md); default %(default)s, today's run",
+    )
     add_zenoh_arguments(p)
 
 
@@ -276,14 +287,27 @@ def check_out(out: Path) -> None:
         raise UsageError(f"--out {out}: not writable ({e.strerror or e})") from None
 
 
+def _team(args: argparse.Namespace) -> TeamSpec:
+    """--team: a valid team (one line and exit 2 for a bad one)."""
+    try:
+        team = parse_team(args.team)
+    except TeamError as e:
+        raise UsageError(f"--team: {e}") from None
+    if args.sampler != "abstract" and team != DEFAULT_TEAM:
+        raise UsageError("--team: a team's pairs are sampled in the abstract model only; leave out --sampler physics")
+    return team
+
+
 def run(args: argparse.Namespace) -> int:
     expert_weights = check_options(args)
     camera = _camera_options(args)
+    team = _team(args)
     if not args.print_manifest:
         check_out(args.out)
     settings = settings_from_args(args)
     hub = run_hub(args.hub, settings)
     cfg = RunConfig(
+        team_spec=team,
         out=args.out,
         trials=args.trials,
         seed=args.seed,
@@ -349,7 +373,8 @@ def run_with_own_router(cfg: RunConfig, *, as_json: bool) -> int:
     assert cfg.hub is not None
     namespaces = [stack_config(cfg, k).settings.namespace for k in range(cfg.stacks)]
     try:
-        with own_router(cfg.out, namespaces, cfg.hub) as secure:
+        robots = ROBOTS if cfg.is_default_team else cfg.team_spec.names
+        with own_router(cfg.out, namespaces, cfg.hub, robots=robots) as secure:
             settings = replace(secure, namespace=cfg.settings.namespace)
             return run_and_report(replace(cfg, hub=None, settings=settings), as_json=as_json)
     except RouterFailed as e:
@@ -360,9 +385,11 @@ def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:
     """Run, print the summary (or metrics.json with ``as_json``) and return the exit status: 0 done,
     1 failed (a service died, a phase did not complete), 3 foreign input refused, 130 Ctrl-C."""
     if cfg.view:  # where to point Foxglove, before the run starts (apprentice view listens on 127.0.0.1)
+        to = sys.stderr if as_json else sys.stdout  # --json keeps stdout one JSON object
         for k in range(cfg.stacks):
-            print(f"live view: ws://127.0.0.1:{cfg.view_port + k} (Foxglove: Open connection, Foxglove WebSocket)")
-        sys.stdout.flush()
+            url = f"ws://127.0.0.1:{cfg.view_port + k}"
+            print(f"live view: {url} (Foxglove: Open connection, Foxglove WebSocket)", file=to)
+        to.flush()
     try:
         metrics = run_experiment(cfg)
     except RunAborted as e:

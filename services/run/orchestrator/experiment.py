@@ -293,8 +293,9 @@ def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) ->
     (``foreign_commands_applied``; 0: a robot is bound only to its controller's session), and what the
     orchestrator refused (``foreign_inputs``, per key: clock, world, events, skills not from their
     owner's session)."""
-    foreign: dict[str, int] = {EXPERT: 0, LEARNER: 0}
-    applied: dict[str, int] = {EXPERT: 0, LEARNER: 0}
+    names = (EXPERT, LEARNER) if cfg.is_default_team else cfg.team_spec.names
+    foreign: dict[str, int] = dict.fromkeys(names, 0)
+    applied: dict[str, int] = dict.fromkeys(names, 0)
     control = 0
     for st in state.sim_status.values():
         for robot, n in st.foreign_commands.items():

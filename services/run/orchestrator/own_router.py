@@ -100,6 +100,8 @@ def own_router(
     argv = procs.python_module("services.nodes.router", "--config", str(d / "router.toml"))
     for ns in namespaces:
         argv += ["--acl-namespace", ns]
+    if robots != ROBOTS:  # a team's robots (docs/teams.md): their roles' credentials and grants
+        argv += ["--acl-robots", ",".join(robots)]
     with open(log, "wb") as f:
         p = procs.spawn(argv, stdout=f, stderr=subprocess.STDOUT)
     try:
