@@ -42,7 +42,7 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "tie": cfg.tie,
         "active": "--active" if cfg.active else "",
         "view_port": str(cfg.view_port),
-        "observer_source": cfg.observer_source,
+        "observer_source": "--source=camera" if cfg.observer_source == "camera" else "",  # today's args unchanged
         "camera_options": cfg.camera,
         "orchestrator_secret": cfg.orchestrator_secret,
     }
