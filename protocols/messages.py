@@ -410,6 +410,47 @@ class SandboxReply(Message):
     wall_s: NonNeg = 0.0
 
 
+# ---------------------------------------------------------------- sensors
+
+MAX_IMAGE_BYTES = 4 * 1024 * 1024
+"""Largest encoded frame (a 1280 x 960 RGB PNG is under it)."""
+ImageEncoding = Literal["png", "jpeg", "rgb8"]
+Pixels = Annotated[int, Meta(ge=1, le=4096)]
+
+
+@message("apprentice.CameraFrame", 1)
+class CameraFrame(Message):
+    """One frame of a rendered camera (sim_host.camera) with its calibration.
+
+    The camera renders the world as it was at ``captured_tick`` (``tick`` minus the camera's
+    latency) and publishes it as the frame of ``tick``, every ``every``-th tick. A frame the
+    camera dropped is published with ``data`` empty (so that the lockstep knows not to wait for
+    it): the observer sees no image, only that none came."""
+
+    tick: Count
+    sim_time: NonNeg
+    episode: Count = 0
+    camera: Annotated[str, Meta(max_length=64, description="the camera's name (its key chunk)")]
+    captured_tick: Annotated[Count, Meta(description="the tick whose world the picture shows")]
+    every: Annotated[int, Meta(ge=1, le=10_000, description="a frame every this many ticks")] = 1
+    width: Pixels
+    height: Pixels
+    encoding: ImageEncoding
+    data: Annotated[bytes, Meta(max_length=MAX_IMAGE_BYTES, description="the encoded image; empty: frame dropped")]
+    K: Annotated[
+        Reals,
+        Meta(max_length=9, description="intrinsics (9 entries), row-major 3x3 (fx 0 cx; 0 fy cy; 0 0 1), pixels"),
+    ]
+    position: Annotated[Reals, Meta(max_length=3, description="optical centre (x, y, z) in the world, m")]
+    orientation: Annotated[
+        Reals,
+        Meta(
+            max_length=4,
+            description="world-from-optical rotation (x, y, z, w); optical frame: x right, y down, z forward",
+        ),
+    ]
+
+
 # ---------------------------------------------------------------- observer
 
 
@@ -423,6 +464,12 @@ class MdpState(Message):
     state: Annotated[Ints, Meta(max_length=5)]
     index: Annotated[int, Meta(ge=0, le=MAX_STATES - 1)]
     episode: Count = 0
+    probability: Annotated[
+        float,
+        Meta(
+            ge=0.0, le=1.0, description="posterior of the observer's belief in this tick's estimate (1: state source)"
+        ),
+    ] = 1.0
 
 
 @message("apprentice.TrajectoryStep", 1)
@@ -452,6 +499,14 @@ class Trajectory(Message):
             " a prefix) or idle (no action for the observer's idle time with debris left); '' while open"
         ),
     ] = ""
+    probabilities: Annotated[
+        tuple[Annotated[float, Meta(ge=0.0, le=1.0)], ...],
+        Meta(
+            max_length=100_000,
+            description="per step, the posterior of the state it was inferred from (the observer's --source camera);"
+            " empty: every step certain (the state source)",
+        ),
+    ] = ()
 
 
 # ---------------------------------------------------------------- planner
@@ -700,6 +755,7 @@ ALL_TYPES: tuple[type[Message], ...] = (
     Event,
     Events,
     RobotState,
+    CameraFrame,
     RobotCmd,
     Skill,
     Box,

@@ -145,14 +145,17 @@ def test_gymnasium_finds_the_ids_with_nothing_imported_first(tmp_path: Path) -> 
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("DebrisEnv "), r.stdout
-    assert "apprentice/SimDebris-v0" in subprocess.run(
-        [sys.executable, "-c", "import gymnasium as g; print(list(g.registry))"],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    ).stdout
+    assert (
+        "apprentice/SimDebris-v0"
+        in subprocess.run(
+            [sys.executable, "-c", "import gymnasium as g; print(list(g.registry))"],
+            cwd=tmp_path,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        ).stdout
+    )
 
 
 def test_a_failed_launch_names_the_service_its_log_and_its_reason(tmp_path: Path) -> None:

@@ -181,9 +181,7 @@ def full_disk(tmp_path: Path) -> Any:
         subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
-def test_a_full_disk_is_one_line_naming_the_path_and_the_old_file_stays(
-    full: dict[str, Any], full_disk: Path
-) -> None:
+def test_a_full_disk_is_one_line_naming_the_path_and_the_old_file_stays(full: dict[str, Any], full_disk: Path) -> None:
     from services.run.files import OutputError, write_atomic
 
     target = full_disk / "metrics.json"

@@ -22,6 +22,10 @@ BENCHES = {
     ),
     "repro": ("services.bench.repro", "same seed, same run: two launches (one beside a CPU hog) and a trial alone"),
     "view": ("services.bench.view", "the live Foxglove view's cost: RTF of the same episodes with and without it"),
+    "perception": (
+        "services.bench.perception",
+        "the observer's camera against its state source: accuracy, IRL divergence over noise; RTF cost",
+    ),
     "attack": (
         "services.bench.attack",
         "the red team: each attack beside a real run on default, --insecure and the secure deploy",

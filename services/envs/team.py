@@ -384,9 +384,7 @@ class TeamSpecEnv(ParallelEnv):  # type: ignore[misc]  # pettingzoo has no type 
 
     def step(
         self, actions: dict[str, Any]
-    ) -> tuple[
-        dict[str, int], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]
-    ]:
+    ) -> tuple[dict[str, int], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]]:
         if not self.agents:
             raise RuntimeError("no live agents: call reset() first")
         missing = [a for a in self.agents if a not in actions]

@@ -42,9 +42,20 @@ from protocols import messages as m
 from protocols.codec import Header
 from protocols.errors import ProtocolError
 from protocols.node import Node, QueryFailed
-from protocols.service import ENV_ORCHESTRATOR, EXIT_FAILED, EXIT_OK, EXIT_USAGE, run_service, service_parser
+from protocols.service import (
+    ENV_ORCHESTRATOR,
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_USAGE,
+    UsageError,
+    run_service,
+    service_parser,
+)
 from protocols.task import ARM_JOINTS, Grid, TaskParams, state_index
 
+from .belief import Belief
+from .camera_source import CameraObserver, CameraTracker
+from .perception import Scene
 from .watch import IDLE_AFTER, Watcher, trajectory_message
 
 
@@ -182,6 +193,33 @@ def grid_of(info: m.WorldInfo) -> Grid:
     )
 
 
+def _camera_observer(args: argparse.Namespace, node: Node, info: m.WorldInfo, targets: list[str]) -> CameraObserver:
+    """``--source camera``: the observer of the one target through the camera's frames."""
+    if len(targets) != 1:
+        raise UsageError("--source camera watches one --target")
+    if not 0.0 < args.min_confidence <= 1.0:
+        raise UsageError("--min-confidence must be in (0, 1]")
+    watcher = Watcher(
+        targets[0],
+        grid_of(info),
+        TaskParams(),
+        debounce=args.debounce,
+        noop_after=args.noop_after,
+        idle_after=args.idle_after,
+        max_sorts=args.max_sorts,
+    )
+    tracker = CameraTracker(watcher, Scene.of(info, targets[0]), min_confidence=args.min_confidence)
+    tracker.belief = Belief(grid=watcher.grid, params=watcher.params)
+    cam = CameraObserver(node, tracker, args.camera)
+    cam.start()
+    node.log.info("watching %s via %s", targets[0], ", ".join(cam.subscriptions))
+    return cam
+
+
+def _target(o: Observer | CameraObserver) -> str:
+    return o.target if isinstance(o, CameraObserver) else o.watcher.target
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser("observer", "Watch a robot as a camera would; infer its MDP states and actions.")
     p.add_argument(
@@ -206,6 +244,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="end the trajectory 'window' after this many sorts (drops at a bin station; default 0: no limit)",
     )
     p.add_argument("--info-timeout", type=float, default=60.0, help="wait this long for sim/info (s)")
+    p.add_argument(
+        "--source",
+        choices=("state", "camera"),
+        default="state",
+        help="state: the simulator's state keys (default); camera: only a camera's frames (docs/camera.md)",
+    )
+    p.add_argument("--camera", default="overhead", help="with --source camera: the camera's name (default overhead)")
+    p.add_argument(
+        "--min-confidence",
+        type=float,
+        default=0.6,
+        help="with --source camera: the belief's posterior below which a tick's estimate is not used (default 0.6)",
+    )
     return p
 
 
@@ -240,7 +291,10 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         why = f"{unknown[0]!r} is not a robot of sim/info ({', '.join(sorted(known))})" if unknown else "give each once"
         print(f"observer: error: --target {args.target!r}: {why}", file=sys.stderr)
         return EXIT_USAGE
-    observers = []
+    observers: list[Observer | CameraObserver] = []
+    if args.source == "camera":
+        observers.append(_camera_observer(args, node, info, targets))  # UsageError: one line, exit 2
+        targets = []
     for i, target in enumerate(targets):  # one watcher per expert of a team, each its own noise stream
         watcher = Watcher(
             target,
@@ -260,7 +314,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         node.log.info("watching %s via %s", target, ", ".join(obs.subscriptions))
     node.ready()
     stop.wait()
-    node.log.info("answered %s ticks", ", ".join(f"{o.watcher.target}: {o.answered}" for o in observers))
+    node.log.info("answered %s ticks", ", ".join(f"{_target(o)}: {o.answered}" for o in observers))
     foreign = sum(sum(o.foreign_phases.values()) for o in observers)
     if foreign:
         node.log.warning("refused %d run/phase message(s) not from the run's session", foreign)

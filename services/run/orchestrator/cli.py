@@ -17,6 +17,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from protocols.camera import CameraError, add_camera_arguments, spec_from_args, spec_to_json
 from protocols.errors import exit_status
 from protocols.keys import ROBOTS
 from protocols.service import UsageError
@@ -173,6 +174,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print metrics.json to stdout at the end")
     p.add_argument(
+        "--observer-source",
+        choices=("state", "camera"),
+        default="state",
+        help="what the observer sees: the simulator's state keys, or a rendered camera's frames (docs/camera.md)",
+    )
+    add_camera_arguments(p, "camera-")
+    p.add_argument(
         "--team",
         default=DEFAULT_TEAM_TEXT,
         metavar="ROLES",
@@ -201,6 +209,16 @@ def _view_port(text: str) -> int:
     if not 1 <= port <= 65535:
         raise ValueError(text)
     return port
+
+
+def _camera_options(args: argparse.Namespace) -> str:
+    """The camera's options as JSON for the run's manifest ('' without --observer-source camera);
+    a bad one is one UsageError naming the run's option."""
+    try:
+        camera = spec_to_json(spec_from_args(args, "camera-", seed=args.seed))
+    except CameraError as e:  # its message names the camera's own option: say the run's
+        raise UsageError(str(e).replace("--", "--camera-", 1)) from None
+    return camera if args.observer_source == "camera" else ""
 
 
 # Every numeric option's range, checked before anything starts (exit 2, one line naming the option and its
@@ -282,6 +300,7 @@ def _team(args: argparse.Namespace) -> TeamSpec:
 
 def run(args: argparse.Namespace) -> int:
     expert_weights = check_options(args)
+    camera = _camera_options(args)
     team = _team(args)
     if not args.print_manifest:
         check_out(args.out)
@@ -316,6 +335,8 @@ def run(args: argparse.Namespace) -> int:
         hosts=read_hosts(args.hosts) if args.hosts else {},
         progress=args.progress,
         expert_weights=expert_weights,
+        observer_source=args.observer_source,
+        camera=camera,
     )
     if args.print_manifest:
         return print_manifest(cfg, args.print_manifest)

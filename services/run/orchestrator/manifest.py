@@ -42,6 +42,8 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "tie": cfg.tie,
         "active": "--active" if cfg.active else "",
         "view_port": str(cfg.view_port),
+        "observer_source": "--source=camera" if cfg.observer_source == "camera" else "",  # today's args unchanged
+        "camera_options": cfg.camera,
         "orchestrator_secret": cfg.orchestrator_secret,
     }
     conditions = {
@@ -50,6 +52,7 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "team": cfg.team,
         "physics": cfg.sampler == "physics",
         "view": cfg.view,
+        "camera": cfg.observer_source == "camera" and (cfg.observer or cfg.team),
     }
     members = {"robots": robot_members(cfg)}
     filled = run_manifest(
@@ -96,6 +99,8 @@ def run_metadata(cfg: RunConfig) -> str:
             "n_debris": cfg.n_debris,
             "phase": cfg.phase,
             "namespace": cfg.settings.namespace,
+            "observer_source": cfg.observer_source,
+            "camera": json.loads(cfg.camera) if cfg.camera else None,
             **({} if cfg.is_default_team else {"team_spec": cfg.team_spec.text()}),
         }
     )

@@ -62,12 +62,12 @@ def _stat(xs: list[float], fn: Any) -> float:
 
 
 def _over(k: int) -> str:
-    """"mean ± sd over 3 trials", "over 1 trial" (no sd of one value)."""
+    """ "mean ± sd over 3 trials", "over 1 trial" (no sd of one value)."""
     return f"mean ± sd over {k} trials" if k > 1 else f"over {k} trial" if k == 1 else "no trials"
 
 
 def _pm(xs: list[float], digits: int = 1) -> str:
-    """"12.3 ± 0.4" (sd only where there are two values or more), "12.3" for one, "—" for none."""
+    """ "12.3 ± 0.4" (sd only where there are two values or more), "12.3" for one, "—" for none."""
     vals = _vals(xs)
     if len(vals) > 1:
         return f"{_fmt(float(np.mean(vals)), digits)} ± {_fmt(float(np.std(vals)), digits)}"
@@ -195,9 +195,8 @@ def _weights_line(metrics: dict[str, Any]) -> str:
     if not w:
         return "Expert's reward weights: not recorded (runs before they were an input: DESIGN.md's default)."
     pairs = ", ".join(f"{n} {float(x):g}" for n, x in zip(names, w, strict=False))
-    return (
-        f"Expert's reward weights: {pairs}. The observer, the planner and the learner never see them"
-        + ("; the IRL figures below score the planner's result against them." if metrics.get("irl") else ".")
+    return f"Expert's reward weights: {pairs}. The observer, the planner and the learner never see them" + (
+        "; the IRL figures below score the planner's result against them." if metrics.get("irl") else "."
     )
 
 

@@ -27,9 +27,7 @@ from protocols.service import UsageError
 from protocols.session import Settings, missing_hub, require_hub, settings_from_args
 
 
-def open_node(
-    name: str, args: argparse.Namespace, settings: Settings | None = None, *, listens: bool = False
-) -> Node:
+def open_node(name: str, args: argparse.Namespace, settings: Settings | None = None, *, listens: bool = False) -> Node:
     """A session for the tool (``--config`` and the other session options); bad config: UsageError.
     With no hub where the deploy connects, a tool that asks (node list, replay-ctl) fails in one line
     naming the endpoint and how to start a hub (exit 1); one that ``listens`` (topic) says the same
