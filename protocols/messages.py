@@ -264,6 +264,10 @@ class ResetRequest(Message):
     seed: Count
     n_debris: Annotated[int, Meta(ge=0, le=64)] = 12
     robots: Annotated[tuple[RobotStart, ...], Meta(max_length=8)] = ()
+    first_episode: Annotated[
+        Count,
+        Meta(description="the episode number to take at least (0: the next): a restarted sim continues the run's"),
+    ] = 0
 
 
 @message("apprentice.Reply", 1)

@@ -530,7 +530,7 @@ class SimHost:
             return ResetReply(ok=False, detail=f"reset refused: {e}", tick=self.tick, episode=self.episode)
         with self._lock:
             self.tick = 0
-            self.episode += 1
+            self.episode = max(self.episode + 1, req.first_episode)  # a restarted sim continues the run's numbers
             self._answered = {}
             self._outage = set()
             self._last_cmd = {}

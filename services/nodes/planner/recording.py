@@ -50,9 +50,11 @@ def _watch(
     watcher: Watcher, records: list[tuple[int, str, bytes]], k_state: str, k_world: str
 ) -> tuple[set[int], bool, int]:
     """Feed the recorded world, states and phases to ``watcher`` in time order, as the live
-    observer gets them; the expert phases' episodes, whether any phase was recorded, and the
+    observer gets them; the expert phases' episodes (less those of an abandoned trial: a phase
+    ``failed``, which the run redid in another episode), whether any phase was recorded, and the
     count of payloads that did not decode."""
     expert_episodes: set[int] = set()
+    abandoned: set[int] = set()
     saw_phases = False
     malformed = 0
     for _t, topic, payload in records:
@@ -68,9 +70,11 @@ def _watch(
                     expert_episodes.add(ph.episode)
                 elif ph.phase == "expert" and ph.status == "done":
                     watcher.finish()  # as the live observer does when the phase ends
+                elif ph.status == "failed" and ph.episode > 0:
+                    abandoned.add(ph.episode)
         except ProtocolError:
             malformed += 1
-    return expert_episodes, saw_phases, malformed
+    return expert_episodes - abandoned, saw_phases, malformed
 
 
 def trajectories_from_recording(

@@ -74,6 +74,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--exclude", action="append", default=[], metavar="EXPR", help="key expression to leave out")
     p.add_argument(
+        "--keep-existing",
+        action="store_true",
+        help="if FILE exists, write <stem>.rN<suffix> (the first free N >= 1) instead of overwriting it: a "
+        "restarted recorder keeps what its predecessor wrote",
+    )
+    p.add_argument(
         "--split-size",
         type=_positive(float, "--split-size"),
         metavar="MB",
@@ -135,6 +141,8 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         raise UsageError(f"-o {out}: is a directory")
     if not out.parent.exists():
         raise UsageError(f"-o {out}: directory {out.parent} does not exist")
+    if args.keep_existing:
+        out = next_free(out)
     include = args.keys or [node.keys.all]
     keys = KeyFilter(include, args.exclude)
     ledger = Ledger()
@@ -180,6 +188,16 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     else:
         print(format_summary(summary), flush=True)
     return EXIT_FAILED if rec.failed else EXIT_OK
+
+
+def next_free(out: Path) -> Path:
+    """``out`` if it does not exist, else ``<stem>.rN<suffix>`` for the first N >= 1 that does not."""
+    n = 0
+    path = out
+    while path.exists():
+        n += 1
+        path = out.with_name(f"{out.stem}.r{n}{out.suffix}")
+    return path
 
 
 def format_summary(s: dict[str, Any]) -> str:

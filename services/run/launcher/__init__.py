@@ -15,6 +15,7 @@ a library::
 from .manifest import LOCAL_HOSTS, Manifest, ManifestError, ServiceSpec, load_manifest, manifest_from_dict
 from .runtime import (
     PIDS_FILE,
+    Incident,
     Launcher,
     LaunchError,
     LaunchFailed,
@@ -25,6 +26,7 @@ from .runtime import (
 __all__ = [
     "LOCAL_HOSTS",
     "PIDS_FILE",
+    "Incident",
     "LaunchError",
     "LaunchFailed",
     "Launcher",

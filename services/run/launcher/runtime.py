@@ -40,6 +40,25 @@ with no respawns left, or could not start because a service it waits for
 failed. A required service that exits 0 without ``respawn`` has completed; the
 launch goes on. The launch ends by itself when no local service is left
 running or pending.
+
+Steady launches (``steady=True``, what ``apprentice run`` asks for). Every
+required local service is meant to run until the launch stops, so three more
+things are failures, each handled like a crash (respawn under ``restart``, or
+give up): an exit 0 before :meth:`Launcher.ending` was called; a process the
+kernel reports stopped (``/proc/<pid>/stat`` state ``T``, e.g. SIGSTOP), probed
+every ``FREEZE_PROBE_S``; and a readiness token that goes away while its process
+still runs (zenoh's lease expired: the process is frozen or cut off). The
+process is then killed (SIGKILL to its group), not left frozen, and the reason
+names what it stopped doing. Each failure is kept in :attr:`Launcher.incidents`
+(service, reason, whether a respawn follows), which the orchestrator watches to
+abandon and redo the trial in progress.
+
+Why one module. The supervisor is one state machine owned by one thread (its
+``_Svc`` records, timers, the stop queue): the event handlers, timers and the
+spawn/exit paths read and write the same fields, so splitting them by concern
+would spread one invariant over several files. What is not that state machine
+lives apart: the manifest (:mod:`.manifest`), process spawning
+(:mod:`services.run.procs`) and the CLI (:mod:`.cli`).
 """
 
 from __future__ import annotations
@@ -86,6 +105,8 @@ from .manifest import Manifest, ManifestError, ServiceSpec
 
 log = logging.getLogger("apprentice.launcher")
 
+FREEZE_PROBE_S = 0.25
+"""How often a steady launch looks for stopped (frozen) children in /proc."""
 TOKEN_GONE_WAIT_S = 5.0
 """Longest wait, before a respawn, for the previous process's token to vanish."""
 REPEAT_SIGNAL_S = 1.0
@@ -97,6 +118,7 @@ handler only once the main thread runs bytecode again."""
 LINE_MAX = 65_536
 PIDS_FILE = "pids.json"
 LAUNCHER_LOG = "launcher.log"
+
 
 # states of a service
 class SvcState(StrEnum):
@@ -151,10 +173,26 @@ class KillRequested:
     """:meth:`Launcher.kill`: SIGKILL to every child now."""
 
 
-Event = Exited | TokenChanged | StopRequested | KillRequested
+@dataclass(frozen=True)
+class EndExpected:
+    """:meth:`Launcher.ending`: services may exit 0 or drop their tokens from now on."""
+
+
+Event = Exited | TokenChanged | StopRequested | KillRequested | EndExpected
 """What the supervisor thread's queue carries."""
 
-TimerKind = Literal["ready_timeout", "respawn", "respawn_anyway", "escalate_term", "escalate_kill"]
+TimerKind = Literal["ready_timeout", "respawn", "respawn_anyway", "escalate_term", "escalate_kill", "probe"]
+
+
+@dataclass(frozen=True)
+class Incident:
+    """A service that failed (:attr:`Launcher.incidents`): its name, why, whether it is being respawned,
+    and when (``time.monotonic()``)."""
+
+    service: str
+    reason: str
+    respawn: bool
+    at: float
 
 
 class LaunchError(Failure, RuntimeError):
@@ -286,6 +324,7 @@ class Launcher:
     ``hub``: an endpoint the launcher's own session listens on and every child
     connects to (its resolved deploy file says so) - the embedded default; ``None``: the
     launcher and its children connect as ``settings`` say (a router elsewhere).
+    Set :attr:`steady` before :meth:`start` for a steady launch (module docstring).
     ``log_dir``: where ``<name>.log``, ``launcher.log`` and ``pids.json`` go
     (default: a new temporary directory). ``console``: the merged view
     (``None``: log files only). ``skip_remote``: services whose ``host`` is not
@@ -345,6 +384,10 @@ class Launcher:
         self._dirty = True
         self._crashed = ""
         self._ended = False
+        self.steady = False
+        """Every required service runs until the launch stops (module docstring); set before :meth:`start`."""
+        self._ending = False
+        self._incidents: list[Incident] = []
 
     # ------------------------------------------------------------ public API
 
@@ -430,6 +473,17 @@ class Launcher:
         self._thread.start()
         atexit.register(self._atexit)
         return self
+
+    def ending(self) -> None:
+        """The launch is ending: from now on a service that exits 0 or drops its token is not a failure
+        (a steady launch's sim told to shut down, say)."""
+        self._q.put(EndExpected())
+
+    @property
+    def incidents(self) -> tuple[Incident, ...]:
+        """Every failure of a local service so far, oldest first (respawned or not)."""
+        with self._cond:
+            return tuple(self._incidents)
 
     def request_stop(self) -> None:
         """Begin the ordered shutdown (any thread, signal handlers included); returns at once."""
@@ -538,6 +592,8 @@ class Launcher:
     def _run(self) -> None:
         try:
             self._schedule()
+            if self.steady:
+                self._timer(FREEZE_PROBE_S, "probe", "", 0)
             while not self._done():
                 self._flush_status()
                 ev = self._next_event()
@@ -577,6 +633,8 @@ class Launcher:
             self._on_token_change(ev.key, ev.alive)
         elif isinstance(ev, StopRequested):
             self._begin_shutdown("stop requested")
+        elif isinstance(ev, EndExpected):
+            self._ending = True
         else:
             self._say(logging.WARNING, "killing every service now (SIGKILL)")
             self._begin_shutdown("kill requested")
@@ -591,6 +649,9 @@ class Launcher:
         now = time.monotonic()
         while self._timers and self._timers[0][0] <= now:
             _, _, kind, name, attempt = heapq.heappop(self._timers)
+            if kind == "probe":
+                self._probe_frozen()
+                continue
             svc = self._svcs[name]
             if kind == "ready_timeout":
                 self._ready_timeout(svc, attempt)
@@ -607,6 +668,24 @@ class Launcher:
             self._say(logging.ERROR, f"{svc.spec.name}: {why}; stopping it")
             svc.kill_reason = why
             self._terminate(svc)
+
+    def _probe_frozen(self) -> None:
+        """A steady launch's periodic look at its children: a stopped one (SIGSTOP) is frozen."""
+        if self._stopping:
+            return
+        self._timer(FREEZE_PROBE_S, "probe", "", 0)
+        if self._ending:
+            return
+        for svc in self._svcs.values():
+            if svc.proc is not None and svc.state in (STARTING, READY) and not svc.kill_reason:
+                if _stopped(svc.proc.pid):
+                    self._kill_frozen(svc, "frozen: its process is stopped (SIGSTOP?) and answers nothing")
+
+    def _kill_frozen(self, svc: _Svc, why: str) -> None:
+        """SIGKILL a frozen (or cut-off) service; its exit is then handled as a failure because of ``why``."""
+        svc.kill_reason = why
+        self._say(logging.ERROR, f"{svc.spec.name}: {why}; killing pid {svc.proc.pid if svc.proc else '?'}")
+        self._signal(svc, signal.SIGKILL)
 
     def _respawn_due(self, svc: _Svc, attempt: int, *, anyway: bool) -> None:
         """A backoff ended: respawn, once the old token is gone (or ``anyway`` after a wait for it)."""
@@ -758,6 +837,12 @@ class Launcher:
                 svc.ready = False
                 svc.state = STARTING
                 self._say(logging.INFO, f"{svc.spec.name}: readiness token gone")
+                if self.steady and not self._ending and not self._stopping and not svc.kill_reason:
+                    self._kill_frozen(
+                        svc,
+                        f"its readiness token {svc.token_key} went away while its process runs "
+                        "(no zenoh traffic within the lease: frozen or cut off)",
+                    )
             if svc.spawn_on_token_gone and svc.state == BACKOFF and not self._stopping:
                 self._spawn(svc)
 
@@ -785,6 +870,8 @@ class Launcher:
         spec = svc.spec
         if svc.kill_reason:
             failed, why = True, svc.kill_reason
+        elif rc == 0 and self.steady and spec.required and not self._ending:
+            failed, why = True, "exited 0 mid-run (a service of this launch runs until it stops)"
         elif rc == 0:
             failed, why = False, "exited 0"
         else:
@@ -798,16 +885,27 @@ class Launcher:
                 self._dirty = True
                 self._say(logging.WARNING, f"{spec.name}: {why}; respawn {svc.respawns} in {delay:g} s")
                 self._timer(delay, "respawn", spec.name, svc.attempt)
+                self._incident(svc, why, respawn=True)
                 return
-            self._give_up(svc, f"{why}; no respawns left after {svc.respawns}")
+            self._incident(svc, why, respawn=False)
+            self._give_up(svc, f"{why}; no respawns left after {svc.respawns} (its restart limit)")
             return
         if failed:
+            self._incident(svc, why, respawn=False)
             self._give_up(svc, why)
         else:
             svc.state = COMPLETED
             svc.reason = why
             self._dirty = True
             self._say(logging.INFO, f"{spec.name}: completed (exit code 0)")
+
+    def _incident(self, svc: _Svc, why: str, *, respawn: bool) -> None:
+        """Keep a failure in :attr:`incidents`, with the statuses it changed published first (so that a
+        caller that sees it and then waits for readiness waits for the respawn)."""
+        self._flush_status()
+        with self._cond:
+            self._incidents.append(Incident(svc.spec.name, why, respawn, time.monotonic()))
+            self._cond.notify_all()
 
     def _give_up(self, svc: _Svc, why: str) -> None:
         svc.state = FAILED
@@ -989,6 +1087,17 @@ class Launcher:
         with contextlib.suppress(OSError):
             tmp.write_text(json.dumps(doc, indent=1))
             os.replace(tmp, path)
+
+
+def _stopped(pid: int) -> bool:
+    """Whether the kernel reports ``pid`` stopped (state ``T``: SIGSTOP; ``t``: traced)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat = f.read()
+    except OSError:
+        return False
+    state = stat[stat.rfind(b")") + 2 : stat.rfind(b")") + 3]
+    return state in (b"T", b"t")
 
 
 def _describe_rc(rc: int | None) -> str:

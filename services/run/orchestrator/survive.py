@@ -1,0 +1,242 @@
+"""What lets a run survive a failure (issue 25, docs/resilience.md): the lease its sessions use, the
+trial it abandons and redoes, and the files that let ``apprentice run --resume DIR`` go on after its
+orchestrator died.
+
+In the output directory:
+
+* ``run.json``: the options that decide a run's results (:func:`run_options`) and the command
+  line; a resume with other options is refused (:func:`check_resume`);
+* ``trials/trial_NNNN.msgpack``: each finished trial's record, written atomically when the trial
+  ends (a temporary file, fsync, rename); a resume reads them back and runs only the rest;
+* ``redone.jsonl``: one line per redone trial (trial, service, reason), flushed and fsynced when
+  the trial is abandoned: metrics.json's ``redone``;
+* ``progress.json``: the trials under way, so that a resume knows which one the dead orchestrator
+  cut short (it is redone, and said so in ``redone`` with service ``orchestrator``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shlex
+import sys
+from collections.abc import Iterable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import msgspec
+
+from protocols.errors import Failure
+from protocols.service import UsageError
+from protocols.session import Settings
+
+if TYPE_CHECKING:
+    from services.run.launcher import Incident
+
+LEASE_MS = 1500
+"""zenoh's ``transport/link/tx/lease`` for every session of a run (zenoh's default: 10000 ms): a
+session that sends nothing for this long (a frozen process, a cut link) is dropped and its tokens
+vanish; the launcher then kills the process and the run redoes the trial."""
+KEEP_ALIVE = 4
+"""zenoh's ``transport/link/tx/keep_alive``: keep-alive messages per lease (one every 375 ms)."""
+
+RUN_FILE = "run.json"
+TRIALS_DIR = "trials"
+REDONE_FILE = "redone.jsonl"
+PROGRESS_FILE = "progress.json"
+RESULT_KEYS = ("seed", "trials", "phase", "n_debris", "sampler", "episodes", "tie", "active", "expert_weights")
+"""The run options a resume must share with the run it continues (:func:`run_options`)."""
+
+
+def leased(settings: Settings) -> Settings:
+    """``settings`` with the run's lease (:data:`LEASE_MS`) unless the deploy sets its own."""
+    extra = dict(settings.passthrough)
+    extra.setdefault("transport/link/tx/lease", LEASE_MS)
+    extra.setdefault("transport/link/tx/keep_alive", KEEP_ALIVE)
+    return replace(settings, passthrough=extra)
+
+
+class TrialAbandoned(Failure, RuntimeError):
+    """A service of the stack failed mid-trial and is being restarted: the trial is abandoned and redone."""
+
+    def __init__(self, service: str, reason: str) -> None:
+        super().__init__(f"{service}: {reason}")
+        self.service = service
+        self.reason = reason
+
+    @classmethod
+    def of(cls, incident: Incident) -> TrialAbandoned:
+        return cls(incident.service, incident.reason)
+
+
+@dataclass(frozen=True)
+class Redo:
+    """A trial that was abandoned and redone: metrics.json's ``redone`` entries."""
+
+    trial: int
+    service: str
+    reason: str
+
+    def as_json(self) -> dict[str, Any]:
+        return {"trial": self.trial, "service": self.service, "reason": self.reason}
+
+
+# ---------------------------------------------------------------- run.json and resume
+
+
+def run_options(cfg: Any) -> dict[str, Any]:
+    """The options of ``cfg`` (a RunConfig) that decide its results, as JSON values."""
+    out: dict[str, Any] = {}
+    for k in RESULT_KEYS:
+        v = getattr(cfg, k)
+        out[k] = [float(x) for x in v] if k == "expert_weights" else v
+    team = getattr(cfg, "team_spec", None)  # --team, where a run has one
+    if team is not None:
+        out["team"] = str(team)
+    return out
+
+
+def write_run_file(out: Path, cfg: Any, argv: Iterable[str] | None = None) -> None:
+    """``run.json``: the run's options and its command line (atomically)."""
+    doc = {"options": run_options(cfg), "argv": list(argv if argv is not None else sys.argv)}
+    _atomic_write(out / RUN_FILE, json.dumps(doc, indent=1).encode())
+
+
+def check_resume(out: Path, cfg: Any) -> None:
+    """Refuse (UsageError, one line) a resume of ``out`` with options other than its run's."""
+    path = out / RUN_FILE
+    try:
+        doc = json.loads(path.read_text())
+        old = doc["options"]
+    except FileNotFoundError:
+        raise UsageError(
+            f"--resume {out}: no {RUN_FILE} there (not the output directory of an apprentice run)"
+        ) from None
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise UsageError(f"--resume {out}: {path} is unreadable ({e})") from None
+    new = run_options(cfg)
+    for k in sorted(set(old) | set(new)):
+        if old.get(k) != new.get(k):
+            was = " ".join(shlex.quote(a) for a in doc.get("argv", [])) or "?"
+            raise UsageError(
+                f"--resume {out}: option {k} is {_show(new.get(k))}, the run's was {_show(old.get(k))} "
+                f"(give the run's options: {was})"
+            )
+
+
+def _show(v: Any) -> str:
+    if isinstance(v, list):
+        return ",".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v)
+    return "unset" if v is None else str(v)
+
+
+# ---------------------------------------------------------------- trial records
+
+
+def _enc_hook(obj: Any) -> Any:
+    item = getattr(obj, "item", None)  # numpy scalars
+    if callable(item):
+        return item()
+    tolist = getattr(obj, "tolist", None)
+    if callable(tolist):
+        return tolist()
+    raise NotImplementedError(f"cannot store {type(obj).__name__}")
+
+
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
+
+
+def trial_path(out: Path, trial: int) -> Path:
+    return out / TRIALS_DIR / f"trial_{trial:04d}.msgpack"
+
+
+def save_trial(out: Path, record: Any) -> None:
+    """Write one finished trial's record (a TrialRecord) atomically."""
+    _atomic_write(trial_path(out, record.trial), _ENCODER.encode(record))
+
+
+def load_trials(out: Path, record_type: type, trials: int) -> dict[int, Any]:
+    """The finished trials' records of ``out`` (trial -> record), of trials ``0 .. trials-1``; a file
+    that does not decode is a UsageError naming it."""
+    found: dict[int, Any] = {}
+    dec: msgspec.msgpack.Decoder[Any] = msgspec.msgpack.Decoder(record_type)
+    for t in range(trials):
+        p = trial_path(out, t)
+        if not p.exists():
+            continue
+        try:
+            rec = dec.decode(p.read_bytes())
+        except (OSError, msgspec.DecodeError, msgspec.ValidationError) as e:
+            raise UsageError(f"--resume {out}: {p} does not decode ({e})") from None
+        found[t] = rec
+    return found
+
+
+# ---------------------------------------------------------------- redone and progress
+
+
+def note_redo(out: Path, redo: Redo) -> None:
+    """Append ``redo`` to ``redone.jsonl`` (flushed and fsynced: a kill -9 after this keeps it)."""
+    with open(out / REDONE_FILE, "a") as f:
+        f.write(json.dumps(redo.as_json()) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_redone(out: Path) -> list[Redo]:
+    """The redone trials ``redone.jsonl`` lists (a torn last line is left out)."""
+    out_list: list[Redo] = []
+    with contextlib.suppress(FileNotFoundError):
+        for line in (out / REDONE_FILE).read_text().splitlines():
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                d = json.loads(line)
+                out_list.append(Redo(int(d["trial"]), str(d["service"]), str(d["reason"])))
+    return out_list
+
+
+def mark_progress(out: Path, under_way: Iterable[int]) -> None:
+    """``progress.json``: the trials under way now."""
+    _atomic_write(out / PROGRESS_FILE, json.dumps({"under_way": sorted(under_way)}).encode())
+
+
+def read_progress(out: Path) -> list[int]:
+    try:
+        return [int(t) for t in json.loads((out / PROGRESS_FILE).read_text())["under_way"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+
+
+def clear_run_files(out: Path) -> None:
+    """A fresh (not resumed) run in ``out``: an earlier run's trial records and redo notes go."""
+    for p in (out / TRIALS_DIR).glob("trial_*.msgpack"):
+        p.unlink(missing_ok=True)
+    for name in (REDONE_FILE, PROGRESS_FILE, RUN_FILE):
+        (out / name).unlink(missing_ok=True)
+
+
+def clear_recordings(out: Path, recording: str) -> None:
+    """A fresh run: an earlier run's recording and its restarted recorders' parts (``<stem>.rN.mcap``)
+    go, so that the recorder's ``--keep-existing`` names only this run's parts."""
+    stem, suffix = os.path.splitext(recording)
+    (out / recording).unlink(missing_ok=True)
+    for p in out.glob(f"{stem}.r*{suffix}"):
+        if p.name[len(stem) + 2 : -len(suffix) or None].isdigit():
+            p.unlink(missing_ok=True)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    with contextlib.suppress(OSError):
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
