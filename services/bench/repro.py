@@ -169,11 +169,7 @@ def trial_logs(paths: Iterable[Path], namespace: str, first_trial: int = 0) -> d
     launch whose trial 0 is trial ``first_trial`` of another)."""
     paths = list(paths)
     prefix = namespace + "/"
-    # pass 1: which sim episodes each trial ran (run/phase)
-    episode_trial: dict[int, int] = {}
-    for _key, obj in _decoded(paths):
-        if type(obj).__name__ == "RunPhase" and obj.episode > 0:
-            episode_trial.setdefault(obj.episode, obj.trial)
+    episode_trial, abandoned = _episodes(paths)
     first_ep: dict[int, int] = {}
     for ep, t in episode_trial.items():
         first_ep[t] = min(ep, first_ep.get(t, ep))
@@ -182,6 +178,13 @@ def trial_logs(paths: Iterable[Path], namespace: str, first_trial: int = 0) -> d
     for key, obj in _decoded(paths):
         trial: int | None = None
         if obj is not None:
+            if _abandons(obj):  # what the abandoned attempt left is not the trial's
+                logs.pop(obj.trial + first_trial, None)
+                current = None
+                continue
+            if getattr(obj, "episode", 0) in abandoned or getattr(obj, "status", "") == "failed":
+                current = None
+                continue
             if hasattr(obj, "trial"):
                 trial = int(obj.trial)
             elif getattr(obj, "episode", 0) in episode_trial:
@@ -189,7 +192,7 @@ def trial_logs(paths: Iterable[Path], namespace: str, first_trial: int = 0) -> d
         if trial is None:
             trial = current
         if trial is None:
-            continue  # before the first trial (the simulator's start-up snapshot)
+            continue  # before the first trial (the simulator's start-up snapshot), or of an abandoned attempt
         current = trial
         log = logs.setdefault(trial + first_trial, TrialLog(first_episode=first_ep.get(trial, 0)))
         k = key[len(prefix) :] if key.startswith(prefix) else key
@@ -204,6 +207,30 @@ def trial_logs(paths: Iterable[Path], namespace: str, first_trial: int = 0) -> d
         kl.messages.append(json.dumps(d, sort_keys=True, separators=(",", ":")))
         kl.where.append((int(d.get("episode", -1)), int(d.get("tick", -1)), float(d.get("sim_time", -1.0))))
     return logs
+
+
+def _episodes(paths: list[Path]) -> tuple[dict[int, int], set[int]]:
+    """Which sim episodes each trial ran (run/phase), and those of abandoned attempts, left out: a
+    trial that a failure cut short is marked ``run/phase`` trial failed before its redo, and every
+    episode it had run by then is abandoned."""
+    episode_trial: dict[int, int] = {}
+    abandoned: set[int] = set()
+    for _key, obj in _decoded(paths):
+        if type(obj).__name__ != "RunPhase":
+            continue
+        if _abandons(obj):
+            abandoned |= {ep for ep, t in episode_trial.items() if t == obj.trial}
+            episode_trial = {ep: t for ep, t in episode_trial.items() if t != obj.trial}
+        elif obj.status == "failed" and obj.episode > 0:
+            abandoned.add(obj.episode)
+        elif obj.episode > 0 and obj.episode not in abandoned:
+            episode_trial.setdefault(obj.episode, obj.trial)
+    return episode_trial, abandoned
+
+
+def _abandons(obj: Any) -> bool:
+    """Whether ``obj`` is the orchestrator's mark of an abandoned trial (``run/phase`` trial failed)."""
+    return type(obj).__name__ == "RunPhase" and obj.phase == "trial" and obj.status == "failed"
 
 
 # ---------------------------------------------------------------- comparing

@@ -5,11 +5,14 @@ and serve ``<ns>/sim/sandbox/<w>``. :class:`PhysicsSampler` implements
 :class:`services.nodes.planner.bayes.Sampler` (one episode at a time) and
 :meth:`PhysicsSampler.sample_batch`, which keeps one query in flight per
 worker so that sampling scales with the number of workers (processes or
-hosts).
+hosts). A worker that dies or freezes mid-batch loses no episode: the query that got no
+answer is redone on another live worker, or on its successor (the launcher respawns it under
+the same name), and an episode's steps depend only on its request's seed.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Sequence
@@ -24,6 +27,8 @@ from protocols.task import ACTIONS, action_index
 
 from .bayes import Step
 
+log = logging.getLogger("apprentice.planner.sandbox")
+
 
 class NoWorkers(Failure, RuntimeError):
     """No sandbox worker answered; the message says how to start one."""
@@ -32,9 +37,19 @@ class NoWorkers(Failure, RuntimeError):
 class PhysicsSampler:
     """Sampler whose episodes are run in PyBullet by sandbox workers."""
 
-    def __init__(self, node: Node, *, timeout: float = 30.0, wait_workers: float = 30.0, min_workers: int = 1) -> None:
+    def __init__(
+        self,
+        node: Node,
+        *,
+        timeout: float = 30.0,
+        wait_workers: float = 30.0,
+        min_workers: int = 1,
+        redo_s: float = 120.0,
+    ) -> None:
         self.node = node
         self.timeout = timeout
+        self.redo_s = max(redo_s, timeout)
+        """How long an episode that got no answer is retried on the live workers (a worker's respawn)."""
         self._workers: list[str] = []
         self._lock = threading.Lock()
         self._next = 0
@@ -120,6 +135,26 @@ class PhysicsSampler:
         """Run ``episodes`` = [(start, learner_actions)] with one query in flight per worker;
         results come back in the order given."""
         reqs = [self._request(s, expert_policy, acts, int(rng.integers(2**31))) for s, acts in episodes]
-        with ThreadPoolExecutor(max_workers=max(1, len(self._workers))) as pool:
-            futures = [pool.submit(self._run, self._workers[i % len(self._workers)], r) for i, r in enumerate(reqs)]
+        workers = self.workers
+        with ThreadPoolExecutor(max_workers=max(1, len(workers))) as pool:
+            futures = [pool.submit(self._run_redo, workers[i % len(workers)], r) for i, r in enumerate(reqs)]
             return [f.result() for f in futures]
+
+    def _run_redo(self, worker: str, req: m.SandboxRequest) -> list[Step]:
+        """``req`` on ``worker``; if it gets no answer (the worker died or froze mid-batch), on another
+        live worker or on its successor under the same name, until ``redo_s`` has passed. An episode's
+        steps depend only on its request (its seed), so the redone episode equals the lost one."""
+        deadline = time.monotonic() + self.redo_s
+        while True:
+            try:
+                return self._run(worker, req)
+            except QueryFailed as e:
+                if time.monotonic() > deadline:
+                    raise NoWorkers(f"sandbox workers stopped answering for {self.redo_s:g} s: {e}") from None
+                log.warning("sandbox %s: %s; redoing the episode on another worker", worker, e)
+                time.sleep(0.1)
+                self.refresh()
+                with self._lock:
+                    live = list(self._workers)
+                if live:
+                    worker = live[(live.index(worker) + 1) % len(live)] if worker in live else live[0]
