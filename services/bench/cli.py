@@ -25,6 +25,10 @@ BENCHES = {
         "services.bench.failures",
         "kill -9 of each service of a run (and a Ctrl-C): wall s until apprentice run ends, target 2 s",
     ),
+    "chaos": (
+        "services.bench.chaos",
+        "a run whose services (the orchestrator included) are killed or frozen at random equals a clean one",
+    ),
 }
 
 

@@ -178,7 +178,15 @@ class EndExpected:
     """:meth:`Launcher.ending`: services may exit 0 or drop their tokens from now on."""
 
 
-Event = Exited | TokenChanged | StopRequested | KillRequested | EndExpected
+@dataclass(frozen=True)
+class FailRequested:
+    """:meth:`Launcher.fail`: a service found failed by its peers (it stopped answering the lockstep)."""
+
+    name: str
+    why: str
+
+
+Event = Exited | TokenChanged | StopRequested | KillRequested | EndExpected | FailRequested
 """What the supervisor thread's queue carries."""
 
 TimerKind = Literal["ready_timeout", "respawn", "respawn_anyway", "escalate_term", "escalate_kill", "probe"]
@@ -479,6 +487,11 @@ class Launcher:
         (a steady launch's sim told to shut down, say)."""
         self._q.put(EndExpected())
 
+    def fail(self, name: str, why: str) -> None:
+        """``name`` has failed though it runs (its peers say so, e.g. it stopped answering the lockstep):
+        kill it and handle its exit as a failure because of ``why`` (respawn or give up)."""
+        self._q.put(FailRequested(name, why))
+
     @property
     def incidents(self) -> tuple[Incident, ...]:
         """Every failure of a local service so far, oldest first (respawned or not)."""
@@ -635,6 +648,10 @@ class Launcher:
             self._begin_shutdown("stop requested")
         elif isinstance(ev, EndExpected):
             self._ending = True
+        elif isinstance(ev, FailRequested):
+            svc = self._svcs.get(ev.name)
+            if svc is not None and svc.proc is not None and not svc.kill_reason and not self._stopping:
+                self._kill_frozen(svc, ev.why)
         else:
             self._say(logging.WARNING, "killing every service now (SIGKILL)")
             self._begin_shutdown("kill requested")

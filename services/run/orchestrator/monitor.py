@@ -80,6 +80,9 @@ class PhaseResult:
     """Sim time a robot last started or ended a non-noop skill (0: the episode's start)."""
     ended: str = ""
     """How the phase ended (:data:`ENDS`); set by the orchestrator."""
+    stalled: list[str] = field(default_factory=list)
+    """``controller_timeout`` events: who missed a lockstep tick (a robot's name, or ``observer``), and
+    the detail, as ``"who: detail"`` - a participant that stops answering has failed."""
 
     @property
     def accounted(self) -> int:
@@ -200,6 +203,9 @@ class PhaseMonitor:
                     r.contacts += 1
                 elif e.kind == "fault":
                     r.faults += 1
+                elif e.kind == "controller_timeout":
+                    who = e.robots[0] if e.robots else e.detail.split(":", 1)[0]
+                    r.stalled.append(f"{who}: {e.detail}")
                 elif e.kind == "trial_end":
                     r.hard_lock = True
             self._changed.notify_all()

@@ -1,0 +1,291 @@
+"""``apprentice bench chaos``: a run that services die in gives the results of one they do not (issue 25).
+
+It makes two runs of ``apprentice run --trials T --seed S`` on a small world, each a subprocess
+with every service its own process:
+
+* **clean**: undisturbed;
+* **chaos**: ``--kills K`` failures, drawn from ``--seed``: each picks a target among the run's
+  services and the orchestrator itself, a trial, and a delay into that trial (0.3 to 4 s); a
+  service is killed (SIGKILL) or frozen (SIGSTOP), at random; the orchestrator is killed with
+  SIGKILL (as a machine that lost power) and the run continued with ``apprentice run --resume``.
+
+and compares them the way ``bench repro`` does (:func:`services.bench.repro.compare`): per trial,
+metrics.json's entries without wall times, and every recorded key's messages, normalised; what
+an abandoned attempt recorded is left out (the orchestrator marks it, ``run/phase`` trial failed).
+
+``--json`` prints ``identical``, ``kills`` (each with target, how, trial, ``cost_s``),
+``redone_trials`` (metrics.json's ``redone`` of the chaos run), ``max_kill_cost_s`` and
+``first_difference`` (null when identical). A kill's cost is the wall time from the kill until
+the trial it hit was finished again, less that trial's wall time in the clean run: what the
+failure cost beyond running the trial once more (target: 3 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from services.run.orchestrator.survive import PROGRESS_FILE, read_progress, trial_path
+
+from .common import emit
+from .repro import Launch, compare, trial_logs
+
+SERVICES = ("sim", "expert", "learner", "observer", "planner", "recorder")
+ORCHESTRATOR = "orchestrator"
+TARGETS = (*SERVICES, ORCHESTRATOR)
+COST_TARGET_S = 3.0
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@dataclass
+class Kill:
+    """One failure of the chaos run: what, how, when (into which trial), and what it cost."""
+
+    target: str
+    how: str
+    """``kill`` (SIGKILL) or ``stop`` (SIGSTOP: frozen)."""
+    trial: int
+    delay_s: float
+    hit_trial: int = -1
+    """The trial under way when the signal was sent (the planned one, or a later one if it had ended)."""
+    pid: int = 0
+    at_s: float = 0.0
+    """Wall s from the chaos run's start to the signal."""
+    at_epoch: float = 0.0
+    redone_s: float = float("nan")
+    """Wall s from the signal until the trial it hit was finished."""
+    cost_s: float = float("nan")
+
+
+def plan(seed: int, trials: int, kills: int) -> list[Kill]:
+    """``kills`` failures drawn from ``seed``, in the order they happen."""
+    rng = random.Random(seed)
+    out = []
+    for _ in range(kills):
+        target = rng.choice(TARGETS)
+        how = "kill" if target == ORCHESTRATOR else rng.choice(("kill", "stop"))
+        out.append(Kill(target, how, rng.randrange(trials), round(rng.uniform(0.3, 4.0), 2)))
+    return sorted(out, key=lambda k: (k.trial, k.delay_s))
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _pids(out: Path) -> dict[str, Any]:
+    try:
+        doc: dict[str, Any] = json.loads((out / "logs" / "pids.json").read_text())
+        return doc
+    except (OSError, ValueError):
+        return {}
+
+
+def _ready_pid(out: Path, service: str) -> int | None:
+    svc = _pids(out).get("services", {}).get(service, {})
+    return int(svc["pid"]) if svc.get("ready") and svc.get("pid") else None
+
+
+def _done(out: Path, trial: int) -> float | None:
+    """When trial's record was last written (None: not yet)."""
+    with contextlib.suppress(OSError):
+        return trial_path(out, trial).stat().st_mtime
+    return None
+
+
+class Runner:
+    """``apprentice run`` as a subprocess (and its resumes) in one output directory."""
+
+    def __init__(self, out: Path, run_args: list[str], namespace: str) -> None:
+        self.out = out
+        self.argv = [sys.executable, "-m", "services.cli", "run", "--no-progress", "--namespace", namespace]
+        self.argv += [*run_args, "--out", str(out)]
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.starts = 0
+        out.mkdir(parents=True, exist_ok=True)
+
+    def start(self, *, resume: bool = False) -> None:
+        argv = [*self.argv, "--hub", f"tcp/127.0.0.1:{_free_port()}"]
+        if resume:
+            argv += ["--resume", str(self.out)]
+        self.starts += 1
+        err = open(self.out.parent / f"{self.out.name}.stderr.{self.starts}", "wb")
+        with err:
+            self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def kill(self) -> None:
+        """SIGKILL the orchestrator (its services follow it: PR_SET_PDEATHSIG), and wait until they are gone."""
+        assert self.proc is not None
+        pids = _pids(self.out).get("all_pids", [])
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(timeout=30)
+        from services.run import procs
+
+        procs.wait_dead([int(p) for p in pids], timeout=20)
+
+    def finish(self, timeout: float) -> int | None:
+        assert self.proc is not None
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def cleanup(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(timeout=10)
+
+    def stderr(self) -> str:
+        parts = sorted(self.out.parent.glob(f"{self.out.name}.stderr.*"))
+        return "".join(p.read_text(errors="replace") for p in parts)
+
+
+def _under_way(out: Path, trial: int) -> int | None:
+    """The trial under way, once it is ``trial`` or a later one."""
+    if not (out / PROGRESS_FILE).exists():
+        return None
+    now = [t for t in read_progress(out) if t >= trial]
+    return min(now) if now else None
+
+
+def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
+    """Wait for ``k``'s trial (or a later one), then its delay, then send its signal; False if the run
+    ended first."""
+    while True:
+        if not r.alive() or time.monotonic() > deadline:
+            return False
+        hit = _under_way(r.out, k.trial)
+        if hit is not None:
+            break
+        time.sleep(0.05)
+    time.sleep(k.delay_s)
+    if not r.alive():
+        return False
+    k.hit_trial = _under_way(r.out, k.trial) or hit
+    if k.target == ORCHESTRATOR:
+        k.pid = r.proc.pid if r.proc is not None else 0
+        k.at_s, k.at_epoch = time.monotonic() - t0, time.time()
+        r.kill()
+        r.start(resume=True)
+        return True
+    while time.monotonic() < deadline:
+        pid = _ready_pid(r.out, k.target)
+        if pid is not None:
+            k.pid = pid
+            k.at_s, k.at_epoch = time.monotonic() - t0, time.time()
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL if k.how == "kill" else signal.SIGSTOP)
+            return True
+        if not r.alive():
+            return False
+        time.sleep(0.05)
+    return False
+
+
+def _launch(name: str, out: Path, namespace: str) -> Launch:
+    metrics: dict[str, Any] = {}
+    with contextlib.suppress(OSError, ValueError):
+        metrics = json.loads((out / "metrics.json").read_text())
+    parts = sorted(out.glob("recording*.mcap"), key=lambda p: p.stat().st_mtime)
+    logs = trial_logs(parts, namespace) if parts else {}
+    return Launch(name, metrics, logs, 0)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trials", type=int, default=10, help="trials of each run (default 10)")
+    p.add_argument("--kills", type=int, default=5, help="failures in the chaos run (default 5)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the runs' trial 0, and of the failures (default 0)")
+    p.add_argument("--n-debris", type=int, default=2, help="debris per trial, 1..64 (default 2)")
+    p.add_argument("--episodes", type=int, default=200, help="sampled episodes per trial, >= 100 (default 200)")
+    p.add_argument("--out", type=Path, default=None, help="keep the runs' outputs here (default: a temp dir)")
+    p.add_argument("--timeout", type=float, default=1800.0, help="wall s allowed for each run (default 1800)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.trials < 1 or args.kills < 0 or not 1 <= args.n_debris <= 64 or args.episodes < 100:
+        print(
+            "apprentice bench chaos: error: --trials must be >= 1, --kills >= 0, --n-debris in 1..64, --episodes >= 100",
+            file=sys.stderr,
+        )
+        return 2
+    run_args = ["--trials", str(args.trials), "--seed", str(args.seed)]
+    run_args += ["--n-debris", str(args.n_debris), "--episodes", str(args.episodes)]
+    kills = plan(args.seed, args.trials, args.kills)
+    with tempfile.TemporaryDirectory(prefix="apprentice-bench-chaos-") as tmp:
+        base = args.out or Path(tmp)
+        tag = f"chaos{os.getpid()}"
+        clean = Runner(base / "clean", run_args, f"{tag}c")
+        chaos = Runner(base / "chaos", run_args, f"{tag}x")
+        try:
+            t_clean = time.monotonic()
+            clean.start()
+            clean_status = clean.finish(args.timeout)
+            clean_wall = time.monotonic() - t_clean
+            t0 = time.monotonic()
+            deadline = t0 + args.timeout
+            chaos.start()
+            struck = [k for k in kills if _strike(chaos, k, t0, deadline)]
+            chaos_status = chaos.finish(max(1.0, deadline - time.monotonic()))
+            chaos_wall = time.monotonic() - t0
+        finally:
+            clean.cleanup()
+            chaos.cleanup()
+        a, b = _launch("clean", clean.out, f"{tag}c"), _launch("chaos", chaos.out, f"{tag}x")
+        cmp = compare("clean_vs_chaos", a, b, list(range(args.trials)))
+        clean_trial_wall = a.metrics.get("trial_wall_s", [])
+        for k in struck:
+            done = _done(chaos.out, k.hit_trial)
+            if done is not None and k.hit_trial < len(clean_trial_wall):
+                k.redone_s = done - k.at_epoch
+                k.cost_s = k.redone_s - float(clean_trial_wall[k.hit_trial])
+        stderr_tail = chaos.stderr()[-600:]
+    redone = b.metrics.get("redone", [])
+    costs = [k.cost_s for k in struck if k.cost_s == k.cost_s]
+    figures: dict[str, Any] = {
+        "identical": bool(cmp["identical"]) and clean_status == 0 and chaos_status == 0,
+        "kills": [asdict(k) for k in struck],
+        "kills_planned": len(kills),
+        "redone_trials": sorted({int(r["trial"]) for r in redone}),
+        "redone": redone,
+        "max_kill_cost_s": max(costs) if costs else 0.0,
+        "cost_target_s": COST_TARGET_S,
+        "first_difference": cmp["first_difference"],
+        "status": {"clean": clean_status, "chaos": chaos_status},
+        "wall_s": {"clean": clean_wall, "chaos": chaos_wall},
+        "trials": args.trials,
+        "seed": args.seed,
+        "n_debris": args.n_debris,
+        "episodes": args.episodes,
+        "resumes": chaos.starts - 1,
+    }
+    if chaos_status != 0:
+        figures["chaos_stderr_tail"] = stderr_tail
+    if args.json:
+        emit(figures, as_json=True, title="")
+    else:
+        print(f"bench chaos: {args.trials} trial(s) from seed {args.seed}, {len(struck)} failure(s)")
+        for k in struck:
+            print(f"  {k.how} {k.target} in trial {k.hit_trial} at {k.at_s:.1f} s: cost {k.cost_s:.2f} s")
+        print(f"  redone trials: {figures['redone_trials']}; max kill cost {figures['max_kill_cost_s']:.2f} s")
+        print(f"  identical: {str(figures['identical']).lower()}")
+        if cmp["first_difference"] is not None:
+            print(f"  first difference: {json.dumps(cmp['first_difference'])}")
+    return 0 if figures["identical"] else 1
