@@ -222,7 +222,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.trials < 1 or args.kills < 0 or not 1 <= args.n_debris <= 64 or args.episodes < 100:
         print(
-            "apprentice bench chaos: error: --trials must be >= 1, --kills >= 0, --n-debris in 1..64, --episodes >= 100",
+            "apprentice bench chaos: error: --trials must be >= 1, --kills >= 0, --n-debris in 1..64, "
+            "--episodes >= 100",
             file=sys.stderr,
         )
         return 2

@@ -904,12 +904,12 @@ class Launcher:
                 self._timer(delay, "respawn", spec.name, svc.attempt)
                 self._incident(svc, why, respawn=True)
                 return
-            self._incident(svc, why, respawn=False)
             self._give_up(svc, f"{why}; no respawns left after {svc.respawns} (its restart limit)")
+            self._incident(svc, why, respawn=False)  # after the failure it ends the launch with
             return
         if failed:
-            self._incident(svc, why, respawn=False)
             self._give_up(svc, why)
+            self._incident(svc, why, respawn=False)
         else:
             svc.state = COMPLETED
             svc.reason = why

@@ -183,6 +183,7 @@ class PhaseMonitor:
             if ev.episode != self._episode:
                 return
             r = self._result
+            r.stalled += [_stall(e) for e in ev.events if e.kind == "controller_timeout"]
             for e in ev.events:
                 if e.kind in ("sorted", "floor"):
                     r.last_accounted_s = ev.sim_time
@@ -203,9 +204,6 @@ class PhaseMonitor:
                     r.contacts += 1
                 elif e.kind == "fault":
                     r.faults += 1
-                elif e.kind == "controller_timeout":
-                    who = e.robots[0] if e.robots else e.detail.split(":", 1)[0]
-                    r.stalled.append(f"{who}: {e.detail}")
                 elif e.kind == "trial_end":
                     r.hard_lock = True
             self._changed.notify_all()
@@ -238,3 +236,10 @@ class PhaseMonitor:
             if s.status == "failed":
                 r.failed_skills[s.name] = r.failed_skills.get(s.name, 0) + 1
             self._changed.notify_all()
+
+
+def _stall(e: m.Event) -> str:
+    """A ``controller_timeout`` event as ``"who: detail"``: the robot, or ``observer`` (its detail
+    starts ``observer:<target>:``)."""
+    who = e.robots[0] if e.robots else e.detail.split(":", 1)[0]
+    return f"{who}: {e.detail}"

@@ -21,6 +21,7 @@ import json
 import os
 import shlex
 import sys
+import threading
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -33,7 +34,7 @@ from protocols.service import UsageError
 from protocols.session import Settings
 
 if TYPE_CHECKING:
-    from services.run.launcher import Incident
+    from services.run.launcher import Incident, Launcher
 
 LEASE_MS = 1500
 """zenoh's ``transport/link/tx/lease`` for every session of a run (zenoh's default: 10000 ms): a
@@ -41,6 +42,10 @@ session that sends nothing for this long (a frozen process, a cut link) is dropp
 vanish; the launcher then kills the process and the run redoes the trial."""
 KEEP_ALIVE = 4
 """zenoh's ``transport/link/tx/keep_alive``: keep-alive messages per lease (one every 375 ms)."""
+
+TICK_TIMEOUT_S = 2.0
+"""The lockstep's ``tick_timeout`` (sim_host.host.HostOptions): a controller or observer that has not
+answered a tick within this many wall seconds has missed it; the run then kills and restarts it."""
 
 RUN_FILE = "run.json"
 TRIALS_DIR = "trials"
@@ -196,16 +201,85 @@ def read_redone(out: Path) -> list[Redo]:
     return out_list
 
 
-def mark_progress(out: Path, under_way: Iterable[int]) -> None:
-    """``progress.json``: the trials under way now."""
-    _atomic_write(out / PROGRESS_FILE, json.dumps({"under_way": sorted(under_way)}).encode())
+class Progress:
+    """``progress.json``: the trials under way and the newest sim episode any stack used (a resumed
+    run's sims continue the numbering, so that a recording never names one episode twice). Shared
+    by the stacks of a run; every change is written atomically."""
+
+    def __init__(self, out: Path, episode: int = 0) -> None:
+        self.out = out
+        self.under_way: set[int] = set()
+        self.episode = episode
+        self._lock = threading.Lock()
+
+    def start(self, trial: int) -> None:
+        with self._lock:
+            self.under_way.add(trial)
+            self._write()
+
+    def end(self, trial: int) -> None:
+        with self._lock:
+            self.under_way.discard(trial)
+            self._write()
+
+    def saw_episode(self, episode: int) -> None:
+        with self._lock:
+            if episode > self.episode:
+                self.episode = episode
+                self._write()
+
+    def _write(self) -> None:
+        doc = {"under_way": sorted(self.under_way), "episode": self.episode}
+        _atomic_write(self.out / PROGRESS_FILE, json.dumps(doc).encode())
 
 
 def read_progress(out: Path) -> list[int]:
+    """The trials under way when ``progress.json`` was last written."""
     try:
         return [int(t) for t in json.loads((out / PROGRESS_FILE).read_text())["under_way"]]
     except (OSError, ValueError, KeyError, TypeError):
         return []
+
+
+def read_episode(out: Path) -> int:
+    """The newest sim episode ``progress.json`` names (0: none)."""
+    try:
+        return int(json.loads((out / PROGRESS_FILE).read_text())["episode"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+
+
+class Guard:
+    """A stack's watch over its launcher's incidents: :meth:`check` raises :class:`TrialAbandoned` once
+    per new failure of a service (one that the launcher respawns; one past its restart limit ends the
+    launch, which the caller's own check reports first), and turns a participant that missed lockstep
+    ticks (``stalled``) into a failure of its service."""
+
+    def __init__(self, launcher: Launcher) -> None:
+        self.launcher = launcher
+        self.seen = len(launcher.incidents)
+        self._stalls = 0
+        self._episode = -1
+
+    def check(self, stalled: list[str] | None = None, episode: int = -1) -> None:
+        incidents = self.launcher.incidents
+        if len(incidents) > self.seen:
+            self.seen = len(incidents)
+            raise TrialAbandoned.of(incidents[-1])
+        if stalled is None:
+            return
+        if episode != self._episode:
+            self._episode, self._stalls = episode, 0
+        names = set(self.launcher.manifest.names)
+        for entry in stalled[self._stalls :]:
+            who, _, detail = entry.partition(": ")
+            if who in names:
+                self.launcher.fail(who, f"stopped answering the lockstep ({detail}, within {TICK_TIMEOUT_S:g} s)")
+        self._stalls = len(stalled)
+
+    def settle(self) -> None:
+        """Forget what happened so far (the stack is whole again)."""
+        self.seen = len(self.launcher.incidents)
 
 
 def clear_run_files(out: Path) -> None:
