@@ -116,3 +116,61 @@ def test_after_ending_an_exit_0_is_no_failure(tmp_path: Path, namespace: str, du
         la.ending()
         assert wait_for(lambda: la.status()["quitter"].state == "completed", 30)
     assert la.exit_code() == 0 and not la.incidents
+
+
+def test_a_sandbox_worker_killed_mid_batch_loses_no_episode(tmp_path: Path, namespace: str) -> None:
+    """Two sandbox workers under a steady launch; one is killed while a batch is in flight: the batch
+    completes (the lost episodes redone on the other worker or the successor) and equals the same
+    batch undisturbed - an episode depends only on its request's seed."""
+    import threading
+
+    import numpy as np
+
+    from protocols import task
+    from services.nodes.planner import bayes, measures
+    from services.nodes.planner.mdp import debris_mdp
+    from services.nodes.planner.sandbox_client import PhysicsSampler
+
+    worker = {"module": "sim_host.sandbox", "restart": "on-failure", "respawn_delay": 0.1}
+    m = manifest_from_dict(
+        {
+            "services": {
+                "sandbox1": {**worker, "args": ["--worker", "w1"]},
+                "sandbox2": {**worker, "args": ["--worker", "w2"]},
+            }
+        }
+    )
+    la = Launcher(m, Settings(namespace=namespace), log_dir=tmp_path, hub=f"tcp/127.0.0.1:{free_port()}")
+    la.steady = True
+    space = bayes.InteractionSpace()
+    policy = measures.truth(debris_mdp()).policy
+    rng = np.random.default_rng(3)
+    plans = [
+        (tuple(int(v) for v in task.joint_of(int(j))), [int(a) for a in rng.choice(list(space.actions), size=3)])
+        for j in rng.choice(space.states, size=16)
+    ]
+    with la:
+        la.wait_ready(timeout=120)
+        sampler = PhysicsSampler(la.node, min_workers=2, wait_workers=60.0, timeout=10.0)
+        t0 = time.monotonic()
+        calm = sampler.sample_batch(plans, policy, np.random.default_rng(7))
+        calm_s = time.monotonic() - t0
+        victim = la.status()["sandbox1"].pid
+        assert victim is not None
+        before = sampler.episodes
+
+        def kill_when_under_way() -> None:
+            wait_for(lambda: sampler.episodes >= before + 4, 60, interval=0.01)
+            os.kill(victim, signal.SIGKILL)
+
+        killer = threading.Thread(target=kill_when_under_way)
+        killer.start()
+        t0 = time.monotonic()
+        hit = sampler.sample_batch(plans, policy, np.random.default_rng(7))
+        hit_s = time.monotonic() - t0
+        killer.join()
+        print(f"\nbatch of {len(plans)}: {calm_s:.1f} s undisturbed, {hit_s:.1f} s with a worker killed")
+        assert la.incidents and la.incidents[0].service == "sandbox1" and la.incidents[0].respawn
+        assert sampler.episodes - before >= len(plans)
+    assert hit == calm
+    assert procs.wait_dead([victim], timeout=10) == []

@@ -18,14 +18,15 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import shlex
 import sys
 import threading
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import msgspec
 
@@ -35,6 +36,8 @@ from protocols.session import Settings
 
 if TYPE_CHECKING:
     from services.run.launcher import Incident, Launcher
+
+log = logging.getLogger("apprentice.run")
 
 LEASE_MS = 1500
 """zenoh's ``transport/link/tx/lease`` for every session of a run (zenoh's default: 10000 ms): a
@@ -280,6 +283,51 @@ class Guard:
     def settle(self) -> None:
         """Forget what happened so far (the stack is whole again)."""
         self.seen = len(self.launcher.incidents)
+
+
+class _Driver(Protocol):
+    """What :func:`recover` needs of an Experiment."""
+
+    def control(self, command: str) -> Any: ...
+    def phase(self, trial: int, phase: str, status: str, episode: int = 0, detail: str = "") -> None: ...
+
+
+def recover(
+    exp: _Driver,
+    guard: Guard,
+    trial: int,
+    episodes: list[tuple[str, int]],
+    err: TrialAbandoned,
+    wait_whole: Callable[[], None],
+    out: Path,
+) -> Redo:
+    """Abandon ``trial`` after ``err``: note the redo (``redone.jsonl``), pause the clock (a sim that
+    survived runs on), wait until the stack is whole again (``wait_whole``: every service ready; it
+    raises when a service is past its restart limit), then mark the abandoned attempt in the run's
+    messages - each of its phases' episodes ``failed``, and the trial ``failed`` - so that the
+    recording says what replay and offline IRL must leave out. Returns the redo's record."""
+    redo = Redo(trial, err.service, err.reason)
+    note_redo(out, redo)
+    log.warning(
+        "trial %d abandoned: %s failed (%s); redoing it once the stack is whole", trial, err.service, err.reason
+    )
+    with contextlib.suppress(Exception):  # the sim may be the one that died
+        exp.control("pause")
+    wait_whole()
+    guard.settle()
+    detail = f"abandoned: {err.service} failed ({err.reason}); the trial is redone"
+    for phase, ep in episodes:
+        exp.phase(trial, phase, "failed", ep, detail)
+    exp.phase(trial, "trial", "failed", 0, detail)
+    return redo
+
+
+def mark_cut_short(exp: _Driver, trials: Iterable[int]) -> None:
+    """A resumed run: the trials its dead orchestrator cut short are marked abandoned in the recording."""
+    for t in trials:
+        exp.phase(
+            t, "trial", "failed", 0, "abandoned: the orchestrator ended mid-trial; the trial is redone (--resume)"
+        )
 
 
 def clear_run_files(out: Path) -> None:
