@@ -110,6 +110,7 @@ def run_case(
         run_args = (*run_args, "--sampler", "physics", "--workers", "1")
     argv = [sys.executable, "-m", "services.cli", "run", "--hub", f"tcp/127.0.0.1:{_free_port()}"]
     argv += ["--namespace", namespace, "--no-progress", "--trials", str(trials), "--seed", str(seed)]
+    argv += ["--restarts", "0"]  # the first failure ends the run (a service past its restart limit)
     argv += [*run_args, "--out", str(out)]
     err_path = out.parent / f"{out.name}.stderr"
     out.mkdir(parents=True, exist_ok=True)

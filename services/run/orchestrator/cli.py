@@ -27,6 +27,7 @@ from .config import RunConfig
 from .errors import EXIT_FOREIGN, ExperimentError, RunAborted
 from .experiment import run_experiment
 from .manifest import build_manifest
+from .survive import check_resume
 from .topology import manifest_toml, place, read_hosts
 
 
@@ -148,6 +149,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     p.add_argument("--json", action="store_true", help="print metrics.json to stdout at the end")
+    p.add_argument(
+        "--resume",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="continue the run in DIR (its --out) whose orchestrator died: its finished trials are read back, "
+        "the rest run; give the run's options (docs/resilience.md)",
+    )
+    p.add_argument(
+        "--restarts",
+        type=int,
+        default=None,
+        metavar="N",
+        help="each service's restart limit for the run (default: the manifest's, 3 in deploy/run.toml); a service "
+        "that fails more often ends the run; 0: the first failure ends it",
+    )
     add_zenoh_arguments(p)
 
 
@@ -187,6 +204,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--workers must be >= 1")
     if not args.idle_end > IDLE_AFTER:
         raise UsageError(f"--idle-end must exceed the observer's idle time ({IDLE_AFTER:g} s), got {args.idle_end:g}")
+    _survival_args(args)
     if args.out.exists() and not args.out.is_dir():
         raise UsageError(f"--out {args.out}: exists and is not a directory")
     try:
@@ -223,7 +241,10 @@ def run(args: argparse.Namespace) -> int:
         hosts=read_hosts(args.hosts) if args.hosts else {},
         progress=args.progress,
         expert_weights=expert_weights,
+        resume=args.resume is not None,
+        restarts=args.restarts,
     )
+    check_resume(cfg.out, cfg)  # a resume of another run: one line, exit 2, before anything is launched
     if args.print_manifest:
         hosts = cfg.hosts
         if args.print_manifest == "stack":  # a whole stack on its own launcher: every service there
@@ -231,6 +252,16 @@ def run(args: argparse.Namespace) -> int:
         print(manifest_toml(place(build_manifest(replace(cfg, hosts={})), hosts, here=args.print_manifest)), end="")
         return 0
     return run_and_report(cfg, as_json=args.json)
+
+
+def _survival_args(args: argparse.Namespace) -> None:
+    """--resume DIR (it is --out DIR) and --restarts N."""
+    if args.resume is not None:
+        if not args.resume.is_dir():
+            raise UsageError(f"--resume {args.resume}: not a directory")
+        args.out = args.resume
+    if args.restarts is not None and args.restarts < 0:
+        raise UsageError("--restarts must be >= 0")
 
 
 def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:

@@ -14,13 +14,17 @@ from services.nodes.planner.bayes import Tie
 EXPERT, LEARNER = "expert", "learner"
 
 
-def reset_request(p: TaskParams, seed: int, n_debris: int, *, learner_active: bool) -> m.ResetRequest:
-    """The sim/reset a trial starts with: both robots at their lanes' start row, the learner parked unless active."""
+def reset_request(
+    p: TaskParams, seed: int, n_debris: int, *, learner_active: bool, first_episode: int = 0
+) -> m.ResetRequest:
+    """The sim/reset a trial starts with: both robots at their lanes' start row, the learner parked unless
+    active; ``first_episode``: the least episode number the sim may give it (a restarted sim, or a resumed
+    run's, continues the run's numbering)."""
     robots = (
         m.RobotStart(name=EXPERT, lane=p.expert_lane, row=p.start_row, active=True),
         m.RobotStart(name=LEARNER, lane=p.learner_lane, row=p.start_row, active=learner_active),
     )
-    return m.ResetRequest(seed=seed, n_debris=n_debris, robots=robots)
+    return m.ResetRequest(seed=seed, n_debris=n_debris, robots=robots, first_episode=first_episode)
 
 
 @dataclass(frozen=True)
@@ -73,6 +77,11 @@ class RunConfig:
     """A phase ends ``idle`` when no robot has started a non-noop skill for this many sim s with debris
     left. Must exceed the observer's ``--idle-after`` (20 s), so that the observer ends the expert's
     trajectory ``idle`` (a whole demonstration) before the phase's end would close it as a window."""
+    resume: bool = False
+    """Continue the run in ``out`` (``apprentice run --resume``): its finished trials are read back, the
+    rest run (:mod:`.survive`)."""
+    restarts: int | None = None
+    """Each service's restart limit (``--restarts``); None: the manifest's (``respawn_max_retries``)."""
 
     @property
     def team(self) -> bool:

@@ -62,6 +62,25 @@ from .errors import EXIT_FOREIGN, EXIT_INTERRUPTED, ExperimentError, RunAborted
 from .manifest import build_manifest, run_metadata
 from .metrics import TrialRecord, metrics_of, trial_summary
 from .scoring import expert_terms, score_irl, sort_value, table_4_2
+from .survive import (
+    Guard,
+    Progress,
+    Redo,
+    TrialAbandoned,
+    check_resume,
+    clear_recordings,
+    clear_run_files,
+    leased,
+    load_trials,
+    mark_cut_short,
+    note_redo,
+    read_episode,
+    read_progress,
+    read_redone,
+    recover,
+    save_trial,
+    write_run_file,
+)
 from .topology import DEFAULT_MANIFEST
 from .trial import Experiment, phase_end
 
@@ -106,6 +125,12 @@ class RunState:
     """Per stack, the sim's last status (its foreign counters are cumulative)."""
     incomplete: list[str] = field(default_factory=list)
     """Phases that ended at the wall-time limit, not at a stop rule of the simulation: a failure."""
+    redone: list[Redo] = field(default_factory=list)
+    """Trials abandoned after a service failed, and redone (metrics.json's ``redone``)."""
+    progress: Progress | None = None
+    """``progress.json`` (the trials under way, the newest episode); None: not kept."""
+    cut_short: list[int] = field(default_factory=list)
+    """A resumed run: the trials its dead orchestrator cut short (marked abandoned, then redone)."""
 
 
 def _run_stack(
@@ -119,44 +144,53 @@ def _run_stack(
 ) -> None:
     """Launch one stack and run ``trials`` on it in order.
 
-    A required service that fails (the launcher stops the rest) or a Ctrl-C (``state.interrupt``)
-    raises :class:`RunAborted` from whatever the stack waits for, naming the service and the trial."""
+    A service that fails mid-trial is restarted by the launcher (a steady launch, under the manifest's
+    restart policy); the trial is abandoned and, once the stack is whole again, redone from its seed
+    (:func:`.survive.recover`). A required service past its restart limit (the launcher stops the rest)
+    or a Ctrl-C (``state.interrupt``) raises :class:`RunAborted` from whatever the stack waits for,
+    naming the service and the trial. Each finished trial's record is written at once (``--resume``)."""
     state = state or RunState()
     log_dir = cfg.out / cfg.logs
     manifest = manifest_from_dict(build_manifest(cfg), source=str(cfg.manifest or DEFAULT_MANIFEST))
-    launcher = Launcher(manifest, cfg.settings, log_dir=log_dir, hub=cfg.hub, skip_remote=bool(cfg.hosts))
+    launcher = Launcher(manifest, leased(cfg.settings), log_dir=log_dir, hub=cfg.hub, skip_remote=bool(cfg.hosts))
+    launcher.steady = True
+    guard = Guard(launcher)
+    exp: Experiment | None = None
     with lock:
         state.launchers.append(launcher)
 
-    def check() -> None:
-        if state.interrupt.is_set():
-            name = signal.Signals(state.signum).name
-            raise RunAborted(f"interrupted ({name})", signum=state.signum)
-        if launcher.failure:
-            raise RunAborted(
-                f"{launcher.failure} (logs in {log_dir})", failed_service=launcher.failed_service or None
-            )
-        if state.ended.is_set():
-            raise RunAborted("stopped: another stack of the run failed")
+    check_run = _run_check(state, launcher, log_dir)
+
+    def check() -> None:  # and a new failure of a service abandons the trial
+        check_run()
+        r = exp.monitor.snapshot() if exp is not None else None
+        guard.check(list(r.stalled) if r else None, r.episode if r else -1)
 
     current: int | None = None
-    exp: Experiment | None = None
     try:
         launcher.start()
-        _wait_ready(launcher, check, log_dir)
+        _wait_ready(launcher, check_run, log_dir)
+        guard.settle()
         exp = Experiment(cfg, launcher.node, check)
+        progress = state.progress
+        if progress is not None:
+            exp.last_episode = progress.episode
+            exp.on_episode = progress.saw_episode
+        mark_cut_short(exp, [t for t in state.cut_short if t in trials])
         for t in trials:
             current = t
-            rec = _trial(exp, t)
+            if progress is not None:
+                progress.start(t)
+            rec = _trial_redone(exp, t, guard, lambda: _wait_ready(launcher, check_run, log_dir), state, lock)
             current = None
+            save_trial(cfg.out, rec)  # before progress.json forgets the trial: a crash between redoes nothing
+            if progress is not None:
+                progress.end(t)
             with lock:
                 records[t] = rec
-                post = {"expert": f"{rec.expert.sorted_correct}/{cfg.n_debris}"}
-                if rec.team is not None:
-                    post["team"] = f"{rec.team.sorted_correct}/{cfg.n_debris}"
-                bar.set_postfix(post, refresh=False)
-                bar.update(1)
-            check()
+                _count(bar, rec, cfg.n_debris)
+            check_run()
+        launcher.ending()  # the sim's shutdown below, and the ends that follow, are no failures
         try:
             exp.control("status")  # the foreign counters after the last phase
             exp.control("shutdown")
@@ -194,15 +228,52 @@ def _wait_ready(launcher: Launcher, check: Callable[[], None], log_dir: Path, ti
             ) from None
 
 
+def _run_check(state: RunState, launcher: Launcher, log_dir: Path) -> Callable[[], None]:
+    """What ends a stack's run now: a Ctrl-C, a service past its restart limit, another stack's end."""
+
+    def check_run() -> None:
+        if state.interrupt.is_set():
+            name = signal.Signals(state.signum).name
+            raise RunAborted(f"interrupted ({name})", signum=state.signum)
+        if launcher.failure:
+            raise RunAborted(f"{launcher.failure} (logs in {log_dir})", failed_service=launcher.failed_service or None)
+        if state.ended.is_set():
+            raise RunAborted("stopped: another stack of the run failed")
+
+    return check_run
+
+
+def _count(bar: Any, rec: TrialRecord, n_debris: int) -> None:
+    post = {"expert": f"{rec.expert.sorted_correct}/{n_debris}"}
+    if rec.team is not None:
+        post["team"] = f"{rec.team.sorted_correct}/{n_debris}"
+    bar.set_postfix(post, refresh=False)
+    bar.update(1)
+
+
+def _trial_redone(
+    exp: Experiment, t: int, guard: Guard, wait_whole: Callable[[], None], state: RunState, lock: threading.Lock
+) -> TrialRecord:
+    """Trial ``t``, redone from its seed as often as a service fails during it (each failure restarts that
+    service, up to its restart limit; past it the run ends with :class:`RunAborted`)."""
+    while True:
+        try:
+            return _trial(exp, t)
+        except TrialAbandoned as e:
+            redo = recover(exp, guard, t, exp.episodes, e, wait_whole, exp.cfg.out)
+            with lock:
+                state.redone.append(redo)
+
+
 def _trial(exp: Experiment, t: int) -> TrialRecord:
     """``exp.trial(t)``; an error that a dead service caused (a query or a put on a closed session)
     becomes that service's :class:`RunAborted`."""
     try:
         return exp.trial(t)
-    except RunAborted:
+    except (RunAborted, TrialAbandoned):
         raise
     except Exception as e:
-        exp._settle_check()  # raises RunAborted when a service failed
+        exp._settle_check()  # raises RunAborted when a service failed past its limit, TrialAbandoned before
         if isinstance(e, ExperimentError):
             raise
         raise ExperimentError(f"trial {t}: {type(e).__name__}: {e}") from None
@@ -224,15 +295,19 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
 
     cfg.out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    records: dict[int, TrialRecord] = {}
     lock = threading.Lock()
     errors: list[BaseException] = []
     state = RunState()
+    records = _begin(cfg, state)
     bar = tqdm(total=cfg.trials, desc="trials", unit="trial", disable=not cfg.progress, file=sys.stderr)
+    bar.update(len(records))
 
     def work(k: int) -> None:
+        todo = [t for t in range(k, cfg.trials, cfg.stacks) if t not in records]
+        if not todo:
+            return
         try:
-            _run_stack(stack_config(cfg, k), list(range(k, cfg.trials, cfg.stacks)), records, bar, lock, state, k)
+            _run_stack(stack_config(cfg, k), todo, records, bar, lock, state, k)
         except BaseException as e:  # reported below, after every stack has stopped
             errors.append(e)
             state.ended.set()
@@ -255,6 +330,7 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
         error = RunAborted("interrupted (SIGINT) while computing table 4.2", signum=signal.SIGINT)
     metrics = metrics_of(cfg, ordered, time.monotonic() - t0, table42)
     metrics.update(run_outcome(cfg, state, error))
+    metrics["redone"] = [r.as_json() for r in sorted(state.redone, key=lambda r: r.trial)]
     metrics = dict(finite(metrics))
     if ordered or error is not None:
         (cfg.out / "metrics.json").write_text(json.dumps(metrics, indent=1, allow_nan=False))
@@ -262,6 +338,31 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
         raise error  # metrics.json of the finished trials is written; report.md is for complete runs
     render(metrics, cfg.out)
     return metrics
+
+
+def _begin(cfg: RunConfig, state: RunState) -> dict[int, TrialRecord]:
+    """A fresh run clears what an earlier run left in ``cfg.out`` (its trial records, redo notes and
+    recordings) and writes ``run.json``; a resumed one (``cfg.resume``) checks its options against the
+    run's, reads back the finished trials and the redo notes, and notes the trials the dead orchestrator
+    cut short as redone. Returns the finished trials' records."""
+    stacks = min(cfg.stacks, cfg.trials)
+    if not cfg.resume:
+        clear_run_files(cfg.out)
+        for k in range(stacks):
+            clear_recordings(cfg.out, stack_config(cfg, k).recording)
+        write_run_file(cfg.out, cfg)
+        state.progress = Progress(cfg.out)
+        return {}
+    check_resume(cfg.out, cfg)
+    records: dict[int, TrialRecord] = load_trials(cfg.out, TrialRecord, cfg.trials)
+    state.redone = read_redone(cfg.out)
+    state.cut_short = [t for t in read_progress(cfg.out) if t not in records]
+    for t in state.cut_short:
+        redo = Redo(t, "orchestrator", "the orchestrator ended mid-trial; redone by apprentice run --resume")
+        note_redo(cfg.out, redo)
+        state.redone.append(redo)
+    state.progress = Progress(cfg.out, read_episode(cfg.out))
+    return records
 
 
 def _first_error(errors: list[BaseException]) -> BaseException | None:

@@ -44,6 +44,9 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "view": cfg.view,
     }
     filled = run_manifest(read_manifest(path), variables, conditions, {"workers": cfg.workers}, source=str(path))
+    if cfg.restarts is not None:  # --restarts N: every service's restart limit
+        for body in filled["services"].values():
+            body["respawn_max_retries"] = cfg.restarts
     return place(filled, cfg.hosts) if cfg.hosts else filled
 
 

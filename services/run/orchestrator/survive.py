@@ -113,7 +113,9 @@ def write_run_file(out: Path, cfg: Any, argv: Iterable[str] | None = None) -> No
 
 
 def check_resume(out: Path, cfg: Any) -> None:
-    """Refuse (UsageError, one line) a resume of ``out`` with options other than its run's."""
+    """Refuse (UsageError, one line) a resume (``cfg.resume``) of ``out`` with options other than its run's."""
+    if not getattr(cfg, "resume", False):
+        return
     path = out / RUN_FILE
     try:
         doc = json.loads(path.read_text())

@@ -58,6 +58,12 @@ class Experiment:
         self.pub_result = node.publisher(self.keys.run_result)
         self.params = TaskParams(true_weights=cfg.expert_weights)
         self._truth: tuple[MDP, measures.Truth] | None = None
+        self.last_episode = 0
+        """The newest sim episode of this run (a restarted sim is asked to continue after it)."""
+        self.episodes: list[tuple[str, int]] = []
+        """The phases' episodes of the trial under way: (``expert`` or ``team``, episode)."""
+        self.on_episode: Callable[[int], None] = lambda _ep: None
+        """Called with every new episode (``progress.json`` keeps the newest)."""
 
     # ------------------------------------------------------------ zenoh helpers
 
@@ -113,10 +119,15 @@ class Experiment:
         return rep
 
     def reset(self, seed: int, *, learner_active: bool) -> int:
-        req = reset_request(self.params, seed, self.cfg.n_debris, learner_active=learner_active)
+        req = reset_request(
+            self.params, seed, self.cfg.n_debris, learner_active=learner_active, first_episode=self.last_episode + 1
+        )
         rep: m.ResetReply = self._query(self.keys.reset, req, m.ResetReply, timeout=30.0)
         if not rep.ok:
             raise ExperimentError(f"{self.keys.reset}: {rep.detail}")
+        self.last_episode = max(self.last_episode, rep.episode)
+        self.episodes.append(("team" if learner_active else "expert", rep.episode))
+        self.on_episode(rep.episode)
         return rep.episode
 
     def planner(self, command: str, reply_cls: type[R], **kw: int) -> R:
@@ -255,6 +266,7 @@ class Experiment:
     def trial(self, trial: int) -> TrialRecord:
         t0 = time.monotonic()
         seed = self.cfg.seed + trial
+        self.episodes = []
         ep = self.reset(seed, learner_active=False)
         expert = self.run_phase(trial, "expert", ep, self.cfg.expert_limit_s)
         rec = TrialRecord(trial, seed, expert, expert_weights=self.cfg.expert_weights)
