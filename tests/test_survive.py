@@ -174,3 +174,33 @@ def test_a_sandbox_worker_killed_mid_batch_loses_no_episode(tmp_path: Path, name
         assert sampler.episodes - before >= len(plans)
     assert hit == calm
     assert procs.wait_dead([victim], timeout=10) == []
+
+
+def test_the_lease_finds_a_frozen_service_without_the_proc_probe(
+    tmp_path: Path, namespace: str, dummy: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With the /proc probe off, a SIGSTOPped service is still found: its sessions go silent, zenoh's
+    lease (the run's 1.5 s, not zenoh's 10 s default) drops its token, and the launcher kills it."""
+    from services.run.launcher import runtime
+    from services.run.orchestrator.survive import LEASE_MS, leased
+
+    monkeypatch.setattr(runtime, "FREEZE_PROBE_S", 3600.0)
+    m = manifest_from_dict({"services": {"steady": svc(dummy), "freezer": svc(dummy)}})
+    settings = leased(Settings(namespace=namespace))
+    la = Launcher(m, settings, log_dir=tmp_path, hub=f"tcp/127.0.0.1:{free_port()}")
+    la.steady = True
+    with la:
+        la.wait_ready(timeout=60)
+        assert f"lease = {LEASE_MS}" in (tmp_path / "config" / "freezer.toml").read_text()
+        pid = la.status()["freezer"].pid
+        assert pid is not None
+        t0 = time.monotonic()
+        os.kill(pid, signal.SIGSTOP)
+        assert wait_for(lambda: la.incidents, 60)
+        found_s = la.incidents[0].at - t0
+        print(f"\nfrozen service found by the lease {found_s:.2f} s after SIGSTOP (lease {LEASE_MS} ms)")
+        assert "readiness token" in la.incidents[0].reason and "lease" in la.incidents[0].reason
+        assert found_s <= LEASE_MS / 1000 + SLACK_S
+        assert la.wait(timeout=30) == 1  # restart = never: the launch ends, naming it
+    assert la.failed_service == "freezer"
+    assert procs.wait_dead([pid], timeout=10) == []

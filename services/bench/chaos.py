@@ -186,6 +186,9 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
         r.kill()
         r.start(resume=True)
         return True
+    services = _pids(r.out).get("services", {})
+    if services and k.target not in services:  # not a service of this run (the planner of --phase expert)
+        return False
     while time.monotonic() < deadline:
         pid = _ready_pid(r.out, k.target)
         if pid is not None:
@@ -215,6 +218,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the runs' trial 0, and of the failures (default 0)")
     p.add_argument("--n-debris", type=int, default=2, help="debris per trial, 1..64 (default 2)")
     p.add_argument("--episodes", type=int, default=200, help="sampled episodes per trial, >= 100 (default 200)")
+    p.add_argument(
+        "--phase", choices=("all", "expert"), default="all", help="the runs' --phase (expert: shorter trials)"
+    )
     p.add_argument("--out", type=Path, default=None, help="keep the runs' outputs here (default: a temp dir)")
     p.add_argument("--timeout", type=float, default=1800.0, help="wall s allowed for each run (default 1800)")
 
@@ -228,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
         )
         return 2
     run_args = ["--trials", str(args.trials), "--seed", str(args.seed)]
-    run_args += ["--n-debris", str(args.n_debris), "--episodes", str(args.episodes)]
+    run_args += ["--n-debris", str(args.n_debris), "--episodes", str(args.episodes), "--phase", args.phase]
     kills = plan(args.seed, args.trials, args.kills)
     with tempfile.TemporaryDirectory(prefix="apprentice-bench-chaos-") as tmp:
         base = args.out or Path(tmp)
@@ -242,6 +248,7 @@ def run(args: argparse.Namespace) -> int:
             clean_wall = time.monotonic() - t_clean
             t0 = time.monotonic()
             deadline = t0 + args.timeout
+            chaos.argv += ["--restarts", str(max(3, args.kills))]  # K failures may all hit one service
             chaos.start()
             struck = [k for k in kills if _strike(chaos, k, t0, deadline)]
             chaos_status = chaos.finish(max(1.0, deadline - time.monotonic()))
@@ -275,6 +282,7 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "n_debris": args.n_debris,
         "episodes": args.episodes,
+        "phase": args.phase,
         "resumes": chaos.starts - 1,
     }
     if chaos_status != 0:

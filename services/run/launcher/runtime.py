@@ -107,6 +107,8 @@ log = logging.getLogger("apprentice.launcher")
 
 FREEZE_PROBE_S = 0.25
 """How often a steady launch looks for stopped (frozen) children in /proc."""
+TOKEN_GRACE_S = 0.3
+"""A steady service whose token went away is killed as frozen this long after, if its process still runs."""
 TOKEN_GONE_WAIT_S = 5.0
 """Longest wait, before a respawn, for the previous process's token to vanish."""
 REPEAT_SIGNAL_S = 1.0
@@ -189,7 +191,9 @@ class FailRequested:
 Event = Exited | TokenChanged | StopRequested | KillRequested | EndExpected | FailRequested
 """What the supervisor thread's queue carries."""
 
-TimerKind = Literal["ready_timeout", "respawn", "respawn_anyway", "escalate_term", "escalate_kill", "probe"]
+TimerKind = Literal[
+    "ready_timeout", "respawn", "respawn_anyway", "escalate_term", "escalate_kill", "probe", "token_lost"
+]
 
 
 @dataclass(frozen=True)
@@ -672,6 +676,8 @@ class Launcher:
             svc = self._svcs[name]
             if kind == "ready_timeout":
                 self._ready_timeout(svc, attempt)
+            elif kind == "token_lost":
+                self._token_lost(svc, attempt)
             elif kind in ("respawn", "respawn_anyway"):
                 self._respawn_due(svc, attempt, anyway=kind == "respawn_anyway")
             else:
@@ -697,6 +703,19 @@ class Launcher:
             if svc.proc is not None and svc.state in (STARTING, READY) and not svc.kill_reason:
                 if _stopped(svc.proc.pid):
                     self._kill_frozen(svc, "frozen: its process is stopped (SIGSTOP?) and answers nothing")
+
+    def _token_lost(self, svc: _Svc, attempt: int) -> None:
+        """``TOKEN_GRACE_S`` after a steady service's token went away: if its process still runs without
+        it, it is frozen or cut off (zenoh's lease expired)."""
+        if svc.attempt != attempt or svc.proc is None or svc.token or svc.kill_reason:
+            return
+        if self._stopping or self._ending:
+            return
+        self._kill_frozen(
+            svc,
+            f"its readiness token {svc.token_key} went away while its process runs "
+            "(no zenoh traffic within the lease: frozen or cut off)",
+        )
 
     def _kill_frozen(self, svc: _Svc, why: str) -> None:
         """SIGKILL a frozen (or cut-off) service; its exit is then handled as a failure because of ``why``."""
@@ -855,11 +874,8 @@ class Launcher:
                 svc.state = STARTING
                 self._say(logging.INFO, f"{svc.spec.name}: readiness token gone")
                 if self.steady and not self._ending and not self._stopping and not svc.kill_reason:
-                    self._kill_frozen(
-                        svc,
-                        f"its readiness token {svc.token_key} went away while its process runs "
-                        "(no zenoh traffic within the lease: frozen or cut off)",
-                    )
+                    # a process that died drops its token as it goes: its exit, a moment later, says why
+                    self._timer(TOKEN_GRACE_S, "token_lost", svc.spec.name, svc.attempt)
             if svc.spawn_on_token_gone and svc.state == BACKOFF and not self._stopping:
                 self._spawn(svc)
 

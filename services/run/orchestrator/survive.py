@@ -265,13 +265,14 @@ class Guard:
         self.seen = len(launcher.incidents)
         self._stalls = 0
         self._episode = -1
+        self._settled_episode = 0
 
     def check(self, stalled: list[str] | None = None, episode: int = -1) -> None:
         incidents = self.launcher.incidents
         if len(incidents) > self.seen:
             self.seen = len(incidents)
             raise TrialAbandoned.of(incidents[-1])
-        if stalled is None:
+        if stalled is None or episode <= self._settled_episode:  # an abandoned attempt's late reports
             return
         if episode != self._episode:
             self._episode, self._stalls = episode, 0
@@ -282,9 +283,11 @@ class Guard:
                 self.launcher.fail(who, f"stopped answering the lockstep ({detail}, within {TICK_TIMEOUT_S:g} s)")
         self._stalls = len(stalled)
 
-    def settle(self) -> None:
-        """Forget what happened so far (the stack is whole again)."""
+    def settle(self, episode: int = 0) -> None:
+        """Forget what happened so far (the stack is whole again), and what episodes up to ``episode``
+        (an abandoned attempt's) still report."""
         self.seen = len(self.launcher.incidents)
+        self._settled_episode = max(self._settled_episode, episode)
 
 
 class _Driver(Protocol):
@@ -316,7 +319,7 @@ def recover(
     with contextlib.suppress(Exception):  # the sim may be the one that died
         exp.control("pause")
     wait_whole()
-    guard.settle()
+    guard.settle(max((ep for _, ep in episodes), default=0))
     detail = f"abandoned: {err.service} failed ({err.reason}); the trial is redone"
     for phase, ep in episodes:
         exp.phase(trial, phase, "failed", ep, detail)
