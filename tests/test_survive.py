@@ -204,3 +204,34 @@ def test_the_lease_finds_a_frozen_service_without_the_proc_probe(
         assert la.wait(timeout=30) == 1  # restart = never: the launch ends, naming it
     assert la.failed_service == "freezer"
     assert procs.wait_dead([pid], timeout=10) == []
+
+
+def test_a_service_that_crashes_at_once_hits_its_limit(tmp_path: Path, namespace: str, dummy: Path) -> None:
+    """restart = "on-failure" with 2 respawns: the third crash ends the launch within 2 s, naming it and its
+    limit (apprentice run then ends as before: exit status 1, metrics.json of the finished trials)."""
+    m = manifest_from_dict(
+        {
+            "services": {
+                "steady": svc(dummy),
+                "crasher": {
+                    "command": [sys.executable, "-c", "raise SystemExit(5)"],
+                    "readiness": "none",
+                    "restart": "on-failure",
+                    "respawn_delay": 0.1,
+                    "respawn_max_retries": 2,
+                    "after": ["steady"],
+                },
+            }
+        }
+    )
+    la = Launcher(m, Settings(namespace=namespace), log_dir=tmp_path, hub=f"tcp/127.0.0.1:{free_port()}")
+    la.steady = True
+    with la:
+        assert la.wait(timeout=60) == 1
+        ended = time.monotonic()
+    last = la.incidents[-1]
+    print(f"\nlaunch ended {ended - last.at:.2f} s after the last crash")
+    assert ended - last.at <= SLACK_S
+    assert [i.respawn for i in la.incidents] == [True, True, False]
+    assert la.failed_service == "crasher"
+    assert "exit code 5; no respawns left after 2 (its restart limit)" in la.failure

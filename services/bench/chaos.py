@@ -225,46 +225,44 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=1800.0, help="wall s allowed for each run (default 1800)")
 
 
-def run(args: argparse.Namespace) -> int:
-    if args.trials < 1 or args.kills < 0 or not 1 <= args.n_debris <= 64 or args.episodes < 100:
-        print(
-            "apprentice bench chaos: error: --trials must be >= 1, --kills >= 0, --n-debris in 1..64, "
-            "--episodes >= 100",
-            file=sys.stderr,
-        )
-        return 2
-    run_args = ["--trials", str(args.trials), "--seed", str(args.seed)]
-    run_args += ["--n-debris", str(args.n_debris), "--episodes", str(args.episodes), "--phase", args.phase]
-    kills = plan(args.seed, args.trials, args.kills)
-    with tempfile.TemporaryDirectory(prefix="apprentice-bench-chaos-") as tmp:
-        base = args.out or Path(tmp)
-        tag = f"chaos{os.getpid()}"
-        clean = Runner(base / "clean", run_args, f"{tag}c")
-        chaos = Runner(base / "chaos", run_args, f"{tag}x")
-        try:
-            t_clean = time.monotonic()
-            clean.start()
-            clean_status = clean.finish(args.timeout)
-            clean_wall = time.monotonic() - t_clean
-            t0 = time.monotonic()
-            deadline = t0 + args.timeout
-            chaos.argv += ["--restarts", str(max(3, args.kills))]  # K failures may all hit one service
-            chaos.start()
-            struck = [k for k in kills if _strike(chaos, k, t0, deadline)]
-            chaos_status = chaos.finish(max(1.0, deadline - time.monotonic()))
-            chaos_wall = time.monotonic() - t0
-        finally:
-            clean.cleanup()
-            chaos.cleanup()
-        a, b = _launch("clean", clean.out, f"{tag}c"), _launch("chaos", chaos.out, f"{tag}x")
-        cmp = compare("clean_vs_chaos", a, b, list(range(args.trials)))
-        clean_trial_wall = a.metrics.get("trial_wall_s", [])
-        for k in struck:
-            done = _done(chaos.out, k.hit_trial)
-            if done is not None and k.hit_trial < len(clean_trial_wall):
-                k.redone_s = done - k.at_epoch
-                k.cost_s = k.redone_s - float(clean_trial_wall[k.hit_trial])
-        stderr_tail = chaos.stderr()[-600:]
+def chaos(
+    base: Path,
+    *,
+    trials: int,
+    seed: int,
+    kills: list[Kill],
+    run_args: tuple[str, ...] = ("--n-debris", "2", "--episodes", "200"),
+    timeout: float = 1800.0,
+) -> dict[str, Any]:
+    """A clean run and a run with ``kills`` in ``base``/clean and ``base``/chaos; the figures (module
+    docstring)."""
+    argv = ["--trials", str(trials), "--seed", str(seed), *run_args]
+    tag = f"chaos{os.getpid()}_{base.name}"
+    clean = Runner(base / "clean", argv, f"{tag}c")
+    chaos = Runner(base / "chaos", argv, f"{tag}x")
+    chaos.argv += ["--restarts", str(max(3, len(kills)))]  # the failures may all hit one service
+    try:
+        t_clean = time.monotonic()
+        clean.start()
+        clean_status = clean.finish(timeout)
+        clean_wall = time.monotonic() - t_clean
+        t0 = time.monotonic()
+        deadline = t0 + timeout
+        chaos.start()
+        struck = [k for k in kills if _strike(chaos, k, t0, deadline)]
+        chaos_status = chaos.finish(max(1.0, deadline - time.monotonic()))
+        chaos_wall = time.monotonic() - t0
+    finally:
+        clean.cleanup()
+        chaos.cleanup()
+    a, b = _launch("clean", clean.out, f"{tag}c"), _launch("chaos", chaos.out, f"{tag}x")
+    cmp = compare("clean_vs_chaos", a, b, list(range(trials)))
+    clean_trial_wall = a.metrics.get("trial_wall_s", [])
+    for k in struck:
+        done = _done(chaos.out, k.hit_trial)
+        if done is not None and 0 <= k.hit_trial < len(clean_trial_wall):
+            k.redone_s = done - k.at_epoch
+            k.cost_s = k.redone_s - float(clean_trial_wall[k.hit_trial])
     redone = b.metrics.get("redone", [])
     costs = [k.cost_s for k in struck if k.cost_s == k.cost_s]
     figures: dict[str, Any] = {
@@ -278,23 +276,47 @@ def run(args: argparse.Namespace) -> int:
         "first_difference": cmp["first_difference"],
         "status": {"clean": clean_status, "chaos": chaos_status},
         "wall_s": {"clean": clean_wall, "chaos": chaos_wall},
-        "trials": args.trials,
-        "seed": args.seed,
-        "n_debris": args.n_debris,
-        "episodes": args.episodes,
-        "phase": args.phase,
+        "trials": trials,
+        "seed": seed,
         "resumes": chaos.starts - 1,
+        "metrics": {"clean": a.metrics, "chaos": b.metrics},
     }
-    if chaos_status != 0:
-        figures["chaos_stderr_tail"] = stderr_tail
+    if chaos_status != 0 or clean_status != 0:
+        figures["stderr_tail"] = {"clean": clean.stderr()[-600:], "chaos": chaos.stderr()[-600:]}
+    return figures
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.trials < 1 or args.kills < 0 or not 1 <= args.n_debris <= 64 or args.episodes < 100:
+        print(
+            "apprentice bench chaos: error: --trials must be >= 1, --kills >= 0, --n-debris in 1..64, "
+            "--episodes >= 100",
+            file=sys.stderr,
+        )
+        return 2
+    run_args = ("--n-debris", str(args.n_debris), "--episodes", str(args.episodes), "--phase", args.phase)
+    kills = plan(args.seed, args.trials, args.kills)
+    with tempfile.TemporaryDirectory(prefix="apprentice-bench-chaos-") as tmp:
+        figures = chaos(
+            args.out or Path(tmp),
+            trials=args.trials,
+            seed=args.seed,
+            kills=kills,
+            run_args=run_args,
+            timeout=args.timeout,
+        )
+    figures.pop("metrics")
+    figures.update(n_debris=args.n_debris, episodes=args.episodes, phase=args.phase)
     if args.json:
         emit(figures, as_json=True, title="")
     else:
-        print(f"bench chaos: {args.trials} trial(s) from seed {args.seed}, {len(struck)} failure(s)")
-        for k in struck:
-            print(f"  {k.how} {k.target} in trial {k.hit_trial} at {k.at_s:.1f} s: cost {k.cost_s:.2f} s")
+        print(f"bench chaos: {args.trials} trial(s) from seed {args.seed}, {len(figures['kills'])} failure(s)")
+        for k in figures["kills"]:
+            print(
+                f"  {k['how']} {k['target']} in trial {k['hit_trial']} at {k['at_s']:.1f} s: cost {k['cost_s']:.2f} s"
+            )
         print(f"  redone trials: {figures['redone_trials']}; max kill cost {figures['max_kill_cost_s']:.2f} s")
         print(f"  identical: {str(figures['identical']).lower()}")
-        if cmp["first_difference"] is not None:
-            print(f"  first difference: {json.dumps(cmp['first_difference'])}")
+        if figures["first_difference"] is not None:
+            print(f"  first difference: {json.dumps(figures['first_difference'])}")
     return 0 if figures["identical"] else 1

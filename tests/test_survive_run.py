@@ -1,0 +1,119 @@
+"""A run survives its services' failures and its orchestrator's death, with a clean run's results (issue 25).
+
+Real processes throughout: ``apprentice run`` as a subprocess (services/bench/chaos.py) with every
+service its own OS process on loopback Zenoh, real PyBullet. A clean run and a run in which chosen
+services are killed (SIGKILL) or frozen (SIGSTOP) mid-trial - the orchestrator killed and the run
+continued with ``--resume`` - are compared the way ``bench repro`` compares: metrics.json per
+trial without wall times, and every recorded message, the abandoned attempts left out.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import ROOT
+
+from services.bench.chaos import Kill, chaos
+from services.run.orchestrator.config import RunConfig
+from services.run.orchestrator.survive import write_run_file
+
+pytestmark = pytest.mark.integration
+
+SMALL = ("--n-debris", "2", "--episodes", "200")
+
+
+def _assert_survived(f: dict[str, Any], kills: list[Kill]) -> None:
+    summary = {k: f[k] for k in ("identical", "redone", "first_difference", "status", "max_kill_cost_s", "resumes")}
+    print("\n" + json.dumps(summary, indent=1))
+    assert f["status"] == {"clean": 0, "chaos": 0}, f.get("stderr_tail")
+    assert len(f["kills"]) == len(kills), f["kills"]  # every failure happened
+    assert f["identical"], f["first_difference"]
+    chaos_m = f["metrics"]["chaos"]
+    assert chaos_m["failed_service"] is None and chaos_m["trials"] == f["trials"]
+
+
+def test_a_frozen_expert_then_a_killed_orchestrator_leave_a_clean_runs_results(tmp_path: Path) -> None:
+    """One trial (the expert phase: short): the expert is frozen, the trial redone, and in the redo the
+    orchestrator is killed with SIGKILL; ``--resume`` redoes the trial again."""
+    kills = [Kill("expert", "stop", 0, 1.0), Kill("orchestrator", "kill", 0, 1.0)]
+    f = chaos(tmp_path, trials=1, seed=0, kills=kills, run_args=(*SMALL, "--phase", "expert"), timeout=600)
+    _assert_survived(f, kills)
+    redone = f["redone"]
+    assert [(r["trial"], r["service"]) for r in redone] == [(0, "expert"), (0, "orchestrator")], redone
+    assert "frozen" in redone[0]["reason"]
+    assert f["resumes"] == 1
+
+
+@pytest.mark.expensive
+def test_a_resume_reads_the_finished_trials_back(tmp_path: Path) -> None:
+    """The orchestrator killed in trial 1: trial 0 is read back from its record, trial 1 is redone."""
+    kills = [Kill("expert", "stop", 0, 1.0), Kill("orchestrator", "kill", 1, 1.0)]
+    f = chaos(tmp_path, trials=2, seed=0, kills=kills, run_args=(*SMALL, "--phase", "expert"), timeout=900)
+    _assert_survived(f, kills)
+    redone = f["redone"]
+    assert {(r["trial"], r["service"]) for r in redone} == {(0, "expert"), (1, "orchestrator")}, redone
+    assert f["resumes"] == 1
+
+
+@pytest.mark.expensive
+def test_each_service_killed_once(tmp_path: Path) -> None:
+    kills = [
+        Kill("sim", "kill", 0, 1.0),
+        Kill("learner", "kill", 0, 2.0),
+        Kill("expert", "kill", 1, 1.0),
+        Kill("observer", "kill", 1, 2.0),
+        Kill("planner", "kill", 1, 25.0),  # in its IRL or sampling
+        Kill("recorder", "kill", 1, 3.0),
+    ]
+    f = chaos(tmp_path, trials=2, seed=0, kills=kills, run_args=SMALL, timeout=1800)
+    _assert_survived(f, kills)
+    assert {r["service"] for r in f["redone"]} == {k.target for k in kills}
+
+
+@pytest.mark.expensive
+def test_each_service_frozen_once(tmp_path: Path) -> None:
+    kills = [
+        Kill("sim", "stop", 0, 1.0),
+        Kill("expert", "stop", 0, 2.0),
+        Kill("observer", "stop", 1, 1.0),
+        Kill("planner", "stop", 1, 25.0),
+        Kill("recorder", "stop", 1, 3.0),
+    ]
+    f = chaos(tmp_path, trials=2, seed=0, kills=kills, run_args=SMALL, timeout=1800)
+    _assert_survived(f, kills)
+    assert {r["service"] for r in f["redone"]} == {k.target for k in kills}
+    assert all("frozen" in r["reason"] for r in f["redone"]), f["redone"]
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    argv = [sys.executable, "-m", "services.cli", "run", "--no-progress", *args]
+    return subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+
+def test_a_resume_with_other_options_or_of_no_run_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    write_run_file(
+        out, RunConfig(out=out, trials=2, seed=0, n_debris=2, episodes=200, tie="all"), ["apprentice", "run"]
+    )
+    base = ("--trials", "2", "--n-debris", "2", "--episodes", "200")
+    for other, says in (
+        (("--seed", "3"), "option seed is 3, the run's was 0"),
+        (("--seed", "0", "--expert-weights=8,2,-9.6,-9.8,-0.41"), "option expert_weights"),
+    ):
+        r = _run(*base, *other, "--resume", str(out))
+        assert r.returncode == 2, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and says in lines[0] and "Traceback" not in r.stderr, r.stderr
+    r = _run("--trials", "3", "--n-debris", "2", "--episodes", "200", "--resume", str(out))
+    assert r.returncode == 2 and "option trials is 3, the run's was 2" in r.stderr, r.stderr
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    r = _run(*base, "--resume", str(empty))
+    assert r.returncode == 2 and "no run.json there" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not list(out.glob("logs")), "a refused resume launches nothing"
