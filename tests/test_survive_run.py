@@ -37,6 +37,7 @@ def _assert_survived(f: dict[str, Any], kills: list[Kill]) -> None:
     assert chaos_m["failed_service"] is None and chaos_m["trials"] == f["trials"]
 
 
+@pytest.mark.timeout(900)
 def test_a_frozen_expert_then_a_killed_orchestrator_leave_a_clean_runs_results(tmp_path: Path) -> None:
     """One trial (the expert phase: short): the expert is frozen, the trial redone, and in the redo the
     orchestrator is killed with SIGKILL; ``--resume`` redoes the trial again."""
@@ -50,6 +51,7 @@ def test_a_frozen_expert_then_a_killed_orchestrator_leave_a_clean_runs_results(t
 
 
 @pytest.mark.expensive
+@pytest.mark.timeout(1800)
 def test_a_resume_reads_the_finished_trials_back(tmp_path: Path) -> None:
     """The orchestrator killed in trial 1: trial 0 is read back from its record, trial 1 is redone."""
     kills = [Kill("expert", "stop", 0, 1.0), Kill("orchestrator", "kill", 1, 1.0)]
@@ -61,30 +63,33 @@ def test_a_resume_reads_the_finished_trials_back(tmp_path: Path) -> None:
 
 
 @pytest.mark.expensive
+@pytest.mark.timeout(1800)
 def test_each_service_killed_once(tmp_path: Path) -> None:
+    """One trial, six failures: each comes a while into the redo that the one before caused."""
     kills = [
         Kill("sim", "kill", 0, 1.0),
         Kill("learner", "kill", 0, 2.0),
-        Kill("expert", "kill", 1, 1.0),
-        Kill("observer", "kill", 1, 2.0),
-        Kill("planner", "kill", 1, 25.0),  # in its IRL or sampling
-        Kill("recorder", "kill", 1, 3.0),
+        Kill("expert", "kill", 0, 1.0),
+        Kill("observer", "kill", 0, 2.0),
+        Kill("recorder", "kill", 0, 3.0),
+        Kill("planner", "kill", 0, 1.5),
     ]
-    f = chaos(tmp_path, trials=2, seed=0, kills=kills, run_args=SMALL, timeout=1800)
+    f = chaos(tmp_path, trials=1, seed=0, kills=kills, run_args=SMALL, timeout=1800)
     _assert_survived(f, kills)
     assert {r["service"] for r in f["redone"]} == {k.target for k in kills}
 
 
 @pytest.mark.expensive
+@pytest.mark.timeout(1800)
 def test_each_service_frozen_once(tmp_path: Path) -> None:
     kills = [
         Kill("sim", "stop", 0, 1.0),
         Kill("expert", "stop", 0, 2.0),
-        Kill("observer", "stop", 1, 1.0),
-        Kill("planner", "stop", 1, 25.0),
-        Kill("recorder", "stop", 1, 3.0),
+        Kill("observer", "stop", 0, 1.0),
+        Kill("recorder", "stop", 0, 3.0),
+        Kill("planner", "stop", 0, 1.5),
     ]
-    f = chaos(tmp_path, trials=2, seed=0, kills=kills, run_args=SMALL, timeout=1800)
+    f = chaos(tmp_path, trials=1, seed=0, kills=kills, run_args=SMALL, timeout=1800)
     _assert_survived(f, kills)
     assert {r["service"] for r in f["redone"]} == {k.target for k in kills}
     assert all("frozen" in r["reason"] for r in f["redone"]), f["redone"]

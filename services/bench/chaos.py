@@ -99,6 +99,12 @@ def _ready_pid(out: Path, service: str) -> int | None:
     return int(svc["pid"]) if svc.get("ready") and svc.get("pid") else None
 
 
+def _whole(out: Path) -> bool:
+    """Every service of the run ready (pids.json)."""
+    services = _pids(out).get("services", {})
+    return bool(services) and all(s.get("ready") for s in services.values())
+
+
 def _done(out: Path, trial: int) -> float | None:
     """When trial's record was last written (None: not yet)."""
     with contextlib.suppress(OSError):
@@ -173,7 +179,7 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
         if not r.alive() or time.monotonic() > deadline:
             return False
         hit = _under_way(r.out, k.trial)
-        if hit is not None:
+        if hit is not None and _whole(r.out):  # not while the stack recovers from the failure before
             break
         time.sleep(0.05)
     time.sleep(k.delay_s)
