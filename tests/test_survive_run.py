@@ -18,7 +18,9 @@ from typing import Any
 import pytest
 from conftest import ROOT
 
+from protocols.errors import UsageError
 from services.bench.chaos import Kill, chaos
+from services.nodes.planner.recording import trajectories_from_recording
 from services.run.orchestrator.config import RunConfig
 from services.run.orchestrator.survive import write_run_file
 
@@ -48,6 +50,14 @@ def test_a_frozen_expert_then_a_killed_orchestrator_leave_a_clean_runs_results(t
     assert [(r["trial"], r["service"]) for r in redone] == [(0, "expert"), (0, "orchestrator")], redone
     assert "frozen" in redone[0]["reason"]
     assert f["resumes"] == 1
+    # offline IRL reads the redo's demonstration only: the abandoned attempts are marked in the recording
+    # (the resumed run's part, recording.r1.mcap, marks the trial the dead orchestrator cut short)
+    ns = {run: f["namespaces"][run] for run in ("clean", "chaos")}
+    clean = trajectories_from_recording(tmp_path / "clean" / "recording.mcap", namespace=ns["clean"])
+    with pytest.raises(UsageError, match="no expert trajectory"):  # both attempts there were abandoned
+        trajectories_from_recording(tmp_path / "chaos" / "recording.mcap", namespace=ns["chaos"])
+    resumed = trajectories_from_recording(tmp_path / "chaos" / "recording.r1.mcap", namespace=ns["chaos"])
+    assert list(resumed.episodes.values()) == list(clean.episodes.values())
 
 
 @pytest.mark.expensive

@@ -285,6 +285,7 @@ def chaos(
         "trials": trials,
         "seed": seed,
         "resumes": chaos.starts - 1,
+        "namespaces": {"clean": f"{tag}c", "chaos": f"{tag}x"},
         "metrics": {"clean": a.metrics, "chaos": b.metrics},
     }
     if chaos_status != 0 or clean_status != 0:

@@ -50,11 +50,9 @@ def _watch(
     watcher: Watcher, records: list[tuple[int, str, bytes]], k_state: str, k_world: str
 ) -> tuple[set[int], bool, int]:
     """Feed the recorded world, states and phases to ``watcher`` in time order, as the live
-    observer gets them; the expert phases' episodes (less those of an abandoned trial: a phase
-    ``failed``, which the run redid in another episode), whether any phase was recorded, and the
+    observer gets them; the expert phases' episodes, whether any phase was recorded, and the
     count of payloads that did not decode."""
     expert_episodes: set[int] = set()
-    abandoned: set[int] = set()
     saw_phases = False
     malformed = 0
     for _t, topic, payload in records:
@@ -70,11 +68,41 @@ def _watch(
                     expert_episodes.add(ph.episode)
                 elif ph.phase == "expert" and ph.status == "done":
                     watcher.finish()  # as the live observer does when the phase ends
-                elif ph.status == "failed" and ph.episode > 0:
-                    abandoned.add(ph.episode)
         except ProtocolError:
             malformed += 1
-    return expert_episodes - abandoned, saw_phases, malformed
+    return expert_episodes, saw_phases, malformed
+
+
+def abandoned_episodes(path: Path, k_phase: str) -> set[int]:
+    """Episodes of trials that a failure cut short and the run redid (docs/resilience.md): ``run/phase``
+    says ``failed`` for each of them, or ``trial failed`` once for the trial (then every episode the
+    trial had run is abandoned). Read from ``path`` and the parts a restarted recorder, or a resumed
+    run's, wrote beside it (``<stem>.rN<suffix>``, in order), where the mark of a trial whose
+    recorder died is."""
+
+    def part(p: Path) -> int:  # N of <stem>.rN<suffix>, -1 if it is not a part
+        n = p.name[len(path.stem) + 2 : len(p.name) - len(path.suffix)]
+        return int(n) if n.isdigit() else -1
+
+    siblings = [p for p in path.parent.glob(f"{path.stem}.r*{path.suffix}") if part(p) >= 0]
+    parts = [path, *sorted(siblings, key=part)]
+    trial_episodes: dict[int, set[int]] = {}
+    abandoned: set[int] = set()
+    for f in parts:
+        for msg in iter_messages(f, []):
+            if msg.key != k_phase:
+                continue
+            try:
+                ph = decode(msg.data, m.RunPhase, key=msg.key)[1]
+            except ProtocolError:
+                continue
+            if ph.phase == "trial" and ph.status == "failed":
+                abandoned |= trial_episodes.pop(ph.trial, set())
+            elif ph.status == "failed" and ph.episode > 0:
+                abandoned.add(ph.episode)
+            elif ph.episode > 0:
+                trial_episodes.setdefault(ph.trial, set()).add(ph.episode)
+    return abandoned
 
 
 def trajectories_from_recording(
@@ -103,6 +131,7 @@ def trajectories_from_recording(
     except ValueError as e:
         raise UsageError(str(e)) from None
     expert_episodes, saw_phases, malformed = _watch(watcher, records, k_state, k_world)
+    expert_episodes -= abandoned_episodes(p, k_phase)
     episodes: dict[int, list[tuple[int, int]]] = {}
     ends: dict[int, str] = {}
     for number, ep in sorted(watcher.episodes.items()):
