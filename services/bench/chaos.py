@@ -33,6 +33,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -191,6 +192,7 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
         k.at_s, k.at_epoch = time.monotonic() - t0, time.time()
         r.kill()
         r.start(resume=True)
+        _recovered(r, lambda: _pids(r.out).get("launcher_pid") not in (None, k.pid) and _whole(r.out), deadline)
         return True
     services = _pids(r.out).get("services", {})
     if services and k.target not in services:  # not a service of this run (the planner of --phase expert)
@@ -202,11 +204,19 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
             k.at_s, k.at_epoch = time.monotonic() - t0, time.time()
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL if k.how == "kill" else signal.SIGSTOP)
+            _recovered(r, lambda: _ready_pid(r.out, k.target) not in (None, pid) and _whole(r.out), deadline)
             return True
         if not r.alive():
             return False
         time.sleep(0.05)
     return False
+
+
+def _recovered(r: Runner, whole: Callable[[], bool], deadline: float) -> None:
+    """Until the stack is whole again after a failure (``whole``), so that the next one strikes a trial
+    that runs, not the recovery; or until the run ends."""
+    while r.alive() and time.monotonic() < deadline and not whole():
+        time.sleep(0.05)
 
 
 def _launch(name: str, out: Path, namespace: str) -> Launch:
