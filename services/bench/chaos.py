@@ -204,7 +204,7 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
             k.at_s, k.at_epoch = time.monotonic() - t0, time.time()
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL if k.how == "kill" else signal.SIGSTOP)
-            _recovered(r, lambda: _ready_pid(r.out, k.target) not in (None, pid) and _whole(r.out), deadline)
+            _recovered(r, lambda p=pid: _ready_pid(r.out, k.target) not in (None, p) and _whole(r.out), deadline)
             return True
         if not r.alive():
             return False
