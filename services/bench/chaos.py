@@ -204,7 +204,7 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
             k.at_s, k.at_epoch = time.monotonic() - t0, time.time()
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL if k.how == "kill" else signal.SIGSTOP)
-            _recovered(r, lambda p=pid: _ready_pid(r.out, k.target) not in (None, p) and _whole(r.out), deadline)
+            _recovered(r, _successor(r.out, k.target, pid), deadline)
             return True
         if not r.alive():
             return False
@@ -217,6 +217,11 @@ def _recovered(r: Runner, whole: Callable[[], bool], deadline: float) -> None:
     that runs, not the recovery; or until the run ends."""
     while r.alive() and time.monotonic() < deadline and not whole():
         time.sleep(0.05)
+
+
+def _successor(out: Path, target: str, pid: int) -> Callable[[], bool]:
+    """Whether ``target`` has a successor of ``pid`` that is ready, and the stack is whole."""
+    return lambda: _ready_pid(out, target) not in (None, pid) and _whole(out)
 
 
 def _launch(name: str, out: Path, namespace: str) -> Launch:
