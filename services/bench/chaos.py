@@ -15,9 +15,10 @@ an abandoned attempt recorded is left out (the orchestrator marks it, ``run/phas
 
 ``--json`` prints ``identical``, ``kills`` (each with target, how, trial, ``cost_s``),
 ``redone_trials`` (metrics.json's ``redone`` of the chaos run), ``max_kill_cost_s`` and
-``first_difference`` (null when identical). A kill's cost is the wall time from the kill until
-the trial it hit was finished again, less that trial's wall time in the clean run: what the
-failure cost beyond running the trial once more (target: 3 s).
+``first_difference`` (null when identical). A kill's cost is the wall time from the kill until the
+stack is whole again - found, killed, its successor ready (the resumed run's services, for the
+orchestrator) - after which the trial is redone: what the failure costs beyond the redone trial
+(target: 3 s). The next failure strikes only once the stack is whole again.
 """
 
 from __future__ import annotations
@@ -66,8 +67,11 @@ class Kill:
     """Wall s from the chaos run's start to the signal."""
     at_epoch: float = 0.0
     redone_s: float = float("nan")
-    """Wall s from the signal until the trial it hit was finished."""
+    """Wall s from the signal until the trial it hit was finished (later failures in it included)."""
     cost_s: float = float("nan")
+    """Wall s from the signal until the stack was whole again (the failure found, the process killed,
+    its successor ready; for the orchestrator, the resumed run's services ready): what the failure
+    costs beyond redoing the trial."""
 
 
 def plan(seed: int, trials: int, kills: int) -> list[Kill]:
@@ -193,6 +197,7 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
         r.kill()
         r.start(resume=True)
         _recovered(r, lambda: _pids(r.out).get("launcher_pid") not in (None, k.pid) and _whole(r.out), deadline)
+        k.cost_s = time.monotonic() - t0 - k.at_s
         return True
     services = _pids(r.out).get("services", {})
     if services and k.target not in services:  # not a service of this run (the planner of --phase expert)
@@ -205,6 +210,7 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL if k.how == "kill" else signal.SIGSTOP)
             _recovered(r, _successor(r.out, k.target, pid), deadline)
+            k.cost_s = time.monotonic() - t0 - k.at_s
             return True
         if not r.alive():
             return False
@@ -283,7 +289,6 @@ def chaos(
         done = _done(chaos.out, k.hit_trial)
         if done is not None and 0 <= k.hit_trial < len(clean_trial_wall):
             k.redone_s = done - k.at_epoch
-            k.cost_s = k.redone_s - float(clean_trial_wall[k.hit_trial])
     redone = b.metrics.get("redone", [])
     costs = [k.cost_s for k in struck if k.cost_s == k.cost_s]
     figures: dict[str, Any] = {
