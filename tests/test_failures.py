@@ -1,8 +1,9 @@
 """Failures end cleanly, and foreign input is refused (issue 12, parts 2 and 5).
 
 Real processes throughout: ``apprentice run`` as a subprocess with every service its own OS
-process on loopback Zenoh, real PyBullet. A service is killed with SIGKILL mid-trial; the run
-must end within 2 s (5 s allowed on a loaded machine; the measured time is printed) with a
+process on loopback Zenoh, real PyBullet. A service is killed with SIGKILL mid-trial, in a run
+with ``--restarts 0`` (the service is past its restart limit at once; below it, the service is
+restarted and the trial redone: tests/test_survive_run.py); the run must end within 2 s (5 s allowed on a loaded machine; the measured time is printed) with a
 non-zero status, name the service, and leave metrics.json with ``failed_service`` and
 ``interrupted``. ``apprentice bench failures`` runs the same cases and prints the times.
 
@@ -68,8 +69,8 @@ def test_kill_9_of_a_service_ends_the_run_and_names_it(service: str, tmp_path: P
 
 @pytest.mark.expensive
 def test_kill_9_of_a_sandbox_worker_ends_a_physics_sampler_run(tmp_path: Path, namespace: str) -> None:
-    """deploy/run.toml keeps sandbox workers at restart = "never" (the planner's batch sampling does
-    not survive a worker that dies mid-query): the run ends, naming the worker."""
+    """With --restarts 0 (bench failures' runs: a service past its restart limit) a dead sandbox worker
+    ends the run, naming the worker; below its limit it is restarted (tests/test_survive.py)."""
     c = run_case(SANDBOX, tmp_path / "run", namespace=namespace)
     _assert_clean_end(c, SANDBOX)
     assert c.status == 1 and c.failed_service == SANDBOX and c.interrupted == 0

@@ -1,5 +1,8 @@
 """``apprentice bench failures``: how fast a run ends when one of its services dies, or at a Ctrl-C.
 
+Its runs have ``--restarts 0``: the dead service is past its restart limit at once, so the run ends
+(below the limit a run restarts the service and redoes the trial: ``bench chaos``).
+
 For each service of the run (sim, expert, learner, observer, planner, recorder)
 it starts ``apprentice run --trials 2`` on a small world as a subprocess,
 waits until trial 0 is under way (the sim's log says the trial's reset), sends
