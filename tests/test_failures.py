@@ -4,8 +4,9 @@ Real processes throughout: ``apprentice run`` as a subprocess with every service
 process on loopback Zenoh, real PyBullet. A service is killed with SIGKILL mid-trial, in a run
 with ``--restarts 0`` (the service is past its restart limit at once; below it, the service is
 restarted and the trial redone: tests/test_survive_run.py); the run must end within 2 s (5 s
-allowed on a loaded machine; the measured time is printed) with a non-zero status, name the service, and leave metrics.json with ``failed_service`` and
-``interrupted``. ``apprentice bench failures`` runs the same cases and prints the times.
+allowed on a loaded machine; the measured time is printed) with a non-zero status, name the
+service, and leave metrics.json with ``failed_service`` and ``interrupted``. ``apprentice bench
+failures`` runs the same cases and prints the times.
 
 A rogue client (tests/_rogue.py, its own process and session) answers every tick with the
 expert's command and asks sim/control pause and sim/reset: the sim must apply none of it.
