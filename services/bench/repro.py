@@ -183,7 +183,8 @@ def trial_logs(paths: Iterable[Path], namespace: str, first_trial: int = 0) -> d
                 logs.pop(obj.trial + first_trial, None)
                 current = None
                 continue
-            if getattr(obj, "episode", 0) in abandoned or getattr(obj, "status", "") == "failed":
+            failed_phase = type(obj).__name__ == "RunPhase" and obj.status == "failed"  # an attempt's mark
+            if getattr(obj, "episode", 0) in abandoned or failed_phase:
                 current = None
                 continue
             if hasattr(obj, "trial"):
