@@ -235,3 +235,18 @@ def test_a_service_that_crashes_at_once_hits_its_limit(tmp_path: Path, namespace
     assert [i.respawn for i in la.incidents] == [True, True, False]
     assert la.failed_service == "crasher"
     assert "exit code 5; no respawns left after 2 (its restart limit)" in la.failure
+
+
+def test_a_restarted_recorder_keeps_its_predecessors_file(tmp_path: Path) -> None:
+    from services.nodes.recorder.service import next_free
+    from services.run.orchestrator.survive import clear_recordings
+
+    out = tmp_path / "recording.mcap"
+    assert next_free(out) == out
+    out.write_bytes(b"first")
+    assert next_free(out) == tmp_path / "recording.r1.mcap"
+    (tmp_path / "recording.r1.mcap").write_bytes(b"second")
+    assert next_free(out) == tmp_path / "recording.r2.mcap"
+    (tmp_path / "recording.rx.mcap").write_bytes(b"not a part")
+    clear_recordings(tmp_path, "recording.mcap")  # a fresh run: an earlier run's parts go, nothing else
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["recording.rx.mcap"]
