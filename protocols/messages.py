@@ -3,6 +3,12 @@
 Each is a frozen msgspec Struct with a schema name and version, its fields declared here once
 with their constraints (ranges, lengths, choices as ``Literal``); :mod:`protocols.codec` derives
 the decoder that validates them and the JSON Schema the recorder stores from these declarations.
+
+Why one module, over 600 lines: it is the wire's one declaration (DESIGN: every message type in
+``protocols/messages.py``), in sections by the room that publishes each type. One module lets
+the import-time check hold every choice against :mod:`protocols.task`'s vocabulary and
+:data:`ALL_TYPES` list every type in one place; the codec and the JSON Schemas are
+:mod:`protocols.codec`'s. Types of other packages live in their packages (docs/extending.md).
 """
 
 from __future__ import annotations
@@ -17,6 +23,9 @@ from . import task
 from .codec import FMAX, MaybeNan, Message, Real, message
 from .task import N_JOINT_STATES, N_STATES
 
+MAX_STATES = task.n_states(6)
+"""Single-robot states of the widest world (six lanes, protocols.team.MAX_LANES): an MdpState's index."""
+
 # ---------------------------------------------------------------- field types
 
 Count = Annotated[int, Meta(ge=0)]
@@ -25,7 +34,8 @@ NonNeg = Annotated[float, Meta(ge=0.0, le=FMAX)]
 DebrisId = Annotated[int, Meta(ge=0, le=1023)]
 DebrisRef = Annotated[int, Meta(ge=-1, le=1023)]
 """A debris id, or -1 for none."""
-Lane = Annotated[int, Meta(ge=1, le=3)]
+Lane = Annotated[int, Meta(ge=1, le=6)]
+"""A lane of a world of up to six (protocols.team.MAX_LANES; today's world has three)."""
 Text = Annotated[str, Meta(max_length=4096)]
 Detail = Annotated[str, Meta(max_length=512)]
 RobotName = Annotated[str, Meta(max_length=64)]
@@ -50,6 +60,7 @@ if TYPE_CHECKING:
     PlannerCommand: TypeAlias = str
     Phase: TypeAlias = str
     PhaseStatus: TypeAlias = str
+    StopRule: TypeAlias = str
 else:
     Colour = Literal["red", "green"]
     Action = Literal["goto_pickup", "goto_red", "goto_green", "extend", "close", "pickup", "drop", "noop"]
@@ -75,6 +86,7 @@ else:
     PlannerCommand = Literal["irl", "sample", "best_response", "status"]
     Phase = Literal["expert", "irl", "sampling", "best_response", "team", "metrics", "trial", "run"]
     PhaseStatus = Literal["started", "done", "failed"]
+    StopRule = Literal["", "until", "settle", "lock", "idle"]
 
     for _choice, _words in ((Colour, task.COLOURS), (Action, task.ACTIONS), (TrajectoryEnd, task.TRAJECTORY_ENDS)):
         if typing.get_args(_choice) != _words:  # the wire's choices are the task's vocabulary
@@ -234,7 +246,7 @@ class RobotInfo(Message):
 class WorldInfo(Message):
     """Reply of the sim/info queryable: the static map, the grid, the robots."""
 
-    lane_x: Annotated[Reals, Meta(max_length=3)]
+    lane_x: Annotated[Reals, Meta(max_length=6)]
     row_y0: Real
     row_spacing: NonNeg
     station_x: Real
@@ -245,6 +257,9 @@ class WorldInfo(Message):
     table_z: Real = 0.0
     bin_rim_z: Real = 0.0
     bounds: Annotated[Reals, Meta(max_length=4, description="xmin, xmax, ymin, ymax of the floor")] = ()
+    islands: Annotated[
+        Reals, Meta(max_length=5, description="X of every station island of a team's world, home first; () today's one")
+    ] = ()
 
 
 @message("apprentice.RobotStart", 1)
@@ -268,6 +283,8 @@ class ResetRequest(Message):
         Count,
         Meta(description="the episode number to take at least (0: the next): a restarted sim continues the run's"),
     ] = 0
+    issued_ns: Annotated[Count, Meta(description="when the orchestrator issued it (protocols.auth; 0: unsigned)")] = 0
+    auth: Annotated[bytes, Meta(max_length=64, description="HMAC of the request with the run's secret")] = b""
 
 
 @message("apprentice.Reply", 1)
@@ -289,6 +306,12 @@ class ControlRequest(Message):
     settle: Annotated[
         Real, Meta(description="start: pause so long (sim s) after all debris are accounted for, or at a lock (<0: no)")
     ] = -1.0
+    issued_ns: Annotated[Count, Meta(description="when the orchestrator issued it (protocols.auth; 0: unsigned)")] = 0
+    auth: Annotated[bytes, Meta(max_length=64, description="HMAC of the request with the run's secret")] = b""
+    idle_end: Annotated[
+        NonNeg,
+        Meta(description="start: pause when no robot has moved and no debris has changed for so long (sim s; 0: no)"),
+    ] = 0.0
 
 
 @message("apprentice.SimStatus", 1)
@@ -308,6 +331,20 @@ class SimStatus(Message):
     settle: Annotated[
         Real, Meta(description="the start's stop rule: settle time after the last debris (<0: none)")
     ] = -1.0
+    idle_end: Annotated[
+        NonNeg, Meta(description="the start's stop rule: pause after so long without motion (sim s; 0: none)")
+    ] = 0.0
+    stopped_by: Annotated[
+        StopRule, Meta(description="the stop rule the clock paused at ('': none; a pause request, or running)")
+    ] = ""
+    profile: Annotated[
+        dict[Detail, NonNeg],
+        Meta(
+            max_length=64,
+            description="this episode's wall ms per tick by part (publish, wait, apply, physics), per participant "
+            "(wait:<who>, Clock put to its answer) and ticks (sim_host/profile.py)",
+        ),
+    ] = msgspec.field(default_factory=dict)
     controller_timeouts: Count = 0
     outage: Annotated[tuple[RobotName, ...], Meta(max_length=64, description="controllers now held still")] = ()
     late_cmds: Count = 0
@@ -328,8 +365,8 @@ class SimStatus(Message):
         dict[RobotName, Count],
         Meta(
             max_length=64,
-            description="commands applied per robot from a session later found not to hold its controller token "
-            "(taken as its first commander before its NodeInfo named the holder)",
+            description="commands applied per robot from a session not its controller's (0: a robot is bound "
+            "only to the session whose NodeInfo names its token on its own key, sim_host.binding)",
         ),
     ] = msgspec.field(default_factory=dict)
 
@@ -388,7 +425,7 @@ class MdpState(Message):
     sim_time: NonNeg
     target: RobotName
     state: Annotated[Ints, Meta(max_length=5)]
-    index: Annotated[int, Meta(ge=0, le=N_STATES - 1)]
+    index: Annotated[int, Meta(ge=0, le=MAX_STATES - 1)]
     episode: Count = 0
 
 
@@ -532,6 +569,22 @@ class BestResponse(Message):
     episode: Count = 0
 
 
+@message("apprentice.TeamPolicy", 1)
+class TeamPolicy(Message):
+    """A team learner's decomposed best response (``planner/policy/<learner>``): one action index
+    per state of its neighbourhood, ``actions[((part_1 * parts + part_2) * parts + ... + part_own) * 2
+    + empty]`` - ``neighbours`` in lane order, then the learner itself; a robot's lane-local part is
+    ``((y - 1) * 3 + hand) * 2 + arm`` (``parts`` of them: 36 on six rows). With ``episode`` > 0 the
+    learner uses it in that sim episode only."""
+
+    learner: RobotName
+    neighbours: Annotated[tuple[RobotName, ...], Meta(max_length=2)]
+    parts: Annotated[int, Meta(ge=1, le=36)]
+    actions: Annotated[bytes, Meta(max_length=36**3 * 2)]
+    episode: Count = 0
+    wall_s: NonNeg = 0.0
+
+
 @message("apprentice.PlannerRequest", 1)
 class PlannerRequest(Message):
     """Payload of a planner/request query."""
@@ -539,7 +592,14 @@ class PlannerRequest(Message):
     command: PlannerCommand
     seed: Count = 0
     max_debris: Annotated[Count, Meta(description="cut the trajectory to the first N debris (0: all)")] = 0
-    episode: Annotated[Count, Meta(description="best_response: the sim episode the policy is for (0: any)")] = 0
+    episode: Annotated[
+        Count,
+        Meta(
+            description="best_response: the sim episode the policy is for (0: any); irl: the expert phase's "
+            "episode whose trajectory to learn from (0: the latest)"
+        ),
+    ] = 0
+    target: Annotated[RobotName, Meta(description="irl of a team's planner: which expert ('': the first)")] = ""
 
 
 # ---------------------------------------------------------------- orchestrator

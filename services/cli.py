@@ -8,13 +8,15 @@ Exit codes: 0 ok, 1 failed, 2 bad input (arguments, files, config).
 
 from __future__ import annotations
 
-import argparse
 import importlib
+import math
 import os
 import sys
 from collections.abc import Sequence
 
 from protocols.errors import EXIT_FAILED, EXIT_USAGE, ApprenticeError, exit_status
+from services.argparsing import Parser as _Parser
+from services.argparsing import bound_numbers
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": (
@@ -38,15 +40,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "services.tools.foxglove.view",
         "serve a running system live to Foxglove (WebSocket): top view, every key",
     ),
-    "bench": ("services.bench.cli", "benchmarks: wire, sim, irl, bayes"),
+    "bench": ("services.bench.cli", "benchmarks (NAME: see apprentice bench --help)"),
     "env": ("services.envs.check", "Gymnasium / PettingZoo environments of the task: API checks and speed"),
 }
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
 def build_parser(argv: Sequence[str]) -> tuple[_Parser, str | None]:
@@ -61,24 +57,41 @@ def build_parser(argv: Sequence[str]) -> tuple[_Parser, str | None]:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     chosen = next((a for a in argv if not a.startswith("-")), None)
     for name, (module, help_text) in COMMANDS.items():
+        if name == "bench":  # every bench by name, from its own table (a light module: no bench is imported)
+            from services.bench.cli import BENCHES
+
+            help_text = "benchmarks: " + ", ".join(BENCHES)
         p = sub.add_parser(name, help=help_text, description=help_text)
         if name == chosen:
             mod = importlib.import_module(module)
             mod.add_arguments(p)
-            p.set_defaults(_run=mod.run)
+            bound_numbers(p)
+            p.set_defaults(_run=mod.run, _parser=p)
     return parser, chosen
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        return _main(list(sys.argv[1:] if argv is None else argv))
+    except BrokenPipeError:  # also from a help page or from argparse's own output
+        return _reader_left()
+
+
+def _main(argv: list[str]) -> int:
     parser, _ = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()
         return EXIT_USAGE
+    for dest, value in vars(args).items():  # what an option's own type let through (a custom type's inf)
+        if isinstance(value, float) and not math.isfinite(value):
+            args._parser.error(f"argument --{dest.replace('_', '-')}: not a finite number: {value}")
     try:
         rc: int = args._run(args)
+        sys.stdout.flush()  # here, so that a closed pipe is met inside main, not at interpreter exit
         return rc
+    except BrokenPipeError:
+        raise
     except ApprenticeError as e:
         return exit_status(f"apprentice {args.command}", e)
     except KeyboardInterrupt:
@@ -92,6 +105,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return EXIT_FAILED
+
+
+def _reader_left() -> int:
+    """stdout's reader closed the pipe (``apprentice info FILE | head``): the reader chose to stop, so
+    this is no failure. Exit 0 quietly; stdout goes to /dev/null so the exit's own flush raises nothing."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+    return 0
 
 
 if __name__ == "__main__":

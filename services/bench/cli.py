@@ -10,6 +10,7 @@ import argparse
 import importlib
 
 from protocols.service import EXIT_OK
+from services.argparsing import Parser, bound_numbers  # one error line, exit 2; help without raw reST
 
 BENCHES = {
     "wire": ("services.bench.wire", "protocols vs raw zenoh throughput/latency; recorder lossless rate"),
@@ -21,6 +22,11 @@ BENCHES = {
     ),
     "repro": ("services.bench.repro", "same seed, same run: two launches (one beside a CPU hog) and a trial alone"),
     "view": ("services.bench.view", "the live Foxglove view's cost: RTF of the same episodes with and without it"),
+    "attack": (
+        "services.bench.attack",
+        "the red team: each attack beside a real run on default, --insecure and the secure deploy",
+    ),
+    "team": ("services.bench.team", "teams of N robots: sorted, time vs the expert alone, BR cost, RTF vs bare"),
     "failures": (
         "services.bench.failures",
         "kill -9 of each service of a run (and a Ctrl-C): wall s until apprentice run ends, target 2 s",
@@ -43,9 +49,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     module, help_text = BENCHES[args.bench]
     mod = importlib.import_module(module)
-    sp = argparse.ArgumentParser(prog=f"apprentice bench {args.bench}", description=help_text)
+    sp = Parser(prog=f"apprentice bench {args.bench}", description=help_text)
     sp.add_argument("--json", action="store_true", help="print one JSON object (figures, machine, versions)")
     mod.add_arguments(sp)
+    bound_numbers(sp)  # every float finite, every int in 64 bits, as for every command
     bargs = sp.parse_args(args.rest)
     rc: int | None = mod.run(bargs)
     return rc if rc is not None else EXIT_OK

@@ -33,14 +33,17 @@ Each trajectory says how it ended (``Trajectory.end``, :mod:`services.nodes.obse
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
+from collections import Counter
 
 from protocols import messages as m
 from protocols.codec import Header
+from protocols.errors import ProtocolError
 from protocols.node import Node, QueryFailed
-from protocols.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, run_service, service_parser
-from protocols.task import Grid, TaskParams, state_index
+from protocols.service import ENV_ORCHESTRATOR, EXIT_FAILED, EXIT_OK, EXIT_USAGE, run_service, service_parser
+from protocols.task import ARM_JOINTS, Grid, TaskParams, state_index
 
 from .watch import IDLE_AFTER, Watcher, trajectory_message
 
@@ -61,6 +64,10 @@ class Observer:
         self._answered: tuple[int, int] | None = None
         """(episode, tick) of the last clock answered."""
         self.answered = 0
+        self.orchestrator = os.environ.get(ENV_ORCHESTRATOR, "")
+        """The run's session (``$APPRENTICE_ORCHESTRATOR``): run/phase only from it ('' : anyone's)."""
+        self.foreign_phases: Counter[str] = Counter()
+        """run/phase messages refused per src: not the orchestrator's (one warning per src)."""
 
     @property
     def subscriptions(self) -> tuple[str, ...]:
@@ -83,8 +90,12 @@ class Observer:
             self._clock = c
             self._try_answer()
 
-    def on_state(self, _key: str, _h: Header, s: m.RobotState) -> None:
+    def on_state(self, key: str, _h: Header, s: m.RobotState) -> None:
         if s.name != self.watcher.target:
+            return
+        if len(s.joints) != len(ARM_JOINTS):  # the schema allows it; the arm has no such pose
+            why = f"{len(s.joints)} arm joints, expected {len(ARM_JOINTS)}"
+            self.node.bad.record(ProtocolError(why, key=key, schema=m.RobotState.SCHEMA, field="joints"))
             return
         with self.lock:
             self._state = s
@@ -107,7 +118,14 @@ class Observer:
         self.watcher.on_world(w)
         self.observe(s)
 
-    def on_phase(self, _key: str, _h: Header, p: m.RunPhase) -> None:
+    def on_phase(self, _key: str, h: Header, p: m.RunPhase) -> None:
+        if self.orchestrator and h.src != self.orchestrator:
+            self.foreign_phases[h.src] += 1
+            if self.foreign_phases[h.src] == 1:
+                self.node.log.warning(
+                    "refused run/phase from %s (not the run's session); counted, logged once per source", h.src
+                )
+            return
         if p.phase != "expert" or p.status != "done":
             return
         with self.lock:
@@ -127,7 +145,7 @@ class Observer:
                 sim_time=s.sim_time,
                 target=self.watcher.target,
                 state=state if state is not None else (),
-                index=state_index(state) if state is not None else 0,
+                index=state_index(state, len(self.watcher.grid.lane_x)) if state is not None else 0,
                 episode=s.episode,
             )
         )
@@ -155,12 +173,20 @@ def fetch_world_info(node: Node, stop: threading.Event, *, timeout: float = 60.0
 
 
 def grid_of(info: m.WorldInfo) -> Grid:
-    return Grid(lane_x=info.lane_x, row_y0=info.row_y0, row_spacing=info.row_spacing, station_x=info.station_x)
+    return Grid(
+        lane_x=info.lane_x,
+        row_y0=info.row_y0,
+        row_spacing=info.row_spacing,
+        station_x=info.station_x,
+        islands=tuple(info.islands),
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser("observer", "Watch a robot as a camera would; infer its MDP states and actions.")
-    p.add_argument("--target", default="expert", help="robot to watch (default expert)")
+    p.add_argument(
+        "--target", default="expert", help="robot to watch, or robots (A,B: every expert of a team; default expert)"
+    )
     p.add_argument("--noise-xy", type=float, default=0.0, help="observation noise on x, y (m, Gaussian sigma)")
     p.add_argument("--noise-joint", type=float, default=0.0, help="observation noise on arm joints (rad)")
     p.add_argument("--seed", type=int, default=0, help="seed of the observation noise")
@@ -207,24 +233,37 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
             return EXIT_OK
         node.log.error("no reply from %s within %.0f s: is sim_host running?", node.keys.info, args.info_timeout)
         return EXIT_FAILED
-    watcher = Watcher(
-        args.target,
-        grid_of(info),
-        TaskParams(),
-        noise_xy=args.noise_xy,
-        noise_joint=args.noise_joint,
-        seed=args.seed,
-        debounce=args.debounce,
-        noop_after=args.noop_after,
-        idle_after=args.idle_after,
-        max_sorts=args.max_sorts,
-    )
-    obs = Observer(node, watcher)
-    obs.start()
-    node.log.info("watching %s via %s", args.target, ", ".join(obs.subscriptions))
+    targets = [t.strip() for t in args.target.split(",") if t.strip()]
+    known = {r.name for r in info.robots}
+    unknown = [t for t in targets if t not in known]
+    if not targets or unknown or len(set(targets)) != len(targets):
+        why = f"{unknown[0]!r} is not a robot of sim/info ({', '.join(sorted(known))})" if unknown else "give each once"
+        print(f"observer: error: --target {args.target!r}: {why}", file=sys.stderr)
+        return EXIT_USAGE
+    observers = []
+    for i, target in enumerate(targets):  # one watcher per expert of a team, each its own noise stream
+        watcher = Watcher(
+            target,
+            grid_of(info),
+            TaskParams(),
+            noise_xy=args.noise_xy,
+            noise_joint=args.noise_joint,
+            seed=args.seed if i == 0 else args.seed + 7919 * i,
+            debounce=args.debounce,
+            noop_after=args.noop_after,
+            idle_after=args.idle_after,
+            max_sorts=args.max_sorts,
+        )
+        obs = Observer(node, watcher)
+        obs.start()
+        observers.append(obs)
+        node.log.info("watching %s via %s", target, ", ".join(obs.subscriptions))
     node.ready()
     stop.wait()
-    node.log.info("answered %d ticks", obs.answered)
+    node.log.info("answered %s ticks", ", ".join(f"{o.watcher.target}: {o.answered}" for o in observers))
+    foreign = sum(sum(o.foreign_phases.values()) for o in observers)
+    if foreign:
+        node.log.warning("refused %d run/phase message(s) not from the run's session", foreign)
     return EXIT_OK
 
 

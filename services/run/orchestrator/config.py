@@ -7,23 +7,39 @@ from pathlib import Path
 from typing import Literal
 
 from protocols import messages as m
+from protocols.auth import new_secret
 from protocols.session import Settings
 from protocols.task import TRUE_WEIGHTS, TaskParams
+from protocols.team import DEFAULT as DEFAULT_TEAM
+from protocols.team import TeamSpec
 from services.nodes.planner.bayes import Tie
 
 EXPERT, LEARNER = "expert", "learner"
 
 
 def reset_request(
-    p: TaskParams, seed: int, n_debris: int, *, learner_active: bool, first_episode: int = 0
+    p: TaskParams,
+    seed: int,
+    n_debris: int,
+    *,
+    learner_active: bool,
+    team: TeamSpec | None = None,
+    first_episode: int = 0,
 ) -> m.ResetRequest:
-    """The sim/reset a trial starts with: both robots at their lanes' start row, the learner parked unless
-    active; ``first_episode``: the least episode number the sim may give it (a restarted sim, or a resumed
-    run's, continues the run's numbering)."""
-    robots = (
-        m.RobotStart(name=EXPERT, lane=p.expert_lane, row=p.start_row, active=True),
-        m.RobotStart(name=LEARNER, lane=p.learner_lane, row=p.start_row, active=learner_active),
-    )
+    """The sim/reset a trial starts with: every robot at its lane's start row, the learners parked
+    unless active (the experts always work). Today's team: the expert, then the learner. ``first_episode``:
+    the least episode number the sim may give it (a restarted sim, or a resumed run's, continues the
+    run's numbering)."""
+    if team is None or team == DEFAULT_TEAM:
+        robots: tuple[m.RobotStart, ...] = (
+            m.RobotStart(name=EXPERT, lane=p.expert_lane, row=p.start_row, active=True),
+            m.RobotStart(name=LEARNER, lane=p.learner_lane, row=p.start_row, active=learner_active),
+        )
+    else:
+        robots = tuple(
+            m.RobotStart(name=r.name, lane=r.lane, row=p.start_row, active=r.is_expert or learner_active)
+            for r in team.robots
+        )
     return m.ResetRequest(seed=seed, n_debris=n_debris, robots=robots, first_episode=first_episode)
 
 
@@ -73,10 +89,17 @@ class RunConfig:
     phase_bars: bool = True
     expert_weights: tuple[float, ...] = TRUE_WEIGHTS
     """The expert's reward weights over protocols.task.FEATURES (only the expert and the evaluation know them)."""
+    orchestrator_secret: str = field(default_factory=new_secret, repr=False, compare=False)
+    """Signs this run's sim/control and sim/reset requests (protocols.auth); the sim gets it in its
+    environment, never on a command line."""
     idle_end_s: float = 30.0
-    """A phase ends ``idle`` when no robot has started a non-noop skill for this many sim s with debris
-    left. Must exceed the observer's ``--idle-after`` (20 s), so that the observer ends the expert's
-    trajectory ``idle`` (a whole demonstration) before the phase's end would close it as a window."""
+    """A phase ends ``idle`` when no robot has moved and no debris has changed for this many sim s: the
+    sim's ``idle_end`` stop rule, so at a tick the world's state fixes (sim_host/idle.py). Must exceed
+    the observer's ``--idle-after`` (20 s), so that the observer ends the expert's trajectory ``idle``
+    (a whole demonstration) before the phase's end would close it as a window."""
+
+    team_spec: TeamSpec = DEFAULT_TEAM
+    """The robots of the run, their roles and lanes (``apprentice run --team``; today's expert + learner)."""
     resume: bool = False
     """Continue the run in ``out`` (``apprentice run --resume``): its finished trials are read back, the
     rest run (:mod:`.survive`)."""
@@ -85,7 +108,13 @@ class RunConfig:
 
     @property
     def team(self) -> bool:
-        return self.phase == "all"
+        """The run has a team phase: ``--phase all`` with a learner in the team (a team of experts
+        alone has none: its one phase is the experts' working together, the baseline)."""
+        return self.phase == "all" and bool(self.team_spec.learners)
+
+    @property
+    def is_default_team(self) -> bool:
+        return self.team_spec == DEFAULT_TEAM
 
 
 def stack_config(cfg: RunConfig, k: int) -> RunConfig:

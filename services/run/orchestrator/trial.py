@@ -5,6 +5,7 @@ reset, the expert's phase, IRL, sampling, the best response, the team's phase; a
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import threading
 import time
@@ -14,6 +15,7 @@ from typing import Any, Protocol, TypeVar
 from tqdm import tqdm
 
 from protocols import messages as m
+from protocols.auth import Signer
 from protocols.node import Node, QueryFailed
 from protocols.task import TaskParams
 from services.nodes.planner import measures
@@ -24,6 +26,7 @@ from .errors import ExperimentError, RunAborted
 from .metrics import TrialRecord, trial_summary
 from .monitor import PhaseMonitor, PhaseResult
 from .scoring import score_irl
+from .stoprules import sim_end, start_rules
 
 
 class _Answer(Protocol):
@@ -53,7 +56,12 @@ class Experiment:
         """The sim's answer to the last sim/control request (its foreign counters)."""
         self.incomplete: list[str] = []
         self.keys = node.keys
-        self.monitor = PhaseMonitor(node, (EXPERT, LEARNER))
+        team = cfg.team_spec
+        self.monitor = PhaseMonitor(node, (EXPERT, LEARNER) if cfg.is_default_team else team.names)
+        self.experts = tuple(team.names[i] for i in team.experts)
+        """The team's experts (today: ``expert``); the first is the one the observer's match is measured on."""
+        self.signer = Signer(cfg.orchestrator_secret)
+        """Signs sim/control and sim/reset with the run's secret (protocols.auth)."""
         self.pub_phase = node.publisher(self.keys.run_phase)
         self.pub_result = node.publisher(self.keys.run_result)
         self.params = TaskParams(true_weights=cfg.expert_weights)
@@ -111,7 +119,10 @@ class Experiment:
                 return False
 
     def control(self, command: str, **rules: float) -> m.SimStatus:
-        req = m.ControlRequest(command=command, **rules)  # start: the sim's stop rules (until, settle)
+        # start: the sim's stop rules (until, settle)
+        req = self.signer.sign(
+            m.ControlRequest(command=command, until=rules.get("until", 0.0), settle=rules.get("settle", -1.0))
+        )
         rep: m.SimStatus = self._query(self.keys.control, req, m.SimStatus, timeout=10.0)
         self.sim_status = rep
         if not rep.ok:
@@ -119,8 +130,15 @@ class Experiment:
         return rep
 
     def reset(self, seed: int, *, learner_active: bool) -> int:
-        req = reset_request(
-            self.params, seed, self.cfg.n_debris, learner_active=learner_active, first_episode=self.last_episode + 1
+        req = self.signer.sign(
+            reset_request(
+                self.params,
+                seed,
+                self.cfg.n_debris,
+                learner_active=learner_active,
+                team=self.cfg.team_spec,
+                first_episode=self.last_episode + 1,
+            )
         )
         rep: m.ResetReply = self._query(self.keys.reset, req, m.ResetReply, timeout=30.0)
         if not rep.ok:
@@ -130,7 +148,7 @@ class Experiment:
         self.on_episode(rep.episode)
         return rep.episode
 
-    def planner(self, command: str, reply_cls: type[R], **kw: int) -> R:
+    def planner(self, command: str, reply_cls: type[R], **kw: Any) -> R:
         """The planner's typed answer to ``command``; a refusal (``ok`` false) is an ExperimentError."""
         rep: R = self._query(
             self.keys.planner_request, m.PlannerRequest(command=command, **kw), reply_cls, timeout=600.0
@@ -139,16 +157,20 @@ class Experiment:
             raise ExperimentError(f"planner {command}: {rep.detail}")
         return rep
 
-    def irl(self, max_debris: int = 0) -> m.IrlReply:
-        """The planner's IRL on the latest trajectory (cut to ``max_debris`` sorts if > 0), unscored."""
+    def irl(self, episode: int, max_debris: int = 0, target: str = "") -> m.IrlReply:
+        """The planner's IRL on ``episode``'s trajectory (cut to ``max_debris`` sorts if > 0), unscored.
+        A reply for any other episode (a forged trajectory, a stale one) is refused: ExperimentError.
+        ``target``: which expert of a team ('': the planner's first)."""
         rep: m.IrlReply = self._query(
             self.keys.planner_request,
-            m.PlannerRequest(command="irl", max_debris=max_debris),
+            m.PlannerRequest(command="irl", max_debris=max_debris, episode=episode, target=target),
             m.IrlReply,
             timeout=600.0,
         )
         if not rep.ok:
             raise ExperimentError(f"planner irl: {rep.detail}")
+        if rep.episode != episode:
+            raise ExperimentError(f"planner irl: answered for episode {rep.episode}, asked for episode {episode}")
         return rep
 
     def score(self, rep: m.IrlReply) -> dict[str, Any]:
@@ -178,11 +200,13 @@ class Experiment:
             disable=not (self.cfg.progress and self.cfg.phase_bars),
             file=sys.stderr,
         )
-        self.control("start", until=limit_s, settle=self.cfg.settle_s)  # the phase ends at a tick, not a wall time
+        # the phase ends at a tick, not a wall time (stoprules.py)
+        self.control("start", **start_rules(limit_s, self.cfg.settle_s, self.cfg.idle_end_s))
         deadline = time.monotonic() + self.cfg.wall_limit_s
         last = 0
+        seen_clock = -1.0
 
-        idle_s = self.cfg.idle_end_s
+        idle_s = math.inf  # an idle end is the sim's idle_end rule, at a tick: not read from skill reports
         why = [""]
 
         def done(r: PhaseResult) -> bool:  # under the monitor's lock: why it ended is what held then
@@ -198,6 +222,14 @@ class Experiment:
             bar.set_postfix(sim_s=f"{r.clock_s:.0f}", rtf=f"{r.rtf:.1f}", refresh=False)
             if finished:
                 break
+            if r.clock_s == seen_clock:  # the clock stood still for a while: did a stop rule pause it?
+                end = sim_end(self.control("status"))
+                if end:
+                    r = self.monitor.snapshot()
+                    why[0] = phase_end(r, n, idle_s, limit_s) or end  # (a lock or done seen meanwhile: that)
+                    finished = True
+                    break
+            seen_clock = r.clock_s
             if time.monotonic() > deadline:
                 r.timed_out = True
                 log.warning("trial %d %s: wall-time limit %.0f s reached", trial, name, self.cfg.wall_limit_s)
@@ -232,13 +264,14 @@ class Experiment:
         noop step per stretch of standing still, so noops would count waiting time, not actions.
         The observer never reads the skill key; the orchestrator does, only to measure it.
         """
-        log = [a for a in expert.succeeded_actions.get(EXPERT, []) if a != "noop"]
+        first = self.experts[0]
+        log = [a for a in expert.succeeded_actions.get(first, []) if a != "noop"]
         if not log:
             return float("nan")
         deadline = time.monotonic() + timeout
         while True:
             try:
-                traj: m.Trajectory = self._query(self.keys.trajectory(EXPERT), None, m.Trajectory, timeout=5.0)
+                traj: m.Trajectory = self._query(self.keys.trajectory(first), None, m.Trajectory, timeout=5.0)
             except RunAborted:
                 raise
             except ExperimentError:
@@ -275,8 +308,10 @@ class Experiment:
         if self.cfg.team:
             self.phase(trial, "irl", "started")
             self.wait_trajectory(expert.episode)
-            rec.irl = self.score(self.irl())  # the estimate the learner uses
-            rec.irl5 = self.score(self.irl(max_debris=5))  # measured only: the planner keeps the full one
+            rec.irl = self.score(self.irl(expert.episode))  # the estimate the learner uses
+            rec.irl5 = self.score(self.irl(expert.episode, max_debris=5))  # measured only; the planner keeps all
+            if len(self.experts) > 1:  # a team's planner learns every expert's reward
+                rec.irl_by_expert = {e: self.score(self.irl(expert.episode, target=e)) for e in self.experts}
             self.phase(trial, "irl", "done")
             self.phase(trial, "sampling", "started")
             rec.sampling = self.planner("sample", m.SampleReply, seed=seed)
