@@ -13,7 +13,9 @@ it. ``accept(label, key, src)`` says whether a message may be used; anything ref
 per (key, src) and logged once per key, source and reason (``refused``, ``summary()``). An owner
 that two sessions claim is a :class:`SourceConflict` (``resolve`` raises it, naming both). An
 owner not resolved yet accepts nothing but is re-resolved at most once a wall second while its
-messages arrive, so a late service is never locked out.
+messages arrive, so a late service is never locked out; a message from another session than the
+owner's has it re-resolved too (at most once a wall second), so that a restarted service, whose new
+session its own NodeInfo keys name, is taken from its first message on.
 
 With ``--insecure`` any src can be copied from a header; this stops a rogue with its own session,
 the router stops the rest (docs/threat-model.md).
@@ -100,12 +102,16 @@ class Sources:
         return out
 
     def accept(self, label: str, key: str, src: str) -> bool:
-        """Whether a message on ``key`` from ``src`` is the owner ``label``'s; counts and logs it if not."""
-        if self.sync and self.src(label) is None:
-            with self._lock:
-                due = time.monotonic() - self._last_try.get(label, 0.0) >= self.retry_s
-            if due:
-                self._retry(label)
+        """Whether a message on ``key`` from ``src`` is the owner ``label``'s; counts and logs it if not.
+
+        A message from another src than the known owner's makes the owner be asked again, in this
+        thread, at most once per ``retry_s``: a restarted service (docs/resilience.md) is a new session
+        that its own NodeInfo keys name, and its first message must not be lost."""
+        with self._lock:
+            owner = self._src.get(label)
+            due = time.monotonic() - self._last_try.get(label, 0.0) >= self.retry_s
+        if due and ((self.sync and owner is None) or (owner is not None and owner != src)):
+            self._retry(label)
         with self._lock:
             owner = self._src.get(label)
             retry = owner is None and time.monotonic() - self._last_try.get(label, 0.0) >= self.retry_s
