@@ -1,5 +1,8 @@
 """``apprentice bench failures``: how fast a run ends when one of its services dies, or at a Ctrl-C.
 
+Its runs have ``--restarts 0``: the dead service is past its restart limit at once, so the run ends
+(below the limit a run restarts the service and redoes the trial: ``bench chaos``).
+
 For each service of the run (sim, expert, learner, observer, planner, recorder)
 it starts ``apprentice run --trials 2`` on a small world as a subprocess,
 waits until trial 0 is under way (the sim's log says the trial's reset), sends
@@ -110,6 +113,7 @@ def run_case(
         run_args = (*run_args, "--sampler", "physics", "--workers", "1")
     argv = [sys.executable, "-m", "services.cli", "run", "--hub", f"tcp/127.0.0.1:{_free_port()}"]
     argv += ["--namespace", namespace, "--no-progress", "--trials", str(trials), "--seed", str(seed)]
+    argv += ["--restarts", "0"]  # the first failure ends the run (a service past its restart limit)
     argv += [*run_args, "--out", str(out)]
     err_path = out.parent / f"{out.name}.stderr"
     out.mkdir(parents=True, exist_ok=True)

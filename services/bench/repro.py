@@ -178,11 +178,7 @@ def trial_logs(paths: Iterable[Path], namespace: str, first_trial: int = 0) -> d
     launch whose trial 0 is trial ``first_trial`` of another)."""
     paths = list(paths)
     prefix = namespace + "/"
-    # pass 1: which sim episodes each trial ran (run/phase)
-    episode_trial: dict[int, int] = {}
-    for _key, obj in _decoded(paths):
-        if type(obj).__name__ == "RunPhase" and obj.episode > 0:
-            episode_trial.setdefault(obj.episode, obj.trial)
+    episode_trial, abandoned = _episodes(paths)
     first_ep: dict[int, int] = {}
     for ep, t in episode_trial.items():
         first_ep[t] = min(ep, first_ep.get(t, ep))
@@ -190,6 +186,11 @@ def trial_logs(paths: Iterable[Path], namespace: str, first_trial: int = 0) -> d
     current: int | None = None
     deferred: list[tuple[str, Any]] = []
     for key, obj in _decoded(paths):
+        if _of_abandoned(obj, abandoned):  # what an abandoned attempt left is not its trial's
+            if _abandons(obj):
+                logs.pop(obj.trial + first_trial, None)
+            current, deferred = None, []
+            continue
         trial = _named_trial(obj, episode_trial)
         if trial is None and type(obj).__name__ == "RobotCmd" and obj.tick == 0:
             # an answer to an episode's first tick: the recorder may log it just before that tick's
@@ -203,13 +204,45 @@ def trial_logs(paths: Iterable[Path], namespace: str, first_trial: int = 0) -> d
         if trial is None:
             trial = current
         if trial is None:
-            continue  # before the first trial (the simulator's start-up snapshot)
+            continue  # before the first trial (the simulator's start-up snapshot), or of an abandoned attempt
         current = trial
         _add(logs, trial + first_trial, first_ep.get(trial, 0), key, obj, prefix)
     if current is not None:
         for dkey, dobj in deferred:
             _add(logs, current + first_trial, first_ep.get(current, 0), dkey, dobj, prefix)
     return logs
+
+
+def _episodes(paths: list[Path]) -> tuple[dict[int, int], set[int]]:
+    """Which sim episodes each trial ran (run/phase), and those of abandoned attempts, left out: a
+    trial that a failure cut short is marked ``run/phase`` trial failed before its redo, and every
+    episode it had run by then is abandoned."""
+    episode_trial: dict[int, int] = {}
+    abandoned: set[int] = set()
+    for _key, obj in _decoded(paths):
+        if type(obj).__name__ != "RunPhase":
+            continue
+        if _abandons(obj):
+            abandoned |= {ep for ep, t in episode_trial.items() if t == obj.trial}
+            episode_trial = {ep: t for ep, t in episode_trial.items() if t != obj.trial}
+        elif obj.status == "failed" and obj.episode > 0:
+            abandoned.add(obj.episode)
+        elif obj.episode > 0 and obj.episode not in abandoned:
+            episode_trial.setdefault(obj.episode, obj.trial)
+    return episode_trial, abandoned
+
+
+def _of_abandoned(obj: Any, abandoned: set[int]) -> bool:
+    """Whether ``obj`` is an abandoned attempt's: a message of one of its episodes, or a mark of one."""
+    if obj is None:
+        return False
+    failed_phase = type(obj).__name__ == "RunPhase" and obj.status == "failed"
+    return failed_phase or getattr(obj, "episode", 0) in abandoned
+
+
+def _abandons(obj: Any) -> bool:
+    """Whether ``obj`` is the orchestrator's mark of an abandoned trial (``run/phase`` trial failed)."""
+    return type(obj).__name__ == "RunPhase" and obj.phase == "trial" and obj.status == "failed"
 
 
 def _named_trial(obj: Any, episode_trial: dict[int, int]) -> int | None:

@@ -73,6 +73,38 @@ def _watch(
     return expert_episodes, saw_phases, malformed
 
 
+def abandoned_episodes(path: Path, k_phase: str) -> set[int]:
+    """Episodes of trials that a failure cut short and the run redid (docs/resilience.md): ``run/phase``
+    says ``failed`` for each of them, or ``trial failed`` once for the trial (then every episode the
+    trial had run is abandoned). Read from ``path`` and the parts a restarted recorder, or a resumed
+    run's, wrote beside it (``<stem>.rN<suffix>``, in order), where the mark of a trial whose
+    recorder died is."""
+
+    def part(p: Path) -> int:  # N of <stem>.rN<suffix>, -1 if it is not a part
+        n = p.name[len(path.stem) + 2 : len(p.name) - len(path.suffix)]
+        return int(n) if n.isdigit() else -1
+
+    siblings = [p for p in path.parent.glob(f"{path.stem}.r*{path.suffix}") if part(p) >= 0]
+    parts = [path, *sorted(siblings, key=part)]
+    trial_episodes: dict[int, set[int]] = {}
+    abandoned: set[int] = set()
+    for f in parts:
+        for msg in iter_messages(f, []):
+            if msg.key != k_phase:
+                continue
+            try:
+                ph = decode(msg.data, m.RunPhase, key=msg.key)[1]
+            except ProtocolError:
+                continue
+            if ph.phase == "trial" and ph.status == "failed":
+                abandoned |= trial_episodes.pop(ph.trial, set())
+            elif ph.status == "failed" and ph.episode > 0:
+                abandoned.add(ph.episode)
+            elif ph.episode > 0:
+                trial_episodes.setdefault(ph.trial, set()).add(ph.episode)
+    return abandoned
+
+
 def trajectories_from_recording(
     path: str | Path,
     *,
@@ -99,6 +131,7 @@ def trajectories_from_recording(
     except ValueError as e:
         raise UsageError(str(e)) from None
     expert_episodes, saw_phases, malformed = _watch(watcher, records, k_state, k_world)
+    expert_episodes -= abandoned_episodes(p, k_phase)
     episodes: dict[int, list[tuple[int, int]]] = {}
     ends: dict[int, str] = {}
     for number, ep in sorted(watcher.episodes.items()):

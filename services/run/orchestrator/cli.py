@@ -44,6 +44,7 @@ from .errors import EXIT_FOREIGN, ExperimentError, RunAborted
 from .experiment import run_experiment
 from .manifest import build_manifest
 from .own_router import RouterFailed, own_router
+from .survive import check_resume
 from .topology import manifest_toml, place, read_hosts
 
 
@@ -181,6 +182,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     add_camera_arguments(p, "camera-")
     p.add_argument(
+        "--resume",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="continue the run in DIR (its --out) whose orchestrator died: its finished trials are read back, "
+        "the rest run; give the run's options (docs/resilience.md)",
+    )
+    p.add_argument(
+        "--restarts",
+        type=int,
+        default=None,
+        metavar="N",
+        help="each service's restart limit for the run (default: the manifest's, 3 in deploy/run.toml); a service "
+        "that fails more often ends the run; 0: the first failure ends it",
+    )
+    p.add_argument(
         "--team",
         default=DEFAULT_TEAM_TEXT,
         metavar="ROLES",
@@ -299,6 +316,7 @@ def _team(args: argparse.Namespace) -> TeamSpec:
 
 
 def run(args: argparse.Namespace) -> int:
+    _survival_args(args)
     expert_weights = check_options(args)
     camera = _camera_options(args)
     team = _team(args)
@@ -337,7 +355,10 @@ def run(args: argparse.Namespace) -> int:
         expert_weights=expert_weights,
         observer_source=args.observer_source,
         camera=camera,
+        resume=args.resume is not None,
+        restarts=args.restarts,
     )
+    check_resume(cfg.out, cfg)  # a resume of another run: one line, exit 2, before anything is launched
     if args.print_manifest:
         return print_manifest(cfg, args.print_manifest)
     if args.insecure or not own_router_applies(cfg, settings):
@@ -379,6 +400,16 @@ def run_with_own_router(cfg: RunConfig, *, as_json: bool) -> int:
             return run_and_report(replace(cfg, hub=None, settings=settings), as_json=as_json)
     except RouterFailed as e:
         return exit_status("apprentice run", e)
+
+
+def _survival_args(args: argparse.Namespace) -> None:
+    """--resume DIR (it is --out DIR) and --restarts N."""
+    if args.resume is not None:
+        if not args.resume.is_dir():
+            raise UsageError(f"--resume {args.resume}: not a directory")
+        args.out = args.resume
+    if args.restarts is not None and args.restarts < 0:
+        raise UsageError("--restarts must be >= 0")
 
 
 def run_and_report(cfg: RunConfig, *, as_json: bool) -> int:

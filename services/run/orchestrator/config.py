@@ -18,10 +18,18 @@ EXPERT, LEARNER = "expert", "learner"
 
 
 def reset_request(
-    p: TaskParams, seed: int, n_debris: int, *, learner_active: bool, team: TeamSpec | None = None
+    p: TaskParams,
+    seed: int,
+    n_debris: int,
+    *,
+    learner_active: bool,
+    team: TeamSpec | None = None,
+    first_episode: int = 0,
 ) -> m.ResetRequest:
     """The sim/reset a trial starts with: every robot at its lane's start row, the learners parked
-    unless active (the experts always work). Today's team: the expert, then the learner."""
+    unless active (the experts always work). Today's team: the expert, then the learner. ``first_episode``:
+    the least episode number the sim may give it (a restarted sim, or a resumed run's, continues the
+    run's numbering)."""
     if team is None or team == DEFAULT_TEAM:
         robots: tuple[m.RobotStart, ...] = (
             m.RobotStart(name=EXPERT, lane=p.expert_lane, row=p.start_row, active=True),
@@ -32,7 +40,7 @@ def reset_request(
             m.RobotStart(name=r.name, lane=r.lane, row=p.start_row, active=r.is_expert or learner_active)
             for r in team.robots
         )
-    return m.ResetRequest(seed=seed, n_debris=n_debris, robots=robots)
+    return m.ResetRequest(seed=seed, n_debris=n_debris, robots=robots, first_episode=first_episode)
 
 
 @dataclass(frozen=True)
@@ -96,6 +104,11 @@ class RunConfig:
     """With ``observer_source`` camera: the camera's options as JSON (protocols.camera.spec_to_json)."""
     team_spec: TeamSpec = DEFAULT_TEAM
     """The robots of the run, their roles and lanes (``apprentice run --team``; today's expert + learner)."""
+    resume: bool = False
+    """Continue the run in ``out`` (``apprentice run --resume``): its finished trials are read back, the
+    rest run (:mod:`.survive`)."""
+    restarts: int | None = None
+    """Each service's restart limit (``--restarts``); None: the manifest's (``respawn_max_retries``)."""
 
     @property
     def team(self) -> bool:

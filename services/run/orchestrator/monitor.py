@@ -87,6 +87,9 @@ class PhaseResult:
     """Sim time a robot last started or ended a non-noop skill (0: the episode's start)."""
     ended: str = ""
     """How the phase ended (:data:`ENDS`); set by the orchestrator."""
+    stalled: list[str] = field(default_factory=list)
+    """``controller_timeout`` events: who missed a lockstep tick (a robot's name, or ``observer``), and
+    the detail, as ``"who: detail"`` - a participant that stops answering has failed."""
 
     @property
     def accounted(self) -> int:
@@ -204,6 +207,7 @@ class PhaseMonitor:
             if ev.episode != self._episode:
                 return
             r = self._result
+            r.stalled += [_stall(e) for e in ev.events if e.kind == "controller_timeout"]
             for e in ev.events:
                 if e.kind in ("sorted", "floor"):
                     r.last_accounted_s = ev.sim_time
@@ -262,3 +266,10 @@ class PhaseMonitor:
             if s.status == "failed":
                 r.failed_skills[s.name] = r.failed_skills.get(s.name, 0) + 1
             self._changed.notify_all()
+
+
+def _stall(e: m.Event) -> str:
+    """A ``controller_timeout`` event as ``"who: detail"``: the robot, or ``observer`` (its detail
+    starts ``observer:<target>:``)."""
+    who = e.robots[0] if e.robots else e.detail.split(":", 1)[0]
+    return f"{who}: {e.detail}"
