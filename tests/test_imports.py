@@ -189,11 +189,6 @@ def test_rooms_import_only_what_design_allows() -> None:
 
 LONG = 600
 """A module over this many lines splits, or says why it is one piece (issue 24)."""
-LONG_PENDING = frozenset({"services.run.launcher.runtime"})
-"""Long modules whose split or reason another branch of issue 24 brings; once it has (the module
-is short, or says why), the test asks for the entry to go."""
-
-
 def _says_why(path: Path) -> bool:
     doc = ast.get_docstring(ast.parse(path.read_text())) or ""
     return any(p.startswith("Why one module") for p in doc.split("\n\n"))
@@ -202,7 +197,5 @@ def _says_why(path: Path) -> bool:
 def test_long_modules_split_or_say_why_they_are_one_piece() -> None:
     modules = all_modules()
     long = {m: p for m, p in modules.items() if len(p.read_text().splitlines()) > LONG}
-    silent = sorted(m for m, p in long.items() if not _says_why(p) and m not in LONG_PENDING)
+    silent = sorted(m for m, p in long.items() if not _says_why(p))
     assert not silent, f"over {LONG} lines with no 'Why one module' paragraph in the docstring: {silent}"
-    done = sorted(m for m in LONG_PENDING if m not in long or _says_why(long[m]))
-    assert not done, f"split or explained now (remove them from LONG_PENDING): {done}"

@@ -378,7 +378,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         if args.sampler != "abstract":
             print("planner: error: --team: a team's pairs are sampled in the abstract model only", file=sys.stderr)
             return EXIT_USAGE
-        planner = TeamPlanner(node, args, team)
+        planner = TeamPlanner(node, args, team, Planner, why)
     else:
         planner = Planner(node, args)
     planner.start()

@@ -27,6 +27,7 @@ import argparse
 import dataclasses
 import functools
 import threading
+from collections.abc import Callable
 from typing import Any
 
 import msgspec
@@ -54,15 +55,23 @@ def lane_local(t: m.Trajectory, lane: int) -> m.Trajectory:
 class TeamPlanner:
     """Today's planner state per expert, and the team's counts and best response (module docstring)."""
 
-    def __init__(self, node: Node, args: argparse.Namespace, team: TeamSpec) -> None:
-        from .__main__ import Planner  # the process module: one Planner's state per expert
-
+    def __init__(
+        self,
+        node: Node,
+        args: argparse.Namespace,
+        team: TeamSpec,
+        planner: Callable[[Node, argparse.Namespace], Any],
+        why: Callable[[Exception], str],
+    ) -> None:
+        """``planner`` makes today's planner of one expert (the process module's ``Planner``, handed in so
+        that this module does not import the process's), ``why`` a failure's reply detail."""
         self.node = node
+        self.why = why
         self.args = args
         self.team = team
         self.params = TaskParams()
         self.experts = {
-            team.names[i]: Planner(node, argparse.Namespace(**{**vars(args), "target": team.names[i]}))
+            team.names[i]: planner(node, argparse.Namespace(**{**vars(args), "target": team.names[i]}))
             for i in team.experts
         }
         k = node.keys
@@ -93,7 +102,8 @@ class TeamPlanner:
             target = req.target or next(iter(self.experts))
             if target not in self.experts:
                 return m.IrlReply(ok=False, detail=f"{target!r} is not an expert of team {self.team.text()!r}")
-            return self.experts[target].irl_reply(req.max_debris, req.episode)
+            irl: m.IrlReply = self.experts[target].irl_reply(req.max_debris, req.episode)
+            return irl
         if req.command == "status":
             eps = [set(p.state.trajectories) for p in self.experts.values()]
             common = set.intersection(*eps) if eps else set()
@@ -106,10 +116,8 @@ class TeamPlanner:
                 return self.sample(req.seed)
             return self.best_response(req.episode)
         except (TrajectoryError, RuntimeError, ValueError) as e:
-            from .__main__ import why
-
             cls: Any = m.SampleReply if req.command == "sample" else m.BestResponseReply
-            reply: Reply = cls(ok=False, detail=why(e))
+            reply: Reply = cls(ok=False, detail=self.why(e))
             return reply
 
     def _problem(self) -> decompose.TeamProblem:
