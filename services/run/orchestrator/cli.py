@@ -396,6 +396,12 @@ def run_with_own_router(cfg: RunConfig, *, as_json: bool) -> int:
     try:
         robots = ROBOTS if cfg.is_default_team else cfg.team_spec.names
         with own_router(cfg.out, namespaces, cfg.hub, robots=robots) as secure:
+            operator = cfg.out / "secure" / "credentials" / "operator.toml"
+            print(  # the tools beside the run need the operator's credential: the router refuses a stranger
+                f"apprentice run: tools beside this run: export APPRENTICE_DEPLOY={operator} "
+                "(then apprentice topic echo sim/clock, node list)",
+                file=sys.stderr,
+            )
             settings = replace(secure, namespace=cfg.settings.namespace)
             return run_and_report(replace(cfg, hub=None, settings=settings), as_json=as_json)
     except RouterFailed as e:
