@@ -65,6 +65,7 @@ test-latest:
 	$(PY) -m venv $(LATEST)
 	$(LATEST)/bin/python -m pip install --quiet --disable-pip-version-check --upgrade pip
 	$(LATEST)/bin/python -m pip install --quiet --disable-pip-version-check --upgrade -e '.[$(subst $(space),$(comma),$(EXTRAS))]'
+	$(LATEST)/bin/python -m services.envs.autoregister > /dev/null
 	@echo "newest releases used:"; $(LATEST)/bin/python -m pip freeze --exclude-editable | sed 's/^/  /'
 	$(LATEST)/bin/ruff check $(CHECK_PATHS) tests
 	$(LATEST)/bin/mypy $(CHECK_PATHS)
