@@ -199,8 +199,11 @@ def test_topic_echo_decodes_every_key_of_a_full_run(tmp_path: Path, namespace: s
     poller.start()
     try:
         run = subprocess.run(
+            # --insecure: the echo starts before the run, so before the run's own router has made the
+            # operator's credential (the tools through that router: test_the_tools_in_a_secure_deployment...)
             [sys.executable, "-m", "services.cli", "run", "--hub", hub, "--namespace", namespace, "--no-progress",
-             "--phase", "all", "--trials", "1", "--n-debris", "1", "--episodes", "100", "--out", str(out)],
+             "--insecure", "--phase", "all", "--trials", "1", "--n-debris", "1", "--episodes", "100",
+             "--out", str(out)],
             env=env, capture_output=True, text=True, timeout=240, cwd=ROOT,
         )  # fmt: skip
         assert run.returncode == 0, run.stderr[-3000:]

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocols import messages as m
+from protocols.errors import UsageError
 
 EXPERT_RGB = (0.15, 0.3, 0.75)
 LEARNER_RGB = (0.9, 0.55, 0.1)
@@ -42,8 +43,8 @@ BINS = ((1.23, 1.47, -0.16, 0.16), (1.23, 1.47, 1.44, 1.76))
 BALL_RGB = {"red": (0.85, 0.12, 0.1), "green": (0.1, 0.65, 0.15)}
 
 
-class FrameError(ValueError):
-    """A frame that cannot be decoded (wrong size, bad data)."""
+class FrameError(UsageError, ValueError):
+    """A frame that cannot be decoded (wrong size, bad data): bad input, under the one error root."""
 
 
 def decode_image(f: m.CameraFrame) -> np.ndarray | None:

@@ -15,6 +15,8 @@ from pathlib import Path
 from string import Template
 from typing import Any
 
+from protocols.auth import ENV_SECRET
+from protocols.service import ENV_ORCHESTRATOR
 from protocols.session import read_toml, toml_document
 from services.run.launcher import ManifestError
 
@@ -137,9 +139,11 @@ def place(manifest: dict[str, Any], hosts: Mapping[str, str], *, here: str | Non
         body = {**body, "host": "localhost" if host == (here or ORCHESTRATOR_HOST) else host}
         if host != ORCHESTRATOR_HOST and "args" in body:
             body["args"] = _without_launcher_src(body["args"])
-        if host != ORCHESTRATOR_HOST and "env" in body:  # APPRENTICE_ORCHESTRATOR: likewise
-            body["env"] = {
-                k: v for k, v in body["env"].items() if v not in ("${launcher_src}", "${orchestrator_secret}")
+        if host != ORCHESTRATOR_HOST and "env" in body:  # the orchestrator's src and secret: likewise, by name
+            body["env"] = {  # (by name: the run's variables may have filled the values in already)
+                k: v
+                for k, v in body["env"].items()
+                if k not in (ENV_ORCHESTRATOR, ENV_SECRET) and v not in ("${launcher_src}", "${orchestrator_secret}")
             }
         out[name] = body
     return {**manifest, "services": out}
