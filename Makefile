@@ -42,8 +42,11 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy $(CHECK_PATHS)
 
+# Two workers, a test file each at a time (--dist loadfile: a file's fixtures and processes stay on one
+# worker): the integration tests wait on their processes as much as they compute, so two files at once
+# take about half the wall time of one after the other (14 min -> 7 min on this 2-core machine).
 unit: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 test: lint typecheck unit
 
@@ -69,7 +72,7 @@ test-latest:
 	@echo "newest releases used:"; $(LATEST)/bin/python -m pip freeze --exclude-editable | sed 's/^/  /'
 	$(LATEST)/bin/ruff check $(CHECK_PATHS) tests
 	$(LATEST)/bin/mypy $(CHECK_PATHS)
-	$(LATEST)/bin/python -m pytest -q
+	$(LATEST)/bin/python -m pytest -q -n 2 --dist loadfile
 
 clean:
 	rm -rf $(VENV) $(LATEST) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
