@@ -46,6 +46,17 @@ def open_node(name: str, args: argparse.Namespace, settings: Settings | None = N
         raise UsageError(f"cannot open a zenoh session with {settings.source} ({e})") from None
 
 
+def nothing_heard_hint(settings: Settings) -> str:
+    """What to add when a tool heard nothing: a hub was there (it got past :func:`open_node`), but the
+    default run's own router refuses a session without the run's credential, and says nothing of it."""
+    if settings.source != "<embedded default>":
+        return ""
+    return (
+        "; beside 'apprentice run', whose own router refuses sessions without the run's credential, "
+        "export APPRENTICE_DEPLOY=<out>/secure/credentials/operator.toml first (the run prints the line)"
+    )
+
+
 def resolve_key(ns: str, key: str) -> str:
     """``key`` below ``ns`` unless it already starts with it; refused (UsageError) unless zenoh
     takes it as a key expression as it is written (no canonisation: ``a//b``, ``**/**``)."""

@@ -24,7 +24,7 @@ from protocols.node import Node
 from protocols.service import EXIT_OK
 from protocols.session import add_arguments as add_session_arguments
 
-from . import open_node, positive
+from . import nothing_heard_hint, open_node, positive
 
 SETTLE_S = 0.3
 """A session that has just connected learns the others' declarations within this (loopback)."""
@@ -57,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(entries))
         return EXIT_OK
     if not entries:
-        print(f"no service is alive under {node.keys.ns} (session: {node.settings.source})")
+        hint = nothing_heard_hint(node.settings)
+        print(f"no service is alive under {node.keys.ns} (session: {node.settings.source}){hint}")
         return EXIT_OK
     rows = [
         (

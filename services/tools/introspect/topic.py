@@ -39,7 +39,7 @@ from protocols.service import EXIT_OK
 from protocols.session import add_arguments as add_session_arguments
 from protocols.session import settings_from_args
 
-from . import brief, open_node, plain, positive, resolve_key, stop_on_signals
+from . import brief, nothing_heard_hint, open_node, plain, positive, resolve_key, stop_on_signals
 
 PROG = "apprentice topic"
 
@@ -191,7 +191,10 @@ def run_list(args: argparse.Namespace) -> int:
         print(json.dumps(entries))
         return EXIT_OK
     if not entries:
-        print(f"no messages under {node.keys.ns}/** in {args.duration:g} s and no ready service declares a publisher")
+        print(
+            f"no messages under {node.keys.ns}/** in {args.duration:g} s and no ready service declares a publisher"
+            f"{nothing_heard_hint(node.settings)}"
+        )
         return EXIT_OK
     width = max(len(e["key"]) for e in entries)
     swidth = max(len("SCHEMA"), *(len(_schema(e)) for e in entries))
