@@ -192,9 +192,11 @@ def trial_logs(paths: Iterable[Path], namespace: str, first_trial: int = 0) -> d
             current, deferred = None, []
             continue
         trial = _named_trial(obj, episode_trial)
-        if trial is None and type(obj).__name__ == "RobotCmd" and obj.tick == 0:
+        if trial is None and (deferred or (type(obj).__name__ == "RobotCmd" and obj.tick == 0)):
             # an answer to an episode's first tick: the recorder may log it just before that tick's
-            # Clock (another subscription's thread), so it is of the trial of the next message that names one
+            # Clock (another subscription's thread), so it is of the trial of the next message that names
+            # one; and so is every unnamed message after it until then (a loaded recorder may log the
+            # answer to tick 1 before tick 1's Clock too), in the order recorded
             deferred.append((key, obj))
             continue
         if trial is not None:
