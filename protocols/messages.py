@@ -174,6 +174,10 @@ class RobotState(Message):
     fault: Fault = ""
     fault_until: NonNeg = 0.0
     episode: Count = 0
+    active: Annotated[
+        bool,
+        Meta(description="the robot works in this episode; a parked one's controller does not answer the clock"),
+    ] = True
 
 
 @message("apprentice.RobotCmd", 1)

@@ -95,6 +95,8 @@ class Controller:
         self._cmd_pub = node.publisher(self.keys.robot_cmd(robot))
         self._skill_pub = node.publisher(self.keys.robot_skill(robot))
         self.answered = 0
+        self.parked_ticks = 0
+        """Ticks seen while the robot was parked (``RobotState.active`` false): not answered."""
         self._waiting = ""
         self.missing_state = 0
         self._clock_in = 0.0
@@ -186,7 +188,10 @@ class Controller:
     def _inputs_for(self, clock: Clock) -> bool:
         """(Under ``_cv``.) The tick's own inputs are here: its state and World
         (:meth:`_state_for`), and for the learner the observer's estimate of the tick before."""
-        return self._state_for(clock) and self._estimate_for(clock)
+        if not self._state_for(clock):
+            return False
+        parked = self._state is not None and not self._state.active  # nothing to act on: no estimate needed
+        return parked or self._estimate_for(clock)
 
     def _estimate_for(self, clock: Clock) -> bool:
         if self.role not in WATCHING or not self._observer_live or clock.tick == 0:
@@ -322,6 +327,10 @@ class Controller:
         if self._stalled:
             self._stalled = False
             self.node.log.info("clock back at tick %d", clock.tick)
+        if state is not None and not state.active:  # parked: not a participant of this episode (sim_host rule 2)
+            self._last_answer = (clock.episode, clock.tick)
+            self.parked_ticks += 1
+            return
         reports: list[Report] = []
         if state is None:
             self.missing_state += 1

@@ -12,7 +12,10 @@ Per tick ``k`` (docs/interfaces.md, "Time: the lockstep clock"):
    ``alive/controller/<robot>``) with ``RobotCmd(tick=k)``, and each observer
    (liveliness ``alive/observer/<target>``) with its estimate
    ``MdpState(tick=k)`` of the episode - a learner acts on that estimate at tick
-   ``k + 1``, so it must be fixed before the tick completes;
+   ``k + 1``, so it must be fixed before the tick completes. A parked robot
+   (``RobotState.active`` false: a learner during the expert phase) is no
+   participant: its controller does not answer and the tick does not wait for
+   it, and neither for an observer of a parked robot;
 3. apply the answers - a robot without one is held still (base stopped, arm
    frozen) and a live participant that missed the tick gets one
    ``controller_timeout`` event per outage (while in an outage it is not
@@ -408,6 +411,12 @@ class SimHost:
         """A live id that the loop waits for: a robot of this world, or an observer of one."""
         return who in self.names or (who.startswith(OBSERVER) and who[len(OBSERVER) :] in self.names)
 
+    def _works(self, who: str) -> bool:
+        """(A participant id.) Its robot, or the robot it observes, works in this episode: a parked
+        robot's controller has nothing to answer (module docstring, rule 2)."""
+        robot = who[len(OBSERVER) :] if who.startswith(OBSERVER) else who
+        return self.world.robots[robot].active
+
     def _on_reset(self, _key: str, req: ResetRequest | None) -> ResetReply:
         assert req is not None
         pending = _Pending(req)
@@ -655,7 +664,9 @@ class SimHost:
         realtime = self.opts.realtime
         t_start, c_start = time.perf_counter(), time.thread_time()
         with self._lock:
-            self._expected = frozenset(r for r in self._live if self._participates(r) and r not in self._outage)
+            self._expected = frozenset(
+                r for r in self._live if self._participates(r) and r not in self._outage and self._works(r)
+            )
             self._all_in.clear()
             done = self._expected.issubset(self._answered)
         if self._held_tick != (self.episode, self.tick):

@@ -751,6 +751,7 @@ class SimWorld:
             fault=fault,
             fault_until=r.jam_until if fault == "jammed" else 0.0,
             episode=episode,
+            active=r.active,
         )
 
     def debris_infos(self) -> tuple[DebrisInfo, ...]:
