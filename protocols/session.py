@@ -45,6 +45,7 @@ from typing import Annotated, Any, Literal, TypeVar
 import msgspec
 from msgspec import Meta
 
+from . import live_runs
 from .errors import Failure, UsageError, field_error
 from .keys import DEFAULT_NS, check_namespace
 
@@ -79,6 +80,9 @@ class Settings:
     source: str = "<embedded default>"
     roles: str | None = None
     """Directory of per-role deploys (``<role>.toml``); None: every process uses these settings."""
+    joined: str | None = None
+    """A tool's session beside a live run it found (:func:`settings_from_args`): which run, in words;
+    the tool says it in one line when its session opens."""
 
     def with_overrides(
         self,
@@ -378,8 +382,9 @@ def _merge(tree: dict[str, Any], path: list[str], value: Any) -> None:
         node[last] = value
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The zenoh-examples style options every process takes."""
+def add_arguments(parser: argparse.ArgumentParser, *, tool: bool = False) -> None:
+    """The zenoh-examples style options every process takes; a standalone ``tool`` (topic, node list,
+    replay, replay-ctl) also takes ``--run DIR`` and finds a live run by itself (:func:`tool_settings`)."""
     g = parser.add_argument_group("zenoh")
     g.add_argument("--config", metavar="FILE", help="deploy TOML (default: $APPRENTICE_DEPLOY or the embedded default)")
     g.add_argument("--mode", choices=MODES, help="zenoh session mode (default: the deploy TOML's)")
@@ -404,10 +409,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY:VALUE",
         help="raw zenoh config entry, VALUE in JSON5 (repeatable; none by default)",
     )
+    if tool:
+        g.add_argument(
+            "--run",
+            metavar="DIR",
+            help="join the 'apprentice run' whose --out is DIR, with its operator credential "
+            "(DIR/secure/credentials/operator.toml). Default: with no --config, --connect, $APPRENTICE_DEPLOY "
+            "or $APPRENTICE_CONNECT, the one live run of this user on this machine, if there is one",
+        )
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
-    s = load_settings(getattr(args, "config", None))
+    """The session of a process's options; a tool's (its parser has ``--run``) is :func:`tool_settings`."""
+    s = tool_settings(args) if hasattr(args, "run") else load_settings(getattr(args, "config", None))
     return s.with_overrides(
         connect=getattr(args, "connect", None),
         listen=getattr(args, "listen", None),
@@ -415,6 +429,63 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         namespace=getattr(args, "namespace", None),
         cfg=getattr(args, "cfg", None),
     )
+
+
+RUN_CREDENTIAL = Path("secure") / "credentials" / "operator.toml"
+"""Below a run's ``--out``: the credential the tools beside it take (services/run/orchestrator/own_router.py)."""
+
+
+def tool_settings(args: argparse.Namespace) -> Settings:
+    """A standalone tool's settings before its overrides: ``--run DIR``'s operator credential; else
+    ``--config``, ``$APPRENTICE_DEPLOY``, or ``--connect``/``$APPRENTICE_CONNECT`` when one is given;
+    else the one live run of this user (:mod:`protocols.live_runs`), joined with its operator
+    credential; else the embedded default. With several live runs it does not guess: a ConfigError
+    lists them and says how to pick one."""
+    config = getattr(args, "config", None)
+    if args.run is not None:
+        if config:
+            raise ConfigError("--run and --config: give one of them (--run DIR takes DIR's operator credential)")
+        return _run_credential(Path(args.run))
+    if config or os.environ.get(ENV_CONFIG) or getattr(args, "connect", None) or os.environ.get(ENV_CONNECT):
+        return load_settings(config)
+    runs = live_runs.live_runs()
+    if not runs:
+        return load_settings(None)
+    if len(runs) > 1:
+        raise ConfigError(
+            f"{len(runs)} runs are live here: {'; '.join(r.shown() for r in runs)}. Pick one: --run DIR "
+            f"(its --out), or export {ENV_CONFIG}=DIR/{RUN_CREDENTIAL}"
+        )
+    return _joined(runs[0])
+
+
+def _joined(run: live_runs.LiveRun) -> Settings:
+    why = live_runs.credential_problem(Path(run.credential))
+    if why is not None:
+        raise ConfigError(f"the live run in {run.shown()}: its credential cannot be used: {why}")
+    s = load_settings(run.credential)
+    others = f"; its other stacks: --namespace {' or '.join(run.namespaces[1:])}" if len(run.namespaces) > 1 else ""
+    return replace(
+        s,
+        joined=f"joined the run in {run.shown()}, namespace {s.namespace}, with its operator credential{others}",
+    )
+
+
+def _run_credential(out: Path) -> Settings:
+    path = out / RUN_CREDENTIAL
+    if not path.is_file():
+        raise ConfigError(
+            f"--run {out}: no run's credential at {path} (a run with its own router writes it; "
+            "beside an --insecure run the tools need no --run)"
+        )
+    why = live_runs.credential_problem(path)
+    if why is not None:
+        raise ConfigError(f"--run {out}: {why}")
+    live = live_runs.run_of(out)
+    if live is not None:
+        return _joined(live)
+    s = load_settings(path)
+    return replace(s, joined=f"using the operator credential of {out} (no live run of this user is registered there)")
 
 
 class NoHub(Failure):

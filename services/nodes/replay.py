@@ -135,7 +135,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="at the end, hold (state 'ended') until a seek or Ctrl-C instead of exiting (default: exit)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_session_arguments(p)
+    add_session_arguments(p, tool=True)
     p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default $APPRENTICE_LOG or INFO)")
 
 
@@ -255,6 +255,8 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    if settings.joined:  # a live run found by itself (protocols.session.tool_settings)
+        print(f"apprentice replay: {settings.joined}", file=sys.stderr, flush=True)
     require_hub(settings)  # NoHub: one line naming the endpoint and how to start a hub, exit 1
     node = Node("replay", settings, logger=log)
     try:

@@ -77,7 +77,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
             metavar="S",
             help="wait this long for the replay's answer (default 5 s)",
         )
-        add_session_arguments(sp)
+        add_session_arguments(sp, tool=True)
 
 
 def describe(st: ReplayStatus) -> str:

@@ -397,9 +397,9 @@ def run_with_own_router(cfg: RunConfig, *, as_json: bool) -> int:
         robots = ROBOTS if cfg.is_default_team else cfg.team_spec.names
         with own_router(cfg.out, namespaces, cfg.hub, robots=robots) as secure:
             operator = cfg.out / "secure" / "credentials" / "operator.toml"
-            print(  # the tools beside the run need the operator's credential: the router refuses a stranger
-                f"apprentice run: tools beside this run: export APPRENTICE_DEPLOY={operator} "
-                "(then apprentice topic echo sim/clock, node list)",
+            print(  # the router refuses a stranger: the tools take the operator's credential (protocols.live_runs)
+                "apprentice run: tools beside this run join it by themselves (apprentice topic echo sim/clock, "
+                f"node list; with several runs: --run {cfg.out}); its operator credential: {operator}",
                 file=sys.stderr,
             )
             settings = replace(secure, namespace=cfg.settings.namespace)

@@ -17,9 +17,12 @@ role's may do only what the key table gives that role: the learner's cannot put 
 command, answer ``nodes/controller_expert`` or query ``sim/control``. The router is ended when
 the run ends (every exit path; it is also a child with a parent-death signal).
 
-The operator's credential, ``<out>/secure/credentials/operator.toml``, is the one to point the
-tools at beside a run: ``apprentice topic echo --config <out>/secure/credentials/operator.toml
-KEY``, ``apprentice node list --config ...`` (subscribe, list, query; never put).
+The operator's credential, ``<out>/secure/credentials/operator.toml``, is the tools' beside a run
+(subscribe, list, query; never put). While the router runs, the run is registered as live
+(:mod:`protocols.live_runs`: a record in the user's runtime directory, mode 600, naming the router's
+endpoint and that credential's path, removed when the run ends), so ``apprentice topic echo KEY``,
+``node list``, ``replay`` and ``replay-ctl`` started beside it join it with no options;
+``--run <out>`` or ``--config <out>/secure/credentials/operator.toml`` name it explicitly.
 
 Plain TCP, not TLS: every link is on loopback, where only root can read another process's
 traffic; what it costs against ``--insecure`` is measured by ``apprentice bench attack``
@@ -36,6 +39,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
+from protocols import live_runs
 from protocols.errors import Failure
 from protocols.keys import ROBOTS
 from protocols.session import Settings, load_settings
@@ -112,6 +116,8 @@ def own_router(
                 why = "exited" if p.poll() is not None else f"did not start in {timeout:g} s"
                 raise RouterFailed(f"the run's own router on {endpoint} {why}: {tail[0]} (log {log})")
             time.sleep(0.05)
-        yield load_settings(run_toml)
+        operator = d / "credentials" / "operator.toml"
+        with live_runs.register(out, endpoint, namespaces, operator):
+            yield load_settings(run_toml)
     finally:
         procs.stop(p, sigint_s=3.0, sigterm_s=2.0)

@@ -34,6 +34,7 @@ def open_node(name: str, args: argparse.Namespace, settings: Settings | None = N
     line on stderr and goes on listening, since zenoh keeps retrying and a hub may come."""
     if settings is None:
         settings = settings_from_args(args)  # ConfigError: one line, exit 2
+    say_joined(name, settings)
     if listens:
         why = missing_hub(settings)
         if why is not None:
@@ -46,14 +47,21 @@ def open_node(name: str, args: argparse.Namespace, settings: Settings | None = N
         raise UsageError(f"cannot open a zenoh session with {settings.source} ({e})") from None
 
 
+def say_joined(name: str, settings: Settings) -> None:
+    """One line on stderr naming the live run a tool found by itself (protocols.session.tool_settings)."""
+    if settings.joined:
+        print(f"apprentice {name}: {settings.joined}", file=sys.stderr, flush=True)
+
+
 def nothing_heard_hint(settings: Settings) -> str:
-    """What to add when a tool heard nothing: a hub was there (it got past :func:`open_node`), but the
-    default run's own router refuses a session without the run's credential, and says nothing of it."""
+    """What to add when a tool heard nothing: a hub was there (it got past :func:`open_node`), but no live
+    run was registered (a run of another user, or of an older version), and a run's own router refuses a
+    session without the run's credential, and says nothing of it."""
     if settings.source != "<embedded default>":
         return ""
     return (
-        "; beside 'apprentice run', whose own router refuses sessions without the run's credential, "
-        "export APPRENTICE_DEPLOY=<out>/secure/credentials/operator.toml first (the run prints the line)"
+        "; beside an 'apprentice run' that this tool did not find by itself (another user's, or one whose "
+        "record is elsewhere), whose own router refuses sessions without the run's credential, give --run <out>"
     )
 
 

@@ -44,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help="wait up to this long for tokens and for every service's answer (default 2 s)",
     )
-    add_session_arguments(ls)
+    add_session_arguments(ls, tool=True)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -83,7 +83,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--duration", type=positive("--duration"), metavar="S", help="stop after S seconds (default: never)"
     )
     for sp in (ls, echo, hz):
-        add_session_arguments(sp)
+        add_session_arguments(sp, tool=True)
     p.set_defaults(_sub_run={"list": run_list, "echo": run_echo, "hz": run_hz})
 
 
