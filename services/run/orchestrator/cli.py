@@ -124,7 +124,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--expert-limit", type=float, default=1200.0, help="sim-s limit of an expert phase")
     p.add_argument("--team-limit", type=float, default=900.0, help="sim-s limit of a team phase")
-    p.add_argument("--wall-limit", type=float, default=600.0, help="wall-s limit of any phase")
+    p.add_argument(
+        "--wall-limit",
+        type=float,
+        default=None,
+        help="wall-s limit of any phase (default 600; with --realtime the larger sim limit + 120)",
+    )
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace the simulation to the wall clock (1 sim s per wall s) to watch it with --view; sampling "
+        "and IRL still run at full speed, and a controller late for a tick keeps its last command, so the "
+        "trajectories may differ from a lockstep run's",
+    )
     p.add_argument(
         "--idle-end",
         type=float,
@@ -265,6 +277,7 @@ def check_options(args: argparse.Namespace) -> tuple[float, ...]:
     """Every option of ``apprentice run`` in its range, or a UsageError naming it and the range (before
     any service starts: a service's own check would cost a launch and hide the reason in its log).
     Returns the expert's weights."""
+    _realtime(args)
     for dest, (lo, hi) in INT_RANGES.items():
         if not lo <= getattr(args, dest) <= hi:
             raise UsageError(f"{_opt(dest)} must be in {lo}..{hi}, got {getattr(args, dest)}")
@@ -287,6 +300,20 @@ def check_options(args: argparse.Namespace) -> tuple[float, ...]:
         return parse_weights(args.expert_weights, what="--expert-weights")
     except ValueError as e:
         raise UsageError(str(e)) from None
+
+
+REALTIME_MARGIN_S = 120.0
+"""--realtime: the wall-s limit's default beyond the larger sim-s limit (start-up, a late tick)."""
+
+
+def _realtime(args: argparse.Namespace) -> None:
+    """--realtime is one run watched at 1x: not with --stacks (several sims at once cannot all be
+    followed, and stacks are for throughput); the wall limit follows the sim limits unless given."""
+    if args.realtime and args.stacks != 1:
+        raise UsageError(f"--realtime paces one run to be watched: give --stacks 1, not {args.stacks}")
+    if args.wall_limit is None:
+        paced = min(max(args.expert_limit, args.team_limit) + REALTIME_MARGIN_S, DAY)
+        args.wall_limit = paced if args.realtime else 600.0
 
 
 def check_out(out: Path) -> None:
@@ -339,6 +366,7 @@ def run(args: argparse.Namespace) -> int:
         record=args.record,
         view=args.view,
         view_port=args.view_port,
+        realtime=args.realtime,
         expert_limit_s=args.expert_limit,
         team_limit_s=args.team_limit,
         wall_limit_s=args.wall_limit,

@@ -61,6 +61,8 @@ class RunConfig:
     view: bool = False
     """Run the live Foxglove view (``apprentice run --view``) as a service of the run."""
     view_port: int = 8765
+    realtime: bool = False
+    """Pace the simulation to the wall clock (``apprentice run --realtime``: the sim's ``--realtime``)."""
     expert_limit_s: float = 1200.0
     team_limit_s: float = 900.0
     wall_limit_s: float = 600.0

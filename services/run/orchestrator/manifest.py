@@ -35,6 +35,7 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "n_debris": str(cfg.n_debris),
         "control_dt": repr(cfg.control_dt),
         "physics_dt": repr(cfg.physics_dt),
+        "realtime": "--realtime" if cfg.realtime else "",
         "expert_weights": format_weights(cfg.expert_weights),
         "learner_behaviour": "learner" if cfg.team else "idle",
         "sampler": cfg.sampler,
