@@ -21,6 +21,7 @@ from pathlib import Path
 
 import pytest
 from conftest import ROOT, free_port, wait_for
+from test_replay_info import synthetic
 
 from protocols import live_runs
 from protocols.session import ConfigError, add_arguments, settings_from_args
@@ -207,6 +208,15 @@ def test_tools_beside_a_realtime_run_join_it_and_hear_it_at_wall_speed(
         assert 0.7 <= pace <= 1.3, heard
         nodes = _cli(runtime, "node", "list")
         assert nodes.returncode == 0 and "sim" in nodes.stdout and "apprentice node: joined the run" in nodes.stderr
+        # a replay does not join (the tools' credential may not put): on the run's endpoint it is not heard,
+        # and it says whose router that is and how to give the replay a hub of its own
+        synthetic(tmp_path / "syn.mcap", "apprentice")
+        rep = subprocess.run(
+            procs.python_module("services.cli", "replay", str(tmp_path / "syn.mcap"), "--no-progress", "--rate", "0"),
+            env={**_env(runtime), "APPRENTICE_CONNECT": endpoint}, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert rep.returncode == 1 and "replayed" not in rep.stdout, (rep.stdout, rep.stderr)
+        assert f"the live run in {out} (pid {run.pid}, {endpoint}) holds that endpoint" in rep.stderr, rep.stderr
         stdout, stderr = run.communicate(timeout=120)
     finally:
         if run.poll() is None:

@@ -73,6 +73,7 @@ from protocols.session import add_arguments as add_session_arguments
 from protocols.session import require_hub, settings_from_args
 from services.nodes.recorder.filters import KeyFilter
 from services.nodes.recorder.reader import FileInfo, iter_merged, recording_files, scan
+from services.tools.introspect import live_run_on_hub
 
 CLOCK_SCHEMA = "apprentice.Clock"
 SETTLE_S = 0.3
@@ -135,7 +136,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="at the end, hold (state 'ended') until a seek or Ctrl-C instead of exiting (default: exit)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_session_arguments(p, tool=True)
+    add_session_arguments(p)
     p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default $APPRENTICE_LOG or INFO)")
 
 
@@ -255,8 +256,6 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    if settings.joined:  # a live run found by itself (protocols.session.tool_settings)
-        print(f"apprentice replay: {settings.joined}", file=sys.stderr, flush=True)
     require_hub(settings)  # NoHub: one line naming the endpoint and how to start a hub, exit 1
     node = Node("replay", settings, logger=log)
     try:
@@ -539,7 +538,7 @@ def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: 
         print(
             f"apprentice replay: failed: sent {steer.sent} messages on {len(player.by_topic)} keys in {wall:.2f} s, "
             "but no subscriber matched any of them: nothing heard them (start the listener first, or give "
-            "--wait S to wait for one)",
+            f"--wait S to wait for one){live_run_on_hub(node.settings)}",
             file=sys.stderr,
             flush=True,
         )

@@ -31,7 +31,7 @@ from protocols.messages import ReplayControl, ReplayStatus
 from protocols.node import QueryFailed
 from protocols.service import EXIT_FAILED, EXIT_OK, UsageError
 from protocols.session import add_arguments as add_session_arguments
-from services.tools.introspect import open_node, positive
+from services.tools.introspect import live_run_on_hub, open_node, positive
 
 PROG = "apprentice replay-ctl"
 
@@ -77,7 +77,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
             metavar="S",
             help="wait this long for the replay's answer (default 5 s)",
         )
-        add_session_arguments(sp, tool=True)
+        add_session_arguments(sp)
 
 
 def describe(st: ReplayStatus) -> str:
@@ -107,8 +107,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         node.close()
     if not answers:
-        print(f"{PROG}: no replay answers on {key} within {args.timeout:g} s (is one running in this namespace?)",
-              file=sys.stderr)  # fmt: skip
+        print(f"{PROG}: no replay answers on {key} within {args.timeout:g} s (is one running in this namespace?)"
+              f"{live_run_on_hub(node.settings)}", file=sys.stderr)  # fmt: skip
         return EXIT_FAILED
     refused = [st.detail for st in answers if not st.ok]
     if refused:

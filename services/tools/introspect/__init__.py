@@ -22,6 +22,7 @@ from typing import Any
 
 import zenoh
 
+from protocols import live_runs
 from protocols.node import Node
 from protocols.service import UsageError
 from protocols.session import Settings, missing_hub, require_hub, settings_from_args
@@ -51,6 +52,22 @@ def say_joined(name: str, settings: Settings) -> None:
     """One line on stderr naming the live run a tool found by itself (protocols.session.tool_settings)."""
     if settings.joined:
         print(f"apprentice {name}: {settings.joined}", file=sys.stderr, flush=True)
+
+
+def live_run_on_hub(settings: Settings) -> str:
+    """What to add when a replay (or replay-ctl) met nobody on the embedded default: a live default run
+    holds that endpoint, and its router lets no replay in (the operator's credential, the tools', may
+    not put; a replay into a live run would fight its sim anyway)."""
+    if settings.source != "<embedded default>":
+        return ""
+    run = next((r for r in live_runs.live_runs() if r.endpoint in settings.connect), None)
+    if run is None:
+        return ""
+    return (
+        f"; the live run in {run.shown()} holds that endpoint, and its own router lets no replay in: give the "
+        "replay a hub of its own ('apprentice router --listen tcp/127.0.0.1:7450' in another terminal, then "
+        "--connect tcp/127.0.0.1:7450 for the replay and the tools that listen to it)"
+    )
 
 
 def nothing_heard_hint(settings: Settings) -> str:
