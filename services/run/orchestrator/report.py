@@ -44,7 +44,29 @@ THESIS: dict[str, Any] = {
     "rtf_team": 0.16,
     "expert_wall_min": 32.0,
 }
-"""The thesis's published figures (reference/thesis.txt, chapter 4)."""
+"""The thesis's published numbers (:data:`CITATION`, chapter 4), each quoted in the report with where it
+is (:data:`SOURCE`), so that a reader needs nothing but the report."""
+
+CITATION = (
+    "M. Trivedi, *Inverse Learning of Robot Behavior for Ad-Hoc Teamwork*, M.S. thesis, University of Georgia, "
+    "2016 (advisor P. Doshi), chapter 4"
+)
+SOURCE: dict[str, str] = {
+    "policy_divergence_pct": "table 4.1 (mean over 100 trials)",
+    "ile": "table 4.1 (mean over 100 trials)",
+    "ile_5_debris": "§4.3.2: 'an ILE of ~2.25 even if the trajectory size is reduced to as low as 5 debris'",
+    "linf_mean": "table 4.2, its Mean column (5 trials)",
+    "team_gt10_pct": "§4.3.3 on fig. 4.7: 'correctly sorted more than 10 debris 86% of the times'",
+    "disaster_pct": "§4.3.3 on fig. 4.7: 'a completely disastrous run only 4% of the times'",
+    "team_faster": "§4.3.3 on figs. 4.8/4.9: 'a statistical decrease in the amount of time it takes to sort out "
+    "all the balls' (the plots' values are not printed)",
+    "expert_sorts_all": "§4.3.2: IRL starts 'once the expert has sorted out all the 12 Debris'",
+    "rtf_expert": "§4.3.1 on fig. 4.4: Gazebo's real-time factor 'was roughly 0.25' for one robot",
+    "rtf_team": "§4.3.1 on fig. 4.4: 'the multi-robot simulation saw the real time factor average a mere 0.16'",
+    "expert_wall_min": "§4.3.1 on fig. 4.5: 'a single agent takes around 32 minutes in real time'",
+}
+"""Where in the thesis each of :data:`THESIS` is: a table's number, or the sentence its text says of a
+figure whose plotted values it does not print."""
 
 
 def _mean(xs: list[float]) -> float:
@@ -124,7 +146,11 @@ def figure_sort_times(metrics: dict[str, Any], out: Path) -> Path:
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_title(
         f"Sim time vs debris sorted ({_over(int(metrics.get('trials', 0)))})\n"
-        + ("thesis figs. 4.4 / 4.8: the team is 'statistically' faster" if "team" in metrics else "the expert alone")
+        + (
+            "the thesis's figs. 4.4 / 4.8 show 'a statistical decrease' for the team"
+            if "team" in metrics
+            else "the expert alone"
+        )
     )
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
@@ -306,6 +332,11 @@ def _thesis(n: int, text: str) -> str:
     return text if n == THESIS_DEBRIS else "—"
 
 
+def _source(n: int, name: str) -> str:
+    """The thesis cell's source, where that cell is shown (a 12-debris run)."""
+    return SOURCE[name] if n == THESIS_DEBRIS else "—"
+
+
 def header_section(metrics: dict[str, Any]) -> list[str]:
     trials = int(metrics.get("trials", 0))
     n = int(metrics.get("n_debris", THESIS_DEBRIS))
@@ -342,28 +373,30 @@ def irl_section(metrics: dict[str, Any]) -> list[str]:
 
     rows = [
         f"| policy divergence, {n} debris (%) | {_thesis(n, format(THESIS['policy_divergence_pct'], '.2f'))} | "
-        f"{mean('policy_divergence_pct')} |",
-        f"| policy divergence, visited states (%) | — | {mean('policy_divergence_visited_pct')} |",
-        f"| strict argmax divergence (%) | — | {mean('strict_divergence_pct')} |",
-        f"| ILE, {n} debris | {_thesis(n, format(THESIS['ile'], '.2f'))} | {mean('ile')} |",
+        f"{mean('policy_divergence_pct')} | {_source(n, 'policy_divergence_pct')} |",
+        f"| policy divergence, visited states (%) | — | {mean('policy_divergence_visited_pct')} | — |",
+        f"| strict argmax divergence (%) | — | {mean('strict_divergence_pct')} | — |",
+        f"| ILE, {n} debris | {_thesis(n, format(THESIS['ile'], '.2f'))} | {mean('ile')} | {_source(n, 'ile')} |",
     ]
     if n > 5:  # with 5 debris or fewer the first 5 are the whole trajectory: the rows above
         rows += [
             f"| policy divergence, first 5 debris (%) | — | {mean('policy_divergence_5_debris_pct')} "
-            f"(median {_fmt(_stat(irl.get('policy_divergence_5_debris_pct', []), np.median), 2)}) |",
-            f"| ILE, first 5 debris | ~{THESIS['ile_5_debris']:.2f} | {mean('ile_5_debris')} |",
+            f"(median {_fmt(_stat(irl.get('policy_divergence_5_debris_pct', []), np.median), 2)}) | — |",
+            f"| ILE, first 5 debris | ~{THESIS['ile_5_debris']:.2f} | {mean('ile_5_debris')} | "
+            f"{SOURCE['ile_5_debris']} |",
         ]
     rows += [
-        f"| IRL wall time per trial (s) | — | {mean('wall_s', 3)} (max {_fmt(_stat(irl.get('wall_s', []), max), 3)}) |",
+        f"| IRL wall time per trial (s) | — | {mean('wall_s', 3)} (max {_fmt(_stat(irl.get('wall_s', []), max), 3)}) "
+        "| — |",
         f"| observer's inferred actions = expert's skill log (%) | — | "
         f"{_fmt(_mean(metrics.get('observer_match_pct', [])), 2)} "
-        f"(worst trial {_fmt(_stat(metrics.get('observer_match_pct', []), min), 2)}) |",
+        f"(worst trial {_fmt(_stat(metrics.get('observer_match_pct', []), min), 2)}) | — |",
     ]
     return [
         "## Table 4.1: IRL",
         "",
-        "| measure | thesis | ours (mean) |",
-        "|---|---|---|",
+        "| measure | thesis | ours (mean) | where in the thesis |",
+        "|---|---|---|---|",
         *rows,
         "",
         "Divergence counts a state when the learned greedy action is not among the expert's optimal actions "
@@ -413,6 +446,8 @@ def bayes_section(metrics: dict[str, Any], fig: Path | None) -> list[str]:
     lines = [
         "## Table 4.2: Bayes-adaptive transitions, mean L∞ over seeds",
         "",
+        f"The thesis column is {SOURCE['linf_mean']}.",
+        "",
         "| episodes | thesis | ours, random | ours, active |",
         "|---|---|---|---|",
     ]
@@ -441,13 +476,15 @@ def team_section(metrics: dict[str, Any], fig: Path | None) -> list[str]:
     return [
         "## Figure 4.7: debris sorted by the team",
         "",
-        "| measure | thesis | ours |",
-        "|---|---|---|",
+        "| measure | thesis | ours | where in the thesis |",
+        "|---|---|---|---|",
         f"| trials with ≥ {near} of {n} sorted correctly (%) | "
-        f"{_thesis(n, format(THESIS['team_gt10_pct'], '.0f') + ' (> 10 of 12)')} | {_fmt(near_pct, 0)} |",
-        f"| trials with all {n} sorted correctly (%) | — | {_fmt(all_pct, 0)} |",
-        f"| disastrous runs (%) | {_thesis(n, format(THESIS['disaster_pct'], '.0f'))} | {_fmt(dis_pct, 0)} |",
-        f"| robot-robot collisions per trial (mean) | — | {_fmt(_mean(team.get('collisions', [])), 2)} |",
+        f"{_thesis(n, format(THESIS['team_gt10_pct'], '.0f') + ' (> 10 of 12)')} | {_fmt(near_pct, 0)} | "
+        f"{_source(n, 'team_gt10_pct')} |",
+        f"| trials with all {n} sorted correctly (%) | — | {_fmt(all_pct, 0)} | — |",
+        f"| disastrous runs (%) | {_thesis(n, format(THESIS['disaster_pct'], '.0f'))} | {_fmt(dis_pct, 0)} | "
+        f"{_source(n, 'disaster_pct')} |",
+        f"| robot-robot collisions per trial (mean) | — | {_fmt(_mean(team.get('collisions', [])), 2)} | — |",
         "",
         f"![team histogram]({fig.name})",
         "",
@@ -466,9 +503,9 @@ def sort_time_section(metrics: dict[str, Any], fig: Path) -> list[str]:
     lines = [
         "## Figures 4.4 / 4.8: sim time vs debris sorted",
         "",
-        "| measure | thesis | ours |",
-        "|---|---|---|",
-        f"| expert alone, sim time to sort all (s, {_over(len(exp_times))} it sorted all) | — | {_pm(exp_times)} |",
+        "| measure | thesis | ours | where in the thesis |",
+        "|---|---|---|---|",
+        f"| expert alone, sim time to sort all (s, {_over(len(exp_times))} it sorted all) | — | {_pm(exp_times)} | — |",
     ]
     if team:
         team_sorted = team.get("sorted_correct", [])
@@ -483,20 +520,39 @@ def sort_time_section(metrics: dict[str, Any], fig: Path) -> list[str]:
         worst = max((t / e for t, e in complete if e), default=float("nan"))
         lines += [
             f"| team, sim time to sort all (s, {_over(len(complete))} both sorted all) | 'statistically less' | "
-            f"{_pm([t for t, _ in complete])} |",
+            f"{_pm([t for t, _ in complete])} | {SOURCE['team_faster']} |",
             f"| team / expert sim time (mean; worst trial) | < 1 | "
-            f"{_fmt(team_t / exp_t if exp_t and exp_t == exp_t else float('nan'), 2)}; {_fmt(worst, 2)} |",
+            f"{_fmt(team_t / exp_t if exp_t and exp_t == exp_t else float('nan'), 2)}; {_fmt(worst, 2)} | "
+            "as the row above |",
         ]
+    exp_wall = _mean(exp.get("wall_s", []))
     lines += [
-        f"| expert sorted correctly (mean of {n}) | {_thesis(n, str(n))} | {_fmt(_mean(exp_sorted), 2)} |",
+        f"| expert sorted correctly (mean of {n}) | {_thesis(n, str(n))} | {_fmt(_mean(exp_sorted), 2)} | "
+        f"{_source(n, 'expert_sorts_all')} |",
         f"| RTF (real-time factor: sim s per wall s), expert phase | {THESIS['rtf_expert']} | "
-        f"{_fmt(_mean(exp.get('rtf', [])), 1)} |",
+        f"{_fmt(_mean(exp.get('rtf', [])), 1)} | {SOURCE['rtf_expert']} |",
+        f"| expert phase, wall time per trial (min) | {_thesis(n, '~' + format(THESIS['expert_wall_min'], '.0f'))} | "
+        f"{_fmt(exp_wall / 60.0, 1)} | {_source(n, 'expert_wall_min')} |",
     ]
     if team:
         lines.append(
-            f"| RTF, team phase | {THESIS['rtf_team']} | {_fmt(_mean(team.get('rtf', [])), 1)} |",
+            f"| RTF, team phase | {THESIS['rtf_team']} | {_fmt(_mean(team.get('rtf', [])), 1)} | "
+            f"{SOURCE['rtf_team']} |",
         )
     return [*lines, "", f"![sim time vs sorted]({fig.name})", ""]
+
+
+def sources_section() -> list[str]:
+    """Where the thesis's numbers come from: enough that a reader needs nothing but this report."""
+    return [
+        "## Sources",
+        "",
+        f"The thesis column quotes {CITATION}; the last column of each table says where in it each number "
+        "is. Its figures 4.4 to 4.9 are plots whose values it does not print: a row that cites one quotes "
+        "what the thesis's text says of it; table 4.2's thesis column is the thesis's whole Mean column. "
+        "Section numbers are the thesis's own: it numbers its experiments 4.3.1 to 4.3.3.",
+        "",
+    ]
 
 
 def render(metrics: dict[str, Any], out: Path) -> Path:
@@ -519,6 +575,7 @@ def render(metrics: dict[str, Any], out: Path) -> Path:
         *team_section(metrics, team_fig),
         *sort_time_section(metrics, sort_fig),
         *expert_terms_section(metrics),
+        *sources_section(),
     ]
     path = out / "report.md"
     write_atomic(path, "\n".join(lines))
