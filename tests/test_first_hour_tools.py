@@ -237,3 +237,13 @@ def test_realtime_is_refused_with_several_stacks(runtime: Path, tmp_path: Path) 
     assert r.returncode == 2 and "Traceback" not in r.stderr
     why = "--realtime paces one run to be watched: give --stacks 1, not 2"
     assert r.stderr.strip().splitlines()[-1] == f"apprentice run: error: {why}"
+
+
+def test_the_shipped_secure_router_listens_on_this_machine_only() -> None:
+    """deploy/secure/router.toml, the single-host recipe, opens no port on another interface; across hosts
+    its listen is set to the router's LAN address on purpose (docs/security.md)."""
+    from protocols.session import load_settings
+
+    s = load_settings(ROOT / "deploy" / "secure" / "router.toml")
+    assert s.listen == ("tls/127.0.0.1:7447",)
+    assert "set its `listen = [\"tls/R:7447\"]`" in (ROOT / "docs" / "security.md").read_text()
