@@ -382,9 +382,10 @@ def _merge(tree: dict[str, Any], path: list[str], value: Any) -> None:
         node[last] = value
 
 
-def add_arguments(parser: argparse.ArgumentParser, *, tool: bool = False) -> None:
-    """The zenoh-examples style options every process takes; a standalone ``tool`` (topic, node list,
-    replay, replay-ctl) also takes ``--run DIR`` and finds a live run by itself (:func:`tool_settings`)."""
+def add_arguments(parser: argparse.ArgumentParser, *, tool: bool = False, role: str = "operator") -> None:
+    """The zenoh-examples style options every process takes; a standalone ``tool`` (topic, node list, the
+    live view) also takes ``--run DIR`` and finds a live run by itself (:func:`tool_settings`), joining it
+    as ``role`` (the view as ``viewer``, the others as ``operator``)."""
     g = parser.add_argument_group("zenoh")
     g.add_argument("--config", metavar="FILE", help="deploy TOML (default: $APPRENTICE_DEPLOY or the embedded default)")
     g.add_argument("--mode", choices=MODES, help="zenoh session mode (default: the deploy TOML's)")
@@ -413,10 +414,11 @@ def add_arguments(parser: argparse.ArgumentParser, *, tool: bool = False) -> Non
         g.add_argument(
             "--run",
             metavar="DIR",
-            help="join the 'apprentice run' whose --out is DIR, with its operator credential "
-            "(DIR/secure/credentials/operator.toml). Default: with no --config, --connect, $APPRENTICE_DEPLOY "
+            help=f"join the 'apprentice run' whose --out is DIR, with its {role} credential "
+            f"(DIR/secure/credentials/{role}.toml). Default: with no --config, --connect, $APPRENTICE_DEPLOY "
             "or $APPRENTICE_CONNECT, the one live run of this user on this machine, if there is one",
         )
+        parser.set_defaults(run_role=role)
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
@@ -431,8 +433,10 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     )
 
 
-RUN_CREDENTIAL = Path("secure") / "credentials" / "operator.toml"
-"""Below a run's ``--out``: the credential the tools beside it take (services/run/orchestrator/own_router.py)."""
+RUN_CREDENTIALS = Path("secure") / "credentials"
+"""Below a run's ``--out``: its credentials, ``<role>.toml`` (services/run/orchestrator/own_router.py)."""
+RUN_CREDENTIAL = RUN_CREDENTIALS / "operator.toml"
+"""The one the tools beside a run take (the live view takes ``viewer.toml``)."""
 
 
 def tool_settings(args: argparse.Namespace) -> Settings:
@@ -442,10 +446,11 @@ def tool_settings(args: argparse.Namespace) -> Settings:
     credential; else the embedded default. With several live runs it does not guess: a ConfigError
     lists them and says how to pick one."""
     config = getattr(args, "config", None)
+    role = getattr(args, "run_role", "operator")
     if args.run is not None:
         if config:
-            raise ConfigError("--run and --config: give one of them (--run DIR takes DIR's operator credential)")
-        return _run_credential(Path(args.run))
+            raise ConfigError(f"--run and --config: give one of them (--run DIR takes DIR's {role} credential)")
+        return _run_credential(Path(args.run), role)
     if config or os.environ.get(ENV_CONFIG) or getattr(args, "connect", None) or os.environ.get(ENV_CONNECT):
         return load_settings(config)
     runs = live_runs.live_runs()
@@ -456,23 +461,24 @@ def tool_settings(args: argparse.Namespace) -> Settings:
             f"{len(runs)} runs are live here: {'; '.join(r.shown() for r in runs)}. Pick one: --run DIR "
             f"(its --out), or export {ENV_CONFIG}=DIR/{RUN_CREDENTIAL}"
         )
-    return _joined(runs[0])
+    return _joined(runs[0], role)
 
 
-def _joined(run: live_runs.LiveRun) -> Settings:
-    why = live_runs.credential_problem(Path(run.credential))
+def _joined(run: live_runs.LiveRun, role: str) -> Settings:
+    path = Path(run.credential).with_name(f"{role}.toml")  # the record names the operator's; a role's is beside it
+    why = live_runs.credential_problem(path)
     if why is not None:
-        raise ConfigError(f"the live run in {run.shown()}: its credential cannot be used: {why}")
-    s = load_settings(run.credential)
+        raise ConfigError(f"the live run in {run.shown()}: its {role} credential cannot be used: {why}")
+    s = load_settings(path)
     others = f"; its other stacks: --namespace {' or '.join(run.namespaces[1:])}" if len(run.namespaces) > 1 else ""
     return replace(
         s,
-        joined=f"joined the run in {run.shown()}, namespace {s.namespace}, with its operator credential{others}",
+        joined=f"joined the run in {run.shown()}, namespace {s.namespace}, with its {role} credential{others}",
     )
 
 
-def _run_credential(out: Path) -> Settings:
-    path = out / RUN_CREDENTIAL
+def _run_credential(out: Path, role: str) -> Settings:
+    path = out / RUN_CREDENTIALS / f"{role}.toml"
     if not path.is_file():
         raise ConfigError(
             f"--run {out}: no run's credential at {path} (a run with its own router writes it; "
@@ -483,9 +489,9 @@ def _run_credential(out: Path) -> Settings:
         raise ConfigError(f"--run {out}: {why}")
     live = live_runs.run_of(out)
     if live is not None:
-        return _joined(live)
+        return _joined(live, role)
     s = load_settings(path)
-    return replace(s, joined=f"using the operator credential of {out} (no live run of this user is registered there)")
+    return replace(s, joined=f"using the {role} credential of {out} (no live run of this user is registered there)")
 
 
 class NoHub(Failure):

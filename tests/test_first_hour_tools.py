@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -175,7 +176,7 @@ def test_tools_beside_a_realtime_run_join_it_and_hear_it_at_wall_speed(
 ) -> None:
     out = tmp_path / "run"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    limit = 12.0
+    limit = 16.0
     run_argv = procs.python_module(
         "services.cli", "run", "--realtime", "--phase", "expert", "--trials", "1", "--n-debris", "1",
         "--expert-limit", str(limit), "--hub", endpoint, "--out", str(out), "--no-progress", "--no-record", "--json",
@@ -217,6 +218,16 @@ def test_tools_beside_a_realtime_run_join_it_and_hear_it_at_wall_speed(
         )  # fmt: skip
         assert rep.returncode == 1 and "replayed" not in rep.stdout, (rep.stdout, rep.stderr)
         assert f"the live run in {out} (pid {run.pid}, {endpoint}) holds that endpoint" in rep.stderr, rep.stderr
+        # the live view joins as the run's viewer, and what it serves comes through the run's router
+        view = spawn(procs.python_module("services.cli", "view", "--port", "0"), env=_env(runtime), log="view.log")
+        view_log = tmp_path / "view.log"
+        assert wait_for(lambda: "viewer: ws://" in view_log.read_text() or view.poll() is not None, timeout=30)
+        time.sleep(1.5)
+        procs.stop(view, sigint_s=5.0, sigterm_s=2.0)
+        text = view_log.read_text()
+        assert f"apprentice view: joined the run in {out} (pid {run.pid}" in text and "with its viewer credential" in text
+        served = re.search(r"stopped: (\d+) messages", text)
+        assert served and int(served[1]) > 0, text
         stdout, stderr = run.communicate(timeout=120)
     finally:
         if run.poll() is None:

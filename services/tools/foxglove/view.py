@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import queue
+import sys
 import threading
 import time
 from pathlib import Path
@@ -78,7 +79,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="also follow the *.log files of this folder (a run's logs/) on /log (default: none)",
     )
-    add_session_arguments(p)
+    add_session_arguments(p, tool=True, role="viewer")  # beside a default run: its viewer credential
     p.add_argument("--name", help=f"service name (liveliness token, log prefix; default {NAME})")
     p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default $APPRENTICE_LOG or INFO)")
 
@@ -123,6 +124,8 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
 
     from .sdk import Bridge
 
+    if node.settings.joined:  # a live run found by itself (protocols.session.tool_settings)
+        print(f"apprentice view: {node.settings.joined}", file=sys.stderr, flush=True)
     folder = Path(args.logs) if args.logs else None
     if folder is not None and not folder.is_dir():
         raise UsageError(f"--logs {args.logs}: not a folder")
