@@ -225,7 +225,9 @@ def test_tools_beside_a_realtime_run_join_it_and_hear_it_at_wall_speed(
         time.sleep(1.5)
         procs.stop(view, sigint_s=5.0, sigterm_s=2.0)
         text = view_log.read_text()
-        assert f"apprentice view: joined the run in {out} (pid {run.pid}" in text and "with its viewer credential" in text
+        assert (
+            f"apprentice view: joined the run in {out} (pid {run.pid}" in text and "with its viewer credential" in text
+        )
         served = re.search(r"stopped: (\d+) messages", text)
         assert served and int(served[1]) > 0, text
         stdout, stderr = run.communicate(timeout=120)
@@ -257,4 +259,4 @@ def test_the_shipped_secure_router_listens_on_this_machine_only() -> None:
 
     s = load_settings(ROOT / "deploy" / "secure" / "router.toml")
     assert s.listen == ("tls/127.0.0.1:7447",)
-    assert "set its `listen = [\"tls/R:7447\"]`" in (ROOT / "docs" / "security.md").read_text()
+    assert 'set its `listen = ["tls/R:7447"]`' in (ROOT / "docs" / "security.md").read_text()
