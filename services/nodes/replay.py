@@ -73,6 +73,7 @@ from protocols.session import add_arguments as add_session_arguments
 from protocols.session import require_hub, settings_from_args
 from services.nodes.recorder.filters import KeyFilter
 from services.nodes.recorder.reader import FileInfo, iter_merged, recording_files, scan
+from services.tools.introspect import live_run_on_hub
 
 CLOCK_SCHEMA = "apprentice.Clock"
 SETTLE_S = 0.3
@@ -537,7 +538,7 @@ def _replay(args: argparse.Namespace, node: Node, plan: Plan, total: int, stop: 
         print(
             f"apprentice replay: failed: sent {steer.sent} messages on {len(player.by_topic)} keys in {wall:.2f} s, "
             "but no subscriber matched any of them: nothing heard them (start the listener first, or give "
-            "--wait S to wait for one)",
+            f"--wait S to wait for one){live_run_on_hub(node.settings)}",
             file=sys.stderr,
             flush=True,
         )
