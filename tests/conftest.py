@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -19,6 +22,11 @@ sys.path.insert(0, str(ROOT))
 from protocols.node import Node  # noqa: E402
 from protocols.session import Settings  # noqa: E402
 from services.run import procs  # noqa: E402
+
+# Live-run records (protocols/live_runs.py) of the runs the tests start go to a directory of this
+# session's own, never the user's: a tool started by hand beside `make test` must not join a test's run.
+os.environ["APPRENTICE_RUNTIME_DIR"] = _RUNTIME = tempfile.mkdtemp(prefix="apprentice-test-runtime-")
+atexit.register(shutil.rmtree, _RUNTIME, True)
 
 
 def free_port() -> int:

@@ -355,3 +355,36 @@ def test_learner_answers_tick_k_from_the_estimate_of_tick_k_minus_1() -> None:
     ctl._on_expert_state("k", h, est(7, 3))
     inputs(4)
     assert brain.seen[-1] == (4, (3, 3, 0, 0, 0))
+
+
+def test_a_parked_learner_does_not_answer_and_waits_for_no_estimate() -> None:
+    """A parked robot (RobotState.active false: the learner in the expert phase) is no participant:
+    its controller sends nothing and its brain does not tick, even with the observer live and no
+    estimate of the tick before; once the robot works it answers every tick again (issue 22)."""
+    from robots.controller import Controller
+
+    node, brain = _Node(), _Brain()
+    ctl = Controller(node, "learner", "learner", brain, state_wait=0.3)  # type: ignore[arg-type]
+    ctl._on_observer_token("apprentice/alive/observer/expert", True)
+    cmds = node.pubs[node.keys.robot_cmd("learner")].sent
+    h = None
+
+    def tick(k: int, episode: int, active: bool) -> None:
+        t = 0.1 * k
+        ctl._on_world("k", h, World(tick=k, sim_time=t, debris=(), episode=episode))
+        st = RobotState(tick=k, sim_time=t, name="learner", x=0.9, y=4.0, yaw=0.0, episode=episode, active=active)
+        ctl._on_state("k", h, st)
+        ctl._on_clock("k", h, Clock(tick=k, sim_time=t, dt=0.1, episode=episode, world_tick=k))
+
+    t0 = time.monotonic()
+    for k in range(5):
+        tick(k, 1, active=False)
+    assert time.monotonic() - t0 < 0.25, "a parked tick waited for an estimate it does not need"
+    assert cmds == [] and brain.seen == [] and ctl.parked_ticks == 5
+    tick(0, 2, active=True)  # the team phase: tick 0 needs no estimate
+    assert [c.tick for c in cmds] == [0] and brain.seen == [(0, None)]
+    ctl._on_expert_state(
+        "k", h, MdpState(tick=0, sim_time=0.0, target="expert", state=(3, 6, 0, 0, 0), index=0, episode=2)
+    )
+    tick(1, 2, active=True)
+    assert [c.tick for c in cmds] == [0, 1] and brain.seen[-1] == (1, (3, 6, 0, 0, 0))

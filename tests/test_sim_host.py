@@ -165,6 +165,47 @@ def test_lockstep_waits_for_the_controller_and_holds_a_silent_one(
     control(node, "pause")
 
 
+def test_a_parked_robot_is_no_participant(spawn: Callable[..., Any], hub: Settings, node: Node) -> None:
+    """A parked robot's live controller is not waited for and never reported silent; once the robot
+    works again (a reset with it active) the tick waits for it (sim_host rule 2, issue 22)."""
+    start_sim(spawn, hub, node)
+    learner = Node("learner", hub)
+    try:
+        clocks = Tap(node, node.keys.clock, Clock)
+        parked = Tap(node, node.keys.robot_state("learner"), RobotState)
+        events = Tap(node, node.keys.events, Events)
+        cmd = node.publisher(node.keys.robot_cmd("expert"))
+        node.declare_token(node.keys.alive_controller("expert"))
+        learner.declare_token(learner.keys.alive_controller("learner"))
+        assert wait_for(lambda: {"expert", "learner"} <= set(control(node, "status").live_controllers), timeout=10)
+        starts = (RobotStart(name="expert", lane=3, row=6), RobotStart(name="learner", lane=2, row=6, active=False))
+        r = node.query_one(node.keys.reset, ResetRequest(seed=1, n_debris=2, robots=starts), ResetReply, timeout=20)
+        assert r.ok
+        control(node, "start")
+        for k in range(6):  # only the expert answers: the clock advances on its answer alone
+            clocks.next(lambda m, k=k: m.tick == k and m.episode == r.episode)
+            cmd.put(RobotCmd(tick=k, name="expert", v=0.0, w=0.0))
+        clocks.next(lambda m: m.tick == 6 and m.episode == r.episode)
+        st = parked.next(lambda m: m.episode == r.episode)
+        assert st.active is False
+        assert not any(e.kind == "controller_timeout" for m in events.snapshot() for e in m.events)
+        assert control(node, "status").outage == ()
+
+        # both at work: now the learner's silence holds the tick until the timeout
+        control(node, "pause")
+        both = tuple(RobotStart(name=s.name, lane=s.lane, row=s.row) for s in starts)
+        r2 = node.query_one(node.keys.reset, ResetRequest(seed=1, n_debris=2, robots=both), ResetReply, timeout=20)
+        control(node, "start")
+        clocks.next(lambda m: m.tick == 0 and m.episode == r2.episode)
+        cmd.put(RobotCmd(tick=0, name="expert", v=0.0, w=0.0))
+        ev = events.next(lambda m: any(e.kind == "controller_timeout" for e in m.events), timeout=10)
+        assert next(e for e in ev.events if e.kind == "controller_timeout").robots == ("learner",)
+        assert parked.next(lambda m: m.episode == r2.episode).active is True
+        control(node, "pause")
+    finally:
+        learner.close()
+
+
 def test_reset_is_deterministic_by_seed(spawn: Callable[..., Any], hub: Settings, node: Node) -> None:
     start_sim(spawn, hub, node)
     worlds = Tap(node, node.keys.world, World)
