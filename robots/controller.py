@@ -59,6 +59,7 @@ from protocols.node import Node, QueryFailed
 from protocols.service import EXIT_OK, UsageError, run_service, service_parser
 from protocols.team import MAX_LANES
 
+from . import hang
 from .agent import AgentBehaviour, AgentController
 from .arm import ArmModel, ArmModelError
 from .base_planner import (
@@ -291,6 +292,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         node.log.error("no reply from %s within %g s", node.keys.info, args.info_timeout)
         return 1
     brain = build_brain(info, args.robot, args.role, args)
+    hang.install(brain, node.log)  # a fault hook for tests, off unless its variable is set
     ctl: Controller
     if args.role == "learner" and args.watch:
         from .team_learner import TeamLearnerBehaviour, TeamLearnerController

@@ -22,7 +22,7 @@ from protocols.errors import UsageError
 from services.bench.chaos import Kill, chaos
 from services.nodes.planner.recording import trajectories_from_recording
 from services.run.orchestrator.config import RunConfig
-from services.run.orchestrator.survive import write_run_file
+from services.run.orchestrator.survive import TICK_TIMEOUT_S, write_run_file
 
 pytestmark = pytest.mark.integration
 
@@ -103,6 +103,25 @@ def test_each_service_frozen_once(tmp_path: Path) -> None:
     _assert_survived(f, kills)
     assert {r["service"] for r in f["redone"]} == {k.target for k in kills}
     assert all("frozen" in r["reason"] for r in f["redone"]), f["redone"]
+
+
+@pytest.mark.timeout(600)
+def test_a_hung_controller_is_found_by_the_lockstep_killed_and_its_trial_redone(tmp_path: Path) -> None:
+    """The expert hangs (robots/hang.py: its brain blocks for good; the process runs, state S, and its
+    zenoh session keeps its lease and token): the ticks it misses are the only sign. The sim's
+    ``controller_timeout`` reaches the orchestrator, which has the launcher kill and respawn it; the
+    trial is redone and the run equals the undisturbed one."""
+    kills = [Kill("expert", "hang", 0, 1.0)]
+    f = chaos(tmp_path, trials=1, seed=0, kills=kills, run_args=(*SMALL, "--phase", "expert"), timeout=500)
+    _assert_survived(f, kills)
+    (k,) = f["kills"]
+    print(f"hang found {k['found_s']:.2f} s after SIGUSR1, successor ready {k['ready_s']:.2f} s, whole {k['cost_s']:.2f} s")
+    assert [(r["trial"], r["service"]) for r in f["redone"]] == [(0, "expert")], f["redone"]
+    assert "stopped answering the lockstep" in f["redone"][0]["reason"], f["redone"]
+    # found by the lockstep: its tick timeout (2 s) after the hang, and at most a moment after that
+    assert TICK_TIMEOUT_S - 0.1 <= k["found_s"] <= TICK_TIMEOUT_S + 1.0, k
+    log = (tmp_path / "chaos" / "logs" / "expert.log").read_text()
+    assert "the brain hangs" in log and "killed by SIGKILL" in log, log[-2000:]
 
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
