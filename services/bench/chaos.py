@@ -48,6 +48,12 @@ SERVICES = ("sim", "expert", "learner", "observer", "planner", "recorder")
 ORCHESTRATOR = "orchestrator"
 TARGETS = (*SERVICES, ORCHESTRATOR)
 COST_TARGET_S = 3.0
+HANG_ENV, HANG_SIGNAL = "APPRENTICE_FAULT_HANG", signal.SIGUSR1
+"""robots/hang.py's fault hook: its variable and its signal (services do not import robots; a test
+checks that they agree)."""
+SIGNALS = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "hang": HANG_SIGNAL}
+HANGS = ("expert", "learner")
+"""The targets a ``hang`` failure may have: the controllers (robots/hang.py)."""
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -57,7 +63,8 @@ class Kill:
 
     target: str
     how: str
-    """``kill`` (SIGKILL) or ``stop`` (SIGSTOP: frozen)."""
+    """``kill`` (SIGKILL), ``stop`` (SIGSTOP: frozen) or, for a controller, ``hang`` (SIGUSR1 with
+    robots/hang.py's fault hook on: alive, its token there, but it answers no tick)."""
     trial: int
     delay_s: float
     hit_trial: int = -1
@@ -72,6 +79,13 @@ class Kill:
     """Wall s from the signal until the stack was whole again (the failure found, the process killed,
     its successor ready; for the orchestrator, the resumed run's services ready): what the failure
     costs beyond redoing the trial."""
+    found_s: float = float("nan")
+    """Wall s from the signal until the launcher found the failure (its exit, or its kill of a frozen or
+    hung process); for the orchestrator, until the resumed run spawned its first service."""
+    spawned_s: float = float("nan")
+    """... until its successor was spawned (after the restart backoff and the old token's going)."""
+    ready_s: float = float("nan")
+    """... until its successor was ready (its start-up); for the orchestrator, the last service's."""
 
 
 def plan(seed: int, trials: int, kills: int) -> list[Kill]:
@@ -120,8 +134,9 @@ def _done(out: Path, trial: int) -> float | None:
 class Runner:
     """``apprentice run`` as a subprocess (and its resumes) in one output directory."""
 
-    def __init__(self, out: Path, run_args: list[str], namespace: str) -> None:
+    def __init__(self, out: Path, run_args: list[str], namespace: str, env: dict[str, str] | None = None) -> None:
         self.out = out
+        self.env = {**os.environ, **env} if env else None
         self.argv = [sys.executable, "-m", "services.cli", "run", "--no-progress", "--namespace", namespace]
         self.argv += [*run_args, "--out", str(out)]
         self.proc: subprocess.Popen[bytes] | None = None
@@ -135,7 +150,9 @@ class Runner:
         self.starts += 1
         err = open(self.out.parent / f"{self.out.name}.stderr.{self.starts}", "wb")
         with err:
-            self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+            self.proc = subprocess.Popen(
+                argv, cwd=ROOT, env=self.env, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True
+            )
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
@@ -208,7 +225,7 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
             k.pid = pid
             k.at_s, k.at_epoch = time.monotonic() - t0, time.time()
             with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL if k.how == "kill" else signal.SIGSTOP)
+                os.kill(pid, SIGNALS[k.how])
             _recovered(r, _successor(r.out, k.target, pid), deadline)
             k.cost_s = time.monotonic() - t0 - k.at_s
             return True
@@ -228,6 +245,28 @@ def _recovered(r: Runner, whole: Callable[[], bool], deadline: float) -> None:
 def _successor(out: Path, target: str, pid: int) -> Callable[[], bool]:
     """Whether ``target`` has a successor of ``pid`` that is ready, and the stack is whole."""
     return lambda: _ready_pid(out, target) not in (None, pid) and _whole(out)
+
+
+def _breakdown(out: Path, struck: list[Kill]) -> None:
+    """Each failure's found / spawned / ready times, from the launcher's timeline (pids.json). The
+    orchestrator's resume starts a new launcher and timeline: its figures are taken from the first
+    entries after its death (a later resume's new timeline loses them: they are left NaN)."""
+    timeline = [e for e in _pids(out).get("timeline", []) if isinstance(e, dict)]
+    for k in struck:
+        after = [e for e in timeline if float(e.get("t", 0.0)) >= k.at_epoch]
+        if k.target == ORCHESTRATOR:
+            spawned = [float(e["t"]) for e in after if e["what"] == "spawned"]
+            if not spawned:
+                continue
+            ready = [float(e["t"]) for e in after if e["what"] == "ready" and float(e["t"]) <= k.at_epoch + k.cost_s]
+            k.found_s = k.spawned_s = min(spawned) - k.at_epoch
+            k.ready_s = (max(ready) if ready else float("nan")) - k.at_epoch
+            continue
+        mine = [e for e in after if e.get("service") == k.target]
+        for what, field in (("found", "found_s"), ("spawned", "spawned_s"), ("ready", "ready_s")):
+            hit = [float(e["t"]) for e in mine if e["what"] in ((what, "exited") if what == "found" else (what,))]
+            if hit:
+                setattr(k, field, min(hit) - k.at_epoch)
 
 
 def _launch(name: str, out: Path, namespace: str) -> Launch:
@@ -266,7 +305,10 @@ def chaos(
     argv = ["--trials", str(trials), "--seed", str(seed), *run_args]
     tag = f"chaos{os.getpid()}_{base.name}"
     clean = Runner(base / "clean", argv, f"{tag}c")
-    chaos = Runner(base / "chaos", argv, f"{tag}x")
+    hangs = [k for k in kills if k.how == "hang"]
+    if any(k.target not in HANGS for k in hangs):
+        raise ValueError(f"a hang needs a controller ({', '.join(HANGS)}): {hangs}")
+    chaos = Runner(base / "chaos", argv, f"{tag}x", {HANG_ENV: "1"} if hangs else None)
     chaos.argv += ["--restarts", str(max(3, len(kills)))]  # the failures may all hit one service
     try:
         t_clean = time.monotonic()
@@ -289,6 +331,7 @@ def chaos(
         done = _done(chaos.out, k.hit_trial)
         if done is not None and 0 <= k.hit_trial < len(clean_trial_wall):
             k.redone_s = done - k.at_epoch
+    _breakdown(chaos.out, struck)
     redone = b.metrics.get("redone", [])
     costs = [k.cost_s for k in struck if k.cost_s == k.cost_s]
     figures: dict[str, Any] = {

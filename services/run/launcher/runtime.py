@@ -26,7 +26,9 @@ bounded queue; when the console is slow, lines are dropped from the console
 (and counted) but never from the log, and the child never blocks.
 
 ``<log_dir>/pids.json`` holds the launcher's pid and, per service, its state,
-current pid and every pid it ever had, rewritten atomically on each change.
+current pid and every pid it ever had, rewritten atomically on each change; its
+``timeline`` says when (wall epoch s) each service was found failed, exited, was
+spawned and was ready.
 
 Readiness. With ``readiness = "token"`` a service is ready when
 ``<ns>/alive/service/<name>`` appears (``Node.ready()``). Zenoh merges
@@ -120,6 +122,7 @@ _WAKE_S = 0.25
 handler only once the main thread runs bytecode again."""
 LINE_MAX = 65_536
 PIDS_FILE = "pids.json"
+TIMELINE_MAX = 200
 LAUNCHER_LOG = "launcher.log"
 
 
@@ -401,6 +404,8 @@ class Launcher:
         """Every required service runs until the launch stops (module docstring); set before :meth:`start`."""
         self._ending = False
         self._incidents: list[Incident] = []
+        self._timeline: list[dict[str, Any]] = []
+        """What happened to each service and when (wall epoch s): pids.json's ``timeline``."""
 
     # ------------------------------------------------------------ public API
 
@@ -721,6 +726,7 @@ class Launcher:
     def _kill_frozen(self, svc: _Svc, why: str) -> None:
         """SIGKILL a frozen (or cut-off) service; its exit is then handled as a failure because of ``why``."""
         svc.kill_reason = why
+        self._note(svc, "found", why)
         self._say(logging.ERROR, f"{svc.spec.name}: {why}; killing pid {svc.proc.pid if svc.proc else '?'}")
         self._signal(svc, signal.SIGKILL)
 
@@ -818,6 +824,7 @@ class Launcher:
         svc.pids.append(proc.pid)
         svc.ready = False
         svc.state = STARTING
+        self._note(svc, "spawned", str(proc.pid))
         if svc.order < 0:
             svc.order = next(self._order)
         self._dirty = True
@@ -848,6 +855,7 @@ class Launcher:
         svc.ready_attempt = svc.attempt
         svc.state = READY
         self._dirty = True
+        self._note(svc, "ready", str(svc.proc.pid if svc.proc is not None else ""))
         self._say(logging.INFO, f"{svc.spec.name}: ready")
         if all(v.ready or v.state == COMPLETED for v in self._svcs.values() if v.spec.is_local):
             self._say(logging.INFO, "all services ready")
@@ -890,6 +898,7 @@ class Launcher:
         svc.last_rc = rc
         svc.ready = False
         self._dirty = True
+        self._note(svc, "exited", _describe_rc(rc))
         self._write_log(svc, f"[launcher] pid {svc.pids[-1]} exited: {_describe_rc(rc)}\n".encode())
         if self._stopping:
             svc.state = STOPPED
@@ -940,6 +949,13 @@ class Launcher:
         with self._cond:
             self._incidents.append(Incident(svc.spec.name, why, respawn, time.monotonic()))
             self._cond.notify_all()
+
+    def _note(self, svc: _Svc, what: str, detail: str) -> None:
+        """One entry of pids.json's ``timeline`` (the last :data:`TIMELINE_MAX`): ``bench chaos`` tells
+        from it where a failure's seconds went (found, exited, spawned, ready)."""
+        self._timeline.append({"t": time.time(), "service": svc.spec.name, "what": what, "detail": detail})
+        del self._timeline[:-TIMELINE_MAX]
+        self._dirty = True
 
     def _give_up(self, svc: _Svc, why: str) -> None:
         svc.state = FAILED
@@ -1128,6 +1144,7 @@ class Launcher:
             "failure": self.failure,
             "services": {n: v.snapshot().as_json() for n, v in self._svcs.items()},
             "all_pids": sorted({p for v in self._svcs.values() for p in v.pids}),
+            "timeline": self._timeline,
         }
         with contextlib.suppress(OutputError):  # best effort: the launch goes on; the old file stays whole
             write_atomic(self.log_dir / PIDS_FILE, json.dumps(doc, indent=1))
