@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import copy
 import heapq
 import itertools
 import json
@@ -123,6 +124,8 @@ handler only once the main thread runs bytecode again."""
 LINE_MAX = 65_536
 PIDS_FILE = "pids.json"
 TIMELINE_MAX = 200
+LIVENESS_KEYS = ("transport/link/tx/lease", "transport/link/tx/keep_alive")
+"""zenoh settings a launch's deploy carries into its children's per-role deploys (:func:`with_liveness`)."""
 LAUNCHER_LOG = "launcher.log"
 
 
@@ -434,7 +437,7 @@ class Launcher:
                     f"{self.manifest.source}: services.{spec.name}: no role, and {self.settings.source} gives "
                     f'every session by role (roles = ...); add role = "..." to the service'
                 )
-            return role_settings(self.settings, spec.role, namespace=ns)
+            return with_liveness(role_settings(self.settings, spec.role, namespace=ns), self.settings)
         return replace(self.child_settings, namespace=ns, roles=None)
 
     def child_config(self, spec: ServiceSpec) -> Path:
@@ -463,7 +466,9 @@ class Launcher:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self._launcher_log = open(self.log_dir / LAUNCHER_LOG, "a", buffering=1)
         self._console = _Console(self._console_stream, self._width)
-        node_settings = role_settings(self.settings, self.role) if self.settings.roles else self.settings
+        node_settings = self.settings
+        if self.settings.roles:
+            node_settings = with_liveness(role_settings(self.settings, self.role), self.settings)
         if self.hub is not None:
             node_settings = replace(self.settings, listen=(self.hub,), connect=())
         try:
@@ -1148,6 +1153,36 @@ class Launcher:
         }
         with contextlib.suppress(OutputError):  # best effort: the launch goes on; the old file stays whole
             write_atomic(self.log_dir / PIDS_FILE, json.dumps(doc, indent=1))
+
+
+def zenoh_setting(passthrough: dict[str, Any], key: str) -> Any:
+    """The value of zenoh setting ``key`` (``a/b/c``) in a deploy's passthrough sections, written
+    either way: flat (``--cfg a/b/c:V``, ``{"a/b/c": V}``) or as tables (``[zenoh.a.b] c = V``);
+    None when it is not set. The flat form is merged last (protocols.session), so it wins."""
+    if key in passthrough:
+        return passthrough[key]
+    parts = key.split("/")
+    for i in range(len(parts) - 1, 0, -1):  # "a/b": {"c": V}, then "a": {"b": {"c": V}}
+        node: Any = passthrough.get("/".join(parts[:i]))
+        for p in parts[i:]:
+            node = node.get(p) if isinstance(node, dict) else None
+        if node is not None:
+            return node
+    return None
+
+
+def with_liveness(role: Settings, launch: Settings) -> Settings:
+    """A per-role deploy (``role``) with the launch deploy's (``launch``) zenoh liveness settings,
+    :data:`LIVENESS_KEYS`, where the role's file sets none of its own: a role's file says who a
+    session is (credentials, certificates), the launch how fast a frozen or cut-off session is
+    dropped (``apprentice run``'s lease: services/run/orchestrator/survive.py). A copy: the
+    sections' tables are not shared with ``role`` (protocols.session merges flat keys into them)."""
+    extra = copy.deepcopy(role.passthrough)
+    for k in LIVENESS_KEYS:
+        v = zenoh_setting(launch.passthrough, k)
+        if v is not None and zenoh_setting(role.passthrough, k) is None:
+            extra[k] = v
+    return replace(role, passthrough=extra)
 
 
 def _stopped(pid: int) -> bool:

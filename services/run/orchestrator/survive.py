@@ -17,6 +17,7 @@ In the output directory:
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import logging
 import os
@@ -33,6 +34,7 @@ import msgspec
 from protocols.errors import Failure
 from protocols.service import UsageError
 from protocols.session import Settings
+from services.run.launcher.runtime import zenoh_setting
 
 if TYPE_CHECKING:
     from services.run.launcher import Incident, Launcher
@@ -63,10 +65,13 @@ RESULT_KEYS = (
 
 
 def leased(settings: Settings) -> Settings:
-    """``settings`` with the run's lease (:data:`LEASE_MS`) unless the deploy sets its own."""
-    extra = dict(settings.passthrough)
-    extra.setdefault("transport/link/tx/lease", LEASE_MS)
-    extra.setdefault("transport/link/tx/keep_alive", KEEP_ALIVE)
+    """``settings`` with the run's lease (:data:`LEASE_MS`, :data:`KEEP_ALIVE`) unless the deploy sets
+    its own (``--cfg transport/link/tx/lease:3000``, or ``[zenoh.transport.link.tx] lease = 3000``).
+    The launcher carries them into per-role deploys that set none (``with_liveness``)."""
+    extra = copy.deepcopy(settings.passthrough)  # zenoh_config_json merges flat keys into its tables
+    for key, value in (("transport/link/tx/lease", LEASE_MS), ("transport/link/tx/keep_alive", KEEP_ALIVE)):
+        if zenoh_setting(extra, key) is None:
+            extra[key] = value
     return replace(settings, passthrough=extra)
 
 
