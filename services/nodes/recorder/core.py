@@ -35,6 +35,7 @@ sequence number that does not increase counts as out of order.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import queue
@@ -189,6 +190,10 @@ class McapSink:
             stream = open(path, "wb")
         except OSError as e:
             raise UsageError(f"-o {path}: cannot create ({e.strerror})") from None
+        try:  # held while this file is written (the kernel drops it when the process dies): a restarted
+            fcntl.flock(stream.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # recorder repairs only unlocked parts
+        except OSError:
+            log.warning("%s: another process holds its lock (another recorder writes it?)", path)
         self._stream = stream
         w = Writer(stream, chunk_size=self.chunk_bytes, compression=CompressionType.ZSTD)
         w.start(profile="", library=LIBRARY)

@@ -19,6 +19,7 @@ from protocols.session import add_arguments as add_session_arguments
 
 from .core import FLUSH_S, Ledger, McapSink, Recorder
 from .filters import KeyFilter
+from .repair import Repair, parts_of, repair_parts
 
 NAME = "recorder"
 
@@ -151,7 +152,9 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         raise UsageError(f"-o {out}: is a directory")
     if not out.parent.exists():
         raise UsageError(f"-o {out}: directory {out.parent} does not exist")
+    predecessors: list[Path] = []
     if args.keep_existing:
+        predecessors = parts_of(out)  # a restarted recorder's: repaired below if one has no footer
         out = next_free(out)
     include = args.keys or [node.keys.all]
     keys = KeyFilter(include, args.exclude)
@@ -184,8 +187,14 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
     rec.start()
     node.ready()
     node.log.info("recording %s to %s", " ".join(include), sink.files[0])
+    repaired: list[Repair] = []
+    fixer = threading.Thread(  # beside the recording, not before it: a restart's readiness waits for nothing
+        target=lambda: repaired.extend(repair_parts(predecessors, by=node.src)), name="mcap-repair", daemon=True
+    )
+    fixer.start()
     stop.wait()
     rec.stop()
+    fixer.join()
     summary = {
         **ledger.as_dict(),
         "files": [str(f) for f in sink.files],
@@ -193,6 +202,7 @@ def main(args: argparse.Namespace, node: Node, stop: threading.Event) -> int:
         "max_backlog": rec.max_backlog,
         "duration_s": round((rec.stopped_ns - rec.started_ns) / 1e9, 3),
         "failed": f"{type(rec.failed).__name__}: {rec.failed}" if rec.failed else "",
+        "repaired": [r.as_json() for r in repaired],
     }
     if args.json:
         print(json.dumps(summary, sort_keys=True), flush=True)
@@ -236,6 +246,11 @@ def format_summary(s: dict[str, Any]) -> str:
         )
     if s.get("failed"):
         lines.append(f"  writing failed: {s['failed']}")
+    for r in s.get("repaired", []):
+        lines.append(
+            f"  repaired {r['path']} (no footer): {r['messages_recovered']} messages recovered from "
+            f"{r['readable_bytes']} of its {r['original_bytes']} bytes"
+        )
     return "\n".join(lines)
 
 

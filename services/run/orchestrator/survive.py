@@ -34,6 +34,7 @@ import msgspec
 from protocols.errors import Failure
 from protocols.service import UsageError
 from protocols.session import Settings
+from services.nodes.recorder.repair import TMP_SUFFIX, parts_of, repair_parts, repairs_of
 from services.run.launcher.runtime import zenoh_setting
 
 if TYPE_CHECKING:
@@ -360,6 +361,28 @@ def clear_recordings(out: Path, recording: str) -> None:
     for p in out.glob(f"{stem}.r*{suffix}"):
         if p.name[len(stem) + 2 : -len(suffix) or None].isdigit():
             p.unlink(missing_ok=True)
+    for p in out.glob(f"{stem}*{suffix}{TMP_SUFFIX}"):  # a repair cut short
+        p.unlink(missing_ok=True)
+
+
+def repair_recordings(out: Path, recording: str) -> list[dict[str, Any]]:
+    """The run's recording parts (``recording.mcap``, ``recording.rN.mcap``) that lack their MCAP footer
+    (a recorder killed with SIGKILL, and none restarted after it to repair them), rewritten complete and
+    indexed (services/nodes/recorder/repair.py); one entry per part repaired (path, messages recovered,
+    bytes, why it was cut), for metrics.json. Meant for the run's end; a restarted recorder does the
+    same for its predecessors' parts while it records."""
+    return [r.as_json() for r in repair_parts(parts_of(out / recording), by="orchestrator")]
+
+
+def recording_repairs(out: Path, recording: str) -> list[dict[str, str]]:
+    """What the ``apprentice.repair`` records of the run's recording parts say (the part's file name
+    added): which parts were repaired, by whom, and how many messages were recovered."""
+    found = []
+    for p in parts_of(out / recording):
+        rec = repairs_of(p)
+        if rec is not None:
+            found.append({"part": p.name, **rec})
+    return found
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
