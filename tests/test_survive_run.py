@@ -58,6 +58,10 @@ def test_a_frozen_expert_then_a_killed_orchestrator_leave_a_clean_runs_results(t
         trajectories_from_recording(tmp_path / "chaos" / "recording.mcap", namespace=ns["chaos"])
     resumed = trajectories_from_recording(tmp_path / "chaos" / "recording.r1.mcap", namespace=ns["chaos"])
     assert list(resumed.episodes.values()) == list(clean.episodes.values())
+    # the recorder died with the orchestrator (SIGKILL): the resumed run's recorder repaired its part
+    assert f["unfinished_parts"] == [], f["recording_parts"]
+    first = f["recording_parts"][0]
+    assert first["part"] == "recording.mcap" and first["repaired_messages"] > 0, f["recording_parts"]
 
 
 @pytest.mark.expensive
@@ -115,7 +119,10 @@ def test_a_hung_controller_is_found_by_the_lockstep_killed_and_its_trial_redone(
     f = chaos(tmp_path, trials=1, seed=0, kills=kills, run_args=(*SMALL, "--phase", "expert"), timeout=500)
     _assert_survived(f, kills)
     (k,) = f["kills"]
-    print(f"hang found {k['found_s']:.2f} s after SIGUSR1, successor ready {k['ready_s']:.2f} s, whole {k['cost_s']:.2f} s")
+    print(
+        f"hang found {k['found_s']:.2f} s after SIGUSR1, successor ready {k['ready_s']:.2f} s, "
+        f"whole {k['cost_s']:.2f} s"
+    )
     assert [(r["trial"], r["service"]) for r in f["redone"]] == [(0, "expert")], f["redone"]
     assert "stopped answering the lockstep" in f["redone"][0]["reason"], f["redone"]
     # found by the lockstep: its tick timeout (2 s) after the hang, and at most a moment after that

@@ -39,6 +39,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from services.nodes.recorder.reader import McapFileError, scan
+from services.nodes.recorder.repair import parts_of, repairs_of
 from services.run.orchestrator.survive import PROGRESS_FILE, read_progress, trial_path
 
 from .common import emit
@@ -269,6 +271,21 @@ def _breakdown(out: Path, struck: list[Kill]) -> None:
                 setattr(k, field, min(hit) - k.at_epoch)
 
 
+def _parts(out: Path) -> list[dict[str, Any]]:
+    """The chaos run's recording parts: whether each has its footer, and for one that a recorder killed
+    with SIGKILL left without it, how many messages its repair recovered (services/nodes/recorder/repair.py)."""
+    found = []
+    for p in parts_of(out / "recording.mcap"):
+        try:
+            finished = scan(p).finished
+        except McapFileError:
+            finished = False
+        rec = repairs_of(p)
+        recovered = int(rec["messages_recovered"]) if rec else None
+        found.append({"part": p.name, "finished": finished, "repaired_messages": recovered})
+    return found
+
+
 def _launch(name: str, out: Path, namespace: str) -> Launch:
     metrics: dict[str, Any] = {}
     with contextlib.suppress(OSError, ValueError):
@@ -332,6 +349,7 @@ def chaos(
         if done is not None and 0 <= k.hit_trial < len(clean_trial_wall):
             k.redone_s = done - k.at_epoch
     _breakdown(chaos.out, struck)
+    parts = _parts(chaos.out)
     redone = b.metrics.get("redone", [])
     costs = [k.cost_s for k in struck if k.cost_s == k.cost_s]
     figures: dict[str, Any] = {
@@ -343,6 +361,8 @@ def chaos(
         "max_kill_cost_s": max(costs) if costs else 0.0,
         "cost_target_s": COST_TARGET_S,
         "first_difference": cmp["first_difference"],
+        "recording_parts": parts,
+        "unfinished_parts": [p["part"] for p in parts if not p["finished"]],
         "status": {"clean": clean_status, "chaos": chaos_status},
         "wall_s": {"clean": clean_wall, "chaos": chaos_wall},
         "trials": trials,
