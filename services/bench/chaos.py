@@ -217,6 +217,7 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
         r.start(resume=True)
         _recovered(r, lambda: _pids(r.out).get("launcher_pid") not in (None, k.pid) and _whole(r.out), deadline)
         k.cost_s = time.monotonic() - t0 - k.at_s
+        _breakdown(r.out, k)
         return True
     services = _pids(r.out).get("services", {})
     if services and k.target not in services:  # not a service of this run (the planner of --phase expert)
@@ -230,6 +231,7 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
                 os.kill(pid, SIGNALS[k.how])
             _recovered(r, _successor(r.out, k.target, pid), deadline)
             k.cost_s = time.monotonic() - t0 - k.at_s
+            _breakdown(r.out, k)
             return True
         if not r.alive():
             return False
@@ -249,26 +251,29 @@ def _successor(out: Path, target: str, pid: int) -> Callable[[], bool]:
     return lambda: _ready_pid(out, target) not in (None, pid) and _whole(out)
 
 
-def _breakdown(out: Path, struck: list[Kill]) -> None:
-    """Each failure's found / spawned / ready times, from the launcher's timeline (pids.json). The
-    orchestrator's resume starts a new launcher and timeline: its figures are taken from the first
-    entries after its death (a later resume's new timeline loses them: they are left NaN)."""
-    timeline = [e for e in _pids(out).get("timeline", []) if isinstance(e, dict)]
-    for k in struck:
-        after = [e for e in timeline if float(e.get("t", 0.0)) >= k.at_epoch]
-        if k.target == ORCHESTRATOR:
-            spawned = [float(e["t"]) for e in after if e["what"] == "spawned"]
-            if not spawned:
-                continue
-            ready = [float(e["t"]) for e in after if e["what"] == "ready" and float(e["t"]) <= k.at_epoch + k.cost_s]
+def _breakdown(out: Path, k: Kill) -> None:
+    """``k``'s found / spawned / ready times, from the launcher's timeline (pids.json), read as soon as
+    the stack is whole again (a resume's new launcher starts a new timeline). For the orchestrator:
+    the resumed run's first spawn, and its last service's readiness."""
+    until = k.at_epoch + k.cost_s + 0.5
+    after = [
+        e
+        for e in _pids(out).get("timeline", [])
+        if isinstance(e, dict) and k.at_epoch <= float(e.get("t", 0.0)) <= until
+    ]
+    if k.target == ORCHESTRATOR:
+        spawned = [float(e["t"]) for e in after if e["what"] == "spawned"]
+        ready = [float(e["t"]) for e in after if e["what"] == "ready"]
+        if spawned:
             k.found_s = k.spawned_s = min(spawned) - k.at_epoch
-            k.ready_s = (max(ready) if ready else float("nan")) - k.at_epoch
-            continue
-        mine = [e for e in after if e.get("service") == k.target]
-        for what, field in (("found", "found_s"), ("spawned", "spawned_s"), ("ready", "ready_s")):
-            hit = [float(e["t"]) for e in mine if e["what"] in ((what, "exited") if what == "found" else (what,))]
-            if hit:
-                setattr(k, field, min(hit) - k.at_epoch)
+        if ready:
+            k.ready_s = max(ready) - k.at_epoch
+        return
+    mine = [e for e in after if e.get("service") == k.target]
+    for field, whats in (("found_s", ("found", "exited")), ("spawned_s", ("spawned",)), ("ready_s", ("ready",))):
+        hit = [float(e["t"]) for e in mine if e["what"] in whats]
+        if hit:
+            setattr(k, field, min(hit) - k.at_epoch)
 
 
 def _parts(out: Path) -> list[dict[str, Any]]:
@@ -348,7 +353,6 @@ def chaos(
         done = _done(chaos.out, k.hit_trial)
         if done is not None and 0 <= k.hit_trial < len(clean_trial_wall):
             k.redone_s = done - k.at_epoch
-    _breakdown(chaos.out, struck)
     parts = _parts(chaos.out)
     redone = b.metrics.get("redone", [])
     costs = [k.cost_s for k in struck if k.cost_s == k.cost_s]
