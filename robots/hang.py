@@ -8,6 +8,10 @@ SIGSTOP), and its zenoh session keeps its lease and its liveliness token: only t
 by the ticks it misses (sim_host's ``controller_timeout``, which the run turns into a failure of
 the service: services/run/orchestrator/survive.py, ``Guard``).
 
+With ``APPRENTICE_FAULT_HANG=E@T`` it hangs instead at the first tick ``>= T`` of episode ``E``
+(a test that must hang at a given moment, e.g. in a phase's last ticks; a restarted controller does
+not hang again, as a redo is another episode).
+
 Without the variable nothing is installed, and SIGUSR1 keeps its default action (it ends the
 process). ``apprentice bench chaos`` uses it for its ``hang`` failures (docs/resilience.md).
 """
@@ -28,6 +32,17 @@ def enabled() -> bool:
     return os.environ.get(ENV, "") not in ("", "0")
 
 
+def _at() -> tuple[int, int] | None:
+    """(episode, tick) of ``E@T``; None for the signal form."""
+    episode, sep, tick = os.environ.get(ENV, "").partition("@")
+    if not sep:
+        return None
+    try:
+        return int(episode), int(tick)
+    except ValueError:
+        return None
+
+
 def install(brain: Any, log: logging.Logger) -> bool:
     """With :data:`ENV` set, arm ``brain`` (a robots.brain.Brain) to hang at its next tick after
     SIGUSR1; call from the main thread. Returns whether it did."""
@@ -35,17 +50,23 @@ def install(brain: Any, log: logging.Logger) -> bool:
         return False
     armed = threading.Event()
     tick = brain.tick
+    at = _at()
 
     def on_signal(_signum: int, _frame: object) -> None:
         armed.set()
 
     def hung_tick(*args: Any, **kwargs: Any) -> Any:
+        state = args[0] if args else None
+        if at is not None and state is not None and state.episode == at[0] and state.tick >= at[1]:
+            armed.set()
         if armed.is_set():
             log.warning("fault %s: the brain hangs from this tick on (alive, answering nothing)", ENV)
             threading.Event().wait()  # never set: the deadlock
         return tick(*args, **kwargs)
 
-    signal.signal(SIGNAL, on_signal)
+    if at is None:
+        signal.signal(SIGNAL, on_signal)
     brain.tick = hung_tick
-    log.info("fault hook %s: %s makes this controller hang", ENV, SIGNAL.name)
+    when = f"episode {at[0]}, tick {at[1]}" if at else SIGNAL.name
+    log.info("fault hook %s: this controller hangs at %s", ENV, when)
     return True

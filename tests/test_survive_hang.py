@@ -43,9 +43,7 @@ def _run(env_value: str | None) -> subprocess.CompletedProcess[str]:
     env = {"PATH": "/usr/bin:/bin"}
     if env_value is not None:
         env[hang.ENV] = env_value
-    return subprocess.run(
-        [sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60
-    )
+    return subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
 
 
 def test_with_its_variable_the_brain_hangs_after_the_signal() -> None:

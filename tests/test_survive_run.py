@@ -19,7 +19,7 @@ import pytest
 from conftest import ROOT
 
 from protocols.errors import UsageError
-from services.bench.chaos import Kill, chaos
+from services.bench.chaos import HANG_ENV, Kill, chaos
 from services.nodes.planner.recording import trajectories_from_recording
 from services.run.orchestrator.config import RunConfig
 from services.run.orchestrator.survive import TICK_TIMEOUT_S, write_run_file
@@ -127,6 +127,29 @@ def test_a_hung_controller_is_found_by_the_lockstep_killed_and_its_trial_redone(
     assert "stopped answering the lockstep" in f["redone"][0]["reason"], f["redone"]
     # found by the lockstep: its tick timeout (2 s) after the hang, and at most a moment after that
     assert TICK_TIMEOUT_S - 0.1 <= k["found_s"] <= TICK_TIMEOUT_S + 1.0, k
+    log = (tmp_path / "chaos" / "logs" / "expert.log").read_text()
+    assert "the brain hangs" in log and "killed by SIGKILL" in log, log[-2000:]
+
+
+@pytest.mark.timeout(600)
+def test_a_controller_that_hangs_in_a_phases_last_ticks_still_has_its_trial_redone(tmp_path: Path) -> None:
+    """The expert hangs at tick 333 of the first episode (robots/hang.py ``E@T``), in the settle ticks
+    after the last debris: the phase is over before any check of the orchestrator sees the sim's
+    ``controller_timeout``. Before ``Guard.accept`` the run exited 0 with the trial kept (its robot held
+    still in its last ticks) and the hung expert never killed; now the trial's result names the stall,
+    the expert is killed and respawned, and the redo (another episode: it does not hang) equals the
+    clean run."""
+    f = chaos(
+        tmp_path,
+        trials=1,
+        seed=0,
+        kills=[],
+        run_args=(*SMALL, "--phase", "expert"),
+        timeout=500,
+        env={HANG_ENV: "1@333"},
+    )
+    _assert_survived(f, [])
+    assert [(r["trial"], r["service"]) for r in f["redone"]] == [(0, "expert")], f["redone"]
     log = (tmp_path / "chaos" / "logs" / "expert.log").read_text()
     assert "the brain hangs" in log and "killed by SIGKILL" in log, log[-2000:]
 

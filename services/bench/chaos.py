@@ -321,16 +321,17 @@ def chaos(
     kills: list[Kill],
     run_args: tuple[str, ...] = ("--n-debris", "2", "--episodes", "200"),
     timeout: float = 1800.0,
+    env: dict[str, str] | None = None,
 ) -> dict[str, Any]:
     """A clean run and a run with ``kills`` in ``base``/clean and ``base``/chaos; the figures (module
-    docstring)."""
+    docstring). ``env``: more environment for the chaos run's processes (a fault hook's variable)."""
     argv = ["--trials", str(trials), "--seed", str(seed), *run_args]
     tag = f"chaos{os.getpid()}_{base.name}"
     clean = Runner(base / "clean", argv, f"{tag}c")
     hangs = [k for k in kills if k.how == "hang"]
     if any(k.target not in HANGS for k in hangs):
         raise ValueError(f"a hang needs a controller ({', '.join(HANGS)}): {hangs}")
-    chaos = Runner(base / "chaos", argv, f"{tag}x", {HANG_ENV: "1"} if hangs else None)
+    chaos = Runner(base / "chaos", argv, f"{tag}x", {**({HANG_ENV: "1"} if hangs else {}), **(env or {})} or None)
     chaos.argv += ["--restarts", str(max(3, len(kills)))]  # the failures may all hit one service
     try:
         t_clean = time.monotonic()

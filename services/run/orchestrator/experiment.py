@@ -262,7 +262,7 @@ def _trial_redone(
     service, up to its restart limit; past it the run ends with :class:`RunAborted`)."""
     while True:
         try:
-            return _trial(exp, t)
+            return guard.accept(_trial(exp, t))  # a hang in a phase's last ticks, seen only in its result
         except TrialAbandoned as e:
             redo = recover(exp, guard, t, exp.episodes, e, wait_whole, exp.cfg.out)
             with lock:

@@ -24,10 +24,11 @@ import os
 import shlex
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import msgspec
 
@@ -41,6 +42,7 @@ if TYPE_CHECKING:
     from services.run.launcher import Incident, Launcher
 
 log = logging.getLogger("apprentice.run")
+R = TypeVar("R")
 
 LEASE_MS = 1500
 """zenoh's ``transport/link/tx/lease`` for every session of a run (zenoh's default: 10000 ms): a
@@ -292,6 +294,32 @@ class Guard:
             if who in names:
                 self.launcher.fail(who, f"stopped answering the lockstep ({detail}, within {TICK_TIMEOUT_S:g} s)")
         self._stalls = len(stalled)
+
+    def accept(self, rec: R, wait_s: float = 5.0) -> R:
+        """``rec`` (a finished trial's TrialRecord) if no participant missed a lockstep tick in one of its
+        phases; else the service that did is failed (killed, respawned) and :class:`TrialAbandoned` is
+        raised, so that the trial is redone rather than kept with a robot held still.
+
+        :meth:`check` runs while the trial waits and queries; a participant that hangs in a phase's last
+        ticks (the settle time, say) is reported in the sim's events of the tick after, and the phase
+        may be over before any check sees them: the final PhaseResult has them (``stalled``). Waits up to
+        ``wait_s`` for the launcher's incident, so that the redo waits for the respawn."""
+        stalled: list[tuple[str, str]] = []
+        for phase in (getattr(rec, "expert", None), getattr(rec, "team", None)):
+            if phase is None or not phase.stalled or phase.episode <= self._settled_episode:
+                continue
+            self.check(list(phase.stalled), phase.episode)  # fails the service unless done already
+            stalled += [entry.partition(": ")[::2] for entry in phase.stalled]
+        names = set(self.launcher.manifest.names)
+        stalled = [(who, detail) for who, detail in stalled if who in names]
+        if not stalled:
+            return rec
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            self.check()  # raises TrialAbandoned once the failure is the launcher's incident
+            time.sleep(0.05)
+        who, detail = stalled[0]
+        raise TrialAbandoned(who, f"stopped answering the lockstep ({detail}, within {TICK_TIMEOUT_S:g} s)")
 
     def settle(self, episode: int = 0) -> None:
         """Forget what happened so far (the stack is whole again), and what episodes up to ``episode``
