@@ -250,3 +250,64 @@ def test_a_restarted_recorder_keeps_its_predecessors_file(tmp_path: Path) -> Non
     (tmp_path / "recording.rx.mcap").write_bytes(b"not a part")
     clear_recordings(tmp_path, "recording.mcap")  # a fresh run: an earlier run's parts go, nothing else
     assert sorted(p.name for p in tmp_path.iterdir()) == ["recording.rx.mcap"]
+
+
+WARM_DUMMY = r"""
+import slow_dep  # the heavy imports a warm standby has done already
+from protocols.service import run_service, service_parser
+
+def main(args, node, stop):
+    node.ready()
+    stop.wait()
+    return 0
+
+if __name__ == "__main__":
+    raise SystemExit(run_service("warm", service_parser("warm", "standby test service"), main))
+"""
+
+SLOW_DEP = r"""
+import os, time
+time.sleep(2.0)
+with open(os.environ["IMPORTED_LOG"], "a") as f:
+    f.write(f"{os.getpid()}\n")
+"""
+
+
+def test_a_warm_standby_takes_over_without_the_imports(tmp_path: Path, namespace: str) -> None:
+    """``standby = true``: once the service is ready a successor is started that does its (here 2 s of)
+    imports and waits; the service killed, the respawn runs in it and is ready in well under those
+    2 s. Every process, standbys included, is gone after the launch."""
+    from conftest import ROOT
+
+    (tmp_path / "warm_dummy.py").write_text(WARM_DUMMY)
+    (tmp_path / "slow_dep.py").write_text(SLOW_DEP)
+    imported = tmp_path / "imported.log"
+    env = {"PYTHONPATH": f"{tmp_path}{os.pathsep}{ROOT}", "IMPORTED_LOG": str(imported)}
+    spec = {"module": "warm_dummy", "restart": "on-failure", "respawn_delay": 0.05, "standby": True, "env": env}
+    m = manifest_from_dict({"services": {"warm": {**spec, "respawn_max_retries": 2}}})
+    la = Launcher(m, Settings(namespace=namespace), log_dir=tmp_path / "logs", hub=f"tcp/127.0.0.1:{free_port()}")
+    la.steady = True
+    seen: list[int] = []
+    with la:
+        t0 = time.monotonic()
+        la.wait_ready(timeout=60)
+        cold_s = time.monotonic() - t0
+        first = la.status()["warm"].pid
+        assert first is not None
+        # the standby: spawned once the service was ready, its imports done when it logs its pid
+        assert wait_for(lambda: len(imported.read_text().split()) >= 2 if imported.exists() else False, 30)
+        standby = int(imported.read_text().split()[1])
+        assert standby != first
+        t1 = time.monotonic()
+        os.kill(first, signal.SIGKILL)
+        assert wait_for(lambda: la.status()["warm"].pid not in (None, first) and la.status()["warm"].ready, 30)
+        warm_s = time.monotonic() - t1
+        second = la.status()["warm"].pid
+        print(f"\ncold start {cold_s:.2f} s, respawn in the warm standby {warm_s:.2f} s")
+        assert second == standby, (second, standby)  # the respawn is the standby
+        assert cold_s >= 2.0 and warm_s < 1.5, (cold_s, warm_s)
+        assert wait_for(lambda: len(imported.read_text().split()) >= 3, 30)  # the next standby is ready too
+        seen = [int(p) for p in imported.read_text().split()]
+    log = (tmp_path / "logs" / "launcher.log").read_text()
+    assert "respawning (respawn 1), in its warm standby" in log, log
+    assert procs.wait_dead(seen, timeout=10) == [], "a standby outlived its launch"

@@ -311,6 +311,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", type=Path, default=None, help="keep the runs' outputs here (default: a temp dir)")
     p.add_argument("--timeout", type=float, default=1800.0, help="wall s allowed for each run (default 1800)")
+    p.add_argument(
+        "--standby",
+        action="store_true",
+        help="both runs with a warm standby per service (APPRENTICE_STANDBY=1: a respawn skips its imports)",
+    )
 
 
 def chaos(
@@ -322,16 +327,20 @@ def chaos(
     run_args: tuple[str, ...] = ("--n-debris", "2", "--episodes", "200"),
     timeout: float = 1800.0,
     env: dict[str, str] | None = None,
+    standby: bool = False,
 ) -> dict[str, Any]:
     """A clean run and a run with ``kills`` in ``base``/clean and ``base``/chaos; the figures (module
     docstring). ``env``: more environment for the chaos run's processes (a fault hook's variable)."""
     argv = ["--trials", str(trials), "--seed", str(seed), *run_args]
     tag = f"chaos{os.getpid()}_{base.name}"
-    clean = Runner(base / "clean", argv, f"{tag}c")
+    both = {"APPRENTICE_STANDBY": "1"} if standby else {}  # services/run/launcher/runtime.py, ENV_STANDBY
+    clean = Runner(base / "clean", argv, f"{tag}c", both or None)
     hangs = [k for k in kills if k.how == "hang"]
     if any(k.target not in HANGS for k in hangs):
         raise ValueError(f"a hang needs a controller ({', '.join(HANGS)}): {hangs}")
-    chaos = Runner(base / "chaos", argv, f"{tag}x", {**({HANG_ENV: "1"} if hangs else {}), **(env or {})} or None)
+    chaos = Runner(
+        base / "chaos", argv, f"{tag}x", {**both, **({HANG_ENV: "1"} if hangs else {}), **(env or {})} or None
+    )
     chaos.argv += ["--restarts", str(max(3, len(kills)))]  # the failures may all hit one service
     try:
         t_clean = time.monotonic()
@@ -399,9 +408,10 @@ def run(args: argparse.Namespace) -> int:
             kills=kills,
             run_args=run_args,
             timeout=args.timeout,
+            standby=args.standby,
         )
     figures.pop("metrics")
-    figures.update(n_debris=args.n_debris, episodes=args.episodes, phase=args.phase)
+    figures.update(n_debris=args.n_debris, episodes=args.episodes, phase=args.phase, standby=args.standby)
     if args.json:
         emit(figures, as_json=True, title="")
     else:

@@ -39,7 +39,9 @@ lowered by that much from its start, every thread of it included - for a
 service that should yield the CPU, such as a recorder beside a lockstep run),
 ``role`` (the key-table role it runs as, e.g. ``"sim"``: with a deploy that
 names a ``roles`` directory, the service gets that role's deploy - its own
-credentials - see ``protocols.session.role_settings``).
+credentials - see ``protocols.session.role_settings``), ``standby`` (a steady
+launch keeps a warm successor of a ``module`` service, imports done, that a
+respawn runs in: services/run/launcher/standby.py).
 
 ``args``, ``command`` and ``env`` values may use ``${log_dir}``, ``${name}``,
 ``${namespace}``, ``${manifest_dir}`` and ``${launcher_src}`` (the header src of
@@ -110,6 +112,9 @@ class ServiceSpec:
     role: str | None = None
     """The key-table role (``protocols.keys.roles``) whose deploy it gets when the launcher's
     settings name a ``roles`` directory; None: the launcher's own settings."""
+    standby: bool = False
+    """A steady launch keeps a warm successor of this ``module`` service: started once the service is
+    ready, it does its imports and waits; a respawn then runs in it and skips them (runtime.py)."""
 
     @property
     def is_local(self) -> bool:
@@ -275,6 +280,7 @@ class _Fields(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     stop_sigterm_timeout: _Seconds = 3.0
     nice: Annotated[int, Meta(ge=0, le=19)] = 0
     role: str | None = None
+    standby: bool = False
 
 
 def _decode_fields(d: Mapping[str, Any], where: str) -> _Fields:

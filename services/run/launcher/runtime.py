@@ -124,6 +124,10 @@ handler only once the main thread runs bytecode again."""
 LINE_MAX = 65_536
 PIDS_FILE = "pids.json"
 TIMELINE_MAX = 200
+STANDBY_MODULE = "services.run.launcher.standby"
+ENV_STANDBY = "APPRENTICE_STANDBY"
+"""``1``/``0`` in a steady launcher's environment: every module service gets a warm standby, or none,
+whatever its manifest's ``standby`` says."""
 LIVENESS_KEYS = ("transport/link/tx/lease", "transport/link/tx/keep_alive")
 """zenoh settings a launch's deploy carries into its children's per-role deploys (:func:`with_liveness`)."""
 LAUNCHER_LOG = "launcher.log"
@@ -269,6 +273,8 @@ class _Svc:
         self.order = -1
         self.kill_reason = ""
         self.spawn_on_token_gone = False
+        self.standby: subprocess.Popen[bytes] | None = None
+        """A warm successor (``standby = true``): imports done, waiting for its arguments."""
         self.log_file: IO[bytes] | None = None
         self.log_lock = threading.Lock()
 
@@ -663,6 +669,8 @@ class Launcher:
             self._begin_shutdown("stop requested")
         elif isinstance(ev, EndExpected):
             self._ending = True
+            for v in self._svcs.values():  # no respawn is coming
+                self._drop_standby(v)
         elif isinstance(ev, FailRequested):
             svc = self._svcs.get(ev.name)
             if svc is not None and svc.proc is not None and not svc.kill_reason and not self._stopping:
@@ -810,8 +818,11 @@ class Launcher:
         if svc.log_file is None:
             svc.log_file = open(self.log_dir / f"{spec.name}.log", "ab")
         what = "starting" if svc.attempt == 1 else f"respawning (respawn {svc.respawns})"
+        warm = self._take_standby(svc, argv)
+        if warm is not None:
+            what += ", in its warm standby"
         try:
-            proc = procs.spawn(
+            proc = warm or procs.spawn(
                 argv,
                 env=self.child_env(spec, config),
                 stdin=subprocess.DEVNULL,
@@ -836,13 +847,12 @@ class Launcher:
         self._say(logging.INFO, f"{spec.name}: {what}, pid {proc.pid}: {' '.join(argv)}")
         self._write_log(svc, f"[launcher] {what}, pid {proc.pid}: {argv}\n".encode())
         attempt = svc.attempt
-        pump = threading.Thread(target=self._pump, args=(svc, proc), name=f"pump-{spec.name}", daemon=True)
         waiter = threading.Thread(
             target=self._waiter, args=(spec.name, proc, attempt), name=f"wait-{spec.name}", daemon=True
         )
-        pump.start()
+        if warm is None:  # a standby's output has been pumped into the log since it started
+            self._start_pump(svc, proc)
         waiter.start()
-        self._pumps = [t for t in self._pumps if t.is_alive()] + [pump]
         if spec.readiness == "none":
             self._mark_ready(svc)
         elif svc.token:
@@ -862,6 +872,7 @@ class Launcher:
         self._dirty = True
         self._note(svc, "ready", str(svc.proc.pid if svc.proc is not None else ""))
         self._say(logging.INFO, f"{svc.spec.name}: ready")
+        self._prepare_standby(svc)
         if all(v.ready or v.state == COMPLETED for v in self._svcs.values() if v.spec.is_local):
             self._say(logging.INFO, "all services ready")
 
@@ -994,6 +1005,8 @@ class Launcher:
         if self._stopping:
             return
         self._stopping = True
+        for v in self._svcs.values():
+            self._drop_standby(v)
         self._timers = [t for t in self._timers if t[2].startswith("escalate")]
         heapq.heapify(self._timers)
         for svc in self._svcs.values():
@@ -1037,6 +1050,7 @@ class Launcher:
     def _kill_everything(self) -> None:
         """Last resort on the way out: SIGKILL and reap whatever still runs."""
         for svc in self._svcs.values():
+            self._drop_standby(svc)
             p = svc.proc
             if p is not None and p.poll() is None:
                 with contextlib.suppress(ProcessLookupError, PermissionError):
@@ -1046,6 +1060,8 @@ class Launcher:
             svc.proc = None
 
     def _finish(self) -> None:
+        for v in self._svcs.values():
+            self._drop_standby(v)
         for t in self._pumps:
             t.join(timeout=1.0)
         for svc in self._svcs.values():
@@ -1085,6 +1101,70 @@ class Launcher:
             self._launcher_log = None
 
     # ---- child-side threads
+
+    def _start_pump(self, svc: _Svc, proc: subprocess.Popen[bytes]) -> None:
+        pump = threading.Thread(target=self._pump, args=(svc, proc), name=f"pump-{svc.spec.name}", daemon=True)
+        pump.start()
+        self._pumps = [t for t in self._pumps if t.is_alive()] + [pump]
+
+    # ---- warm standbys (services/run/launcher/standby.py)
+
+    def _prepare_standby(self, svc: _Svc) -> None:
+        """Start ``svc``'s warm successor, if it has ``standby = true`` and respawns left, in a steady
+        launch that is not ending: the service's environment, deploy file and priority, its imports
+        done, waiting for its arguments. Best effort: without one a respawn starts cold."""
+        spec = svc.spec
+        wanted = {"1": True, "0": False}.get(os.environ.get(ENV_STANDBY, ""), spec.standby)
+        if not self.steady or not wanted or spec.module is None or svc.standby is not None:
+            return
+        if self._stopping or self._ending or not spec.respawns_after(True):
+            return
+        if 0 <= spec.respawn_max_retries <= svc.respawns:
+            return
+        config = self.log_dir / "config" / f"{spec.name}.toml"
+        try:
+            proc = procs.spawn(
+                procs.python_module(STANDBY_MODULE, spec.module),
+                env=self.child_env(spec, config),
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                nice=spec.nice,
+            )
+        except OSError as e:
+            self._say(logging.WARNING, f"{spec.name}: no warm standby ({e.strerror or e})")
+            return
+        svc.standby = proc
+        self._start_pump(svc, proc)
+        self._note(svc, "standby", str(proc.pid))
+        self._dirty = True
+
+    def _take_standby(self, svc: _Svc, argv: list[str]) -> subprocess.Popen[bytes] | None:
+        """``svc``'s warm standby, told to run the service with ``argv``'s arguments; None if it has none
+        (or it died, or would not take them: it is then killed)."""
+        sb, svc.standby = svc.standby, None
+        if sb is None:
+            return None
+        if sb.poll() is None and sb.stdin is not None and argv[1:2] == ["-m"]:
+            try:
+                sb.stdin.write((json.dumps(argv[3:]) + "\n").encode())
+                sb.stdin.close()
+                return sb
+            except (OSError, ValueError):
+                pass
+        self._kill_standby(sb)
+        return None
+
+    def _drop_standby(self, svc: _Svc) -> None:
+        sb, svc.standby = svc.standby, None
+        if sb is not None:
+            self._kill_standby(sb)
+
+    def _kill_standby(self, sb: subprocess.Popen[bytes]) -> None:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(sb.pid, signal.SIGKILL)
+        with contextlib.suppress(Exception):
+            sb.wait(timeout=5.0)
 
     def _pump(self, svc: _Svc, proc: subprocess.Popen[bytes]) -> None:
         assert proc.stdout is not None
@@ -1148,7 +1228,10 @@ class Launcher:
             "finished": self._ended,
             "failure": self.failure,
             "services": {n: v.snapshot().as_json() for n, v in self._svcs.items()},
-            "all_pids": sorted({p for v in self._svcs.values() for p in v.pids}),
+            "all_pids": sorted(
+                {p for v in self._svcs.values() for p in v.pids}
+                | {v.standby.pid for v in self._svcs.values() if v.standby is not None}
+            ),
             "timeline": self._timeline,
         }
         with contextlib.suppress(OutputError):  # best effort: the launch goes on; the old file stays whole
