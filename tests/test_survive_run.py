@@ -19,10 +19,10 @@ import pytest
 from conftest import ROOT
 
 from protocols.errors import UsageError
-from services.bench.chaos import Kill, chaos
+from services.bench.chaos import HANG_ENV, Kill, chaos
 from services.nodes.planner.recording import trajectories_from_recording
 from services.run.orchestrator.config import RunConfig
-from services.run.orchestrator.survive import write_run_file
+from services.run.orchestrator.survive import TICK_TIMEOUT_S, write_run_file
 
 pytestmark = pytest.mark.integration
 
@@ -58,6 +58,10 @@ def test_a_frozen_expert_then_a_killed_orchestrator_leave_a_clean_runs_results(t
         trajectories_from_recording(tmp_path / "chaos" / "recording.mcap", namespace=ns["chaos"])
     resumed = trajectories_from_recording(tmp_path / "chaos" / "recording.r1.mcap", namespace=ns["chaos"])
     assert list(resumed.episodes.values()) == list(clean.episodes.values())
+    # the recorder died with the orchestrator (SIGKILL): the resumed run's recorder repaired its part
+    assert f["unfinished_parts"] == [], f["recording_parts"]
+    first = f["recording_parts"][0]
+    assert first["part"] == "recording.mcap" and first["repaired_messages"] > 0, f["recording_parts"]
 
 
 @pytest.mark.expensive
@@ -103,6 +107,51 @@ def test_each_service_frozen_once(tmp_path: Path) -> None:
     _assert_survived(f, kills)
     assert {r["service"] for r in f["redone"]} == {k.target for k in kills}
     assert all("frozen" in r["reason"] for r in f["redone"]), f["redone"]
+
+
+@pytest.mark.timeout(600)
+def test_a_hung_controller_is_found_by_the_lockstep_killed_and_its_trial_redone(tmp_path: Path) -> None:
+    """The expert hangs (robots/hang.py: its brain blocks for good; the process runs, state S, and its
+    zenoh session keeps its lease and token): the ticks it misses are the only sign. The sim's
+    ``controller_timeout`` reaches the orchestrator, which has the launcher kill and respawn it; the
+    trial is redone and the run equals the undisturbed one."""
+    kills = [Kill("expert", "hang", 0, 1.0)]
+    f = chaos(tmp_path, trials=1, seed=0, kills=kills, run_args=(*SMALL, "--phase", "expert"), timeout=500)
+    _assert_survived(f, kills)
+    (k,) = f["kills"]
+    print(
+        f"hang found {k['found_s']:.2f} s after SIGUSR1, successor ready {k['ready_s']:.2f} s, "
+        f"whole {k['cost_s']:.2f} s"
+    )
+    assert [(r["trial"], r["service"]) for r in f["redone"]] == [(0, "expert")], f["redone"]
+    assert "stopped answering the lockstep" in f["redone"][0]["reason"], f["redone"]
+    # found by the lockstep: its tick timeout (2 s) after the hang, and at most a moment after that
+    assert TICK_TIMEOUT_S - 0.1 <= k["found_s"] <= TICK_TIMEOUT_S + 1.0, k
+    log = (tmp_path / "chaos" / "logs" / "expert.log").read_text()
+    assert "the brain hangs" in log and "killed by SIGKILL" in log, log[-2000:]
+
+
+@pytest.mark.timeout(600)
+def test_a_controller_that_hangs_in_a_phases_last_ticks_still_has_its_trial_redone(tmp_path: Path) -> None:
+    """The expert hangs at tick 333 of the first episode (robots/hang.py ``E@T``), in the settle ticks
+    after the last debris: the phase is over before any check of the orchestrator sees the sim's
+    ``controller_timeout``. Before ``Guard.accept`` the run exited 0 with the trial kept (its robot held
+    still in its last ticks) and the hung expert never killed; now the trial's result names the stall,
+    the expert is killed and respawned, and the redo (another episode: it does not hang) equals the
+    clean run."""
+    f = chaos(
+        tmp_path,
+        trials=1,
+        seed=0,
+        kills=[],
+        run_args=(*SMALL, "--phase", "expert"),
+        timeout=500,
+        env={HANG_ENV: "1@333"},
+    )
+    _assert_survived(f, [])
+    assert [(r["trial"], r["service"]) for r in f["redone"]] == [(0, "expert")], f["redone"]
+    log = (tmp_path / "chaos" / "logs" / "expert.log").read_text()
+    assert "the brain hangs" in log and "killed by SIGKILL" in log, log[-2000:]
 
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:

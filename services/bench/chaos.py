@@ -39,6 +39,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from services.nodes.recorder.reader import McapFileError, scan
+from services.nodes.recorder.repair import parts_of, repairs_of
 from services.run.orchestrator.survive import PROGRESS_FILE, read_progress, trial_path
 
 from .common import emit
@@ -48,6 +50,12 @@ SERVICES = ("sim", "expert", "learner", "observer", "planner", "recorder")
 ORCHESTRATOR = "orchestrator"
 TARGETS = (*SERVICES, ORCHESTRATOR)
 COST_TARGET_S = 3.0
+HANG_ENV, HANG_SIGNAL = "APPRENTICE_FAULT_HANG", signal.SIGUSR1
+"""robots/hang.py's fault hook: its variable and its signal (services do not import robots; a test
+checks that they agree)."""
+SIGNALS = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "hang": HANG_SIGNAL}
+HANGS = ("expert", "learner")
+"""The targets a ``hang`` failure may have: the controllers (robots/hang.py)."""
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -57,7 +65,8 @@ class Kill:
 
     target: str
     how: str
-    """``kill`` (SIGKILL) or ``stop`` (SIGSTOP: frozen)."""
+    """``kill`` (SIGKILL), ``stop`` (SIGSTOP: frozen) or, for a controller, ``hang`` (SIGUSR1 with
+    robots/hang.py's fault hook on: alive, its token there, but it answers no tick)."""
     trial: int
     delay_s: float
     hit_trial: int = -1
@@ -72,6 +81,13 @@ class Kill:
     """Wall s from the signal until the stack was whole again (the failure found, the process killed,
     its successor ready; for the orchestrator, the resumed run's services ready): what the failure
     costs beyond redoing the trial."""
+    found_s: float = float("nan")
+    """Wall s from the signal until the launcher found the failure (its exit, or its kill of a frozen or
+    hung process); for the orchestrator, until the resumed run spawned its first service."""
+    spawned_s: float = float("nan")
+    """... until its successor was spawned (after the restart backoff and the old token's going)."""
+    ready_s: float = float("nan")
+    """... until its successor was ready (its start-up); for the orchestrator, the last service's."""
 
 
 def plan(seed: int, trials: int, kills: int) -> list[Kill]:
@@ -120,8 +136,9 @@ def _done(out: Path, trial: int) -> float | None:
 class Runner:
     """``apprentice run`` as a subprocess (and its resumes) in one output directory."""
 
-    def __init__(self, out: Path, run_args: list[str], namespace: str) -> None:
+    def __init__(self, out: Path, run_args: list[str], namespace: str, env: dict[str, str] | None = None) -> None:
         self.out = out
+        self.env = {**os.environ, **env} if env else None
         self.argv = [sys.executable, "-m", "services.cli", "run", "--no-progress", "--namespace", namespace]
         self.argv += [*run_args, "--out", str(out)]
         self.proc: subprocess.Popen[bytes] | None = None
@@ -135,7 +152,9 @@ class Runner:
         self.starts += 1
         err = open(self.out.parent / f"{self.out.name}.stderr.{self.starts}", "wb")
         with err:
-            self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
+            self.proc = subprocess.Popen(
+                argv, cwd=ROOT, env=self.env, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True
+            )
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
@@ -198,6 +217,7 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
         r.start(resume=True)
         _recovered(r, lambda: _pids(r.out).get("launcher_pid") not in (None, k.pid) and _whole(r.out), deadline)
         k.cost_s = time.monotonic() - t0 - k.at_s
+        _breakdown(r.out, k)
         return True
     services = _pids(r.out).get("services", {})
     if services and k.target not in services:  # not a service of this run (the planner of --phase expert)
@@ -208,9 +228,10 @@ def _strike(r: Runner, k: Kill, t0: float, deadline: float) -> bool:
             k.pid = pid
             k.at_s, k.at_epoch = time.monotonic() - t0, time.time()
             with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL if k.how == "kill" else signal.SIGSTOP)
+                os.kill(pid, SIGNALS[k.how])
             _recovered(r, _successor(r.out, k.target, pid), deadline)
             k.cost_s = time.monotonic() - t0 - k.at_s
+            _breakdown(r.out, k)
             return True
         if not r.alive():
             return False
@@ -228,6 +249,46 @@ def _recovered(r: Runner, whole: Callable[[], bool], deadline: float) -> None:
 def _successor(out: Path, target: str, pid: int) -> Callable[[], bool]:
     """Whether ``target`` has a successor of ``pid`` that is ready, and the stack is whole."""
     return lambda: _ready_pid(out, target) not in (None, pid) and _whole(out)
+
+
+def _breakdown(out: Path, k: Kill) -> None:
+    """``k``'s found / spawned / ready times, from the launcher's timeline (pids.json), read as soon as
+    the stack is whole again (a resume's new launcher starts a new timeline). For the orchestrator:
+    the resumed run's first spawn, and its last service's readiness."""
+    until = k.at_epoch + k.cost_s + 0.5
+    after = [
+        e
+        for e in _pids(out).get("timeline", [])
+        if isinstance(e, dict) and k.at_epoch <= float(e.get("t", 0.0)) <= until
+    ]
+    if k.target == ORCHESTRATOR:
+        spawned = [float(e["t"]) for e in after if e["what"] == "spawned"]
+        ready = [float(e["t"]) for e in after if e["what"] == "ready"]
+        if spawned:
+            k.found_s = k.spawned_s = min(spawned) - k.at_epoch
+        if ready:
+            k.ready_s = max(ready) - k.at_epoch
+        return
+    mine = [e for e in after if e.get("service") == k.target]
+    for field, whats in (("found_s", ("found", "exited")), ("spawned_s", ("spawned",)), ("ready_s", ("ready",))):
+        hit = [float(e["t"]) for e in mine if e["what"] in whats]
+        if hit:
+            setattr(k, field, min(hit) - k.at_epoch)
+
+
+def _parts(out: Path) -> list[dict[str, Any]]:
+    """The chaos run's recording parts: whether each has its footer, and for one that a recorder killed
+    with SIGKILL left without it, how many messages its repair recovered (services/nodes/recorder/repair.py)."""
+    found = []
+    for p in parts_of(out / "recording.mcap"):
+        try:
+            finished = scan(p).finished
+        except McapFileError:
+            finished = False
+        rec = repairs_of(p)
+        recovered = int(rec["messages_recovered"]) if rec else None
+        found.append({"part": p.name, "finished": finished, "repaired_messages": recovered})
+    return found
 
 
 def _launch(name: str, out: Path, namespace: str) -> Launch:
@@ -250,6 +311,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", type=Path, default=None, help="keep the runs' outputs here (default: a temp dir)")
     p.add_argument("--timeout", type=float, default=1800.0, help="wall s allowed for each run (default 1800)")
+    p.add_argument(
+        "--standby",
+        action="store_true",
+        help="both runs with a warm standby per service (APPRENTICE_STANDBY=1: a respawn skips its imports)",
+    )
 
 
 def chaos(
@@ -260,13 +326,21 @@ def chaos(
     kills: list[Kill],
     run_args: tuple[str, ...] = ("--n-debris", "2", "--episodes", "200"),
     timeout: float = 1800.0,
+    env: dict[str, str] | None = None,
+    standby: bool = False,
 ) -> dict[str, Any]:
     """A clean run and a run with ``kills`` in ``base``/clean and ``base``/chaos; the figures (module
-    docstring)."""
+    docstring). ``env``: more environment for the chaos run's processes (a fault hook's variable)."""
     argv = ["--trials", str(trials), "--seed", str(seed), *run_args]
     tag = f"chaos{os.getpid()}_{base.name}"
-    clean = Runner(base / "clean", argv, f"{tag}c")
-    chaos = Runner(base / "chaos", argv, f"{tag}x")
+    both = {"APPRENTICE_STANDBY": "1"} if standby else {}  # services/run/launcher/runtime.py, ENV_STANDBY
+    clean = Runner(base / "clean", argv, f"{tag}c", both or None)
+    hangs = [k for k in kills if k.how == "hang"]
+    if any(k.target not in HANGS for k in hangs):
+        raise ValueError(f"a hang needs a controller ({', '.join(HANGS)}): {hangs}")
+    chaos = Runner(
+        base / "chaos", argv, f"{tag}x", {**both, **({HANG_ENV: "1"} if hangs else {}), **(env or {})} or None
+    )
     chaos.argv += ["--restarts", str(max(3, len(kills)))]  # the failures may all hit one service
     try:
         t_clean = time.monotonic()
@@ -289,6 +363,7 @@ def chaos(
         done = _done(chaos.out, k.hit_trial)
         if done is not None and 0 <= k.hit_trial < len(clean_trial_wall):
             k.redone_s = done - k.at_epoch
+    parts = _parts(chaos.out)
     redone = b.metrics.get("redone", [])
     costs = [k.cost_s for k in struck if k.cost_s == k.cost_s]
     figures: dict[str, Any] = {
@@ -300,6 +375,8 @@ def chaos(
         "max_kill_cost_s": max(costs) if costs else 0.0,
         "cost_target_s": COST_TARGET_S,
         "first_difference": cmp["first_difference"],
+        "recording_parts": parts,
+        "unfinished_parts": [p["part"] for p in parts if not p["finished"]],
         "status": {"clean": clean_status, "chaos": chaos_status},
         "wall_s": {"clean": clean_wall, "chaos": chaos_wall},
         "trials": trials,
@@ -331,9 +408,10 @@ def run(args: argparse.Namespace) -> int:
             kills=kills,
             run_args=run_args,
             timeout=args.timeout,
+            standby=args.standby,
         )
     figures.pop("metrics")
-    figures.update(n_debris=args.n_debris, episodes=args.episodes, phase=args.phase)
+    figures.update(n_debris=args.n_debris, episodes=args.episodes, phase=args.phase, standby=args.standby)
     if args.json:
         emit(figures, as_json=True, title="")
     else:

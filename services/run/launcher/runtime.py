@@ -26,7 +26,9 @@ bounded queue; when the console is slow, lines are dropped from the console
 (and counted) but never from the log, and the child never blocks.
 
 ``<log_dir>/pids.json`` holds the launcher's pid and, per service, its state,
-current pid and every pid it ever had, rewritten atomically on each change.
+current pid and every pid it ever had, rewritten atomically on each change; its
+``timeline`` says when (wall epoch s) each service was found failed, exited, was
+spawned and was ready.
 
 Readiness. With ``readiness = "token"`` a service is ready when
 ``<ns>/alive/service/<name>`` appears (``Node.ready()``). Zenoh merges
@@ -65,6 +67,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import copy
 import heapq
 import itertools
 import json
@@ -120,6 +123,13 @@ _WAKE_S = 0.25
 handler only once the main thread runs bytecode again."""
 LINE_MAX = 65_536
 PIDS_FILE = "pids.json"
+TIMELINE_MAX = 200
+STANDBY_MODULE = "services.run.launcher.standby"
+ENV_STANDBY = "APPRENTICE_STANDBY"
+"""``1``/``0`` in a steady launcher's environment: every module service gets a warm standby, or none,
+whatever its manifest's ``standby`` says."""
+LIVENESS_KEYS = ("transport/link/tx/lease", "transport/link/tx/keep_alive")
+"""zenoh settings a launch's deploy carries into its children's per-role deploys (:func:`with_liveness`)."""
 LAUNCHER_LOG = "launcher.log"
 
 
@@ -263,6 +273,8 @@ class _Svc:
         self.order = -1
         self.kill_reason = ""
         self.spawn_on_token_gone = False
+        self.standby: subprocess.Popen[bytes] | None = None
+        """A warm successor (``standby = true``): imports done, waiting for its arguments."""
         self.log_file: IO[bytes] | None = None
         self.log_lock = threading.Lock()
 
@@ -401,6 +413,8 @@ class Launcher:
         """Every required service runs until the launch stops (module docstring); set before :meth:`start`."""
         self._ending = False
         self._incidents: list[Incident] = []
+        self._timeline: list[dict[str, Any]] = []
+        """What happened to each service and when (wall epoch s): pids.json's ``timeline``."""
 
     # ------------------------------------------------------------ public API
 
@@ -429,7 +443,7 @@ class Launcher:
                     f"{self.manifest.source}: services.{spec.name}: no role, and {self.settings.source} gives "
                     f'every session by role (roles = ...); add role = "..." to the service'
                 )
-            return role_settings(self.settings, spec.role, namespace=ns)
+            return with_liveness(role_settings(self.settings, spec.role, namespace=ns), self.settings)
         return replace(self.child_settings, namespace=ns, roles=None)
 
     def child_config(self, spec: ServiceSpec) -> Path:
@@ -458,7 +472,9 @@ class Launcher:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self._launcher_log = open(self.log_dir / LAUNCHER_LOG, "a", buffering=1)
         self._console = _Console(self._console_stream, self._width)
-        node_settings = role_settings(self.settings, self.role) if self.settings.roles else self.settings
+        node_settings = self.settings
+        if self.settings.roles:
+            node_settings = with_liveness(role_settings(self.settings, self.role), self.settings)
         if self.hub is not None:
             node_settings = replace(self.settings, listen=(self.hub,), connect=())
         try:
@@ -653,6 +669,8 @@ class Launcher:
             self._begin_shutdown("stop requested")
         elif isinstance(ev, EndExpected):
             self._ending = True
+            for v in self._svcs.values():  # no respawn is coming
+                self._drop_standby(v)
         elif isinstance(ev, FailRequested):
             svc = self._svcs.get(ev.name)
             if svc is not None and svc.proc is not None and not svc.kill_reason and not self._stopping:
@@ -721,6 +739,7 @@ class Launcher:
     def _kill_frozen(self, svc: _Svc, why: str) -> None:
         """SIGKILL a frozen (or cut-off) service; its exit is then handled as a failure because of ``why``."""
         svc.kill_reason = why
+        self._note(svc, "found", why)
         self._say(logging.ERROR, f"{svc.spec.name}: {why}; killing pid {svc.proc.pid if svc.proc else '?'}")
         self._signal(svc, signal.SIGKILL)
 
@@ -799,8 +818,11 @@ class Launcher:
         if svc.log_file is None:
             svc.log_file = open(self.log_dir / f"{spec.name}.log", "ab")
         what = "starting" if svc.attempt == 1 else f"respawning (respawn {svc.respawns})"
+        warm = self._take_standby(svc, argv)
+        if warm is not None:
+            what += ", in its warm standby"
         try:
-            proc = procs.spawn(
+            proc = warm or procs.spawn(
                 argv,
                 env=self.child_env(spec, config),
                 stdin=subprocess.DEVNULL,
@@ -818,19 +840,19 @@ class Launcher:
         svc.pids.append(proc.pid)
         svc.ready = False
         svc.state = STARTING
+        self._note(svc, "spawned", str(proc.pid))
         if svc.order < 0:
             svc.order = next(self._order)
         self._dirty = True
         self._say(logging.INFO, f"{spec.name}: {what}, pid {proc.pid}: {' '.join(argv)}")
         self._write_log(svc, f"[launcher] {what}, pid {proc.pid}: {argv}\n".encode())
         attempt = svc.attempt
-        pump = threading.Thread(target=self._pump, args=(svc, proc), name=f"pump-{spec.name}", daemon=True)
         waiter = threading.Thread(
             target=self._waiter, args=(spec.name, proc, attempt), name=f"wait-{spec.name}", daemon=True
         )
-        pump.start()
+        if warm is None:  # a standby's output has been pumped into the log since it started
+            self._start_pump(svc, proc)
         waiter.start()
-        self._pumps = [t for t in self._pumps if t.is_alive()] + [pump]
         if spec.readiness == "none":
             self._mark_ready(svc)
         elif svc.token:
@@ -848,7 +870,9 @@ class Launcher:
         svc.ready_attempt = svc.attempt
         svc.state = READY
         self._dirty = True
+        self._note(svc, "ready", str(svc.proc.pid if svc.proc is not None else ""))
         self._say(logging.INFO, f"{svc.spec.name}: ready")
+        self._prepare_standby(svc)
         if all(v.ready or v.state == COMPLETED for v in self._svcs.values() if v.spec.is_local):
             self._say(logging.INFO, "all services ready")
 
@@ -890,6 +914,7 @@ class Launcher:
         svc.last_rc = rc
         svc.ready = False
         self._dirty = True
+        self._note(svc, "exited", _describe_rc(rc))
         self._write_log(svc, f"[launcher] pid {svc.pids[-1]} exited: {_describe_rc(rc)}\n".encode())
         if self._stopping:
             svc.state = STOPPED
@@ -941,6 +966,13 @@ class Launcher:
             self._incidents.append(Incident(svc.spec.name, why, respawn, time.monotonic()))
             self._cond.notify_all()
 
+    def _note(self, svc: _Svc, what: str, detail: str) -> None:
+        """One entry of pids.json's ``timeline`` (the last :data:`TIMELINE_MAX`): ``bench chaos`` tells
+        from it where a failure's seconds went (found, exited, spawned, ready)."""
+        self._timeline.append({"t": time.time(), "service": svc.spec.name, "what": what, "detail": detail})
+        del self._timeline[:-TIMELINE_MAX]
+        self._dirty = True
+
     def _give_up(self, svc: _Svc, why: str) -> None:
         svc.state = FAILED
         svc.reason = why
@@ -973,6 +1005,8 @@ class Launcher:
         if self._stopping:
             return
         self._stopping = True
+        for v in self._svcs.values():
+            self._drop_standby(v)
         self._timers = [t for t in self._timers if t[2].startswith("escalate")]
         heapq.heapify(self._timers)
         for svc in self._svcs.values():
@@ -1016,6 +1050,7 @@ class Launcher:
     def _kill_everything(self) -> None:
         """Last resort on the way out: SIGKILL and reap whatever still runs."""
         for svc in self._svcs.values():
+            self._drop_standby(svc)
             p = svc.proc
             if p is not None and p.poll() is None:
                 with contextlib.suppress(ProcessLookupError, PermissionError):
@@ -1025,6 +1060,8 @@ class Launcher:
             svc.proc = None
 
     def _finish(self) -> None:
+        for v in self._svcs.values():
+            self._drop_standby(v)
         for t in self._pumps:
             t.join(timeout=1.0)
         for svc in self._svcs.values():
@@ -1064,6 +1101,70 @@ class Launcher:
             self._launcher_log = None
 
     # ---- child-side threads
+
+    def _start_pump(self, svc: _Svc, proc: subprocess.Popen[bytes]) -> None:
+        pump = threading.Thread(target=self._pump, args=(svc, proc), name=f"pump-{svc.spec.name}", daemon=True)
+        pump.start()
+        self._pumps = [t for t in self._pumps if t.is_alive()] + [pump]
+
+    # ---- warm standbys (services/run/launcher/standby.py)
+
+    def _prepare_standby(self, svc: _Svc) -> None:
+        """Start ``svc``'s warm successor, if it has ``standby = true`` and respawns left, in a steady
+        launch that is not ending: the service's environment, deploy file and priority, its imports
+        done, waiting for its arguments. Best effort: without one a respawn starts cold."""
+        spec = svc.spec
+        wanted = {"1": True, "0": False}.get(os.environ.get(ENV_STANDBY, ""), spec.standby)
+        if not self.steady or not wanted or spec.module is None or svc.standby is not None:
+            return
+        if self._stopping or self._ending or not spec.respawns_after(True):
+            return
+        if 0 <= spec.respawn_max_retries <= svc.respawns:
+            return
+        config = self.log_dir / "config" / f"{spec.name}.toml"
+        try:
+            proc = procs.spawn(
+                procs.python_module(STANDBY_MODULE, spec.module),
+                env=self.child_env(spec, config),
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                nice=spec.nice,
+            )
+        except OSError as e:
+            self._say(logging.WARNING, f"{spec.name}: no warm standby ({e.strerror or e})")
+            return
+        svc.standby = proc
+        self._start_pump(svc, proc)
+        self._note(svc, "standby", str(proc.pid))
+        self._dirty = True
+
+    def _take_standby(self, svc: _Svc, argv: list[str]) -> subprocess.Popen[bytes] | None:
+        """``svc``'s warm standby, told to run the service with ``argv``'s arguments; None if it has none
+        (or it died, or would not take them: it is then killed)."""
+        sb, svc.standby = svc.standby, None
+        if sb is None:
+            return None
+        if sb.poll() is None and sb.stdin is not None and argv[1:2] == ["-m"]:
+            try:
+                sb.stdin.write((json.dumps(argv[3:]) + "\n").encode())
+                sb.stdin.close()
+                return sb
+            except (OSError, ValueError):
+                pass
+        self._kill_standby(sb)
+        return None
+
+    def _drop_standby(self, svc: _Svc) -> None:
+        sb, svc.standby = svc.standby, None
+        if sb is not None:
+            self._kill_standby(sb)
+
+    def _kill_standby(self, sb: subprocess.Popen[bytes]) -> None:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(sb.pid, signal.SIGKILL)
+        with contextlib.suppress(Exception):
+            sb.wait(timeout=5.0)
 
     def _pump(self, svc: _Svc, proc: subprocess.Popen[bytes]) -> None:
         assert proc.stdout is not None
@@ -1127,10 +1228,44 @@ class Launcher:
             "finished": self._ended,
             "failure": self.failure,
             "services": {n: v.snapshot().as_json() for n, v in self._svcs.items()},
-            "all_pids": sorted({p for v in self._svcs.values() for p in v.pids}),
+            "all_pids": sorted(
+                {p for v in self._svcs.values() for p in v.pids}
+                | {v.standby.pid for v in self._svcs.values() if v.standby is not None}
+            ),
+            "timeline": self._timeline,
         }
         with contextlib.suppress(OutputError):  # best effort: the launch goes on; the old file stays whole
             write_atomic(self.log_dir / PIDS_FILE, json.dumps(doc, indent=1))
+
+
+def zenoh_setting(passthrough: dict[str, Any], key: str) -> Any:
+    """The value of zenoh setting ``key`` (``a/b/c``) in a deploy's passthrough sections, written
+    either way: flat (``--cfg a/b/c:V``, ``{"a/b/c": V}``) or as tables (``[zenoh.a.b] c = V``);
+    None when it is not set. The flat form is merged last (protocols.session), so it wins."""
+    if key in passthrough:
+        return passthrough[key]
+    parts = key.split("/")
+    for i in range(len(parts) - 1, 0, -1):  # "a/b": {"c": V}, then "a": {"b": {"c": V}}
+        node: Any = passthrough.get("/".join(parts[:i]))
+        for p in parts[i:]:
+            node = node.get(p) if isinstance(node, dict) else None
+        if node is not None:
+            return node
+    return None
+
+
+def with_liveness(role: Settings, launch: Settings) -> Settings:
+    """A per-role deploy (``role``) with the launch deploy's (``launch``) zenoh liveness settings,
+    :data:`LIVENESS_KEYS`, where the role's file sets none of its own: a role's file says who a
+    session is (credentials, certificates), the launch how fast a frozen or cut-off session is
+    dropped (``apprentice run``'s lease: services/run/orchestrator/survive.py). A copy: the
+    sections' tables are not shared with ``role`` (protocols.session merges flat keys into them)."""
+    extra = copy.deepcopy(role.passthrough)
+    for k in LIVENESS_KEYS:
+        v = zenoh_setting(launch.passthrough, k)
+        if v is not None and zenoh_setting(role.passthrough, k) is None:
+            extra[k] = v
+    return replace(role, passthrough=extra)
 
 
 def _stopped(pid: int) -> bool:

@@ -17,27 +17,32 @@ In the output directory:
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import logging
 import os
 import shlex
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import msgspec
 
 from protocols.errors import Failure
 from protocols.service import UsageError
 from protocols.session import Settings
+from services.nodes.recorder.repair import TMP_SUFFIX, parts_of, repair_parts, repairs_of
+from services.run.launcher.runtime import zenoh_setting
 
 if TYPE_CHECKING:
     from services.run.launcher import Incident, Launcher
 
 log = logging.getLogger("apprentice.run")
+R = TypeVar("R")
 
 LEASE_MS = 1500
 """zenoh's ``transport/link/tx/lease`` for every session of a run (zenoh's default: 10000 ms): a
@@ -63,10 +68,13 @@ RESULT_KEYS = (
 
 
 def leased(settings: Settings) -> Settings:
-    """``settings`` with the run's lease (:data:`LEASE_MS`) unless the deploy sets its own."""
-    extra = dict(settings.passthrough)
-    extra.setdefault("transport/link/tx/lease", LEASE_MS)
-    extra.setdefault("transport/link/tx/keep_alive", KEEP_ALIVE)
+    """``settings`` with the run's lease (:data:`LEASE_MS`, :data:`KEEP_ALIVE`) unless the deploy sets
+    its own (``--cfg transport/link/tx/lease:3000``, or ``[zenoh.transport.link.tx] lease = 3000``).
+    The launcher carries them into per-role deploys that set none (``with_liveness``)."""
+    extra = copy.deepcopy(settings.passthrough)  # zenoh_config_json merges flat keys into its tables
+    for key, value in (("transport/link/tx/lease", LEASE_MS), ("transport/link/tx/keep_alive", KEEP_ALIVE)):
+        if zenoh_setting(extra, key) is None:
+            extra[key] = value
     return replace(settings, passthrough=extra)
 
 
@@ -287,6 +295,32 @@ class Guard:
                 self.launcher.fail(who, f"stopped answering the lockstep ({detail}, within {TICK_TIMEOUT_S:g} s)")
         self._stalls = len(stalled)
 
+    def accept(self, rec: R, wait_s: float = 5.0) -> R:
+        """``rec`` (a finished trial's TrialRecord) if no participant missed a lockstep tick in one of its
+        phases; else the service that did is failed (killed, respawned) and :class:`TrialAbandoned` is
+        raised, so that the trial is redone rather than kept with a robot held still.
+
+        :meth:`check` runs while the trial waits and queries; a participant that hangs in a phase's last
+        ticks (the settle time, say) is reported in the sim's events of the tick after, and the phase
+        may be over before any check sees them: the final PhaseResult has them (``stalled``). Waits up to
+        ``wait_s`` for the launcher's incident, so that the redo waits for the respawn."""
+        stalled: list[tuple[str, str]] = []
+        for phase in (getattr(rec, "expert", None), getattr(rec, "team", None)):
+            if phase is None or not phase.stalled or phase.episode <= self._settled_episode:
+                continue
+            self.check(list(phase.stalled), phase.episode)  # fails the service unless done already
+            stalled += [entry.partition(": ")[::2] for entry in phase.stalled]
+        names = set(self.launcher.manifest.names)
+        stalled = [(who, detail) for who, detail in stalled if who in names]
+        if not stalled:
+            return rec
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            self.check()  # raises TrialAbandoned once the failure is the launcher's incident
+            time.sleep(0.05)
+        who, detail = stalled[0]
+        raise TrialAbandoned(who, f"stopped answering the lockstep ({detail}, within {TICK_TIMEOUT_S:g} s)")
+
     def settle(self, episode: int = 0) -> None:
         """Forget what happened so far (the stack is whole again), and what episodes up to ``episode``
         (an abandoned attempt's) still report."""
@@ -355,6 +389,28 @@ def clear_recordings(out: Path, recording: str) -> None:
     for p in out.glob(f"{stem}.r*{suffix}"):
         if p.name[len(stem) + 2 : -len(suffix) or None].isdigit():
             p.unlink(missing_ok=True)
+    for p in out.glob(f"{stem}*{suffix}{TMP_SUFFIX}"):  # a repair cut short
+        p.unlink(missing_ok=True)
+
+
+def repair_recordings(out: Path, recording: str) -> list[dict[str, Any]]:
+    """The run's recording parts (``recording.mcap``, ``recording.rN.mcap``) that lack their MCAP footer
+    (a recorder killed with SIGKILL, and none restarted after it to repair them), rewritten complete and
+    indexed (services/nodes/recorder/repair.py); one entry per part repaired (path, messages recovered,
+    bytes, why it was cut), for metrics.json. Meant for the run's end; a restarted recorder does the
+    same for its predecessors' parts while it records."""
+    return [r.as_json() for r in repair_parts(parts_of(out / recording), by="orchestrator")]
+
+
+def recording_repairs(out: Path, recording: str) -> list[dict[str, str]]:
+    """What the ``apprentice.repair`` records of the run's recording parts say (the part's file name
+    added): which parts were repaired, by whom, and how many messages were recovered."""
+    found = []
+    for p in parts_of(out / recording):
+        rec = repairs_of(p)
+        if rec is not None:
+            found.append({"part": p.name, **rec})
+    return found
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
