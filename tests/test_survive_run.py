@@ -62,6 +62,9 @@ def test_a_frozen_expert_then_a_killed_orchestrator_leave_a_clean_runs_results(t
     assert f["unfinished_parts"] == [], f["recording_parts"]
     first = f["recording_parts"][0]
     assert first["part"] == "recording.mcap" and first["repaired_messages"] > 0, f["recording_parts"]
+    # and the resumed run's metrics.json says so
+    repairs = json.loads((tmp_path / "chaos" / "metrics.json").read_text())["recording_repairs"]
+    assert [r["part"] for r in repairs] == ["recording.mcap"], repairs
 
 
 @pytest.mark.expensive

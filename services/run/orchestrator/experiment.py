@@ -42,6 +42,7 @@ the learner never see them.
 from __future__ import annotations
 
 import json
+import logging
 import signal
 import sys
 import threading
@@ -78,12 +79,16 @@ from .survive import (
     read_episode,
     read_progress,
     read_redone,
+    recording_repairs,
     recover,
+    repair_recordings,
     save_trial,
     write_run_file,
 )
 from .topology import DEFAULT_MANIFEST
 from .trial import Experiment, phase_end
+
+log = logging.getLogger("apprentice.run")
 
 __all__ = [  # the run's public names, importable from here as before the split
     "EXIT_FOREIGN",
@@ -255,6 +260,21 @@ def _count(bar: Any, rec: TrialRecord, n_debris: int) -> None:
     bar.update(1)
 
 
+def _repairs(cfg: RunConfig) -> list[dict[str, Any]]:
+    """Every recording part of the run that a killed recorder left without its MCAP footer, repaired
+    now if no restarted recorder did it (every recorder has stopped by the time this runs), and what
+    each part's ``apprentice.repair`` record says (metrics.json's ``recording_repairs``)."""
+    names = [cfg.recording] if cfg.stacks <= 1 else [stack_config(cfg, k).recording for k in range(cfg.stacks)]
+    out: list[dict[str, Any]] = []
+    for name in names:
+        try:
+            repair_recordings(cfg.out, name)
+            out.extend(recording_repairs(cfg.out, name))
+        except OSError as e:  # a recording that cannot be read is named, and the run's metrics still written
+            log.warning("recording %s: could not check its parts for repair: %s", cfg.out / name, e)
+    return out
+
+
 def _trial_redone(
     exp: Experiment, t: int, guard: Guard, wait_whole: Callable[[], None], state: RunState, lock: threading.Lock
 ) -> TrialRecord:
@@ -335,6 +355,7 @@ def run_experiment(cfg: RunConfig) -> dict[str, Any]:
     metrics = metrics_of(cfg, ordered, time.monotonic() - t0, table42)
     metrics.update(run_outcome(cfg, state, error))
     metrics["redone"] = [r.as_json() for r in sorted(state.redone, key=lambda r: r.trial)]
+    metrics["recording_repairs"] = _repairs(cfg)
     metrics = dict(finite(metrics))
     if ordered or error is not None:
         write_metrics(cfg.out / "metrics.json", metrics, error)
