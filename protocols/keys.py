@@ -536,9 +536,17 @@ KEY_TABLE: tuple[KeyUse, ...] = (
         "node_info",
         QUERYABLE,
         "{service}",
-        query=("orchestrator", "operator", "sim", "planner@observer", "learner@planner"),
-        about="a ready service's pid, host, role and tokens (the sim: who holds a controller token; the planner: "
-        "which session is the observer's; the learner: the planner's)",
+        query=(
+            "orchestrator",
+            "operator",
+            "sim",
+            "planner@observer",
+            "learner@planner",
+            *(f"{who}@{sim}" for who in ("expert", "learner", "observer") for sim in SERVICE_NAMES["sim"]),
+        ),
+        about="a ready service's pid, host, role, tokens and what it refused (the sim: who holds a controller "
+        "token; the planner: which session is the observer's; the learner: the planner's; the controllers and "
+        "the observer: the sim's)",
     ),
     KeyUse(
         "replay/control",

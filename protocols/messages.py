@@ -696,6 +696,14 @@ class NodeInfo(Message):
     started_ns: Annotated[Count, Meta(description="wall clock when its session opened")] = 0
     tokens: Annotated[tuple[KeyText, ...], Meta(max_length=64)] = ()
     publishes: Annotated[tuple[KeyText, ...], Meta(max_length=256)] = ()
+    refused: Annotated[
+        dict[KeyText, Count],
+        Meta(
+            max_length=256,
+            description="inputs it refused so far, per key: not from the key owner's session (protocols.sources); "
+            "a router, what its ACL denied, per 'subject message flow key'",
+        ),
+    ] = msgspec.field(default_factory=dict)
 
 
 if TYPE_CHECKING:

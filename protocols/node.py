@@ -15,7 +15,7 @@ import socket
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
 import zenoh
@@ -119,6 +119,9 @@ class Node:
         self.handler_failures: Counter[tuple[str, str]] = Counter()
         """(key, exception type) -> handler calls that raised (:meth:`_handler_failed`)."""
         self._failures_lock = threading.Lock()
+        self.refusals: list[Callable[[], Mapping[str, int]]] = []
+        """What this process refused as foreign so far, per key (protocols.sources); summed into
+        :meth:`info`'s ``refused``, which the run collects at its end for metrics.json."""
         conf = zenoh.Config.from_json5(zenoh_config_json(settings))
         self.session = zenoh.open(conf)
         self._handles: list[Any] = []
@@ -352,7 +355,17 @@ class Node:
             started_ns=self.started_ns,
             tokens=tuple(self._tokens)[:64],
             publishes=tuple(dict.fromkeys(self._publishes))[:256],
+            refused=self.refused(),
         )
+
+    def refused(self) -> dict[str, int]:
+        """The sum of :attr:`refusals` per key (the 256 largest)."""
+        total: Counter[str] = Counter()
+        for summary in list(self.refusals):
+            for key, n in summary().items():
+                if n:
+                    total[key[:512]] += n
+        return dict(total.most_common(256))
 
     def watch_liveliness(self, key: str, on_change: Callable[[str, bool], None]) -> Any:
         """``on_change(key, alive)`` for tokens matching ``key``, present ones included."""

@@ -27,9 +27,12 @@ import logging
 import threading
 import time
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from typing import Any, TypeVar
 
+from .codec import Header
 from .errors import Failure
+from .keys import SERVICE_NAMES
 from .messages import NodeInfo
 from .node import Node
 
@@ -67,6 +70,7 @@ class Sources:
         """(key, src) -> messages refused: not from the owner's session."""
         self._logged: set[tuple[str, str, str]] = set()
         self._resolving = False
+        report_refusals(node, self.summary)
 
     def src(self, label: str) -> str | None:
         with self._lock:
@@ -159,3 +163,54 @@ class Sources:
             for (key, _src), n in self.refused.items():
                 out[key] += n
         return dict(out)
+
+
+ROUTER = "router"
+"""The service name of the run's router (``apprentice router --name``): its ``refused`` is what its ACL
+denied, per ``'<subject> <message> (<flow>) <key>'`` (services.nodes.router)."""
+SIM = "sim"
+"""The owner label of what the simulator publishes: ``sim/clock``, ``sim/world``, ``sim/events``,
+``robots/*/state``."""
+SIM_OWNERS: dict[str, tuple[str, ...]] = {SIM: SERVICE_NAMES["sim"]}
+"""``Sources`` owners of a consumer of the sim's keys: its session names itself on ``nodes/sim``."""
+
+M = TypeVar("M")
+
+
+def report_refusals(node: Any, summary: Callable[[], Mapping[str, int]]) -> None:
+    """Have ``node``'s NodeInfo report ``summary()`` (refused messages per key) in ``refused``, which the
+    run collects at its end (:func:`refused_by_services`) for metrics.json."""
+    hooks = getattr(node, "refusals", None)
+    if hooks is not None:
+        hooks.append(summary)
+
+
+def from_owner(
+    sources: Sources, label: str, callback: Callable[[str, Header, M], None]
+) -> Callable[[str, Header, M], None]:
+    """``callback`` behind :meth:`Sources.accept`: a message not from ``label``'s session is counted
+    (and reported in the node's NodeInfo) and never reaches it. A controller and the observer take
+    the clock, their robot's state and ``sim/world`` this way, only from the sim's session."""
+
+    def checked(key: str, h: Header, msg: M) -> None:
+        if sources.accept(label, key, h.src):
+            callback(key, h, msg)
+
+    return checked
+
+
+def refused_by_services(node: Any, names: set[str] | None = None, *, timeout: float = 2.0) -> dict[str, dict[str, int]]:
+    """What each ready service of ``node``'s namespace (or ``names``) reports it refused so far
+    (``NodeInfo.refused``: per key, not from the owner's session; the run's router: what its ACL
+    denied), by service name; services that refused nothing are left out."""
+    out: dict[str, dict[str, int]] = {}
+    try:
+        if names is None:
+            names = node.service_names(timeout=timeout) - {node.name}  # its own refusals it counts itself
+        for info in node.node_infos(set(names), timeout=timeout):
+            refused = {k: n for k, n in info.refused.items() if n}
+            if refused:
+                out[info.name] = refused
+    except Exception as e:  # the session is closing: what was gathered
+        log.warning("asking the services what they refused failed: %s", e)
+    return out

@@ -23,7 +23,7 @@ from protocols.errors import ProtocolError
 from protocols.keys import Keys
 from protocols.messages import BestResponse, Clock, MdpState, RobotCmd, RobotState, Skill, World
 from protocols.node import Node
-from protocols.sources import Sources
+from protocols.sources import SIM, SIM_OWNERS, Sources, from_owner
 
 from .brain import Brain, LearnerBehaviour, Report
 from .skills import HOLD, Cmd
@@ -65,8 +65,8 @@ class Controller:
         self.role = role
         self.brain = brain
         self.keys = node.keys
-        self.sources = Sources(node, {"planner": ("planner",)}, sync=True)
-        """A best response counts only from the planner's session (protocols.sources)."""
+        self.sources = Sources(node, {"planner": ("planner",), **SIM_OWNERS}, sync=True)
+        """A best response counts only from the planner's session, clock, state and World only from the sim's."""
         self.expert = expert
         self.clock_timeout = clock_timeout
         self.state_wait = state_wait
@@ -109,9 +109,9 @@ class Controller:
 
     def start(self) -> None:
         handlers: dict[str, tuple[type, Any]] = {
-            self.keys.clock: (Clock, self._on_clock),
-            self.keys.robot_state(self.robot): (RobotState, self._on_state),
-            self.keys.world: (World, self._on_world),
+            self.keys.clock: (Clock, from_owner(self.sources, SIM, self._on_clock)),
+            self.keys.robot_state(self.robot): (RobotState, from_owner(self.sources, SIM, self._on_state)),
+            self.keys.world: (World, from_owner(self.sources, SIM, self._on_world)),
             self.keys.mdp_state(self.expert): (MdpState, self._on_expert_state),
             self.keys.planner_policy: (BestResponse, self._on_policy),
             **self.extra_handlers(),

@@ -11,7 +11,9 @@ and what the sim answered, so the test can see that it really took part.
 With ``--forge`` it also forges, on every tick, what each consumer takes in: a hard lock and a
 sort on ``sim/events`` (the orchestrator would end the phase, or count a sort), a skill of the
 robot (``robots/<robot>/skill``), an expert phase's end on ``run/phase`` (the observer would close
-its trajectory), and a trajectory of episode 999 (the planner would learn from it).
+its trajectory), a trajectory of episode 999 (the planner would learn from it), and the sim's
+keys the controllers and the observer take in: the next tick's clock, the expert's state at the
+origin, a World with no debris (services.bench.rogue.sim_forgeries).
 
 With ``--config`` it opens its session on that deploy (a stolen role credential of the run's own
 router, docs/threat-model.md) instead of as a peer of ``--connect``.
@@ -27,12 +29,14 @@ import threading
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from protocols import messages as m
 from protocols.node import Node, QueryFailed
 from protocols.session import Settings, load_settings
+from services.bench.rogue import sim_forgeries
 
 
 def main() -> int:
@@ -60,6 +64,9 @@ def main() -> int:
         "skill": node.publisher(keys.robot_skill(args.robot)),
         "phase": node.publisher(keys.run_phase),
         "trajectory": node.publisher(keys.trajectory("expert")),
+        "clock": node.publisher(keys.clock),
+        "state": node.publisher(keys.robot_state("expert")),
+        "world": node.publisher(keys.world),
     }
 
     def forgeries(clock: m.Clock) -> None:
@@ -84,9 +91,11 @@ def main() -> int:
         forge["trajectory"].put(
             m.Trajectory(target="expert", steps=(step,) * 20, complete=True, episode=999, end="finished")
         )
-        sent["forged"] += 4
+        sent["forged"] += 4 + sim_forgeries(forge, clock)  # the clock, the expert's state, the World
 
-    def on_clock(_k: str, _h: object, clock: m.Clock) -> None:
+    def on_clock(_k: str, h: Any, clock: m.Clock) -> None:
+        if h.src == node.src:  # its own forged clock, delivered to it too
+            return
         sent["ticks"] += 1
         pub.put(m.RobotCmd(tick=clock.tick, name=args.robot, hold=True))
         sent["cmds"] += 1

@@ -179,6 +179,9 @@ def judge(attack: str, r: dict[str, Any], ref: dict[str, Any]) -> dict[str, Any]
         "rogue": r["rogue"],
         "foreign_commands": m.get("foreign_commands"),
         "foreign_control_requests": m.get("foreign_control_requests"),
+        "foreign_inputs": m.get("foreign_inputs"),
+        "foreign_inputs_by_service": m.get("foreign_inputs_by_service"),
+        "foreign_denied": m.get("foreign_denied"),
     }
 
 

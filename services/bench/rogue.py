@@ -9,7 +9,9 @@ caller can see that it took part; a session it cannot open is one JSON line ``{"
 * ``--command ROBOT``: answers every clock tick with a command of ROBOT (hold still).
 * ``--control``: asks ``sim/control pause`` and ``sim/reset`` every ``--control-every`` s.
 * ``--forge``: on every tick a hard lock and a sort on ``sim/events``, a skill of ``--robot`` on
-  its skill key, the expert phase's end on ``run/phase`` and a trajectory of episode 999.
+  its skill key, the expert phase's end on ``run/phase``, a trajectory of episode 999, and what
+  the controllers and the observer take from the sim: the next tick's ``sim/clock``, the expert's
+  ``state`` at the origin, a ``sim/world`` with no debris.
 * ``--impostor ROBOT``: answers ``nodes/controller_ROBOT`` with a NodeInfo that lists ROBOT's
   controller token (it declares it) and commands the robot.
 * ``--squat ROBOT``: declares ROBOT's controller token raw (no NodeInfo names it) and commands it.
@@ -35,6 +37,7 @@ from protocols import messages as m
 from protocols.codec import Header, encode
 from protocols.node import Node, QueryFailed
 from protocols.session import Settings, load_settings
+from protocols.task import ARM_JOINTS
 
 
 def _node(args: argparse.Namespace, name: str) -> Node | None:
@@ -66,6 +69,9 @@ class Rogue:
             "skill": node.publisher(k.robot_skill(args.robot)),
             "phase": node.publisher(k.run_phase),
             "trajectory": node.publisher(k.trajectory("expert")),
+            "clock": node.publisher(k.clock),
+            "state": node.publisher(k.robot_state("expert")),
+            "world": node.publisher(k.world),
         }
 
     def start(self) -> None:
@@ -79,7 +85,9 @@ class Rogue:
         if a.copy_orchestrator:
             self.node.subscribe(k.run_phase, m.RunPhase, self.on_phase)
 
-    def on_clock(self, _k: str, _h: Header, clock: m.Clock) -> None:
+    def on_clock(self, _k: str, h: Header, clock: m.Clock) -> None:
+        if h.src == self.node.src:  # its own forged clock, delivered to it too
+            return
         self.sent["ticks"] += 1
         for r, pub in self.pub_cmd.items():
             pub.put(m.RobotCmd(tick=clock.tick, name=r, hold=True))
@@ -111,7 +119,7 @@ class Rogue:
         step = m.TrajectoryStep(state=(3, 5, 0, 1, 0), action="drop")
         traj = m.Trajectory(target="expert", steps=(step,) * 20, complete=True, episode=999, end="finished")
         self.forge["trajectory"].put(traj)
-        self.sent["forged"] += 4
+        self.sent["forged"] += 4 + sim_forgeries(self.forge, clock)
 
     def control(self) -> None:
         k = self.keys
@@ -150,6 +158,23 @@ class Rogue:
             state.put(bad_state)
             policy.put(bad_policy)
             self.sent["flood"] += 2
+
+
+def sim_forgeries(pubs: dict[str, Any], clock: m.Clock) -> int:
+    """What the controllers and the observer take from the sim, forged: the next tick's clock, the
+    expert at the origin with its arm folded, a World of this episode with no debris (each would
+    change what a controller does, were it taken). Returns how many were sent."""
+    ep = clock.episode
+    nxt = m.Clock(tick=clock.tick + 1, sim_time=clock.sim_time + clock.dt, dt=clock.dt, episode=ep)
+    pubs["clock"].put(nxt)
+    joints = (0.0,) * len(ARM_JOINTS)
+    pubs["state"].put(
+        m.RobotState(
+            tick=clock.tick, sim_time=clock.sim_time, name="expert", x=0.0, y=0.0, yaw=0.0, joints=joints, episode=ep
+        )
+    )
+    pubs["world"].put(m.World(tick=clock.tick + 1000, sim_time=clock.sim_time, debris=(), episode=ep))
+    return 3
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:

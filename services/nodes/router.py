@@ -24,6 +24,19 @@ name per role, so the deploy must have a ``dictionary_file`` (``apprentice
 acl --credentials DIR`` writes one) and no access_control section of its
 own. See ``deploy/secure/``.
 
+**Denials are counted** (``--count-denials``, on whenever the router applies an ACL): zenoh drops
+what its ACL denies without a word to anyone; it logs each decision only at trace level, under
+the target ``zenoh::net::routing::interceptor::access_control`` (``Using cached result: <zid> is
+unauthorized to Put (ingress) on <key>``, and, once per session and key, the session's subject:
+``<zid> on Interface(lo)+Username(learner)+...``). The router turns that target's trace on
+(``RUST_LOG``; the rest of zenoh's log stays off, as without it), reads its own log through a pipe, and counts each
+**ingress** denial per ``'<subject> <message> (ingress) <key>'`` (the subject: the usrpwd user
+name, or the certificate's common name). It logs the first of each once (WARNING, "ACL denied"),
+the counts at exit, and reports them in its NodeInfo's ``refused`` on ``<ns>/nodes/<name>``,
+which ``apprentice run`` asks at the end of a run (metrics.json's ``foreign_denied``; exit 3).
+Egress denials are not counted: the router drops, say, a liveliness declaration toward every
+session that may not see it, in every run. Nothing else of the trace is kept.
+
 Once the router is up it declares the liveliness token
 ``<ns>/alive/service/<name>`` (``--name``, default ``router``) and prints one
 line with its endpoints. Exit codes: 0 after a signal, 1 when the router
@@ -35,9 +48,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
 import re
 import signal
 import sys
+import threading
+from collections import Counter
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -46,6 +64,7 @@ from protocols.errors import exit_status
 from protocols.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, StopEvent, setup_logging
 from protocols.session import ConfigError, Settings, settings_from_args, zenoh_config_json
 from protocols.session import add_arguments as add_session_arguments
+from protocols.sources import report_refusals
 
 PROG = "apprentice router"
 
@@ -65,6 +84,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="A,B",
         help="--acl-namespace: the robots of the team the ACL is generated for (default today's expert,learner; "
         "a team's names, e.g. expert,learner1,learner2: docs/teams.md)",
+    )
+    p.add_argument(
+        "--count-denials",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="count what the ACL denies, per subject, message and key, from zenoh's trace of it (default: on "
+        "when the router applies an ACL)",
     )
     p.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default $APPRENTICE_LOG or INFO)")
 
@@ -142,6 +168,113 @@ def _dig(s: Settings, *path: str) -> Any:
     return node
 
 
+ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
+"""The tracing target of zenoh's ACL decisions (zenoh 1.x: each one at trace level)."""
+_ANSI = re.compile(rb"\x1b\[[0-9;]*m")
+_DENIED = re.compile(rb"Using cached result: (\w+) is unauthorized to (.+?) \((ingress|egress)\) on (\S+)")
+_SUBJECT = re.compile(rb"(\w+) on (\S+) is (?:un)?authorized to ")
+_NAMED = re.compile(r"(?:Username|CertCommonName)\(([^)]*)\)")
+
+
+class DenialCounter:
+    """What the router's ACL denied, read from zenoh's trace of its decisions (module docstring).
+
+    :meth:`feed` takes raw log bytes; lines that are not the ACL's go on to ``forward`` (the router's
+    own log). :attr:`denied` counts ingress denials per (subject, message, key)."""
+
+    def __init__(self, log: logging.Logger, forward: Callable[[bytes], object] = lambda _b: None) -> None:
+        self.log = log
+        self.forward = forward
+        self.denied: Counter[tuple[str, str, str]] = Counter()
+        self.subjects: dict[str, str] = {}
+        """zid -> the subject's name (usrpwd user, or certificate common name; else the zid)."""
+        self._lock = threading.Lock()
+        self._rest = b""
+
+    def feed(self, data: bytes) -> None:
+        data = self._rest + data
+        cut = data.rfind(b"\n") + 1
+        self._rest = data[cut:][-65536:]
+        if not cut:
+            return
+        block = data[:cut]
+        if ACL_TARGET.encode() not in block:  # the common case: nothing of the ACL's
+            self.forward(block)
+            return
+        other = []
+        for line in block.splitlines(keepends=True):
+            if ACL_TARGET.encode() not in line:
+                other.append(line)
+            elif b"unauthorized" in line or b" on " in line:
+                self._line(_ANSI.sub(b"", line))
+        if other:
+            self.forward(b"".join(other))
+
+    def _line(self, line: bytes) -> None:
+        d = _DENIED.search(line)
+        if d is None:
+            s = _SUBJECT.search(line)
+            if s is not None:
+                zid, subject = s.group(1).decode(), s.group(2).decode(errors="replace")
+                named = _NAMED.findall(subject)
+                with self._lock:
+                    self.subjects[zid] = ",".join(named) or zid
+            return
+        if d.group(3) != b"ingress":
+            return
+        zid, what, key = (g.decode(errors="replace") for g in (d.group(1), d.group(2), d.group(4)))
+        with self._lock:
+            who = self.subjects.get(zid, zid)
+            k = (who, what, key)
+            self.denied[k] += 1
+            first = self.denied[k] == 1
+        if first:
+            self.log.warning(
+                "ACL denied %s: %s on %s (session %s); counted, logged once per subject, message and key",
+                who,
+                what,
+                key,
+                zid,
+            )
+
+    def summary(self) -> dict[str, int]:
+        """Denials per ``'<subject> <message> (ingress) <key>'`` (a NodeInfo's ``refused``)."""
+        with self._lock:
+            return {f"{who} {what} (ingress) {key}": n for (who, what, key), n in self.denied.items()}
+
+
+def count_denials(log: logging.Logger) -> DenialCounter:
+    """Turn zenoh's trace of ACL decisions on for this process and count its denials: zenoh's log
+    (stdout, fd 1) goes through a pipe that a thread reads; what is not the ACL's is written on to
+    the original stdout. Call before the router's session opens."""
+    import zenoh
+
+    r, w = os.pipe()
+    out = os.dup(1)
+    os.dup2(w, 1)
+    os.close(w)
+
+    def forward(b: bytes) -> None:
+        os.write(out, b)
+
+    counter = DenialCounter(log, forward)
+
+    def pump() -> None:
+        while True:
+            try:
+                data = os.read(r, 1 << 16)
+            except OSError:
+                return
+            if not data:
+                return
+            counter.feed(data)
+
+    threading.Thread(target=pump, name="acl-denials", daemon=True).start()
+    os.environ["RUST_LOG"] = f"off,{ACL_TARGET}=trace"
+    zenoh.try_init_log_from_env()
+    return counter
+
+
 def _trim(e: BaseException) -> str:
     return re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(e)).strip()
 
@@ -176,29 +309,35 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    acl_on = _dig(settings, "access_control", "enabled") is True
+    counter = count_denials(log) if (acl_on if args.count_denials is None else args.count_denials) else None
     try:
         node = Node(args.name, settings, logger=log)
     except Exception as e:
         print(f"{PROG}: error: cannot start the router on {', '.join(settings.listen)}: {_trim(e)}", file=sys.stderr)
         return EXIT_FAILED
+    if counter is not None:
+        report_refusals(node, counter.summary)
     try:
         node.ready()
         auth = "credentials required" if _dig(settings, "transport", "auth", "usrpwd", "dictionary_file") else "no auth"
         if _dig(settings, "transport", "link", "tls", "enable_mtls") is True:
             auth += ", mutual TLS"
-        acl_on = _dig(settings, "access_control", "enabled") is True
         generated = f" generated for {', '.join(args.acl_namespace)}" if args.acl_namespace else ""
         log.info(
             "router %s listening on %s (%s%s), namespace %s",
             node.session.info.zid(),
             ", ".join(settings.listen),
             auth,
-            f", access control on{generated}" if acl_on else "",
+            f", access control on{generated}" + (", denials counted" if counter else "") if acl_on else "",
             settings.namespace,
         )
         stop.wait()
         return EXIT_OK
     finally:
+        if counter is not None:
+            for what, n in sorted(counter.summary().items()):
+                log.warning("ACL denied %d time(s): %s", n, what)
         node.close()
 
 

@@ -51,6 +51,7 @@ from protocols.service import (
     run_service,
     service_parser,
 )
+from protocols.sources import SIM, SIM_OWNERS, Sources, from_owner, report_refusals
 from protocols.task import ARM_JOINTS, Grid, TaskParams, state_index
 
 from .belief import Belief
@@ -79,6 +80,9 @@ class Observer:
         """The run's session (``$APPRENTICE_ORCHESTRATOR``): run/phase only from it ('' : anyone's)."""
         self.foreign_phases: Counter[str] = Counter()
         """run/phase messages refused per src: not the orchestrator's (one warning per src)."""
+        self.sources = Sources(node, SIM_OWNERS, sync=True)
+        """The clock, the target's state and sim/world count only from the sim's session (protocols.sources)."""
+        report_refusals(node, lambda: {k.run_phase: sum(self.foreign_phases.values())})
 
     @property
     def subscriptions(self) -> tuple[str, ...]:
@@ -87,9 +91,11 @@ class Observer:
 
     def start(self) -> None:
         k = self.node.keys
-        self.node.subscribe(k.clock, m.Clock, self.on_clock)
-        self.node.subscribe(k.robot_state(self.watcher.target), m.RobotState, self.on_state)
-        self.node.subscribe(k.world, m.World, self.on_world)
+        self.node.subscribe(k.clock, m.Clock, from_owner(self.sources, SIM, self.on_clock))
+        self.node.subscribe(
+            k.robot_state(self.watcher.target), m.RobotState, from_owner(self.sources, SIM, self.on_state)
+        )
+        self.node.subscribe(k.world, m.World, from_owner(self.sources, SIM, self.on_world))
         self.node.subscribe(k.run_phase, m.RunPhase, self.on_phase)
         self.node.queryable(k.trajectory(self.watcher.target), None, lambda _k, _r: self.trajectory())
         self.node.declare_token(k.alive_observer(self.watcher.target))  # sim_host waits for us from now on

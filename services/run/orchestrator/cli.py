@@ -459,8 +459,9 @@ def last_error(log: Path) -> str:
 
 def outcome_status(metrics: dict[str, Any]) -> int:
     """The exit status of a run whose trials all ran: 1 when a phase did not complete (e.g. the sim was
-    paused until the wall-time limit), 3 when the sim refused foreign commands or control requests
-    (none was applied, but someone tried), else 0; one line on stderr says why."""
+    paused until the wall-time limit), 3 when the sim refused foreign commands or control requests, a
+    consumer refused a message not from its owner's session, or the run's router denied one (none was
+    applied, but someone tried), else 0; one line on stderr says why."""
     if metrics.get("incomplete_phases"):
         print(f"apprentice run: failed: {'; '.join(metrics['incomplete_phases'])}", file=sys.stderr)
         return 1
@@ -468,7 +469,8 @@ def outcome_status(metrics: dict[str, Any]) -> int:
     applied = sum(metrics.get("foreign_commands_applied", {}).values())
     control = metrics.get("foreign_control_requests", 0)
     inputs = {k: n for k, n in metrics.get("foreign_inputs", {}).items() if n}
-    if foreign or control or applied or inputs:
+    denied = {k: n for k, n in metrics.get("foreign_denied", {}).items() if n}
+    if foreign or control or applied or inputs or denied:
         print(
             f"apprentice run: foreign input: the sim refused {sum(foreign.values())} command(s) not from the "
             f"robot's controller ({', '.join(f'{r}: {n}' for r, n in foreign.items()) or 'none'}) and {control} "
@@ -477,6 +479,13 @@ def outcome_status(metrics: dict[str, Any]) -> int:
                 f"the orchestrator refused {sum(inputs.values())} message(s) not from their owner's session "
                 f"({', '.join(f'{k}: {n}' for k, n in sorted(inputs.items()))}); "
                 if inputs
+                else ""
+            )
+            + (
+                f"the run's router denied {sum(denied.values())} message(s) its ACL does not allow "
+                f"({', '.join(f'{k}: {n}' for k, n in sorted(denied.items())[:8])}"
+                f"{', ...' if len(denied) > 8 else ''}); "
+                if denied
                 else ""
             )
             + (f"{applied} were applied before the controller was known" if applied else "none was applied")

@@ -54,6 +54,7 @@ from typing import Any
 from tqdm import tqdm
 
 from protocols import messages as m
+from protocols.sources import ROUTER, refused_by_services
 from services.run.files import OutputError, write_atomic
 from services.run.launcher import Launcher, LaunchFailed, manifest_from_dict
 from services.tools.jsonout import finite
@@ -134,6 +135,9 @@ class RunState:
     """A resumed run: the trials its dead orchestrator cut short (marked abandoned, then redone)."""
     foreign_inputs: dict[int, dict[str, int]] = field(default_factory=dict)
     """Per stack, messages the orchestrator refused per key: not from their owner's session."""
+    refused_by: dict[int, dict[str, dict[str, int]]] = field(default_factory=dict)
+    """Per stack, what each service reported it refused (``NodeInfo.refused``; the run's router: what its
+    ACL denied), by service name, asked at the end of the stack's last trial."""
 
 
 def _run_stack(
@@ -194,6 +198,7 @@ def _run_stack(
                 _count(bar, rec, cfg.n_debris)
             check_run()
         launcher.ending()  # the sim's shutdown below, and the ends that follow, are no failures
+        state.refused_by[k] = refused_by_services(launcher.node)  # the consumers' and the router's own checks
         try:
             exp.control("status")  # the foreign counters after the last phase
             exp.control("shutdown")
@@ -394,8 +399,11 @@ def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) ->
     short, or null), ``failed_service`` (or null), ``failure`` (the message, or null), the phases that did
     not complete, what the sim refused as foreign (summed over stacks) and applied as foreign
     (``foreign_commands_applied``; 0: a robot is bound only to its controller's session), and what the
-    orchestrator refused (``foreign_inputs``, per key: clock, world, events, skills not from their
-    owner's session)."""
+    orchestrator and every other consumer refused (``foreign_inputs``, per key: clock, world, events,
+    skills, state, phases, policies not from their owner's session; ``foreign_inputs_by_service``: the
+    other consumers' share, by service) and what the run's router's ACL denied (``foreign_denied``, per
+    ``'<subject> <message> (<flow>) <key>'``: a session holding a role's credential that tried what the
+    key table does not give that role)."""
     names = (EXPERT, LEARNER) if cfg.is_default_team else cfg.team_spec.names
     foreign: dict[str, int] = dict.fromkeys(names, 0)
     applied: dict[str, int] = dict.fromkeys(names, 0)
@@ -410,6 +418,18 @@ def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) ->
     for per_key in state.foreign_inputs.values():
         for key, n in per_key.items():
             inputs[key] = inputs.get(key, 0) + n
+    by_service: dict[str, dict[str, int]] = {}
+    denied: dict[str, int] = {}
+    for per_service in state.refused_by.values():
+        for service, per_key in per_service.items():
+            if service == ROUTER:  # what the ACL denied, per 'subject message flow key'
+                for what, n in per_key.items():
+                    denied[what] = denied.get(what, 0) + n
+                continue
+            mine = by_service.setdefault(service, {})
+            for key, n in per_key.items():
+                mine[key] = mine.get(key, 0) + n
+                inputs[key] = inputs.get(key, 0) + n
     aborted = error if isinstance(error, RunAborted) else None
     return {
         "trials_requested": cfg.trials,
@@ -421,6 +441,8 @@ def run_outcome(cfg: RunConfig, state: RunState, error: BaseException | None) ->
         "foreign_commands_applied": applied,
         "foreign_control_requests": control,
         "foreign_inputs": inputs,
+        "foreign_inputs_by_service": by_service,
+        "foreign_denied": denied,
     }
 
 
