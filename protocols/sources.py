@@ -199,14 +199,17 @@ def from_owner(
     return checked
 
 
-def refused_by_services(node: Any, names: set[str] | None = None, *, timeout: float = 2.0) -> dict[str, dict[str, int]]:
-    """What each ready service of ``node``'s namespace (or ``names``) reports it refused so far
-    (``NodeInfo.refused``: per key, not from the owner's session; the run's router: what its ACL
-    denied), by service name; services that refused nothing are left out."""
+def refused_by_services(node: Any, only: set[str] | None = None, *, timeout: float = 2.0) -> dict[str, dict[str, int]]:
+    """What each ready service of ``node``'s namespace (of those named ``only``, when given) reports
+    it refused so far (``NodeInfo.refused``: per key, not from the owner's session; the run's router:
+    what its ACL denied), by service name; services that refused nothing are left out."""
     out: dict[str, dict[str, int]] = {}
     try:
-        if names is None:
-            names = node.service_names(timeout=timeout) - {node.name}  # its own refusals it counts itself
+        names = node.service_names(timeout=timeout) - {node.name}  # its own refusals it counts itself
+        if only is not None:
+            names &= only
+        if not names:
+            return out
         for info in node.node_infos(set(names), timeout=timeout):
             refused = {k: n for k, n in info.refused.items() if n}
             if refused:

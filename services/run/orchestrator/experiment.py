@@ -176,6 +176,8 @@ def _run_stack(
     current: int | None = None
     try:
         launcher.start()
+        # a router shared by several runs (a secure deploy's) counts since it started: this run's share
+        router_before = refused_by_services(launcher.node, {ROUTER}).get(ROUTER, {})
         _wait_ready(launcher, check_run, log_dir)
         guard.settle()
         exp = Experiment(cfg, launcher.node, check)
@@ -198,7 +200,11 @@ def _run_stack(
                 _count(bar, rec, cfg.n_debris)
             check_run()
         launcher.ending()  # the sim's shutdown below, and the ends that follow, are no failures
-        state.refused_by[k] = refused_by_services(launcher.node)  # the consumers' and the router's own checks
+        refused = refused_by_services(launcher.node)  # the consumers' and the router's own checks
+        if ROUTER in refused:
+            since = {w: n - router_before.get(w, 0) for w, n in refused[ROUTER].items()}
+            refused[ROUTER] = {w: n for w, n in since.items() if n > 0}
+        state.refused_by[k] = refused
         try:
             exp.control("status")  # the foreign counters after the last phase
             exp.control("shutdown")
