@@ -210,7 +210,11 @@ def refused_by_services(node: Any, only: set[str] | None = None, *, timeout: flo
             names &= only
         if not names:
             return out
-        for info in node.node_infos(set(names), timeout=timeout):
+        infos = node.node_infos(set(names), timeout=timeout)
+        missing = sorted(names - {i.name for i in infos})
+        if missing:
+            log.warning("%s did not say what they refused within %g s", ", ".join(missing), timeout)
+        for info in infos:
             refused = {k: n for k, n in info.refused.items() if n}
             if refused:
                 out[info.name] = refused

@@ -153,7 +153,77 @@ def test_default_run_refuses_strangers_at_open_and_a_stolen_learner_credential_c
     assert metrics["foreign_commands"]["learner"] > 0  # the learner's key, not the learner's session
     assert metrics["foreign_commands_applied"] == {"expert": 0, "learner": 0}
     assert metrics["foreign_control_requests"] == 0
-    assert "access control on generated for" in (out / "secure" / "router.log").read_text()
+    router_log = (out / "secure" / "router.log").read_text()
+    assert "access control on generated for" in router_log and "denials counted" in router_log
+    # what the router dropped is no longer silent: its ACL's denials, per subject, message and key
+    denied = metrics["foreign_denied"]
+    for key in ("robots/expert/cmd", "sim/events", "run/phase", "observer/expert/trajectory", "robots/expert/skill"):
+        assert denied.get(f"learner Put (ingress) {namespace}/{key}", 0) > 5, (key, denied, err[-3000:])
+    assert "the run's router denied" in err
+    assert router_log.count(f"ACL denied learner: Put on {namespace}/robots/expert/cmd") == 1  # once, then counted
+
+
+def test_the_runs_router_reports_what_its_acl_denied_a_learner_credential_session(
+    tmp_path: Path, namespace: str
+) -> None:
+    """The run's own router (services/run/orchestrator/own_router.py: real credentials, the generated
+    ACL) and a real session on the learner's credential: it commands the expert, forges sim/events,
+    squats the expert's controller token and answers nodes/controller_expert. The sim's session (and
+    the orchestrator's) hears none of it; the router counts each denial per subject, message and key
+    and reports them in its NodeInfo, which the orchestrator's credential reads; the learner's own
+    key is not counted."""
+    from protocols.session import load_settings
+    from protocols.sources import ROUTER, refused_by_services
+    from services.run.orchestrator.own_router import own_router
+
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    creds = tmp_path / "secure" / "credentials"
+    with own_router(tmp_path, [namespace], hub):
+        heard: list[str] = []
+        with (
+            Node("sim", replace_ns(load_settings(creds / "sim.toml"), namespace)) as sim,
+            Node("launcher", replace_ns(load_settings(creds / "orchestrator.toml"), namespace)) as orch,
+        ):
+            sim.subscribe(sim.keys.robot_cmd_all, m.RobotCmd, lambda k, _h, _c: heard.append(k))
+            orch.subscribe(orch.keys.events, m.Events, lambda k, _h, _e: heard.append(k))
+            assert refused_by_services(orch, {ROUTER}) == {}  # nothing denied yet
+            with Node("controller_expert", replace_ns(load_settings(creds / "learner.toml"), namespace)) as rogue:
+                k = rogue.keys
+                cmd, own, events = (
+                    rogue.publisher(k.robot_cmd("expert")),
+                    rogue.publisher(k.robot_cmd("learner")),
+                    (rogue.publisher(k.events)),
+                )
+                time.sleep(1.0)  # the sim's subscriptions reach the rogue's session
+                for t in range(6):
+                    cmd.put(m.RobotCmd(tick=t, name="expert", hold=True))
+                    own.put(m.RobotCmd(tick=t, name="learner", hold=True))
+                    events.put(m.Events(tick=t, sim_time=0.0, events=()))
+                    time.sleep(0.05)
+                rogue.declare_token(k.alive_controller("expert"))  # also answers nodes/controller_expert
+                want = {
+                    f"learner Put (ingress) {namespace}/robots/expert/cmd": 6,
+                    f"learner Put (ingress) {namespace}/sim/events": 6,
+                    f"learner Liveliness Token (ingress) {namespace}/alive/controller/expert": 1,
+                    f"learner Declare Queryable (ingress) {namespace}/nodes/controller_expert": 1,
+                }
+
+                def reported() -> dict[str, int]:
+                    return refused_by_services(orch, {ROUTER}).get(ROUTER, {})
+
+                assert wait_for(lambda: want.items() <= reported().items(), timeout=10), reported()
+                assert not any("learner/cmd" in w for w in reported())  # its own key: allowed, not counted
+            assert wait_for(lambda: len(heard) == 6)
+            assert set(heard) == {k.robot_cmd("learner")}  # nothing of what was denied reached the sim
+    log = (tmp_path / "secure" / "router.log").read_text()
+    assert log.count(f"ACL denied learner: Put on {namespace}/robots/expert/cmd") == 1
+    assert f"ACL denied 6 time(s): learner Put (ingress) {namespace}/robots/expert/cmd" in log  # at exit
+
+
+def replace_ns(settings: Settings, namespace: str) -> Settings:
+    from dataclasses import replace
+
+    return replace(settings, namespace=namespace)
 
 
 def test_insecure_run_refuses_forgeries_from_a_session_of_its_own(tmp_path: Path, namespace: str) -> None:
@@ -177,6 +247,12 @@ def test_insecure_run_refuses_forgeries_from_a_session_of_its_own(tmp_path: Path
     assert metrics["foreign_commands_applied"] == {"expert": 0, "learner": 0}
     refused = metrics["foreign_inputs"]  # what the orchestrator refused, per key
     assert refused.get(f"{namespace}/sim/events", 0) > 5 and refused.get(f"{namespace}/robots/expert/skill", 0) > 5
+    # the controllers and the observer took the clock, the expert's state and the World only from the sim
+    by = metrics["foreign_inputs_by_service"]
+    for service in ("expert", "observer"):
+        for key in ("sim/clock", "robots/expert/state", "sim/world"):
+            assert by.get(service, {}).get(f"{namespace}/{key}", 0) > 5, (service, key, by)
+    assert by["observer"].get(f"{namespace}/run/phase", 0) > 5
     assert "the orchestrator refused" in err
     logs = out / "logs"
     observer = (logs / "observer.log").read_text()

@@ -14,7 +14,7 @@ Each attack is a ``services.bench.rogue`` process started beside ``apprentice ru
 Attacks: ``stranger`` (no credentials; default and secure only), ``rogue_commander`` (commands
 the expert every tick, asks sim/control pause and sim/reset), ``nodeinfo_impostor`` (answers
 nodes/controller_expert listing the expert's token, and commands it), ``token_squatter`` (declares
-the expert's controller token before its controller, which starts 8 s late), ``forgeries`` (a hard
+the expert's controller token before its controller, which starts 8 s late, with the learner's), ``forgeries`` (a hard
 lock and a sort on sim/events, a skill, run/phase, a trajectory of episode 999, every tick),
 ``flood`` (a RobotState with no joints and a malformed best response at full rate) and
 ``copied_orchestrator`` (sim/control pause under the orchestrator's src copied from run/phase).
@@ -87,11 +87,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _late_manifest(d: Path) -> Path:
-    """deploy/run.toml with the expert's controller started ``LATE_S`` s after the others."""
+    """deploy/run.toml with the controllers (one per robot: ``instances = "robots"``, so the expert's
+    with the learner's) started ``LATE_S`` s after the others."""
     raw = tomllib.loads(DEFAULT_MANIFEST.read_text())
     svcs = raw["services"]
     svcs["delay_expert"] = {"command": ["sleep", str(LATE_S)], "required": False, "role": "toy"}
-    svcs["expert"]["after"] = [*svcs["expert"].get("after", []), "delay_expert"]
+    robot = svcs["robot"] if "robot" in svcs else svcs["expert"]
+    robot["after"] = [*robot.get("after", []), "delay_expert"]
     path = d / "late.toml"
     path.write_text(manifest_toml(raw))
     return path

@@ -170,9 +170,12 @@ def _dig(s: Settings, *path: str) -> Any:
 
 ACL_TARGET = "zenoh::net::routing::interceptor::access_control"
 """The tracing target of zenoh's ACL decisions (zenoh 1.x: each one at trace level)."""
-_ANSI = re.compile(rb"\x1b\[[0-9;]*m")
-_DENIED = re.compile(rb"Using cached result: (\w+) is unauthorized to (.+?) \((ingress|egress)\) on (\S+)")
-_SUBJECT = re.compile(rb"(\w+) on (\S+) is (?:un)?authorized to ")
+_TARGET = ACL_TARGET.encode()
+_EVENT = re.compile(
+    rb"Using cached result: (\w+) is unauthorized to (.+?) \((ingress|egress)\) on (\S+)"
+    rb"|(\w+) on (\S+) is unauthorized to "
+)
+"""A denial of one message, or (in the listing zenoh logs once per session and key) who a session is."""
 _NAMED = re.compile(r"(?:Username|CertCommonName)\(([^)]*)\)")
 
 
@@ -198,31 +201,23 @@ class DenialCounter:
         if not cut:
             return
         block = data[:cut]
-        if ACL_TARGET.encode() not in block:  # the common case: nothing of the ACL's
+        acl = block.count(_TARGET)
+        if acl == 0:  # nothing of the ACL's
             self.forward(block)
             return
-        other = []
-        for line in block.splitlines(keepends=True):
-            if ACL_TARGET.encode() not in line:
-                other.append(line)
-            elif b"unauthorized" in line or b" on " in line:
-                self._line(_ANSI.sub(b"", line))
-        if other:
-            self.forward(b"".join(other))
-
-    def _line(self, line: bytes) -> None:
-        d = _DENIED.search(line)
-        if d is None:
-            s = _SUBJECT.search(line)
-            if s is not None:
-                zid, subject = s.group(1).decode(), s.group(2).decode(errors="replace")
-                named = _NAMED.findall(subject)
+        if acl != block.count(b"\n"):  # other lines among the ACL's: those go on
+            self.forward(b"".join(ln for ln in block.splitlines(keepends=True) if _TARGET not in ln))
+        if b"unauthorized" not in block:  # the common case: every line an allowed message's
+            return
+        for e in _EVENT.finditer(block):  # in order: a session's subject is listed before its denials
+            if e.group(1) is None:
+                named = _NAMED.findall(e.group(6).decode(errors="replace"))
                 with self._lock:
-                    self.subjects[zid] = ",".join(named) or zid
-            return
-        if d.group(3) != b"ingress":
-            return
-        zid, what, key = (g.decode(errors="replace") for g in (d.group(1), d.group(2), d.group(4)))
+                    self.subjects[e.group(5).decode()] = ",".join(named) or e.group(5).decode()
+            elif e.group(3) == b"ingress":
+                self._denied(*(e.group(i).decode(errors="replace") for i in (1, 2, 4)))
+
+    def _denied(self, zid: str, what: str, key: str) -> None:
         with self._lock:
             who = self.subjects.get(zid, zid)
             k = (who, what, key)
