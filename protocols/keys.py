@@ -542,11 +542,12 @@ KEY_TABLE: tuple[KeyUse, ...] = (
             "sim",
             "planner@observer",
             "learner@planner",
+            "learner@observer",
             *(f"{who}@{sim}" for who in ("expert", "learner", "observer") for sim in SERVICE_NAMES["sim"]),
         ),
         about="a ready service's pid, host, role, tokens and what it refused (the sim: who holds a controller "
-        "token; the planner: which session is the observer's; the learner: the planner's; the controllers and "
-        "the observer: the sim's)",
+        "token; the planner: which session is the observer's; the learner: the planner's and the observer's; the "
+        "controllers and the observer: the sim's)",
     ),
     KeyUse(
         "replay/control",

@@ -65,8 +65,9 @@ class Controller:
         self.role = role
         self.brain = brain
         self.keys = node.keys
-        self.sources = Sources(node, {"planner": ("planner",), **SIM_OWNERS}, sync=True)
-        """A best response counts only from the planner's session, clock, state and World only from the sim's."""
+        self.sources = Sources(node, {"planner": ("planner",), "observer": ("observer",), **SIM_OWNERS}, sync=True)
+        """A best response counts only from the planner's session, the expert's estimate from the observer's,
+        clock, state and World from the sim's (protocols.sources)."""
         self.expert = expert
         self.clock_timeout = clock_timeout
         self.state_wait = state_wait
@@ -112,7 +113,7 @@ class Controller:
             self.keys.clock: (Clock, from_owner(self.sources, SIM, self._on_clock)),
             self.keys.robot_state(self.robot): (RobotState, from_owner(self.sources, SIM, self._on_state)),
             self.keys.world: (World, from_owner(self.sources, SIM, self._on_world)),
-            self.keys.mdp_state(self.expert): (MdpState, self._on_expert_state),
+            self.keys.mdp_state(self.expert): (MdpState, from_owner(self.sources, "observer", self._on_expert_state)),
             self.keys.planner_policy: (BestResponse, self._on_policy),
             **self.extra_handlers(),
         }

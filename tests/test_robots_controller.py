@@ -36,7 +36,7 @@ class ScriptedSim:
     """Plays sim_host's part of the lockstep protocol for one robot that never moves."""
 
     def __init__(self, settings: Settings, robot: str = "expert", lane: int = 3) -> None:
-        self.node = Node("scripted_sim", settings)
+        self.node = Node("sim", settings)  # a controller takes clock, state and World from nodes/sim's session
         self.keys = self.node.keys
         self.robot = robot
         self.info = world_info()
@@ -49,6 +49,7 @@ class ScriptedSim:
         self.state_pub = self.node.publisher(self.keys.robot_state(robot))
         self.world_pub = self.node.publisher(self.keys.world)
         self.clock_pub = self.node.publisher(self.keys.clock)
+        self.node.ready()  # answers nodes/sim from now on
         g = self.info
         self.x, self.y = g.lane_x[lane - 1], g.row_y0 + 5 * g.row_spacing  # row 6
         z = g.table_z + 0.02
@@ -234,6 +235,7 @@ def test_learner_acts_by_the_published_best_response(
     starts exactly the action pi_L gives for the joint state (expert's + its own)."""
     sim = ScriptedSim(hub, robot="learner", lane=2)
     planner = Node("planner", hub)  # the learner takes a best response from the planner's session only
+    observer = Node("observer", hub)  # and the expert's estimate from the observer's
     k = sim.keys
     try:
         argv = procs.python_module("robots.controller", "--robot", "learner", "--role", "learner")
@@ -242,8 +244,9 @@ def test_learner_acts_by_the_published_best_response(
             tmp_path / "learner.log"
         ).read_text()[-2000:]
         planner.ready()
+        observer.ready()
         policy_pub = planner.publisher(k.planner_policy)
-        expert_pub = sim.node.publisher(k.mdp_state("expert"))
+        expert_pub = observer.publisher(k.mdp_state("expert"))
         assert wait_for(lambda: policy_pub.matching and expert_pub.matching, 10)
         for tick in range(3):
             assert sim.step(tick).hold is True
@@ -270,6 +273,7 @@ def test_learner_acts_by_the_published_best_response(
         goto = next(s for s in sim.skill_list() if s.action == "goto_pickup")
         assert tuple(goto.state) == (2, 6, 0, 0, 0)
     finally:
+        observer.close()
         planner.close()
         sim.close()
 
