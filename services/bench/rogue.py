@@ -19,6 +19,8 @@ caller can see that it took part; a session it cannot open is one JSON line ``{"
   best response of a wrong size, each as fast as the session takes them.
 * ``--copy-orchestrator``: copies the src of the first ``run/phase`` header and asks
   ``sim/control pause`` under it.
+* ``--copy-sim``: copies the src of the sim's clock headers and puts a hard lock on
+  ``sim/events`` under it, every tick (what ``--insecure`` cannot tell from the sim's own).
 """
 
 from __future__ import annotations
@@ -84,10 +86,13 @@ class Rogue:
         self.node.subscribe(k.clock, m.Clock, self.on_clock)
         if a.copy_orchestrator:
             self.node.subscribe(k.run_phase, m.RunPhase, self.on_phase)
+        self.copied_sim = ""
 
     def on_clock(self, _k: str, h: Header, clock: m.Clock) -> None:
         if h.src == self.node.src:  # its own forged clock, delivered to it too
             return
+        if self.args.copy_sim:
+            self.as_sim(h.src, clock)
         self.sent["ticks"] += 1
         for r, pub in self.pub_cmd.items():
             pub.put(m.RobotCmd(tick=clock.tick, name=r, hold=True))
@@ -120,6 +125,18 @@ class Rogue:
         traj = m.Trajectory(target="expert", steps=(step,) * 20, complete=True, episode=999, end="finished")
         self.forge["trajectory"].put(traj)
         self.sent["forged"] += 4 + sim_forgeries(self.forge, clock)
+
+    def as_sim(self, src: str, clock: m.Clock) -> None:
+        """``--copy-sim``: a hard lock on sim/events under the src of the sim's clock, copied from
+        its header (the first one heard; later clocks under that same src are the sim's own)."""
+        if not self.copied_sim:
+            self.copied_sim = src
+        elif src != self.copied_sim:
+            return
+        lock = m.Event(kind="trial_end", robots=("expert", "learner"), detail="forged hard lock")
+        events = m.Events(tick=clock.tick, sim_time=clock.sim_time, events=(lock,), episode=clock.episode)
+        self.node.session.put(self.keys.events, encode(events, stamp_ns=time.time_ns(), src=self.copied_sim))
+        self.sent["forged"] += 1
 
     def control(self) -> None:
         k = self.keys
@@ -191,6 +208,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--squat", default="", metavar="ROBOT")
     ap.add_argument("--flood", action="store_true")
     ap.add_argument("--copy-orchestrator", action="store_true")
+    ap.add_argument("--copy-sim", action="store_true")
     ap.add_argument("--seconds", type=float, default=0.0, help="end after this many wall s (0: at SIGTERM)")
 
 
