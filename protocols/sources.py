@@ -39,6 +39,11 @@ from .node import Node
 log = logging.getLogger("apprentice.sources")
 
 
+MAX_KEPT = 1024
+"""Distinct (key, src) pairs counted one by one (and logged once each); the rest count as :data:`OTHERS`."""
+OTHERS = "(other sources)"
+
+
 class SourceConflict(Failure, RuntimeError):
     """Two sessions claim one owner on its own NodeInfo keys; the message names both."""
 
@@ -125,10 +130,13 @@ class Sources:
                 self._resolving = True
                 self._last_try[label] = time.monotonic()
                 threading.Thread(target=self._retry, args=(label,), daemon=True).start()
+            if (key, src) not in self.refused and len(self.refused) >= MAX_KEPT:
+                src = OTHERS  # a src is header text: a rogue may make one up per message
             self.refused[(key, src)] += 1
             reason = "owner not known yet" if owner is None else "not the owner's session"
-            first = (key, src, reason) not in self._logged
-            self._logged.add((key, src, reason))
+            first = (key, src, reason) not in self._logged and src != OTHERS
+            if first:
+                self._logged.add((key, src, reason))
         if first and owner is not None:
             log.warning(
                 "refused %s from %s (%s: %r is session %s); counted, logged once per key, source and reason",

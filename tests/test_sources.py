@@ -117,3 +117,20 @@ def test_the_router_counts_ingress_denials_per_subject_message_and_key(caplog: A
     # a session whose subject was never listed is named by its zid
     counter.feed(f"{T} Using cached result: ffff is unauthorized to Get (ingress) on ns/sim/control\n".encode())
     assert counter.summary()["ffff Get (ingress) ns/sim/control"] == 1
+
+
+def test_a_rogue_that_makes_up_a_src_per_message_grows_no_log_and_no_memory(caplog: Any) -> None:
+    """A src is header text: on --insecure a rogue may write a new one in every message. Past
+    MAX_KEPT distinct (key, src) pairs the rest are counted together and not logged."""
+    from protocols.sources import MAX_KEPT, OTHERS
+
+    node = _node({"sim": SIM_SRC})
+    sources = Sources(node, SIM_OWNERS, sync=True)
+    key = node.keys.clock
+    assert sources.accept(SIM, key, SIM_SRC)
+    with caplog.at_level(logging.WARNING):
+        for i in range(MAX_KEPT + 500):
+            sources.accept(SIM, key, f"rogue:{i}:000000")
+    assert len(sources.refused) == MAX_KEPT + 1 and sources.refused[(key, OTHERS)] == 500
+    assert sources.summary() == {key: MAX_KEPT + 500}
+    assert len([r for r in caplog.records if "refused" in r.getMessage()]) == MAX_KEPT

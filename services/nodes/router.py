@@ -64,7 +64,7 @@ from protocols.errors import exit_status
 from protocols.service import EXIT_FAILED, EXIT_OK, EXIT_USAGE, StopEvent, setup_logging
 from protocols.session import ConfigError, Settings, settings_from_args, zenoh_config_json
 from protocols.session import add_arguments as add_session_arguments
-from protocols.sources import report_refusals
+from protocols.sources import MAX_KEPT, report_refusals
 
 PROG = "apprentice router"
 
@@ -221,6 +221,8 @@ class DenialCounter:
         with self._lock:
             who = self.subjects.get(zid, zid)
             k = (who, what, key)
+            if k not in self.denied and len(self.denied) >= MAX_KEPT:  # a session may try any key: bounded
+                k = (who, what, "(other keys)")
             self.denied[k] += 1
             first = self.denied[k] == 1
         if first:
