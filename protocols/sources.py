@@ -229,3 +229,17 @@ def refused_by_services(node: Any, only: set[str] | None = None, *, timeout: flo
     except Exception as e:  # the session is closing: what was gathered
         log.warning("asking the services what they refused failed: %s", e)
     return out
+
+
+def router_denials(node: Any, *, timeout: float = 3.0) -> dict[str, int]:
+    """What the router of ``node``'s session has denied so far (its NodeInfo's ``refused``), asked on
+    ``nodes/router`` until it answers (a session just opened may not reach it at once); {} for a
+    peer's session (no router) or a router that does not answer within ``timeout``."""
+    if getattr(getattr(node, "settings", None), "mode", "peer") != "client":
+        return {}
+    try:
+        for info in node.node_infos({ROUTER}, timeout=timeout):
+            return dict(info.refused)
+    except Exception as e:
+        log.warning("asking the router what it denied failed: %s", e)
+    return {}

@@ -134,3 +134,26 @@ def test_a_rogue_that_makes_up_a_src_per_message_grows_no_log_and_no_memory(capl
     assert len(sources.refused) == MAX_KEPT + 1 and sources.refused[(key, OTHERS)] == 500
     assert sources.summary() == {key: MAX_KEPT + 500}
     assert len([r for r in caplog.records if "refused" in r.getMessage()]) == MAX_KEPT
+
+
+def test_a_mutual_tls_session_is_named_once_by_its_certificate_and_user() -> None:
+    counter = DenialCounter(logging.getLogger("test.router"))
+    listing = f"{T} {ZID} on Interface(lo)+CertCommonName(learner)+Username(learner)+Transport(Tls)+{ZID} is "
+    counter.feed((listing + "unauthorized to Put (ingress) on ns/sim/events\n").encode())
+    counter.feed(f"{T} Using cached result: {ZID} is unauthorized to Put (ingress) on ns/sim/events\n".encode())
+    assert counter.summary() == {"learner Put (ingress) ns/sim/events": 1}
+
+
+def test_the_router_is_asked_only_through_a_router() -> None:
+    from protocols.sources import router_denials
+
+    asked: list[set[str]] = []
+    info = m.NodeInfo(name="router", pid=1, host="h", refused={"learner Put (ingress) ns/sim/events": 4})
+
+    def node(mode: str) -> Any:
+        return SimpleNamespace(
+            settings=SimpleNamespace(mode=mode), node_infos=lambda n, timeout: asked.append(n) or [info]
+        )
+
+    assert router_denials(node("peer")) == {} and asked == []  # --insecure: no router, nothing waited for
+    assert router_denials(node("client")) == {"learner Put (ingress) ns/sim/events": 4} and asked == [{"router"}]

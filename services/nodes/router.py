@@ -211,7 +211,7 @@ class DenialCounter:
             return
         for e in _EVENT.finditer(block):  # in order: a session's subject is listed before its denials
             if e.group(1) is None:
-                named = _NAMED.findall(e.group(6).decode(errors="replace"))
+                named = dict.fromkeys(_NAMED.findall(e.group(6).decode(errors="replace")))  # TLS: CN and user
                 with self._lock:
                     self.subjects[e.group(5).decode()] = ",".join(named) or e.group(5).decode()
             elif e.group(3) == b"ingress":

@@ -54,7 +54,7 @@ from typing import Any
 from tqdm import tqdm
 
 from protocols import messages as m
-from protocols.sources import ROUTER, refused_by_services
+from protocols.sources import ROUTER, refused_by_services, router_denials
 from services.run.files import OutputError, write_atomic
 from services.run.launcher import Launcher, LaunchFailed, manifest_from_dict
 from services.tools.jsonout import finite
@@ -177,7 +177,7 @@ def _run_stack(
     try:
         launcher.start()
         # a router shared by several runs (a secure deploy's) counts since it started: this run's share
-        router_before = refused_by_services(launcher.node, {ROUTER}).get(ROUTER, {})
+        router_before = router_denials(launcher.node)
         _wait_ready(launcher, check_run, log_dir)
         guard.settle()
         exp = Experiment(cfg, launcher.node, check)
