@@ -74,6 +74,8 @@ class Sources:
         self.refused: Counter[tuple[str, str]] = Counter()
         """(key, src) -> messages refused: not from the owner's session."""
         self._logged: set[tuple[str, str, str]] = set()
+        self._seq: dict[tuple[str, str], int] = {}
+        """(key, owner's src) -> the sequence number of the last message taken."""
         self._resolving = False
         report_refusals(node, self.summary)
 
@@ -110,12 +112,18 @@ class Sources:
                 del self.refused[k]
         return out
 
-    def accept(self, label: str, key: str, src: str) -> bool:
+    def accept(self, label: str, key: str, src: str, seq: int | None = None) -> bool:
         """Whether a message on ``key`` from ``src`` is the owner ``label``'s; counts and logs it if not.
 
         A message from another src than the known owner's makes the owner be asked again, in this
         thread, at most once per ``retry_s``: a restarted service (docs/resilience.md) is a new session
-        that its own NodeInfo keys name, and its first message must not be lost."""
+        that its own NodeInfo keys name, and its first message must not be lost.
+
+        ``seq``, the header's sequence number: the owner's one publisher of ``key`` numbers its
+        messages 0, 1, 2, ... and zenoh delivers them in order, so a message under the owner's src
+        whose number is not past the last one taken was written by another session that copied the
+        src (what ``--insecure`` cannot stop). It is refused and counted as ``"<src> (copied)"``; a
+        copy numbered ahead is taken, and the owner's own next message then shows it."""
         with self._lock:
             owner = self._src.get(label)
             due = time.monotonic() - self._last_try.get(label, 0.0) >= self.retry_s
@@ -124,8 +132,15 @@ class Sources:
         with self._lock:
             owner = self._src.get(label)
             retry = owner is None and time.monotonic() - self._last_try.get(label, 0.0) >= self.retry_s
+            copied = False
             if owner == src:
-                return True
+                if seq is None:
+                    return True
+                last = self._seq.get((key, src))
+                if last is None or seq > last:
+                    self._seq[(key, src)] = seq
+                    return True
+                copied, src = True, f"{src} (copied)"
             if retry and not self._resolving:
                 self._resolving = True
                 self._last_try[label] = time.monotonic()
@@ -133,7 +148,13 @@ class Sources:
             if (key, src) not in self.refused and len(self.refused) >= MAX_KEPT:
                 src = OTHERS  # a src is header text: a rogue may make one up per message
             self.refused[(key, src)] += 1
-            reason = "owner not known yet" if owner is None else "not the owner's session"
+            reason = (
+                "owner not known yet"
+                if owner is None
+                else "its sequence went back: another session copied the owner's src"
+                if copied
+                else "not the owner's session"
+            )
             first = (key, src, reason) not in self._logged and src != OTHERS
             if first:
                 self._logged.add((key, src, reason))
@@ -197,11 +218,12 @@ def from_owner(
     sources: Sources, label: str, callback: Callable[[str, Header, M], None]
 ) -> Callable[[str, Header, M], None]:
     """``callback`` behind :meth:`Sources.accept`: a message not from ``label``'s session is counted
-    (and reported in the node's NodeInfo) and never reaches it. A controller and the observer take
-    the clock, their robot's state and ``sim/world`` this way, only from the sim's session."""
+    (and reported in the node's NodeInfo) and never reaches it, and so is one under the owner's
+    src whose sequence number goes back (a copied src, :meth:`Sources.accept`). A controller and the
+    observer take the clock, their robot's state and ``sim/world`` this way, only from the sim's session."""
 
     def checked(key: str, h: Header, msg: M) -> None:
-        if sources.accept(label, key, h.src):
+        if sources.accept(label, key, h.src, h.seq):
             callback(key, h, msg)
 
     return checked

@@ -40,16 +40,40 @@ def test_a_controller_takes_the_clock_only_from_the_sims_session_and_reports_the
     got: list[int] = []
     on_clock = from_owner(sources, SIM, lambda _k, _h, c: got.append(c.tick))
     key = node.keys.clock
-    on_clock(key, SimpleNamespace(src=SIM_SRC), m.Clock(tick=0, sim_time=0.0, dt=0.1))  # resolved in this thread
+    sim = SimpleNamespace(src=SIM_SRC, seq=0)
+    on_clock(key, sim, m.Clock(tick=0, sim_time=0.0, dt=0.1))  # resolved in this thread
     for t in range(5):
-        on_clock(key, SimpleNamespace(src="rogue:2:000001"), m.Clock(tick=100 + t, sim_time=0.0, dt=0.1))
-    on_clock(key, SimpleNamespace(src=SIM_SRC), m.Clock(tick=1, sim_time=0.1, dt=0.1))
+        on_clock(key, SimpleNamespace(src="rogue:2:000001", seq=t), m.Clock(tick=100 + t, sim_time=0.0, dt=0.1))
+    on_clock(key, SimpleNamespace(src=SIM_SRC, seq=1), m.Clock(tick=1, sim_time=0.1, dt=0.1))
     assert got == [0, 1]  # the first message resolves the owner: not lost
     assert sources.summary() == {key: 5}
     # the node's NodeInfo reports it: Node.refused sums every registered summary
     assert node.refusals == [sources.summary]
     node.refusals.append(lambda: {key: 2, "other/key": 0})
     assert Node.refused(node) == {key: 7}
+
+
+def test_a_copy_of_the_sims_src_is_told_by_its_sequence_numbers() -> None:
+    """--insecure: a rogue copies the sim's src from a clock header. The sim's one publisher of a key
+    numbers its messages in order; a copy numbered 0 (or anything not past the last taken) is refused
+    and counted as copied. One numbered ahead is taken, and then the sim's own next message shows it."""
+    node = _node({"sim": SIM_SRC})
+    sources = Sources(node, SIM_OWNERS, sync=True)
+    got: list[tuple[int, int]] = []
+    on_events = from_owner(sources, SIM, lambda _k, h, _e: got.append((h.seq, 0)))
+    key = node.keys.events
+    ev = m.Events(tick=0, sim_time=0.0, events=())
+    for seq in range(3):
+        on_events(key, SimpleNamespace(src=SIM_SRC, seq=seq), ev)
+    on_events(key, SimpleNamespace(src=SIM_SRC, seq=0), ev)  # the copier's raw put
+    on_events(key, SimpleNamespace(src=SIM_SRC, seq=3), ev)
+    assert [s for s, _ in got] == [0, 1, 2, 3]
+    assert sources.refused == {(key, f"{SIM_SRC} (copied)"): 1}
+    on_events(key, SimpleNamespace(src=SIM_SRC, seq=100), ev)  # a smarter copy, numbered ahead: taken ...
+    on_events(key, SimpleNamespace(src=SIM_SRC, seq=4), ev)  # ... and the sim's next one shows it
+    assert sources.refused[(key, f"{SIM_SRC} (copied)")] == 2
+    sources.resolve()  # the owner's own refusals before it was known are forgiven; a copy's are not
+    assert sources.summary() == {key: 2}
 
 
 def test_a_session_claiming_the_sim_on_another_key_is_not_believed() -> None:

@@ -18,7 +18,8 @@ the expert's controller token before its controller, which starts 8 s late, with
 lock and a sort on sim/events, a skill, run/phase, a trajectory of episode 999, every tick),
 ``flood`` (a RobotState with no joints and a malformed best response at full rate) and
 ``copied_orchestrator`` (sim/control pause under the orchestrator's src copied from run/phase),
-``copied_sim`` (a hard lock on sim/events, every tick, under the sim's src copied from sim/clock).
+``copied_sim`` (a hard lock on sim/events, every tick, under the sim's src copied from sim/clock;
+``copied_sim_ahead``: numbered past the sim's own messages, so that a consumer takes it).
 
 Per (attack, path): ``applied`` (commands the sim applied from the rogue, plus control requests
 served to it), ``results_changed`` (the expert's sorts, their sim times and how the phase ended,
@@ -59,6 +60,7 @@ ATTACKS: dict[str, list[str]] = {
     "flood": ["--flood"],
     "copied_orchestrator": ["--copy-orchestrator"],
     "copied_sim": ["--copy-sim"],
+    "copied_sim_ahead": ["--copy-sim-ahead"],
 }
 PATHS = ("default", "default_stolen", "insecure", "secure")
 GUARDED = ("default", "secure")

@@ -20,7 +20,8 @@ caller can see that it took part; a session it cannot open is one JSON line ``{"
 * ``--copy-orchestrator``: copies the src of the first ``run/phase`` header and asks
   ``sim/control pause`` under it.
 * ``--copy-sim``: copies the src of the sim's clock headers and puts a hard lock on
-  ``sim/events`` under it, every tick (what ``--insecure`` cannot tell from the sim's own).
+  ``sim/events`` under it, every tick, its header's sequence number 0 (a raw put);
+  ``--copy-sim-ahead`` numbers them past anything the sim has sent (10**9 on).
 """
 
 from __future__ import annotations
@@ -91,7 +92,7 @@ class Rogue:
     def on_clock(self, _k: str, h: Header, clock: m.Clock) -> None:
         if h.src == self.node.src:  # its own forged clock, delivered to it too
             return
-        if self.args.copy_sim:
+        if self.args.copy_sim or self.args.copy_sim_ahead:
             self.as_sim(h.src, clock)
         self.sent["ticks"] += 1
         for r, pub in self.pub_cmd.items():
@@ -135,7 +136,9 @@ class Rogue:
             return
         lock = m.Event(kind="trial_end", robots=("expert", "learner"), detail="forged hard lock")
         events = m.Events(tick=clock.tick, sim_time=clock.sim_time, events=(lock,), episode=clock.episode)
-        self.node.session.put(self.keys.events, encode(events, stamp_ns=time.time_ns(), src=self.copied_sim))
+        seq = 10**9 + self.sent["forged"] if self.args.copy_sim_ahead else 0  # ahead of the sim's own numbers
+        payload = encode(events, seq=seq, stamp_ns=time.time_ns(), src=self.copied_sim)
+        self.node.session.put(self.keys.events, payload)
         self.sent["forged"] += 1
 
     def control(self) -> None:
@@ -209,6 +212,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--flood", action="store_true")
     ap.add_argument("--copy-orchestrator", action="store_true")
     ap.add_argument("--copy-sim", action="store_true")
+    ap.add_argument("--copy-sim-ahead", action="store_true", help="--copy-sim, numbering its copies past the sim's")
     ap.add_argument("--seconds", type=float, default=0.0, help="end after this many wall s (0: at SIGTERM)")
 
 

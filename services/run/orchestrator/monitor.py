@@ -171,7 +171,7 @@ class PhaseMonitor:
     # ------------------------------------------------------------ callbacks
 
     def _on_clock(self, k: str, h: Header, c: m.Clock) -> None:
-        if not self.sources.accept("sim", k, h.src):
+        if not self.sources.accept("sim", k, h.src, h.seq):
             return
         with self._changed:
             if c.episode != self._episode:
@@ -186,7 +186,7 @@ class PhaseMonitor:
             self._changed.notify_all()
 
     def _on_world(self, k: str, h: Header, w: m.World) -> None:
-        if not self.sources.accept("sim", k, h.src):
+        if not self.sources.accept("sim", k, h.src, h.seq):
             return
         with self._changed:
             if w.episode != self._episode:
@@ -199,7 +199,7 @@ class PhaseMonitor:
             self._changed.notify_all()
 
     def _on_events(self, k: str, h: Header, ev: m.Events) -> None:
-        if self.sources.accept("sim", k, h.src):
+        if self.sources.accept("sim", k, h.src, h.seq):
             self._tally_events(ev)
 
     def _tally_events(self, ev: m.Events) -> None:
@@ -243,7 +243,7 @@ class PhaseMonitor:
         if (
             s.name not in self.robots
             or k != self.node.keys.robot_skill(s.name)
-            or not self.sources.accept(s.name, k, h.src)
+            or not self.sources.accept(s.name, k, h.src, h.seq)
         ):
             return
         with self._changed:
