@@ -163,6 +163,7 @@ class FakeNode:
         self.keys = Keys("fake")
         self.callbacks: dict[str, Any] = {}
         self.trajectory: m.Trajectory | None = None
+        self.seqs: dict[str, int] = {}
 
     def subscribe(self, key: str, _cls: type, callback: Any) -> None:
         self.callbacks[key] = callback
@@ -187,7 +188,8 @@ class FakeNode:
         """``msg`` on ``key`` from its owner's session (the robot's controller for a skill, else the sim),
         or from ``src``."""
         robot = next((r for r in ("expert", "learner") if key == self.keys.robot_skill(r)), "sim_host")
-        self.callbacks[key](key, SimpleNamespace(src=src or f"fake:{robot}"), msg)
+        seq = self.seqs[key] = self.seqs.get(key, -1) + 1  # numbered in order, as each key's one publisher does
+        self.callbacks[key](key, SimpleNamespace(src=src or f"fake:{robot}", seq=seq), msg)
 
 
 def skill(name: str, action: str, status: str, t: float, ep: int = 1) -> m.Skill:
