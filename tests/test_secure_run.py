@@ -255,10 +255,10 @@ class Rogue:
         self.eyes.close()
 
 
-def secure_run(deploy: Deploy, out: Path, *extra: str, timeout: float = 300) -> dict:  # type: ignore[type-arg]
+def secure_run(deploy: Deploy, out: Path, *extra: str, timeout: float = 300, status: int = 0) -> dict:  # type: ignore[type-arg]
     argv = [*APPRENTICE, "run", "--config", str(deploy.run_toml), "--out", str(out), "--no-progress", "--json"]
     r = subprocess.run([*argv, *extra], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
-    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.returncode == status, r.stderr[-3000:]
     return json.loads(r.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
 
 
@@ -267,9 +267,14 @@ def test_a_run_through_the_secure_router_survives_a_rogue_learner(deploy: Deploy
     rogue = Rogue(deploy)
     rogue.thread.start()
     try:
-        metrics = secure_run(deploy, tmp_path / "run", "--trials", "1", "--n-debris", "2", "--episodes", "100")
+        # exit 3: what the router denied the rogue is counted now (foreign_denied), not silent
+        metrics = secure_run(
+            deploy, tmp_path / "run", "--trials", "1", "--n-debris", "2", "--episodes", "100", status=3
+        )
     finally:
         rogue.close()
+    denied = metrics["foreign_denied"]
+    assert denied and all(what.startswith("learner ") for what in denied), denied  # the rogue's credential only
     # the run went through and was not disturbed: the expert sorted all of its debris, alone and
     # in the team, neither phase held nor paused (the rogue's 'hold' at every tick and its pauses
     # would have stopped it), the planner served the orchestrator, not the impostor
