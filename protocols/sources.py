@@ -27,13 +27,21 @@ import logging
 import threading
 import time
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from typing import Any, TypeVar
 
+from .codec import Header
 from .errors import Failure
+from .keys import SERVICE_NAMES
 from .messages import NodeInfo
 from .node import Node
 
 log = logging.getLogger("apprentice.sources")
+
+
+MAX_KEPT = 1024
+"""Distinct (key, src) pairs counted one by one (and logged once each); the rest count as :data:`OTHERS`."""
+OTHERS = "(other sources)"
 
 
 class SourceConflict(Failure, RuntimeError):
@@ -66,7 +74,10 @@ class Sources:
         self.refused: Counter[tuple[str, str]] = Counter()
         """(key, src) -> messages refused: not from the owner's session."""
         self._logged: set[tuple[str, str, str]] = set()
+        self._seq: dict[tuple[str, str], int] = {}
+        """(key, owner's src) -> the sequence number of the last message taken."""
         self._resolving = False
+        report_refusals(node, self.summary)
 
     def src(self, label: str) -> str | None:
         with self._lock:
@@ -101,12 +112,18 @@ class Sources:
                 del self.refused[k]
         return out
 
-    def accept(self, label: str, key: str, src: str) -> bool:
+    def accept(self, label: str, key: str, src: str, seq: int | None = None) -> bool:
         """Whether a message on ``key`` from ``src`` is the owner ``label``'s; counts and logs it if not.
 
         A message from another src than the known owner's makes the owner be asked again, in this
         thread, at most once per ``retry_s``: a restarted service (docs/resilience.md) is a new session
-        that its own NodeInfo keys name, and its first message must not be lost."""
+        that its own NodeInfo keys name, and its first message must not be lost.
+
+        ``seq``, the header's sequence number: the owner's one publisher of ``key`` numbers its
+        messages 0, 1, 2, ... and zenoh delivers them in order, so a message under the owner's src
+        whose number is not past the last one taken was written by another session that copied the
+        src (what ``--insecure`` cannot stop). It is refused and counted as ``"<src> (copied)"``; a
+        copy numbered ahead is taken, and the owner's own next message then shows it."""
         with self._lock:
             owner = self._src.get(label)
             due = time.monotonic() - self._last_try.get(label, 0.0) >= self.retry_s
@@ -115,16 +132,32 @@ class Sources:
         with self._lock:
             owner = self._src.get(label)
             retry = owner is None and time.monotonic() - self._last_try.get(label, 0.0) >= self.retry_s
+            copied = False
             if owner == src:
-                return True
+                if seq is None:
+                    return True
+                last = self._seq.get((key, src))
+                if last is None or seq > last:
+                    self._seq[(key, src)] = seq
+                    return True
+                copied, src = True, f"{src} (copied)"
             if retry and not self._resolving:
                 self._resolving = True
                 self._last_try[label] = time.monotonic()
                 threading.Thread(target=self._retry, args=(label,), daemon=True).start()
+            if (key, src) not in self.refused and len(self.refused) >= MAX_KEPT:
+                src = OTHERS  # a src is header text: a rogue may make one up per message
             self.refused[(key, src)] += 1
-            reason = "owner not known yet" if owner is None else "not the owner's session"
-            first = (key, src, reason) not in self._logged
-            self._logged.add((key, src, reason))
+            reason = (
+                "owner not known yet"
+                if owner is None
+                else "its sequence went back: another session copied the owner's src"
+                if copied
+                else "not the owner's session"
+            )
+            first = (key, src, reason) not in self._logged and src != OTHERS
+            if first:
+                self._logged.add((key, src, reason))
         if first and owner is not None:
             log.warning(
                 "refused %s from %s (%s: %r is session %s); counted, logged once per key, source and reason",
@@ -159,3 +192,76 @@ class Sources:
             for (key, _src), n in self.refused.items():
                 out[key] += n
         return dict(out)
+
+
+ROUTER = "router"
+"""The service name of the run's router (``apprentice router --name``): its ``refused`` is what its ACL
+denied, per ``'<subject> <message> (<flow>) <key>'`` (services.nodes.router)."""
+SIM = "sim"
+"""The owner label of what the simulator publishes: ``sim/clock``, ``sim/world``, ``sim/events``,
+``robots/*/state``."""
+SIM_OWNERS: dict[str, tuple[str, ...]] = {SIM: SERVICE_NAMES["sim"]}
+"""``Sources`` owners of a consumer of the sim's keys: its session names itself on ``nodes/sim``."""
+
+M = TypeVar("M")
+
+
+def report_refusals(node: Any, summary: Callable[[], Mapping[str, int]]) -> None:
+    """Have ``node``'s NodeInfo report ``summary()`` (refused messages per key) in ``refused``, which the
+    run collects at its end (:func:`refused_by_services`) for metrics.json."""
+    hooks = getattr(node, "refusals", None)
+    if hooks is not None:
+        hooks.append(summary)
+
+
+def from_owner(
+    sources: Sources, label: str, callback: Callable[[str, Header, M], None]
+) -> Callable[[str, Header, M], None]:
+    """``callback`` behind :meth:`Sources.accept`: a message not from ``label``'s session is counted
+    (and reported in the node's NodeInfo) and never reaches it, and so is one under the owner's
+    src whose sequence number goes back (a copied src, :meth:`Sources.accept`). A controller and the
+    observer take the clock, their robot's state and ``sim/world`` this way, only from the sim's session."""
+
+    def checked(key: str, h: Header, msg: M) -> None:
+        if sources.accept(label, key, h.src, h.seq):
+            callback(key, h, msg)
+
+    return checked
+
+
+def refused_by_services(node: Any, only: set[str] | None = None, *, timeout: float = 2.0) -> dict[str, dict[str, int]]:
+    """What each ready service of ``node``'s namespace (of those named ``only``, when given) reports
+    it refused so far (``NodeInfo.refused``: per key, not from the owner's session; the run's router:
+    what its ACL denied), by service name; services that refused nothing are left out."""
+    out: dict[str, dict[str, int]] = {}
+    try:
+        names = node.service_names(timeout=timeout) - {node.name}  # its own refusals it counts itself
+        if only is not None:
+            names &= only
+        if not names:
+            return out
+        infos = node.node_infos(set(names), timeout=timeout)
+        missing = sorted(names - {i.name for i in infos})
+        if missing:
+            log.warning("%s did not say what they refused within %g s", ", ".join(missing), timeout)
+        for info in infos:
+            refused = {k: n for k, n in info.refused.items() if n}
+            if refused:
+                out[info.name] = refused
+    except Exception as e:  # the session is closing: what was gathered
+        log.warning("asking the services what they refused failed: %s", e)
+    return out
+
+
+def router_denials(node: Any, *, timeout: float = 3.0) -> dict[str, int]:
+    """What the router of ``node``'s session has denied so far (its NodeInfo's ``refused``), asked on
+    ``nodes/router`` until it answers (a session just opened may not reach it at once); {} for a
+    peer's session (no router) or a router that does not answer within ``timeout``."""
+    if getattr(getattr(node, "settings", None), "mode", "peer") != "client":
+        return {}
+    try:
+        for info in node.node_infos({ROUTER}, timeout=timeout):
+            return dict(info.refused)
+    except Exception as e:
+        log.warning("asking the router what it denied failed: %s", e)
+    return {}
