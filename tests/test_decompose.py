@@ -169,3 +169,79 @@ def test_within_one_percent_on_larger_worlds(spec: str, rows: int) -> None:
     prob = D.problem(parse_team(spec), W, loc=loc)
     vl = X.value_loss(D.decomposed_best_response(prob), X.team_mdp(prob, max_states=10**7))
     assert 0.0 <= vl.loss_pct < 1.0, vl
+
+
+def _same_csr(a: object, b: object) -> bool:
+    import scipy.sparse as sp
+
+    assert isinstance(a, sp.csr_matrix) and isinstance(b, sp.csr_matrix)
+    return (
+        a.shape == b.shape
+        and np.array_equal(a.indptr, b.indptr)
+        and np.array_equal(a.indices, b.indices)
+        and np.array_equal(a.data, b.data)
+    )
+
+
+def test_fast_builders_are_the_reference_bit_for_bit() -> None:
+    """The compact CSR builder of joint and pair models is the padded reference entry for entry and
+    bit for bit (so every solve on it, the default two-robot run's included, is unchanged): today's
+    joint model with learned counts, and pair models against an expert and against a learner,
+    with a collision certain in some cells (its factorised entries vanish)."""
+    from services.nodes.planner import joint
+
+    p = task.DEFAULT_PARAMS
+    mdp = debris_mdp(p)
+    pol = truth(mdp, W).policy
+    res = bayes.run_sampling(
+        bayes.InteractionSpace(p),
+        bayes.AbstractSampler(p),
+        pol,
+        np.random.default_rng(3),
+        true_collision=0.95,
+        config=bayes.SamplingConfig(episodes=60, every=60, tie="action"),
+    )
+    cp = bayes.collision_table(res.counts, p)
+    assert _same_csr(
+        joint.factored_joint(mdp.T, pol, mdp.T, collision_prob=cp),
+        joint.factored_joint_reference(mdp.T, pol, mdp.T, collision_prob=cp),
+    )
+    assert _same_csr(joint.factored_joint(mdp.T, pol, mdp.T), joint.factored_joint_reference(mdp.T, pol, mdp.T))
+    loc = D.local_model()
+    rng = np.random.default_rng(0)
+    prob = D.problem(parse_team("expert,learner"), W, loc=loc)
+    for nb in (D.lift(prob.expert_policies[0], loc), rng.integers(0, task.N_ACTIONS, 2 * loc.n_parts**2)):
+        cpp = D.pair_collision(loc, D.action_collision(0.95), nb)
+        cpp[D.pair_mask(loc), task.PICKUP] = 1.0
+        for kw in ({}, {"collision_prob": cpp}):
+            new = joint.factored_joint(loc.mdp.T, nb, loc.mdp.T, per_joint=True, **kw)  # type: ignore[arg-type]
+            ref = joint.factored_joint_reference(loc.mdp.T, nb, loc.mdp.T, per_joint=True, **kw)  # type: ignore[arg-type]
+            assert _same_csr(new, ref)
+
+
+def test_fast_warmup_is_value_iteration_bit_for_bit() -> None:
+    from services.nodes.planner import solve
+
+    prob = D.problem(parse_team("expert,learner"), W)
+    nb = D.lift(prob.expert_policies[0], prob.loc)
+    cp = D.pair_collision(prob.loc, D.action_collision(0.95), None)
+    jm = D.pair_mdp(prob.loc, nb, prob.reward(0), prob.reward(1), cp, prob.config)
+    for tol in (100.0, 1.0):
+        a = B.value_iteration(jm.T, jm.R, jm.gamma, tol=tol)
+        b = solve.value_iteration(jm.T, jm.R, jm.gamma, tol=tol)
+        assert a.iterations == b.iterations and np.array_equal(a.V, b.V) and np.array_equal(a.Q, b.Q)
+        assert np.array_equal(a.policy, b.policy)
+
+
+def test_pair_solves_grow_linearly_with_the_learners() -> None:
+    """The work of the decomposition is pair solves: one per (learner, neighbour) per round, the
+    rounds not growing with the chain - so the total grows linearly with N (the time per learner
+    is in docs/decomposition.md; here the count, which a loaded machine cannot blur)."""
+    solves = {}
+    for n in (3, 4, 5, 6):
+        team = parse_team(",".join(["expert"] + ["learner"] * (n - 1)))
+        resp = D.decomposed_best_response(D.problem(team, W, loc=small(3)))
+        assert resp.converged
+        solves[n] = resp.pair_solves
+    steps = [solves[n + 1] - solves[n] for n in (3, 4, 5)]
+    assert max(steps) <= 6 and max(steps) - min(steps) <= 1, solves  # linear: a constant increment per learner

@@ -27,6 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from protocols import task
+from protocols.mdp import check_arrays
 
 from . import joint, solve
 from .mdp import MDP
@@ -129,7 +130,7 @@ def best_response(jm: JointMDP | MDP, *, warmup_tol: float = 100.0, R: np.ndarra
         res = solve.value_iteration(T, Rm, gamma)
         sweeps = res.iterations
     else:
-        vi = solve.value_iteration(T, Rm, gamma, tol=warmup_tol)
+        vi = value_iteration(T, Rm, gamma, tol=warmup_tol)
         sweeps = vi.iterations
         res = solve.policy_iteration(T, Rm, gamma, policy0=vi.policy)
     return BestResponse(
@@ -142,3 +143,29 @@ def best_response(jm: JointMDP | MDP, *, warmup_tol: float = 100.0, R: np.ndarra
         build_s=build_s,
         solve_s=time.perf_counter() - t0,
     )
+
+
+def value_iteration(T: sp.csr_matrix | np.ndarray, R: np.ndarray, gamma: float, *, tol: float) -> solve.VIResult:
+    """:func:`solve.value_iteration` (0 < gamma < 1, from V = 0), the same arithmetic with a faster
+    maximum: ``Q.max(axis=1)`` over 8 actions is a strided reduction numpy does slowly (~1 ms on
+    the 23,328-state joint model, 6x a column-by-column ``np.maximum``). The maximum is exact, so
+    every sweep's values, the sweep count and the greedy policy are bit for bit those of
+    :func:`solve.value_iteration` (tests/test_best_response.py)."""
+    if not 0.0 < gamma < 1.0:
+        raise ValueError(f"gamma={gamma}: the warm-up needs 0 < gamma < 1")
+    S, A = check_arrays(T, R, gamma)
+    threshold = tol * (1.0 - gamma) / (2.0 * gamma)
+    V = np.zeros(S)
+    Q = R.copy()
+    residual = np.inf
+    it = 0
+    for it in range(1, solve.DEFAULT_MAX_ITER + 1):  # noqa: B007
+        Q = R + gamma * solve.expected_next(T, V, A)
+        V1 = Q[:, 0].copy()
+        for a in range(1, A):
+            np.maximum(V1, Q[:, a], out=V1)
+        residual = float(np.max(np.abs(V1 - V))) if S else 0.0
+        V = V1
+        if residual <= threshold:
+            break
+    return solve.VIResult(V, Q, solve.greedy_policy(Q), it, residual, residual <= threshold)

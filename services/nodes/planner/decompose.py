@@ -46,7 +46,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from protocols import task
-from protocols.mdp import MDP, debris_mdp, expert_policy
+from protocols.mdp import MDP, VIResult, debris_mdp, expert_policy
 from protocols.team import TeamSpec
 
 from . import bayes, joint, solve
@@ -127,7 +127,22 @@ def lane_block(policy: np.ndarray, lane: int, loc: LocalModel) -> np.ndarray:
 
 def solo_policy(loc: LocalModel, weights: np.ndarray) -> np.ndarray:
     """The lane-local policy a robot plays alone under ``weights`` (an expert's: its tie-break)."""
-    return expert_policy(loc.mdp, weights).policy.astype(np.int64)
+    return solo(loc, weights).policy.astype(np.int64)
+
+
+def solo(loc: LocalModel, weights: np.ndarray) -> VIResult:
+    """:func:`protocols.mdp.expert_policy` of ``loc`` under ``weights``, cached: it does not depend on
+    the learned counts, every learner of a team shares the experts' mean weights, and the trials of
+    one world re-learn the same weights (a 72-state solve is ~25 ms of value iteration to 1e-8)."""
+    return _solo(loc, np.asarray(weights, dtype=float).tobytes())
+
+
+@functools.lru_cache(maxsize=64)
+def _solo(loc: LocalModel, weights: bytes) -> VIResult:
+    res = expert_policy(loc.mdp, np.frombuffer(weights, dtype=float))
+    for a in (res.V, res.Q, res.policy):
+        a.setflags(write=False)  # shared between callers
+    return res
 
 
 # ---------------------------------------------------------------- pairs
@@ -401,7 +416,7 @@ def decomposed_best_response(prob: TeamProblem, *, max_rounds: int = 8, warmup_t
     solo_Q: dict[int, np.ndarray] = {}
     current: dict[tuple[int, int], np.ndarray] = {}  # (i, k) -> i's action in pair states j (k first)
     for i in team.learners:
-        best = expert_policy(loc.mdp, prob.weights[i])
+        best = solo(loc, prob.weights[i])
         solo_Q[i] = best.Q
         for k in team.neighbours(i):
             current[(i, k)] = lift(best.policy, loc).take(swap_pair(loc))  # i's solo action, k-first index

@@ -28,6 +28,7 @@ the array builder for the best response.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import TypeAlias
 
 import numpy as np
@@ -128,6 +129,137 @@ def factored_joint(
     per_joint: bool = False,
 ) -> sp.csr_matrix:
     """The joint transition matrix ``T[j * A_L + a_L, j']`` (CSR) of an expert fixed to
+    ``expert_policy[s_E]`` and a learner choosing ``a_L``; with ``per_joint`` the fixed robot's
+    action is ``expert_policy[j]``, one per joint state (a neighbour whose policy sees both robots:
+    the other learner of a pair of learners, :mod:`services.nodes.planner.decompose`).
+
+    Single-robot states are ``part * G + g`` with ``g`` a shared variable of ``G =
+    n_shared`` values (the table: G = 2); joint states ``(e * n_L + l) * G + g``. The
+    robots move independently (``T_expert`` (S_E*A_E, S_E), ``T_learner`` (S_L*A_L,
+    S_L)); the shared variable's successor is the larger of the two robots' successors
+    (for the table: empty if either robot emptied it - it never refills).
+    ``collision_prob[j, a_L]`` (default 0 everywhere) mixes in the collision outcome
+    ``collision_succ[j]`` (default: j itself): ``(1 - p) * factorised + p * collision``.
+
+    Built directly in CSR order from the two robots' outcome lists (each row the expert's
+    outcomes x the learner's, no padding, no COO sort): the same matrix as
+    :func:`factored_joint_reference`, entry for entry and bit for bit (the same products in the
+    same order within every row, then the same duplicate summation), 5-10x faster.
+    """
+    S_E = T_expert.shape[1]
+    A_E = T_expert.shape[0] // S_E
+    S_L = T_learner.shape[1]
+    A_L = T_learner.shape[0] // S_L
+    G = n_shared
+    if S_E % G or S_L % G:
+        raise ValueError(f"state counts {S_E}, {S_L} are not multiples of n_shared={G}")
+    P_E, P_L = S_E // G, S_L // G
+    pol = np.asarray(expert_policy, dtype=np.int64)
+    NJ = P_E * P_L * G
+    n_pol = NJ if per_joint else S_E
+    if pol.shape != (n_pol,) or pol.min(initial=0) < 0 or pol.max(initial=0) >= A_E:
+        raise ValueError(f"expert_policy must give one action in 0..{A_E - 1} for each of {n_pol} states")
+    _, _, _, s_e, s_l = joint_parts(P_E, P_L, G)
+    if collision_prob is not None:
+        collision_prob = np.asarray(collision_prob, dtype=float)
+        if collision_prob.shape != (NJ, A_L):
+            raise ValueError(f"collision_prob must be (S_joint, A_L) = ({NJ}, {A_L}), got {collision_prob.shape}")
+        if collision_prob.min() < 0.0 or collision_prob.max() > 1.0:
+            raise ValueError("collision_prob must hold probabilities")
+    succ_c = np.arange(NJ) if collision_succ is None else np.asarray(collision_succ, dtype=np.int64)
+    if succ_c.shape != (NJ,):
+        raise ValueError(f"collision_succ must have {NJ} entries")
+
+    Te, Tl = _outcomes(T_expert), _outcomes(T_learner)
+    # every joint row r = j * A_L + a: the expert's outcome row and the learner's
+    erow = np.repeat(s_e * A_E + (pol if per_joint else pol[s_e]), A_L)
+    lrow = (s_l[:, None] * A_L + np.arange(A_L)[None, :]).ravel()
+    ne, nl = Te.n[erow], Tl.n[lrow]
+    cnt = ne * nl
+    total = int(cnt.sum())
+    row = np.repeat(np.arange(NJ * A_L), cnt)
+    q = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)  # the entry's place in its row
+    nl_r = nl[row]
+    ke, kl = np.divmod(q, nl_r)  # expert outcome slowest, as the padded (K_E, K_L) layout
+    ei = Te.start[erow][row] + ke
+    li = Tl.start[lrow][row] + kl
+    e_part_n, e_g_n = np.divmod(Te.succ[ei], G)
+    l_part_n, l_g_n = np.divmod(Tl.succ[li], G)
+    p = Te.prob[ei] * Tl.prob[li]
+    nxt = (e_part_n * P_L + l_part_n) * G + np.maximum(e_g_n, l_g_n)
+    if collision_prob is not None:
+        pc = collision_prob.ravel()  # (NJ * A_L,): row r's probability
+        p = p * (1.0 - pc)[row]
+        keep = p > 0.0
+        hit = pc > 0.0
+        # per row: its kept factorised entries, then the collision entry
+        n_f = np.bincount(row[keep], minlength=NJ * A_L)
+        n_row = n_f + hit
+        indptr = np.zeros(NJ * A_L + 1, dtype=np.int64)
+        np.cumsum(n_row, out=indptr[1:])
+        indices = np.empty(int(indptr[-1]), dtype=np.int64)
+        data = np.empty(int(indptr[-1]))
+        rk = row[keep]
+        pos = indptr[rk] + (np.arange(rk.size) - np.repeat(np.cumsum(n_f) - n_f, n_f))
+        indices[pos] = nxt[keep]
+        data[pos] = p[keep]
+        hr = np.flatnonzero(hit)
+        indices[indptr[hr + 1] - 1] = succ_c[hr // A_L]
+        data[indptr[hr + 1] - 1] = pc[hr]
+    else:
+        keep = p > 0.0
+        n_row = np.bincount(row[keep], minlength=NJ * A_L)
+        indptr = np.zeros(NJ * A_L + 1, dtype=np.int64)
+        np.cumsum(n_row, out=indptr[1:])
+        indices, data = nxt[keep], p[keep]
+    T = sp.csr_matrix((data, indices, indptr), shape=(NJ * A_L, NJ))
+    T.sum_duplicates()
+    return T
+
+
+@dataclass(frozen=True, eq=False)
+class _Outcomes:
+    """A single-robot ``T``'s rows as outcome lists: row ``r``'s ``n[r]`` outcomes start at ``start[r]``
+    in ``succ``/``prob`` (explicit zeros dropped, as the padded layout's ``p > 0`` filter does)."""
+
+    n: np.ndarray
+    start: np.ndarray
+    succ: np.ndarray
+    prob: np.ndarray
+
+
+_OUTCOMES: dict[int, tuple[sp.csr_matrix, _Outcomes]] = {}
+
+
+def _outcomes(T: sp.csr_matrix) -> _Outcomes:
+    """:class:`_Outcomes` of ``T``, cached by identity (the lane-local and single-robot models are
+    built once and reused for every joint or pair model)."""
+    hit = _OUTCOMES.get(id(T))
+    if hit is not None and hit[0] is T:
+        return hit[1]
+    succ, prob = padded_outcomes(T)
+    mask = prob > 0.0
+    out = _Outcomes(mask.sum(axis=1), np.concatenate(([0], np.cumsum(mask.sum(axis=1))[:-1])), succ[mask], prob[mask])
+    if len(_OUTCOMES) > 16:
+        _OUTCOMES.clear()
+    _OUTCOMES[id(T)] = (T, out)
+    return out
+
+
+def factored_joint_reference(
+    T_expert: sp.csr_matrix,
+    expert_policy: np.ndarray,
+    T_learner: sp.csr_matrix,
+    *,
+    n_shared: int = N_SHARED,
+    collision_prob: np.ndarray | None = None,
+    collision_succ: np.ndarray | None = None,
+    per_joint: bool = False,
+) -> sp.csr_matrix:
+    """The padded-array builder :func:`factored_joint` replaced, kept as its reference: the two give
+    the same CSR matrix, entry for entry and bit for bit (tests/test_decompose.py).
+
+    The joint transition matrix ``T[j * A_L + a_L, j']`` (CSR) of an expert fixed to
     ``expert_policy[s_E]`` and a learner choosing ``a_L``; with ``per_joint`` the fixed robot's
     action is ``expert_policy[j]``, one per joint state (a neighbour whose policy sees both robots:
     the other learner of a pair of learners, :mod:`services.nodes.planner.decompose`).
