@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from .errors import UsageError
-from .task import ARM, HAND, LANES, N_LANE_PART, ROWS, State
+from .task import ARM, HAND, LANES, N_LANE_PART, ROWS, State, parse_weights
 
 Role = Literal["expert", "learner"]
 EXPERT: Role = "expert"
@@ -219,3 +219,59 @@ def parse_team(text: str, lanes: int | None = None) -> TeamSpec:
 
 DEFAULT = parse_team(DEFAULT_TEAM)
 """Today's team: the expert in lane 3, the learner in lane 2, on 3 lanes."""
+
+
+def expert_weights(
+    team: TeamSpec, given: Sequence[str] | None, default: Sequence[float]
+) -> dict[str, tuple[float, ...]]:
+    """Each expert's reward weights (by name, lane order) from ``--expert-weights`` given zero or more
+    times (:func:`protocols.task.parse_weights` checks each set):
+
+    * not given: every expert has ``default``;
+    * given once as ``W``: every expert has ``W`` (today's one option for all);
+    * given once per expert as ``W``: the experts' weights in lane order;
+    * ``NAME=W`` (any number of times, each expert at most once): that expert's weights, the others'
+      ``default``.
+
+    Anything else - another count of ``W``, ``NAME=W`` mixed with ``W``, a name that is not an expert
+    of the team, an expert named twice - is one :class:`TeamError`."""
+    experts = [team.names[i] for i in team.experts]
+    base = tuple(float(v) for v in default)
+    out = {e: base for e in experts}
+    items = list(given or [])
+    if not items:
+        return out
+
+    def weights(text: str, what: str) -> tuple[float, ...]:
+        try:
+            return parse_weights(text, what=what)
+        except ValueError as e:
+            raise TeamError(str(e)) from None
+
+    named = [s for s in items if "=" in s]
+    if named and len(named) != len(items):
+        raise TeamError("--expert-weights: give every set as NAME=W or none of them (mixed)")
+    if named:
+        seen: set[str] = set()
+        for s in named:
+            name, _, text = s.partition("=")
+            name = name.strip()
+            if name not in experts:
+                raise TeamError(
+                    f"--expert-weights {name}=...: {name!r} is not an expert of team {team.text()!r} "
+                    f"(its experts: {', '.join(experts) or 'none'})"
+                )
+            if name in seen:
+                raise TeamError(f"--expert-weights: {name} is given twice")
+            seen.add(name)
+            out[name] = weights(text, f"--expert-weights {name}")
+        return out
+    if len(items) == 1:
+        w = weights(items[0], "--expert-weights")
+        return {e: w for e in experts}
+    if len(items) != len(experts):
+        raise TeamError(
+            f"--expert-weights given {len(items)} times, but team {team.text()!r} has {len(experts)} "
+            f"expert(s) ({', '.join(experts)}): give it once for all, once per expert in lane order, or as NAME=W"
+        )
+    return {e: weights(s, f"--expert-weights ({e})") for e, s in zip(experts, items, strict=True)}

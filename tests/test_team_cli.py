@@ -89,3 +89,76 @@ def test_a_team_gets_one_controller_per_robot(tmp_path: Path) -> None:
         ("learner3", 1, False),
     ]
     assert not RunConfig(out=tmp_path, team_spec=parse_team("expert,expert")).team
+
+
+W1, W2 = "10.0,10.0,-10.0,-10.0,-0.5", "8.0,12.0,-4.0,-9.0,-0.25"
+
+
+@pytest.mark.parametrize(
+    ("given", "needle"),
+    [
+        ([W1, W2, W1], "given 3 times, but team 'expert,learner,expert' has 2 expert(s) (expert1, expert2)"),
+        (["learner=" + W1], "'learner' is not an expert of team"),
+        (["expert1=" + W1, W2], "NAME=W or none of them"),
+        (["expert2=" + W1, "expert2=" + W2], "expert2 is given twice"),
+        (["expert2=1,2"], "--expert-weights expert2: got 2 value(s)"),
+    ],
+)
+def test_bad_expert_weights_of_a_team_exit_2_with_one_line(given: list[str], needle: str, tmp_path: Path) -> None:
+    argv = [sys.executable, "-m", "services.cli", "run", "--team", "expert,learner,expert", "--out", "out"]
+    one_line_exit_2([*argv, *(f"--expert-weights={w}" for w in given)], needle, tmp_path)
+
+
+def test_default_team_refuses_two_sets_of_weights(tmp_path: Path) -> None:
+    argv = [sys.executable, "-m", "services.cli", "run", "--out", "out", f"--expert-weights={W1}"]
+    needle = "given 2 times, but team 'expert,learner' has 1 expert(s)"
+    one_line_exit_2([*argv, f"--expert-weights={W2}"], needle, tmp_path)
+
+
+def _expert_args(argv: list[str], tmp_path: Path) -> dict[str, list[str]]:
+    import tomllib
+
+    cmd = [sys.executable, "-m", "services.cli", "run", "--out", "out", "--print-manifest", "stack", *argv]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=ENV, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    svc = tomllib.loads(p.stdout)["services"]
+    return {n: s["args"] for n, s in svc.items() if s.get("module") == "robots.controller" and "expert" in n}
+
+
+@pytest.mark.parametrize(
+    ("given", "want"),
+    [
+        ([], {"expert1": W1, "expert2": W1}),  # the default for every expert
+        ([W2], {"expert1": W2, "expert2": W2}),  # once: every expert's (today's option)
+        ([W2, W1], {"expert1": W2, "expert2": W1}),  # once per expert, in lane order
+        (["expert2=" + W2], {"expert1": W1, "expert2": W2}),  # by name, the other the default
+    ],
+)
+def test_each_expert_gets_its_own_weights(given: list[str], want: dict[str, str], tmp_path: Path) -> None:
+    """``--expert-weights`` once per expert (or NAME=W) reaches each expert's controller as its own ``--weights``."""
+    argv = ["--team", "expert,learner,expert", *(f"--expert-weights={w}" for w in given)]
+    got = _expert_args(argv, tmp_path)
+    assert {n: a[-1] for n, a in got.items()} == {n: f"--weights={w}" for n, w in want.items()}
+
+
+def test_per_expert_weights_in_metrics_and_metadata(tmp_path: Path) -> None:
+    """Each expert's return is valued by its own weights; metrics.json and the recording's metadata
+    name each expert's weights when they differ (and say nothing new when they do not)."""
+    import json
+
+    from protocols.task import TRUE_WEIGHTS, parse_weights
+    from services.run.orchestrator.manifest import run_metadata
+    from services.run.orchestrator.metrics import returns_by_expert
+    from services.run.orchestrator.monitor import PhaseResult, Sort
+
+    team = parse_team("expert,learner,expert")
+    w2 = parse_weights(W2)
+    cfg = RunConfig(out=tmp_path, team_spec=team, expert_weights=TRUE_WEIGHTS, expert_weights_by=(("expert2", w2),))
+    assert cfg.weights_of("expert1") == TRUE_WEIGHTS and cfg.weights_of("expert2") == w2 and not cfg.uniform_weights
+    assert json.loads(run_metadata(cfg))["expert_weights_by"] == {"expert2": list(w2)}
+    assert "expert_weights_by" not in json.loads(run_metadata(RunConfig(out=tmp_path, team_spec=team)))
+    r = PhaseResult(0)
+    r.actions.update({"expert1": 4, "expert2": 2})
+    r.sorts.append(Sort(0, "green", "green", "learner", 1.0))  # green_in_green: 10 to expert1, 12 to expert2
+    got = returns_by_expert(r, {"expert1": TRUE_WEIGHTS, "expert2": w2})
+    assert got == {"expert1": 10.0 + 4 * -0.5, "expert2": 12.0 + 2 * -0.25}

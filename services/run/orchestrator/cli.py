@@ -35,7 +35,7 @@ from protocols.task import (
 )
 from protocols.team import DEFAULT as DEFAULT_TEAM
 from protocols.team import DEFAULT_TEAM as DEFAULT_TEAM_TEXT
-from protocols.team import TeamError, TeamSpec, parse_team
+from protocols.team import TeamError, TeamSpec, expert_weights, parse_team
 from services.nodes.observer.watch import IDLE_AFTER
 from services.nodes.planner.pipeline import default_tie
 
@@ -94,10 +94,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-debris", type=int, default=12, help="debris on the table")
     p.add_argument(
         "--expert-weights",
-        default=format_weights(TRUE_WEIGHTS),
+        action="append",
+        default=None,
         metavar="RR,GG,RG,GR,AP",
         help="the expert's reward weights over " + ",".join(FEATURES) + " (write --expert-weights=W when the "
-        "first is negative); only the expert and the evaluation know them, the learner must learn them",
+        "first is negative); only the expert and the evaluation know them, the learner must learn them. A team: "
+        "once for every expert, once per expert in lane order, or NAME=W for one expert "
+        f"(default: {format_weights(TRUE_WEIGHTS)})",
     )
     p.add_argument(
         "--stacks",
@@ -283,8 +286,11 @@ def check_options(args: argparse.Namespace) -> tuple[float, ...]:
         raise UsageError("--stacks must be in 1..8")
     if args.view and args.stacks != REMOTE and args.view_port + args.stacks - 1 > 65535:
         raise UsageError(f"--view-port: stack {args.stacks - 1} would use port {args.view_port + args.stacks - 1}")
+    given = args.expert_weights or []
+    if isinstance(given, str):  # set programmatically as one string
+        given = args.expert_weights = [given]
     try:
-        return parse_weights(args.expert_weights, what="--expert-weights")
+        return parse_weights(given[0], what="--expert-weights") if given and "=" not in given[0] else TRUE_WEIGHTS
     except ValueError as e:
         raise UsageError(str(e)) from None
 
@@ -317,9 +323,14 @@ def _team(args: argparse.Namespace) -> TeamSpec:
 
 def run(args: argparse.Namespace) -> int:
     _survival_args(args)
-    expert_weights = check_options(args)
+    expert_weights_ = check_options(args)
     camera = _camera_options(args)
     team = _team(args)
+    try:  # each expert's weights: one set for all, one per expert, or NAME=W (protocols.team.expert_weights)
+        by = expert_weights(team, args.expert_weights, TRUE_WEIGHTS)
+    except TeamError as e:
+        raise UsageError(str(e)) from None
+    expert_weights_ = by[team.names[team.experts[0]]] if team.experts else expert_weights_
     if not args.print_manifest:
         check_out(args.out)
     settings = settings_from_args(args)
@@ -352,7 +363,8 @@ def run(args: argparse.Namespace) -> int:
         manifest=args.manifest,
         hosts=read_hosts(args.hosts) if args.hosts else {},
         progress=args.progress,
-        expert_weights=expert_weights,
+        expert_weights=expert_weights_,
+        expert_weights_by=() if len(set(by.values())) <= 1 else tuple(by.items()),
         observer_source=args.observer_source,
         camera=camera,
         resume=args.resume is not None,

@@ -88,7 +88,11 @@ class RunConfig:
     logs: str = "logs"
     phase_bars: bool = True
     expert_weights: tuple[float, ...] = TRUE_WEIGHTS
-    """The expert's reward weights over protocols.task.FEATURES (only the expert and the evaluation know them)."""
+    """The expert's reward weights over protocols.task.FEATURES (only the expert and the evaluation know them);
+    in a team, the first expert's, and every expert's unless ``expert_weights_by`` names its own."""
+    expert_weights_by: tuple[tuple[str, tuple[float, ...]], ...] = ()
+    """A team's experts with weights of their own (``--expert-weights`` once per expert, or ``NAME=W``):
+    ``(name, weights)`` pairs; :meth:`weights_of` gives any expert's."""
     orchestrator_secret: str = field(default_factory=new_secret, repr=False, compare=False)
     """Signs this run's sim/control and sim/reset requests (protocols.auth); the sim gets it in its
     environment, never on a command line."""
@@ -119,6 +123,15 @@ class RunConfig:
     @property
     def is_default_team(self) -> bool:
         return self.team_spec == DEFAULT_TEAM
+
+    def weights_of(self, expert: str) -> tuple[float, ...]:
+        """Expert ``expert``'s reward weights (its own, else the run's ``expert_weights``)."""
+        return dict(self.expert_weights_by).get(expert, self.expert_weights)
+
+    @property
+    def uniform_weights(self) -> bool:
+        """Every expert has the run's ``expert_weights`` (today's case: one set for all)."""
+        return all(w == self.expert_weights for _, w in self.expert_weights_by)
 
 
 def stack_config(cfg: RunConfig, k: int) -> RunConfig:

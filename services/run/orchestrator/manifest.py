@@ -72,8 +72,8 @@ def observed_robots(team: TeamSpec) -> tuple[str, ...]:
 
 def robot_members(cfg: RunConfig) -> list[dict[str, str]]:
     """One controller per robot (``instances = "robots"`` of the manifest): its name (the service's
-    and the role's), ``${robot_role}``, ``${robot_weights}`` (an expert's ``--weights``: the run's
-    expert weights, every expert's), ``${robot_watch}`` (a team learner's ``--watch`` of its neighbours;
+    and the role's), ``${robot_role}``, ``${robot_weights}`` (an expert's ``--weights``: its own,
+    :meth:`.config.RunConfig.weights_of`), ``${robot_watch}`` (a team learner's ``--watch`` of its neighbours;
     today's learner reads its one expert without it)."""
     team = cfg.team_spec
     out = []
@@ -84,7 +84,7 @@ def robot_members(cfg: RunConfig) -> list[dict[str, str]]:
                 "name": r.name,
                 "robot": r.name,
                 "robot_role": "expert" if r.is_expert else ("learner" if cfg.team else "idle"),
-                "robot_weights": f"--weights={format_weights(cfg.expert_weights)}" if r.is_expert else "",
+                "robot_weights": f"--weights={format_weights(cfg.weights_of(r.name))}" if r.is_expert else "",
                 "robot_watch": f"--watch={watch}" if r.is_learner and cfg.team and not cfg.is_default_team else "",
             }
         )
@@ -105,5 +105,6 @@ def run_metadata(cfg: RunConfig) -> str:
             "observer_source": cfg.observer_source,
             "camera": json.loads(cfg.camera) if cfg.camera else None,
             **({} if cfg.is_default_team else {"team_spec": cfg.team_spec.text()}),
+            **({} if cfg.uniform_weights else {"expert_weights_by": {n: list(w) for n, w in cfg.expert_weights_by}}),
         }
     )

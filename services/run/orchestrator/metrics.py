@@ -61,12 +61,15 @@ def trial_summary(rec: TrialRecord) -> dict[str, float]:
     return {k: v for k, v in out.items() if math.isfinite(v)}
 
 
-def returns_by_expert(r: PhaseResult, experts: list[str], weights: tuple[float, ...]) -> dict[str, float]:
-    """Each expert's undiscounted return in its own terms: every sort valued by its weights (whoever
-    sorted, the debris is sorted) plus its action penalty times the non-noop skills *it* ran."""
-    values = sum(sort_value(s, weights) for s in r.sorts)
-    penalty = float(weights[FEATURES.index("action_penalty")])
-    return {e: values + penalty * r.actions.get(e, 0) for e in experts}
+def returns_by_expert(r: PhaseResult, weights: dict[str, tuple[float, ...]]) -> dict[str, float]:
+    """Each expert's undiscounted return in its own terms (``weights[expert]``, its own): every sort
+    valued by its weights (whoever sorted, the debris is sorted) plus its action penalty times the
+    non-noop skills *it* ran."""
+    out = {}
+    for e, w in weights.items():
+        values = sum(sort_value(s, w) for s in r.sorts)
+        out[e] = values + float(w[FEATURES.index("action_penalty")]) * r.actions.get(e, 0)
+    return out
 
 
 def _phase_json(results: list[PhaseResult], weights: tuple[float, ...] = TRUE_WEIGHTS) -> dict[str, Any]:
@@ -155,10 +158,10 @@ def metrics_of(cfg: RunConfig, records: list[TrialRecord], wall_s: float, table4
         ]
         out["team"] = team
     if not cfg.is_default_team:  # each expert's own return (its weights, its own actions), alone and in the team
-        experts = [cfg.team_spec.names[i] for i in cfg.team_spec.experts]
-        out["expert"]["return_by_expert"] = [returns_by_expert(r.expert, experts, cfg.expert_weights) for r in records]
+        own = {cfg.team_spec.names[i]: cfg.weights_of(cfg.team_spec.names[i]) for i in cfg.team_spec.experts}
+        if not cfg.uniform_weights:
+            out["expert_weights_by"] = {e: [float(x) for x in w] for e, w in own.items()}
+        out["expert"]["return_by_expert"] = [returns_by_expert(r.expert, own) for r in records]
         if "team" in out:
-            out["team"]["return_by_expert"] = [
-                returns_by_expert(r.team, experts, cfg.expert_weights) for r in records if r.team is not None
-            ]
+            out["team"]["return_by_expert"] = [returns_by_expert(r.team, own) for r in records if r.team is not None]
     return out

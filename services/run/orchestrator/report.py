@@ -206,7 +206,15 @@ def _team_lines(metrics: dict[str, Any]) -> list[str]:
     if spec == "expert,learner":
         return []
     robots = ", ".join(f"`{r['name']}` ({r['role']}, lane {r['lane']})" for r in metrics.get("robots", []))
-    return [f"Team `{spec}`: {robots}. Expert figures are the experts' phase (learners parked).", ""]
+    lines = [f"Team `{spec}`: {robots}. Expert figures are the experts' phase (learners parked).", ""]
+    own = metrics.get("expert_weights_by")
+    if own:  # experts with weights of their own (--expert-weights per expert)
+        names = metrics.get("features") or list(FEATURES)
+        each = "; ".join(
+            f"`{e}` " + ", ".join(f"{n} {float(x):g}" for n, x in zip(names, w, strict=False)) for e, w in own.items()
+        )
+        lines += [f"Each expert's reward weights: {each} (each expert's return is in its own terms).", ""]
+    return lines
 
 
 def _num(x: Any, digits: int = 1) -> str:

@@ -10,6 +10,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any, Protocol, TypeVar
 
 from tqdm import tqdm
@@ -178,8 +179,13 @@ class Experiment:
             raise ExperimentError(f"planner irl: answered for episode {rep.episode}, asked for episode {episode}")
         return rep
 
-    def score(self, rep: m.IrlReply) -> dict[str, Any]:
-        """What the planner learned, scored against the run's expert weights (the evaluation)."""
+    def score(self, rep: m.IrlReply, weights: tuple[float, ...] | None = None) -> dict[str, Any]:
+        """What the planner learned, scored against the run's expert weights (the evaluation), or
+        against ``weights`` (a team's expert with weights of its own)."""
+        if weights is not None and tuple(weights) != tuple(self.params.true_weights):
+            p = replace(self.params, true_weights=tuple(weights))
+            mdp = debris_mdp(p, lane=p.expert_lane)
+            return score_irl(mdp, measures.truth(mdp), rep)
         if self._truth is None:
             mdp = debris_mdp(self.params, lane=self.params.expert_lane)
             self._truth = (mdp, measures.truth(mdp))
@@ -316,7 +322,9 @@ class Experiment:
             rec.irl = self.score(self.irl(expert.episode))  # the estimate the learner uses
             rec.irl5 = self.score(self.irl(expert.episode, max_debris=5))  # measured only; the planner keeps all
             if len(self.experts) > 1:  # a team's planner learns every expert's reward
-                rec.irl_by_expert = {e: self.score(self.irl(expert.episode, target=e)) for e in self.experts}
+                rec.irl_by_expert = {
+                    e: self.score(self.irl(expert.episode, target=e), self.cfg.weights_of(e)) for e in self.experts
+                }
             self.phase(trial, "irl", "done")
             self.phase(trial, "sampling", "started")
             rec.sampling = self.planner("sample", m.SampleReply, seed=seed)
