@@ -638,6 +638,9 @@ class TeamPolicy(Message):
     actions: Annotated[bytes, Meta(max_length=36**3 * 2)]
     episode: Count = 0
     wall_s: NonNeg = 0.0
+    fallbacks: Annotated[bytes, Meta(max_length=2 * 36**2 * 2 + 36 * 2)] = b""
+    """The learner's tables for when a neighbour has no debris left (protocols.team.fallback_layout):
+    each over the neighbours still working; empty, the learner acts by ``actions`` alone."""
 
 
 @message("apprentice.PlannerRequest", 1)

@@ -275,3 +275,52 @@ def expert_weights(
             f"expert(s) ({', '.join(experts)}): give it once for all, once per expert in lane order, or as NAME=W"
         )
     return {e: weights(s, f"--expert-weights ({e})") for e, s in zip(experts, items, strict=True)}
+
+
+def fallback_layout(n_neighbours: int, parts: int) -> list[tuple[int, int, int]]:
+    """A team learner's fallback tables (``TeamPolicy.fallbacks``), as ``(done, offset, size)``:
+    ``done`` a bit mask of the neighbours (bit ``k``: the ``k``-th in lane order) that have no
+    debris left to pick (their own ``empty`` is 1 while the learner's is 0 - in a world of several
+    tables a neighbour can run out before the learner does), the table's place and its entries. The
+    table of mask ``done`` ranges over the *other* neighbours, then the learner:
+    ``((part of each working neighbour, in lane order) ..., part_own) * 2 + empty`` - the learner's
+    policy as if the done neighbours were gone. Masks 1 .. 2^n - 1 in order; mask 0 is the main table."""
+    out = []
+    offset = 0
+    for done in range(1, 2**n_neighbours):
+        working = n_neighbours - bin(done).count("1")
+        size = parts ** (working + 1) * 2
+        out.append((done, offset, size))
+        offset += size
+    return out
+
+
+def fallback_size(n_neighbours: int, parts: int) -> int:
+    """Entries of all of a learner's fallback tables (:func:`fallback_layout`)."""
+    return sum(size for _, _, size in fallback_layout(n_neighbours, parts))
+
+
+def neighbourhood_entry(
+    neighbours: Sequence[Sequence[int]], own: Sequence[int], parts: int, fallbacks: bool = False
+) -> tuple[int, int]:
+    """Where a team learner's action is: ``(table, index)`` with ``table`` 0 the main table and
+    ``d`` > 0 the fallback of done-mask ``d`` (:func:`fallback_layout`; only with ``fallbacks``),
+    ``index`` into that table (``-1``: a part beyond ``parts``, a world of fewer rows). A neighbour is
+    done when its own ``empty`` is 1 and the learner's 0."""
+    done = 0
+    if fallbacks and int(own[4]) == 0:
+        for k, s in enumerate(neighbours):
+            if int(s[4]) == 1:
+                done |= 1 << k
+    idx = 0
+    for k, s in enumerate(neighbours):
+        if done >> k & 1:
+            continue
+        p = lane_part(s)
+        if p >= parts:
+            return done, -1
+        idx = idx * parts + p
+    p = lane_part(own)
+    if p >= parts:
+        return done, -1
+    return done, (idx * parts + p) * 2 + int(own[4])

@@ -24,6 +24,7 @@ from typing import Any
 from protocols import task
 from protocols.codec import Header
 from protocols.messages import Clock, MdpState, RobotState, TeamPolicy, World
+from protocols.team import fallback_layout, fallback_size, neighbourhood_entry
 
 from .brain import Brain, LearnerBehaviour
 from .tick_loop import Controller
@@ -52,6 +53,7 @@ class TeamLearnerBehaviour(LearnerBehaviour):
         self.neighbours = tuple(neighbours)
         self.lanes = lanes
         self.parts = 0
+        self.fallbacks: dict[int, bytes] = {}
 
     def set_team_policy(self, msg: TeamPolicy) -> None:
         if tuple(msg.neighbours) != self.neighbours:
@@ -65,7 +67,14 @@ class TeamLearnerBehaviour(LearnerBehaviour):
             )
         if max(msg.actions) >= task.N_ACTIONS:
             raise ValueError("policy holds an action index out of range")
+        nf = fallback_size(len(self.neighbours), msg.parts)
+        if msg.fallbacks and (len(msg.fallbacks) != nf or max(msg.fallbacks) >= task.N_ACTIONS):
+            raise ValueError(f"fallback tables of {len(msg.fallbacks)} actions, expected {nf} in range")
         self.actions = bytes(msg.actions)
+        self.fallbacks = {
+            done: bytes(msg.fallbacks[off : off + size])
+            for done, off, size in (fallback_layout(len(self.neighbours), msg.parts) if msg.fallbacks else [])
+        }
         self.parts = msg.parts
         self.policy_episode = msg.episode if msg.episode > 0 else None
 
@@ -78,20 +87,17 @@ class TeamLearnerBehaviour(LearnerBehaviour):
         self.expert = tuple(int(v) for v in state)
         self.expert_episode = episode
 
-    def index(self, own: task.State) -> int | None:
-        """The policy's index of the neighbourhood's state, or None when a part lies beyond its rows."""
-        if self.expert is None:
+    def index(self, own: task.State) -> tuple[bytes, int] | None:
+        """The table and index of the neighbourhood's state (a neighbour with no debris left to pick:
+        the fallback table without it, when the planner sent one), or None when a part lies beyond
+        its rows."""
+        if self.expert is None or self.actions is None:
             return None
-        idx = 0
-        for i in range(len(self.neighbours)):
-            p = lane_part(self.expert[i * STATE_VARS : (i + 1) * STATE_VARS])
-            if p >= self.parts:
-                return None
-            idx = idx * self.parts + p
-        p = lane_part(own)
-        if p >= self.parts:
+        states = [self.expert[i * STATE_VARS : (i + 1) * STATE_VARS] for i in range(len(self.neighbours))]
+        done, j = neighbourhood_entry(states, own, self.parts, fallbacks=bool(self.fallbacks))
+        if j < 0:
             return None
-        return (idx * self.parts + p) * len(task.EMPTY) + int(own[4])
+        return (self.fallbacks[done] if done else self.actions), j
 
     def choose(self, own: task.State) -> int | None:
         if self.actions is None or self.expert is None:
@@ -100,8 +106,8 @@ class TeamLearnerBehaviour(LearnerBehaviour):
             return None
         if self.policy_episode is not None and self.episode is not None and self.policy_episode != self.episode:
             return None
-        j = self.index(own)
-        return None if j is None else int(self.actions[j])
+        at = self.index(own)
+        return None if at is None else int(at[0][at[1]])
 
 
 class TeamLearnerController(Controller):

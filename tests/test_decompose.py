@@ -96,12 +96,57 @@ def test_three_robots_within_the_bound_of_the_exact_solve() -> None:
     shares the table), and a learner between two experts (two pair models combined): the
     decomposed policy, evaluated in the exact team model, loses under 1 % of the exact optimum."""
     loc = small(3)
-    for spec, bound in (("learner,expert,learner", 1.0), ("expert,learner,expert", 2.0)):
+    for spec in ("learner,expert,learner", "expert,learner,expert", "expert,learner,learner"):
         prob = D.problem(parse_team(spec), W, loc=loc)
         resp = D.decomposed_best_response(prob)
         vl = X.value_loss(resp, X.team_mdp(prob))
         assert resp.converged
-        assert 0.0 <= vl.loss_pct <= bound, (spec, vl)
+        assert 0.0 <= vl.loss_pct <= 1.0, (spec, vl)
+
+
+def test_lookahead_is_the_exact_backup_and_closes_the_gap() -> None:
+    """A learner between two experts: its neighbourhood model is the whole team, so one backup of
+    the factored value in it (:func:`decompose.neighbourhood_backups`, Kronecker-factored moves)
+    equals the exact team model's backup, state for state; and the backups cut the value lost to
+    the factored combination (1.48 % -> 0.05 % with three on three rows)."""
+    loc = small(3)
+    prob = D.problem(parse_team("expert,learner,expert"), W, loc=loc)
+    tm = X.team_mdp(prob)
+    base = D.decomposed_best_response(prob, lookahead=0)
+    P, G = loc.n_parts, 2
+    parts, g = tm.parts()
+    q0 = base.factored_Q(1, parts, g)  # on the team's states
+    rest, gg = np.divmod(np.arange(P**3 * G), G)
+    rest, p_i = np.divmod(rest, P)
+    p_1, p_2 = np.divmod(rest, P)
+    q0_tab = base.factored_Q(1, {0: p_1, 2: p_2, 1: p_i}, gg)  # on the table's index
+    perm = ((parts[0] * P + parts[2]) * P + parts[1]) * G + g
+    assert np.array_equal(q0_tab[perm], q0)
+    rewards = {r: prob.reward(r) for r in range(3)}
+    p_act = D.action_collision(0.95)
+    cps = tuple(prob.collision_table(1, k, D.lift(prob.expert_policies[k], loc), p_act) for k in (0, 2))
+    for shared in (False, True):  # an expert's moves contracted once, or per learner action: the same
+        movers = tuple(
+            D._mover(
+                loc,
+                np.broadcast_to(np.asarray(prob.expert_policies[k]).reshape(P, G)[None], (P, P, G)),
+                rewards[k],
+                shared=shared,
+            )
+            for k in (0, 2)
+        )
+        for n in (1, 2):
+            q = D.neighbourhood_backups(loc, movers, rewards[1], cps, q0_tab, prob.config, n)  # type: ignore[arg-type]
+            qx = q0
+            for _ in range(n):
+                qx = tm.R + tm.gamma * (tm.T @ qx.max(axis=1)).reshape(-1, task.N_ACTIONS)
+            assert np.abs(q[perm] - qx).max() < 1e-9
+    ex = X.exact_best_response(tm)
+    losses = [X.value_loss(D.decomposed_best_response(prob, lookahead=n), tm, ex).loss_pct for n in (0, 1, 3)]
+    assert losses[0] > 1.0 and losses[2] < losses[1] < losses[0] / 2 and losses[2] < 0.1, losses
+    # a learner with one neighbour has nothing to look ahead in: its pair model is its neighbourhood
+    one = D.decomposed_best_response(D.problem(parse_team("expert,learner"), W, loc=loc))
+    assert one.tables == {}
 
 
 def test_iterated_best_response_between_learners_converges_and_helps() -> None:

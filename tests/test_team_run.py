@@ -55,7 +55,7 @@ def team_policies(text: str, episode: int) -> list[TeamPolicy]:
         out.append(
             TeamPolicy(
                 learner=team.names[i], neighbours=nbrs, parts=resp.problem.loc.n_parts, actions=table.tobytes(),
-                episode=episode,
+                episode=episode, fallbacks=resp.fallbacks(i).tobytes(),
             )
         )  # fmt: skip
     return out
@@ -80,6 +80,50 @@ def test_a_team_policy_indexes_the_neighbourhood_as_the_decomposition_does() -> 
         assert beh.choose(own) == want  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="neighbours"):
         TeamLearnerBehaviour(("expert",), 3).set_team_policy(msg)
+
+
+def test_a_learner_acts_without_a_neighbour_that_has_run_out() -> None:
+    """In a world of several tables a neighbour can run out of debris before the learner: its own
+    ``empty`` is 1, the learner's 0. The learner then acts by its fallback table without that
+    neighbour (its pair policy with the other, or its solo policy) - the main table would wait for
+    a neighbour that, in the model's one pool, is still coming to pick (the stack's three-robot run
+    stalled with two debris left this way). Without fallbacks (an older planner) it keeps the main
+    table."""
+    team = parse_team("expert,learner,learner")
+    resp = decompose.decomposed_best_response(decompose.problem(team, task.TRUE_WEIGHTS))
+    P = resp.problem.loc.n_parts
+    solo = decompose.solo_policy(resp.problem.loc, resp.problem.weights[1])
+    msgs = team_policies("expert,learner,learner", 0)
+    rng = np.random.default_rng(5)
+    for i, msg in zip(team.learners, msgs, strict=True):
+        beh, old = TeamLearnerBehaviour(msg.neighbours, team.lanes), TeamLearnerBehaviour(msg.neighbours, team.lanes)
+        beh.set_team_policy(msg)
+        old.set_team_policy(TeamPolicy(learner=msg.learner, neighbours=msg.neighbours, parts=P, actions=msg.actions))
+        nbrs = team.neighbours(i)
+        seen = set()
+        for _ in range(300):
+            parts = [int(rng.integers(P)) for _ in range(team.n)]
+            done = [int(rng.integers(2)) for _ in nbrs]
+            states = {r: (team.robots[r].lane, *task.robot_part_of(parts[r])[1:], 0) for r in range(team.n)}
+            for k, d in zip(nbrs, done, strict=True):
+                states[k] = (*states[k][:4], d)
+            beh.set_expert(tuple(v for k in nbrs for v in states[k]))
+            old.set_expert(tuple(v for k in nbrs for v in states[k]))
+            working = [k for k, d in zip(nbrs, done, strict=True) if not d]
+            if len(working) == len(nbrs):
+                want = int(resp.actions(i, {r: np.array([parts[r]]) for r in range(team.n)}, np.array([0]))[0])
+            elif working:
+                want = int(resp.pairs[(i, working[0])].br.policy[(parts[working[0]] * P + parts[i]) * 2])
+            else:
+                want = int(solo[parts[i] * 2])
+            assert beh.choose(states[i]) == want, (i, done, parts)  # type: ignore[arg-type]
+            main = int(resp.actions(i, {r: np.array([parts[r]]) for r in range(team.n)}, np.array([0]))[0])
+            assert old.choose(states[i]) == main  # type: ignore[arg-type]
+            seen.add(tuple(done))
+        assert len(seen) == 2 ** len(nbrs)
+    bad = TeamPolicy(learner="learner2", neighbours=("learner1",), parts=P, actions=msgs[1].actions, fallbacks=b"\x00")
+    with pytest.raises(ValueError, match="fallback"):
+        TeamLearnerBehaviour(("learner1",), team.lanes).set_team_policy(bad)
 
 
 @pytest.mark.integration

@@ -36,6 +36,7 @@ Pure numpy/scipy, no I/O.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from collections.abc import Mapping, Sequence
@@ -47,7 +48,7 @@ import scipy.sparse as sp
 
 from protocols import task
 from protocols.mdp import MDP, VIResult, debris_mdp, expert_policy
-from protocols.team import TeamSpec
+from protocols.team import TeamSpec, fallback_layout
 
 from . import bayes, joint, solve
 from .best_response import BestResponse, InteractionConfig, JointMDP, best_response
@@ -55,6 +56,8 @@ from .best_response import BestResponse, InteractionConfig, JointMDP, best_respo
 G = len(task.EMPTY)
 DEFAULT_INTERACTION = InteractionConfig()
 LANE_STATES = task.N_LANE_PART * G  # 72
+LOOKAHEAD = 3
+"""Bellman backups of a learner's factored value in its neighbourhood model (docs/decomposition.md)."""
 
 
 # ---------------------------------------------------------------- the lane-local model
@@ -333,6 +336,9 @@ class TeamResponse:
     build_s: float
     solve_s: float
     pair_solves: int
+    tables: dict[int, np.ndarray] = field(default_factory=dict)
+    """A learner with two neighbours: its policy after the lookahead in its neighbourhood model
+    (:func:`neighbourhood_backups`), over :meth:`table`'s index; others act by their pair models."""
 
     @property
     def per_learner_s(self) -> float:
@@ -349,19 +355,42 @@ class TeamResponse:
         loc = self.problem.loc
         P = loc.n_parts
         nbrs = self.problem.team.neighbours(i)
-        s_i = parts[i] * G + g
+        if i in self.tables:
+            k1, k2 = nbrs
+            t: np.ndarray = self.tables[i][((parts[k1] * P + parts[k2]) * P + parts[i]) * G + g].astype(np.int64)
+            return t
         if len(nbrs) == 1:
             k = nbrs[0]
             j = (parts[k] * P + parts[i]) * G + g
             out: np.ndarray = self.pairs[(i, k)].br.policy[j].astype(np.int64)
             return out
-        q_solo = self.solo_Q[i][s_i]
-        q = q_solo.copy()
-        for k in nbrs:
-            j = (parts[k] * P + parts[i]) * G + g
-            q += self.pairs[(i, k)].br.Q[j] - q_solo
-        best: np.ndarray = np.argmax(q, axis=1).astype(np.int64)
+        best: np.ndarray = np.argmax(self.factored_Q(i, parts, g), axis=1).astype(np.int64)
         return best
+
+    def factored_Q(self, i: int, parts: Mapping[int, np.ndarray], g: np.ndarray) -> np.ndarray:
+        """``Q_solo + sum_k (Q_{i|k} - Q_solo)`` of learner ``i`` at many states (:meth:`actions`)."""
+        P = self.problem.loc.n_parts
+        q_solo: np.ndarray = self.solo_Q[i][parts[i] * G + g]
+        q: np.ndarray = q_solo.copy()
+        for k in self.problem.team.neighbours(i):
+            q += self.pairs[(i, k)].br.Q[(parts[k] * P + parts[i]) * G + g] - q_solo
+        return q
+
+    def fallbacks(self, i: int) -> np.ndarray:
+        """Learner ``i``'s fallback tables (:func:`protocols.team.fallback_layout`), concatenated: for
+        each set of neighbours with no debris left, its policy without them - its pair policy with
+        the one still working, or its solo policy."""
+        nbrs = self.problem.team.neighbours(i)
+        out = []
+        for done, _, size in fallback_layout(len(nbrs), self.problem.loc.n_parts):
+            working = [k for b, k in enumerate(nbrs) if not done >> b & 1]
+            if working:
+                tab = self.pairs[(i, working[0])].br.policy
+            else:
+                tab = solo(self.problem.loc, self.problem.weights[i]).policy
+            assert tab.size == size
+            out.append(np.asarray(tab, dtype=np.uint8))
+        return np.concatenate(out)
 
     def table(self, i: int) -> np.ndarray:
         """Learner ``i``'s policy as a uint8 table over its neighbourhood: index
@@ -377,6 +406,147 @@ class TeamResponse:
         for r in reversed(hood):
             rest, parts[r] = np.divmod(rest, P)
         return self.actions(i, parts, g).astype(np.uint8)
+
+
+# ---------------------------------------------------------------- lookahead in a neighbourhood
+
+
+@dataclass(frozen=True, eq=False)
+class _Mover:
+    """A robot's lane-local moves in a learner's neighbourhood, as matrices over parts indexed by the
+    learner's part ``c`` (a learner neighbour's action depends on it): from a table-full state, to a
+    table-full successor (``full[c, p, p']``) or an emptied one (``emptied``); from an empty table
+    (``empty``: every successor empty). ``reward[c, p, g]``: its reward for its action."""
+
+    full: np.ndarray
+    emptied: np.ndarray
+    empty: np.ndarray
+    reward: np.ndarray
+    shared: bool
+    moved: np.ndarray
+    """``full + emptied``: from a full table, wherever the table ends up."""
+    """Its moves do not depend on the learner's part (an expert): contracted once for all actions."""
+
+
+def _mover(loc: LocalModel, act: np.ndarray, R: np.ndarray, shared: bool = False) -> _Mover:
+    """``act[c, p, g]``: the robot's action at its part ``p``, table flag ``g``, the learner at part ``c``."""
+    P = loc.n_parts
+    Td = _dense_local(loc)  # (S, A, S)
+    p = np.arange(P)
+    src0 = np.broadcast_to(p * G + task.NOT_EMPTY, act.shape[:2])
+    src1 = np.broadcast_to(p * G + task.IS_EMPTY, act.shape[:2])
+    to0 = Td[src0, act[:, :, 0]]  # (C, P, S)
+    to1 = Td[src1, act[:, :, 1]]
+    rew = np.stack((R[src0, act[:, :, 0]], R[src1, act[:, :, 1]]), axis=-1)
+    full, emptied = to0[:, :, 0::G], to0[:, :, 1::G]
+    return _Mover(full, emptied, to1[:, :, 1::G], rew, shared, full + emptied)
+
+
+@functools.lru_cache(maxsize=8)
+def _dense_local(loc: LocalModel) -> np.ndarray:
+    S, A = loc.n_states, task.N_ACTIONS
+    out: np.ndarray = loc.mdp.T.toarray().reshape(S, A, S)
+    out.setflags(write=False)
+    return out
+
+
+def _move3_all(n1: _Mover, n2: _Mover, which: str, m3s: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """``E[u, a, b, c] = sum_{x,y,z} m1[c, a, x] m2[c, b, y] m3s[u, c, z] D[x, y, z]``: the three
+    robots of a neighbourhood moving independently (the learner's part ``c`` last) under each learner
+    action ``u``, as batched matmuls (``which``: the neighbours' ``full``, ``empty`` or ``moved`` moves).
+    A neighbour whose moves do not depend on the learner's part (``shared``) is contracted once,
+    before the actions."""
+    m1, m2 = getattr(n1, which), getattr(n2, which)
+    P = D.shape[0]
+    if n1.shared:
+        # [a, y, z], batched over y: one (36 x 1296) product goes to threaded BLAS, 30-80x slower on a busy machine
+        D = np.matmul(m1[0], D.transpose(1, 0, 2)).transpose(1, 0, 2)
+    if n2.shared:
+        D = np.matmul(m2[0], D)  # [x, b, z]
+    out: np.ndarray = np.empty((m3s.shape[0], P, P, P))
+    for u in range(m3s.shape[0]):
+        E = np.matmul(D, m3s[u].T)  # [., ., c]
+        if not n2.shared:
+            E = np.matmul(m2, E.transpose(2, 1, 0)).transpose(2, 1, 0)  # sum over y with m2[c, b, y]
+        if not n1.shared:
+            E = np.matmul(m1, E.transpose(2, 0, 1)).transpose(1, 2, 0)  # sum over x with m1[c, a, x]
+        out[u] = E
+    return out
+
+
+def _move1(m: np.ndarray, D: np.ndarray, axis: int) -> np.ndarray:
+    """One neighbour (``axis`` 0 or 1 of ``D[x, y, c]``) moving by ``m[c, ., .]``, the others frozen."""
+    if axis == 1:
+        by_b: np.ndarray = np.matmul(m, D.transpose(2, 1, 0)).transpose(2, 1, 0)  # [c, b, a] -> [a, b, c]
+        return by_b
+    by_a: np.ndarray = np.matmul(m, D.transpose(2, 0, 1)).transpose(1, 2, 0)  # [c, a, b] -> [a, b, c]
+    return by_a
+
+
+def neighbourhood_backups(
+    loc: LocalModel,
+    movers: tuple[_Mover, _Mover],
+    R_i: np.ndarray,
+    cps: tuple[np.ndarray, np.ndarray],
+    Q0: np.ndarray,
+    config: InteractionConfig,
+    n: int,
+) -> np.ndarray:
+    """``n`` Bellman backups of ``Q0`` (``(P^3 * 2, A)``, the table's index) in a learner's
+    neighbourhood model: both neighbours on their policies (``movers``), the learner choosing, every
+    robot moving by the designer model, the table emptied by any of them; each pair in S_I
+    colliding independently with ``cps[k][j, a]`` (a collided pair frozen for the step, the third
+    robot moving); reward both neighbours' plus the learner's, the expected collision costs and a
+    pickup inside either interaction. Returns the last ``Q``."""
+    P, A, gamma = loc.n_parts, task.N_ACTIONS, loc.mdp.gamma
+    m1, m2 = movers
+    at = loc.at_pickup
+    in1 = at[:, None, None] & at[None, None, :]  # [a, b, c]: the first neighbour's pair in S_I
+    in2 = at[None, :, None] & at[None, None, :]
+    c1 = np.broadcast_to(cps[0].reshape(P, P, G, A)[:, None, :, :, :], (P, P, P, G, A))  # j = (a * P + c) * 2 + g
+    c2 = np.broadcast_to(cps[1].reshape(P, P, G, A)[None, :, :, :, :], (P, P, P, G, A))  # j = (b * P + c) * 2 + g
+    Td = _dense_local(loc)
+    c_idx = np.arange(P)
+    R = np.empty((P, P, P, G, A))
+    for g in range(G):
+        base = m1.reward[:, :, g].T[:, None, :] + m2.reward[:, :, g].T[None, :, :]  # [a, b, c]
+        R[:, :, :, g, :] = base[..., None] + R_i[c_idx * G + g][None, None, :, :]
+    R += config.collision_penalty * (c1 + c2)
+    R[..., task.PICKUP] += np.where(in1 | in2, config.pickup_penalty, 0.0)[..., None]
+    # collisions happen only where a pair is in S_I: the corrections on those states alone
+    hit = np.flatnonzero(np.broadcast_to(in1 | in2, (P, P, P)).ravel())
+    h1 = c1.reshape(P**3, G, A)[hit]
+    h2 = c2.reshape(P**3, G, A)[hit]
+    w00, w10, w01, w11 = (1.0 - h1) * (1.0 - h2), h1 * (1.0 - h2), h2 * (1.0 - h1), h1 * h2
+    R_flat = R.reshape(P**3, G, A)
+    Q = Q0.reshape(P**3, G, A)
+    all1, all2 = m1.moved, m2.moved
+    f_i = Td[c_idx * G + task.NOT_EMPTY].transpose(1, 0, 2)  # [u, c, s']: the learner's successors, table full
+    full_i, all_i = f_i[:, :, 0::G], f_i[:, :, 0::G] + f_i[:, :, 1::G]
+    empty_i = Td[c_idx * G + task.IS_EMPTY].transpose(1, 0, 2)[:, :, 1::G]
+    for _ in range(n):
+        V = Q[..., 0].copy()
+        for u in range(1, A):
+            np.maximum(V, Q[..., u], out=V)  # max over actions, column by column (numpy's strided max is slow)
+        V = V.reshape(P, P, P, G)  # [a, b, c, g]
+        V0, V1 = V[..., task.NOT_EMPTY], V[..., task.IS_EMPTY]
+        E00 = np.empty((P, P, P, G, A))
+        # a full table stays full only if no robot empties it
+        full = _move3_all(m1, m2, "full", full_i, V0 - V1) + _move3_all(m1, m2, "moved", all_i, V1)
+        E00[..., task.NOT_EMPTY, :] = full.transpose(1, 2, 3, 0)
+        E00[..., task.IS_EMPTY, :] = _move3_all(m1, m2, "empty", empty_i, V1).transpose(1, 2, 3, 0)
+        # a collided pair is frozen (it picks nothing): the third robot moves from the state as it is
+        E10 = np.stack((_move1(m2.full, V0 - V1, 1) + _move1(all2, V1, 1), _move1(m2.empty, V1, 1)), axis=-1)[..., None]
+        E01 = np.stack((_move1(m1.full, V0 - V1, 0) + _move1(all1, V1, 0), _move1(m1.empty, V1, 0)), axis=-1)[..., None]
+        EV = E00.reshape(P**3, G, A)
+        e00 = EV[hit]
+        e10 = E10.reshape(P**3, G, 1)[hit]
+        e01 = E01.reshape(P**3, G, 1)[hit]
+        e11 = V.reshape(P**3, G, 1)[hit]
+        EV[hit] = w00 * e00 + w10 * e10 + w01 * e01 + w11 * e11
+        Q = R_flat + gamma * EV
+    out: np.ndarray = Q.reshape(P**3 * G, A)
+    return out
 
 
 def _warm(jm: JointMDP, prev: BestResponse) -> BestResponse:
@@ -405,7 +575,9 @@ def _learner_order(team: TeamSpec) -> list[int]:
     return sorted(team.learners, key=lambda i: (dist(i), i))
 
 
-def decomposed_best_response(prob: TeamProblem, *, max_rounds: int = 8, warmup_tol: float = 100.0) -> TeamResponse:
+def decomposed_best_response(
+    prob: TeamProblem, *, max_rounds: int = 8, warmup_tol: float = 100.0, lookahead: int = LOOKAHEAD
+) -> TeamResponse:
     """Every learner's best response by decomposition (module docstring): pair models solved
     exactly, learners next to each other by iterated best response to convergence."""
     team, loc, cfg = prob.team, prob.loc, prob.config
@@ -425,6 +597,7 @@ def decomposed_best_response(prob: TeamProblem, *, max_rounds: int = 8, warmup_t
     pairs: dict[tuple[int, int], PairSolution] = {}
     order = _learner_order(team)
     used: dict[tuple[int, int], np.ndarray] = {}  # the neighbour's actions each pair was last solved against
+    cps: dict[tuple[int, int], np.ndarray] = {}  # and the collision table it was solved with
     rounds = 0
     converged = False
     n_solves = 0
@@ -444,6 +617,7 @@ def decomposed_best_response(prob: TeamProblem, *, max_rounds: int = 8, warmup_t
                         continue  # the neighbour has not changed: neither has the response
                 cp = prob.collision_table(i, k, nb, p_act)
                 used[(i, k)] = nb
+                cps[(i, k)] = cp
                 jm = pair_mdp(loc, nb, rewards[k], rewards[i], cp, cfg)
                 t2 = time.perf_counter()
                 prev = pairs.get((i, k))
@@ -460,4 +634,46 @@ def decomposed_best_response(prob: TeamProblem, *, max_rounds: int = 8, warmup_t
         if not changed:
             converged = True
             break
-    return TeamResponse(prob, pairs, solo_Q, rounds, converged, t_build, t_solve, n_solves)
+    resp = TeamResponse(prob, pairs, solo_Q, rounds, converged, t_build, t_solve, n_solves)
+    if lookahead <= 0:
+        return resp
+    t4 = time.perf_counter()
+    tables = _lookahead(resp, current, cps, rewards, lookahead)
+    return dataclasses.replace(resp, tables=tables, solve_s=t_solve + time.perf_counter() - t4)
+
+
+def _lookahead(
+    resp: TeamResponse,
+    current: Mapping[tuple[int, int], np.ndarray],
+    cps: Mapping[tuple[int, int], np.ndarray],
+    rewards: Mapping[int, np.ndarray],
+    n: int,
+) -> dict[int, np.ndarray]:
+    """Every learner with two neighbours: ``n`` backups of its factored value in its neighbourhood
+    model (:func:`neighbourhood_backups`), an expert neighbour on its policy, a learner neighbour on
+    its pair policy with this learner (``current``), the pairs' collision tables as last solved."""
+    prob = resp.problem
+    team, loc = prob.team, prob.loc
+    P = loc.n_parts
+    tables: dict[int, np.ndarray] = {}
+    for i in team.learners:
+        nbrs = team.neighbours(i)
+        if len(nbrs) != 2:
+            continue  # one neighbour: the pair model is the learner's whole neighbourhood
+        movers = []
+        for k in nbrs:
+            if team.robots[k].is_expert:
+                pol_k = np.asarray(prob.expert_policies[k], dtype=np.int64).reshape(P, G)
+                act = np.broadcast_to(pol_k[None], (P, P, G))
+            else:  # k's pair policy with i: index (part_i * P + part_k) * 2 + g
+                act = current[(k, i)].reshape(P, P, G)
+            movers.append(_mover(loc, act, rewards[k], shared=team.robots[k].is_expert))
+        rest, g = np.divmod(np.arange(P**3 * G), G)
+        rest, p_i = np.divmod(rest, P)
+        p_1, p_2 = np.divmod(rest, P)
+        q0 = resp.factored_Q(i, {nbrs[0]: p_1, nbrs[1]: p_2, i: p_i}, g)
+        Q = neighbourhood_backups(
+            loc, (movers[0], movers[1]), rewards[i], (cps[(i, nbrs[0])], cps[(i, nbrs[1])]), q0, prob.config, n
+        )
+        tables[i] = np.argmax(Q, axis=1).astype(np.uint8)
+    return tables

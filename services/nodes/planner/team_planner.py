@@ -159,6 +159,7 @@ class TeamPlanner:
                     actions=resp.table(i).tobytes(),
                     episode=episode,
                     wall_s=resp.per_learner_s,
+                    fallbacks=resp.fallbacks(i).tobytes(),
                 )
             )
         self.node.log.info(

@@ -31,6 +31,7 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
         "lanes": "" if cfg.is_default_team else f"--lanes={team.lanes}",
         "observed": ",".join(observed_robots(team)),
         "team_arg": "" if cfg.is_default_team else f"--team={team.text()}",
+        "planner_blas_threads": "" if cfg.is_default_team else "1",
         "seed": str(cfg.seed),
         "n_debris": str(cfg.n_debris),
         "control_dt": repr(cfg.control_dt),
@@ -58,6 +59,9 @@ def build_manifest(cfg: RunConfig) -> dict[str, Any]:
     filled = run_manifest(
         read_manifest(path), variables, conditions, {"workers": cfg.workers}, source=str(path), members=members
     )
+    planner = filled["services"].get("planner", {})
+    if planner.get("env") == {"OPENBLAS_NUM_THREADS": ""}:  # today's run: the planner as it always was
+        del planner["env"]
     if cfg.restarts is not None:  # --restarts N: every service's restart limit
         for body in filled["services"].values():
             body["respawn_max_retries"] = cfg.restarts
