@@ -13,8 +13,6 @@ from __future__ import annotations
 import json
 import os
 import stat
-import subprocess
-import threading
 import time
 import tomllib
 from collections.abc import Callable, Iterator
@@ -24,7 +22,7 @@ from typing import Any
 
 import pytest
 import zenoh
-from conftest import ROOT, free_port, wait_for
+from conftest import ROOT, wait_for
 
 from protocols import acl
 from protocols.keys import (
@@ -42,11 +40,10 @@ from protocols.keys import (
 from protocols.node import Node
 from protocols.session import ConfigError, Settings, load_settings
 from services.nodes.router import with_generated_acl
-from services.run import procs
 from services.tools import acl as acl_cli
+from tests.teamutil import Inbox, acl_router, role_clients
 
 NS = "lab"
-ENV = {"PYTHONPATH": str(ROOT)}
 KE = zenoh.KeyExpr
 
 # ------------------------------------------------------------------ the table, read by the test
@@ -364,26 +361,11 @@ def test_the_router_flag_needs_credentials_and_no_acl_of_its_own(tmp_path: Path)
 @pytest.fixture(scope="module")
 def secure(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]]:
     """A router with generated credentials and ``--acl-namespace`` (namespace of its own); yields
-    (namespace, credentials dir)."""
+    (namespace, credentials dir) - tests/teamutil.py's :func:`acl_router`, which the team's ACL test
+    shares."""
     ns = f"acl{os.getpid()}"
-    d = tmp_path_factory.mktemp("secure")
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    assert acl_cli.main(["--credentials", str(d / "creds"), "--namespace", ns, "--connect", endpoint]) == 0
-    (d / "router.toml").write_text(
-        f'namespace = "{ns}"\n[zenoh]\nmode = "router"\nlisten = ["{endpoint}"]\nconnect = []\n'
-        '[zenoh.transport.auth.usrpwd]\ndictionary_file = "creds/users.txt"\n'
-    )
-    log = d / "router.log"
-    with open(log, "wb") as out:
-        argv = procs.python_module("services.nodes.router", "--config", str(d / "router.toml"), "--acl-namespace", ns)
-        p = procs.spawn(argv, env=ENV, stdout=out, stderr=subprocess.STDOUT)
-    try:
-        assert wait_for(lambda: "listening on" in log.read_text() or p.poll() is not None, 60), log.read_text()
-        assert p.poll() is None, log.read_text()
-        assert f"access control on generated for {ns}" in log.read_text()
-        yield ns, d / "creds"
-    finally:
-        procs.stop(p, sigint_s=3.0, sigterm_s=2.0)
+    with acl_router(tmp_path_factory.mktemp("secure"), ns) as creds:
+        yield ns, creds
 
 
 Client = Callable[[str], Node]
@@ -392,37 +374,8 @@ Client = Callable[[str], Node]
 @pytest.fixture
 def client(secure: tuple[str, Path]) -> Iterator[Client]:
     """``client(role)``: a session of that role (its generated client deploy); all closed at the end."""
-    _, creds = secure
-    opened: list[Node] = []
-
-    def _open(role: str) -> Node:
-        node = Node(f"{role}-{len(opened)}", load_settings(creds / f"{role}.toml"))
-        opened.append(node)
-        return node
-
-    try:
-        yield _open
-    finally:
-        for node in reversed(opened):
-            node.close()
-
-
-class Inbox:
-    """Raw samples of one subscription: (key, kind, payload)."""
-
-    def __init__(self, node: Node, expr: str) -> None:
-        self.got: list[tuple[str, str, bytes]] = []
-        self._lock = threading.Lock()
-        node.subscribe_raw(expr, self._on)
-
-    def _on(self, s: zenoh.Sample) -> None:
-        with self._lock:
-            kind = "PUT" if s.kind == zenoh.SampleKind.PUT else "DELETE"
-            self.got.append((str(s.key_expr), kind, s.payload.to_bytes()))
-
-    def payloads(self) -> list[bytes]:
-        with self._lock:
-            return [p for _, _, p in self.got]
+    with role_clients(secure[1]) as open_role:
+        yield open_role
 
 
 def test_the_router_refuses_another_robots_commands_and_wildcard_puts(secure: tuple[str, Path], client: Client) -> None:

@@ -11,27 +11,21 @@ expert included - while the data the learners may have gets through.
 from __future__ import annotations
 
 import os
-import subprocess
-import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-import zenoh
-from conftest import ROOT, free_port, wait_for
+from conftest import wait_for
 
 from protocols import acl
 from protocols.keys import Keys, key_grants, observed, robot_kind, robots_of_kind
 from protocols.node import Node
-from protocols.session import load_settings
-from services.run import procs
-from services.tools import acl as acl_cli
+from tests.teamutil import Inbox, acl_router, role_clients
 
 TEAM = ("expert", "learner", "learner2", "expert2")
 EXPERTS = ("expert", "expert2")
 LEARNERS = ("learner", "learner2")
-ENV = {"PYTHONPATH": str(ROOT)}
 
 
 def test_robot_kinds_by_name() -> None:
@@ -75,62 +69,17 @@ def test_the_team_grants_in_python() -> None:
 
 @pytest.fixture(scope="module")
 def team_router(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]]:
-    """A router whose TOML holds the team's generated ACL; yields (namespace, credentials dir)."""
+    """A router whose TOML holds the team's generated ACL; yields (namespace, credentials dir)
+    (tests/teamutil.py's :func:`acl_router`, shared with tests/test_acl.py)."""
     ns = f"team{os.getpid()}"
-    d = tmp_path_factory.mktemp("team")
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    robots = ",".join(TEAM)
-    args = ["--credentials", str(d / "creds"), "--namespace", ns, "--connect", endpoint, "--robots", robots]
-    assert acl_cli.main(args) == 0
-    head = (
-        f'namespace = "{ns}"\n[zenoh]\nmode = "router"\nlisten = ["{endpoint}"]\nconnect = []\n'
-        '[zenoh.transport.auth.usrpwd]\ndictionary_file = "creds/users.txt"\n'
-    )
-    (d / "router.toml").write_text(head + acl.render_toml(acl.access_control((ns,), TEAM)))
-    log = d / "router.log"
-    with open(log, "wb") as out:
-        argv = procs.python_module("services.nodes.router", "--config", str(d / "router.toml"))
-        p = procs.spawn(argv, env=ENV, stdout=out, stderr=subprocess.STDOUT)
-    try:
-        assert wait_for(lambda: "listening on" in log.read_text() or p.poll() is not None, 60), log.read_text()
-        assert p.poll() is None, log.read_text()
-        yield ns, d / "creds"
-    finally:
-        procs.stop(p, sigint_s=3.0, sigterm_s=2.0)
+    with acl_router(tmp_path_factory.mktemp("team"), ns, team=TEAM) as creds:
+        yield ns, creds
 
 
 @pytest.fixture
 def client(team_router: tuple[str, Path]) -> Iterator[Callable[[str], Node]]:
-    _, creds = team_router
-    opened: list[Node] = []
-
-    def _open(role: str) -> Node:
-        node = Node(f"{role}-{len(opened)}", load_settings(creds / f"{role}.toml"))
-        opened.append(node)
-        return node
-
-    try:
-        yield _open
-    finally:
-        for node in reversed(opened):
-            node.close()
-
-
-class Inbox:
-    """Raw samples of one subscription: (key, payload)."""
-
-    def __init__(self, node: Node, expr: str) -> None:
-        self.got: list[tuple[str, bytes]] = []
-        self._lock = threading.Lock()
-        node.subscribe_raw(expr, self._on)
-
-    def _on(self, s: zenoh.Sample) -> None:
-        with self._lock:
-            self.got.append((str(s.key_expr), s.payload.to_bytes()))
-
-    def payloads(self) -> list[bytes]:
-        with self._lock:
-            return [p for _, p in self.got]
+    with role_clients(team_router[1]) as open_role:
+        yield open_role
 
 
 def test_each_learner_commands_its_own_robot_only(team_router: tuple[str, Path], client: Callable[[str], Node]) -> None:
@@ -154,7 +103,7 @@ def test_each_learner_commands_its_own_robot_only(team_router: tuple[str, Path],
     for learner in LEARNERS:
         forge(learner)
     time.sleep(0.3)
-    assert cmds.got == [(k.robot_cmd(n), f"own {n}".encode()) for n in LEARNERS]
+    assert cmds.keyed() == [(k.robot_cmd(n), f"own {n}".encode()) for n in LEARNERS]
 
 
 def test_no_expert_receives_anything_of_the_others(
@@ -193,6 +142,6 @@ def test_no_expert_receives_anything_of_the_others(
         assert [box.payloads() for box in learner_reads[n]] == want
     for e in EXPERTS:
         # zenoh matches locally: a sample the session may receive reaches each of its matching subscribers
-        got = {key for box in (*prying[e], own[e]) for key, _ in box.got}
+        got = {key for box in (*prying[e], own[e]) for key, _ in box.keyed()}
         assert got == {k.robot_state(e)}, (e, got)
         assert own[e].payloads() == [f"state {e}".encode()]

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -22,15 +21,7 @@ import numpy as np
 import pytest
 
 from protocols import task
-from protocols.codec import Header
 from protocols.messages import (
-    ControlRequest,
-    Events,
-    ResetReply,
-    ResetRequest,
-    RobotStart,
-    SimStatus,
-    Skill,
     TeamPolicy,
 )
 from protocols.node import Node
@@ -40,6 +31,7 @@ from robots.team_learner import TeamLearnerBehaviour, lane_part
 from services.nodes.planner import decompose
 from services.run import procs
 from tests.conftest import child_env, wait_for
+from tests.teamutil import TeamWatch, log_tails, reset_team, start_clock
 
 N_DEBRIS = 4
 
@@ -135,21 +127,7 @@ def test_an_expert_and_two_learners_sort_every_debris(
     names = team.names
     node = Node("test_team", hub)
     k = node.keys
-    lock = threading.Lock()
-    skills: dict[str, list[Skill]] = {n: [] for n in names}
-    events: list = []
-
-    def on_skill(_k: str, _h: Header, m: Skill) -> None:
-        with lock:
-            skills[m.name].append(m)
-
-    def on_events(_k: str, _h: Header, m: Events) -> None:
-        with lock:
-            events.extend((m.episode, e) for e in m.events)
-
-    for n in names:
-        node.subscribe(k.robot_skill(n), Skill, on_skill)
-    node.subscribe(k.events, Events, on_events)
+    watch = TeamWatch(node, names)
     pubs = {n: node.publisher(k.planner_team_policy(n)) for n in names if n != "expert"}
     env = child_env(hub)
     try:
@@ -162,15 +140,11 @@ def test_an_expert_and_two_learners_sort_every_debris(
             spawn(procs.python_module("robots.controller", *argv), env=env, log=f"{r.name}.log")
 
         def logs() -> str:
-            files = ("sim.log", "obs.log", *(f"{n}.log" for n in names))
-            return "\n".join(f"--- {f}\n" + (tmp_path / f).read_text()[-1500:] for f in files)
+            return log_tails(tmp_path, ("sim.log", "obs.log", *(f"{n}.log" for n in names)))
 
         assert wait_for(lambda: len(node.alive(k.alive_controller_all, timeout=0.5)) == 3, 120), logs()
         assert wait_for(lambda: len(node.alive(k.alive_observer_all, timeout=0.5)) == 3, 60), logs()
-        starts = tuple(RobotStart(name=r.name, lane=r.lane, row=6) for r in team.robots)
-        reply = node.query_one(k.reset, ResetRequest(seed=3, n_debris=N_DEBRIS, robots=starts), ResetReply, timeout=30)
-        assert reply.ok, reply.detail
-        episode = reply.episode
+        episode = reset_team(node, team, N_DEBRIS)
         policies = team_policies(text, episode)
 
         def received() -> bool:
@@ -179,15 +153,9 @@ def test_an_expert_and_two_learners_sort_every_debris(
             return all("team policy received" in (tmp_path / f"{p.learner}.log").read_text() for p in policies)
 
         assert wait_for(received, 30, interval=0.5), logs()
-        assert node.query_one(k.control, ControlRequest(command="start"), SimStatus, timeout=10).ok
-
-        def all_idle() -> bool:
-            with lock:
-                return all(any(s.status == "idle" and s.episode == episode for s in skills[n]) for n in names)
-
-        assert wait_for(all_idle, 240), logs()
-        with lock:
-            mine = [e for ep, e in events if ep == episode]
+        start_clock(node)
+        assert wait_for(lambda: watch.all_idle(episode), 240), logs()
+        mine = watch.events_of(episode)
         sorted_ = [e for e in mine if e.kind == "sorted"]
         assert len(sorted_) == N_DEBRIS and all(e.correct for e in sorted_), mine
         assert not [e for e in mine if e.kind in ("trial_end", "controller_timeout")], mine

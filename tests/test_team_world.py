@@ -9,7 +9,6 @@ picking from both.
 from __future__ import annotations
 
 import subprocess
-import threading
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -17,8 +16,6 @@ from pathlib import Path
 import pytest
 
 from protocols import task
-from protocols.codec import Header
-from protocols.messages import ControlRequest, Events, ResetReply, ResetRequest, RobotStart, SimStatus, Skill
 from protocols.node import Node
 from protocols.session import Settings
 from protocols.team import parse_team
@@ -26,6 +23,7 @@ from services.run import procs
 from sim_host import layout as L
 from sim_host.world import RobotSpec, SimWorld, Start, WorldError
 from tests.conftest import child_env, wait_for
+from tests.teamutil import TeamWatch, log_tails, reset_team, start_clock
 
 
 def test_team_grid_puts_an_island_between_adjacent_robots() -> None:
@@ -77,21 +75,7 @@ def test_three_experts_sort_in_one_lockstep(
     names = team.names
     node = Node("test_watch", hub)
     k = node.keys
-    lock = threading.Lock()
-    skills: dict[str, list[Skill]] = {n: [] for n in names}
-    events: list = []
-
-    def on_skill(_k: str, _h: Header, m: Skill) -> None:
-        with lock:
-            skills[m.name].append(m)
-
-    def on_events(_k: str, _h: Header, m: Events) -> None:
-        with lock:
-            events.extend((m.episode, e) for e in m.events)
-
-    for n in names:
-        node.subscribe(k.robot_skill(n), Skill, on_skill)
-    node.subscribe(k.events, Events, on_events)
+    watch = TeamWatch(node, names)
     env = child_env(hub)
     n_debris = 4
     try:
@@ -104,27 +88,17 @@ def test_three_experts_sort_in_one_lockstep(
             spawn(argv, env=env, log=f"{n}.log")
 
         def logs() -> str:
-            return "\n".join((tmp_path / f).read_text()[-1200:] for f in ("sim.log", *(f"{n}.log" for n in names)))
+            return log_tails(tmp_path, ("sim.log", *(f"{n}.log" for n in names)), 1200)
 
         assert wait_for(lambda: len(node.alive(k.alive_controller_all, timeout=0.5)) == 3, 90), logs()
-        starts = tuple(RobotStart(name=r.name, lane=r.lane, row=6) for r in team.robots)
-        reply = node.query_one(k.reset, ResetRequest(seed=3, n_debris=n_debris, robots=starts), ResetReply, timeout=30)
-        assert reply.ok, reply.detail
-        episode = reply.episode
-        assert node.query_one(k.control, ControlRequest(command="start"), SimStatus, timeout=10).ok
-
-        def all_idle() -> bool:
-            with lock:
-                return all(any(s.status == "idle" and s.episode == episode for s in skills[n]) for n in names)
-
-        assert wait_for(all_idle, 180), logs()
-        with lock:
-            mine = [e for ep, e in events if ep == episode]
+        episode = reset_team(node, team, n_debris)
+        start_clock(node)
+        assert wait_for(lambda: watch.all_idle(episode), 180), logs()
+        mine = watch.events_of(episode)
         sorted_ = [e for e in mine if e.kind == "sorted"]
         assert len(sorted_) == n_debris and all(e.correct for e in sorted_), mine
         assert not [e for e in mine if e.kind == "controller_timeout"]
         # every robot took part: each one's skills ran in this episode
-        with lock:
-            assert all(any(s.status == "succeeded" and s.episode == episode for s in skills[n]) for n in names)
+        assert watch.all_took_part(episode)
     finally:
         node.close()
