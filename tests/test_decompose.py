@@ -205,11 +205,13 @@ def test_exact_model_refuses_what_does_not_fit() -> None:
 
 @pytest.mark.expensive
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize(("spec", "rows"), [("expert,learner,learner", 4), ("expert,learner,expert", 6)])
+@pytest.mark.parametrize(
+    ("spec", "rows"), [("expert,learner,learner", 4), ("expert,learner,learner", 6), ("expert,learner,expert", 6)]
+)
 def test_within_one_percent_on_larger_worlds(spec: str, rows: int) -> None:
-    """The target: under 1 % of the exact joint value where the exact solve fits - the 4-row world
-    for two learners (1.8 M rows, ~30 s), the real 6-row world for a learner between two experts
-    (0.75 M rows, ~1 min). docs/decomposition.md has the 6-row figure for two learners too."""
+    """The target: under 1 % of the exact joint value where the exact solve fits - two learners on
+    the 4-row world (1.8 M rows, ~30 s) and on the real 6-row world (5.97 M rows, ~1 GB, 1-2 min),
+    a learner between two experts on the real world (0.75 M rows, ~1 min)."""
     loc = small(rows) if rows < task.ROWS else D.local_model()
     prob = D.problem(parse_team(spec), W, loc=loc)
     vl = X.value_loss(D.decomposed_best_response(prob), X.team_mdp(prob, max_states=10**7))

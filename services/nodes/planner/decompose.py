@@ -24,10 +24,16 @@ value function over the interaction graph's edges; with one neighbour it is that
 response, exactly). Learners next to each other coordinate by **iterated best response**
 (Gauss-Seidel): learners in order of their distance to the nearest expert each solve their pairs
 against their neighbours' current pair policies (an expert's fixed policy; a learner's solo policy
-before its first solve), until no pair policy changes or ``max_rounds``. The assumption: what one
-neighbour does to a learner does not depend on what the other neighbour does (interactions are
-pairwise, and the table's ``empty`` flag - the team's one coupling beyond pairs - is modelled in
-each pair as if only that pair picked). docs/decomposition.md has the measurements.
+before its first solve), until no pair policy changes or ``max_rounds``. A learner with two
+neighbours then **looks ahead**: ``lookahead`` (3) Bellman backups of its factored value in its
+neighbourhood model (:func:`neighbourhood_backups`: the three robots moving independently, as
+per-robot 36 x 36 moves along the axes of the value tensor - no transition matrix), its table the
+greedy policy of the result. The assumption: interactions are pairwise (each pair collides
+independently; a learner neighbour plays its pair policy), a few backups of the factored value fix
+what the sum gets wrong, and the table's ``empty`` flag - the team's one coupling beyond pairs - is
+modelled in each pair as if only that pair picked. Each learner also gets **fallback tables**
+(:meth:`TeamResponse.fallbacks`): its policy without a neighbour that has run out of debris.
+docs/decomposition.md has the measurements.
 
 **Exact reference**: :mod:`services.nodes.planner.team_exact` (the whole team's MDP, where it fits).
 
