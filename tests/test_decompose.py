@@ -13,6 +13,7 @@ from protocols.team import parse_team
 from services.nodes.planner import bayes
 from services.nodes.planner import best_response as B
 from services.nodes.planner import decompose as D
+from services.nodes.planner import neighbourhood as N
 from services.nodes.planner import team_exact as X
 from services.nodes.planner.mdp import debris_mdp
 from services.nodes.planner.measures import truth
@@ -106,7 +107,7 @@ def test_three_robots_within_the_bound_of_the_exact_solve() -> None:
 
 def test_lookahead_is_the_exact_backup_and_closes_the_gap() -> None:
     """A learner between two experts: its neighbourhood model is the whole team, so one backup of
-    the factored value in it (:func:`decompose.neighbourhood_backups`, Kronecker-factored moves)
+    the factored value in it (:func:`neighbourhood.backups`, Kronecker-factored moves)
     equals the exact team model's backup, state for state; and the backups cut the value lost to
     the factored combination (1.48 % -> 0.05 % with three on three rows)."""
     loc = small(3)
@@ -125,18 +126,16 @@ def test_lookahead_is_the_exact_backup_and_closes_the_gap() -> None:
     rewards = {r: prob.reward(r) for r in range(3)}
     p_act = D.action_collision(0.95)
     cps = tuple(prob.collision_table(1, k, D.lift(prob.expert_policies[k], loc), p_act) for k in (0, 2))
+    Td = D.dense_local(loc)
     for shared in (False, True):  # an expert's moves contracted once, or per learner action: the same
-        movers = tuple(
-            D._mover(
-                loc,
-                np.broadcast_to(np.asarray(prob.expert_policies[k]).reshape(P, G)[None], (P, P, G)),
-                rewards[k],
-                shared=shared,
-            )
+        movers = [
+            N.mover(Td, np.broadcast_to(np.asarray(prob.expert_policies[k]).reshape(P, G)[None], (P, P, G)),
+                    rewards[k], shared=shared)
             for k in (0, 2)
-        )
+        ]  # fmt: skip
+        nbhd = ((movers[0], cps[0]), (movers[1], cps[1]))
         for n in (1, 2):
-            q = D.neighbourhood_backups(loc, movers, rewards[1], cps, q0_tab, prob.config, n)  # type: ignore[arg-type]
+            q = N.backups(Td, loc.at_pickup, loc.mdp.gamma, nbhd, rewards[1], q0_tab, prob.config, n)
             qx = q0
             for _ in range(n):
                 qx = tm.R + tm.gamma * (tm.T @ qx.max(axis=1)).reshape(-1, task.N_ACTIONS)

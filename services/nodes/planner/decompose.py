@@ -26,7 +26,7 @@ response, exactly). Learners next to each other coordinate by **iterated best re
 against their neighbours' current pair policies (an expert's fixed policy; a learner's solo policy
 before its first solve), until no pair policy changes or ``max_rounds``. A learner with two
 neighbours then **looks ahead**: ``lookahead`` (3) Bellman backups of its factored value in its
-neighbourhood model (:func:`neighbourhood_backups`: the three robots moving independently, as
+neighbourhood model (:func:`.neighbourhood.backups`: the three robots moving independently, as
 per-robot 36 x 36 moves along the axes of the value tensor - no transition matrix), its table the
 greedy policy of the result. The assumption: interactions are pairwise (each pair collides
 independently; a learner neighbour plays its pair policy), a few backups of the factored value fix
@@ -56,7 +56,7 @@ from protocols import task
 from protocols.mdp import MDP, VIResult, debris_mdp, expert_policy
 from protocols.team import TeamSpec, fallback_layout
 
-from . import bayes, joint, solve
+from . import bayes, joint, neighbourhood, solve
 from .best_response import BestResponse, InteractionConfig, JointMDP, best_response
 
 G = len(task.EMPTY)
@@ -344,7 +344,7 @@ class TeamResponse:
     pair_solves: int
     tables: dict[int, np.ndarray] = field(default_factory=dict)
     """A learner with two neighbours: its policy after the lookahead in its neighbourhood model
-    (:func:`neighbourhood_backups`), over :meth:`table`'s index; others act by their pair models."""
+    (:func:`.neighbourhood.backups`), over :meth:`table`'s index; others act by their pair models."""
 
     @property
     def per_learner_s(self) -> float:
@@ -414,144 +414,12 @@ class TeamResponse:
         return self.actions(i, parts, g).astype(np.uint8)
 
 
-# ---------------------------------------------------------------- lookahead in a neighbourhood
-
-
-@dataclass(frozen=True, eq=False)
-class _Mover:
-    """A robot's lane-local moves in a learner's neighbourhood, as matrices over parts indexed by the
-    learner's part ``c`` (a learner neighbour's action depends on it): from a table-full state, to a
-    table-full successor (``full[c, p, p']``) or an emptied one (``emptied``); from an empty table
-    (``empty``: every successor empty). ``reward[c, p, g]``: its reward for its action."""
-
-    full: np.ndarray
-    emptied: np.ndarray
-    empty: np.ndarray
-    reward: np.ndarray
-    shared: bool
-    moved: np.ndarray
-    """``full + emptied``: from a full table, wherever the table ends up."""
-    """Its moves do not depend on the learner's part (an expert): contracted once for all actions."""
-
-
-def _mover(loc: LocalModel, act: np.ndarray, R: np.ndarray, shared: bool = False) -> _Mover:
-    """``act[c, p, g]``: the robot's action at its part ``p``, table flag ``g``, the learner at part ``c``."""
-    P = loc.n_parts
-    Td = _dense_local(loc)  # (S, A, S)
-    p = np.arange(P)
-    src0 = np.broadcast_to(p * G + task.NOT_EMPTY, act.shape[:2])
-    src1 = np.broadcast_to(p * G + task.IS_EMPTY, act.shape[:2])
-    to0 = Td[src0, act[:, :, 0]]  # (C, P, S)
-    to1 = Td[src1, act[:, :, 1]]
-    rew = np.stack((R[src0, act[:, :, 0]], R[src1, act[:, :, 1]]), axis=-1)
-    full, emptied = to0[:, :, 0::G], to0[:, :, 1::G]
-    return _Mover(full, emptied, to1[:, :, 1::G], rew, shared, full + emptied)
-
-
 @functools.lru_cache(maxsize=8)
-def _dense_local(loc: LocalModel) -> np.ndarray:
+def dense_local(loc: LocalModel) -> np.ndarray:
+    """``loc``'s transitions as a dense ``(S, A, S)`` array (72 x 8 x 72 on six rows), read-only."""
     S, A = loc.n_states, task.N_ACTIONS
     out: np.ndarray = loc.mdp.T.toarray().reshape(S, A, S)
     out.setflags(write=False)
-    return out
-
-
-def _move3_all(n1: _Mover, n2: _Mover, which: str, m3s: np.ndarray, D: np.ndarray) -> np.ndarray:
-    """``E[u, a, b, c] = sum_{x,y,z} m1[c, a, x] m2[c, b, y] m3s[u, c, z] D[x, y, z]``: the three
-    robots of a neighbourhood moving independently (the learner's part ``c`` last) under each learner
-    action ``u``, as batched matmuls (``which``: the neighbours' ``full``, ``empty`` or ``moved`` moves).
-    A neighbour whose moves do not depend on the learner's part (``shared``) is contracted once,
-    before the actions."""
-    m1, m2 = getattr(n1, which), getattr(n2, which)
-    P = D.shape[0]
-    if n1.shared:
-        # [a, y, z], batched over y: one (36 x 1296) product goes to threaded BLAS, 30-80x slower on a busy machine
-        D = np.matmul(m1[0], D.transpose(1, 0, 2)).transpose(1, 0, 2)
-    if n2.shared:
-        D = np.matmul(m2[0], D)  # [x, b, z]
-    out: np.ndarray = np.empty((m3s.shape[0], P, P, P))
-    for u in range(m3s.shape[0]):
-        E = np.matmul(D, m3s[u].T)  # [., ., c]
-        if not n2.shared:
-            E = np.matmul(m2, E.transpose(2, 1, 0)).transpose(2, 1, 0)  # sum over y with m2[c, b, y]
-        if not n1.shared:
-            E = np.matmul(m1, E.transpose(2, 0, 1)).transpose(1, 2, 0)  # sum over x with m1[c, a, x]
-        out[u] = E
-    return out
-
-
-def _move1(m: np.ndarray, D: np.ndarray, axis: int) -> np.ndarray:
-    """One neighbour (``axis`` 0 or 1 of ``D[x, y, c]``) moving by ``m[c, ., .]``, the others frozen."""
-    if axis == 1:
-        by_b: np.ndarray = np.matmul(m, D.transpose(2, 1, 0)).transpose(2, 1, 0)  # [c, b, a] -> [a, b, c]
-        return by_b
-    by_a: np.ndarray = np.matmul(m, D.transpose(2, 0, 1)).transpose(1, 2, 0)  # [c, a, b] -> [a, b, c]
-    return by_a
-
-
-def neighbourhood_backups(
-    loc: LocalModel,
-    movers: tuple[_Mover, _Mover],
-    R_i: np.ndarray,
-    cps: tuple[np.ndarray, np.ndarray],
-    Q0: np.ndarray,
-    config: InteractionConfig,
-    n: int,
-) -> np.ndarray:
-    """``n`` Bellman backups of ``Q0`` (``(P^3 * 2, A)``, the table's index) in a learner's
-    neighbourhood model: both neighbours on their policies (``movers``), the learner choosing, every
-    robot moving by the designer model, the table emptied by any of them; each pair in S_I
-    colliding independently with ``cps[k][j, a]`` (a collided pair frozen for the step, the third
-    robot moving); reward both neighbours' plus the learner's, the expected collision costs and a
-    pickup inside either interaction. Returns the last ``Q``."""
-    P, A, gamma = loc.n_parts, task.N_ACTIONS, loc.mdp.gamma
-    m1, m2 = movers
-    at = loc.at_pickup
-    in1 = at[:, None, None] & at[None, None, :]  # [a, b, c]: the first neighbour's pair in S_I
-    in2 = at[None, :, None] & at[None, None, :]
-    c1 = np.broadcast_to(cps[0].reshape(P, P, G, A)[:, None, :, :, :], (P, P, P, G, A))  # j = (a * P + c) * 2 + g
-    c2 = np.broadcast_to(cps[1].reshape(P, P, G, A)[None, :, :, :, :], (P, P, P, G, A))  # j = (b * P + c) * 2 + g
-    Td = _dense_local(loc)
-    c_idx = np.arange(P)
-    R = np.empty((P, P, P, G, A))
-    for g in range(G):
-        base = m1.reward[:, :, g].T[:, None, :] + m2.reward[:, :, g].T[None, :, :]  # [a, b, c]
-        R[:, :, :, g, :] = base[..., None] + R_i[c_idx * G + g][None, None, :, :]
-    R += config.collision_penalty * (c1 + c2)
-    R[..., task.PICKUP] += np.where(in1 | in2, config.pickup_penalty, 0.0)[..., None]
-    # collisions happen only where a pair is in S_I: the corrections on those states alone
-    hit = np.flatnonzero(np.broadcast_to(in1 | in2, (P, P, P)).ravel())
-    h1 = c1.reshape(P**3, G, A)[hit]
-    h2 = c2.reshape(P**3, G, A)[hit]
-    w00, w10, w01, w11 = (1.0 - h1) * (1.0 - h2), h1 * (1.0 - h2), h2 * (1.0 - h1), h1 * h2
-    R_flat = R.reshape(P**3, G, A)
-    Q = Q0.reshape(P**3, G, A)
-    all1, all2 = m1.moved, m2.moved
-    f_i = Td[c_idx * G + task.NOT_EMPTY].transpose(1, 0, 2)  # [u, c, s']: the learner's successors, table full
-    full_i, all_i = f_i[:, :, 0::G], f_i[:, :, 0::G] + f_i[:, :, 1::G]
-    empty_i = Td[c_idx * G + task.IS_EMPTY].transpose(1, 0, 2)[:, :, 1::G]
-    for _ in range(n):
-        V = Q[..., 0].copy()
-        for u in range(1, A):
-            np.maximum(V, Q[..., u], out=V)  # max over actions, column by column (numpy's strided max is slow)
-        V = V.reshape(P, P, P, G)  # [a, b, c, g]
-        V0, V1 = V[..., task.NOT_EMPTY], V[..., task.IS_EMPTY]
-        E00 = np.empty((P, P, P, G, A))
-        # a full table stays full only if no robot empties it
-        full = _move3_all(m1, m2, "full", full_i, V0 - V1) + _move3_all(m1, m2, "moved", all_i, V1)
-        E00[..., task.NOT_EMPTY, :] = full.transpose(1, 2, 3, 0)
-        E00[..., task.IS_EMPTY, :] = _move3_all(m1, m2, "empty", empty_i, V1).transpose(1, 2, 3, 0)
-        # a collided pair is frozen (it picks nothing): the third robot moves from the state as it is
-        E10 = np.stack((_move1(m2.full, V0 - V1, 1) + _move1(all2, V1, 1), _move1(m2.empty, V1, 1)), axis=-1)[..., None]
-        E01 = np.stack((_move1(m1.full, V0 - V1, 0) + _move1(all1, V1, 0), _move1(m1.empty, V1, 0)), axis=-1)[..., None]
-        EV = E00.reshape(P**3, G, A)
-        e00 = EV[hit]
-        e10 = E10.reshape(P**3, G, 1)[hit]
-        e01 = E01.reshape(P**3, G, 1)[hit]
-        e11 = V.reshape(P**3, G, 1)[hit]
-        EV[hit] = w00 * e00 + w10 * e10 + w01 * e01 + w11 * e11
-        Q = R_flat + gamma * EV
-    out: np.ndarray = Q.reshape(P**3 * G, A)
     return out
 
 
@@ -656,7 +524,7 @@ def _lookahead(
     n: int,
 ) -> dict[int, np.ndarray]:
     """Every learner with two neighbours: ``n`` backups of its factored value in its neighbourhood
-    model (:func:`neighbourhood_backups`), an expert neighbour on its policy, a learner neighbour on
+    model (:func:`.neighbourhood.backups`), an expert neighbour on its policy, a learner neighbour on
     its pair policy with this learner (``current``), the pairs' collision tables as last solved."""
     prob = resp.problem
     team, loc = prob.team, prob.loc
@@ -673,13 +541,20 @@ def _lookahead(
                 act = np.broadcast_to(pol_k[None], (P, P, G))
             else:  # k's pair policy with i: index (part_i * P + part_k) * 2 + g
                 act = current[(k, i)].reshape(P, P, G)
-            movers.append(_mover(loc, act, rewards[k], shared=team.robots[k].is_expert))
+            movers.append(neighbourhood.mover(dense_local(loc), act, rewards[k], shared=team.robots[k].is_expert))
         rest, g = np.divmod(np.arange(P**3 * G), G)
         rest, p_i = np.divmod(rest, P)
         p_1, p_2 = np.divmod(rest, P)
         q0 = resp.factored_Q(i, {nbrs[0]: p_1, nbrs[1]: p_2, i: p_i}, g)
-        Q = neighbourhood_backups(
-            loc, (movers[0], movers[1]), rewards[i], (cps[(i, nbrs[0])], cps[(i, nbrs[1])]), q0, prob.config, n
+        Q = neighbourhood.backups(
+            dense_local(loc),
+            loc.at_pickup,
+            loc.mdp.gamma,
+            ((movers[0], cps[(i, nbrs[0])]), (movers[1], cps[(i, nbrs[1])])),
+            rewards[i],
+            q0,
+            prob.config,
+            n,
         )
         tables[i] = np.argmax(Q, axis=1).astype(np.uint8)
     return tables
