@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from protocols import task
 
@@ -41,6 +42,12 @@ class Mover:
     """Its moves do not depend on the learner's part (an expert): contracted once for all actions."""
     moved: np.ndarray
     """``full + emptied``: from a full table, wherever the table ends up."""
+    sparse: dict[str, sp.csr_matrix]
+    """``full``/``empty``/``moved`` as block-diagonal sparse operators over ``(p, c) -> (p', c)``
+    (``[p * P + c, p' * P + c] = m[c, p, p']``): a robot has at most five successors, so the
+    products cost ~nnz x 36 instead of 36^4."""
+    plain: dict[str, sp.csr_matrix]
+    """A shared mover's ``m[0]`` as sparse ``(P, P)`` matrices (else empty)."""
 
 
 def mover(Td: np.ndarray, act: np.ndarray, R: np.ndarray, shared: bool = False) -> Mover:
@@ -55,40 +62,60 @@ def mover(Td: np.ndarray, act: np.ndarray, R: np.ndarray, shared: bool = False) 
     to1 = Td[src1, act[:, :, 1]]
     rew = np.stack((R[src0, act[:, :, 0]], R[src1, act[:, :, 1]]), axis=-1)
     full, emptied = to0[:, :, 0::G], to0[:, :, 1::G]
-    return Mover(full, emptied, to1[:, :, 1::G], rew, shared, full + emptied)
+    mats = {"full": full, "empty": to1[:, :, 1::G], "moved": full + emptied}
+    blocks = {k: _block(np.broadcast_to(m, (P, P, P))) for k, m in mats.items()}
+    plain = {k: sp.csr_matrix(m[0]) for k, m in mats.items()} if shared else {}
+    return Mover(full, emptied, mats["empty"], rew, shared, mats["moved"], blocks, plain)
 
 
-def _move3_all(n1: Mover, n2: Mover, which: str, m3s: np.ndarray, D: np.ndarray) -> np.ndarray:
-    """``E[u, a, b, c] = sum_{x,y,z} m1[c, a, x] m2[c, b, y] m3s[u, c, z] D[x, y, z]``: the three
+def _block(m: np.ndarray) -> sp.csr_matrix:
+    """``m[c, p, p']`` as the sparse operator ``[p * P + c, p' * P + c]`` (block-diagonal in ``c``)."""
+    P = m.shape[1]
+    c, p, q = np.nonzero(m)
+    return sp.csr_matrix((m[c, p, q], (p * P + c, q * P + c)), shape=(P * P, P * P))
+
+
+def _on_x(B: sp.csr_matrix, X: np.ndarray) -> np.ndarray:
+    """``out[a, y, c] = sum_x B[a * P + c, x * P + c] X[x, y, c]``: the first neighbour moving."""
+    P = X.shape[0]
+    out: np.ndarray = (B @ X.transpose(0, 2, 1).reshape(P * P, P)).reshape(P, P, P).transpose(0, 2, 1)
+    return out
+
+
+def _on_y(B: sp.csr_matrix, X: np.ndarray) -> np.ndarray:
+    """``out[x, b, c] = sum_y B[b * P + c, y * P + c] X[x, y, c]``: the second neighbour moving."""
+    P = X.shape[0]
+    out: np.ndarray = (B @ X.transpose(1, 2, 0).reshape(P * P, P)).reshape(P, P, P).transpose(2, 0, 1)
+    return out
+
+
+def _move3_all(n1: Mover, n2: Mover, which: str, m3s: list[sp.csr_matrix], D: np.ndarray) -> np.ndarray:
+    """``E[u, a, b, c] = sum_{x,y,z} m1[c, a, x] m2[c, b, y] m3s[u][c, z] D[x, y, z]``: the three
     robots of a neighbourhood moving independently (the learner's part ``c`` last) under each learner
-    action ``u``, as batched matmuls (``which``: the neighbours' ``full``, ``empty`` or ``moved`` moves).
-    A neighbour whose moves do not depend on the learner's part (``shared``) is contracted once,
-    before the actions."""
-    m1, m2 = getattr(n1, which), getattr(n2, which)
+    action ``u`` (``which``: the neighbours' ``full``, ``empty`` or ``moved`` moves), as sparse
+    products. A neighbour whose moves do not depend on the learner's part (``shared``) is
+    contracted once, before the actions."""
     P = D.shape[0]
-    if n1.shared:
-        # [a, y, z], batched over y: one (36 x 1296) product goes to threaded BLAS, 30-80x slower on a busy machine
-        D = np.matmul(m1[0], D.transpose(1, 0, 2)).transpose(1, 0, 2)
-    if n2.shared:
-        D = np.matmul(m2[0], D)  # [x, b, z]
-    out: np.ndarray = np.empty((m3s.shape[0], P, P, P))
-    for u in range(m3s.shape[0]):
-        E = np.matmul(D, m3s[u].T)  # [., ., c]
+    if n1.shared:  # [a, y, z]
+        D = (n1.plain[which] @ D.reshape(P, P * P)).reshape(P, P, P)
+    if n2.shared:  # [x, b, z]
+        D = (n2.plain[which] @ D.transpose(1, 0, 2).reshape(P, P * P)).reshape(P, P, P).transpose(1, 0, 2)
+    flat = np.ascontiguousarray(D.reshape(P * P, P).T)  # [z, (x, y)]
+    out: np.ndarray = np.empty((len(m3s), P, P, P))
+    for u, m3 in enumerate(m3s):
+        E = (m3 @ flat).T.reshape(P, P, P)  # [x, y, c]: the learner's move under action u
         if not n2.shared:
-            E = np.matmul(m2, E.transpose(2, 1, 0)).transpose(2, 1, 0)  # sum over y with m2[c, b, y]
+            E = _on_y(n2.sparse[which], E)
         if not n1.shared:
-            E = np.matmul(m1, E.transpose(2, 0, 1)).transpose(1, 2, 0)  # sum over x with m1[c, a, x]
+            E = _on_x(n1.sparse[which], E)
         out[u] = E
     return out
 
 
-def _move1(m: np.ndarray, D: np.ndarray, axis: int) -> np.ndarray:
-    """One neighbour (``axis`` 0 or 1 of ``D[x, y, c]``) moving by ``m[c, ., .]``, the others frozen."""
-    if axis == 1:
-        by_b: np.ndarray = np.matmul(m, D.transpose(2, 1, 0)).transpose(2, 1, 0)  # [c, b, a] -> [a, b, c]
-        return by_b
-    by_a: np.ndarray = np.matmul(m, D.transpose(2, 0, 1)).transpose(1, 2, 0)  # [c, a, b] -> [a, b, c]
-    return by_a
+def _move1(B: sp.csr_matrix, D: np.ndarray, axis: int) -> np.ndarray:
+    """One neighbour (``axis`` 0 or 1 of ``D[x, y, c]``) moving by its block operator ``B``, the
+    others frozen."""
+    return _on_y(B, D) if axis == 1 else _on_x(B, D)
 
 
 def backups(
@@ -131,10 +158,11 @@ def backups(
     w00, w10, w01, w11 = (1.0 - h1) * (1.0 - h2), h1 * (1.0 - h2), h2 * (1.0 - h1), h1 * h2
     R_flat = R.reshape(P**3, G, A)
     Q = Q0.reshape(P**3, G, A)
-    all1, all2 = m1.moved, m2.moved
     f_i = Td[c_idx * G + task.NOT_EMPTY].transpose(1, 0, 2)  # [u, c, s']: the learner's successors, table full
-    full_i, all_i = f_i[:, :, 0::G], f_i[:, :, 0::G] + f_i[:, :, 1::G]
-    empty_i = Td[c_idx * G + task.IS_EMPTY].transpose(1, 0, 2)[:, :, 1::G]
+    full_i = [sp.csr_matrix(f_i[u, :, 0::G]) for u in range(A)]
+    all_i = [sp.csr_matrix(f_i[u, :, 0::G] + f_i[u, :, 1::G]) for u in range(A)]
+    e_i = Td[c_idx * G + task.IS_EMPTY].transpose(1, 0, 2)
+    empty_i = [sp.csr_matrix(e_i[u, :, 1::G]) for u in range(A)]
     for _ in range(n):
         V = Q[..., 0].copy()
         for u in range(1, A):
@@ -143,12 +171,14 @@ def backups(
         V0, V1 = V[..., task.NOT_EMPTY], V[..., task.IS_EMPTY]
         E00 = np.empty((P, P, P, G, A))
         # a full table stays full only if no robot empties it
-        full = _move3_all(m1, m2, "full", full_i, V0 - V1) + _move3_all(m1, m2, "moved", all_i, V1)
+        D01 = V0 - V1
+        full = _move3_all(m1, m2, "full", full_i, D01) + _move3_all(m1, m2, "moved", all_i, V1)
         E00[..., task.NOT_EMPTY, :] = full.transpose(1, 2, 3, 0)
         E00[..., task.IS_EMPTY, :] = _move3_all(m1, m2, "empty", empty_i, V1).transpose(1, 2, 3, 0)
         # a collided pair is frozen (it picks nothing): the third robot moves from the state as it is
-        E10 = np.stack((_move1(m2.full, V0 - V1, 1) + _move1(all2, V1, 1), _move1(m2.empty, V1, 1)), axis=-1)[..., None]
-        E01 = np.stack((_move1(m1.full, V0 - V1, 0) + _move1(all1, V1, 0), _move1(m1.empty, V1, 0)), axis=-1)[..., None]
+        b1, b2 = m1.sparse, m2.sparse
+        E10 = np.stack((_move1(b2["full"], D01, 1) + _move1(b2["moved"], V1, 1), _move1(b2["empty"], V1, 1)), axis=-1)
+        E01 = np.stack((_move1(b1["full"], D01, 0) + _move1(b1["moved"], V1, 0), _move1(b1["empty"], V1, 0)), axis=-1)
         EV = E00.reshape(P**3, G, A)
         e00 = EV[hit]
         e10 = E10.reshape(P**3, G, 1)[hit]
