@@ -523,7 +523,7 @@ def _lookahead(
     rewards: Mapping[int, np.ndarray],
     n: int,
 ) -> dict[int, np.ndarray]:
-    """Every learner with two neighbours: ``n`` backups of its factored value in its neighbourhood
+    """Every learner with two neighbours, one of them an expert: ``n`` backups of its factored value in its neighbourhood
     model (:func:`.neighbourhood.backups`), an expert neighbour on its policy, a learner neighbour on
     its pair policy with this learner (``current``), the pairs' collision tables as last solved."""
     prob = resp.problem
@@ -534,6 +534,11 @@ def _lookahead(
         nbrs = team.neighbours(i)
         if len(nbrs) != 2:
             continue  # one neighbour: the pair model is the learner's whole neighbourhood
+        if not any(team.robots[k].is_expert for k in nbrs):
+            # two learner neighbours, both on pair policies that wait for this learner: three
+            # backups of a bootstrapped value can make waiting look best for all three (a stack
+            # trial of four robots livelocked so); such a learner keeps the factored sum
+            continue
         movers = []
         for k in nbrs:
             if team.robots[k].is_expert:
