@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from protocols import task
-from protocols.team import parse_team
+from protocols.team import lane_part, parse_team
 from services.nodes.planner import bayes
 from services.nodes.planner import best_response as B
 from services.nodes.planner import decompose as D
@@ -291,3 +291,22 @@ def test_pair_solves_grow_linearly_with_the_learners() -> None:
         solves[n] = resp.pair_solves
     steps = [solves[n + 1] - solves[n] for n in (3, 4, 5)]
     assert max(steps) <= 6 and max(steps) - min(steps) <= 1, solves  # linear: a constant increment per learner
+
+
+def test_a_learner_between_two_learners_keeps_the_factored_sum() -> None:
+    """The state a four-robot stack trial livelocked in (trial 0 of `apprentice bench team --sizes 4`,
+    the IRL weights and counts of that trial): the three learners at the pickup row, learner2
+    holding a red debris. With three lookahead backups learner2 chose goto_pickup - a no-op there -
+    forever; a learner whose two neighbours are learners keeps the factored sum, which goes to the
+    red bin. The learners beside the expert still look ahead."""
+    from services.nodes.planner import team_bayes as TB
+
+    team = parse_team("expert,learner,learner,learner")
+    learned = [740.1786132676486, 476.2635582295076, -1120.389410460207, -363.83634609380863, -6.176771658666899]
+    prob = D.problem(team, {0: np.array(learned)})
+    prob = dataclasses.replace(prob, counts=TB.learn_team(prob, seed=0, episodes=200)[0])
+    resp = D.decomposed_best_response(prob)
+    assert set(resp.tables) == {1}  # learner1 (beside the expert) looks ahead, learner2 does not
+    states = {0: (4, 3, 0, 1, 1), 1: (3, 5, 0, 0, 0), 2: (2, 5, 2, 0, 0), 3: (1, 5, 0, 0, 0)}
+    parts = {r: np.array([lane_part(s)]) for r, s in states.items()}
+    assert task.ACTIONS[int(resp.actions(2, parts, np.array([0]))[0])] == "goto_red"

@@ -523,9 +523,10 @@ def _lookahead(
     rewards: Mapping[int, np.ndarray],
     n: int,
 ) -> dict[int, np.ndarray]:
-    """Every learner with two neighbours, one of them an expert: ``n`` backups of its factored value in its neighbourhood
-    model (:func:`.neighbourhood.backups`), an expert neighbour on its policy, a learner neighbour on
-    its pair policy with this learner (``current``), the pairs' collision tables as last solved."""
+    """Every learner with two neighbours, one of them an expert: ``n`` backups of its factored value
+    in its neighbourhood model (:func:`.neighbourhood.backups`), an expert neighbour on its policy,
+    a learner neighbour on its pair policy with this learner (``current``), the pairs' collision
+    tables as last solved."""
     prob = resp.problem
     team, loc = prob.team, prob.loc
     P = loc.n_parts
