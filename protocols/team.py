@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from .errors import UsageError
-from .task import ARM, HAND, LANES, N_LANE_PART, ROWS, State
+from .task import ARM, HAND, LANES, N_LANE_PART, ROWS, State, parse_weights
 
 Role = Literal["expert", "learner"]
 EXPERT: Role = "expert"
@@ -219,3 +219,108 @@ def parse_team(text: str, lanes: int | None = None) -> TeamSpec:
 
 DEFAULT = parse_team(DEFAULT_TEAM)
 """Today's team: the expert in lane 3, the learner in lane 2, on 3 lanes."""
+
+
+def expert_weights(
+    team: TeamSpec, given: Sequence[str] | None, default: Sequence[float]
+) -> dict[str, tuple[float, ...]]:
+    """Each expert's reward weights (by name, lane order) from ``--expert-weights`` given zero or more
+    times (:func:`protocols.task.parse_weights` checks each set):
+
+    * not given: every expert has ``default``;
+    * given once as ``W``: every expert has ``W`` (today's one option for all);
+    * given once per expert as ``W``: the experts' weights in lane order;
+    * ``NAME=W`` (any number of times, each expert at most once): that expert's weights, the others'
+      ``default``.
+
+    Anything else - another count of ``W``, ``NAME=W`` mixed with ``W``, a name that is not an expert
+    of the team, an expert named twice - is one :class:`TeamError`."""
+    experts = [team.names[i] for i in team.experts]
+    base = tuple(float(v) for v in default)
+    out = {e: base for e in experts}
+    items = list(given or [])
+    if not items:
+        return out
+
+    def weights(text: str, what: str) -> tuple[float, ...]:
+        try:
+            return parse_weights(text, what=what)
+        except ValueError as e:
+            raise TeamError(str(e)) from None
+
+    named = [s for s in items if "=" in s]
+    if named and len(named) != len(items):
+        raise TeamError("--expert-weights: give every set as NAME=W or none of them (mixed)")
+    if named:
+        seen: set[str] = set()
+        for s in named:
+            name, _, text = s.partition("=")
+            name = name.strip()
+            if name not in experts:
+                raise TeamError(
+                    f"--expert-weights {name}=...: {name!r} is not an expert of team {team.text()!r} "
+                    f"(its experts: {', '.join(experts) or 'none'})"
+                )
+            if name in seen:
+                raise TeamError(f"--expert-weights: {name} is given twice")
+            seen.add(name)
+            out[name] = weights(text, f"--expert-weights {name}")
+        return out
+    if len(items) == 1:
+        w = weights(items[0], "--expert-weights")
+        return {e: w for e in experts}
+    if len(items) != len(experts):
+        raise TeamError(
+            f"--expert-weights given {len(items)} times, but team {team.text()!r} has {len(experts)} "
+            f"expert(s) ({', '.join(experts)}): give it once for all, once per expert in lane order, or as NAME=W"
+        )
+    return {e: weights(s, f"--expert-weights ({e})") for e, s in zip(experts, items, strict=True)}
+
+
+def fallback_layout(n_neighbours: int, parts: int) -> list[tuple[int, int, int]]:
+    """A team learner's fallback tables (``TeamPolicy.fallbacks``), as ``(done, offset, size)``:
+    ``done`` a bit mask of the neighbours (bit ``k``: the ``k``-th in lane order) that have no
+    debris left to pick (their own ``empty`` is 1 while the learner's is 0 - in a world of several
+    tables a neighbour can run out before the learner does), the table's place and its entries. The
+    table of mask ``done`` ranges over the *other* neighbours, then the learner:
+    ``((part of each working neighbour, in lane order) ..., part_own) * 2 + empty`` - the learner's
+    policy as if the done neighbours were gone. Masks 1 .. 2^n - 1 in order; mask 0 is the main table."""
+    out = []
+    offset = 0
+    for done in range(1, 2**n_neighbours):
+        working = n_neighbours - bin(done).count("1")
+        size = parts ** (working + 1) * 2
+        out.append((done, offset, size))
+        offset += size
+    return out
+
+
+def fallback_size(n_neighbours: int, parts: int) -> int:
+    """Entries of all of a learner's fallback tables (:func:`fallback_layout`)."""
+    return sum(size for _, _, size in fallback_layout(n_neighbours, parts))
+
+
+def neighbourhood_entry(
+    neighbours: Sequence[Sequence[int]], own: Sequence[int], parts: int, fallbacks: bool = False
+) -> tuple[int, int]:
+    """Where a team learner's action is: ``(table, index)`` with ``table`` 0 the main table and
+    ``d`` > 0 the fallback of done-mask ``d`` (:func:`fallback_layout`; only with ``fallbacks``),
+    ``index`` into that table (``-1``: a part beyond ``parts``, a world of fewer rows). A neighbour is
+    done when its own ``empty`` is 1 and the learner's 0."""
+    done = 0
+    if fallbacks and int(own[4]) == 0:
+        for k, s in enumerate(neighbours):
+            if int(s[4]) == 1:
+                done |= 1 << k
+    idx = 0
+    for k, s in enumerate(neighbours):
+        if done >> k & 1:
+            continue
+        p = lane_part(s)
+        if p >= parts:
+            return done, -1
+        idx = idx * parts + p
+    p = lane_part(own)
+    if p >= parts:
+        return done, -1
+    return done, (idx * parts + p) * 2 + int(own[4])

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -22,15 +21,7 @@ import numpy as np
 import pytest
 
 from protocols import task
-from protocols.codec import Header
 from protocols.messages import (
-    ControlRequest,
-    Events,
-    ResetReply,
-    ResetRequest,
-    RobotStart,
-    SimStatus,
-    Skill,
     TeamPolicy,
 )
 from protocols.node import Node
@@ -40,6 +31,7 @@ from robots.team_learner import TeamLearnerBehaviour, lane_part
 from services.nodes.planner import decompose
 from services.run import procs
 from tests.conftest import child_env, wait_for
+from tests.teamutil import TeamWatch, log_tails, reset_team, start_clock
 
 N_DEBRIS = 4
 
@@ -55,7 +47,7 @@ def team_policies(text: str, episode: int) -> list[TeamPolicy]:
         out.append(
             TeamPolicy(
                 learner=team.names[i], neighbours=nbrs, parts=resp.problem.loc.n_parts, actions=table.tobytes(),
-                episode=episode,
+                episode=episode, fallbacks=resp.fallbacks(i).tobytes(),
             )
         )  # fmt: skip
     return out
@@ -82,6 +74,50 @@ def test_a_team_policy_indexes_the_neighbourhood_as_the_decomposition_does() -> 
         TeamLearnerBehaviour(("expert",), 3).set_team_policy(msg)
 
 
+def test_a_learner_acts_without_a_neighbour_that_has_run_out() -> None:
+    """In a world of several tables a neighbour can run out of debris before the learner: its own
+    ``empty`` is 1, the learner's 0. The learner then acts by its fallback table without that
+    neighbour (its pair policy with the other, or its solo policy) - the main table would wait for
+    a neighbour that, in the model's one pool, is still coming to pick (the stack's three-robot run
+    stalled with two debris left this way). Without fallbacks (an older planner) it keeps the main
+    table."""
+    team = parse_team("expert,learner,learner")
+    resp = decompose.decomposed_best_response(decompose.problem(team, task.TRUE_WEIGHTS))
+    P = resp.problem.loc.n_parts
+    solo = decompose.solo_policy(resp.problem.loc, resp.problem.weights[1])
+    msgs = team_policies("expert,learner,learner", 0)
+    rng = np.random.default_rng(5)
+    for i, msg in zip(team.learners, msgs, strict=True):
+        beh, old = TeamLearnerBehaviour(msg.neighbours, team.lanes), TeamLearnerBehaviour(msg.neighbours, team.lanes)
+        beh.set_team_policy(msg)
+        old.set_team_policy(TeamPolicy(learner=msg.learner, neighbours=msg.neighbours, parts=P, actions=msg.actions))
+        nbrs = team.neighbours(i)
+        seen = set()
+        for _ in range(300):
+            parts = [int(rng.integers(P)) for _ in range(team.n)]
+            done = [int(rng.integers(2)) for _ in nbrs]
+            states = {r: (team.robots[r].lane, *task.robot_part_of(parts[r])[1:], 0) for r in range(team.n)}
+            for k, d in zip(nbrs, done, strict=True):
+                states[k] = (*states[k][:4], d)
+            beh.set_expert(tuple(v for k in nbrs for v in states[k]))
+            old.set_expert(tuple(v for k in nbrs for v in states[k]))
+            working = [k for k, d in zip(nbrs, done, strict=True) if not d]
+            if len(working) == len(nbrs):
+                want = int(resp.actions(i, {r: np.array([parts[r]]) for r in range(team.n)}, np.array([0]))[0])
+            elif working:
+                want = int(resp.pairs[(i, working[0])].br.policy[(parts[working[0]] * P + parts[i]) * 2])
+            else:
+                want = int(solo[parts[i] * 2])
+            assert beh.choose(states[i]) == want, (i, done, parts)  # type: ignore[arg-type]
+            main = int(resp.actions(i, {r: np.array([parts[r]]) for r in range(team.n)}, np.array([0]))[0])
+            assert old.choose(states[i]) == main  # type: ignore[arg-type]
+            seen.add(tuple(done))
+        assert len(seen) == 2 ** len(nbrs)
+    bad = TeamPolicy(learner="learner2", neighbours=("learner1",), parts=P, actions=msgs[1].actions, fallbacks=b"\x00")
+    with pytest.raises(ValueError, match="fallback"):
+        TeamLearnerBehaviour(("learner1",), team.lanes).set_team_policy(bad)
+
+
 @pytest.mark.integration
 def test_an_expert_and_two_learners_sort_every_debris(
     hub: Settings, spawn: Callable[..., subprocess.Popen[bytes]], tmp_path: Path
@@ -91,21 +127,7 @@ def test_an_expert_and_two_learners_sort_every_debris(
     names = team.names
     node = Node("test_team", hub)
     k = node.keys
-    lock = threading.Lock()
-    skills: dict[str, list[Skill]] = {n: [] for n in names}
-    events: list = []
-
-    def on_skill(_k: str, _h: Header, m: Skill) -> None:
-        with lock:
-            skills[m.name].append(m)
-
-    def on_events(_k: str, _h: Header, m: Events) -> None:
-        with lock:
-            events.extend((m.episode, e) for e in m.events)
-
-    for n in names:
-        node.subscribe(k.robot_skill(n), Skill, on_skill)
-    node.subscribe(k.events, Events, on_events)
+    watch = TeamWatch(node, names)
     pubs = {n: node.publisher(k.planner_team_policy(n)) for n in names if n != "expert"}
     env = child_env(hub)
     try:
@@ -118,15 +140,11 @@ def test_an_expert_and_two_learners_sort_every_debris(
             spawn(procs.python_module("robots.controller", *argv), env=env, log=f"{r.name}.log")
 
         def logs() -> str:
-            files = ("sim.log", "obs.log", *(f"{n}.log" for n in names))
-            return "\n".join(f"--- {f}\n" + (tmp_path / f).read_text()[-1500:] for f in files)
+            return log_tails(tmp_path, ("sim.log", "obs.log", *(f"{n}.log" for n in names)))
 
         assert wait_for(lambda: len(node.alive(k.alive_controller_all, timeout=0.5)) == 3, 120), logs()
         assert wait_for(lambda: len(node.alive(k.alive_observer_all, timeout=0.5)) == 3, 60), logs()
-        starts = tuple(RobotStart(name=r.name, lane=r.lane, row=6) for r in team.robots)
-        reply = node.query_one(k.reset, ResetRequest(seed=3, n_debris=N_DEBRIS, robots=starts), ResetReply, timeout=30)
-        assert reply.ok, reply.detail
-        episode = reply.episode
+        episode = reset_team(node, team, N_DEBRIS)
         policies = team_policies(text, episode)
 
         def received() -> bool:
@@ -135,15 +153,9 @@ def test_an_expert_and_two_learners_sort_every_debris(
             return all("team policy received" in (tmp_path / f"{p.learner}.log").read_text() for p in policies)
 
         assert wait_for(received, 30, interval=0.5), logs()
-        assert node.query_one(k.control, ControlRequest(command="start"), SimStatus, timeout=10).ok
-
-        def all_idle() -> bool:
-            with lock:
-                return all(any(s.status == "idle" and s.episode == episode for s in skills[n]) for n in names)
-
-        assert wait_for(all_idle, 240), logs()
-        with lock:
-            mine = [e for ep, e in events if ep == episode]
+        start_clock(node)
+        assert wait_for(lambda: watch.all_idle(episode), 240), logs()
+        mine = watch.events_of(episode)
         sorted_ = [e for e in mine if e.kind == "sorted"]
         assert len(sorted_) == N_DEBRIS and all(e.correct for e in sorted_), mine
         assert not [e for e in mine if e.kind in ("trial_end", "controller_timeout")], mine

@@ -24,10 +24,16 @@ value function over the interaction graph's edges; with one neighbour it is that
 response, exactly). Learners next to each other coordinate by **iterated best response**
 (Gauss-Seidel): learners in order of their distance to the nearest expert each solve their pairs
 against their neighbours' current pair policies (an expert's fixed policy; a learner's solo policy
-before its first solve), until no pair policy changes or ``max_rounds``. The assumption: what one
-neighbour does to a learner does not depend on what the other neighbour does (interactions are
-pairwise, and the table's ``empty`` flag - the team's one coupling beyond pairs - is modelled in
-each pair as if only that pair picked). docs/decomposition.md has the measurements.
+before its first solve), until no pair policy changes or ``max_rounds``. A learner with two
+neighbours then **looks ahead**: ``lookahead`` (3) Bellman backups of its factored value in its
+neighbourhood model (:func:`.neighbourhood.backups`: the three robots moving independently, as
+per-robot 36 x 36 moves along the axes of the value tensor - no transition matrix), its table the
+greedy policy of the result. The assumption: interactions are pairwise (each pair collides
+independently; a learner neighbour plays its pair policy), a few backups of the factored value fix
+what the sum gets wrong, and the table's ``empty`` flag - the team's one coupling beyond pairs - is
+modelled in each pair as if only that pair picked. Each learner also gets **fallback tables**
+(:meth:`TeamResponse.fallbacks`): its policy without a neighbour that has run out of debris.
+docs/decomposition.md has the measurements.
 
 **Exact reference**: :mod:`services.nodes.planner.team_exact` (the whole team's MDP, where it fits).
 
@@ -36,6 +42,7 @@ Pure numpy/scipy, no I/O.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from collections.abc import Mapping, Sequence
@@ -46,15 +53,17 @@ import numpy as np
 import scipy.sparse as sp
 
 from protocols import task
-from protocols.mdp import MDP, debris_mdp, expert_policy
-from protocols.team import TeamSpec
+from protocols.mdp import MDP, VIResult, debris_mdp, expert_policy
+from protocols.team import TeamSpec, fallback_layout
 
-from . import bayes, joint, solve
+from . import bayes, joint, neighbourhood, solve
 from .best_response import BestResponse, InteractionConfig, JointMDP, best_response
 
 G = len(task.EMPTY)
 DEFAULT_INTERACTION = InteractionConfig()
 LANE_STATES = task.N_LANE_PART * G  # 72
+LOOKAHEAD = 3
+"""Bellman backups of a learner's factored value in its neighbourhood model (docs/decomposition.md)."""
 
 
 # ---------------------------------------------------------------- the lane-local model
@@ -127,7 +136,22 @@ def lane_block(policy: np.ndarray, lane: int, loc: LocalModel) -> np.ndarray:
 
 def solo_policy(loc: LocalModel, weights: np.ndarray) -> np.ndarray:
     """The lane-local policy a robot plays alone under ``weights`` (an expert's: its tie-break)."""
-    return expert_policy(loc.mdp, weights).policy.astype(np.int64)
+    return solo(loc, weights).policy.astype(np.int64)
+
+
+def solo(loc: LocalModel, weights: np.ndarray) -> VIResult:
+    """:func:`protocols.mdp.expert_policy` of ``loc`` under ``weights``, cached: it does not depend on
+    the learned counts, every learner of a team shares the experts' mean weights, and the trials of
+    one world re-learn the same weights (a 72-state solve is ~25 ms of value iteration to 1e-8)."""
+    return _solo(loc, np.asarray(weights, dtype=float).tobytes())
+
+
+@functools.lru_cache(maxsize=64)
+def _solo(loc: LocalModel, weights: bytes) -> VIResult:
+    res = expert_policy(loc.mdp, np.frombuffer(weights, dtype=float))
+    for a in (res.V, res.Q, res.policy):
+        a.setflags(write=False)  # shared between callers
+    return res
 
 
 # ---------------------------------------------------------------- pairs
@@ -318,6 +342,9 @@ class TeamResponse:
     build_s: float
     solve_s: float
     pair_solves: int
+    tables: dict[int, np.ndarray] = field(default_factory=dict)
+    """A learner with two neighbours: its policy after the lookahead in its neighbourhood model
+    (:func:`.neighbourhood.backups`), over :meth:`table`'s index; others act by their pair models."""
 
     @property
     def per_learner_s(self) -> float:
@@ -334,19 +361,42 @@ class TeamResponse:
         loc = self.problem.loc
         P = loc.n_parts
         nbrs = self.problem.team.neighbours(i)
-        s_i = parts[i] * G + g
+        if i in self.tables:
+            k1, k2 = nbrs
+            t: np.ndarray = self.tables[i][((parts[k1] * P + parts[k2]) * P + parts[i]) * G + g].astype(np.int64)
+            return t
         if len(nbrs) == 1:
             k = nbrs[0]
             j = (parts[k] * P + parts[i]) * G + g
             out: np.ndarray = self.pairs[(i, k)].br.policy[j].astype(np.int64)
             return out
-        q_solo = self.solo_Q[i][s_i]
-        q = q_solo.copy()
-        for k in nbrs:
-            j = (parts[k] * P + parts[i]) * G + g
-            q += self.pairs[(i, k)].br.Q[j] - q_solo
-        best: np.ndarray = np.argmax(q, axis=1).astype(np.int64)
+        best: np.ndarray = np.argmax(self.factored_Q(i, parts, g), axis=1).astype(np.int64)
         return best
+
+    def factored_Q(self, i: int, parts: Mapping[int, np.ndarray], g: np.ndarray) -> np.ndarray:
+        """``Q_solo + sum_k (Q_{i|k} - Q_solo)`` of learner ``i`` at many states (:meth:`actions`)."""
+        P = self.problem.loc.n_parts
+        q_solo: np.ndarray = self.solo_Q[i][parts[i] * G + g]
+        q: np.ndarray = q_solo.copy()
+        for k in self.problem.team.neighbours(i):
+            q += self.pairs[(i, k)].br.Q[(parts[k] * P + parts[i]) * G + g] - q_solo
+        return q
+
+    def fallbacks(self, i: int) -> np.ndarray:
+        """Learner ``i``'s fallback tables (:func:`protocols.team.fallback_layout`), concatenated: for
+        each set of neighbours with no debris left, its policy without them - its pair policy with
+        the one still working, or its solo policy."""
+        nbrs = self.problem.team.neighbours(i)
+        out = []
+        for done, _, size in fallback_layout(len(nbrs), self.problem.loc.n_parts):
+            working = [k for b, k in enumerate(nbrs) if not done >> b & 1]
+            if working:
+                tab = self.pairs[(i, working[0])].br.policy
+            else:
+                tab = solo(self.problem.loc, self.problem.weights[i]).policy
+            assert tab.size == size
+            out.append(np.asarray(tab, dtype=np.uint8))
+        return np.concatenate(out)
 
     def table(self, i: int) -> np.ndarray:
         """Learner ``i``'s policy as a uint8 table over its neighbourhood: index
@@ -362,6 +412,15 @@ class TeamResponse:
         for r in reversed(hood):
             rest, parts[r] = np.divmod(rest, P)
         return self.actions(i, parts, g).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=8)
+def dense_local(loc: LocalModel) -> np.ndarray:
+    """``loc``'s transitions as a dense ``(S, A, S)`` array (72 x 8 x 72 on six rows), read-only."""
+    S, A = loc.n_states, task.N_ACTIONS
+    out: np.ndarray = loc.mdp.T.toarray().reshape(S, A, S)
+    out.setflags(write=False)
+    return out
 
 
 def _warm(jm: JointMDP, prev: BestResponse) -> BestResponse:
@@ -390,7 +449,9 @@ def _learner_order(team: TeamSpec) -> list[int]:
     return sorted(team.learners, key=lambda i: (dist(i), i))
 
 
-def decomposed_best_response(prob: TeamProblem, *, max_rounds: int = 8, warmup_tol: float = 100.0) -> TeamResponse:
+def decomposed_best_response(
+    prob: TeamProblem, *, max_rounds: int = 8, warmup_tol: float = 100.0, lookahead: int = LOOKAHEAD
+) -> TeamResponse:
     """Every learner's best response by decomposition (module docstring): pair models solved
     exactly, learners next to each other by iterated best response to convergence."""
     team, loc, cfg = prob.team, prob.loc, prob.config
@@ -401,7 +462,7 @@ def decomposed_best_response(prob: TeamProblem, *, max_rounds: int = 8, warmup_t
     solo_Q: dict[int, np.ndarray] = {}
     current: dict[tuple[int, int], np.ndarray] = {}  # (i, k) -> i's action in pair states j (k first)
     for i in team.learners:
-        best = expert_policy(loc.mdp, prob.weights[i])
+        best = solo(loc, prob.weights[i])
         solo_Q[i] = best.Q
         for k in team.neighbours(i):
             current[(i, k)] = lift(best.policy, loc).take(swap_pair(loc))  # i's solo action, k-first index
@@ -410,6 +471,7 @@ def decomposed_best_response(prob: TeamProblem, *, max_rounds: int = 8, warmup_t
     pairs: dict[tuple[int, int], PairSolution] = {}
     order = _learner_order(team)
     used: dict[tuple[int, int], np.ndarray] = {}  # the neighbour's actions each pair was last solved against
+    cps: dict[tuple[int, int], np.ndarray] = {}  # and the collision table it was solved with
     rounds = 0
     converged = False
     n_solves = 0
@@ -429,6 +491,7 @@ def decomposed_best_response(prob: TeamProblem, *, max_rounds: int = 8, warmup_t
                         continue  # the neighbour has not changed: neither has the response
                 cp = prob.collision_table(i, k, nb, p_act)
                 used[(i, k)] = nb
+                cps[(i, k)] = cp
                 jm = pair_mdp(loc, nb, rewards[k], rewards[i], cp, cfg)
                 t2 = time.perf_counter()
                 prev = pairs.get((i, k))
@@ -445,4 +508,59 @@ def decomposed_best_response(prob: TeamProblem, *, max_rounds: int = 8, warmup_t
         if not changed:
             converged = True
             break
-    return TeamResponse(prob, pairs, solo_Q, rounds, converged, t_build, t_solve, n_solves)
+    resp = TeamResponse(prob, pairs, solo_Q, rounds, converged, t_build, t_solve, n_solves)
+    if lookahead <= 0:
+        return resp
+    t4 = time.perf_counter()
+    tables = _lookahead(resp, current, cps, rewards, lookahead)
+    return dataclasses.replace(resp, tables=tables, solve_s=t_solve + time.perf_counter() - t4)
+
+
+def _lookahead(
+    resp: TeamResponse,
+    current: Mapping[tuple[int, int], np.ndarray],
+    cps: Mapping[tuple[int, int], np.ndarray],
+    rewards: Mapping[int, np.ndarray],
+    n: int,
+) -> dict[int, np.ndarray]:
+    """Every learner with two neighbours, one of them an expert: ``n`` backups of its factored value
+    in its neighbourhood model (:func:`.neighbourhood.backups`), an expert neighbour on its policy,
+    a learner neighbour on its pair policy with this learner (``current``), the pairs' collision
+    tables as last solved."""
+    prob = resp.problem
+    team, loc = prob.team, prob.loc
+    P = loc.n_parts
+    tables: dict[int, np.ndarray] = {}
+    for i in team.learners:
+        nbrs = team.neighbours(i)
+        if len(nbrs) != 2:
+            continue  # one neighbour: the pair model is the learner's whole neighbourhood
+        if not any(team.robots[k].is_expert for k in nbrs):
+            # two learner neighbours, both on pair policies that wait for this learner: three
+            # backups of a bootstrapped value can make waiting look best for all three (a stack
+            # trial of four robots livelocked so); such a learner keeps the factored sum
+            continue
+        movers = []
+        for k in nbrs:
+            if team.robots[k].is_expert:
+                pol_k = np.asarray(prob.expert_policies[k], dtype=np.int64).reshape(P, G)
+                act = np.broadcast_to(pol_k[None], (P, P, G))
+            else:  # k's pair policy with i: index (part_i * P + part_k) * 2 + g
+                act = current[(k, i)].reshape(P, P, G)
+            movers.append(neighbourhood.mover(dense_local(loc), act, rewards[k], shared=team.robots[k].is_expert))
+        rest, g = np.divmod(np.arange(P**3 * G), G)
+        rest, p_i = np.divmod(rest, P)
+        p_1, p_2 = np.divmod(rest, P)
+        q0 = resp.factored_Q(i, {nbrs[0]: p_1, nbrs[1]: p_2, i: p_i}, g)
+        Q = neighbourhood.backups(
+            dense_local(loc),
+            loc.at_pickup,
+            loc.mdp.gamma,
+            ((movers[0], cps[(i, nbrs[0])]), (movers[1], cps[(i, nbrs[1])])),
+            rewards[i],
+            q0,
+            prob.config,
+            n,
+        )
+        tables[i] = np.argmax(Q, axis=1).astype(np.uint8)
+    return tables
