@@ -201,15 +201,20 @@ def test_a_recorded_episode_is_learned_to_convergence() -> None:
     2.2e-9) ends early at a reward-to-penalty ratio that drops a red debris at the table
     (1.39 % divergence); the objective is flat along the weights' scale, so IRL stops on the
     projected gradient instead. (With only the penalty's sign bound: the sort signs of
-    SIGN_PRIOR happen to keep the early stop clear of that ratio on this episode.)"""
+    SIGN_PRIOR happen to keep the early stop clear of that ratio on this episode.) Where the
+    relative-reduction stop fires depends on the machine's floating point (with the default ftol
+    of 1e-13 this episode stopped at a gradient of 19.7 on an AMD EPYC), so the fit restarts from
+    where it stopped while that lowers the objective: checked here with no restart, and with them."""
     penalty_only = tuple((None, 0.0) if f == "action_penalty" else (None, None) for f in task.FEATURES)
     m = dataclasses.replace(M.debris_mdp(), weight_bounds=penalty_only)
     tr = measures.truth(m)
     demo = [(int(s), int(a)) for s, a in (p.split(":") for p in RECORDED_EPISODE.split())]
-    early = irl.maxent_irl(m, [demo], fit=irl.FitConfig(ftol=2.2e-9))
+    early = irl.maxent_irl(m, [demo], fit=irl.FitConfig(ftol=2.2e-9, max_restarts=0))
     assert measures.policy_divergence(tr, early.greedy_policy).pct > 0.0
     res = irl.maxent_irl(m, [demo])
     assert res.converged and res.grad_norm < 1e-3
+    once = irl.maxent_irl(m, [demo], fit=irl.FitConfig(ftol=2.2e-9))  # scipy's default stop, restarted
+    assert once.grad_norm < 1e-3 and measures.policy_divergence(tr, once.greedy_policy).pct == 0.0
     assert measures.policy_divergence(tr, res.greedy_policy).pct == 0.0
     assert res.nll < early.nll
 

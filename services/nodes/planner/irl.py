@@ -250,6 +250,10 @@ class FitConfig:
     ftol: float = 1e-13
     max_iter: int = 200
     soft_tol: float = 1e-10
+    restart_above: float = 1e-3
+    """A fit that stopped on ``ftol`` with a projected gradient above this is restarted from where it
+    stopped (a fresh curvature estimate), while each restart still lowers the objective."""
+    max_restarts: int = 5
 
 
 DEFAULT_FIT = FitConfig()
@@ -294,19 +298,30 @@ def maxent_irl(
         lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds])
         hi = np.array([np.inf if b[1] is None else b[1] for b in bounds])
         x0 = np.clip(x0, lo, hi)
-    opt = so.minimize(
-        obj,
-        x0,
-        jac=True,
-        method="L-BFGS-B",
-        bounds=bounds,
-        options={"gtol": fit.gtol, "ftol": fit.ftol, "maxiter": fit.max_iter},
-    )
+    options = {"gtol": fit.gtol, "ftol": fit.ftol, "maxiter": fit.max_iter}
+
+    def projected(theta: np.ndarray) -> np.ndarray:
+        _, grad = obj(theta)
+        if bounds is not None:  # a bound that holds a weight back is not a residual
+            grad = np.where(((theta <= lo) & (grad > 0)) | ((theta >= hi) & (grad < 0)), 0.0, grad)
+        return np.asarray(grad, dtype=float)
+
+    opt = so.minimize(obj, x0, jac=True, method="L-BFGS-B", bounds=bounds, options=options)
+    nit = int(opt.nit)
+    # The objective is flat along the weights' scale, so where L-BFGS-B's relative-reduction stop
+    # fires depends on the floating point of the machine's BLAS (one recorded episode stopped with a
+    # gradient of 19.7 on one CPU and below 1e-3 on another): restart from there while that helps.
+    for _ in range(fit.max_restarts):
+        if float(np.max(np.abs(projected(np.asarray(opt.x, dtype=float))))) <= fit.restart_above:
+            break
+        nxt = so.minimize(obj, opt.x, jac=True, method="L-BFGS-B", bounds=bounds, options=options)
+        nit += int(nxt.nit)
+        if not nxt.fun < opt.fun:
+            break
+        opt = nxt
     theta = np.asarray(opt.x, dtype=float)
     soft = obj.soft(theta)
-    _, grad = obj(theta)
-    if bounds is not None:  # the projected gradient: a bound that holds a weight back is not a residual
-        grad = np.where(((theta <= lo) & (grad > 0)) | ((theta >= hi) & (grad < 0)), 0.0, grad)
+    grad = projected(theta)
     # the MaxEnt policy's mode is (nearly) optimal for the learned reward: polish it exactly
     best = solve.optimal_solution(mdp.T, mdp.reward(theta), mdp.gamma, policy0=solve.greedy_policy(soft.Q))
     greedy = _prefer_idle(mdp, best)
@@ -332,7 +347,7 @@ def maxent_irl(
         soft_policy=soft.policy,
         greedy_policy=greedy,
         Q=best.Q,
-        iterations=int(opt.nit),
+        iterations=nit,
         evaluations=obj.evaluations,
         converged=bool(opt.success),
         message=str(opt.message),
