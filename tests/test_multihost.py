@@ -46,8 +46,9 @@ pytestmark = [
 ROUTER_IP = "10.77.0.1"
 PORT = 7447
 CUT_S = 3.0
-"""How long the learner host's link is down: longer than sim_host's tick timeout (2 s), shorter
-than zenoh's lease (10 s), so the sessions survive and the lockstep sees an outage."""
+"""How long the learner host's link is down: longer than sim_host's tick timeout (2 s), so the
+lockstep sees an outage, and longer than the deploy's 1.5 s lease (docs/resilience.md), so the
+learner's session is dropped and must rejoin by itself when the link is back."""
 ENV = {"PYTHONPATH": str(ROOT)}
 
 
@@ -198,7 +199,10 @@ def test_a_secure_run_across_hosts_survives_a_cut_of_the_learner_hosts_link(host
     assert timeout_ticks, "no controller_timeout of the learner in sim/events"
     # ... and the learner resumed: it answered ticks after the outage, in the same session
     assert sum(1 for t in learner_ticks if t > max(timeout_ticks)) > 5, (timeout_ticks, learner_ticks[-5:])
-    assert "missed tick" in sim_log and "controller learner gone" not in sim_log
+    assert "missed tick" in sim_log
+    # the lease dropped the learner's session during the cut; it rejoined on its own once the link was back
+    gone = sim_log.rfind("controller learner gone")
+    assert gone < 0 or sim_log.find("controller learner alive", gone) > gone, sim_log[-3000:]
     # the recorder, on the router's host, says per key what it received and missed; the learner
     # host's keys are there (it publishes in answer to ticks, so an outage without ticks loses none)
     table = (out / "logs" / "recorder.log").read_text()
