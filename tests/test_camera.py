@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
+import numpy as np
 import pytest
 from foxglove import messages as fm
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
@@ -35,7 +36,7 @@ from protocols.camera import CameraSpec
 from protocols.task import ARM_EXTENDED_LIFT, EXTEND, GOTO_PICKUP, arm_state
 from services.nodes.observer.belief import Belief
 from services.nodes.observer.camera_source import CameraTracker
-from services.nodes.observer.perception import Percept, Scene, decode_image, perceive
+from services.nodes.observer.perception import LEARNER_RGB, Percept, Scene, decode_image, perceive
 from services.nodes.observer.watch import Watcher
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,30 +126,91 @@ def _overhead_and_side(scene: Scene) -> tuple[list[m.CameraFrame], list[m.Camera
     return out
 
 
+def _occluded(tr: CameraTracker, seen: list[m.CameraFrame], hidden: list[m.CameraFrame]) -> list[float]:
+    """Feed ``seen`` then ``hidden`` (restamped to follow it) and flush; the live confidences of the hidden ticks."""
+    for f in seen:
+        tr.tick(1, f.tick, f.sim_time, f)
+    confs = []
+    for i, f in enumerate(hidden):
+        tick = len(seen) + i
+        _, p = tr.tick(1, tick, 0.2 * tick, m.CameraFrame(**{**_fields(f), "tick": tick, "sim_time": 0.2 * tick}))
+        confs.append(p)
+    tr.flush()
+    return confs
+
+
+def _reference(scene: Scene, seen: list[m.CameraFrame]) -> tuple[list[tuple[int, tuple[int, ...]]], float]:
+    """The steps (action, state) the frames ``seen`` alone give, and the live confidence at the last."""
+    tr = CameraTracker(Watcher("expert"), scene, Belief())
+    p = 0.0
+    for f in seen:
+        _, p = tr.tick(1, f.tick, f.sim_time, f)
+    tr.flush()
+    ep = tr.watcher.current
+    assert ep is not None and ep.inferrer.current == (3, 5, 0, 1, 0), ep
+    return [(s.action, s.state) for s in ep.steps], p
+
+
+def _check_hidden(tr: CameraTracker, confs: list[float], seen_p: float, ref: list[tuple[int, tuple[int, ...]]]) -> None:
+    assert seen_p > 0.8, seen_p
+    assert all(b < a for a, b in zip([seen_p, *confs], confs, strict=False)), confs  # falls every tick
+    assert confs[-1] < tr.min_confidence  # so low that the estimate is no longer used
+    ep = tr.watcher.current
+    assert ep is not None
+    assert [(s.action, s.state) for s in ep.steps] == ref  # no action invented, none changed
+    assert ep.inferrer.current == (3, 5, 0, 1, 0)  # the last accepted state holds
+
+
 def test_a_frame_where_the_learner_hides_the_expert_lowers_confidence_and_infers_nothing(scene: Scene) -> None:
+    """From a camera low at the west wall, the learner at its pickup station hides the expert."""
     above, side = _overhead_and_side(scene)
     hidden = perceive(decode_image(side[0]), side[0], scene)  # type: ignore[arg-type]
     assert not hidden.visible, hidden
+    ref, seen_p = _reference(scene, above)
     tr = CameraTracker(Watcher("expert"), scene, Belief())
-    confs = []
-    for f in above:
-        _, p = tr.tick(1, f.tick, f.sim_time, f)
-        confs.append(p)
-    seen_state = tr.watcher.current.inferrer.current  # type: ignore[union-attr]
-    assert seen_state == (3, 5, 0, 1, 0) and confs[-1] > 0.8, (seen_state, confs)
-    n_steps = len(tr.watcher.current.steps)  # type: ignore[union-attr]
-    n0 = len(above)
-    side = side + [side[-1]] * 28  # the learner stays in the way for 8 sim s
-    for i, f in enumerate(side):
-        tick = n0 + i
-        _, p = tr.tick(1, tick, 0.2 * tick, m.CameraFrame(**{**_fields(f), "tick": tick}))
-        assert p < confs[-1], (i, p, confs[-1])  # lower than the last frame that showed the expert
-        confs.append(p)
-    assert all(b < a for a, b in zip(confs[n0 - 1 :], confs[n0:], strict=False)), confs[n0 - 1 :]
-    assert confs[-1] < tr.min_confidence  # so low that the estimate is no longer used
-    assert tr.unseen == len(side)
-    assert len(tr.watcher.current.steps) == n_steps  # type: ignore[union-attr]  # no action invented
-    assert tr.watcher.current.inferrer.current == seen_state  # type: ignore[union-attr]
+    confs = _occluded(tr, above, side + [side[-1]] * 28)  # the learner stays in the way for 8 sim s
+    assert tr.unseen == len(confs)
+    _check_hidden(tr, confs, seen_p, ref)
+
+
+def _cover_expert(f: m.CameraFrame, scene: Scene, part: float) -> m.CameraFrame:
+    """The frame with the learner's orange over the expert's blue pixels (all of them, or the
+    fraction ``part`` of them nearest the learner's lane): the learner between camera and expert."""
+    from sim_host.camera import encode
+
+    img = decode_image(f)
+    assert img is not None
+    img = img.copy()
+    chroma = img.astype(float) / np.maximum(img.astype(float).sum(axis=2, keepdims=True), 1.0)
+    want = np.asarray(scene.target_rgb) / sum(scene.target_rgb)
+    blue = (np.abs(chroma - want).max(axis=2) < 0.07) & (img.astype(float).sum(axis=2) > 60)
+    vs, us = np.nonzero(blue)
+    order = np.argsort(vs)  # image up is world -X: the learner's lane (x 1.0) is above the expert's (1.8)
+    k = round(part * len(order))
+    orange = (np.asarray(LEARNER_RGB) * 255).astype(np.uint8)
+    img[vs[order[:k]], us[order[:k]]] = orange
+    return m.CameraFrame(**{**_fields(f), "data": encode(img, f.encoding)})
+
+
+def test_the_default_camera_with_the_learner_over_the_expert_lowers_confidence_and_infers_nothing(
+    scene: Scene,
+) -> None:
+    """The default camera is 6 m up: a learner of the expert's height cannot come between them
+    (next to the expert, the ray to its plate passes 1.5 m above the learner). So the learner's
+    colour is painted over the expert's pixels, as if it stood between: wholly, then for all but
+    a sliver (a fifth of the base left). Either way: not visible, the confidence falls, and no
+    action is invented."""
+    above, _ = _overhead_and_side(scene)
+    ref, seen_p = _reference(scene, above)
+    for part in (1.0, 0.8):
+        cover = _cover_expert(above[-1], scene, part)
+        pc = perceive(decode_image(cover), cover, scene)  # type: ignore[arg-type]
+        assert not pc.visible, (part, pc)
+        assert perceive(decode_image(above[-1]), above[-1], scene).visible  # type: ignore[arg-type]
+        tr = CameraTracker(Watcher("expert"), scene, Belief())
+        confs = _occluded(tr, above, [cover] * 30)
+        assert tr.unseen == 30
+        _check_hidden(tr, confs, seen_p, ref)
 
 
 def _fields(f: m.CameraFrame) -> dict[str, Any]:
@@ -174,6 +236,7 @@ def test_the_filter_on_a_hand_built_sequence_with_a_dropped_frame() -> None:
         confs.append(p)
     assert confs[5] < confs[4], (confs[4], confs[5])
     assert confs[6] > confs[5]  # the next frame brings it back
+    tr.flush()  # the last lag ticks
     ep = tr.watcher.current
     assert ep is not None
     steps = [(s.action, s.state) for s in ep.steps]

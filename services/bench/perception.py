@@ -199,7 +199,7 @@ def perceive_offline(
         truth = disc.discretise(s.x, s.y, s.joints, held, not any(d.where == "table" for d in w.debris))
         total += 1
         right += tr.belief.estimate()[0] == truth
-    ep = tr.watcher.finish()
+    ep = tr.finish()
     assert ep is not None
     steps = [(state_index(st.state), st.action) for st in ep.steps]
     return {

@@ -54,7 +54,7 @@ from protocols.service import (
 from protocols.task import ARM_JOINTS, Grid, TaskParams, state_index
 
 from .belief import Belief
-from .camera_source import CameraObserver, CameraTracker
+from .camera_source import LAG_TICKS, CameraObserver, CameraTracker
 from .perception import Scene
 from .watch import IDLE_AFTER, Watcher, trajectory_message
 
@@ -199,6 +199,8 @@ def _camera_observer(args: argparse.Namespace, node: Node, info: m.WorldInfo, ta
         raise UsageError("--source camera watches one --target")
     if not 0.0 < args.min_confidence <= 1.0:
         raise UsageError("--min-confidence must be in (0, 1]")
+    if args.lag < 0:
+        raise UsageError("--lag must be >= 0 ticks")
     watcher = Watcher(
         targets[0],
         grid_of(info),
@@ -208,8 +210,10 @@ def _camera_observer(args: argparse.Namespace, node: Node, info: m.WorldInfo, ta
         idle_after=args.idle_after,
         max_sorts=args.max_sorts,
     )
-    tracker = CameraTracker(watcher, Scene.of(info, targets[0]), min_confidence=args.min_confidence)
-    tracker.belief = Belief(grid=watcher.grid, params=watcher.params)
+    belief = Belief(grid=watcher.grid, params=watcher.params)
+    tracker = CameraTracker(
+        watcher, Scene.of(info, targets[0]), belief, min_confidence=args.min_confidence, lag=args.lag
+    )
     cam = CameraObserver(node, tracker, args.camera)
     cam.start()
     node.log.info("watching %s via %s", targets[0], ", ".join(cam.subscriptions))
@@ -256,6 +260,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.6,
         help="with --source camera: the belief's posterior below which a tick's estimate is not used (default 0.6)",
+    )
+    p.add_argument(
+        "--lag",
+        type=int,
+        default=LAG_TICKS,
+        help=f"with --source camera: the trajectory's fixed lag, ticks of frames that smooth a tick's state"
+        f" before its action is inferred (default {LAG_TICKS}; 0: the filter alone)",
     )
     return p
 

@@ -2,13 +2,16 @@
 
 Per ``Clock(tick=k)`` of an episode it waits for the camera's frame of tick ``k`` when ``k`` is a
 frame tick (a multiple of the frame's ``every``; tick 0 always is), then: perceives the watched
-robot in the picture (:mod:`.perception`), updates its belief (:mod:`.belief`; a tick without a
-frame, a dropped frame or an occluded robot is a prediction alone), and - when the most probable
-state's posterior is at least ``min_confidence`` - passes that state to the action inference
-(:class:`~.watch.Watcher`), else nothing. It publishes exactly one ``MdpState(tick=k)`` (the last
-accepted state, with the belief's probability) and the trajectory when it grew, each step
-carrying the posterior of the state it was inferred from. It never reads the simulator's state
-keys or ``sim/world``.
+robot in the picture (:mod:`.perception`) and updates its belief (:mod:`.belief`; a tick without a
+frame, a dropped frame or an occluded robot is a prediction alone). It publishes exactly one
+``MdpState(tick=k)``: the filter's most probable state of tick ``k`` while its posterior is at
+least ``min_confidence`` (else the last such state), with the posterior. The trajectory is
+inferred **with a stated lag** (``--lag``, default :data:`LAG_TICKS` = 10 ticks, 2 sim s): the
+state of tick ``k - lag``, smoothed with the frames up to ``k``, goes to the action inference
+(:class:`~.watch.Watcher`) when its posterior is at least ``min_confidence`` (else nothing), so
+each step carries the smoothed posterior of the state it was inferred from, and its own tick.
+The last ``lag`` ticks of an episode are inferred when the phase ends. It never reads the
+simulator's state keys or ``sim/world``.
 
 The camera takes part in the lockstep through this wait (sim_host waits for the observer's
 estimate, the observer for the frame), so the estimates of a run depend on its seed only.
@@ -19,16 +22,17 @@ from __future__ import annotations
 import math
 import os
 import threading
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 import msgspec
+import numpy as np
 
 from protocols import messages as m
 from protocols.codec import Header
 from protocols.node import Node
 from protocols.service import ENV_ORCHESTRATOR
-from protocols.task import state_index
+from protocols.task import state_index, state_of
 
 from .belief import Belief
 from .perception import FrameError, Percept, Scene, decode_image, perceive
@@ -38,25 +42,56 @@ MOVING_M = 0.015
 """Base or gripper displacement between two frames (m) above which the robot is moving."""
 
 
+LAG_TICKS = 10
+"""The default fixed lag of the trajectory (ticks; 2 sim s at the run's 0.2 s): a step is inferred
+from the belief of its tick smoothed with the frames of the ``lag`` ticks after it."""
+
+
+@dataclass
+class _Pending:
+    tick: int
+    sim_time: float
+    seen: bool
+    moving: bool
+
+
 @dataclass
 class CameraTracker:
-    """Percepts -> belief -> discrete states for a :class:`Watcher` (pure; no I/O)."""
+    """Percepts -> belief -> discrete states for a :class:`Watcher` (pure; no I/O).
+
+    Two estimates per tick: the **live** one (the filter's most probable state, as of this tick's
+    frame: what ``mdp_state`` carries, for a learner acting now) and the **smoothed** one of the
+    tick ``lag`` ticks back (the belief of that tick given the frames after it too, fixed-lag
+    forward-backward): that one is what the action inference gets, so the trajectory is ``lag``
+    ticks behind the clock, its steps stamped with their own ticks. A later frame can so correct
+    an earlier one - a ball seen in the closed hand after the arm folded says the pickup came
+    before the close; a carried ball hidden behind the fingers for a while is not dropped. The
+    last ``lag`` ticks of an episode are inferred when it ends (:meth:`flush`)."""
 
     watcher: Watcher
     scene: Scene
     belief: Belief = field(default_factory=Belief)
     min_confidence: float = 0.6
+    lag: int = LAG_TICKS
     episode: int = -1
     confidence: dict[int, dict[int, float]] = field(default_factory=dict)
-    """episode -> tick -> posterior of the estimate at that tick."""
+    """episode -> tick -> posterior of the (smoothed) estimate at that tick."""
+    live: dict[int, tuple[tuple[int, ...], float]] = field(default_factory=dict)
+    """episode -> the last live estimate whose posterior reached ``min_confidence`` (state, p)."""
     last: Percept | None = None
+    pending: deque[_Pending] = field(default_factory=deque)
     frames = 0
     dropped = 0
     unseen = 0
 
+    def __post_init__(self) -> None:
+        if self.lag < 0:
+            raise ValueError(f"lag={self.lag} must be >= 0 ticks")
+        self.belief.lag = self.lag
+
     def tick(self, episode: int, tick: int, sim_time: float, frame: m.CameraFrame | None) -> tuple[Observation, float]:
         """One tick, with the frame of the tick (None: not a frame tick). Returns the watcher's
-        observation and the posterior of this tick's estimate."""
+        observation (of the tick ``lag`` back) and the posterior of this tick's live estimate."""
         pc: Percept | None = None
         if frame is not None:
             self.frames += 1
@@ -75,21 +110,58 @@ class CameraTracker:
     def percept(self, episode: int, tick: int, sim_time: float, pc: Percept | None) -> tuple[Observation, float]:
         """One tick, with what its frame showed (None: no frame, or dropped): :meth:`tick` after the pixels."""
         if episode != self.episode:
+            self.flush()
             self.episode = episode
             self.belief.reset()
             self.last = None
             self.watcher.on_table = 0  # the camera path never reads sim/world
             self.watcher.world_episode = episode
         ep = self.watcher.episode(episode)
+        self.belief.lag = self.lag
         self.belief.update(pc)
         state, p = self.belief.estimate()
-        self.confidence.setdefault(episode, {})[tick] = p
         seen = pc is not None and pc.visible
         moving = seen and self._moving(pc)
         if seen:
             self.last = pc
-        obs = self.watcher.on_discrete(ep, state if seen and p >= self.min_confidence else None, moving, tick, sim_time)
+        if seen and p >= self.min_confidence:
+            self.live[episode] = (state, p)
+        self.pending.append(_Pending(tick, sim_time, seen, moving))
+        obs = None
+        while len(self.pending) > self.lag:
+            obs = self._feed(ep, len(self.pending) - 1)
+        if obs is None:
+            now = ep.inferrer.current
+            obs = Observation(ep, now, False, [], False)
         return obs, p
+
+    def _feed(self, ep: Episode, back: int) -> Observation:
+        """Pass the oldest pending tick (``back`` ticks before the newest) to the watcher, smoothed."""
+        pend = self.pending.popleft()
+        post = self.belief.smoothed(back)
+        i = int(np.argmax(post))
+        p = float(post[i])
+        self.confidence.setdefault(ep.number, {})[pend.tick] = p
+        state = state_of(i) if pend.seen and p >= self.min_confidence else None
+        return self.watcher.on_discrete(ep, state, pend.moving, pend.tick, pend.sim_time)
+
+    def flush(self) -> list[Observation]:
+        """Infer from the ticks still pending (the episode's last ``lag``), smoothed with what is known."""
+        out: list[Observation] = []
+        ep = self.watcher.episodes.get(self.episode)
+        while self.pending and ep is not None:
+            out.append(self._feed(ep, len(self.pending) - 1))
+        self.pending.clear()
+        return out
+
+    def finish(self) -> Episode | None:
+        """The run's phase ended: infer the pending ticks, then end the episode (:meth:`Watcher.finish`)."""
+        self.flush()
+        return self.watcher.finish()
+
+    def live_state(self, episode: int) -> tuple[tuple[int, ...], float] | None:
+        """The last confident live estimate of ``episode`` (None: none yet)."""
+        return self.live.get(episode)
 
     def _moving(self, pc: Percept | None) -> bool:
         prev = self.last
@@ -173,7 +245,8 @@ class CameraObserver:
 
     def _answer(self, c: m.Clock, frame: m.CameraFrame | None) -> None:
         obs, p = self.tracker.tick(c.episode, c.tick, c.sim_time, frame)
-        now = obs.state
+        live = self.tracker.live_state(c.episode)  # the filter's, now: the trajectory is lag ticks behind
+        now = live[0] if live is not None else None
         self.answered += 1
         self.pub_state.put(
             m.MdpState(
@@ -200,7 +273,7 @@ class CameraObserver:
         with self.lock:
             ep = self.tracker.watcher.current
             if ep is not None and not ep.complete:
-                self.tracker.watcher.finish()
+                self.tracker.finish()
                 self.pub_traj.put(self.tracker.trajectory(ep))
 
     def trajectory(self) -> m.Trajectory:
