@@ -119,6 +119,68 @@ class Renderer:
         self.K = intrinsics(s.width, s.height, s.fov)
         self.R = optical_rotation(s.eye, s.target, s.up)
         self.proj = p.computeProjectionMatrixFOV(s.fov, s.width / s.height, NEAR, FAR, physicsClientId=self.world.cid)
+        self._floor_rgb: np.ndarray | None = None
+        self._floor_mask: np.ndarray | None = None
+        self._drop_floor()
+
+    def _drop_floor(self) -> None:
+        """Draw the floor as a fill, not as geometry. TinyRenderer pays for a triangle by the pixels
+        it covers, and the 12 m floor covers every pixel: it was 12 of 17 ms of a frame at 240 x 180
+        (load 12). The floor is flat, lit alike everywhere: one colour. So it is rendered once, its
+        colour read where the segmentation says floor, the body removed from this client (which
+        only draws), and each frame fills the pixels where nothing was drawn with that colour: the
+        same picture (tests/test_camera_render.py checks it pixel for pixel). Only for a camera
+        whose every pixel looks down at the floor, inside its edges (the default one): a picture
+        with the floor's edge or the horizon in it, or a floor of more than one colour, keeps the
+        floor as geometry."""
+        import pybullet as p
+
+        s, cid = self.spec, self.world.cid
+        rgb, _, seg = self._raw(np.asarray(s.eye, float), np.asarray(s.target, float), segmentation=True)
+        assert seg is not None
+        floor = rgb[seg == self.world.floor]
+        if floor.size == 0 or len(np.unique(floor.reshape(-1, 3), axis=0)) != 1:
+            return
+        k = np.asarray(self.K, dtype=float).reshape(3, 3)
+        vs, us = np.mgrid[0 : s.height, 0 : s.width]
+        pix = np.stack([us.ravel() + 0.5, vs.ravel() + 0.5, np.ones(us.size)])
+        rays = np.asarray(self.R, dtype=float) @ (np.linalg.inv(k) @ pix)
+        eye = np.asarray(s.eye, dtype=float)
+        down = rays[2] < -1e-9
+        t = np.where(down, -eye[2] / np.where(down, rays[2], -1.0), np.inf)
+        fx, fy = eye[0] + t * rays[0], eye[1] + t * rays[1]
+        lo, hi = p.getAABB(self.world.floor, physicsClientId=cid)
+        inset = 0.5 + 10.0 * s.jitter
+        inside = down & (fx >= lo[0] + inset) & (fx <= hi[0] - inset) & (fy >= lo[1] + inset) & (fy <= hi[1] - inset)
+        if not inside.all():  # the picture shows the floor's edge, or above it: the edge stays geometry
+            return
+        self._floor_rgb = floor.reshape(-1, 3)[0].copy()
+        self._floor_mask = inside.reshape(s.height, s.width)
+        p.removeBody(self.world.floor, physicsClientId=cid)
+
+    def _raw(
+        self, eye: np.ndarray, target: np.ndarray, *, segmentation: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """TinyRenderer's picture (H, W, 3), depth buffer (H, W; 1 where nothing was drawn) and,
+        if asked, segmentation (body ids)."""
+        import pybullet as p
+
+        s = self.spec
+        view = p.computeViewMatrix(eye.tolist(), target.tolist(), list(s.up), physicsClientId=self.world.cid)
+        _, _, rgba, depth, seg = p.getCameraImage(
+            s.width,
+            s.height,
+            view,
+            self.proj,
+            renderer=p.ER_TINY_RENDERER,
+            lightDirection=list(LIGHT),
+            shadow=0,
+            flags=0 if segmentation else p.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=self.world.cid,
+        )
+        img = np.asarray(rgba, dtype=np.uint8).reshape(s.height, s.width, 4)[:, :, :3]
+        d = np.asarray(depth, dtype=np.float32).reshape(s.height, s.width)
+        return img, d, (np.asarray(seg).reshape(s.height, s.width) if segmentation else None)
 
     def close(self) -> None:
         self.world.close()
@@ -145,26 +207,16 @@ class Renderer:
 
     def render(self, snap: Snapshot, rng: np.random.Generator | None = None) -> np.ndarray:
         """The (H, W, 3) uint8 picture of ``snap`` (with jitter and pixel noise from ``rng``)."""
-        import pybullet as p
-
         s = self.spec
         self.pose(snap)
         eye, target = np.array(s.eye, float), np.array(s.target, float)
         if rng is not None and s.jitter > 0:
             eye = eye + rng.normal(0.0, s.jitter, 3)
             target = target + rng.normal(0.0, s.jitter, 3)
-        view = p.computeViewMatrix(eye.tolist(), target.tolist(), list(s.up), physicsClientId=self.world.cid)
-        _, _, rgba, _, _ = p.getCameraImage(
-            s.width,
-            s.height,
-            view,
-            self.proj,
-            renderer=p.ER_TINY_RENDERER,
-            lightDirection=list(LIGHT),
-            shadow=0,
-            physicsClientId=self.world.cid,
-        )
-        img = np.asarray(rgba, dtype=np.uint8).reshape(s.height, s.width, 4)[:, :, :3]
+        img, depth, _ = self._raw(eye, target)
+        if self._floor_rgb is not None and self._floor_mask is not None:
+            img = img.copy()
+            img[(depth >= 1.0) & self._floor_mask] = self._floor_rgb
         if rng is not None and s.pixel_noise > 0:
             noisy = img.astype(np.float32) + rng.normal(0.0, s.pixel_noise, img.shape).astype(np.float32)
             img = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
@@ -277,10 +329,14 @@ class Camera:
             self.frames += 1
 
 
-def render_offline(spec: CameraSpec, payloads: Sequence[bytes], control_dt: float) -> list[bytes]:
+def render_offline(
+    spec: CameraSpec, payloads: Sequence[bytes], control_dt: float, timing: dict[str, float] | None = None
+) -> list[bytes]:
     """The frames the live camera would have published for these recorded payloads (RobotState of
     every robot, World, Clock, in recorded order), encoded as on the wire: the same frames, as a
-    frame is a function of the states of its tick and the seeded noise only (module docstring)."""
+    frame is a function of the states of its tick and the seeded noise only (module docstring).
+    ``timing`` (if given) gets ``frames`` and ``frame_ms``: the mean wall time of a frame's render
+    and encoding (what the live camera pays per frame)."""
     from protocols.codec import decode, encode
 
     from .world import RobotSpec
@@ -292,6 +348,7 @@ def render_offline(spec: CameraSpec, payloads: Sequence[bytes], control_dt: floa
     renderer = Renderer(spec, [RobotSpec(n, lanes[n]) for n in names])
     every = spec.every(control_dt)
     out: list[bytes] = []
+    spent = 0.0
     try:
         states: dict[tuple[int, int], dict[str, m.RobotState]] = {}
         world: m.World | None = None
@@ -311,10 +368,15 @@ def render_offline(spec: CameraSpec, payloads: Sequence[bytes], control_dt: floa
                     episode = x.episode
                 history.append(Snapshot(x.tick, st, world))
                 if x.tick % every == 0:
+                    t0 = time.perf_counter()
                     frame = renderer.frame(x.tick, history[0], every, x.episode, x.sim_time)
+                    spent += time.perf_counter() - t0
                     out.append(encode(frame, seq=len(out) + 1, stamp_ns=0, src="camera-offline"))
     finally:
         renderer.close()
+    if timing is not None:
+        timing["frames"] = len(out)
+        timing["frame_ms"] = 1000.0 * spent / max(1, len(out))
     return out
 
 
@@ -450,8 +512,12 @@ def _offline(prog: str, args: argparse.Namespace) -> int:
     except (OSError, ValueError) as e:
         print(f"{prog}: error: --render-from {args.render_from}: {e}", file=sys.stderr)
         return 2
-    frames = render_offline(spec, payloads, args.control_dt)
+    timing: dict[str, float] = {}
+    frames = render_offline(spec, payloads, args.control_dt, timing)
     args.out.write_bytes(msgpack.packb(frames))
+    import json
+
+    print(json.dumps(timing))  # render and encoding ms per frame: apprentice bench perception's cost curve
     return 0
 
 

@@ -36,18 +36,20 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
 import msgpack
+import numpy as np
 
 from protocols import codec, task
 from protocols import messages as m
 from protocols.camera import CameraSpec, spec_to_json
 from protocols.service import UsageError
-from protocols.task import Discretiser, state_index
-from services.nodes.observer.belief import Belief
-from services.nodes.observer.camera_source import CameraTracker
+from protocols.task import Discretiser, state_index, state_of
+from services.nodes.observer.belief import Belief, most_likely_sequence
+from services.nodes.observer.camera_source import LAG_TICKS, CameraTracker
 from services.nodes.observer.perception import Scene
 from services.nodes.observer.watch import Watcher
 
@@ -84,14 +86,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help=f"camera settings of the grid, comma-separated (default all: {', '.join(n for n, _ in SETTINGS)};"
         " default and noisy are always measured)",
     )
+    p.add_argument(
+        "--experts",
+        type=int,
+        default=0,
+        help="also measure IRL through the camera on this many experts of the family of"
+        " 'apprentice bench irl --family' (one run each, seed --seed; default 0)",
+    )
+    p.add_argument("--family-seed", type=int, default=0, help="the family's seed (default 0)")
 
 
-def _run(seed: int, n_debris: int, out: Path, hub: str, camera: bool) -> dict[str, Any]:
+def _run(
+    seed: int, n_debris: int, out: Path, hub: str, camera: bool, weights: tuple[float, ...] | None = None
+) -> dict[str, Any]:
     argv = [sys.executable, "-m", "services.cli", "run", "--phase", "expert", "--trials", "1", "--seed", str(seed)]
     argv += ["--n-debris", str(n_debris), "--out", str(out), "--json", "--no-progress", "--hub", hub]
     argv += ["--namespace", f"benchcam{os.getpid()}"]
     if camera:
         argv += ["--observer-source", "camera"]
+    if weights is not None:
+        argv += ["--expert-weights=" + ",".join(repr(float(w)) for w in weights)]
     r = subprocess.run(argv, capture_output=True, text=True, timeout=1800)
     if r.returncode != 0:
         raise UsageError(f"apprentice run (seed {seed}, camera {camera}) failed: {r.stderr.strip()[-400:]}")
@@ -125,23 +139,80 @@ def match_pct(inferred: list[str], log: list[str]) -> float:
     return 100.0 * sum(x == y for x, y in zip(a, b, strict=False)) / max(len(a), len(b))
 
 
-def _irl(traj: list[tuple[int, int]], end: str) -> tuple[float, float]:
-    """Policy divergence (all, visited states) of MaxEnt IRL on one trajectory; NaN when it is empty
-    (a camera that saw no action gives IRL nothing to learn from)."""
+def _irl(traj: list[tuple[int, int]], end: str, weights: tuple[float, ...] | None = None) -> tuple[float, float]:
+    """Policy divergence (all, visited states) of MaxEnt IRL on one trajectory, against the expert of
+    ``weights`` (default the default expert's); NaN when it is empty (a camera that saw no action
+    gives IRL nothing to learn from). The learner does not know the weights: they only score."""
     if not traj:
         return float("nan"), float("nan")
     from services.nodes.planner import mdp as mdp_mod
     from services.nodes.planner import pipeline
 
+    w = task.TRUE_WEIGHTS if weights is None else tuple(weights)
     mdp = mdp_mod.debris_mdp(task.DEFAULT_PARAMS)
-    rep = pipeline.learn_reward(mdp, [traj], ends=[end], true_weights=task.TRUE_WEIGHTS)
+    rep = pipeline.learn_reward(mdp, [traj], ends=[end], true_weights=w)
     return rep.divergence_pct, rep.divergence_visited_pct
 
 
-def perceive_offline(
-    rows: list[tuple[str, bytes, Any]], options: dict[str, Any], seed: int, min_confidence: float, tmp: Path
-) -> dict[str, Any]:
-    """Render the recorded episode with the camera ``options`` and read it with the observer's camera path."""
+def family_experts(n: int, seed: int) -> list[tuple[float, ...]]:
+    """The weights of ``n`` experts of the family of ``apprentice bench irl --family``
+    (:func:`services.bench.irl_family.family`: drawn from ``seed``, each sorts in a rollout)."""
+    from .irl_family import family
+
+    experts, _ = family(n, seed)
+    return [tuple(round(float(x), 3) for x in e.weights) for e in experts]
+
+
+def measure_family(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+    """Per expert of the family: one state-source expert run (its seed ``--seed``), rendered offline
+    with the default and the noisy camera; IRL on the state source's trajectory and on the camera's
+    two readings of the same frames (low-confidence steps dropped; the most likely sequence)."""
+    rows_out: list[dict[str, Any]] = []
+    for i, w in enumerate(family_experts(args.experts, args.family_seed)):
+        out = tmp / f"family_{i}"
+        _run(args.seed, args.n_debris, out, args.hub, camera=False, weights=w)
+        rows = _recorded(out / "recording.mcap")
+        log = [
+            x.action for _, _, x in rows if isinstance(x, m.Skill) and x.name == "expert" and x.status == "succeeded"
+        ]
+        t_state = [x for _, _, x in rows if isinstance(x, m.Trajectory) and x.target == "expert"][-1]
+        steps = [(state_index(st.state), task.action_index(st.action)) for st in t_state.steps]
+        d, vd = _irl(steps, t_state.end or "window", w)
+        row: dict[str, Any] = {"weights": list(w), "actions": len([a for a in log if a != "noop"])}
+        row["state"] = {"div_pct": d, "visited_div_pct": vd, "end": t_state.end}
+        for name in ("default", "noisy"):
+            res = perceive_offline(rows, dict(SETTINGS)[name], args.seed, args.min_confidence, tmp)
+            for how, key in (("drop", ""), ("map", "map_")):
+                d, vd = _irl(res[f"{key}steps"], res[f"{key}end"] or "window", w)
+                row[f"{name}_{how}"] = {
+                    "action_accuracy_pct": round(match_pct(res[f"{key}actions"], log), 2),
+                    "div_pct": d,
+                    "visited_div_pct": vd,
+                    "end": res[f"{key}end"],
+                }
+        rows_out.append(row)
+    summary: dict[str, Any] = {"experts": rows_out, "family_seed": args.family_seed}
+    for col in ("state", "default_drop", "default_map", "noisy_drop", "noisy_map"):
+        summary[f"{col}_mean_div_pct"] = round(_mean([r[col]["div_pct"] for r in rows_out]), 3)
+        summary[f"{col}_mean_visited_div_pct"] = round(_mean([r[col]["visited_div_pct"] for r in rows_out]), 3)
+        if col != "state":
+            excess = [r[col]["div_pct"] - r["state"]["div_pct"] for r in rows_out]
+            summary[f"{col}_worst_excess_pct"] = round(max(excess), 3) if excess else float("nan")
+            summary[f"{col}_mean_action_accuracy_pct"] = round(
+                _mean([r[col]["action_accuracy_pct"] for r in rows_out]), 2
+            )
+    return summary
+
+
+def render_offline(
+    rows: list[tuple[str, bytes, Any]],
+    options: dict[str, Any],
+    seed: int,
+    tmp: Path,
+    timing: dict[str, float] | None = None,
+) -> dict[int, m.CameraFrame]:
+    """The frames the camera ``options`` would have sent for the recorded episode (``sim_host.camera
+    --render-from``), by tick."""
     episode = max(x.episode for _, _, x in rows if isinstance(x, m.Clock))
     keep = [
         p
@@ -173,22 +244,42 @@ def perceive_offline(
     for p in msgpack.unpackb(dst.read_bytes()):
         f = codec.decode(p, m.CameraFrame)[1]
         frames[f.tick] = f
+    if timing is not None:
+        timing.update(json.loads(r.stdout.strip().splitlines()[-1]))
+    return frames
+
+
+def perceive_offline(
+    rows: list[tuple[str, bytes, Any]], options: dict[str, Any], seed: int, min_confidence: float, tmp: Path
+) -> dict[str, Any]:
+    """Render the recorded episode with the camera ``options`` and read it with the observer's camera path.
+
+    Two trajectories of the same frames: the observer's (the fixed-lag smoothed state of each tick,
+    steps only from states whose posterior reached ``min_confidence``: low-confidence ticks dropped)
+    and the most likely sequence of the whole episode (Viterbi, every tick the robot was seen)."""
+    episode = max(x.episode for _, _, x in rows if isinstance(x, m.Clock))
+    timing: dict[str, float] = {}
+    frames = render_offline(rows, options, seed, tmp, timing)
     states = {
         x.tick: x for _, _, x in rows if isinstance(x, m.RobotState) and x.name == "expert" and x.episode == episode
     }
     worlds = sorted((x for _, _, x in rows if isinstance(x, m.World) and x.episode == episode), key=lambda w: w.tick)
-    tr = CameraTracker(Watcher("expert"), Scene(), Belief(), min_confidence=min_confidence)
+    tr = CameraTracker(Watcher("expert"), Scene(), Belief(), min_confidence=min_confidence, record=True)
     disc = Discretiser()
-    right = total = 0
+    truth: dict[int, tuple[int, ...]] = {}
+    live_right = 0
     wi = 0
     clocks = sorted(
         {x.tick: x for _, _, x in rows if isinstance(x, m.Clock) and x.episode == episode}.values(),
         key=lambda c: c.tick,
     )
     every = next(iter(frames.values())).every if frames else 1
+    perceive_s = 0.0
     for c in clocks:
         frame = frames.get(c.tick) if c.tick % every == 0 else None
+        t0 = time.perf_counter()
         tr.tick(episode, c.tick, c.sim_time, frame)
+        perceive_s += time.perf_counter() - t0
         s = states.get(c.tick)
         while wi + 1 < len(worlds) and worlds[wi + 1].tick <= c.tick:
             wi += 1
@@ -196,19 +287,39 @@ def perceive_offline(
             continue
         w = worlds[wi]
         held = next((d.colour for d in w.debris if d.id == s.held), None) if s.held >= 0 else None
-        truth = disc.discretise(s.x, s.y, s.joints, held, not any(d.where == "table" for d in w.debris))
-        total += 1
-        right += tr.belief.estimate()[0] == truth
+        truth[c.tick] = disc.discretise(s.x, s.y, s.joints, held, not any(d.where == "table" for d in w.debris))
+        live_right += tr.belief.estimate()[0] == truth[c.tick]
+    recorded = list(tr.recorded)
     ep = tr.finish()
     assert ep is not None
-    steps = [(state_index(st.state), st.action) for st in ep.steps]
+    smoothed = tr.smoothed.get(episode, {})
+    seq = most_likely_sequence(tr.belief, np.array([lik for _, lik in recorded]).reshape(-1, task.N_STATES))
+    mw = Watcher("expert")
+    mw.on_table, mw.world_episode = 0, episode
+    mep = mw.episode(episode)
+    map_right = 0
+    for (pend, _), i in zip(recorded, seq, strict=True):
+        st = state_of(int(i))
+        map_right += truth.get(pend.tick) == st
+        mw.on_discrete(mep, st if pend.seen else None, pend.moving, pend.tick, pend.sim_time)
+    mw.finish()
+    n = max(1, len(truth))
     return {
         "actions": [st.action_name for st in ep.steps],
-        "steps": steps,
+        "steps": [(state_index(st.state), st.action) for st in ep.steps],
         "end": ep.end,
-        "state_accuracy_pct": 100.0 * right / max(1, total),
+        "map_actions": [st.action_name for st in mep.steps],
+        "map_steps": [(state_index(st.state), st.action) for st in mep.steps],
+        "map_end": mep.end,
+        "state_accuracy_pct": 100.0 * sum(state_of(smoothed[t]) == v for t, v in truth.items() if t in smoothed) / n,
+        "live_state_accuracy_pct": 100.0 * live_right / n,
+        "map_state_accuracy_pct": 100.0 * map_right / n,
         "frames": tr.frames,
         "dropped": tr.dropped,
+        "frame_ms": timing.get("frame_ms", float("nan")),
+        "perceive_ms": 1000.0 * perceive_s / max(1, tr.frames),
+        "camera_ms_per_sim_s": (timing.get("frame_ms", float("nan")) * tr.frames + 1000.0 * perceive_s)
+        / max(1e-9, clocks[-1].sim_time - clocks[0].sim_time if len(clocks) > 1 else 1.0),
     }
 
 
@@ -220,6 +331,8 @@ def _mean(xs: list[float]) -> float:
 def run(args: argparse.Namespace) -> int:
     if args.seeds < 1 or args.n_debris < 1:
         raise UsageError("--seeds and --n-debris must be >= 1")
+    if args.experts < 0:
+        raise UsageError("--experts must be >= 0")
     known = dict(SETTINGS)
     wanted = {"default", "noisy", *(x.strip() for x in args.settings.split(",") if x.strip())}
     bad = sorted(wanted - set(known))
@@ -252,11 +365,20 @@ def run(args: argparse.Namespace) -> int:
         for name, options in grid:
             res = perceive_offline(rows, options, seed, args.min_confidence, tmp)
             d, vd = _irl(res["steps"], res["end"] or "window")
+            md, mvd = _irl(res["map_steps"], res["map_end"] or "window")
             for k, v in (
                 ("action_accuracy_pct", match_pct(res["actions"], log)),
+                ("map_action_accuracy_pct", match_pct(res["map_actions"], log)),
                 ("state_accuracy_pct", res["state_accuracy_pct"]),
+                ("live_state_accuracy_pct", res["live_state_accuracy_pct"]),
+                ("map_state_accuracy_pct", res["map_state_accuracy_pct"]),
                 ("div_pct", d),
                 ("visited_div_pct", vd),
+                ("map_div_pct", md),
+                ("map_visited_div_pct", mvd),
+                ("frame_ms", res["frame_ms"]),
+                ("perceive_ms", res["perceive_ms"]),
+                ("camera_ms_per_sim_s", res["camera_ms_per_sim_s"]),
             ):
                 per[name].setdefault(k, []).append(v)
     table = {name: {k: round(_mean(v), 2) for k, v in vals.items()} for name, vals in per.items()}
@@ -279,7 +401,20 @@ def run(args: argparse.Namespace) -> int:
         "rtf_camera": round(_mean(rtf_cam), 3),
         "camera_rtf_cost_pct": round(100.0 * (1.0 - _mean(rtf_cam) / _mean(rtf_state)), 1),
         "settings": table,
+        "lag_ticks": LAG_TICKS,
     }
+    if args.experts > 0:
+        fam = measure_family(args, tmp)
+        figures["family"] = fam
+        figures["default_expert_camera_div_pct"] = figures["camera_div_pct"]
+        figures["default_expert_camera_noisy_div_pct"] = figures["camera_noisy_div_pct"]
+        figures["default_expert_state_source_div_pct"] = figures["state_source_div_pct"]
+        figures["div_over"] = f"{args.experts} experts of the family (seed {args.family_seed})"
+        figures["camera_div_pct"] = fam["default_drop_mean_div_pct"]
+        figures["camera_noisy_div_pct"] = fam["noisy_drop_mean_div_pct"]
+        figures["state_source_div_pct"] = fam["state_mean_div_pct"]
+    else:
+        figures["div_over"] = "the default expert"
     if args.figure is not None:
         _figure(table, figures, args.figure)
         figures["figure"] = str(args.figure)

@@ -194,3 +194,27 @@ def _mixture(params: TaskParams) -> np.ndarray:
     if params not in _MIXTURES:
         _MIXTURES[params] = designer_mixture(params)
     return _MIXTURES[params]
+
+
+def most_likely_sequence(belief: Belief, likelihoods: np.ndarray) -> np.ndarray:
+    """The most probable sequence of states (Viterbi) of a whole episode, given each tick's
+    likelihood (``likelihoods[t]``, as :meth:`Belief.likelihood` gives it; ones for a tick with
+    no frame), under ``belief``'s transition model from a uniform start. One state index per tick."""
+    n = likelihoods.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    with np.errstate(divide="ignore"):
+        log_a = np.log((1.0 - belief.step) * np.eye(N_STATES) + belief.step * belief.M)
+        log_l = np.log(np.maximum(likelihoods, 1e-300))
+    delta = log_l[0] - math.log(N_STATES)
+    back = np.zeros((n, N_STATES), dtype=np.int64)
+    for t in range(1, n):
+        scores = delta[:, None] + log_a
+        back[t] = np.argmax(scores, axis=0)
+        delta = scores[back[t], np.arange(N_STATES)] + log_l[t]
+        delta -= delta.max()
+    out = np.zeros(n, dtype=np.int64)
+    out[-1] = int(np.argmax(delta))
+    for t in range(n - 1, 0, -1):
+        out[t - 1] = back[t, out[t]]
+    return out

@@ -76,10 +76,16 @@ class CameraTracker:
     episode: int = -1
     confidence: dict[int, dict[int, float]] = field(default_factory=dict)
     """episode -> tick -> posterior of the (smoothed) estimate at that tick."""
+    smoothed: dict[int, dict[int, int]] = field(default_factory=dict)
+    """episode -> tick -> the smoothed estimate's state index (whatever its posterior)."""
     live: dict[int, tuple[tuple[int, ...], float]] = field(default_factory=dict)
     """episode -> the last live estimate whose posterior reached ``min_confidence`` (state, p)."""
     last: Percept | None = None
     pending: deque[_Pending] = field(default_factory=deque)
+    record: bool = False
+    """Keep every tick's likelihood (``recorded``): for the most likely sequence of a whole episode
+    (:func:`~.belief.most_likely_sequence`, ``apprentice bench perception``)."""
+    recorded: list[tuple[_Pending, np.ndarray]] = field(default_factory=list)
     frames = 0
     dropped = 0
     unseen = 0
@@ -114,6 +120,7 @@ class CameraTracker:
             self.episode = episode
             self.belief.reset()
             self.last = None
+            self.recorded = []
             self.watcher.on_table = 0  # the camera path never reads sim/world
             self.watcher.world_episode = episode
         ep = self.watcher.episode(episode)
@@ -127,6 +134,8 @@ class CameraTracker:
         if seen and p >= self.min_confidence:
             self.live[episode] = (state, p)
         self.pending.append(_Pending(tick, sim_time, seen, moving))
+        if self.record:
+            self.recorded.append((self.pending[-1], self.belief.window[-1][1]))
         obs = None
         while len(self.pending) > self.lag:
             obs = self._feed(ep, len(self.pending) - 1)
@@ -142,6 +151,7 @@ class CameraTracker:
         i = int(np.argmax(post))
         p = float(post[i])
         self.confidence.setdefault(ep.number, {})[pend.tick] = p
+        self.smoothed.setdefault(ep.number, {})[pend.tick] = i
         state = state_of(i) if pend.seen and p >= self.min_confidence else None
         return self.watcher.on_discrete(ep, state, pend.moving, pend.tick, pend.sim_time)
 
