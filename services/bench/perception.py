@@ -68,6 +68,8 @@ SETTINGS: tuple[tuple[str, dict[str, Any]], ...] = (
     ("low_res_160x120", {"width": 160, "height": 120}),
     ("low_res_120x90", {"width": 120, "height": 90}),
     ("rate_2.5hz", {"rate": 2.5}),
+    ("rate_1.67hz", {"rate": 5.0 / 3.0}),
+    ("noisy_rate_2.5hz", {**NOISY, "rate": 2.5}),
     ("noisy", NOISY),
 )
 
@@ -111,6 +113,29 @@ def _run(
         raise UsageError(f"apprentice run (seed {seed}, camera {camera}) failed: {r.stderr.strip()[-400:]}")
     metrics: dict[str, Any] = json.loads(r.stdout.strip().splitlines()[-1])
     return metrics
+
+
+def tick_profile(out: Path) -> dict[str, float]:
+    """The sim's own profile of the run's last episode (ms per tick: physics, publish, the wait for
+    all, and for each participant), from its log (sim_host prints it as JSON at the episode's end)."""
+    log = out / "logs" / "sim.log"
+    text = log.read_text(errors="replace") if log.exists() else ""
+    lines = [ln for ln in text.splitlines() if "profile of episode" in ln and "{" in ln]
+    if not lines:
+        return {}
+    prof: dict[str, float] = json.loads(lines[-1][lines[-1].index("{") :])
+    return prof
+
+
+def camera_share_pct(prof: dict[str, float]) -> float:
+    """The share of a tick the camera and its observer cost, within one run: the sim's wait beyond
+    what the controllers alone made it wait, over the whole tick (NaN without a profile)."""
+    if not prof:
+        return float("nan")
+    tick = sum(prof.get(k, 0.0) for k in ("apply", "physics", "publish", "wait"))
+    controllers = max((v for k, v in prof.items() if k.startswith("wait:") and ":observer:" not in k), default=0.0)
+    extra = max(0.0, prof.get("wait", 0.0) - controllers)
+    return 100.0 * extra / tick if tick > 0 else float("nan")
 
 
 def _recorded(path: Path) -> list[tuple[str, bytes, Any]]:
@@ -344,6 +369,8 @@ def run(args: argparse.Namespace) -> int:
     tmp.mkdir(parents=True, exist_ok=True)
     per: dict[str, dict[str, list[float]]] = {name: {} for name, _ in grid}
     state_acc, state_div, state_vdiv, rtf_state, rtf_cam, live_cam = [], [], [], [], [], []
+    share: list[float] = []
+    loads: list[float] = []
     for seed in range(args.seed, args.seed + args.seeds):
         ms = _run(seed, args.n_debris, tmp / f"state_{seed}", args.hub, camera=False)
         mc = _run(seed, args.n_debris, tmp / f"camera_{seed}", args.hub, camera=True)
@@ -351,6 +378,8 @@ def run(args: argparse.Namespace) -> int:
         live_cam.append(float(mc["observer_match_pct"][0]))
         rtf_state.append(float(ms["expert"]["rtf"][0]))
         rtf_cam.append(float(mc["expert"]["rtf"][0]))
+        share.append(camera_share_pct(tick_profile(tmp / f"camera_{seed}")))
+        loads.append(os.getloadavg()[0])
         rows = _recorded(tmp / f"state_{seed}" / "recording.mcap")
         log = [
             x.action for _, _, x in rows if isinstance(x, m.Skill) and x.name == "expert" and x.status == "succeeded"
@@ -400,6 +429,8 @@ def run(args: argparse.Namespace) -> int:
         "rtf_state_source": round(_mean(rtf_state), 3),
         "rtf_camera": round(_mean(rtf_cam), 3),
         "camera_rtf_cost_pct": round(100.0 * (1.0 - _mean(rtf_cam) / _mean(rtf_state)), 1),
+        "camera_share_of_tick_pct": round(_mean(share), 1),
+        "load_average": round(_mean(loads), 1),
         "settings": table,
         "lag_ticks": LAG_TICKS,
     }
@@ -430,7 +461,7 @@ def _figure(table: dict[str, dict[str, float]], figures: dict[str, Any], path: P
     import matplotlib.pyplot as plt
 
     names = list(table)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), dpi=110)
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.4), dpi=110)
     x = range(len(names))
     axes[0].bar(x, [table[n]["action_accuracy_pct"] for n in names], color="#3060c0", label="actions")
     axes[0].plot(x, [table[n]["state_accuracy_pct"] for n in names], "o", color="#c05030", label="states (every tick)")
@@ -441,9 +472,18 @@ def _figure(table: dict[str, dict[str, float]], figures: dict[str, Any], path: P
     axes[1].plot(x, [table[n]["visited_div_pct"] for n in names], "o", color="#c05030", label="visited states")
     axes[1].axhline(figures["state_source_div_pct"], color="k", ls="--", lw=0.8, label="state source (all)")
     axes[1].set_ylabel("IRL policy divergence (%)")
-    for ax in axes:
+    for ax in axes[:2]:
         ax.set_xticks(list(x), names, rotation=35, ha="right", fontsize=8)
         ax.legend(fontsize=8)
+    ax = axes[2]  # the accuracy-against-cost curve: the default is chosen from it
+    for n in names:
+        cost, acc = table[n].get("camera_ms_per_sim_s", float("nan")), table[n]["action_accuracy_pct"]
+        ax.plot([cost], [acc], "o", color="#c05030" if n == "default" else "#3060c0")
+        ax.annotate(n, (cost, acc), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_xlabel("camera + perception, CPU ms per sim second (offline, this machine)")
+    ax.set_ylabel("actions vs the skill log (%)")
+    ax.set_ylim(0, 105)
+    ax.grid(True, alpha=0.3)
     fig.suptitle(
         f"camera against noise ({figures['seeds']} seed(s), {figures['n_debris']} debris; "
         f"RTF cost {figures['camera_rtf_cost_pct']:g} %)",

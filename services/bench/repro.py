@@ -50,6 +50,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from protocols.camera import add_camera_arguments
 from protocols.codec import decode
 from protocols.errors import ProtocolError
 from protocols.service import UsageError
@@ -59,6 +60,7 @@ from services.nodes.planner.bayes import TIES
 from services.nodes.planner.pipeline import default_tie
 from services.nodes.recorder.reader import iter_messages
 from services.run import procs
+from services.run.orchestrator.cli import _camera_options
 from services.run.orchestrator.config import RunConfig, stack_config
 from services.run.orchestrator.experiment import run_experiment
 
@@ -427,6 +429,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help=f"an expert that stops early (weights {','.join(f'{w:g}' for w in IDLE_EXPERT)}): its phases end idle",
     )
+    p.add_argument(
+        "--observer-source",
+        choices=("state", "camera"),
+        default="state",
+        help="what the observer sees, as apprentice run's (default state; camera: docs/camera.md)",
+    )
+    add_camera_arguments(p, "camera-")
     add_zenoh_arguments(p)
 
 
@@ -443,6 +452,7 @@ def check(args: argparse.Namespace) -> None:
         raise UsageError("--stacks-second must be in 1..8")
     if args.n_debris < 1 or args.episodes < 1:
         raise UsageError("--n-debris and --episodes must be >= 1")
+    _camera_options(args)  # a bad camera option: one line, exit 2, before any launch
 
 
 def run(args: argparse.Namespace) -> int:
@@ -465,6 +475,8 @@ def run(args: argparse.Namespace) -> int:
         )
         if args.idle_expert:
             cfg = replace(cfg, expert_weights=IDLE_EXPERT)
+        if args.observer_source == "camera":
+            cfg = replace(cfg, observer_source="camera", camera=_camera_options(args))
         first = launch("first", cfg)
         with cpu_hogs(args.hogs, args.hog_limit) as hogs:
             second = launch("second", replace(cfg, out=base / "second", stacks=args.stacks_second))
@@ -488,6 +500,7 @@ def run(args: argparse.Namespace) -> int:
         "n_debris": args.n_debris,
         "episodes": args.episodes,
         "expert_weights": list(cfg.expert_weights),
+        "observer_source": args.observer_source,
         "second": {"hogs": len(hogs), "hog_pids": hogs, "stacks": args.stacks_second},
         "wall_s": {"first": first.wall_s, "second": second.wall_s, "alone": alone.wall_s},
     }

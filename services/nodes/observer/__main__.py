@@ -54,7 +54,7 @@ from protocols.service import (
 from protocols.task import ARM_JOINTS, Grid, TaskParams, state_index
 
 from .belief import Belief
-from .camera_source import LAG_TICKS, CameraObserver, CameraTracker
+from .camera_source import LAG_TICKS, PIPELINE_TICKS, CameraObserver, CameraTracker
 from .perception import Scene
 from .watch import IDLE_AFTER, Watcher, trajectory_message
 
@@ -199,8 +199,8 @@ def _camera_observer(args: argparse.Namespace, node: Node, info: m.WorldInfo, ta
         raise UsageError("--source camera watches one --target")
     if not 0.0 < args.min_confidence <= 1.0:
         raise UsageError("--min-confidence must be in (0, 1]")
-    if args.lag < 0:
-        raise UsageError("--lag must be >= 0 ticks")
+    if args.lag < 0 or args.pipeline < 0:
+        raise UsageError("--lag and --pipeline must be >= 0 ticks")
     watcher = Watcher(
         targets[0],
         grid_of(info),
@@ -214,7 +214,7 @@ def _camera_observer(args: argparse.Namespace, node: Node, info: m.WorldInfo, ta
     tracker = CameraTracker(
         watcher, Scene.of(info, targets[0]), belief, min_confidence=args.min_confidence, lag=args.lag
     )
-    cam = CameraObserver(node, tracker, args.camera)
+    cam = CameraObserver(node, tracker, args.camera, pipeline=args.pipeline)
     cam.start()
     node.log.info("watching %s via %s", targets[0], ", ".join(cam.subscriptions))
     return cam
@@ -267,6 +267,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=LAG_TICKS,
         help=f"with --source camera: the trajectory's fixed lag, ticks of frames that smooth a tick's state"
         f" before its action is inferred (default {LAG_TICKS}; 0: the filter alone)",
+    )
+    p.add_argument(
+        "--pipeline",
+        type=int,
+        default=PIPELINE_TICKS,
+        help=f"with --source camera: answer tick k with the estimate of tick k - PIPELINE, so that the camera and"
+        f" perception run while the sim steps (default {PIPELINE_TICKS}; 0: wait for each tick's own frame)",
     )
     return p
 

@@ -98,20 +98,25 @@ class CameraTracker:
     def tick(self, episode: int, tick: int, sim_time: float, frame: m.CameraFrame | None) -> tuple[Observation, float]:
         """One tick, with the frame of the tick (None: not a frame tick). Returns the watcher's
         observation (of the tick ``lag`` back) and the posterior of this tick's live estimate."""
-        pc: Percept | None = None
-        if frame is not None:
-            self.frames += 1
-            try:
-                img = decode_image(frame)
-            except FrameError:
-                img = None
-            if img is None:
-                self.dropped += 1
-            else:
-                pc = perceive(img, frame, self.scene)
-                if not pc.visible:
-                    self.unseen += 1
+        pc = None if frame is None else self.count(frame, self.see(frame))
         return self.percept(episode, tick, sim_time, pc)
+
+    def see(self, frame: m.CameraFrame) -> Percept | None:
+        """What the frame shows (None: dropped, or it does not decode). Pure: no state of the tracker."""
+        try:
+            img = decode_image(frame)
+        except FrameError:
+            img = None
+        return None if img is None else perceive(img, frame, self.scene)
+
+    def count(self, frame: m.CameraFrame, pc: Percept | None) -> Percept | None:
+        """Count a frame and what :meth:`see` made of it."""
+        self.frames += 1
+        if pc is None:
+            self.dropped += 1
+        elif not pc.visible:
+            self.unseen += 1
+        return pc
 
     def percept(self, episode: int, tick: int, sim_time: float, pc: Percept | None) -> tuple[Observation, float]:
         """One tick, with what its frame showed (None: no frame, or dropped): :meth:`tick` after the pixels."""
@@ -189,20 +194,39 @@ class CameraTracker:
         return msgspec.structs.replace(t, probabilities=probs)
 
 
-class CameraObserver:
-    """The process around a :class:`CameraTracker`: clock and frames in, mdp_state and trajectory out."""
+PIPELINE_TICKS = 1
+"""The observer answers ``Clock(tick=k)`` with its estimate of tick ``k - PIPELINE_TICKS`` (from the
+frames up to that tick): the camera renders frame ``k`` and the observer reads it while the sim
+steps to ``k + 1``, instead of the sim waiting for both every tick."""
 
-    def __init__(self, node: Node, tracker: CameraTracker, camera: str) -> None:
+
+class CameraObserver:
+    """The process around a :class:`CameraTracker`: clock and frames in, mdp_state and trajectory out.
+
+    A frame is perceived (decoded and read: the costly part) as soon as it comes, on the frame's
+    own callback; the belief takes the percepts in tick order. With ``pipeline`` = d ticks, the
+    answer to ``Clock(tick=k)`` waits for the percept of tick ``k - d`` only (when that is a frame
+    tick) and carries the estimate of that tick: the camera and perception of tick ``k - d`` run
+    while the sim and the controllers do ticks ``k - d + 1 .. k``. Whatever the timing, the answer
+    to tick ``k`` is a function of the frames up to ``k - d``, so runs stay deterministic; the last
+    ``d`` frames of an episode are never read."""
+
+    def __init__(self, node: Node, tracker: CameraTracker, camera: str, pipeline: int = PIPELINE_TICKS) -> None:
+        if pipeline < 0:
+            raise ValueError(f"pipeline={pipeline} must be >= 0 ticks")
         self.node = node
         self.tracker = tracker
         self.camera = camera
+        self.pipeline = pipeline
         self.target = tracker.watcher.target
         self.lock = threading.Lock()
         k = node.keys
         self.pub_state = node.publisher(k.mdp_state(self.target))
         self.pub_traj = node.publisher(k.trajectory(self.target))
         self._clocks: list[m.Clock] = []
-        self._frames: dict[tuple[int, int], m.CameraFrame] = {}
+        self._recent: dict[tuple[int, int], m.Clock] = {}
+        """The clocks of the last ``pipeline`` ticks (their sim time is the estimate's)."""
+        self._percepts: dict[tuple[int, int], Percept | None] = {}
         self._every: dict[int, int] = {}
         self.answered = 0
         self.orchestrator = os.environ.get(ENV_ORCHESTRATOR, "")
@@ -231,32 +255,49 @@ class CameraObserver:
             self._advance()
 
     def on_frame(self, _k: str, _h: Header, f: m.CameraFrame) -> None:
+        pc = self.tracker.see(f)  # the pixels, outside the lock: clocks are answered meanwhile
         with self.lock:
-            self._frames[(f.episode, f.tick)] = f
+            self._percepts[(f.episode, f.tick)] = self.tracker.count(f, pc)
             self._every[f.episode] = f.every
             self._advance()
 
     def _advance(self) -> None:
-        """(Under ``lock``.) Answer the clocks in order, each once its frame (if it has one) is in."""
+        """(Under ``lock``.) Answer the clocks in order, each once the percept of its tick minus the
+        pipeline (if that tick has a frame) is in."""
         while self._clocks:
             c = self._clocks[0]
             if self._clocks[-1].episode != c.episode:  # a reset: the older episode's clocks are moot
                 self._clocks.pop(0)
                 continue
-            every = self._every.get(c.episode)
-            frame_tick = c.tick == 0 or every is None or c.tick % every == 0
-            frame = self._frames.pop((c.episode, c.tick), None)
-            if frame_tick and frame is None:
-                return
+            j = c.tick - self.pipeline
+            if j >= 0:
+                every = self._every.get(c.episode)
+                frame_tick = j == 0 or every is None or j % every == 0
+                key = (c.episode, j)
+                if frame_tick and key not in self._percepts:
+                    return
+                pc = self._percepts.pop(key, None)
+                shown = self._recent.get(key, c)
             self._clocks.pop(0)
-            for key in [key for key in self._frames if key < (c.episode, c.tick)]:
-                del self._frames[key]
-            self._answer(c, frame)
+            self._recent[(c.episode, c.tick)] = c
+            for old in [x for x in self._recent if x[0] != c.episode or x[1] < j]:
+                del self._recent[old]
+            for old in [x for x in self._percepts if x < (c.episode, j)]:
+                del self._percepts[old]
+            if j >= 0:
+                self._answer(c, shown, pc)
+            else:
+                self._publish(c, None, 0.0)
 
-    def _answer(self, c: m.Clock, frame: m.CameraFrame | None) -> None:
-        obs, p = self.tracker.tick(c.episode, c.tick, c.sim_time, frame)
-        live = self.tracker.live_state(c.episode)  # the filter's, now: the trajectory is lag ticks behind
-        now = live[0] if live is not None else None
+    def _answer(self, c: m.Clock, shown: m.Clock, pc: Percept | None) -> None:
+        """Answer ``c`` with the belief of tick ``shown`` (``c`` minus the pipeline) after its percept."""
+        obs, p = self.tracker.percept(shown.episode, shown.tick, shown.sim_time, pc)
+        live = self.tracker.live_state(shown.episode)  # the filter's: the trajectory is lag ticks behind
+        self._publish(c, live[0] if live is not None else None, p)
+        if obs.became_complete or (obs.new_steps and not obs.episode.complete):
+            self.pub_traj.put(self.tracker.trajectory(obs.episode))
+
+    def _publish(self, c: m.Clock, now: tuple[int, ...] | None, p: float) -> None:
         self.answered += 1
         self.pub_state.put(
             m.MdpState(
@@ -269,8 +310,6 @@ class CameraObserver:
                 probability=p,
             )
         )
-        if obs.became_complete or (obs.new_steps and not obs.episode.complete):
-            self.pub_traj.put(self.tracker.trajectory(obs.episode))
 
     def on_phase(self, _k: str, h: Header, p: m.RunPhase) -> None:
         if self.orchestrator and h.src != self.orchestrator:  # as the state source's Observer does
