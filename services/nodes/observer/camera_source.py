@@ -40,6 +40,9 @@ from .watch import Episode, Observation, Watcher, trajectory_message
 
 MOVING_M = 0.015
 """Base or gripper displacement between two frames (m) above which the robot is moving."""
+MOTION_TICKS = 5
+"""A change of the smoothed state within this many ticks of motion seen is activity (the state
+changes a tick or two before or after the pixels move)."""
 
 
 LAG_TICKS = 10
@@ -82,6 +85,8 @@ class CameraTracker:
     """episode -> the last live estimate whose posterior reached ``min_confidence`` (state, p)."""
     last: Percept | None = None
     pending: deque[_Pending] = field(default_factory=deque)
+    last_motion: int = -(10**9)
+    """The tick the robot was last seen moving (this episode)."""
     record: bool = False
     """Keep every tick's likelihood (``recorded``): for the most likely sequence of a whole episode
     (:func:`~.belief.most_likely_sequence`, ``apprentice bench perception``)."""
@@ -126,6 +131,7 @@ class CameraTracker:
             self.belief.reset()
             self.last = None
             self.recorded = []
+            self.last_motion = -(10**9)
             self.watcher.on_table = 0  # the camera path never reads sim/world
             self.watcher.world_episode = episode
         ep = self.watcher.episode(episode)
@@ -158,7 +164,18 @@ class CameraTracker:
         self.confidence.setdefault(ep.number, {})[pend.tick] = p
         self.smoothed.setdefault(ep.number, {})[pend.tick] = i
         state = state_of(i) if pend.seen and p >= self.min_confidence else None
-        return self.watcher.on_discrete(ep, state, pend.moving, pend.tick, pend.sim_time)
+        if pend.moving:
+            self.last_motion = pend.tick
+        near = [q.moving for q in list(self.pending)[:MOTION_TICKS]]
+        active_before = ep.last_active
+        obs = self.watcher.on_discrete(ep, state, pend.moving, pend.tick, pend.sim_time)
+        still = not any(near) and pend.tick - self.last_motion > MOTION_TICKS
+        if obs.changed and still and active_before is not None and not ep.complete:
+            # a change of state with no motion seen around it (the belief's model at work, e.g. a
+            # drop it comes to believe in while the arm stays out over the bin) is not activity:
+            # the robot's idle time runs from the last motion the camera saw
+            ep.last_active = active_before
+        return obs
 
     def flush(self) -> list[Observation]:
         """Infer from the ticks still pending (the episode's last ``lag``), smoothed with what is known."""
