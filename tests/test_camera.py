@@ -3,8 +3,9 @@
 * perception on recorded frames of a real run (tests/data/camera_run.msgpack-list, made by
   tests/data/make_camera_run.py): the base within 6 cm of the sim's pose, the arm, the hand and
   the table read right wherever perception says it saw them;
-* a frame in which the learner hides the expert: not visible, the belief's confidence falls and
-  no action is inferred;
+* a frame in which the learner hides the expert (a side camera; and the default camera with the
+  learner's colour painted over the expert, as a same-height learner cannot come between them
+  from 6 m up): not visible, the belief's confidence falls and no action is inferred or changed;
 * the filter on a hand-built sequence with a dropped frame;
 * the Foxglove export of the recorded camera frames: foxglove.CompressedImage and
   foxglove.CameraCalibration, decoded with the SDK's own schemas;
