@@ -22,8 +22,12 @@ Per seed:
    trajectory.
 
 IRL learns from the perceived trajectory as the observer publishes it: the steps inferred from
-states whose posterior reached ``--min-confidence``; a tick below it contributes nothing (the
-assumption: what the camera was unsure of is missing at random, not a different action).
+states whose smoothed posterior reached ``--min-confidence``; a tick below it contributes nothing
+(the assumption: what the camera was unsure of is missing at random, not a different action).
+Beside it, every setting also reads the same frames as the most likely sequence of the whole
+episode (Viterbi), and ``--experts N`` measures both on N experts of the family of ``apprentice
+bench irl --family`` (:func:`measure_family`): the choice between them is made there
+(docs/camera.md, "IRL from perceived demonstrations").
 """
 
 from __future__ import annotations
