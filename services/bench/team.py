@@ -194,6 +194,7 @@ def figure(sizes: list[int], figs: dict[str, float], path: Path) -> None:
     a.set(xlabel="team size N", ylabel="team sim time / expert alone", title="time")
     b.set(xlabel="team size N", ylabel="best response s per learner", title="cost")
     for ax in (a, b):
+        ax.set_xticks(sizes)  # a team has a whole number of robots
         ax.legend()
         ax.grid(alpha=0.3)
     fig.tight_layout()
