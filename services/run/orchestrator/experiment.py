@@ -205,11 +205,7 @@ def _run_stack(
                 _count(bar, rec, cfg.n_debris)
             check_run()
         launcher.ending()  # the sim's shutdown below, and the ends that follow, are no failures
-        refused = refused_by_services(launcher.node)  # the consumers' and the router's own checks
-        if ROUTER in refused:
-            since = {w: n - router_before.get(w, 0) for w, n in refused[ROUTER].items()}
-            refused[ROUTER] = {w: n for w, n in since.items() if n > 0}
-        state.refused_by[k] = refused
+        state.refused_by[k] = _refusals(launcher.node, router_before)
         try:
             exp.control("status")  # the foreign counters after the last phase
             exp.control("shutdown")
@@ -269,6 +265,20 @@ def _count(bar: Any, rec: TrialRecord, n_debris: int) -> None:
         post["team"] = f"{rec.team.sorted_correct}/{n_debris}"
     bar.set_postfix(post, refresh=False)
     bar.update(1)
+
+
+def _refusals(node: Any, router_before: dict[str, int]) -> dict[str, dict[str, int]]:
+    """What each service reports it refused, and what the router denied since the run's start (a
+    shared router counts since its own start: ``router_before`` is subtracted)."""
+    refused = refused_by_services(node)  # the consumers' and the router's own checks
+    if ROUTER not in refused:  # not among the services found in time (a loaded machine): ask it by name
+        late = router_denials(node, timeout=10.0)
+        if late:
+            refused[ROUTER] = late
+    if ROUTER in refused:
+        since = {w: n - router_before.get(w, 0) for w, n in refused[ROUTER].items()}
+        refused[ROUTER] = {w: n for w, n in since.items() if n > 0}
+    return refused
 
 
 def _repairs(cfg: RunConfig) -> list[dict[str, Any]]:
