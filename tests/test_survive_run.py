@@ -27,6 +27,8 @@ from services.run.orchestrator.survive import TICK_TIMEOUT_S, write_run_file
 pytestmark = pytest.mark.integration
 
 SMALL = ("--n-debris", "2", "--episodes", "200")
+LONGER = ("--n-debris", "4", "--episodes", "200")
+"""For a kill 1 s into a trial: a 2-debris expert phase can be over in about a second on a quiet machine."""
 
 
 def _assert_survived(f: dict[str, Any], kills: list[Kill]) -> None:
@@ -44,7 +46,7 @@ def test_a_frozen_expert_then_a_killed_orchestrator_leave_a_clean_runs_results(t
     """One trial (the expert phase: short): the expert is frozen, the trial redone, and in the redo the
     orchestrator is killed with SIGKILL; ``--resume`` redoes the trial again."""
     kills = [Kill("expert", "stop", 0, 1.0), Kill("orchestrator", "kill", 0, 1.0)]
-    f = chaos(tmp_path, trials=1, seed=0, kills=kills, run_args=(*SMALL, "--phase", "expert"), timeout=600)
+    f = chaos(tmp_path, trials=1, seed=0, kills=kills, run_args=(*LONGER, "--phase", "expert"), timeout=600)
     _assert_survived(f, kills)
     redone = f["redone"]
     assert [(r["trial"], r["service"]) for r in redone] == [(0, "expert"), (0, "orchestrator")], redone
@@ -119,7 +121,7 @@ def test_a_hung_controller_is_found_by_the_lockstep_killed_and_its_trial_redone(
     ``controller_timeout`` reaches the orchestrator, which has the launcher kill and respawn it; the
     trial is redone and the run equals the undisturbed one."""
     kills = [Kill("expert", "hang", 0, 1.0)]
-    f = chaos(tmp_path, trials=1, seed=0, kills=kills, run_args=(*SMALL, "--phase", "expert"), timeout=500)
+    f = chaos(tmp_path, trials=1, seed=0, kills=kills, run_args=(*LONGER, "--phase", "expert"), timeout=500)
     _assert_survived(f, kills)
     (k,) = f["kills"]
     print(
