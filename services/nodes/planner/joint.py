@@ -118,6 +118,42 @@ def joint_parts(n_expert_parts: int, n_learner_parts: int, n_shared: int = N_SHA
     return e, lp, g, e * n_shared + g, lp * n_shared + g
 
 
+def _checked_inputs(
+    T_expert: sp.csr_matrix,
+    T_learner: sp.csr_matrix,
+    expert_policy: Sequence[int] | np.ndarray,
+    n_shared: int,
+    per_joint: bool,
+    collision_prob: np.ndarray | None,
+    collision_succ: Sequence[int] | np.ndarray | None,
+) -> tuple[int, int, int, int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+    """Both joint builders' argument checks and the sizes they derive (one place for both)."""
+    S_E = T_expert.shape[1]
+    A_E = T_expert.shape[0] // S_E
+    S_L = T_learner.shape[1]
+    A_L = T_learner.shape[0] // S_L
+    G = n_shared
+    if S_E % G or S_L % G:
+        raise ValueError(f"state counts {S_E}, {S_L} are not multiples of n_shared={G}")
+    P_E, P_L = S_E // G, S_L // G
+    pol = np.asarray(expert_policy, dtype=np.int64)
+    NJ = P_E * P_L * G
+    n_pol = NJ if per_joint else S_E
+    if pol.shape != (n_pol,) or pol.min(initial=0) < 0 or pol.max(initial=0) >= A_E:
+        raise ValueError(f"expert_policy must give one action in 0..{A_E - 1} for each of {n_pol} states")
+    _, _, _, s_e, s_l = joint_parts(P_E, P_L, G)
+    if collision_prob is not None:
+        collision_prob = np.asarray(collision_prob, dtype=float)
+        if collision_prob.shape != (NJ, A_L):
+            raise ValueError(f"collision_prob must be (S_joint, A_L) = ({NJ}, {A_L}), got {collision_prob.shape}")
+        if collision_prob.min() < 0.0 or collision_prob.max() > 1.0:
+            raise ValueError("collision_prob must hold probabilities")
+    succ_c = np.arange(NJ) if collision_succ is None else np.asarray(collision_succ, dtype=np.int64)
+    if succ_c.shape != (NJ,):
+        raise ValueError(f"collision_succ must have {NJ} entries")
+    return A_E, A_L, G, P_L, NJ, pol, s_e, s_l, collision_prob, succ_c
+
+
 def factored_joint(
     T_expert: sp.csr_matrix,
     expert_policy: np.ndarray,
@@ -146,29 +182,9 @@ def factored_joint(
     :func:`factored_joint_reference`, entry for entry and bit for bit (the same products in the
     same order within every row, then the same duplicate summation), 5-10x faster.
     """
-    S_E = T_expert.shape[1]
-    A_E = T_expert.shape[0] // S_E
-    S_L = T_learner.shape[1]
-    A_L = T_learner.shape[0] // S_L
-    G = n_shared
-    if S_E % G or S_L % G:
-        raise ValueError(f"state counts {S_E}, {S_L} are not multiples of n_shared={G}")
-    P_E, P_L = S_E // G, S_L // G
-    pol = np.asarray(expert_policy, dtype=np.int64)
-    NJ = P_E * P_L * G
-    n_pol = NJ if per_joint else S_E
-    if pol.shape != (n_pol,) or pol.min(initial=0) < 0 or pol.max(initial=0) >= A_E:
-        raise ValueError(f"expert_policy must give one action in 0..{A_E - 1} for each of {n_pol} states")
-    _, _, _, s_e, s_l = joint_parts(P_E, P_L, G)
-    if collision_prob is not None:
-        collision_prob = np.asarray(collision_prob, dtype=float)
-        if collision_prob.shape != (NJ, A_L):
-            raise ValueError(f"collision_prob must be (S_joint, A_L) = ({NJ}, {A_L}), got {collision_prob.shape}")
-        if collision_prob.min() < 0.0 or collision_prob.max() > 1.0:
-            raise ValueError("collision_prob must hold probabilities")
-    succ_c = np.arange(NJ) if collision_succ is None else np.asarray(collision_succ, dtype=np.int64)
-    if succ_c.shape != (NJ,):
-        raise ValueError(f"collision_succ must have {NJ} entries")
+    A_E, A_L, G, P_L, NJ, pol, s_e, s_l, collision_prob, succ_c = _checked_inputs(
+        T_expert, T_learner, expert_policy, n_shared, per_joint, collision_prob, collision_succ
+    )
 
     Te, Tl = _outcomes(T_expert), _outcomes(T_learner)
     # every joint row r = j * A_L + a: the expert's outcome row and the learner's
@@ -273,29 +289,9 @@ def factored_joint_reference(
     ``collision_succ[j]`` (default: j itself): ``(1 - p) * factorised + p * collision``.
     Vectorised over all joint states (one pass per learner action).
     """
-    S_E = T_expert.shape[1]
-    A_E = T_expert.shape[0] // S_E
-    S_L = T_learner.shape[1]
-    A_L = T_learner.shape[0] // S_L
-    G = n_shared
-    if S_E % G or S_L % G:
-        raise ValueError(f"state counts {S_E}, {S_L} are not multiples of n_shared={G}")
-    P_E, P_L = S_E // G, S_L // G
-    pol = np.asarray(expert_policy, dtype=np.int64)
-    NJ = P_E * P_L * G
-    n_pol = NJ if per_joint else S_E
-    if pol.shape != (n_pol,) or pol.min(initial=0) < 0 or pol.max(initial=0) >= A_E:
-        raise ValueError(f"expert_policy must give one action in 0..{A_E - 1} for each of {n_pol} states")
-    _, _, _, s_e, s_l = joint_parts(P_E, P_L, G)
-    if collision_prob is not None:
-        collision_prob = np.asarray(collision_prob, dtype=float)
-        if collision_prob.shape != (NJ, A_L):
-            raise ValueError(f"collision_prob must be (S_joint, A_L) = ({NJ}, {A_L}), got {collision_prob.shape}")
-        if collision_prob.min() < 0.0 or collision_prob.max() > 1.0:
-            raise ValueError("collision_prob must hold probabilities")
-    succ_c = np.arange(NJ) if collision_succ is None else np.asarray(collision_succ, dtype=np.int64)
-    if succ_c.shape != (NJ,):
-        raise ValueError(f"collision_succ must have {NJ} entries")
+    A_E, A_L, G, P_L, NJ, pol, s_e, s_l, collision_prob, succ_c = _checked_inputs(
+        T_expert, T_learner, expert_policy, n_shared, per_joint, collision_prob, collision_succ
+    )
 
     e_succ, e_prob = padded_outcomes(T_expert)
     l_succ, l_prob = padded_outcomes(T_learner)
